@@ -1,0 +1,93 @@
+"""The chunked-policy interface the executor drives (ACT-style, paper Sec. 3.1).
+
+A policy controls one arm. Every control tick the executor calls :meth:`ChunkPolicy.step`
+with the arm's latest state; the policy answers with its active :class:`PolicyContext`, whose
+row ``chunk[chunk_step]`` is the action to send now. The executor may :meth:`pause` a policy
+(hold: the arm keeps its configuration, the policy's progress and chunk are preserved) and
+later :meth:`resume` it without a reset — resumption continues the same task from where it
+stopped, re-planning from the arm's state at that moment.
+
+Implementations: the simulator's scripted policies (``drivers.sim.policies``) and, on a real
+rig, a wrapper around a trained ACT checkpoint.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from patchmon.contracts import ArmState, PolicyContext
+
+
+class PolicyError(RuntimeError):
+    pass
+
+
+@runtime_checkable
+class ChunkPolicy(Protocol):
+    policy_id: str
+    arm: str
+
+    def reset(self, state: ArmState) -> None:
+        """Start the task from the beginning with the arm at ``state``."""
+
+    def step(self, state: ArmState) -> PolicyContext:
+        """Advance one control tick and return the active context (action = chunk[chunk_step])."""
+
+    def pause(self) -> None:
+        """Freeze progress; the preserved context is still reported by :meth:`context`."""
+
+    def resume(self, state: ArmState) -> None:
+        """Continue the preserved task from the arm's current state (no reset)."""
+
+    def context(self) -> PolicyContext:
+        """The current context without advancing (valid while paused)."""
+
+    @property
+    def paused(self) -> bool: ...
+
+    @property
+    def done(self) -> bool: ...
+
+
+class HoldPolicy:
+    """Keeps an arm where it is: a constant chunk at a fixed configuration.
+
+    Used for an arm with no task in an episode, and by the executor to hold an arm.
+    """
+
+    def __init__(self, arm: str, q: np.ndarray, policy_id: str = "idle", horizon: int = 100):
+        self.arm = arm
+        self.policy_id = policy_id
+        self._horizon = horizon
+        self._q = np.asarray(q, dtype=np.float64).copy()
+        self._paused = False
+
+    def _ctx(self) -> PolicyContext:
+        return PolicyContext(
+            self.policy_id, np.tile(self._q, (self._horizon, 1)), 0, paused=self._paused
+        )
+
+    def reset(self, state: ArmState) -> None:
+        self._paused = False
+
+    def step(self, state: ArmState) -> PolicyContext:
+        return self._ctx()
+
+    def pause(self) -> None:
+        self._paused = True
+
+    def resume(self, state: ArmState) -> None:
+        self._paused = False
+
+    def context(self) -> PolicyContext:
+        return self._ctx()
+
+    @property
+    def paused(self) -> bool:
+        return self._paused
+
+    @property
+    def done(self) -> bool:
+        return True
