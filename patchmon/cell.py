@@ -113,7 +113,9 @@ class CellConfig:
             raise CellConfigError("the top camera must be mounted in the world frame")
         return Camera(cam.intrinsics, cam.T_parent_cam)
 
-    def wrist_camera(self, arm: str, q: npt.ArrayLike, kin: PiperKinematics | None = None) -> Camera:
+    def wrist_camera(
+        self, arm: str, q: npt.ArrayLike, kin: PiperKinematics | None = None
+    ) -> Camera:
         """The wrist camera of ``arm`` posed by the arm's configuration ``q``."""
         cam = self.wrist(arm)
         kin = kin or self.arms[arm].kinematics()
@@ -127,7 +129,11 @@ class CellConfig:
             "rate_hz": self.rate_hz,
             "corridor_tolerance": self.corridor_tolerance,
             "source": str(self.source) if self.source else None,
-            "workspace": {"x": list(self.workspace.x), "y": list(self.workspace.y), "z": self.workspace.z},
+            "workspace": {
+                "x": list(self.workspace.x),
+                "y": list(self.workspace.y),
+                "z": self.workspace.z,
+            },
             "arms": {
                 a.name: {
                     "urdf": a.urdf.name,
@@ -176,8 +182,14 @@ class CellConfig:
                 name: CameraConfig(
                     name=name,
                     intrinsics=Intrinsics(
-                        c["model"], int(c["width"]), int(c["height"]), c["fx"], c["fy"],
-                        c["cx"], c["cy"], tuple(c["dist"]),
+                        c["model"],
+                        int(c["width"]),
+                        int(c["height"]),
+                        c["fx"],
+                        c["fy"],
+                        c["cx"],
+                        c["cy"],
+                        tuple(c["dist"]),
                     ),
                     parent=c["parent"],
                     T_parent_cam=np.asarray(c["T_parent_cam"], dtype=np.float64),
@@ -207,7 +219,15 @@ def _resolve_urdf(name: str, base_dir: Path | None) -> Path:
             return candidate
     if p.is_absolute() and p.exists():
         return p
-    raise CellConfigError(f"URDF {name!r} not found (looked beside the cell file and in patchmon/assets)")
+    raise CellConfigError(
+        f"URDF {name!r} not found (looked beside the cell file and in patchmon/assets)"
+    )
+
+
+def _urdf_frames(urdf: Path) -> set[str]:
+    from patchmon.kinematics import load_urdf
+
+    return set(load_urdf(urdf).links)
 
 
 def _pose(d: dict, where: str) -> npt.NDArray[np.float64]:
@@ -225,7 +245,9 @@ def _intrinsics(d: dict, where: str) -> Intrinsics:
     w, h = int(d["width"]), int(d["height"])
     if "fovy_deg" in d and model == PINHOLE:
         base = Intrinsics.pinhole_from_fovy(w, h, float(d["fovy_deg"]))
-        return Intrinsics(PINHOLE, w, h, base.fx, base.fy, base.cx, base.cy, tuple(d.get("dist", ())))
+        return Intrinsics(
+            PINHOLE, w, h, base.fx, base.fy, base.cx, base.cy, tuple(d.get("dist", ()))
+        )
     if "diagonal_fov_deg" in d and model == FISHEYE:
         from patchmon.camera import fisheye_for_fov
 
@@ -233,8 +255,13 @@ def _intrinsics(d: dict, where: str) -> Intrinsics:
         return fisheye_for_fov(w, h, float(d["diagonal_fov_deg"]), dist)
     try:
         return Intrinsics(
-            model, w, h, float(d["fx"]), float(d["fy"]),
-            float(d.get("cx", (w - 1) / 2)), float(d.get("cy", (h - 1) / 2)),
+            model,
+            w,
+            h,
+            float(d["fx"]),
+            float(d["fy"]),
+            float(d.get("cx", (w - 1) / 2)),
+            float(d.get("cy", (h - 1) / 2)),
             tuple(float(v) for v in d.get("dist", ())),
         )
     except KeyError as exc:
@@ -270,9 +297,18 @@ def load_cell(path: Path | str = DEFAULT_CELL) -> CellConfig:
             where = f"{path}: cameras.{name}"
             intr = _intrinsics(c, where)
             parent = c.get("parent", "world")
-            if parent != "world" and parent.split("/", 1)[0] not in arms:
-                raise CellConfigError(f"{where}.parent {parent!r} names no arm of this cell")
-            cams[name] = CameraConfig(name, intr, parent, _pose(c, where), float(c.get("rate_hz", 30)))
+            if parent != "world":
+                arm_name, _, frame = parent.partition("/")
+                if arm_name not in arms:
+                    raise CellConfigError(f"{where}.parent {parent!r} names no arm of this cell")
+                if frame not in _urdf_frames(arms[arm_name].urdf):
+                    raise CellConfigError(
+                        f"{where}.parent {parent!r}: {frame!r} is not a link of "
+                        f"{arms[arm_name].urdf.name}"
+                    )
+            cams[name] = CameraConfig(
+                name, intr, parent, _pose(c, where), float(c.get("rate_hz", 30))
+            )
         if "top" not in cams:
             raise CellConfigError(f"{path}: the cell needs a camera named 'top'")
         ws = raw["workspace"]

@@ -127,7 +127,8 @@ class PolicyContext:
             raise ContractError(f"PolicyContext.chunk must be (H, {JOINT_DIM}), got {chunk.shape}")
         if not 0 <= int(self.chunk_step) < chunk.shape[0]:
             raise ContractError(
-                f"PolicyContext.chunk_step {self.chunk_step} outside chunk of length {chunk.shape[0]}"
+                f"PolicyContext.chunk_step {self.chunk_step} outside a chunk of "
+                f"length {chunk.shape[0]}"
             )
         object.__setattr__(self, "chunk", chunk)
         object.__setattr__(self, "chunk_step", int(self.chunk_step))

@@ -187,9 +187,7 @@ def load_urdf(path: Path = PIPER_URDF) -> RobotDescription:
                 link=name,
                 origin=_origin(inert.find("origin")),
                 mass=float(inert.find("mass").get("value")),
-                inertia=tuple(
-                    float(i.get(k)) for k in ("ixx", "iyy", "izz", "ixy", "ixz", "iyz")
-                ),
+                inertia=tuple(float(i.get(k)) for k in ("ixx", "iyy", "izz", "ixy", "ixz", "iyz")),
             )
     joints = []
     for j in root.findall("joint"):
@@ -202,7 +200,9 @@ def load_urdf(path: Path = PIPER_URDF) -> RobotDescription:
                 parent=j.find("parent").get("link"),
                 child=j.find("child").get("link"),
                 origin=_origin(j.find("origin")),
-                axis=tuple(float(v) for v in (axis.get("xyz") if axis is not None else "1 0 0").split()),
+                axis=tuple(
+                    float(v) for v in (axis.get("xyz") if axis is not None else "1 0 0").split()
+                ),
                 lower=float(lim.get("lower", 0)) if lim is not None else 0.0,
                 upper=float(lim.get("upper", 0)) if lim is not None else 0.0,
                 effort=float(lim.get("effort", 0)) if lim is not None else 0.0,
@@ -224,7 +224,7 @@ def load_urdf(path: Path = PIPER_URDF) -> RobotDescription:
 
 
 def geom_spheres(geom: UrdfGeom) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Cover a primitive with spheres, in the link frame: ``(centers (n, 3), radii (n,))``.
+    """Cover a primitive with spheres (conservatively), in the link frame: ``(centers, radii)``.
 
     Used wherever a cheap, conservative stand-in for the arm's volume is needed: the monitor's
     self-motion support, the simulator's obstacle-to-arm distances, the 3D view.
@@ -236,8 +236,12 @@ def geom_spheres(geom: UrdfGeom) -> tuple[npt.NDArray[np.float64], npt.NDArray[n
         r, length = geom.size
         n = max(2, int(math.ceil(length / max(r, 1e-3))) + 1)
         local = np.zeros((n, 3))
-        local[:, 2] = np.linspace(-length / 2 + r * 0.5, length / 2 - r * 0.5, n) if length > r else 0
-        radii = np.full(n, r)
+        local[:, 2] = (
+            np.linspace(-length / 2 + r * 0.5, length / 2 - r * 0.5, n) if length > r else 0
+        )
+        # reach the rim of the end caps and the gaps between sphere centres
+        gap = (length - r) / (n - 1) / 2 if length > r else length / 2
+        radii = np.full(n, math.hypot(r, max(gap, r * 0.5)))
     elif geom.kind == "box":
         half = np.asarray(geom.size) / 2
         order = np.argsort(half)[::-1]
@@ -246,7 +250,9 @@ def geom_spheres(geom: UrdfGeom) -> tuple[npt.NDArray[np.float64], npt.NDArray[n
         local = np.zeros((n, 3))
         if n > 1:
             local[:, long_axis] = np.linspace(-half[long_axis] + r / 2, half[long_axis] - r / 2, n)
-        radii = np.full(n, float(np.hypot(half[order[1]], half[order[2]])))
+        # half the spacing along the long axis (or the whole half-length for one sphere)
+        along = half[long_axis] if n == 1 else max(r / 2, (2 * half[long_axis] - r) / (n - 1) / 2)
+        radii = np.full(n, float(np.linalg.norm([half[order[1]], half[order[2]], along])))
     else:  # pragma: no cover - guarded by _geometry
         raise KinematicsError(f"unknown geom kind {geom.kind}")
     return transform_points(geom.origin, local), radii
@@ -297,14 +303,11 @@ class PiperKinematics:
     def q_full(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """7-vector (6 joints + opening) or 6-vector → Pinocchio configuration (8,)."""
         q = np.asarray(q, dtype=np.float64)
-        if q.shape == (ARM_JOINTS,):
-            opening = 0.0
-        elif q.shape == (JOINT_DIM,):
-            opening = float(np.clip(q[6], 0.0, GRIPPER_MAX_OPENING))
-        else:
+        if q.shape not in ((ARM_JOINTS,), (JOINT_DIM,)):
             raise KinematicsError(f"q must have shape (6,) or (7,), got {q.shape}")
-        if not np.all(np.isfinite(q[:ARM_JOINTS])):
+        if not np.all(np.isfinite(q)):
             raise KinematicsError("q contains NaN or inf")
+        opening = float(np.clip(q[6], 0.0, GRIPPER_MAX_OPENING)) if q.shape == (JOINT_DIM,) else 0.0
         full = np.zeros(self.model.nq)
         full[:ARM_JOINTS] = q[:ARM_JOINTS]
         full[6] = opening / 2

@@ -247,6 +247,26 @@ class ScriptedChunkPolicy:
             samples = np.stack([self._sample(times) for _ in range(self.n_samples)])
         self._ctx = PolicyContext(self.policy_id, chunk, 0, samples)
 
+    def preview(self, times: np.ndarray) -> np.ndarray:
+        """The nominal joint trajectory at plan-clock ``times`` (T, 7), as currently planned.
+
+        Used by the simulator's scenarios to place disturbances on (or off) the path; a real
+        policy has no such method.
+        """
+        p = self._plan
+        return self._evaluate(
+            np.asarray(times, dtype=np.float64), p.starts, p.durations, p.anchors, p.targets
+        )
+
+    def segment_window(self, name: str) -> tuple[float, float]:
+        """Plan-clock start and end of the named segment."""
+        for i, seg in enumerate(self.segments):
+            if seg.name == name:
+                return float(self._plan.starts[i]), float(
+                    self._plan.starts[i] + self._plan.durations[i]
+                )
+        raise KeyError(name)
+
     def _sample(self, times: np.ndarray) -> np.ndarray:
         """One alternative chunk: future waypoints jittered in joint space, durations ±10%."""
         plan = self._plan

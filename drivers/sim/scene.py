@@ -41,7 +41,14 @@ JOINT_SERVO = {
     "joint6": (20.0, 1.0, 6.0),
 }
 FINGER_SERVO = (2000.0, 25.0, 12.0)
-ARMATURE = {"joint1": 0.05, "joint2": 0.05, "joint3": 0.05, "joint4": 0.02, "joint5": 0.02, "joint6": 0.01}
+ARMATURE = {
+    "joint1": 0.05,
+    "joint2": 0.05,
+    "joint3": 0.05,
+    "joint4": 0.02,
+    "joint5": 0.02,
+    "joint6": 0.01,
+}
 
 # task objects (metres)
 CUP_RADIUS, CUP_HALF_HEIGHT = 0.028, 0.042
@@ -160,7 +167,9 @@ def arm_xml(
                 g = type(g)(**{**g.__dict__, "rgba": vis.rgba})
             finger = link in ("link7", "link8")
             parts.append(
-                _geom_xml(g, bits, f"{arm}/{link}/{g.name}{k}", "1.5 0.02 0.002" if finger else None)
+                _geom_xml(
+                    g, bits, f"{arm}/{link}/{g.name}{k}", "1.5 0.02 0.002" if finger else None
+                )
             )
         for j in desc.children(link):
             pos, quat = j.origin[:3, 3], _quat(j.origin[:3, :3])
@@ -169,7 +178,9 @@ def arm_xml(
                     f'<site name="{arm}/{j.child}" pos="{_f(pos)}" quat="{_f(quat)}" size="0.004" group="4"/>'
                 )
                 if j.child in mounts:
-                    parts.append(f'<frame pos="{_f(pos)}" quat="{_f(quat)}">{mounts[j.child]}</frame>')
+                    parts.append(
+                        f'<frame pos="{_f(pos)}" quat="{_f(quat)}">{mounts[j.child]}</frame>'
+                    )
                 continue
             jtype = "hinge" if j.kind == "revolute" else "slide"
             arm_joint = j.name in JOINT_SERVO
@@ -262,12 +273,13 @@ def rack_xml(rgb) -> str:
         for i, (sx, sy) in enumerate([(1, 1), (1, -1), (-1, 1), (-1, -1)])
     )
     return (
-        f'<geom name="rack/base" type="box" size="{p * 0.75} {p * 0.75} 0.006" pos="0 0 0.006" '
-        f'rgba="{_rgba(dark)}" mass="0.15" contype="{ENV_BIT}" conaffinity="{ALL_BITS}"/>'
+        f'<geom name="rack/base" type="box" size="{p * 0.6} {p * 0.6} 0.006" pos="0 0 0.006" '
+        f'rgba="{_rgba(dark)}" mass="0.07" friction="1.2 0.02 0.002" contype="{ENV_BIT}" '
+        f'conaffinity="{ALL_BITS}"/>'
         f'<geom name="rack/column" type="box" size="0.012 0.012 {(top - 0.012) / 2}" '
         f'pos="0 0 {top / 2}" rgba="{_rgba(col)}" mass="0.05" contype="{ENV_BIT}" conaffinity="{ALL_BITS}"/>'
         f'<geom name="rack/top" type="box" size="{p} {p} 0.005" pos="0 0 {top - 0.005}" '
-        f'rgba="{_rgba(col)}" mass="0.05" friction="1.0 0.02 0.002" contype="{ENV_BIT}" conaffinity="{ALL_BITS}"/>'
+        f'rgba="{_rgba(col)}" mass="0.13" friction="1.0 0.02 0.002" contype="{ENV_BIT}" conaffinity="{ALL_BITS}"/>'
         + posts
     )
 
@@ -300,6 +312,18 @@ def build_mjcf(spec: SceneSpec) -> str:
     arms_xml, acts_xml = [], []
 
     top = cell.top
+    ti = top.intrinsics
+    if (
+        ti.model != PINHOLE
+        or abs(ti.fx - ti.fy) > 1e-6 * ti.fx
+        or abs(ti.cx - (ti.width - 1) / 2) > 1e-6
+        or abs(ti.cy - (ti.height - 1) / 2) > 1e-6
+        or any(abs(d) > 0 for d in ti.dist)
+    ):
+        raise ValueError(
+            f"cell {cell.name!r}: the simulator renders the top camera as an ideal centred pinhole "
+            "(fx == fy, principal point at the image centre, no distortion); give it with fovy_deg"
+        )
     cams = [
         f'<camera name="top" pos="{_f(top.T_parent_cam[:3, 3])}" '
         f'quat="{_f(mj_camera_quat(top.T_parent_cam))}" fovy="{top.intrinsics.fovy_deg:.8g}"/>'
@@ -358,6 +382,8 @@ def build_mjcf(spec: SceneSpec) -> str:
     <headlight ambient="{ap.ambient} {ap.ambient} {ap.ambient}" diffuse="0.15 0.15 0.15" specular="0 0 0"/>
   </visual>
   <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.62 0.64 0.68" rgb2="0.32 0.33 0.36"
+             width="32" height="32"/>
     <texture name="mat" type="2d" builtin="{ap.mat_builtin}" rgb1="{_f(ap.mat_rgb1)}" rgb2="{_f(ap.mat_rgb2)}"
              width="256" height="256"{mark}/>
     <material name="mat" texture="mat" texrepeat="4 3" specular="0.05" shininess="0.05"/>
@@ -371,12 +397,12 @@ def build_mjcf(spec: SceneSpec) -> str:
           contype="{ENV_BIT}" conaffinity="{ALL_BITS}"/>
     <geom name="table" type="box" size="{hx:.6g} {hy:.6g} 0.02" pos="{tx:.6g} {ty:.6g} -0.02" material="mat"
           friction="0.8 0.01 0.001" contype="{ENV_BIT}" conaffinity="{ALL_BITS}"/>
-    {''.join(cams)}
-    {''.join(arms_xml)}
-    {''.join(objects)}
+    {"".join(cams)}
+    {"".join(arms_xml)}
+    {"".join(objects)}
   </worldbody>
   <actuator>
-    {''.join(acts_xml)}
+    {"".join(acts_xml)}
   </actuator>
 </mujoco>
 """

@@ -32,7 +32,11 @@ def tool_rotation(base_xy: np.ndarray, target_xy: np.ndarray, tilt_deg: float) -
     leaning outward along the base→target direction; fingers close horizontally across it."""
     d = np.asarray(target_xy) - np.asarray(base_xy)
     yaw = math.atan2(d[1], d[0])
-    return rpy_matrix(0, 0, yaw) @ rpy_matrix(0, -math.radians(tilt_deg), 0) @ np.diag([-1.0, 1.0, -1.0])
+    return (
+        rpy_matrix(0, 0, yaw)
+        @ rpy_matrix(0, -math.radians(tilt_deg), 0)
+        @ np.diag([-1.0, 1.0, -1.0])
+    )
 
 
 def _up(pose: Pose, dz: float) -> Pose:
@@ -166,7 +170,13 @@ class TowelTask:
         # aim slightly inside the corner so both fingers bracket cloth
         inward = self.target0[:2] - c[:2]
         inward = inward / (np.linalg.norm(inward) + 1e-9)
-        p = np.array([c[0] + 0.006 * inward[0] + self.jitter[0], c[1] + 0.006 * inward[1] + self.jitter[1], 0.006])
+        p = np.array(
+            [
+                c[0] + 0.006 * inward[0] + self.jitter[0],
+                c[1] + 0.006 * inward[1] + self.jitter[1],
+                0.006,
+            ]
+        )
         return p, tool_rotation(self.base_xy, p[:2], self.tilt)
 
     def _lay(self, _poses) -> Pose:
@@ -182,14 +192,20 @@ class TowelTask:
     def segments(self) -> list[Segment]:
         home = self.home[:6]
         return [
-            Segment("approach", 1.8, OPEN, target=lambda P: _back(self._pinch(P), 0.06), grip=self.grip),
+            Segment(
+                "approach", 1.8, OPEN, target=lambda P: _back(self._pinch(P), 0.06), grip=self.grip
+            ),
             Segment("descend", 1.0, OPEN, target=self._pinch, grip=self.grip, settle_tol=0.03),
-            Segment("close", 0.6, CLOSED, target=lambda P: P["descend"], grip=self.grip, settle_tol=None),
+            Segment(
+                "close", 0.6, CLOSED, target=lambda P: P["descend"], grip=self.grip, settle_tol=None
+            ),
             Segment("lift", 0.8, CLOSED, target=lambda P: _up(P["descend"], 0.07), grip=self.grip),
             Segment("carry", 1.4, CLOSED, target=self._midway, grip=self.grip),
             Segment("over", 1.2, CLOSED, target=lambda P: _up(self._lay(P), 0.05), grip=self.grip),
             Segment("lay", 0.8, CLOSED, target=self._lay, grip=self.grip, settle_tol=0.03),
-            Segment("release", 0.5, OPEN, target=lambda P: P["lay"], grip=self.grip, settle_tol=None),
+            Segment(
+                "release", 0.5, OPEN, target=lambda P: P["lay"], grip=self.grip, settle_tol=None
+            ),
             Segment("retreat", 0.8, OPEN, target=lambda P: _up(P["lay"], 0.08), grip=self.grip),
             Segment("home", 1.5, OPEN, joints=home, settle_tol=0.08),
         ]

@@ -8,6 +8,8 @@ the image obeys exactly the camera model the monitor projects with.
 
 from __future__ import annotations
 
+import contextlib
+
 import cv2
 import mujoco
 import numpy as np
@@ -97,7 +99,9 @@ class SimWorld:
     def arm_state(self, arm: str) -> ArmState:
         tau = self.data.qfrc_actuator[self._dadr[arm][:ARM_JOINTS]]
         grip = self.grip_force(arm)
-        return ArmState(q=self.arm_q(arm), tau=np.concatenate([tau, [grip]]), gripper_effort=max(grip, 0.0))
+        return ArmState(
+            q=self.arm_q(arm), tau=np.concatenate([tau, [grip]]), gripper_effort=max(grip, 0.0)
+        )
 
     # ------------------------------------------------------------------ stepping
     def step_frame(self) -> None:
@@ -187,7 +191,5 @@ class SimWorld:
         self._renderers.clear()
 
     def __del__(self) -> None:  # renderers hold GL contexts
-        try:
+        with contextlib.suppress(Exception):
             self.close()
-        except Exception:
-            pass

@@ -1,0 +1,74 @@
+"""Appearance randomisation: the training look, and an unseen-deployment look.
+
+The "unseen" split changes what the cameras see and nothing the physics does: a different
+table mat (colour family and texture), different lighting (oblique, warm), different clutter
+shapes and a different obstacle type (a foam-paper sheet). None of it ever appears in
+training data: training draws only from :func:`train_appearance`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.sim.scene import Appearance
+
+APPEARANCES = ("train", "unseen")
+
+
+def _jitter(rng: np.random.Generator, rgb, amount: float) -> tuple[float, float, float]:
+    c = np.clip(np.asarray(rgb) + rng.uniform(-amount, amount, 3), 0.0, 1.0)
+    return tuple(float(v) for v in c)
+
+
+def train_appearance(rng: np.random.Generator) -> Appearance:
+    """Cool mats (greens, blue-greys, greys), flat or faint grid, light from nearly overhead."""
+    base = [(0.22, 0.36, 0.30), (0.25, 0.30, 0.36), (0.33, 0.34, 0.35), (0.20, 0.32, 0.26)][
+        int(rng.integers(4))
+    ]
+    mat1 = _jitter(rng, base, 0.03)
+    mat2 = _jitter(rng, mat1, 0.015)
+    tilt = rng.uniform(0.0, 0.25, 2)
+    return Appearance(
+        mat_rgb1=mat1,
+        mat_rgb2=mat2,
+        mat_builtin="flat" if rng.random() < 0.6 else "checker",
+        mat_mark="none",
+        light_dir=(float(tilt[0]), float(tilt[1]), -1.0),
+        light_diffuse=float(rng.uniform(0.6, 0.8)),
+        light_rgb=(1.0, 1.0, 1.0),
+        ambient=float(rng.uniform(0.3, 0.4)),
+        cup_rgb=_jitter(rng, (0.85, 0.85, 0.82), 0.05),
+        rack_rgb=_jitter(rng, (0.55, 0.38, 0.22), 0.04),
+        towel_rgb=_jitter(rng, (0.20, 0.45, 0.80), 0.05),
+        unseen=False,
+    )
+
+
+def unseen_appearance(rng: np.random.Generator) -> Appearance:
+    """Warm wood/terracotta/beige mats with a printed grid, oblique warm light."""
+    base = [(0.55, 0.40, 0.28), (0.62, 0.30, 0.24), (0.70, 0.64, 0.52)][int(rng.integers(3))]
+    mat1 = _jitter(rng, base, 0.03)
+    mat2 = _jitter(rng, np.asarray(mat1) * 0.85, 0.02)
+    ang = rng.uniform(0, 2 * np.pi)
+    return Appearance(
+        mat_rgb1=mat1,
+        mat_rgb2=mat2,
+        mat_builtin="checker",
+        mat_mark="edge",
+        light_dir=(float(0.7 * np.cos(ang)), float(0.7 * np.sin(ang)), -1.0),
+        light_diffuse=float(rng.uniform(0.75, 0.95)),
+        light_rgb=(1.0, 0.88, 0.72),
+        ambient=float(rng.uniform(0.22, 0.3)),
+        cup_rgb=_jitter(rng, (0.85, 0.85, 0.82), 0.05),
+        rack_rgb=_jitter(rng, (0.55, 0.38, 0.22), 0.04),
+        towel_rgb=_jitter(rng, (0.20, 0.45, 0.80), 0.05),
+        unseen=True,
+    )
+
+
+def make_appearance(kind: str, rng: np.random.Generator) -> Appearance:
+    if kind == "train":
+        return train_appearance(rng)
+    if kind == "unseen":
+        return unseen_appearance(rng)
+    raise ValueError(f"appearance must be one of {APPEARANCES}, got {kind!r}")

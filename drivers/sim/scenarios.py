@@ -1,0 +1,580 @@
+"""Disturbance scenarios with ground truth (the benchmark's event ontology, paper Sec. 4.2).
+
+- ``C1`` clean execution.
+- ``C2`` persistent static change outside the corridors: clutter dropped on the table away
+  from both arms' paths.
+- ``C3`` transient obstruction inside the target arm's corridor: a hand (or a hand carrying a
+  towel) enters the upcoming path for 0.3–1.5 s and leaves before the arm gets there.
+- ``C4`` persistent obstruction inside the corridor: a hand that stays on the path, or a box
+  dropped on the placement target. The arm runs into it and is blocked.
+- ``rack``: a hand knocks the rack over before the cup is placed (placement target gone).
+
+Obstacles are physical bodies: hands and foam sheets are mocap bodies (moved kinematically,
+infinitely strong, they collide); boxes and clutter are free bodies that fall and can be
+pushed. Each scenario is randomised by its seed and plans its disturbance on the target
+arm's nominal future path (from the scripted policy's plan), so "inside the corridor" is
+true by construction and then *measured* every frame: the ground truth reports whether the
+obstacle lies within ``corridor_tolerance`` of the TCP sweep of the arm's remaining chunk.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from drivers.sim.policies import ScriptedChunkPolicy, min_jerk
+from drivers.sim.scene import ALL_BITS, ENV_BIT, RACK_TOP_Z, Body, SceneSpec, _f, _rgba
+from drivers.sim.world import SimWorld
+from patchmon.contracts import ARMS, ArmTruth, FrameTruth, PolicyContext, peer_of
+from patchmon.kinematics import PiperKinematics
+
+SCENARIOS = ("C1", "C2", "C3", "C4", "rack")
+VARIANTS = {
+    ("C2", "train"): ("clutter",),
+    ("C2", "unseen"): ("clutter_unseen",),
+    ("C3", "train"): ("hand", "towel"),
+    ("C3", "unseen"): ("foam",),
+    ("C4", "train"): ("hand", "box"),
+    ("C4", "unseen"): ("foam",),
+    ("rack", "train"): ("knock",),
+    ("rack", "unseen"): ("knock",),
+}
+PARK_Y = 1.25
+"""Mocap bodies wait beyond the far table edge, outside every camera."""
+HELD_OBJECT_DROP = 0.06
+"""The corridor also sweeps a point this far below the TCP (fingers + held object)."""
+
+
+def _c(rgb, a=1.0) -> str:
+    return _rgba((*rgb, a))
+
+
+def _geom(kind, size, pos=(0, 0, 0), rgb=(0.8, 0.8, 0.8), quat=None, extra="") -> str:
+    q = f' quat="{_f(quat)}"' if quat is not None else ""
+    return (
+        f'<geom type="{kind}" size="{_f(size)}" pos="{_f(pos)}"{q} rgba="{_c(rgb)}" '
+        f'contype="{ENV_BIT}" conaffinity="{ALL_BITS}" solref="0.005 1"{extra}/>'
+    )
+
+
+def hand_xml(skin) -> str:
+    """A right-ish hand reaching in from the far side: palm down, fingers toward -y."""
+    g = [
+        _geom("box", (0.042, 0.05, 0.014), (0, 0, 0), skin),
+        _geom("capsule", (0.03, 0.12), (0, 0.17, 0.015), skin, quat=(0.7071, 0.7071, 0, 0)),
+    ]
+    for k, x in enumerate((-0.03, -0.01, 0.01, 0.03)):
+        length = 0.028 if k in (0, 3) else 0.034
+        g.append(
+            _geom(
+                "capsule",
+                (0.009, length),
+                (x, -0.05 - length, -0.004),
+                skin,
+                quat=(0.7071, 0.7071, 0, 0),
+            )
+        )
+    g.append(
+        _geom("capsule", (0.011, 0.025), (0.05, -0.02, -0.004), skin, quat=(0.92, 0.0, 0.0, -0.38))
+    )
+    return "".join(g)
+
+
+def visual_only(xml: str) -> str:
+    """The same geoms without collisions (a body that only shows)."""
+    return xml.replace(
+        f'contype="{ENV_BIT}" conaffinity="{ALL_BITS}"', 'contype="0" conaffinity="0"'
+    )
+
+
+def towel_carry_xml(skin, cloth) -> str:
+    """A hand carrying a draped towel (the towel-like transient obstruction)."""
+    return (
+        hand_xml(skin)
+        + _geom("box", (0.09, 0.004, 0.07), (0, -0.03, -0.075), cloth)
+        + _geom("box", (0.09, 0.03, 0.004), (0, -0.005, -0.004), cloth)
+    )
+
+
+def foam_xml() -> str:
+    """A foam-paper sheet held upright (the unseen obstacle type)."""
+    return _geom("box", (0.11, 0.004, 0.085), (0, 0, 0), (0.95, 0.95, 0.93)) + _geom(
+        "box", (0.11, 0.0045, 0.004), (0, 0, 0.083), (0.82, 0.82, 0.8)
+    )
+
+
+def box_xml(half, rgb) -> str:
+    return _geom("box", half, (0, 0, 0), rgb, extra=' mass="0.25" friction="0.9 0.01 0.001"')
+
+
+CLUTTER_TRAIN = ("box", "cylinder", "sphere")
+CLUTTER_UNSEEN = ("capsule", "ellipsoid", "ell")
+
+
+def clutter_xml(shape: str, s: float, rgb) -> tuple[str, float]:
+    """(geoms, resting half-height)."""
+    mass = ' mass="0.08"'
+    if shape == "box":
+        return _geom("box", (s, s * 0.8, s * 0.7), rgb=rgb, extra=mass), s * 0.7
+    if shape == "cylinder":
+        return _geom("cylinder", (s * 0.8, s), rgb=rgb, extra=mass), s
+    if shape == "sphere":
+        return _geom("sphere", (s,), rgb=rgb, extra=mass), s
+    if shape == "capsule":
+        return _geom(
+            "capsule", (s * 0.6, s), rgb=rgb, quat=(0.7071, 0, 0.7071, 0), extra=mass
+        ), s * 0.6
+    if shape == "ellipsoid":
+        return _geom("ellipsoid", (s * 1.3, s * 0.8, s * 0.6), rgb=rgb, extra=mass), s * 0.6
+    if shape == "ell":  # an L-shaped bracket
+        return (
+            _geom("box", (s * 1.2, s * 0.35, s * 0.35), (0, 0, 0), rgb, extra=mass)
+            + _geom("box", (s * 0.35, s * 0.9, s * 0.35), (s * 0.85, s * 0.55, 0), rgb, extra=mass)
+        ), s * 0.35
+    raise ValueError(shape)
+
+
+@dataclass
+class Motion:
+    """A mocap body's trajectory: park → target (enter s) → dwell → back (exit s)."""
+
+    body: str
+    park: np.ndarray
+    target: np.ndarray
+    t_onset: float
+    enter: float
+    dwell: float | None  # None: stays
+    exit: float = 0.6
+
+    def pos(self, t: float) -> np.ndarray:
+        t_arrive = self.t_onset + self.enter
+        if t <= self.t_onset:
+            return self.park
+        if t < t_arrive:
+            return self.park + (self.target - self.park) * float(
+                min_jerk(np.array((t - self.t_onset) / self.enter))
+            )
+        if self.dwell is None or t < t_arrive + self.dwell:
+            return self.target
+        s = (t - t_arrive - self.dwell) / self.exit
+        if s >= 1:
+            return self.park
+        return self.target + (self.park - self.target) * float(min_jerk(np.array(s)))
+
+    def present(self, t: float) -> bool:
+        """In the workspace: left its parking spot and not yet back."""
+        if t <= self.t_onset:
+            return False
+        if self.dwell is None:
+            return True
+        return t < self.t_onset + self.enter + self.dwell + self.exit
+
+
+@dataclass
+class Drop:
+    """A free body teleported from its parking spot to just above the table at ``t_onset``."""
+
+    body: str
+    pos: np.ndarray
+    quat: np.ndarray
+    t_onset: float
+    done: bool = False
+
+
+@dataclass
+class ScenarioPlan:
+    name: str
+    variant: str
+    target_arm: str | None
+    obstacles: list[str] = field(default_factory=list)
+    motions: list[Motion] = field(default_factory=list)
+    drops: list[Drop] = field(default_factory=list)
+    t_onset: float | None = None
+    t_offset: float | None = None
+    notes: dict = field(default_factory=dict)
+
+    def describe(self) -> dict:
+        return {
+            "scenario": self.name,
+            "variant": self.variant,
+            "target_arm": self.target_arm,
+            "obstacles": self.obstacles,
+            "t_onset": self.t_onset,
+            "t_offset": self.t_offset,
+            **self.notes,
+        }
+
+
+class Scenario:
+    """Builds a scenario's bodies into the scene, plans it on the policies' paths, moves it,
+    and reports per-frame ground truth."""
+
+    def __init__(
+        self,
+        name: str,
+        rng: np.random.Generator,
+        *,
+        appearance: str = "train",
+        target_arm: str | None = None,
+        variant: str | None = None,
+        active_arms: tuple[str, ...] = ARMS,
+    ) -> None:
+        if name not in SCENARIOS:
+            raise ValueError(f"scenario must be one of {SCENARIOS}, got {name!r}")
+        self.name = name
+        self.rng = rng
+        self.appearance = appearance
+        if name == "rack":
+            target_arm = "left"
+        elif name in ("C3", "C4"):
+            if target_arm is None:
+                target_arm = active_arms[int(rng.integers(len(active_arms)))]
+            if target_arm not in active_arms:
+                raise ValueError(f"target arm {target_arm!r} has no task in this episode")
+        else:
+            target_arm = None
+        options = VARIANTS.get((name, appearance), ("none",))
+        self.variant = variant or options[int(rng.integers(len(options)))]
+        self.plan = ScenarioPlan(name, self.variant, target_arm)
+        self.active_arms = active_arms
+        self._rack_knocked_at: float | None = None
+        self._push: tuple[float, float, np.ndarray] | None = None
+
+    # ------------------------------------------------------------------ scene bodies
+    def add_bodies(self, spec: SceneSpec) -> None:
+        """Declare the scenario's bodies (before the episode compiles)."""
+        rng, p = self.rng, self.plan
+        skin = tuple(np.clip(np.array([0.86, 0.66, 0.52]) + rng.uniform(-0.12, 0.08, 3), 0, 1))
+        park = (0.0, PARK_Y, 0.3)
+        if self.name == "C2":
+            shapes = CLUTTER_UNSEEN if self.appearance == "unseen" else CLUTTER_TRAIN
+            for k in range(int(rng.integers(1, 4))):
+                shape = shapes[int(rng.integers(len(shapes)))]
+                rgb = tuple(rng.uniform(0.1, 0.95, 3))
+                xml, half_h = clutter_xml(shape, float(rng.uniform(0.022, 0.04)), rgb)
+                name = f"clutter{k}"
+                spec.bodies.append(Body(name, xml, (3.0 + k * 0.3, 3.0, -0.75 + half_h + 0.002)))
+                p.obstacles.append(name)
+                p.notes.setdefault("clutter", []).append(
+                    {"name": name, "shape": shape, "half_height": half_h}
+                )
+        elif self.name in ("C3", "C4"):
+            v = self.variant
+            if v == "hand":
+                spec.bodies.append(Body("obstacle", hand_xml(skin), park, mocap=True))
+            elif v == "towel":
+                cloth = tuple(rng.uniform(0.2, 0.9, 3))
+                spec.bodies.append(Body("obstacle", towel_carry_xml(skin, cloth), park, mocap=True))
+            elif v == "foam":
+                spec.bodies.append(Body("obstacle", foam_xml(), park, mocap=True))
+            elif v == "box":
+                half = tuple(rng.uniform(0.025, 0.035, 3))
+                rgb = (0.62 + rng.uniform(-0.05, 0.05), 0.46, 0.30)
+                spec.bodies.append(
+                    Body("obstacle", box_xml(half, rgb), (3.0, 3.5, -0.75 + half[2] + 0.002))
+                )
+                p.notes["box_half"] = list(half)
+            else:
+                raise ValueError(f"unknown {self.name} variant {v!r}")
+            p.obstacles.append("obstacle")
+        elif self.name == "rack":
+            # the knocking hand is shown; the knock itself is a push applied to the rack when the
+            # hand reaches it (a fast kinematic hand tunnels through thin posts otherwise)
+            spec.bodies.append(Body("knocker", visual_only(hand_xml(skin)), park, mocap=True))
+            p.obstacles.append("rack")
+
+    # ------------------------------------------------------------------ planning
+    def setup(
+        self,
+        world: SimWorld,
+        policies: dict[str, ScriptedChunkPolicy],
+        kins: dict[str, PiperKinematics],
+    ) -> None:
+        """Plan the disturbance on the policies' nominal paths (call after their first step)."""
+        self.world, self.policies, self.kins = world, policies, kins
+        self._obstacle_geoms = {o: world.geoms_of(o) for o in self.plan.obstacles}
+        rng, p = self.rng, self.plan
+        if self.name == "C2":
+            self._plan_clutter()
+        elif self.name in ("C3", "C4"):
+            arm = p.target_arm
+            pol = policies[arm]
+            if self.variant == "box":
+                self._plan_box(arm, pol)
+            else:
+                self._plan_mocap(arm, pol)
+        elif self.name == "rack":
+            rack = world.body_pos("rack")
+            t0 = float(rng.uniform(1.5, 3.2))
+            top = rack + np.array([0.0, 0.0, RACK_TOP_Z])
+            start = np.array([rack[0] + rng.uniform(-0.02, 0.02), 0.95, top[2] + 0.04])
+            touch = np.array([rack[0], rack[1] + 0.1, top[2] + 0.014])
+            enter = 1.2
+            p.motions.append(Motion("knocker", start, touch, t0, enter=enter, dwell=0.25, exit=0.8))
+            # a shove toward the robot at the top plate: the rack tips over its front edge
+            self._push = (
+                t0 + enter,
+                t0 + enter + 0.12,
+                np.array([0.0, -float(rng.uniform(2.5, 3.5)), 0.0]),
+            )
+            p.t_onset = t0
+            p.notes["knocker"] = "hand"
+
+    def _arm_path_points(self, arm: str, step: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+        """TCP path and arm body sphere centres over the arm's whole remaining nominal plan."""
+        pol = self.policies.get(arm)
+        kin = self.kins[arm]
+        if not isinstance(pol, ScriptedChunkPolicy):
+            q = self.world.arm_q(arm)
+            c, _, _ = kin.body_spheres(q)
+            return kin.tcp_path(q[None]), c
+        end = float(pol.segment_window(pol.segments[-1].name)[1])
+        times = np.arange(0.0, end + step, step)
+        traj = pol.preview(times)
+        tcp = kin.tcp_path(traj)
+        bodies = np.vstack([kin.body_spheres(q)[0] for q in traj[::2]])
+        return tcp, bodies
+
+    def _plan_clutter(self) -> None:
+        rng, p, w = self.rng, self.plan, self.world
+        paths, bodies = [], []
+        for arm in ARMS:
+            tcp, body = self._arm_path_points(arm)
+            paths.append(tcp)
+            bodies.append(body)
+        path = np.vstack(paths)[:, :2]
+        body = np.vstack(bodies)[:, :2]
+        keep_out = [w.body_pos("cup")[:2], w.body_pos("rack")[:2]] + list(w.towel_vertices()[:, :2])
+        keep = np.array(keep_out)
+        placed = []
+        for item in p.notes.get("clutter", []):
+            for _ in range(400):
+                xy = np.array([rng.uniform(-0.62, 0.62), rng.uniform(0.02, 0.72)])
+                if (
+                    np.min(np.linalg.norm(path - xy, axis=1)) > 0.16
+                    and np.min(np.linalg.norm(body - xy, axis=1)) > 0.13
+                    and np.min(np.linalg.norm(keep - xy, axis=1)) > 0.09
+                    and all(np.linalg.norm(xy - q) > 0.1 for q in placed)
+                ):
+                    break
+            else:
+                raise RuntimeError(
+                    "could not place C2 clutter outside the corridors; change the seed"
+                )
+            placed.append(xy)
+            t0 = float(rng.uniform(0.8, 5.0))
+            yaw = rng.uniform(0, 2 * math.pi)
+            quat = np.array([math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)])
+            pos = np.array([xy[0], xy[1], item["half_height"] + 0.05])
+            p.drops.append(Drop(item["name"], pos, quat, t0))
+        p.t_onset = min(d.t_onset for d in p.drops)
+
+    def _hit_window(self, arm: str, pol: ScriptedChunkPolicy) -> tuple[float, float]:
+        names = ("transfer",) if arm == "left" else ("carry", "over")
+        starts, ends = zip(*(pol.segment_window(n) for n in names), strict=True)
+        return min(starts), max(ends)
+
+    def _plan_mocap(self, arm: str, pol: ScriptedChunkPolicy) -> None:
+        rng, p = self.rng, self.plan
+        a, b = self._hit_window(arm, pol)
+        t_hit = float(rng.uniform(a + 0.25 * (b - a), a + 0.75 * (b - a)))
+        q_hit = pol.preview(np.array([t_hit]))[0]
+        hit = self.kins[arm].tcp(q_hit)[:3, 3]
+        target = hit + np.array(
+            [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.02)]
+        )
+        if self.variant == "foam":
+            target[2] = max(target[2], 0.09)
+        park = np.array([target[0] + rng.uniform(-0.1, 0.1), PARK_Y, target[2] + 0.12])
+        enter = float(rng.uniform(0.45, 0.7))
+        if self.name == "C4":
+            lead = float(rng.uniform(1.2, 2.4))
+            t0 = max(0.4, t_hit - lead - enter)
+            p.motions.append(Motion("obstacle", park, target, t0, enter, None))
+            p.t_onset = t0
+        else:
+            dwell = float(rng.uniform(0.3, 1.5))
+            exit_ = 0.6
+            t_clear = t_hit - float(rng.uniform(0.5, 0.9))
+            t0 = t_clear - exit_ - dwell - enter
+            if t0 < 0.3:
+                dwell = max(0.3, dwell - (0.3 - t0))
+                t0 = max(0.3, t_clear - exit_ - dwell - enter)
+            p.motions.append(Motion("obstacle", park, target, t0, enter, dwell, exit_))
+            p.t_onset, p.t_offset = t0, t0 + enter + dwell + exit_
+            p.notes["dwell"] = dwell
+        p.notes["hit_point"] = hit.tolist()
+        p.notes["t_hit_nominal"] = t_hit
+
+    def _plan_box(self, arm: str, pol: ScriptedChunkPolicy) -> None:
+        rng, p, w = self.rng, self.plan, self.world
+        half = p.notes["box_half"]
+        if arm == "left":
+            top = w.body_pos("rack") + np.array([0, 0, RACK_TOP_Z])
+            xy = top[:2] + rng.uniform(-0.012, 0.012, 2)
+            z = top[2] + half[2] + 0.04
+        else:
+            task_target = pol.preview(np.array([pol.segment_window("lay")[1]]))[0]
+            lay = self.kins[arm].tcp(task_target)[:3, 3]
+            xy = lay[:2] + rng.uniform(-0.015, 0.015, 2)
+            z = half[2] + 0.05
+        t0 = float(rng.uniform(1.0, 3.0))
+        yaw = rng.uniform(0, 2 * math.pi)
+        quat = np.array([math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)])
+        p.drops.append(Drop("obstacle", np.array([xy[0], xy[1], z]), quat, t0))
+        p.t_onset = t0
+
+    # ------------------------------------------------------------------ running
+    def update(self, t: float) -> None:
+        """Move the scenario's bodies for sim time ``t`` (call before each physics frame)."""
+        w = self.world
+        for m in self.plan.motions:
+            w.set_mocap(m.body, m.pos(t))
+        for d in self.plan.drops:
+            if not d.done and t >= d.t_onset:
+                w.set_free_body(d.body, d.pos, d.quat)
+                d.done = True
+        if self._push is not None:
+            t_on, t_off, force = self._push
+            bid = w.model.body("rack").id
+            if t_on <= t < t_off:
+                r = np.array([0.0, 0.0, RACK_TOP_Z]) + w.body_pos("rack") - w.data.xipos[bid]
+                w.data.xfrc_applied[bid, :3] = force
+                w.data.xfrc_applied[bid, 3:] = np.cross(r, force)
+            else:
+                w.data.xfrc_applied[bid] = 0.0
+        if self.name == "rack" and self._rack_knocked_at is None:
+            up = w.body_rot("rack")[:, 2]
+            if up[2] < math.cos(math.radians(30)):
+                self._rack_knocked_at = t
+                self.plan.notes["t_rack_down"] = t
+
+    def _present(self, obstacle: str, t: float) -> bool:
+        if self.name == "rack":
+            return self._rack_knocked_at is not None
+        for m in self.plan.motions:
+            if m.body == obstacle:
+                return m.present(t)
+        for d in self.plan.drops:
+            if d.body == obstacle:
+                return d.done and self.world.body_pos(obstacle)[2] > -0.1
+        return False
+
+    def obstacle_spheres(self, obstacle: str) -> tuple[np.ndarray, np.ndarray]:
+        """Sphere cover of an obstacle's geoms in the world: (centres (n, 3), radii (n,))."""
+        m, d = self.world.model, self.world.data
+        centers, radii = [], []
+        for g in self._obstacle_geoms[obstacle]:
+            c, r = geom_cover(m, d, int(g))
+            centers.append(c)
+            radii.append(r)
+        return np.vstack(centers), np.concatenate(radii)
+
+    def truth(
+        self,
+        t: float,
+        contexts: dict[str, PolicyContext],
+        phases: dict[str, str],
+        success: dict[str, bool],
+        top_camera,
+        tolerance: float,
+    ) -> FrameTruth:
+        p = self.plan
+        present = {o: self._present(o, t) for o in p.obstacles}
+        spheres = {o: self.obstacle_spheres(o) for o, on in present.items() if on}
+        arms = {}
+        for arm in ARMS:
+            in_corr, which, box = False, None, None
+            ctx = contexts.get(arm)
+            if spheres and ctx is not None:
+                path = self.corridor_points(arm, ctx)
+                for o, (c, r) in spheres.items():
+                    dist = np.linalg.norm(path[:, None, :] - c[None, :, :], axis=2) - r[None, :]
+                    if float(dist.min()) < tolerance:
+                        in_corr, which = True, o
+                        break
+            if spheres:
+                o = which or next(iter(spheres))
+                box = _project_box(top_camera, *spheres[o])
+                which = o
+            arms[arm] = ArmTruth(
+                event_class=self.event_class(arm),
+                event_present=bool(spheres),
+                in_corridor=in_corr,
+                obstacle=which,
+                obstacle_box=box,
+                phase=phases.get(arm, ""),
+                task_success=bool(success.get(arm, False)),
+            )
+        return FrameTruth(scenario=self.name, target_arm=p.target_arm, arms=arms)
+
+    def corridor_points(self, arm: str, ctx: PolicyContext, stride: int = 3) -> np.ndarray:
+        """3-D points of the arm's corridor: the TCP sweep of the remaining chunk plus the
+        fingers/held-object extent below it."""
+        rows = ctx.chunk[ctx.chunk_step :: stride]
+        tcp = self.kins[arm].tcp_path(rows)
+        return np.vstack([tcp, tcp - np.array([0.0, 0.0, HELD_OBJECT_DROP])])
+
+    def event_class(self, arm: str) -> str | None:
+        """The episode's class for one arm (see the module docstring)."""
+        n = self.name
+        if n == "C1":
+            return "C1"
+        if n == "C2":
+            return "C2"
+        if n in ("C3", "C4", "rack"):
+            target = self.plan.target_arm
+            if arm == target:
+                return "C3" if n == "C3" else "C4"
+            if arm == peer_of(target) and n in ("C4", "rack"):
+                return "C2"  # persistent, expected outside this arm's corridor (checked per frame)
+            return None
+        return None
+
+
+def _project_box(camera, centers, radii):
+    """Top-image box (x0, y0, x1, y1) of a sphere cover, or None if it is out of view."""
+    pts = np.concatenate(
+        [
+            centers + np.array(o) * radii[:, None]
+            for o in [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
+        ]
+    )
+    uv, _ = camera.project(pts)
+    ok = camera.in_image(uv, margin=50)
+    if not np.any(ok):
+        return None
+    uv = uv[ok]
+    x0, y0 = np.clip(uv.min(axis=0), 0, [camera.width - 1, camera.height - 1])
+    x1, y1 = np.clip(uv.max(axis=0), 0, [camera.width - 1, camera.height - 1])
+    return (float(x0), float(y0), float(x1), float(y1))
+
+
+def geom_cover(model: mujoco.MjModel, data: mujoco.MjData, g: int) -> tuple[np.ndarray, np.ndarray]:
+    """Spheres covering a MuJoCo geom (world frame)."""
+    kind, size = model.geom_type[g], model.geom_size[g]
+    pos, R = data.geom_xpos[g], data.geom_xmat[g].reshape(3, 3)
+    T = mujoco.mjtGeom
+    if kind == T.mjGEOM_SPHERE:
+        return pos[None].copy(), np.array([size[0]])
+    if kind in (T.mjGEOM_CAPSULE, T.mjGEOM_CYLINDER):
+        r, h = size[0], size[1]
+        n = max(2, int(math.ceil(2 * h / max(r, 1e-3))) + 1)
+        local = np.zeros((n, 3))
+        local[:, 2] = np.linspace(-h, h, n)
+        rad = r if kind == T.mjGEOM_CAPSULE else math.hypot(r, h / (n - 1))
+        return local @ R.T + pos, np.full(n, rad)
+    if kind in (T.mjGEOM_BOX, T.mjGEOM_ELLIPSOID):
+        half = size[:3]
+        order = np.argsort(half)[::-1]
+        a, b, c = order
+        r = float(math.hypot(half[b], half[c])) if kind == T.mjGEOM_BOX else float(half[b])
+        n = max(1, int(math.ceil(2 * half[a] / max(half[b], 1e-3))))
+        local = np.zeros((n, 3))
+        if n > 1:
+            local[:, a] = np.linspace(-half[a] + half[b], half[a] - half[b], n)
+        return local @ R.T + pos, np.full(n, r)
+    return pos[None].copy(), np.array([float(model.geom_rbound[g])])
