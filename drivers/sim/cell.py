@@ -137,6 +137,7 @@ class SimCell(Cell):
             self.world.command(arm, a)
         if self._scenario_ready:
             self.scenario.update(self.world.time)
+        self.world.update_pinch()
         self.world.step_frame()
         self.seq += 1
         for arm, task in self.tasks.items():

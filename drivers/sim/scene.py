@@ -27,6 +27,9 @@ from patchmon.kinematics import RobotDescription, load_urdf
 ENV_BIT, LEFT_BIT, RIGHT_BIT = 1, 2, 4
 ARM_BITS = {"left": LEFT_BIT, "right": RIGHT_BIT}
 ALL_BITS = ENV_BIT | LEFT_BIT | RIGHT_BIT
+CLOTH_BIT, PINCH_FINGER_BIT = 8, 16
+"""The cloth's own bit, and the towel arm's fingers' bit: those fingers touch everything but the
+cloth, which the pinch constraint holds instead (rigid fingers pierce a flex shell and snag it)."""
 
 SUBSTEPS = 16
 """Physics steps per 30 Hz frame (timestep = 1 / (30 * 16) s)."""
@@ -54,6 +57,13 @@ ARMATURE = {
 CUP_RADIUS, CUP_HALF_HEIGHT = 0.028, 0.042
 RACK_PLATE_HALF, RACK_TOP_Z = 0.065, 0.07
 TOWEL_SIZE, TOWEL_COUNT, TOWEL_RADIUS = 0.24, 7, 0.005
+TOWEL_ARM = "right"
+PINCH_POINT = (0.0, 0.0, 0.1358 + 0.026)
+"""Where the fingertips pinch, in link6 coordinates (26 mm beyond the TCP)."""
+
+
+def towel_corners(n: int = TOWEL_COUNT) -> tuple[int, int, int, int]:
+    return (0, n - 1, n * (n - 1), n * n - 1)
 
 
 def _f(v) -> str:
@@ -166,9 +176,10 @@ def arm_xml(
             if vis is not None:
                 g = type(g)(**{**g.__dict__, "rgba": vis.rgba})
             finger = link in ("link7", "link8")
+            gbits = (PINCH_FINGER_BIT, bits[1]) if finger and arm == TOWEL_ARM else bits
             parts.append(
                 _geom_xml(
-                    g, bits, f"{arm}/{link}/{g.name}{k}", "1.5 0.02 0.002" if finger else None
+                    g, gbits, f"{arm}/{link}/{g.name}{k}", "1.5 0.02 0.002" if finger else None
                 )
             )
         for j in desc.children(link):
@@ -295,7 +306,7 @@ def towel_xml(xy, yaw, rgb) -> str:
         f'spacing="{spacing:.6g} {spacing:.6g} 0.05" pos="{xy[0]:.6g} {xy[1]:.6g} {TOWEL_RADIUS + 0.001}" '
         f'quat="{_f(quat)}" radius="{TOWEL_RADIUS}" mass="0.06" rgba="{_rgba((*rgb, 1))}">'
         f'<contact condim="3" friction="1.0 0.01 0.001" solref="0.005 1" selfcollide="none" '
-        f'contype="{ENV_BIT}" conaffinity="{ALL_BITS}"/>'
+        f'contype="{CLOTH_BIT}" conaffinity="{ALL_BITS}"/>'
         f'<edge damping="0.02"/>'
         f'<elasticity young="3e3" poisson="0.2" thickness="0.004" damping="0.002"/>'
         f"</flexcomp>"
@@ -369,6 +380,20 @@ def build_mjcf(spec: SceneSpec) -> str:
             f'<body name="{b.name}" pos="{_f(b.pos)}" quat="{_f(b.quat)}"{mocap}>{joint}{b.xml}</body>'
         )
 
+    # Cloth pinch: MuJoCo's rigid fingers cannot hold a flex shell reliably (they pierce it and
+    # then cannot let go), so a pinch is modelled by a point constraint between the fingertips
+    # and a corner vertex, engaged only while the closed fingers bracket that vertex.
+    pinch_xml = ""
+    if spec.with_towel:
+        pinch_xml = (
+            "<equality>"
+            + "".join(
+                f'<connect name="pinch{c}" body1="{TOWEL_ARM}/link6" body2="towel_{c}" '
+                f'anchor="{_f(PINCH_POINT)}" active="false" solref="0.01 1"/>'
+                for c in towel_corners()
+            )
+            + "</equality>"
+        )
     mark = ""
     if ap.mat_mark != "none":
         mark = f' mark="{ap.mat_mark}" markrgb="0.9 0.9 0.85"'
@@ -404,5 +429,6 @@ def build_mjcf(spec: SceneSpec) -> str:
   <actuator>
     {"".join(acts_xml)}
   </actuator>
+  {pinch_xml}
 </mujoco>
 """

@@ -16,7 +16,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.sim.policies import Pose, Segment
-from drivers.sim.scene import CUP_HALF_HEIGHT, RACK_PLATE_HALF, RACK_TOP_Z, SceneSpec
+from drivers.sim.scene import (
+    CUP_HALF_HEIGHT,
+    PINCH_POINT,
+    RACK_PLATE_HALF,
+    RACK_TOP_Z,
+    SceneSpec,
+    towel_corners,
+)
 from drivers.sim.world import SimWorld
 from patchmon.kinematics import rpy_matrix
 
@@ -150,15 +157,15 @@ class TowelTask:
     arm = "right"
     policy_id = POLICY_IDS["towel"]
     tilt = 20.0
-    grip = 0.026  # pinch near the fingertips
+    grip = PINCH_POINT[2] - 0.1358  # pinch near the fingertips, beyond the TCP
+    pinch_z = 0.012  # the fingers' lowest corner then clears the table
 
     def __init__(self, world: SimWorld, rng: np.random.Generator) -> None:
         self.world = world
         self.base_xy = world.cell.arms[self.arm].base[:2, 3]
         self.home = world.cell.arms[self.arm].home_q
         v = world.towel_vertices()
-        n = int(round(math.sqrt(len(v))))
-        corners = [0, n - 1, n * (n - 1), n * n - 1]
+        corners = list(towel_corners())
         score = [v[c, 0] + v[c, 1] for c in corners]
         self.corner = corners[int(np.argmax(score))]
         self.opposite = corners[int(np.argmin(score))]
@@ -166,17 +173,9 @@ class TowelTask:
         self.jitter = rng.uniform(-0.003, 0.003, size=2)
 
     def _pinch(self, _poses) -> Pose:
+        """Fingertips just above the table, bracketing the corner vertex."""
         c = self.world.towel_vertices()[self.corner]
-        # aim slightly inside the corner so both fingers bracket cloth
-        inward = self.target0[:2] - c[:2]
-        inward = inward / (np.linalg.norm(inward) + 1e-9)
-        p = np.array(
-            [
-                c[0] + 0.006 * inward[0] + self.jitter[0],
-                c[1] + 0.006 * inward[1] + self.jitter[1],
-                0.006,
-            ]
-        )
+        p = np.array([c[0] + self.jitter[0], c[1] + self.jitter[1], self.pinch_z])
         return p, tool_rotation(self.base_xy, p[:2], self.tilt)
 
     def _lay(self, _poses) -> Pose:
@@ -204,9 +203,13 @@ class TowelTask:
             Segment("over", 1.2, CLOSED, target=lambda P: _up(self._lay(P), 0.05), grip=self.grip),
             Segment("lay", 0.8, CLOSED, target=self._lay, grip=self.grip, settle_tol=0.03),
             Segment(
-                "release", 0.5, OPEN, target=lambda P: P["lay"], grip=self.grip, settle_tol=None
+                "release", 0.7, OPEN, target=lambda P: P["lay"], grip=self.grip, settle_tol=None
             ),
-            Segment("retreat", 0.8, OPEN, target=lambda P: _up(P["lay"], 0.08), grip=self.grip),
+            # back out along the approach axis first so no finger hooks the folded cloth
+            Segment("withdraw", 0.6, OPEN, target=lambda P: _back(P["lay"], 0.05), grip=self.grip),
+            Segment(
+                "retreat", 0.6, OPEN, target=lambda P: _up(P["withdraw"], 0.06), grip=self.grip
+            ),
             Segment("home", 1.5, OPEN, joints=home, settle_tol=0.08),
         ]
 

@@ -14,7 +14,15 @@ import cv2
 import mujoco
 import numpy as np
 
-from drivers.sim.scene import SUBSTEPS, SceneSpec, build_mjcf, wrist_render_intrinsics
+from drivers.sim.scene import (
+    PINCH_POINT,
+    SUBSTEPS,
+    TOWEL_ARM,
+    SceneSpec,
+    build_mjcf,
+    towel_corners,
+    wrist_render_intrinsics,
+)
 from patchmon.camera import fisheye_remap_tables
 from patchmon.contracts import ARM_JOINTS, ARMS, JOINT_DIM, ArmState
 
@@ -45,6 +53,12 @@ class SimWorld:
         self.towel_bodies = np.array(
             [m.body(i).id for i in range(m.nbody) if m.body(i).name.startswith("towel_")]
         )
+        # the pinch constraints join the fingertip point (link6 frame) to the vertex itself
+        # (the origin of its body); the compiler would otherwise anchor them at qpos0
+        for i in range(m.neq):
+            if m.equality(i).name.startswith("pinch"):
+                m.eq_data[i, 0:3] = PINCH_POINT
+                m.eq_data[i, 3:6] = 0.0
         self._render = render
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._remap = {}
@@ -142,6 +156,33 @@ class SimWorld:
         self.data.mocap_pos[mid] = pos
         if quat is not None:
             self.data.mocap_quat[mid] = quat
+
+    def update_pinch(self, max_opening: float = 0.02, capture: float = 0.015) -> int | None:
+        """Engage/release the cloth pinch (see scene.py): a corner vertex is held while the
+        towel arm's fingers are closed around it; opening the fingers lets go. Returns the
+        pinched corner or None."""
+        if not len(self.towel_bodies):
+            return None
+        arm = TOWEL_ARM
+        closed = self.arm_q(arm)[6] < max_opening and self.last_action[arm][6] < max_opening
+        link6 = self.data.body(f"{arm}/link6")
+        pinch = link6.xmat.reshape(3, 3) @ np.asarray(PINCH_POINT) + link6.xpos
+        held = None
+        for c in towel_corners():
+            eq = self.model.equality(f"pinch{c}").id
+            if self.data.eq_active[eq]:
+                if closed:
+                    held = c
+                else:
+                    self.data.eq_active[eq] = 0
+        if held is None and closed:
+            for c in towel_corners():
+                p = self.data.xpos[self.model.body(f"towel_{c}").id]
+                if np.linalg.norm(p - pinch) < capture:
+                    self.data.eq_active[self.model.equality(f"pinch{c}").id] = 1
+                    held = c
+                    break
+        return held
 
     def towel_vertices(self) -> np.ndarray:
         return self.data.xpos[self.towel_bodies].copy()

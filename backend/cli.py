@@ -1,0 +1,321 @@
+"""``patchmon``: the one command-line entry point.
+
+    patchmon demo                         the main job on the embedded default (simulated cell)
+    patchmon sim record ...               record one simulated episode to MCAP
+    patchmon sim dataset --out DIR        build the benchmark dataset (train/clean/eval/unseen)
+    patchmon recording info FILE.mcap     what a recording holds (and whether it is intact)
+    patchmon bench sim                    frame-generation speed and scripted-policy success
+
+Errors are reported as one clear line (exit code 2), never a bare traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Annotated
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import typer  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+console = Console(stderr=False)
+err = Console(stderr=True)
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="patchmon: PATCH runtime monitor for chunked robot policies.",
+)
+sim_app = typer.Typer(no_args_is_help=True, help="The simulated two-Piper cell.")
+rec_app = typer.Typer(no_args_is_help=True, help="Session recordings (MCAP).")
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (print figures).")
+app.add_typer(sim_app, name="sim")
+app.add_typer(rec_app, name="recording")
+app.add_typer(bench_app, name="bench")
+
+
+class CliError(Exception):
+    pass
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=err,
+        transient=False,
+    )
+
+
+@app.callback()
+def _main(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
+) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+
+
+# --------------------------------------------------------------------------- sim
+
+
+def _episode_config(**kw):
+    from drivers.sim.cell import EpisodeConfig
+
+    try:
+        return EpisodeConfig(**kw)
+    except ValueError as exc:
+        raise CliError(str(exc)) from exc
+
+
+def _print_result(result, out: Path | None = None) -> None:
+    t = Table(title="episode" + (f" → {out}" if out else ""), show_header=False)
+    sc = result.scenario
+    t.add_row(
+        "scenario",
+        f"{sc['scenario']} ({sc['variant']})"
+        + (f", target {sc['target_arm']}" if sc["target_arm"] else ""),
+    )
+    if sc.get("t_onset") is not None:
+        t.add_row(
+            "disturbance",
+            f"onset {sc['t_onset']:.2f}s"
+            + (f", gone {sc['t_offset']:.2f}s" if sc.get("t_offset") else ""),
+        )
+    t.add_row(
+        "frames",
+        f"{result.n_frames} ({result.sim_seconds:.1f} s sim, "
+        f"{result.wall_seconds:.1f} s wall, {result.fps:.1f} fps)",
+    )
+    for arm, ok in result.success.items():
+        t.add_row(f"{arm} task", "[green]success[/]" if ok else "[red]failed[/]")
+    for arm, ever in result.ever_in_corridor.items():
+        t.add_row(f"{arm} corridor hit", "yes" if ever else "no")
+    if out is not None and out.exists():
+        t.add_row("file", f"{out.stat().st_size / 1e6:.1f} MB")
+    console.print(t)
+
+
+@sim_app.command("record")
+def sim_record(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output .mcap file.")],
+    task: Annotated[str, typer.Option(help="towel | cup_rack | both")] = "both",
+    scenario: Annotated[str, typer.Option(help="C1 | C2 | C3 | C4 | rack")] = "C1",
+    seconds: Annotated[float, typer.Option(help="Episode length (sim seconds).")] = 13.0,
+    seed: Annotated[
+        int, typer.Option(help="Randomises objects, appearance and the disturbance.")
+    ] = 0,
+    appearance: Annotated[str, typer.Option(help="train | unseen")] = "train",
+    target_arm: Annotated[
+        str | None, typer.Option(help="C3/C4: left | right (default: by seed).")
+    ] = None,
+    variant: Annotated[
+        str | None, typer.Option(help="Obstacle variant (hand, towel, box, foam, clutter...).")
+    ] = None,
+    image_format: Annotated[str, typer.Option(help="jpeg | png (lossless)")] = "jpeg",
+) -> None:
+    """Record one simulated episode to an MCAP file."""
+    from drivers.sim.dataset import record_episode
+
+    cfg = _episode_config(
+        task=task,
+        scenario=scenario,
+        seconds=seconds,
+        seed=seed,
+        appearance=appearance,
+        target_arm=target_arm,
+        variant=variant,
+    )
+    with _progress() as prog:
+        tid = prog.add_task(f"{scenario} {task} seed {seed}", total=int(seconds * 30))
+        result = record_episode(
+            cfg,
+            out,
+            image_format=image_format,
+            progress=lambda k, n: prog.update(tid, completed=k, total=n),
+        )
+    _print_result(result, out)
+
+
+@sim_app.command("dataset")
+def sim_dataset(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder.")],
+    train: Annotated[int, typer.Option(help="D_train episodes (clean rollouts).")] = 40,
+    clean: Annotated[int, typer.Option(help="D_clean episodes (baseline calibration).")] = 12,
+    eval_per_class: Annotated[
+        int, typer.Option(help="Eval episodes per class (and per target arm for C3/C4).")
+    ] = 12,
+    rack: Annotated[int, typer.Option(help="Eval rack-knocked-down episodes.")] = 6,
+    unseen_per_class: Annotated[
+        int, typer.Option(help="Unseen-appearance episodes per class/arm.")
+    ] = 6,
+    unseen_rack: Annotated[int, typer.Option(help="Unseen-appearance rack episodes.")] = 3,
+    seconds: Annotated[float, typer.Option(help="Episode length (sim seconds).")] = 13.0,
+    seed: Annotated[int, typer.Option(help="Dataset seed (offsets every episode seed).")] = 0,
+    workers: Annotated[int, typer.Option(help="Parallel episode processes.")] = 2,
+    image_format: Annotated[str, typer.Option(help="jpeg | png")] = "jpeg",
+    fresh: Annotated[bool, typer.Option(help="Rebuild episodes already on disk.")] = False,
+) -> None:
+    """Build D_train, D_clean, labelled C1–C4/rack evaluation episodes and the unseen split."""
+    from drivers.sim.dataset import DatasetSizes, build_dataset, plan_dataset
+
+    sizes = DatasetSizes(train, clean, eval_per_class, rack, unseen_per_class, unseen_rack, seconds)
+    total = len(plan_dataset(sizes, seed))
+    with _progress() as prog:
+        tid = prog.add_task("episodes", total=total)
+
+        def tick(entry: dict, k: int, n: int) -> None:
+            prog.update(tid, completed=k, description=f"episodes ({entry['episode_id']})")
+
+        manifest = build_dataset(
+            out,
+            sizes,
+            seed=seed,
+            workers=workers,
+            image_format=image_format,
+            progress=tick,
+            resume=not fresh,
+        )
+    t = Table(title=f"dataset → {out}")
+    t.add_column("split")
+    t.add_column("episodes", justify="right")
+    t.add_column("left success", justify="right")
+    t.add_column("right success", justify="right")
+    for split, n in manifest["splits"].items():
+        eps = [e for e in manifest["episodes"] if e["split"] == split]
+        ls = sum(1 for e in eps if e["success"].get("left"))
+        rs = sum(1 for e in eps if e["success"].get("right"))
+        t.add_row(split, str(n), f"{ls}/{n}", f"{rs}/{n}")
+    console.print(t)
+    size = sum(e["bytes"] for e in manifest["episodes"]) / 1e9
+    console.print(
+        f"{len(manifest['episodes'])} episodes, {size:.2f} GB, manifest {out / 'manifest.json'}"
+    )
+
+
+# --------------------------------------------------------------------------- recordings
+
+
+@rec_app.command("info")
+def recording_info(path: Annotated[Path, typer.Argument(help="An .mcap recording.")]) -> None:
+    """Summarise a recording: cell, episode, frames, labels; reports damage with its offset."""
+    from patchmon.recording import RecordingReader
+
+    reader = RecordingReader(path)
+    n, classes, present = 0, {}, 0
+    t_last = 0.0
+    for rf in reader.frames():
+        n += 1
+        t_last = rf.frame.t
+        if rf.truth is not None:
+            for arm, at in rf.truth.arms.items():
+                classes.setdefault(arm, set()).add(at.event_class)
+                present += int(at.event_present)
+    t = Table(title=str(path), show_header=False)
+    t.add_row("cell", reader.cell.name)
+    ep = reader.meta.get("episode", {})
+    t.add_row(
+        "episode",
+        json.dumps(
+            {k: ep.get(k) for k in ("task", "scenario", "seed", "appearance", "target_arm")}
+        ),
+    )
+    t.add_row("frames", f"{n} intact ({t_last:.2f} s)")
+    t.add_row("classes", json.dumps({a: sorted(str(c) for c in v) for a, v in classes.items()}))
+    t.add_row("integrity", "ok" if reader.error is None else f"[red]{reader.error}[/]")
+    console.print(t)
+    if reader.error is not None:
+        raise typer.Exit(1)
+
+
+# --------------------------------------------------------------------------- bench
+
+
+@bench_app.command("sim")
+def bench_sim(
+    episodes: Annotated[int, typer.Option(help="Clean episodes for the policy success rate.")] = 30,
+    seconds: Annotated[float, typer.Option(help="Length of the speed-test episode.")] = 10.0,
+    seed: Annotated[int, typer.Option(help="First seed.")] = 0,
+) -> None:
+    """Frame-generation speed (all three cameras) and the scripted policies' clean success."""
+    from drivers.sim.bench import frame_speed, machine, policy_success
+
+    console.print(f"machine: {machine()}")
+    for record in (False, True):
+        s = frame_speed(seconds, seed, record=record)
+        what = "render + MCAP (jpeg)" if record else "physics + 3 cameras rendered"
+        console.print(
+            f"frame generation, {what}: [bold]{s.fps:.1f} frames/s[/] "
+            f"({s.frames} frames in {s.wall_seconds:.1f} s)"
+        )
+    with _progress() as prog:
+        tid = prog.add_task("clean episodes", total=episodes)
+        rep = policy_success(episodes, seed, progress=lambda k, n: prog.update(tid, completed=k))
+    for arm, task in (("left", "cup_rack"), ("right", "towel")):
+        console.print(
+            f"{task} ({arm}) clean success: "
+            f"[bold]{rep.successes[arm]}/{rep.n} = {rep.rate(arm):.1%}[/]"
+            + (f"  failed seeds {rep.failures[arm]}" if rep.failures[arm] else "")
+        )
+
+
+# --------------------------------------------------------------------------- demo
+
+
+@app.command("demo")
+def demo(
+    out: Annotated[Path, typer.Option(help="Where the demo recording goes.")] = Path(
+        "out/demo.mcap"
+    ),
+    seconds: Annotated[float, typer.Option(help="Episode length.")] = 13.0,
+    seed: Annotated[int, typer.Option()] = 7,
+) -> None:
+    """The main job on the embedded default: run the simulated cell (both tasks, a persistent
+    obstruction in the towel arm's corridor), record it, and summarise it.
+
+    (The dashboard and the live monitor attach here once they exist.)
+    """
+    console.print(
+        "[bold]patchmon demo[/]: simulated two-Piper cell, towel + cup-to-rack, C4 obstruction"
+    )
+    sim_record(
+        out=out,
+        task="both",
+        scenario="C4",
+        seconds=seconds,
+        seed=seed,
+        appearance="train",
+        target_arm="right",
+        variant=None,
+        image_format="jpeg",
+    )
+    recording_info(out)
+
+
+def main() -> None:
+    try:
+        app()
+    except CliError as exc:
+        err.print(f"[red]error:[/] {exc}")
+        sys.exit(2)
+    except Exception as exc:  # the last line of defence: one clear line, no traceback
+        from patchmon.recording import RecordingError
+
+        if isinstance(exc, RecordingError | FileNotFoundError | ValueError | OSError):
+            err.print(f"[red]error:[/] {exc}")
+            sys.exit(2)
+        raise
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,216 @@
+"""Recording episodes, and building the benchmark dataset from the simulated cell.
+
+``record_episode`` writes one episode to one MCAP file. ``build_dataset`` writes the splits the
+monitor and the benchmark need, each episode a file, with a ``manifest.json``:
+
+- ``train``  — D_train: normal (undisturbed, C1) rollouts, training appearance; fits every
+  representation/dynamics model and PATCH's calibration. No labels are used from it.
+- ``clean``  — D_clean: more clean rollouts, used only to set scalar baselines' operating points.
+- ``eval``   — labelled evaluation episodes: C1, C2, C3 and C4 for both robot-task pairs (C3/C4
+  target the left cup-to-rack arm or the right towel arm) and the rack knock-down, training
+  appearance.
+- ``unseen`` — the same classes under the unseen appearance (new mat, lighting, clutter shapes,
+  foam-paper obstacle), never used for fitting.
+
+Seeds are disjoint per split, so no episode appears twice.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from drivers.sim.cell import EpisodeConfig, EpisodeResult, episode_path_name, run_episode
+from patchmon.cell import load_cell
+
+log = logging.getLogger(__name__)
+
+SPLIT_SEED_BASE = {"train": 100_000, "clean": 200_000, "eval": 300_000, "unseen": 400_000}
+MANIFEST = "manifest.json"
+MANIFEST_VERSION = 1
+
+
+def record_episode(
+    cfg: EpisodeConfig,
+    out: Path,
+    *,
+    image_format: str = "jpeg",
+    progress: Callable[[int, int], None] | None = None,
+    extra_meta: dict | None = None,
+) -> EpisodeResult:
+    """Run one episode and write it to ``out`` (MCAP). The episode summary (success, scenario
+    plan) is stored in the file's episode metadata too... as far as it is known at the start;
+    the returned result carries the outcome."""
+    from patchmon.recording import RecordingWriter
+
+    cell = load_cell(cfg.cell_path)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".part")
+    meta = {"source": "sim", "episode": asdict(cfg), **(extra_meta or {})}
+    with RecordingWriter(tmp, cell, meta, image_format=image_format) as writer:
+        result = run_episode(cfg, writer.write, progress=progress)
+        writer.write_json(
+            "/episode/result",
+            "patchmon.EpisodeResult",
+            _result_dict(result),
+            t=result.sim_seconds,
+            seq=result.n_frames - 1,
+        )
+    os.replace(tmp, out)  # a crash never leaves a half-written file under the final name
+    return result
+
+
+def _result_dict(r: EpisodeResult) -> dict:
+    return {
+        "n_frames": r.n_frames,
+        "sim_seconds": r.sim_seconds,
+        "wall_seconds": r.wall_seconds,
+        "success": r.success,
+        "scenario": r.scenario,
+        "policy_stats": r.policy_stats,
+        "ever_in_corridor": r.ever_in_corridor,
+    }
+
+
+@dataclass
+class DatasetSizes:
+    train: int = 40
+    clean: int = 12
+    eval_per_class: int = 12
+    """Episodes per (class, target arm) for C3/C4; per class for C1/C2 (both arms run)."""
+    rack: int = 6
+    unseen_per_class: int = 6
+    unseen_rack: int = 3
+    seconds: float = 13.0
+
+
+def plan_dataset(sizes: DatasetSizes, seed: int = 0) -> list[tuple[str, EpisodeConfig]]:
+    """All (split, episode config) pairs of a dataset, deterministic in ``seed``."""
+    jobs: list[tuple[str, EpisodeConfig]] = []
+
+    def add(split: str, n: int, **kw) -> None:
+        base = SPLIT_SEED_BASE[split] + seed * 10_000 + sum(1 for s, _ in jobs if s == split)
+        for i in range(n):
+            jobs.append((split, EpisodeConfig(seed=base + i, seconds=sizes.seconds, **kw)))
+
+    add("train", sizes.train, scenario="C1")
+    add("clean", sizes.clean, scenario="C1")
+    for split, per, rack, app in (
+        ("eval", sizes.eval_per_class, sizes.rack, "train"),
+        ("unseen", sizes.unseen_per_class, sizes.unseen_rack, "unseen"),
+    ):
+        add(split, per, scenario="C1", appearance=app)
+        add(split, per, scenario="C2", appearance=app)
+        for cls in ("C3", "C4"):
+            for arm in ("left", "right"):
+                add(split, per, scenario=cls, target_arm=arm, appearance=app)
+        add(split, rack, scenario="rack", appearance=app)
+    return jobs
+
+
+def _job(args: tuple[str, dict, str, str]) -> dict:
+    split, cfg_dict, out_dir, image_format = args
+    cfg = EpisodeConfig(**cfg_dict)
+    rel = Path(split) / episode_path_name(cfg)
+    path = Path(out_dir) / rel
+    result = record_episode(cfg, path, image_format=image_format, extra_meta={"split": split})
+    return {
+        "path": str(rel),
+        "split": split,
+        "episode_id": f"{split}/{path.stem}",
+        "config": asdict(cfg),
+        **_result_dict(result),
+        "bytes": path.stat().st_size,
+    }
+
+
+def build_dataset(
+    out: Path,
+    sizes: DatasetSizes,
+    *,
+    seed: int = 0,
+    workers: int = 2,
+    image_format: str = "jpeg",
+    progress: Callable[[dict, int, int], None] | None = None,
+    resume: bool = True,
+) -> dict:
+    """Write every episode of the dataset under ``out`` and its manifest. Episodes already on
+    disk (from an interrupted build with the same plan) are kept unless ``resume`` is False."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = plan_dataset(sizes, seed)
+    manifest_path = out / MANIFEST
+    done: dict[str, dict] = {}
+    if resume and manifest_path.exists():
+        try:
+            old = json.loads(manifest_path.read_text())
+            done = {e["path"]: e for e in old.get("episodes", []) if (out / e["path"]).exists()}
+        except (OSError, ValueError, KeyError):
+            log.warning("ignoring unreadable manifest %s; rebuilding", manifest_path)
+    todo = []
+    for split, cfg in jobs:
+        rel = str(Path(split) / episode_path_name(cfg))
+        if rel not in done:
+            todo.append((split, asdict(cfg), str(out), image_format))
+    entries = list(done.values())
+    t0 = time.perf_counter()
+
+    def save() -> dict:
+        m = {
+            "version": MANIFEST_VERSION,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "seed": seed,
+            "sizes": asdict(sizes),
+            "image_format": image_format,
+            "cell": load_cell().to_dict(),
+            "splits": {s: sum(1 for e in entries if e["split"] == s) for s in SPLIT_SEED_BASE},
+            "episodes": sorted(entries, key=lambda e: e["path"]),
+            "build_seconds": time.perf_counter() - t0,
+        }
+        tmp = manifest_path.with_suffix(".json.part")
+        tmp.write_text(json.dumps(m, indent=1))
+        os.replace(tmp, manifest_path)
+        return m
+
+    n_total = len(jobs)
+    if workers <= 1:
+        for k, job in enumerate(todo):
+            entries.append(_job(job))
+            if progress:
+                progress(entries[-1], len(done) + k + 1, n_total)
+            if k % 5 == 0:
+                save()
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(_job, job) for job in todo]
+            for k, fut in enumerate(as_completed(futures)):
+                entries.append(fut.result())
+                if progress:
+                    progress(entries[-1], len(done) + k + 1, n_total)
+                if k % 5 == 0:
+                    save()
+    return save()
+
+
+def load_manifest(root: Path) -> dict:
+    p = Path(root) / MANIFEST
+    try:
+        return json.loads(p.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(
+            f"{p} not found: build a dataset first with `patchmon sim dataset --out {root}`"
+        ) from None
+    except ValueError as exc:
+        raise ValueError(f"{p} is not valid JSON ({exc}); rebuild the dataset") from exc
+
+
+def episodes(manifest: dict, split: str | Iterable[str]) -> list[dict]:
+    splits = {split} if isinstance(split, str) else set(split)
+    return [e for e in manifest["episodes"] if e["split"] in splits]

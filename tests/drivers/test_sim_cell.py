@@ -1,0 +1,244 @@
+"""The simulated cell: chunked policies, pause/resume, scenarios and their ground truth.
+
+Every episode here is real MuJoCo physics (rendering off where images are not needed).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.sim.cell import EpisodeConfig, SimCell, run_episode
+from drivers.sim.policies import ScriptedChunkPolicy
+from patchmon.contracts import ARMS, CHUNK_HORIZON, Frame
+
+
+def _run(cfg: EpisodeConfig):
+    frames, truths = [], []
+
+    def sink(frame: Frame, truth) -> None:
+        frames.append(frame)
+        truths.append(truth)
+
+    result = run_episode(cfg, sink)
+    return result, frames, truths
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    """One episode of every scenario (module-scoped: each runs once)."""
+    cfgs = {
+        "C1": EpisodeConfig(scenario="C1", seed=11, render=False),
+        "C2": EpisodeConfig(scenario="C2", seed=12, render=False),
+        "C3": EpisodeConfig(
+            scenario="C3", seed=13, target_arm="left", variant="hand", render=False
+        ),
+        "C4": EpisodeConfig(
+            scenario="C4", seed=14, target_arm="left", variant="hand", render=False
+        ),
+        "C4box": EpisodeConfig(
+            scenario="C4", seed=15, target_arm="right", variant="box", render=False
+        ),
+        "rack": EpisodeConfig(scenario="rack", seed=16, render=False),
+    }
+    return {k: _run(c) for k, c in cfgs.items()}
+
+
+def _present(truths, arm):
+    return np.array([t.arms[arm].event_present for t in truths])
+
+
+def _in_corridor(truths, arm):
+    return np.array([t.arms[arm].in_corridor for t in truths])
+
+
+def test_clean_episode_both_tasks_succeed(episodes):
+    result, frames, truths = episodes["C1"]
+    assert result.success == {"left": True, "right": True}
+    assert not _present(truths, "left").any() and not _present(truths, "right").any()
+    assert {t.arms["left"].event_class for t in truths} == {"C1"}
+
+
+def test_frames_carry_act_style_chunks(episodes):
+    _, frames, _ = episodes["C1"]
+    for f in frames[:60]:
+        for arm in ARMS:
+            ctx = f.policy[arm]
+            assert ctx.chunk.shape == (CHUNK_HORIZON, 7)
+            assert np.all(np.isfinite(ctx.chunk))
+    steps = [f.policy["left"].chunk_step for f in frames[:40]]
+    # re-planned every 10 ticks: the executed row walks 0..9 and restarts
+    assert steps[:21] == list(range(10)) * 2 + [0]
+    replans = [f for f in frames[:40] if f.policy["left"].chunk_step == 0]
+    assert all(
+        f.policy["left"].samples is not None
+        and f.policy["left"].samples.shape == (4, CHUNK_HORIZON, 7)
+        for f in replans
+    )
+    # the executed action is the chunk row; the arm follows it (tracking error stays small)
+    errs = [
+        np.linalg.norm(
+            f.arms["left"].q[:6] - f.policy["left"].chunk[f.policy["left"].chunk_step][:6]
+        )
+        for f in frames
+    ]
+    assert np.median(errs) < 0.05
+    assert frames[0].top is None  # render=False gives no images, not black ones
+
+
+def test_same_seed_same_episode():
+    a = run_episode(EpisodeConfig(scenario="C2", seed=5, seconds=2.0, render=False))
+    b = run_episode(EpisodeConfig(scenario="C2", seed=5, seconds=2.0, render=False))
+    assert a.scenario == b.scenario
+    c = run_episode(EpisodeConfig(scenario="C2", seed=6, seconds=2.0, render=False))
+    assert c.scenario != a.scenario
+
+
+def test_c2_clutter_stays_outside_both_corridors(episodes):
+    result, _, truths = episodes["C2"]
+    onset = result.scenario["t_onset"]
+    for arm in ARMS:
+        present = _present(truths, arm)
+        assert present.any(), "clutter never appeared"
+        assert not _in_corridor(truths, arm).any()
+        assert {t.arms[arm].event_class for t in truths} == {"C2"}
+    first = int(np.argmax(_present(truths, "left")))
+    assert abs(first / 30.0 - onset) < 0.1
+    assert result.success == {"left": True, "right": True}
+
+
+def test_c3_transient_enters_corridor_and_leaves(episodes):
+    result, _, truths = episodes["C3"]
+    sc = result.scenario
+    present = _present(truths, "left")
+    idx = np.flatnonzero(present)
+    assert len(idx) > 0
+    dur = (idx[-1] - idx[0] + 1) / 30.0
+    assert 0.3 + 0.4 <= dur <= 1.5 + 1.5  # dwell 0.3–1.5 s plus entering and leaving
+    assert abs(idx[0] / 30 - sc["t_onset"]) < 0.1 and abs((idx[-1] + 1) / 30 - sc["t_offset"]) < 0.1
+    assert _in_corridor(truths, "left")[idx].any(), "a C3 obstacle must enter the target corridor"
+    assert not present[-30:].any()
+    assert truths[0].arms["left"].event_class == "C3"
+    assert truths[0].arms["right"].event_class is None  # a transient outside its corridor
+
+
+def test_c4_persistent_obstruction_blocks_the_arm(episodes):
+    result, frames, truths = episodes["C4"]
+    present = _present(truths, "left")
+    assert present[-1] and present[int(result.scenario["t_onset"] * 30) + 30 :].all()
+    assert _in_corridor(truths, "left")[-60:].all()
+    assert result.success["left"] is False, (
+        "an arm that runs into a persistent obstacle fails its task"
+    )
+    assert result.policy_stats["left"]["stalled_ticks"] > 60
+    assert result.success["right"] is True
+    assert truths[-1].arms["left"].event_class == "C4"
+    box = truths[-1].arms["left"].obstacle_box
+    assert box is not None and box[2] > box[0] and box[3] > box[1]
+
+
+def test_c4_box_on_the_fold_target(episodes):
+    result, _, truths = episodes["C4box"]
+    assert _present(truths, "right")[-1]
+    assert _in_corridor(truths, "right").any()
+    assert result.success["right"] is False
+
+
+def test_rack_knocked_down_makes_placement_fail(episodes):
+    result, _, truths = episodes["rack"]
+    assert _present(truths, "left")[-1], "the rack must be down at the end"
+    assert _in_corridor(truths, "left").any()
+    assert result.success["left"] is False
+
+
+def test_obstacles_are_physical():
+    """The C4 hand stops the arm by contact: there is real contact force between them."""
+    cfg = EpisodeConfig(
+        scenario="C4", seed=14, target_arm="left", variant="hand", render=False, seconds=8.0
+    )
+    sim = SimCell(cfg)
+    arm_geoms = sim.world.geoms_of("left/")
+    hand = sim.world.geoms_of("obstacle")
+    peak = 0.0
+    for _ in range(int(cfg.seconds * 30)):
+        obs = sim.read()
+        ctx = {a: sim.policies[a].step(obs.arms[a]) for a in ARMS}
+        sim.prepare_scenario()
+        sim.send({a: c.chunk[c.chunk_step] for a, c in ctx.items()})
+        peak = max(peak, sim.world.contact_force_between(arm_geoms, hand))
+    sim.disconnect()
+    assert peak > 1.0
+
+
+def test_pause_and_resume_mid_chunk_without_reset():
+    cfg = EpisodeConfig(scenario="C1", task="cup_rack", seed=21, render=False)
+    sim = SimCell(cfg)
+    pol = sim.policies["left"]
+    assert isinstance(pol, ScriptedChunkPolicy)
+    held = None
+    phase_before = None
+    for k in range(int(cfg.seconds * 30)):
+        obs = sim.read()
+        if k == 75:  # mid-transfer region of the schedule, mid-chunk
+            pol.pause()
+            phase_before, ctx_before = pol.phase, pol.context()
+            held = obs.arms["left"].q.copy()
+        if k == 105:
+            pol.resume(obs.arms["left"])
+        ctx = {a: sim.policies[a].step(obs.arms[a]) for a in ARMS}
+        if pol.paused:
+            assert ctx["left"].paused and ctx["left"].chunk_step == ctx_before.chunk_step
+            assert pol.phase == phase_before
+            action = held  # the executor holds the arm where it was
+        else:
+            action = ctx["left"].chunk[ctx["left"].chunk_step]
+        sim.send({"left": action, "right": ctx["right"].chunk[ctx["right"].chunk_step]})
+        if k == 104:
+            assert np.linalg.norm(sim.world.arm_q("left")[:6] - held[:6]) < 0.03, (
+                "hold must keep the arm still"
+            )
+    assert pol.stats.pauses == 1
+    assert sim.success()["left"], "the resumed policy must finish its task without a reset"
+    sim.disconnect()
+
+
+def test_unseen_appearance_is_never_the_training_one():
+    from drivers.sim.appearance import train_appearance, unseen_appearance
+
+    rng = np.random.default_rng(0)
+    train = [train_appearance(rng) for _ in range(50)]
+    unseen = [unseen_appearance(rng) for _ in range(50)]
+    # warm mats (red > blue) only in unseen; cool mats only in train
+    assert all(a.mat_rgb1[0] <= a.mat_rgb1[2] + 0.1 for a in train)
+    assert all(a.mat_rgb1[0] > a.mat_rgb1[2] + 0.1 for a in unseen)
+    assert {a.mat_mark for a in train} == {"none"} and {a.mat_mark for a in unseen} == {"edge"}
+
+
+def test_unseen_split_uses_the_foam_obstacle():
+    sim = SimCell(
+        EpisodeConfig(
+            scenario="C4",
+            appearance="unseen",
+            seed=3,
+            target_arm="right",
+            render=False,
+            seconds=1.0,
+        )
+    )
+    assert sim.scenario.variant == "foam"
+    sim.disconnect()
+    sim = SimCell(
+        EpisodeConfig(scenario="C2", appearance="unseen", seed=3, render=False, seconds=1.0)
+    )
+    shapes = {c["shape"] for c in sim.scenario.plan.notes["clutter"]}
+    assert shapes <= {"capsule", "ellipsoid", "ell"}
+    sim.disconnect()
+
+
+def test_bad_configs_are_rejected_clearly():
+    with pytest.raises(ValueError, match="scenario must be one of"):
+        EpisodeConfig(scenario="C9")
+    with pytest.raises(ValueError, match="rack"):
+        EpisodeConfig(scenario="rack", task="towel")
+    with pytest.raises(ValueError, match="no task"):
+        SimCell(EpisodeConfig(scenario="C4", task="towel", target_arm="left", render=False))
