@@ -269,6 +269,144 @@ def bench_sim(
         )
 
 
+# --------------------------------------------------------------------------- monitor
+
+DEFAULT_CKPT = (
+    Path(__file__).resolve().parent.parent / "monitor" / "checkpoints" / "patch_sim_default.pt"
+)
+
+
+@app.command("train")
+def train(
+    data: Annotated[
+        Path, typer.Option("--data", help="Dataset folder from `patchmon sim dataset`.")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="PATCH checkpoint to write.")],
+    dynamics: Annotated[
+        str, typer.Option(help="light | paper (the appendix architecture).")
+    ] = "light",
+    encoder: Annotated[str, typer.Option(help="effnet | effnet-shallow | dinov3")] = "effnet",
+    encoder_weights: Annotated[Path | None, typer.Option(help="DINOv3 weights folder.")] = None,
+    epochs: Annotated[int, typer.Option()] = 8,
+    batch_size: Annotated[int, typer.Option()] = 32,
+    lr: Annotated[float, typer.Option()] = 1e-3,
+    stride: Annotated[int, typer.Option(help="Monitor every k-th camera frame (2 → 15 Hz).")] = 2,
+    seed: Annotated[int, typer.Option()] = 0,
+    resume: Annotated[bool, typer.Option(help="Continue an interrupted run.")] = False,
+    max_episodes: Annotated[
+        int | None, typer.Option(help="Use at most N training episodes.")
+    ] = None,
+) -> None:
+    """Fit PATCH on D_train (no labels): F_θ per arm, then η (p99.5) and s_η; one checkpoint."""
+    from monitor.fit import fit_patch
+    from monitor.patch import PatchConfig
+
+    cfg = PatchConfig(
+        encoder=encoder, encoder_weights=str(encoder_weights) if encoder_weights else None
+    )
+    _, summary = fit_patch(
+        data,
+        out,
+        config=cfg,
+        dynamics=dynamics,
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        stride=stride,
+        seed=seed,
+        resume=resume,
+        max_episodes=max_episodes,
+    )
+    t = Table(title=f"PATCH checkpoint → {out}")
+    for col in ("arm", "windows (train/val)", "val NLL first → last", "η", "s_η"):
+        t.add_column(col)
+    for arm, s in summary["arms"].items():
+        h = s["history"]
+        first = (
+            s["initial_val_nll"]
+            if s["initial_val_nll"] is not None
+            else (h[0]["val_nll"] if h else float("nan"))
+        )
+        t.add_row(
+            arm,
+            f"{s['n_train_windows']}/{s['n_val_windows']}",
+            f"{first:.4f} → {h[-1]['val_nll']:.4f}" if h else "-",
+            f"{s['eta']:.4f}",
+            f"{s['s_eta']:.4f}",
+        )
+    console.print(t)
+    console.print(f"trained in {summary['wall_seconds'] / 60:.1f} min")
+
+
+def _load_monitor(ckpt: Path | None):
+    from monitor.patch import PatchMonitor
+
+    path = ckpt or DEFAULT_CKPT
+    if ckpt is None:
+        if not path.exists():
+            raise CliError(
+                f"no --ckpt given and the shipped checkpoint {path} is missing; train one with "
+                "`patchmon sim dataset --out data/sim` and "
+                "`patchmon train --data data/sim --out CKPT`"
+            )
+        err.print(f"using the shipped checkpoint for the simulated cell: {path}")
+    return PatchMonitor.from_checkpoint(path)
+
+
+@app.command("replay")
+def replay_cmd(
+    recording: Annotated[Path, typer.Argument(help="An .mcap recording.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Per-frame scores CSV.")],
+    ckpt: Annotated[
+        Path | None, typer.Option(help="PATCH checkpoint (default: the shipped one).")
+    ] = None,
+    figure: Annotated[
+        Path | None, typer.Option(help="Evidence-trace PNG (default: beside --out).")
+    ] = None,
+    arm: Annotated[str, typer.Option(help="Arm for the evidence trace.")] = "right",
+) -> None:
+    """Run the PATCH monitor over a recording: a scores CSV (a row per frame and arm) and the
+    evidence trace."""
+    from monitor.replay import evidence_trace, replay
+
+    mon = _load_monitor(ckpt)
+    stride = mon.config.stride
+    with _progress() as prog:
+        tid = prog.add_task(f"replay {recording.name}", total=None)
+        res = replay(
+            recording,
+            mon,
+            out,
+            snapshot_every=15 * stride,
+            snapshot_arm=arm,
+            stride=stride,
+            progress=lambda k, n: prog.update(tid, completed=k, total=n),
+        )
+    fig = figure or out.with_suffix(".png")
+    evidence_trace(res, fig, arm=arm, title=f"{recording.name} — PATCH evidence trace ({arm} arm)")
+    for a in ("left", "right"):
+        rows = [r for r in res.rows if r["arm"] == a]
+        trig = [r for r in rows if r["y"]]
+        first = f", first trigger at t={trig[0]['t']:.2f}s" if trig else ""
+        console.print(f"{a}: {len(rows)} monitor ticks, triggered on {len(trig)}{first}")
+    console.print(f"scores → {out}\nevidence trace → {fig}")
+    if res.error:
+        err.print(f"[yellow]warning:[/] {res.error}")
+
+
+@bench_app.command("speed")
+def bench_speed(
+    frames: Annotated[int, typer.Option(help="Monitor ticks to time (after warm-up).")] = 40,
+    ckpt: Annotated[Path | None, typer.Option(help="Time this checkpoint too.")] = None,
+) -> None:
+    """Per-frame milliseconds of PATCH's stages (encode / dynamics / corridor+S / evidence+latch)
+    for both arms, for the paper-sized and the light latent dynamics, on this CPU."""
+    from monitor.speed import speed_report
+
+    for line in speed_report(frames=frames, ckpt=ckpt):
+        console.print(line)
+
+
 # --------------------------------------------------------------------------- demo
 
 

@@ -1,0 +1,246 @@
+"""Robot-conditioned latent dynamics F_θ (paper eq. 2) and the patch innovation e_t (eq. 3).
+
+Eq. 2: ``(μ_t, σ_t) = F_θ(b_{t-K:t-1}, z^wrist_{t-K:t}, q_t, U_t)``, a lightweight spatial ConvNet
+that predicts a diagonal Gaussian over the current top-view latent. The architecture follows the
+appendix "PATCH Implementation Details" (defaults of :class:`DynamicsConfig` = :meth:`paper`):
+
+- inputs: ``L = 4`` previous top beliefs ``b_{t-4..t-1}`` ``(L, C, h, w)``, ``L = 4`` wrist
+  latents ``z^wrist_{t-3..t}`` ``(L, C, h, w)`` of the monitored arm, five robot states
+  ``(5, 14)`` (both arms' 7-D ``q`` at ticks ``t-4..t``, left then right) and this arm's four
+  most recent actions ``(4, 7)`` (the chunk rows executed at ticks ``t-3..t``);
+- a context MLP maps the 5·14 + 4·7 = 98-d proprioceptive-action history to 64 channels,
+  broadcast over the 16×16 grid;
+- the 4·128 + 4·128 + 64 = 1088-channel tensor → 1×1 conv → two 3×3 convs → four residual
+  blocks (two 3×3 convs each, GroupNorm + ReLU, pre-activation) with 256 hidden channels;
+- two 1×1 heads predict Δ and log σ; delta prediction ``μ_t = b_{t-1} + Δ_θ(·)`` (the paper
+  writes ``z^top_{t-1}``; in D_train the belief equals the observed latent).
+
+``log σ`` is bounded smoothly to ``[log_sigma_min, log_sigma_max]`` (default [-5, 3]) by a
+scaled sigmoid, offset so that a zero head output gives ``log σ = 0``. The Δ head starts at
+zero, so an untrained model predicts persistence (``μ = b_{t-1}``).
+
+State and action inputs are standardised with per-dimension statistics stored as buffers in
+the model (:meth:`LatentDynamics.set_normalization`, from D_train), then clipped to ±10, so
+radians, metres and N·m scales do not matter. "Ticks" are monitor ticks: with a frame stride
+k, the histories are every k-th recorded frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import nn
+
+LOG_2PI = math.log(2.0 * math.pi)
+INPUT_CLIP = 10.0
+"""Standardised state/action inputs are clipped to ±INPUT_CLIP."""
+STD_FLOOR = 1e-3
+"""Smallest per-dimension std used to standardise (a joint that never moved in D_train)."""
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """Shape and width of F_θ. Defaults are the paper's (:meth:`paper`); :meth:`light` is a
+    CPU-sized variant (hidden 128, two residual blocks)."""
+
+    channels: int = 128
+    grid: int = 16
+    L: int = 4
+    n_states: int = 5
+    state_dim: int = 14
+    n_actions: int = 4
+    action_dim: int = 7
+    ctx_channels: int = 64
+    ctx_hidden: int = 128
+    hidden: int = 256
+    n_res: int = 4
+    groups: int = 8
+    """GroupNorm groups (reduced to a divisor of ``hidden`` when needed)."""
+    log_sigma_min: float = -5.0
+    log_sigma_max: float = 3.0
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> DynamicsConfig:
+        return replace(cls(), **overrides)
+
+    @classmethod
+    def light(cls, **overrides: Any) -> DynamicsConfig:
+        return replace(cls(hidden=128, n_res=2), **overrides)
+
+    @property
+    def ctx_in(self) -> int:
+        """Context MLP input: ``n_states·state_dim + n_actions·action_dim`` (98)."""
+        return self.n_states * self.state_dim + self.n_actions * self.action_dim
+
+    @property
+    def in_channels(self) -> int:
+        """Input of the first 1×1 conv: ``2·L·C + ctx_channels`` (1088)."""
+        return 2 * self.L * self.channels + self.ctx_channels
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DynamicsConfig:
+        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
+
+def _groups(channels: int, wanted: int) -> int:
+    g = max(1, min(wanted, channels))
+    while channels % g:
+        g -= 1
+    return g
+
+
+class ResBlock(nn.Module):
+    """Pre-activation residual block: ``x + conv3(relu(gn(conv3(relu(gn(x))))))``."""
+
+    def __init__(self, channels: int, groups: int) -> None:
+        super().__init__()
+        g = _groups(channels, groups)
+        self.body = nn.Sequential(
+            nn.GroupNorm(g, channels),
+            nn.ReLU(inplace=False),
+            nn.Conv2d(channels, channels, 3, padding=1),
+            nn.GroupNorm(g, channels),
+            nn.ReLU(inplace=False),
+            nn.Conv2d(channels, channels, 3, padding=1),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.body(x)
+
+
+class LatentDynamics(nn.Module):
+    """F_θ: ``forward(b_hist, zw_hist, states, actions) -> (mu, log_sigma)``, each
+    ``(B, C, h, w)``; ``mu = b_hist[:, -1] + Δ``.
+
+    ``b_hist`` ``(B, L, C, h, w)``: beliefs ``b_{t-L..t-1}`` (oldest first); ``zw_hist``
+    ``(B, L, C, h, w)``: this arm's wrist latents ``z^wrist_{t-L+1..t}``; ``states``
+    ``(B, n_states, state_dim)``: ``[q_left, q_right]`` at ``t-n_states+1..t``; ``actions``
+    ``(B, n_actions, action_dim)``: executed actions at ``t-n_actions+1..t``.
+    """
+
+    def __init__(self, config: DynamicsConfig | None = None) -> None:
+        super().__init__()
+        cfg = config or DynamicsConfig.paper()
+        self.config = cfg
+        self.ctx_mlp = nn.Sequential(
+            nn.Linear(cfg.ctx_in, cfg.ctx_hidden),
+            nn.ReLU(),
+            nn.Linear(cfg.ctx_hidden, cfg.ctx_channels),
+        )
+        g = _groups(cfg.hidden, cfg.groups)
+        self.stem = nn.Sequential(
+            nn.Conv2d(cfg.in_channels, cfg.hidden, 1),
+            nn.GroupNorm(g, cfg.hidden),
+            nn.ReLU(),
+            nn.Conv2d(cfg.hidden, cfg.hidden, 3, padding=1),
+            nn.GroupNorm(g, cfg.hidden),
+            nn.ReLU(),
+            nn.Conv2d(cfg.hidden, cfg.hidden, 3, padding=1),
+        )
+        self.res = nn.Sequential(*[ResBlock(cfg.hidden, cfg.groups) for _ in range(cfg.n_res)])
+        self.head_norm = nn.Sequential(nn.GroupNorm(g, cfg.hidden), nn.ReLU())
+        self.delta_head = nn.Conv2d(cfg.hidden, cfg.channels, 1)
+        self.log_sigma_head = nn.Conv2d(cfg.hidden, cfg.channels, 1)
+        nn.init.zeros_(self.delta_head.weight)
+        nn.init.zeros_(self.delta_head.bias)
+        nn.init.normal_(self.log_sigma_head.weight, std=1e-3)
+        nn.init.zeros_(self.log_sigma_head.bias)
+        lo, hi = cfg.log_sigma_min, cfg.log_sigma_max
+        if not lo < 0.0 < hi:
+            raise ValueError(f"log σ range [{lo}, {hi}] must contain 0")
+        self._ls_offset = math.log(-lo / hi)  # sigmoid(offset) = -lo / (hi - lo)
+        self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
+        self.register_buffer("state_std", torch.ones(cfg.state_dim))
+        self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
+        self.register_buffer("action_std", torch.ones(cfg.action_dim))
+
+    # ------------------------------------------------------------------ normalisation
+    def set_normalization(
+        self, states: npt.ArrayLike | torch.Tensor, actions: npt.ArrayLike | torch.Tensor
+    ) -> None:
+        """Set the input statistics from training data: ``states`` ``(..., state_dim)``,
+        ``actions`` ``(..., action_dim)`` (any leading shape; NaN rows are ignored)."""
+        cfg = self.config
+        for name, data, dim in (("state", states, cfg.state_dim), ("action", actions, cfg.action_dim)):
+            x = np.asarray(data, dtype=np.float64).reshape(-1, dim)
+            x = x[np.all(np.isfinite(x), axis=1)]
+            if len(x) == 0:
+                raise ValueError(f"no finite {name} rows to compute the normalisation from")
+            getattr(self, f"{name}_mean").copy_(torch.from_numpy(x.mean(0)).float())
+            std = np.maximum(x.std(0), STD_FLOOR)
+            getattr(self, f"{name}_std").copy_(torch.from_numpy(std).float())
+
+    def normalization(self) -> dict[str, list[float]]:
+        return {k: getattr(self, k).tolist() for k in ("state_mean", "state_std", "action_mean", "action_std")}
+
+    def context(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``(B, n_states, state_dim)``, ``(B, n_actions, action_dim)`` → ``(B, ctx_channels)``."""
+        s = ((states - self.state_mean) / self.state_std).clamp(-INPUT_CLIP, INPUT_CLIP)
+        a = ((actions - self.action_mean) / self.action_std).clamp(-INPUT_CLIP, INPUT_CLIP)
+        x = torch.cat([s.flatten(1), a.flatten(1)], dim=1)
+        return self.ctx_mlp(x)
+
+    # ------------------------------------------------------------------ forward
+    def forward(
+        self,
+        b_hist: torch.Tensor,
+        zw_hist: torch.Tensor,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg = self.config
+        expect = (cfg.L, cfg.channels, cfg.grid, cfg.grid)
+        if tuple(b_hist.shape[1:]) != expect or tuple(zw_hist.shape[1:]) != expect:
+            raise ValueError(
+                f"b_hist and zw_hist must be (B, {', '.join(map(str, expect))}); got "
+                f"{tuple(b_hist.shape)} and {tuple(zw_hist.shape)}"
+            )
+        if tuple(states.shape[1:]) != (cfg.n_states, cfg.state_dim):
+            raise ValueError(f"states must be (B, {cfg.n_states}, {cfg.state_dim}), got {tuple(states.shape)}")
+        if tuple(actions.shape[1:]) != (cfg.n_actions, cfg.action_dim):
+            raise ValueError(
+                f"actions must be (B, {cfg.n_actions}, {cfg.action_dim}), got {tuple(actions.shape)}"
+            )
+        ctx = self.context(states, actions)[:, :, None, None].expand(-1, -1, cfg.grid, cfg.grid)
+        x = torch.cat([b_hist.flatten(1, 2), zw_hist.flatten(1, 2), ctx], dim=1)
+        h = self.head_norm(self.res(self.stem(x)))
+        mu = b_hist[:, -1] + self.delta_head(h)
+        lo, hi = cfg.log_sigma_min, cfg.log_sigma_max
+        log_sigma = lo + (hi - lo) * torch.sigmoid(self.log_sigma_head(h) + self._ls_offset)
+        return mu, log_sigma
+
+
+# --------------------------------------------------------------------------- eq. 3
+
+
+def gaussian_nll(z: torch.Tensor, mu: torch.Tensor, log_sigma: torch.Tensor) -> torch.Tensor:
+    """Per-element ``-log N(z; μ, σ²) = ½ log 2π + log σ + ½ ((z - μ) / σ)²``."""
+    return 0.5 * LOG_2PI + log_sigma + 0.5 * ((z - mu) * torch.exp(-log_sigma)) ** 2
+
+
+def innovation(z: Any, mu: Any, log_sigma: Any) -> Any:
+    """Eq. 3, the patch innovation ``e_t(i, j) = (1/C) Σ_c -log N(z(c,i,j); μ, σ²)``.
+
+    ``(…, C, h, w)`` → ``(…, h, w)``; torch tensors in, a tensor out; numpy in, numpy out.
+    """
+    if isinstance(z, np.ndarray):
+        t = [torch.as_tensor(np.asarray(a, dtype=np.float32)) for a in (z, mu, log_sigma)]
+        return gaussian_nll(*t).mean(dim=-3).numpy()
+    return gaussian_nll(z, mu, log_sigma).mean(dim=-3)
+
+
+__all__ = [
+    "DynamicsConfig",
+    "LatentDynamics",
+    "ResBlock",
+    "gaussian_nll",
+    "innovation",
+]

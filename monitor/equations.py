@@ -1,0 +1,414 @@
+"""The PATCH monitor's equations (paper section 3.2), one small pure function each.
+
+Every function here is a pure numpy function of arrays, named after the paper, with the
+equation it implements in its docstring, so the code can be held against the paper line by
+line. The only state is :class:`Latch` (``Latch_int`` of eq. 8), a small class.
+
+Shapes: a latent ``z`` is ``(C, h, w)``; every map (``e``, ``psi``, ``S``, ``P``, ``X``, ``R``,
+``R_bar``, ``alpha``) is ``(h, w)``. Maps are returned as ``float64``.
+
+Equation numbers follow the paper's order of display equations in section 3.2:
+eq. 3 innovation, eq. 4 evidence (psi, X), eq. 5 corridor (``monitor/geometry.py``),
+eq. 6 belief, eq. 7 spatial (R, rho), eq. 8 certify (EMA, Latch_int), eq. 9 the signal.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+LOG_2PI_HALF = 0.5 * math.log(2.0 * math.pi)
+"""The constant 0.5·log(2π) of the Gaussian negative log-likelihood."""
+
+
+def _map(name: str, value: npt.ArrayLike) -> FloatArray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be an (h, w) map, got shape {arr.shape}")
+    return arr
+
+
+def _same_shape(**maps: np.ndarray) -> None:
+    shapes = {name: np.shape(m) for name, m in maps.items()}
+    if len(set(shapes.values())) > 1:
+        raise ValueError(f"maps must share one (h, w) shape, got {shapes}")
+
+
+# --------------------------------------------------------------------------- eq. 3
+
+
+def innovation(z: npt.ArrayLike, mu: npt.ArrayLike, log_sigma: npt.ArrayLike) -> FloatArray:
+    """Patch-wise latent innovation e_t (eq. 3, ``eq:innovation``).
+
+    ``e(i, j) = 1/C · Σ_c −log N(z(c,i,j); μ(c,i,j), σ²(c,i,j))``
+    ``       = 1/C · Σ_c [0.5·log(2π) + log σ + 0.5·((z − μ)/σ)²]``.
+
+    ``z``, ``mu``, ``log_sigma``: ``(C, h, w)`` (the observed latent, the predicted mean and
+    the predicted log standard deviation of F_θ, eq. 2). Returns ``e`` ``(h, w)`` in nats
+    per channel. ``z = μ`` with ``σ = 1`` gives ``e = 0.5·log(2π)`` everywhere.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    mu = np.asarray(mu, dtype=np.float64)
+    log_sigma = np.asarray(log_sigma, dtype=np.float64)
+    if z.ndim != 3:
+        raise ValueError(f"latent z must be (C, h, w), got shape {z.shape}")
+    if mu.shape != z.shape or log_sigma.shape != z.shape:
+        raise ValueError(
+            f"z, mu and log_sigma must share one (C, h, w) shape, got "
+            f"{z.shape}, {mu.shape}, {log_sigma.shape}"
+        )
+    d = (z - mu) * np.exp(-log_sigma)
+    nll = LOG_2PI_HALF + log_sigma + 0.5 * d * d
+    return nll.mean(axis=0)
+
+
+# --------------------------------------------------------------------------- eq. 4
+
+
+def psi(e: npt.ArrayLike, eta: float, s_eta: float) -> FloatArray:
+    """Normalised innovation ψ(e) (eq. 4, ``eq:evidence``): ``clip((e − η)/s_η, 0, 1)``.
+
+    ``eta`` (η): the training residual threshold; ``s_eta`` (s_η > 0): the validation
+    residual scale (both from :func:`calibrate`).
+    """
+    if not (math.isfinite(eta) and math.isfinite(s_eta)) or s_eta <= 0:
+        raise ValueError(f"psi needs a finite eta and a positive s_eta, got {eta}, {s_eta}")
+    e = _map("e", e)
+    return np.clip((e - eta) / s_eta, 0.0, 1.0)
+
+
+def external_evidence(psi_map: npt.ArrayLike, S: npt.ArrayLike) -> FloatArray:
+    """External evidence X_t (eq. 4, ``eq:evidence``): ``X = ψ(e) · (1 − S)``.
+
+    ``psi_map``: ψ(e_t) ``(h, w)``; ``S``: the self-motion support S_t ∈ [0, 1] ``(h, w)``.
+    """
+    psi_map, S = _map("psi", psi_map), _map("S", S)
+    _same_shape(psi=psi_map, S=S)
+    return psi_map * (1.0 - S)
+
+
+# --------------------------------------------------------------------------- eq. 6
+
+
+def belief_update(
+    z: npt.ArrayLike, mu: npt.ArrayLike, psi_map: npt.ArrayLike, S: npt.ArrayLike
+) -> tuple[FloatArray, FloatArray]:
+    """Belief memory b_t (eq. 6, ``eq:belief``).
+
+    ``α(i,j) = max(1 − ψ(e(i,j)), S(i,j))``, ``b(c,i,j) = α z(c,i,j) + (1 − α) μ(c,i,j)``:
+    the observed latent is kept where innovation is low or self-explained, the predicted
+    normal latent is written where external innovation is active.
+
+    ``z``, ``mu``: ``(C, h, w)``; ``psi_map``, ``S``: ``(h, w)``. Returns ``(b (C, h, w),
+    alpha (h, w))``.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    mu = np.asarray(mu, dtype=np.float64)
+    psi_map, S = _map("psi", psi_map), _map("S", S)
+    if z.ndim != 3 or mu.shape != z.shape:
+        raise ValueError(f"z and mu must share one (C, h, w) shape, got {z.shape}, {mu.shape}")
+    _same_shape(psi=psi_map, S=S, z=z[0])
+    alpha = np.maximum(1.0 - psi_map, S)
+    b = alpha[None] * z + (1.0 - alpha[None]) * mu
+    return b, alpha
+
+
+# --------------------------------------------------------------------------- eq. 7
+
+
+def corridor_evidence(
+    X: npt.ArrayLike, P: npt.ArrayLike, eps: float = 1e-6
+) -> tuple[FloatArray, float]:
+    """Corridor evidence R_t and score ρ_t (eq. 7, ``eq:spatial``).
+
+    ``R = P ⊙ X`` and ``ρ = <R, P> / (<P, P> + ε)``. For a binary corridor P, ρ is the mean
+    of X inside the corridor (up to ε); for a soft P it is the P-weighted score. An empty
+    corridor (P = 0) gives ρ = 0.
+    """
+    X, P = _map("X", X), _map("P", P)
+    _same_shape(X=X, P=P)
+    R = P * X
+    rho = float(np.sum(R * P) / (np.sum(P * P) + eps))
+    return R, rho
+
+
+# --------------------------------------------------------------------------- eq. 8
+
+
+def ema(R_bar_prev: npt.ArrayLike | None, R: npt.ArrayLike, lam: float) -> FloatArray:
+    """Temporal accumulation R̄_t (eq. 8, ``eq:certify``): ``R̄_t = λ R̄_{t−1} + (1 − λ) R_t``.
+
+    ``R_bar_prev`` None means the memory starts empty (R̄_{−1} = 0). ``lam`` (λ) ∈ [0, 1).
+    """
+    if not 0.0 <= lam < 1.0:
+        raise ValueError(f"EMA factor lambda must lie in [0, 1), got {lam}")
+    R = _map("R", R)
+    if R_bar_prev is None:
+        return (1.0 - lam) * R
+    prev = _map("R_bar_prev", R_bar_prev)
+    _same_shape(R_bar_prev=prev, R=R)
+    return lam * prev + (1.0 - lam) * R
+
+
+# --------------------------------------------------------------------------- calibration
+
+
+def calibrate(
+    residuals_train: npt.ArrayLike,
+    residuals_val: npt.ArrayLike,
+    percentile: float = 99.5,
+    *,
+    min_scale: float = 1e-3,
+) -> tuple[float, float]:
+    """Residual calibration of eq. 4: the threshold η and the scale s_η.
+
+    - ``η`` = the ``percentile`` (p99.5, paper appendix "Score and Threshold Audit") of the
+      training per-patch residuals e (all frames, all patches, flattened).
+    - ``s_η`` = ``p_percentile(val) − median(val)``: the distance from the middle to the tail
+      of the *validation* residuals, i.e. how far a normal residual's tail reaches above its
+      typical value. ψ then reaches 1 when a residual exceeds η by as much again, so a patch
+      needs roughly twice the normal tail excess to count as full evidence. It is robust (two
+      order statistics, no variance) and in the same units as e (nats per channel). It is
+      clipped below at ``min_scale`` so a degenerate (constant) validation set still gives
+      a usable positive scale.
+
+    Both inputs may have any shape; they are flattened. Returns ``(eta, s_eta)``, finite,
+    ``s_eta > 0``. Raises ValueError on empty input or on any non-finite residual (NaN/inf
+    residuals mean the dynamics model or the encoder is broken; calibrating on them would
+    hide that).
+    """
+    if not 0.0 < percentile < 100.0:
+        raise ValueError(f"percentile must lie in (0, 100), got {percentile}")
+    if not min_scale > 0:
+        raise ValueError(f"min_scale must be positive, got {min_scale}")
+    out = []
+    for name, r in (("training", residuals_train), ("validation", residuals_val)):
+        r = np.asarray(r, dtype=np.float64).ravel()
+        if r.size == 0:
+            raise ValueError(f"calibrate: the {name} residuals are empty")
+        bad = int(np.count_nonzero(~np.isfinite(r)))
+        if bad:
+            raise ValueError(
+                f"calibrate: {bad} of {r.size} {name} residuals are NaN or inf; "
+                "check the latent dynamics model's outputs before calibrating"
+            )
+        out.append(r)
+    train, val = out
+    eta = float(np.percentile(train, percentile))
+    s_eta = float(np.percentile(val, percentile) - np.median(val))
+    return eta, max(s_eta, float(min_scale))
+
+
+# --------------------------------------------------------------------------- eq. 8: Latch_int
+
+
+@dataclass(frozen=True)
+class LatchConfig:
+    """Parameters of ``Latch_int`` (eq. 8).
+
+    - ``rho_on`` / ``rho_off``: hysteresis on ρ_t; ``rho_off < rho_on``.
+    - ``n_on``: consecutive counted active frames before y rises.
+    - ``n_off``: consecutive release frames before y clears.
+    - ``patch_on``: per-patch threshold on R̄_t that defines the region K_t.
+    - ``min_region_patches``: an active frame needs at least this many K patches.
+    - ``effort_gate``: N·m; the arm is in high-effort contact while its effort measure
+      (see :func:`effort_measure`) exceeds it.
+    - ``transient_frames``: a high-effort run of at most this many consecutive frames is an
+      expected contact transient: active frames inside it are not counted toward ``n_on``.
+    """
+
+    rho_on: float = 0.25
+    rho_off: float = 0.10
+    n_on: int = 5
+    n_off: int = 10
+    patch_on: float = 0.3
+    min_region_patches: int = 1
+    effort_gate: float = float("inf")
+    transient_frames: int = 3
+
+    def __post_init__(self) -> None:
+        if not self.rho_off < self.rho_on:
+            raise ValueError(f"latch needs rho_off < rho_on, got {self.rho_off}, {self.rho_on}")
+        if self.n_on < 1 or self.n_off < 1:
+            raise ValueError(f"latch needs n_on, n_off >= 1, got {self.n_on}, {self.n_off}")
+        if self.min_region_patches < 0 or self.transient_frames < 0:
+            raise ValueError("min_region_patches and transient_frames must be >= 0")
+        if not self.effort_gate > 0:
+            raise ValueError(f"effort_gate must be positive (N·m), got {self.effort_gate}")
+
+
+@dataclass(frozen=True)
+class LatchState:
+    """One frame's output of ``Latch_int``.
+
+    ``y``: the trigger y_t. ``region``: K_t, a boolean ``(h, w)`` patch mask. ``active``: this
+    frame met the rise condition (before effort gating). ``count_on`` / ``count_off``: the
+    current consecutive-frame counters. ``effort``: the effort measure (N·m). ``gated``: ``""``
+    (no gating this frame), ``"transient"`` (an active frame inside a short high-effort
+    transient was not counted) or ``"contact"`` (a release frame during high-effort contact
+    was not counted).
+    """
+
+    y: bool
+    region: BoolArray
+    active: bool
+    count_on: int
+    count_off: int
+    effort: float = 0.0
+    gated: str = ""
+
+
+def effort_measure(tau: npt.ArrayLike, tau_ref: npt.ArrayLike | None = None) -> float:
+    """The latch's effort measure (N·m): ``max_j |τ_j − τ_ref,j|`` over the 6 arm joints,
+    or ``max_j |τ_j|`` without a reference. The gripper force (index 6, N) is not part of it.
+    NaN in τ gives NaN (the latch treats that as high effort)."""
+    tau = np.asarray(tau, dtype=np.float64).ravel()[:6]
+    if tau_ref is not None:
+        tau = tau - np.asarray(tau_ref, dtype=np.float64).ravel()[:6]
+    if tau.size == 0:
+        raise ValueError("tau is empty")
+    a = np.abs(tau)
+    return float("nan") if np.isnan(a).any() else float(a.max())
+
+
+@dataclass
+class Latch:
+    """``Latch_int`` of eq. 8: (y_t, K_t) = Latch_int(R̄_t, ρ_t, q_t, τ_t).
+
+    Per frame:
+
+    1. *Region*: ``region_now = R̄_t ≥ patch_on``.
+    2. *Active*: ``ρ_t ≥ rho_on`` and ``|region_now| ≥ min_region_patches``.
+    3. *Effort*: ``high = effort_measure(τ_t, τ_ref) > effort_gate`` (NaN counts as high);
+       ``high_run`` counts consecutive high-effort frames.
+    4. *Rise* (y down): an active frame increments ``count_on``; a non-active frame resets it
+       to 0 (a gap restarts the count). An active frame while ``1 ≤ high_run ≤
+       transient_frames`` (an expected contact transient) is not counted and does not reset
+       the count (``gated = "transient"``). Once a high-effort run outlasts
+       ``transient_frames`` it is sustained contact (e.g. pushing against an obstacle) and
+       active frames count again. y rises on the ``n_on``-th counted active frame.
+    5. *Release* (y up): a release frame is ``ρ_t < rho_off`` with low effort; it increments
+       ``count_off``. Any other frame resets ``count_off`` to 0: ρ between ``rho_off`` and
+       ``rho_on`` (hysteresis) and release frames during high-effort contact
+       (``gated = "contact"``) both do, so the release window is ``n_off`` consecutive
+       quiet, low-effort frames. y clears on the ``n_off``-th.
+    6. *Region policy*: while y is down, ``K_t = region_now``. On the rising frame the region
+       is frozen as ``K_rise``; while y stays up ``K_t = K_rise ∪ region_now`` (a stable
+       target that always contains where the event was first localised, plus wherever the
+       evidence is now). When y clears, ``K_t = region_now`` again.
+
+    ``q`` is taken for fidelity with eq. 8 and validated, but the default gating uses only τ
+    (the effort measure); ``count_on`` is 0 while y is up.
+    """
+
+    config: LatchConfig = field(default_factory=LatchConfig)
+
+    def __post_init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the initial state: y down, counters zero, no latched region."""
+        self.y = False
+        self.count_on = 0
+        self.count_off = 0
+        self.high_run = 0
+        self.region_rise: BoolArray | None = None
+
+    def update(
+        self,
+        R_bar: npt.ArrayLike,
+        rho: float,
+        q: npt.ArrayLike,
+        tau: npt.ArrayLike,
+        *,
+        tau_ref: npt.ArrayLike | None = None,
+    ) -> LatchState:
+        """Advance one frame. ``R_bar`` (h, w), ``rho`` the score of eq. 7, ``q`` (7,),
+        ``tau`` (7,), ``tau_ref`` optional expected efforts (7,) or (6,)."""
+        cfg = self.config
+        R_bar = _map("R_bar", R_bar)
+        q = np.asarray(q, dtype=np.float64)
+        if q.ndim != 1 or q.size < 6:
+            raise ValueError(f"q must be a joint vector (7,), got shape {q.shape}")
+        rho = float(rho)
+
+        region_now = R_bar >= cfg.patch_on
+        active = rho >= cfg.rho_on and int(region_now.sum()) >= cfg.min_region_patches
+        effort = effort_measure(tau, tau_ref)
+        high = math.isnan(effort) or effort > cfg.effort_gate
+        self.high_run = self.high_run + 1 if high else 0
+        gated = ""
+
+        if not self.y:
+            if active:
+                if 1 <= self.high_run <= cfg.transient_frames:
+                    gated = "transient"
+                else:
+                    self.count_on += 1
+            else:
+                self.count_on = 0
+            if self.count_on >= cfg.n_on:
+                self.y = True
+                self.count_on = 0
+                self.count_off = 0
+                self.region_rise = region_now.copy()
+        else:
+            if rho < cfg.rho_off:
+                if high:
+                    gated = "contact"
+                    self.count_off = 0
+                else:
+                    self.count_off += 1
+            else:
+                self.count_off = 0
+            if self.count_off >= cfg.n_off:
+                self.y = False
+                self.count_off = 0
+                self.count_on = 0
+                self.region_rise = None
+
+        if self.y and self.region_rise is not None:
+            if self.region_rise.shape != region_now.shape:
+                raise ValueError(
+                    f"R_bar changed shape while latched: {self.region_rise.shape} -> "
+                    f"{region_now.shape}"
+                )
+            region = self.region_rise | region_now
+        else:
+            region = region_now
+        return LatchState(
+            y=self.y,
+            region=region,
+            active=bool(active),
+            count_on=self.count_on,
+            count_off=self.count_off,
+            effort=effort,
+            gated=gated,
+        )
+
+
+# --------------------------------------------------------------------------- audit
+
+
+def audit(P: npt.ArrayLike, R_bar: npt.ArrayLike, patch_on: float) -> dict[str, float | int]:
+    """The corridor-overlap audit fields (appendix "Score and Threshold Audit").
+
+    ``corridor_count`` = #patches with P > 0.5; ``overlap_count`` = #patches with P > 0.5
+    and R̄ ≥ ``patch_on``; ``overlap_fraction`` = overlap_count / max(corridor_count, 1).
+    """
+    P, R_bar = _map("P", P), _map("R_bar", R_bar)
+    _same_shape(P=P, R_bar=R_bar)
+    corridor = P > 0.5
+    corridor_count = int(corridor.sum())
+    overlap_count = int((corridor & (R_bar >= patch_on)).sum())
+    return {
+        "overlap_fraction": overlap_count / max(corridor_count, 1),
+        "overlap_count": overlap_count,
+        "corridor_count": corridor_count,
+    }

@@ -1,0 +1,494 @@
+"""PatchMonitor: the streaming PATCH monitor for one cell (paper Sec. 3.2, eqs. 2–9).
+
+One object per cell. Each :meth:`PatchMonitor.step` takes a :class:`~patchmon.contracts.Frame`
+and returns one :class:`~patchmon.contracts.InterventionSignal` per arm:
+
+1. encode the top image once (shared by both arms) and each arm's wrist image — one batch;
+2. per arm, predict the top latent with that arm's F_θ from its belief history, wrist latents,
+   both arms' joint states and its recent actions (eq. 2), and score the patch innovation e_t
+   (eq. 3);
+3. normalise with the calibrated (η, s_η) and discount self-motion S_t of *both* arms — the
+   peer's motion is the cell's own motion too, not an external change (eq. 4);
+4. update the arm's belief memory (eq. 6), project its execution corridor P_t from its active
+   chunk (eq. 5), intersect (eq. 7), accumulate with the EMA and latch (eq. 8), and emit the
+   intervention signal (eq. 9) with its maps and audit fields.
+
+A monitor that cannot decide fails safe: a missing camera image, NaN joint states, a broken
+chunk or any internal error gives that arm (or both, for the top camera) a signal with
+``y=True``, ``failsafe=True`` and the reason — never an exception into the control loop and
+never a silent "continue". Histories are padded with the first frame after :meth:`reset`
+(the arms start at rest), so the monitor decides from the first frame on.
+
+Thresholds, percentiles and latch lengths live in :class:`PatchConfig` and the checkpoint's
+calibration; :meth:`freeze` makes them immutable before an evaluation is scored.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import defaultdict, deque
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from monitor.equations import (
+    Latch,
+    LatchConfig,
+    audit,
+    belief_update,
+    corridor_evidence,
+    ema,
+    external_evidence,
+    innovation,
+    psi,
+)
+from monitor.geometry import (
+    PatchGrid,
+    combined_self_motion,
+    corridor,
+    roi_mask,
+    self_motion_support,
+)
+from patchmon.cell import CellConfig
+from patchmon.contracts import ARMS, Frame, InterventionSignal
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = "patchmon.patch/1"
+
+
+class MonitorError(RuntimeError):
+    pass
+
+
+class FrozenError(RuntimeError):
+    """A threshold was about to change after the monitor was frozen for scoring."""
+
+
+@dataclass(frozen=True)
+class PatchConfig:
+    """Everything that decides a trigger, fixed before evaluation.
+
+    ``lam``: EMA factor λ of eq. 8. ``latch``: Latch_int (eq. 8); n_on/n_off are in monitor
+    frames. ``percentile``: η = this percentile of D_train residuals (eq. 4). The ``use_*``
+    switches give the paper's ablations (the full monitor uses all)."""
+
+    encoder: str = "effnet"
+    encoder_weights: str | None = None
+    lam: float = 0.7
+    percentile: float = 99.5
+    latch: LatchConfig = field(
+        default_factory=lambda: LatchConfig(
+            # at 15 Hz: rise after 1.6 s of sustained corridor evidence (C3 transients dwell
+            # at most 1.5 s by the event definition), release after 1 s of quiet
+            rho_on=0.2,
+            rho_off=0.08,
+            n_on=24,
+            n_off=15,
+            patch_on=0.25,
+            min_region_patches=2,
+            effort_gate=12.0,
+        )
+    )
+    corridor_stride: int = 2
+    blend_steps: int = 5
+    self_motion_horizon: int = 15
+    use_dynamics: bool = True
+    use_self_motion: bool = True
+    use_corridor: bool = True
+    use_belief: bool = True
+    use_latch: bool = True
+    stride: int = 2
+    """The monitor sees every ``stride``-th camera frame (its rate is ``rate_hz``)."""
+    rate_hz: float = 15.0
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> PatchConfig:
+        d = dict(d)
+        d["latch"] = LatchConfig(**d.get("latch", {}))
+        return PatchConfig(**d)
+
+
+@dataclass
+class _ArmState:
+    b_hist: deque
+    zw_hist: deque
+    actions: deque
+    R_bar: np.ndarray | None = None
+    latch: Latch | None = None
+
+
+@dataclass
+class Calibration:
+    eta: float
+    s_eta: float
+
+
+class PatchMonitor:
+    """The PATCH monitor for a two-arm cell. Build with :meth:`from_checkpoint`, or construct
+    with an encoder, per-arm models and calibrations."""
+
+    name = "PATCH"
+
+    def __init__(
+        self,
+        cell: CellConfig,
+        config: PatchConfig,
+        encoder,
+        models: dict[str, torch.nn.Module],
+        calibration: dict[str, Calibration],
+    ) -> None:
+        self.cell = cell
+        self.config = config
+        self.encoder = encoder
+        self.models = models
+        for m in models.values():
+            m.eval()
+        self.calibration = calibration
+        self.top = cell.top_camera()
+        self.grid = PatchGrid.for_camera(self.top)
+        self.roi = roi_mask(self.top, cell.workspace, self.grid)
+        self.kins = {arm: cell.arms[arm].kinematics() for arm in ARMS}
+        self._states: deque = deque(maxlen=5)
+        self._arm: dict[str, _ArmState] = {}
+        self._frozen = False
+        self.timings: dict[str, float] = defaultdict(float)
+        """Accumulated seconds per stage: encode, dynamics, geometry (corridor + S), evidence."""
+        any_model = next(iter(models.values()))
+        self.dyn_config = any_model.config
+        self.reset()
+
+    # ------------------------------------------------------------------ lifecycle
+    def reset(self) -> None:
+        L = self.dyn_config.L
+        self._states = deque(maxlen=self.dyn_config.n_states)
+        self._arm = {
+            arm: _ArmState(
+                b_hist=deque(maxlen=L),
+                zw_hist=deque(maxlen=L),
+                actions=deque(maxlen=self.dyn_config.n_actions),
+                latch=Latch(self.config.latch),
+            )
+            for arm in ARMS
+        }
+
+    def freeze(self) -> None:
+        """Fix every threshold, percentile and latch length (assert before scoring)."""
+        self._frozen = True
+
+    @property
+    def frozen(self) -> bool:
+        return self._frozen
+
+    def with_config(self, **changes) -> PatchMonitor:
+        """A copy with other settings (ablations); refused once frozen."""
+        if self._frozen:
+            raise FrozenError("the monitor is frozen for scoring; its thresholds cannot change")
+        return PatchMonitor(
+            self.cell, replace(self.config, **changes), self.encoder, self.models, self.calibration
+        )
+
+    def set_calibration(self, arm: str, eta: float, s_eta: float) -> None:
+        if self._frozen:
+            raise FrozenError("the monitor is frozen for scoring; its calibration cannot change")
+        self.calibration[arm] = Calibration(float(eta), float(s_eta))
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, frame: Frame) -> dict[str, InterventionSignal]:
+        """One monitor tick: a signal per arm (fail-safe on bad input, never raises)."""
+        try:
+            return self._step(frame)
+        except Exception as exc:  # an internal failure must hold the arms, not crash the loop
+            log.exception("PATCH monitor failed on frame %s", getattr(frame, "seq", "?"))
+            return {arm: self._failsafe(frame, arm, f"monitor error: {exc}") for arm in ARMS}
+
+    def _failsafe(self, frame: Frame, arm: str, reason: str) -> InterventionSignal:
+        st = frame.arms.get(arm) if frame is not None else None
+        pol = frame.policy.get(arm) if frame is not None else None
+        q = st.q if st is not None else np.full(7, np.nan)
+        tau = st.tau if st is not None else np.full(7, np.nan)
+        return InterventionSignal(
+            arm=arm,
+            y=True,
+            rho=float("nan"),
+            policy_id=pol.policy_id if pol is not None else "",
+            q=q,
+            tau=tau,
+            failsafe=True,
+            reason=reason,
+            tau_innov=self.calibration[arm].eta if arm in self.calibration else float("nan"),
+        )
+
+    def _check_arm(self, frame: Frame, arm: str) -> str | None:
+        st = frame.arms.get(arm)
+        if st is None:
+            return f"no joint state for arm '{arm}'; holding it"
+        if not st.finite():
+            return f"arm '{arm}' reports non-finite joint states (NaN/inf in q or tau); holding it"
+        pol = frame.policy.get(arm)
+        if pol is None:
+            return f"no policy context for arm '{arm}'; holding it"
+        if not np.all(np.isfinite(pol.chunk)):
+            return f"arm '{arm}' action chunk contains NaN/inf; holding it"
+        if frame.wrist.get(arm) is None:
+            return f"camera 'wrist_{arm}' returned no frame; holding arm '{arm}'"
+        return None
+
+    def _step(self, frame: Frame) -> dict[str, InterventionSignal]:
+        cfg = self.config
+        if frame.top is None:
+            return {
+                arm: self._failsafe(frame, arm, "camera 'top' returned no frame; holding both arms")
+                for arm in ARMS
+            }
+        problems = {arm: self._check_arm(frame, arm) for arm in ARMS}
+        ok_arms = [arm for arm in ARMS if problems[arm] is None]
+        images = [frame.top] + [frame.wrist[arm] for arm in ok_arms]
+        t0 = time.perf_counter()
+        z = self.encoder.encode(images)
+        self.timings["encode"] += time.perf_counter() - t0
+        z_top = z[0].astype(np.float32)
+        z_wrist = {arm: z[1 + k].astype(np.float32) for k, arm in enumerate(ok_arms)}
+
+        # joint-state history: both arms' q (NaN arms keep their last good value)
+        q_now = []
+        for arm in ARMS:
+            st = frame.arms.get(arm)
+            if st is not None and st.finite():
+                q_now.append(st.q)
+            elif self._states:
+                q_now.append(self._states[-1][ARMS.index(arm) * 7 : (ARMS.index(arm) + 1) * 7])
+            else:
+                q_now.append(np.zeros(7))
+        self._push(self._states, np.concatenate(q_now).astype(np.float32))
+
+        # self-motion support of both arms (the peer's motion is self-motion too)
+        S_arm = {}
+        t0 = time.perf_counter()
+        if cfg.use_self_motion:
+            for arm in ARMS:
+                if problems[arm] is not None:
+                    continue
+                st, pol = frame.arms[arm], frame.policy[arm]
+                S_arm[arm] = self_motion_support(
+                    self.kins[arm],
+                    self.top,
+                    st.q,
+                    pol.remaining,
+                    grid=self.grid,
+                    gripper_effort=st.gripper_effort,
+                    holding_threshold=self.cell.arms[arm].holding_effort,
+                    horizon_steps=cfg.self_motion_horizon,
+                    blend_steps=cfg.blend_steps,
+                )
+            S = S_arm.get("left", np.zeros(self.grid.shape, np.float32))
+            S = combined_self_motion(S, S_arm.get("right", np.zeros(self.grid.shape, np.float32)))
+        else:
+            S = np.zeros(self.grid.shape, np.float32)
+        self.timings["geometry"] += time.perf_counter() - t0
+
+        out: dict[str, InterventionSignal] = {}
+        for arm in ARMS:
+            if problems[arm] is not None:
+                out[arm] = self._failsafe(frame, arm, problems[arm])
+                self._arm[arm].latch.reset()
+                continue
+            out[arm] = self._arm_step(frame, arm, z_top, z_wrist[arm], S)
+        return out
+
+    @staticmethod
+    def _push(hist: deque, value: np.ndarray) -> None:
+        """Append; the first value after a reset fills the whole history (arms start at rest)."""
+        if not hist:
+            for _ in range(hist.maxlen):
+                hist.append(value)
+        else:
+            hist.append(value)
+
+    def _predict(self, arm: str, st: _ArmState) -> tuple[np.ndarray, np.ndarray]:
+        model = self.models[arm]
+        with torch.inference_mode():
+            b = torch.from_numpy(np.stack(st.b_hist))[None]
+            zw = torch.from_numpy(np.stack(st.zw_hist))[None]
+            s = torch.from_numpy(np.stack(self._states))[None]
+            a = torch.from_numpy(np.stack(st.actions))[None]
+            mu, log_sigma = model(b, zw, s, a)
+        return mu[0].numpy(), log_sigma[0].numpy()
+
+    def _arm_step(self, frame: Frame, arm: str, z_top, z_wrist, S) -> InterventionSignal:
+        cfg = self.config
+        st = self._arm[arm]
+        arm_state, pol = frame.arms[arm], frame.policy[arm]
+        if not st.b_hist:
+            self._push(st.b_hist, z_top)
+        self._push(st.zw_hist, z_wrist)
+        self._push(st.actions, pol.chunk[pol.chunk_step].astype(np.float32))
+
+        cal = self.calibration[arm]
+        t0 = time.perf_counter()
+        if cfg.use_dynamics:
+            mu, log_sigma = self._predict(arm, st)
+        else:  # persistence model: the last belief, with a unit-free global scale from calibration
+            mu = st.b_hist[-1]
+            log_sigma = np.zeros_like(mu)
+        t1 = time.perf_counter()
+        self.timings["dynamics"] += t1 - t0
+        e = innovation(z_top, mu, log_sigma)
+        psi_map = psi(e, cal.eta, cal.s_eta)
+        S_use = S if cfg.use_self_motion else np.zeros_like(S)
+        X = external_evidence(psi_map, S_use)
+        if cfg.use_belief:
+            b, _alpha = belief_update(z_top, mu, psi_map, S_use)
+        else:
+            b = z_top
+        st.b_hist.append(np.asarray(b, dtype=np.float32))
+
+        t2 = time.perf_counter()
+        if cfg.use_corridor:
+            P = corridor(
+                self.kins[arm],
+                self.top,
+                arm_state.q,
+                pol.remaining,
+                tolerance_m=self.cell.corridor_tolerance,
+                grid=self.grid,
+                roi=self.roi,
+                stride=cfg.corridor_stride,
+                blend_steps=cfg.blend_steps,
+            )
+        else:
+            P = self.roi.astype(np.float32)
+        t3 = time.perf_counter()
+        self.timings["geometry"] += t3 - t2
+        R, rho = corridor_evidence(X, P)
+        st.R_bar = ema(st.R_bar, R, cfg.lam)
+        if cfg.use_latch:
+            ls = st.latch.update(st.R_bar, rho, arm_state.q, arm_state.tau)
+            y, region = ls.y, ls.region
+        else:
+            y = bool(rho >= cfg.latch.rho_on)
+            region = st.R_bar >= cfg.latch.patch_on
+        a = audit(P, st.R_bar, cfg.latch.patch_on)
+        self.timings["evidence"] += (t2 - t1) + (time.perf_counter() - t3)
+        return InterventionSignal(
+            arm=arm,
+            y=bool(y),
+            rho=float(rho),
+            policy_id=pol.policy_id,
+            q=arm_state.q,
+            tau=arm_state.tau,
+            region=region,
+            box=self._box(region),
+            e=np.asarray(e, dtype=np.float32),
+            X=np.asarray(X, dtype=np.float32),
+            S=np.asarray(S_use, dtype=np.float32),
+            P=np.asarray(P, dtype=np.float32),
+            R_bar=np.asarray(st.R_bar, dtype=np.float32),
+            tau_innov=cal.eta,
+            overlap_fraction=float(a["overlap_fraction"]),
+            overlap_count=int(a["overlap_count"]),
+            corridor_count=int(a["corridor_count"]),
+            score=float(rho),
+        )
+
+    def _box(self, region: np.ndarray | None) -> tuple[float, float, float, float] | None:
+        if region is None or not np.any(region):
+            return None
+        rows, cols = np.nonzero(region)
+        pw, ph = self.grid.patch_size
+        return (
+            float(cols.min() * pw),
+            float(rows.min() * ph),
+            float((cols.max() + 1) * pw),
+            float((rows.max() + 1) * ph),
+        )
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, path: Path, extra: dict | None = None) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        blob = {
+            "format": CHECKPOINT_FORMAT,
+            "cell": self.cell.to_dict(),
+            "config": self.config.to_dict(),
+            "encoder": self.encoder.spec().to_dict(),
+            "models": {
+                arm: {"config": m.config.to_dict(), "state_dict": m.state_dict()}
+                for arm, m in self.models.items()
+            },
+            "calibration": {arm: asdict(c) for arm, c in self.calibration.items()},
+            "extra": extra or {},
+        }
+        tmp = path.with_suffix(path.suffix + ".part")
+        torch.save(blob, tmp)
+        tmp.replace(path)
+
+    @staticmethod
+    def from_checkpoint(
+        path: Path,
+        cell: CellConfig | None = None,
+        *,
+        encoder_weights: Path | None = None,
+        **config_changes,
+    ) -> PatchMonitor:
+        from monitor.dynamics import DynamicsConfig, LatentDynamics
+        from monitor.encoders import encoder_from_spec
+
+        path = Path(path)
+        try:
+            blob = torch.load(path, map_location="cpu", weights_only=False)
+        except FileNotFoundError:
+            raise MonitorError(
+                f"checkpoint {path} not found; train one with `patchmon train`"
+            ) from None
+        except Exception as exc:
+            raise MonitorError(f"{path} is not a readable PATCH checkpoint: {exc}") from exc
+        if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+            raise MonitorError(
+                f"{path} is not a PATCH checkpoint (format {CHECKPOINT_FORMAT!r} expected)"
+            )
+        cell = cell or CellConfig.from_dict(blob["cell"])
+        config = PatchConfig.from_dict(blob["config"])
+        if config_changes:
+            config = replace(config, **config_changes)
+        encoder = encoder_from_spec(blob["encoder"], weights=encoder_weights)
+        models = {}
+        for arm, m in blob["models"].items():
+            net = LatentDynamics(DynamicsConfig.from_dict(m["config"]))
+            net.load_state_dict(m["state_dict"])
+            models[arm] = net
+        calibration = {arm: Calibration(**c) for arm, c in blob["calibration"].items()}
+        mon = PatchMonitor(cell, config, encoder, models, calibration)
+        mon.extra = blob.get("extra", {})
+        return mon
+
+
+def signal_row(seq: int, t: float, sig: InterventionSignal) -> dict[str, Any]:
+    """One CSV/log row of a signal (the per-frame audit log of the paper's appendix)."""
+    return {
+        "seq": seq,
+        "t": round(t, 4),
+        "arm": sig.arm,
+        "y": int(sig.y),
+        "rho": sig.rho,
+        "policy_id": sig.policy_id,
+        "failsafe": int(sig.failsafe),
+        "reason": sig.reason,
+        "tau_innov": sig.tau_innov,
+        "overlap_fraction": sig.overlap_fraction,
+        "overlap_count": sig.overlap_count,
+        "corridor_count": sig.corridor_count,
+        "region_patches": int(sig.region.sum()) if sig.region is not None else 0,
+        "box": "" if sig.box is None else " ".join(f"{v:.0f}" for v in sig.box),
+        "e_max": float(np.max(sig.e)) if sig.e is not None else math.nan,
+        "X_max": float(np.max(sig.X)) if sig.X is not None else math.nan,
+    }

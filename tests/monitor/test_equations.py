@@ -1,0 +1,332 @@
+"""The PATCH equations (paper section 3.2) on small hand-made arrays with answers worked by
+hand, and the latch Latch_int (eq. 8) frame by frame."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from monitor.equations import (
+    LOG_2PI_HALF,
+    Latch,
+    LatchConfig,
+    audit,
+    belief_update,
+    calibrate,
+    corridor_evidence,
+    effort_measure,
+    ema,
+    external_evidence,
+    innovation,
+    psi,
+)
+
+# --------------------------------------------------------------------------- eq. 3
+
+
+def test_innovation_of_a_perfect_prediction_is_the_gaussian_constant():
+    z = np.random.default_rng(0).normal(size=(4, 3, 2))
+    e = innovation(z, z.copy(), np.zeros_like(z))
+    assert e.shape == (3, 2)
+    np.testing.assert_allclose(e, 0.5 * math.log(2 * math.pi))
+    assert pytest.approx(0.9189385332) == LOG_2PI_HALF
+
+
+def test_innovation_by_hand():
+    # C = 2 channels on a 1x2 grid.
+    # patch (0,0): c0 z-mu = 2, sigma = 1 -> 0.919 + 0 + 2; c1 z-mu = 0, sigma = e -> 0.919 + 1
+    #   mean = 0.919 + 1.5
+    # patch (0,1): c0 z-mu = 1, sigma = 2 -> 0.919 + log 2 + 1/8; c1 = perfect, sigma 1
+    #   mean = 0.919 + (log 2 + 0.125) / 2
+    z = np.array([[[2.0, 1.0]], [[0.0, 0.0]]])
+    mu = np.zeros_like(z)
+    log_sigma = np.array([[[0.0, math.log(2.0)]], [[1.0, 0.0]]])
+    e = innovation(z, mu, log_sigma)
+    c = 0.5 * math.log(2 * math.pi)
+    np.testing.assert_allclose(e, [[c + 1.5, c + (math.log(2.0) + 0.125) / 2]])
+
+
+def test_innovation_shape_errors():
+    z = np.zeros((2, 3, 3))
+    with pytest.raises(ValueError, match="share one"):
+        innovation(z, np.zeros((2, 3, 4)), z)
+    with pytest.raises(ValueError, match=r"\(C, h, w\)"):
+        innovation(np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)))
+
+
+# --------------------------------------------------------------------------- eq. 4
+
+
+def test_psi_clips_at_both_ends():
+    e = np.array([[0.0, 1.0, 1.5, 2.0, 5.0]])
+    np.testing.assert_allclose(psi(e, eta=1.0, s_eta=1.0), [[0.0, 0.0, 0.5, 1.0, 1.0]])
+    np.testing.assert_allclose(psi(e, eta=1.0, s_eta=4.0), [[0.0, 0.0, 0.125, 0.25, 1.0]])
+    with pytest.raises(ValueError, match="positive s_eta"):
+        psi(e, 1.0, 0.0)
+
+
+def test_external_evidence_removes_self_motion():
+    p = np.array([[1.0, 0.5], [0.8, 0.0]])
+    S = np.array([[0.0, 1.0], [0.25, 0.5]])
+    np.testing.assert_allclose(external_evidence(p, S), [[1.0, 0.0], [0.6, 0.0]])
+    with pytest.raises(ValueError, match="share one"):
+        external_evidence(p, np.zeros((3, 2)))
+
+
+# --------------------------------------------------------------------------- eq. 6
+
+
+def test_belief_keeps_self_explained_and_low_innovation_patches():
+    z = np.full((3, 1, 3), 10.0)
+    mu = np.zeros((3, 1, 3))
+    ps = np.array([[1.0, 1.0, 0.0]])
+    S = np.array([[1.0, 0.0, 0.0]])
+    b, alpha = belief_update(z, mu, ps, S)
+    # patch 0: external innovation but self-explained (S=1) -> keep z
+    # patch 1: external innovation, not explained -> write mu
+    # patch 2: no innovation -> keep z
+    np.testing.assert_allclose(alpha, [[1.0, 0.0, 1.0]])
+    np.testing.assert_allclose(b[:, 0, 0], 10.0)
+    np.testing.assert_allclose(b[:, 0, 1], 0.0)
+    np.testing.assert_allclose(b[:, 0, 2], 10.0)
+
+
+def test_belief_blends_by_alpha():
+    z = np.array([[[4.0]], [[8.0]]])
+    mu = np.zeros_like(z)
+    b, alpha = belief_update(z, mu, np.array([[0.75]]), np.array([[0.1]]))
+    assert alpha[0, 0] == pytest.approx(0.25)  # max(1 - 0.75, 0.1)
+    np.testing.assert_allclose(b[:, 0, 0], [1.0, 2.0])
+
+
+# --------------------------------------------------------------------------- eq. 7
+
+
+def test_rho_of_a_binary_corridor_is_the_mean_evidence_inside_it():
+    X = np.array([[0.2, 0.9, 1.0], [0.4, 0.0, 0.7]])
+    P = np.array([[1.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    R, rho = corridor_evidence(X, P)
+    np.testing.assert_allclose(R, [[0.2, 0.0, 1.0], [0.4, 0.0, 0.0]])
+    assert rho == pytest.approx((0.2 + 1.0 + 0.4) / 3, abs=1e-6)
+
+
+def test_rho_of_a_soft_corridor_and_an_empty_one():
+    X = np.array([[1.0, 0.5]])
+    P = np.array([[0.5, 1.0]])
+    # <R,P> = 0.25*1 + 1*0.5 = 0.75; <P,P> = 1.25
+    _, rho = corridor_evidence(X, P, eps=0.0)
+    assert rho == pytest.approx(0.6)
+    _, rho0 = corridor_evidence(X, np.zeros_like(P))
+    assert rho0 == 0.0
+
+
+# --------------------------------------------------------------------------- eq. 8
+
+
+def test_ema():
+    R = np.array([[1.0, 0.0]])
+    first = ema(None, R, 0.8)
+    np.testing.assert_allclose(first, [[0.2, 0.0]])
+    second = ema(first, R, 0.8)
+    np.testing.assert_allclose(second, [[0.8 * 0.2 + 0.2, 0.0]])
+    np.testing.assert_allclose(ema(np.array([[0.5, 0.5]]), R, 0.0), R)
+    with pytest.raises(ValueError, match="lambda"):
+        ema(None, R, 1.0)
+
+
+# --------------------------------------------------------------------------- calibration
+
+
+def test_calibrate_on_known_distributions():
+    rng = np.random.default_rng(1)
+    train = rng.uniform(0.0, 1.0, size=400_000)
+    val = rng.uniform(0.0, 1.0, size=(1000, 16, 16))
+    eta, s_eta = calibrate(train, val)
+    assert eta == pytest.approx(0.995, abs=2e-3)  # p99.5 of U(0, 1)
+    assert s_eta == pytest.approx(0.995 - 0.5, abs=4e-3)  # p99.5 - median of U(0, 1)
+
+    train = rng.normal(2.0, 1.0, size=400_000)
+    val = rng.normal(3.0, 0.5, size=400_000)
+    eta, s_eta = calibrate(train, val, percentile=97.5)
+    assert eta == pytest.approx(2.0 + 1.95996, abs=0.03)
+    assert s_eta == pytest.approx(0.5 * 1.95996, abs=0.02)
+
+
+def test_calibrate_degenerate_and_bad_input():
+    eta, s_eta = calibrate(np.full(100, 3.0), np.full(50, 7.0))
+    assert eta == 3.0
+    assert s_eta > 0 and math.isfinite(s_eta)
+    with pytest.raises(ValueError, match="empty"):
+        calibrate([], [1.0])
+    with pytest.raises(ValueError, match="empty"):
+        calibrate([1.0], np.zeros((0, 16, 16)))
+    with pytest.raises(ValueError, match="NaN"):
+        calibrate([1.0, np.nan], [1.0])
+    with pytest.raises(ValueError, match="NaN"):
+        calibrate([1.0], [np.inf])
+
+
+# --------------------------------------------------------------------------- audit
+
+
+def test_audit_counts():
+    P = np.array([[0.9, 0.6, 0.5], [0.2, 1.0, 0.0]])
+    R_bar = np.array([[0.5, 0.1, 0.9], [0.9, 0.3, 0.9]])
+    out = audit(P, R_bar, patch_on=0.3)
+    # corridor: (0,0) (0,1) (1,1); overlap: (0,0) and (1,1)
+    assert out == {"overlap_fraction": 2 / 3, "overlap_count": 2, "corridor_count": 3}
+    empty = audit(np.zeros((2, 2)), np.ones((2, 2)), 0.3)
+    assert empty == {"overlap_fraction": 0.0, "overlap_count": 0, "corridor_count": 0}
+
+
+# --------------------------------------------------------------------------- Latch_int
+
+Q = np.zeros(7)
+TAU_LOW = np.array([0.1, -0.2, 0.3, 0.0, 0.0, 0.1, 5.0])  # gripper force (N) is not effort
+TAU_HIGH = np.array([0.1, -3.0, 0.3, 0.0, 0.0, 0.1, 0.0])
+HOT = np.zeros((4, 4))
+HOT[1, 2] = HOT[2, 2] = 0.8
+COLD = np.zeros((4, 4))
+CFG = LatchConfig(
+    rho_on=0.5,
+    rho_off=0.2,
+    n_on=3,
+    n_off=4,
+    patch_on=0.4,
+    min_region_patches=2,
+    effort_gate=1.0,
+    transient_frames=2,
+)
+
+
+def _run(latch: Latch, frames):
+    return [latch.update(R_bar, rho, Q, tau) for R_bar, rho, tau in frames]
+
+
+def _active(n, tau=TAU_LOW):
+    return [(HOT, 0.9, tau)] * n
+
+
+def _quiet(n, tau=TAU_LOW):
+    return [(COLD, 0.0, tau)] * n
+
+
+def test_effort_measure():
+    assert effort_measure(TAU_LOW) == pytest.approx(0.3)
+    assert effort_measure(TAU_HIGH) == pytest.approx(3.0)
+    assert effort_measure(TAU_HIGH, tau_ref=TAU_HIGH) == 0.0
+    assert math.isnan(effort_measure(np.full(7, np.nan)))
+
+
+def test_latch_rises_exactly_on_the_n_on_th_active_frame():
+    out = _run(Latch(CFG), _active(5))
+    assert [s.y for s in out] == [False, False, True, True, True]
+    assert [s.count_on for s in out[:2]] == [1, 2]
+    assert all(s.active for s in out)
+
+
+def test_latch_a_gap_resets_the_count():
+    out = _run(Latch(CFG), _active(2) + _quiet(1) + _active(3))
+    assert [s.y for s in out] == [False, False, False, False, False, True]
+    assert out[2].count_on == 0
+
+
+def test_latch_activity_needs_the_region_and_rho():
+    one_patch = np.zeros((4, 4))
+    one_patch[0, 0] = 0.9
+    # rho high but only one region patch (< min_region_patches = 2): never active
+    out = _run(Latch(CFG), [(one_patch, 0.9, TAU_LOW)] * 5)
+    assert not any(s.active or s.y for s in out)
+    # two region patches but rho below rho_on: never active
+    out = _run(Latch(CFG), [(HOT, 0.45, TAU_LOW)] * 5)
+    assert not any(s.active or s.y for s in out)
+
+
+def test_latch_clears_exactly_after_n_off_release_frames():
+    latch = Latch(CFG)
+    _run(latch, _active(3))
+    out = _run(latch, _quiet(5))
+    assert [s.y for s in out] == [True, True, True, False, False]
+    assert [s.count_off for s in out[:3]] == [1, 2, 3]
+
+
+def test_latch_hysteresis_band_neither_rises_nor_releases():
+    mid = [(HOT, 0.35, TAU_LOW)] * 10  # rho_off < 0.35 < rho_on
+    assert not any(s.y for s in _run(Latch(CFG), mid))
+    latch = Latch(CFG)
+    _run(latch, _active(3))
+    assert all(s.y for s in _run(latch, mid))
+    # a mid-band frame inside the release window restarts it
+    out = _run(latch, _quiet(3) + mid[:1] + _quiet(3))
+    assert all(s.y for s in out)
+    assert out[3].count_off == 0
+    assert not _run(latch, _quiet(1))[0].y
+
+
+def test_latch_no_release_during_high_effort_contact():
+    latch = Latch(CFG)
+    _run(latch, _active(3))
+    out = _run(latch, _quiet(10, tau=TAU_HIGH))
+    assert all(s.y for s in out)
+    assert all(s.gated == "contact" and s.count_off == 0 for s in out)
+    out = _run(latch, _quiet(4))
+    assert [s.y for s in out] == [True, True, True, False]
+
+
+def test_latch_a_short_high_effort_transient_does_not_trigger():
+    # evidence that coincides with a 2-frame contact spike (<= transient_frames) is not
+    # counted; the same evidence at low effort would have triggered (n_on = 3)
+    frames = _quiet(2) + _active(2, tau=TAU_HIGH) + _quiet(3)
+    out = _run(Latch(CFG), frames)
+    assert not any(s.y for s in out)
+    assert [s.gated for s in out[2:4]] == ["transient", "transient"]
+    # the transient holds the count: 2 active frames before it + 1 after rise on that one
+    out = _run(Latch(CFG), _active(2) + _active(2, tau=TAU_HIGH) + _active(1))
+    assert [s.y for s in out] == [False, False, False, False, True]
+    # NaN effort counts as high effort
+    nan_tau = np.full(7, np.nan)
+    assert not any(s.y for s in _run(Latch(CFG), _active(2, tau=nan_tau)))
+
+
+def test_latch_sustained_high_effort_contact_can_trigger():
+    # pushing against an obstacle for longer than transient_frames is not a transient
+    out = _run(Latch(CFG), _active(6, tau=TAU_HIGH))
+    assert [s.y for s in out] == [False, False, False, False, True, True]
+
+
+def test_latch_region_is_the_thresholded_patches_and_stays_latched():
+    latch = Latch(CFG)
+    out = _run(latch, _active(3))
+    np.testing.assert_array_equal(out[0].region, HOT >= 0.4)
+    assert out[0].region.dtype == bool
+    # while latched the region keeps the rising region and adds where the evidence is now
+    moved = np.zeros((4, 4))
+    moved[3, 0] = 0.9
+    s = latch.update(moved, 0.35, Q, TAU_LOW)
+    assert s.y
+    np.testing.assert_array_equal(s.region, (HOT >= 0.4) | (moved >= 0.4))
+    s = latch.update(COLD, 0.0, Q, TAU_LOW)
+    np.testing.assert_array_equal(s.region, HOT >= 0.4)
+    # after release the region is the current thresholded map again
+    out = _run(latch, _quiet(3))
+    assert not out[-1].y
+    assert not out[-1].region.any()
+
+
+def test_latch_reset():
+    latch = Latch(CFG)
+    _run(latch, _active(3))
+    assert latch.y
+    latch.reset()
+    assert not latch.y and latch.count_on == 0 and latch.count_off == 0
+    out = _run(latch, _active(3))
+    assert [s.y for s in out] == [False, False, True]
+
+
+def test_latch_config_validation():
+    with pytest.raises(ValueError, match="rho_off < rho_on"):
+        LatchConfig(rho_on=0.2, rho_off=0.2)
+    with pytest.raises(ValueError, match="n_on"):
+        LatchConfig(n_on=0)

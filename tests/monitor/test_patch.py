@@ -1,0 +1,171 @@
+"""The streaming PatchMonitor: signals, fail-safe holds, checkpoints, replay.
+
+Real encoder (the pretrained EfficientNet-Lite0), real sim frames; the latent dynamics is a
+tiny untrained network here (the benchmark evaluates trained ones), so these tests check the
+plumbing and the fail-safe contract, not detection quality.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from drivers.sim.cell import EpisodeConfig, run_episode
+from monitor.dynamics import DynamicsConfig, LatentDynamics
+from monitor.encoders import make_encoder
+from monitor.patch import Calibration, FrozenError, PatchConfig, PatchMonitor
+from patchmon.contracts import ARMS, ArmState, Frame
+
+
+@pytest.fixture(scope="module")
+def frames():
+    out = []
+    run_episode(EpisodeConfig(scenario="C1", seed=4, seconds=0.7), lambda f, t: out.append(f))
+    return out
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    return make_encoder("effnet")
+
+
+def _monitor(cell, encoder, **cfg):
+    torch.manual_seed(0)
+    dc = DynamicsConfig.light(hidden=32, n_res=1)
+    models = {arm: LatentDynamics(dc) for arm in ARMS}
+    cal = {arm: Calibration(2.0, 0.5) for arm in ARMS}
+    return PatchMonitor(cell, PatchConfig(**cfg), encoder, models, cal)
+
+
+def test_signals_for_both_arms_with_maps_and_audit(cell, encoder, frames):
+    mon = _monitor(cell, encoder)
+    for f in frames[:6]:
+        sigs = mon.step(f)
+    assert set(sigs) == set(ARMS)
+    for arm, s in sigs.items():
+        assert not s.failsafe and s.reason == ""
+        assert s.policy_id == frames[5].policy[arm].policy_id
+        for m in (s.e, s.X, s.S, s.P, s.R_bar):
+            assert m.shape == (16, 16) and np.all(np.isfinite(m))
+        assert 0 <= s.rho <= 1 and s.tau_innov == 2.0
+        assert s.corridor_count == int((s.P > 0.5).sum()) and s.corridor_count > 0
+        assert s.region.dtype == bool
+    # the self-motion support covers both arms' bodies (shared top view)
+    assert sigs["left"].S.sum() == pytest.approx(sigs["right"].S.sum())
+    assert set(mon.timings) == {"encode", "dynamics", "geometry", "evidence"}
+
+
+def _with_arm(f: Frame, arm: str, **kw) -> Frame:
+    arms = dict(f.arms)
+    st = arms[arm]
+    arms[arm] = ArmState(kw.get("q", st.q), kw.get("tau", st.tau), kw.get("gripper_effort", st.gripper_effort))
+    return Frame(f.seq, f.t, f.top, f.wrist, arms, f.policy)
+
+
+def test_nan_joint_state_fails_safe_for_that_arm(cell, encoder, frames):
+    mon = _monitor(cell, encoder)
+    mon.step(frames[0])
+    q = frames[1].arms["left"].q.copy()
+    q[2] = np.nan
+    sigs = mon.step(_with_arm(frames[1], "left", q=q))
+    assert sigs["left"].y and sigs["left"].failsafe and "non-finite" in sigs["left"].reason
+    assert not sigs["right"].failsafe
+
+
+def test_missing_images_fail_safe(cell, encoder, frames):
+    mon = _monitor(cell, encoder)
+    f = frames[2]
+    no_top = Frame(f.seq, f.t, None, f.wrist, f.arms, f.policy)
+    sigs = mon.step(no_top)
+    assert all(s.y and s.failsafe for s in sigs.values())
+    assert "camera 'top' returned no frame" in sigs["left"].reason
+    no_wrist = Frame(f.seq, f.t, f.top, {"left": f.wrist["left"], "right": None}, f.arms, f.policy)
+    sigs = mon.step(no_wrist)
+    assert sigs["right"].failsafe and "wrist_right" in sigs["right"].reason
+    assert not sigs["left"].failsafe
+
+
+def test_internal_error_holds_instead_of_raising(cell, encoder, frames):
+    mon = _monitor(cell, encoder)
+
+    class Broken:
+        def encode(self, images):
+            raise RuntimeError("encoder exploded")
+
+        def spec(self):  # pragma: no cover - not reached
+            raise NotImplementedError
+
+    mon.encoder = Broken()
+    sigs = mon.step(frames[0])
+    assert all(s.y and s.failsafe and "encoder exploded" in s.reason for s in sigs.values())
+
+
+def test_checkpoint_round_trip_gives_the_same_signals(cell, encoder, frames, tmp_path):
+    mon = _monitor(cell, encoder)
+    path = tmp_path / "patch.pt"
+    mon.save(path)
+    back = PatchMonitor.from_checkpoint(path)
+    assert back.config == mon.config and back.calibration == mon.calibration
+    for f in frames[:5]:
+        a, b = mon.step(f), back.step(f)
+    for arm in ARMS:
+        np.testing.assert_allclose(a[arm].e, b[arm].e, rtol=1e-5, atol=1e-5)
+        assert a[arm].rho == pytest.approx(b[arm].rho, abs=1e-6)
+
+
+def test_not_a_checkpoint_is_a_clear_error(tmp_path):
+    from monitor.patch import MonitorError
+
+    bad = tmp_path / "x.pt"
+    bad.write_text("nope")
+    with pytest.raises(MonitorError, match="not a readable PATCH checkpoint"):
+        PatchMonitor.from_checkpoint(bad)
+    with pytest.raises(MonitorError, match="not found"):
+        PatchMonitor.from_checkpoint(tmp_path / "missing.pt")
+
+
+def test_frozen_monitor_refuses_threshold_changes(cell, encoder):
+    mon = _monitor(cell, encoder)
+    mon.with_config(lam=0.5)  # fine before freezing
+    mon.freeze()
+    with pytest.raises(FrozenError):
+        mon.with_config(lam=0.5)
+    with pytest.raises(FrozenError):
+        mon.set_calibration("left", 1.0, 1.0)
+
+
+def test_latch_needs_persistence(cell, encoder, frames):
+    """With ψ saturated everywhere (η far below the residuals), the corridor is full of
+    evidence: y must not rise before n_on ticks and must rise at n_on."""
+    n_on = 4
+    mon = _monitor(cell, encoder)
+    mon = PatchMonitor(
+        cell,
+        replace(mon.config, latch=replace(mon.config.latch, n_on=n_on, rho_on=0.05, rho_off=0.01)),
+        mon.encoder,
+        mon.models,
+        {arm: Calibration(-100.0, 1.0) for arm in ARMS},
+    )
+    ys = [mon.step(f)["right"].y for f in frames[:8]]
+    assert ys[: n_on - 1] == [False] * (n_on - 1)
+    assert ys[n_on - 1] is True
+
+
+def test_replay_writes_scores_and_the_evidence_trace(cell, encoder, tmp_path):
+    from drivers.sim.dataset import record_episode
+    from monitor.replay import evidence_trace, replay
+
+    rec = tmp_path / "ep.mcap"
+    record_episode(EpisodeConfig(scenario="C3", seed=5, seconds=0.6, target_arm="right"), rec)
+    mon = _monitor(cell, encoder)
+    out = tmp_path / "scores.csv"
+    res = replay(rec, mon, out, snapshot_every=4)
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 2 * 18 and {r["arm"] for r in rows} == {"left", "right"}
+    assert {"seq", "t", "arm", "y", "rho", "tau_innov", "overlap_fraction", "overlap_count", "corridor_count", "gt_class"} <= set(rows[0])
+    png = evidence_trace(res, tmp_path / "trace.png")
+    assert png.stat().st_size > 10_000

@@ -1,0 +1,191 @@
+"""Training F_θ on a tiny real D_train (monitor/training.py): the latent cache, windows,
+training that lowers the validation NLL, resume, determinism, the per-arm helpers."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+from drivers.sim.dataset import DatasetSizes, build_dataset, episodes, load_manifest  # noqa: E402
+from monitor.dynamics import DynamicsConfig  # noqa: E402
+from monitor.encoders import make_encoder  # noqa: E402
+from monitor.training import (  # noqa: E402
+    LatentCache,
+    TrainingError,
+    build_samples,
+    load_dynamics,
+    residuals,
+    train_both,
+    train_dynamics,
+)
+from patchmon.contracts import ARMS  # noqa: E402
+from patchmon.recording import RecordingReader  # noqa: E402
+
+torch.set_num_threads(2)
+
+STRIDE = 2  # 15 Hz monitor ticks from the 30 Hz recordings
+TINY = DynamicsConfig.light(hidden=32, n_res=1)
+TRAIN = {"config": TINY, "batch_size": 8, "lr": 3e-3, "stride": STRIDE, "progress": False}
+
+
+@pytest.fixture(scope="session")
+def dataset(tmp_path_factory) -> Path:
+    """Three real 1.5 s C1 recordings of the simulated cell in split 'train'."""
+    root = tmp_path_factory.mktemp("dtrain")
+    sizes = DatasetSizes(
+        train=3, clean=0, eval_per_class=0, rack=0, unseen_per_class=0, unseen_rack=0, seconds=1.5
+    )
+    build_dataset(root, sizes, workers=1)
+    return root
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("latent_cache")
+
+
+@pytest.fixture(scope="session")
+def trained(dataset, cache_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ckpt") / "left.pt"
+    return train_dynamics(dataset, out, arm="left", epochs=4, seed=0, cache_dir=cache_dir, **TRAIN)
+
+
+def test_validation_nll_falls_and_checkpoint_holds_everything(trained):
+    s = trained
+    assert s.epochs == 4 and len(s.val_nll) == 4
+    assert s.val_nll[-1] < s.val_nll[0]
+    assert s.initial_val_nll is not None and s.val_nll[0] < s.initial_val_nll
+    assert len(s.train_episodes) == 2 and len(s.val_episodes) == 1  # split by episode
+    assert not set(s.train_episodes) & set(s.val_episodes)
+    ckpt = torch.load(s.checkpoint, map_location="cpu", weights_only=True)
+    for key in ("model", "optimizer", "config", "encoder", "projection", "epoch", "history", "normalization"):
+        assert key in ckpt
+    assert ckpt["epoch"] == 4 and ckpt["arm"] == "left" and ckpt["stride"] == STRIDE
+    assert ckpt["encoder"]["name"] == "efficientnet-lite0/s16"
+    assert ckpt["projection"].shape == (128, 112)
+    model, _ = load_dynamics(s.checkpoint, arm="left")
+    assert model.config == TINY
+
+
+def test_residuals_for_calibration(trained, dataset, cache_dir):
+    s = trained
+    assert s.train_residuals.shape == (s.n_train_windows, 16, 16)
+    assert s.val_residuals.shape == (s.n_val_windows, 16, 16)
+    assert np.isfinite(s.train_residuals).all()
+    saved = np.load(s.residuals_path)
+    np.testing.assert_array_equal(saved["train"], s.train_residuals)
+    np.testing.assert_array_equal(saved["val"], s.val_residuals)
+    # residuals() recomputes them from the model and the windows
+    model, _ = load_dynamics(s.checkpoint)
+    cache = LatentCache(cache_dir, make_encoder("effnet"), stride=STRIDE, progress=False)
+    val = build_samples(cache.entries([dataset / p for p in s.val_episodes]), "left")
+    np.testing.assert_allclose(residuals(model, val), s.val_residuals, atol=1e-5)
+    assert cache.frames_encoded == 0
+
+
+def test_cache_is_reused_and_same_seed_gives_same_result(trained, dataset, cache_dir, tmp_path):
+    assert trained.frames_encoded > 0  # the first run encoded (3 episodes × 23 ticks)
+    again = train_dynamics(dataset, tmp_path / "again.pt", arm="left", epochs=4, seed=0, cache_dir=cache_dir, **TRAIN)
+    assert again.frames_encoded == 0 and again.cache_hits == 3
+    assert again.train_nll == trained.train_nll
+    assert again.val_nll == trained.val_nll
+    a = torch.load(trained.checkpoint, weights_only=True)["model"]
+    b = torch.load(again.checkpoint, weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    other = train_dynamics(dataset, tmp_path / "seed1.pt", arm="left", epochs=1, seed=1, cache_dir=cache_dir, **TRAIN)
+    assert other.frames_encoded == 0
+    assert other.train_nll[0] != trained.train_nll[0]
+
+
+def test_resume_continues_from_the_saved_epoch(trained, dataset, cache_dir, tmp_path):
+    out = tmp_path / "resumable.pt"
+    first = train_dynamics(dataset, out, arm="left", epochs=2, seed=0, cache_dir=cache_dir, **TRAIN)
+    assert torch.load(out, weights_only=True)["epoch"] == 2
+    resumed = train_dynamics(dataset, out, arm="left", epochs=4, seed=0, cache_dir=cache_dir, resume=True, **TRAIN)
+    assert resumed.resumed_from_epoch == 2
+    assert [h["epoch"] for h in resumed.history] == [1, 2, 3, 4]
+    assert resumed.history[:2] == first.history
+    # resuming visits the same batches as the uninterrupted run
+    np.testing.assert_allclose(resumed.val_nll, trained.val_nll, rtol=1e-5)
+    # a finished run resumed again trains nothing more
+    done = train_dynamics(dataset, out, arm="left", epochs=4, seed=0, cache_dir=cache_dir, resume=True, **TRAIN)
+    assert done.resumed_from_epoch == 4 and len(done.history) == 4
+    with pytest.raises(TrainingError, match="cannot resume"):
+        train_dynamics(dataset, out, arm="right", epochs=5, seed=0, cache_dir=cache_dir, resume=True, **TRAIN)
+
+
+def test_cache_entries_hold_the_recorded_streams(dataset, cache_dir):
+    manifest = load_manifest(dataset)
+    path = dataset / episodes(manifest, "train")[0]["path"]
+    cache = LatentCache(cache_dir, make_encoder("effnet"), stride=STRIDE, progress=False)
+    e = cache.get(path)
+    assert cache.frames_encoded == 0 and cache.hits == 1
+    frames = list(RecordingReader(path).frames())
+    ticks = frames[::STRIDE]
+    T = len(ticks)
+    assert e.n_frames == T and e.valid.all()
+    assert e.z_top.shape == (T, 128, 16, 16) and e.z_top.dtype == np.float16
+    assert e.z_wrist.shape == (T, 2, 128, 16, 16)
+    assert e.q.shape == e.tau.shape == e.action.shape == (T, 2, 7)
+    k = 3
+    fr = ticks[k].frame
+    for a, arm in enumerate(ARMS):
+        np.testing.assert_allclose(e.q[k, a], fr.arms[arm].q, rtol=1e-6)
+        np.testing.assert_allclose(e.tau[k, a], fr.arms[arm].tau, rtol=1e-6)
+        pol = fr.policy[arm]
+        np.testing.assert_allclose(e.action[k, a], pol.chunk[pol.chunk_step], rtol=1e-6)
+        assert e.chunk_step[k, a] == pol.chunk_step and e.policy_id[k, a] == pol.policy_id
+    assert list(e.seq) == [r.frame.seq for r in ticks]
+    z = make_encoder("effnet").encode([fr.top, fr.wrist["right"]])
+    np.testing.assert_allclose(e.z_top[k].astype(np.float32), z[0], atol=2e-2)
+    np.testing.assert_allclose(e.z_wrist[k, 1].astype(np.float32), z[1], atol=2e-2)
+
+
+def test_build_samples_windows(dataset, cache_dir):
+    manifest = load_manifest(dataset)
+    cache = LatentCache(cache_dir, make_encoder("effnet"), stride=STRIDE, progress=False)
+    entries = cache.entries([dataset / e["path"] for e in episodes(manifest, "train")])
+    s = build_samples(entries, "right", L=4)
+    assert len(s) == sum(e.n_frames - 4 for e in entries)
+    b = s.batch([0, len(s) - 1])
+    assert b["b_hist"].shape == b["zw_hist"].shape == (2, 4, 128, 16, 16)
+    assert b["states"].shape == (2, 5, 14) and b["actions"].shape == (2, 4, 7)
+    e_i, t = s.index[0]
+    e = entries[e_i]
+    assert t == 4
+    np.testing.assert_array_equal(b["b_hist"][0, -1].numpy(), e.z_top[t - 1].astype(np.float32))
+    np.testing.assert_array_equal(b["z"][0].numpy(), e.z_top[t].astype(np.float32))
+    np.testing.assert_array_equal(b["zw_hist"][0, -1].numpy(), e.z_wrist[t, 1].astype(np.float32))
+    np.testing.assert_array_equal(b["states"][0, -1, :7].numpy(), e.q[t, 0])  # left first
+    np.testing.assert_array_equal(b["states"][0, -1, 7:].numpy(), e.q[t, 1])
+    np.testing.assert_array_equal(b["actions"][0].numpy(), e.action[t - 3 : t + 1, 1])
+    # an invalid tick removes every window that would read it
+    e.valid[6] = False
+    fewer = build_samples(entries, "right", L=4)
+    assert len(fewer) == len(s) - 5
+
+
+def test_train_both_arms_into_one_file(dataset, cache_dir, tmp_path):
+    out = tmp_path / "both.pt"
+    summaries = train_both(dataset, out, epochs=1, seed=0, cache_dir=cache_dir, **TRAIN)
+    assert set(summaries) == set(ARMS)
+    assert all(s.frames_encoded == 0 for s in summaries.values())
+    combined = torch.load(out, weights_only=True)
+    assert set(combined) == set(ARMS)
+    for arm in ARMS:
+        model, ckpt = load_dynamics(out, arm=arm)
+        assert ckpt["arm"] == arm
+    with pytest.raises(TrainingError, match="arm="):
+        load_dynamics(out)
+
+
+def test_no_train_split_fails_clearly(tmp_path):
+    with pytest.raises(FileNotFoundError, match="patchmon sim dataset"):
+        train_dynamics(tmp_path, tmp_path / "x.pt", arm="left", epochs=1, progress=False)
