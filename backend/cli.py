@@ -296,10 +296,19 @@ def train(
     max_episodes: Annotated[
         int | None, typer.Option(help="Use at most N training episodes.")
     ] = None,
+    log_sigma_min: Annotated[
+        float, typer.Option(help="Floor of log σ (sensor-noise level).")
+    ] = -2.5,
+    threads: Annotated[int, typer.Option(help="Torch threads (1 on a busy machine).")] = 2,
 ) -> None:
     """Fit PATCH on D_train (no labels): F_θ per arm, then η (p99.5) and s_η; one checkpoint."""
-    from monitor.fit import fit_patch
+    import torch
+
+    from monitor.fit import DYNAMICS_PRESETS, fit_patch
     from monitor.patch import PatchConfig
+
+    torch.set_num_threads(threads)
+    dynamics = DYNAMICS_PRESETS[dynamics](log_sigma_min=log_sigma_min)
 
     cfg = PatchConfig(
         encoder=encoder, encoder_weights=str(encoder_weights) if encoder_weights else None

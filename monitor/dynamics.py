@@ -169,7 +169,10 @@ class LatentDynamics(nn.Module):
         """Set the input statistics from training data: ``states`` ``(..., state_dim)``,
         ``actions`` ``(..., action_dim)`` (any leading shape; NaN rows are ignored)."""
         cfg = self.config
-        for name, data, dim in (("state", states, cfg.state_dim), ("action", actions, cfg.action_dim)):
+        for name, data, dim in (
+            ("state", states, cfg.state_dim),
+            ("action", actions, cfg.action_dim),
+        ):
             x = np.asarray(data, dtype=np.float64).reshape(-1, dim)
             x = x[np.all(np.isfinite(x), axis=1)]
             if len(x) == 0:
@@ -179,7 +182,10 @@ class LatentDynamics(nn.Module):
             getattr(self, f"{name}_std").copy_(torch.from_numpy(std).float())
 
     def normalization(self) -> dict[str, list[float]]:
-        return {k: getattr(self, k).tolist() for k in ("state_mean", "state_std", "action_mean", "action_std")}
+        return {
+            k: getattr(self, k).tolist()
+            for k in ("state_mean", "state_std", "action_mean", "action_std")
+        }
 
     def context(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """``(B, n_states, state_dim)``, ``(B, n_actions, action_dim)`` → ``(B, ctx_channels)``."""
@@ -204,10 +210,13 @@ class LatentDynamics(nn.Module):
                 f"{tuple(b_hist.shape)} and {tuple(zw_hist.shape)}"
             )
         if tuple(states.shape[1:]) != (cfg.n_states, cfg.state_dim):
-            raise ValueError(f"states must be (B, {cfg.n_states}, {cfg.state_dim}), got {tuple(states.shape)}")
+            raise ValueError(
+                f"states must be (B, {cfg.n_states}, {cfg.state_dim}), got {tuple(states.shape)}"
+            )
         if tuple(actions.shape[1:]) != (cfg.n_actions, cfg.action_dim):
             raise ValueError(
-                f"actions must be (B, {cfg.n_actions}, {cfg.action_dim}), got {tuple(actions.shape)}"
+                f"actions must be (B, {cfg.n_actions}, {cfg.action_dim}), "
+                f"got {tuple(actions.shape)}"
             )
         ctx = self.context(states, actions)[:, :, None, None].expand(-1, -1, cfg.grid, cfg.grid)
         x = torch.cat([b_hist.flatten(1, 2), zw_hist.flatten(1, 2), ctx], dim=1)

@@ -152,8 +152,8 @@ class EncoderSpec:
 
     ``kind``: the registry name (``"effnet"``, ``"effnet-shallow"``, ``"dinov3"``); ``name``: what
     the encoder truthfully is; ``weights``: where the frozen weights come from (a file or a
-    folder); ``weights_id``: a digest of those weights (file sha256, or the DINOv3 config and
-    weight-file sizes), so other weights under the same path never hit an old cache.
+    folder); ``weights_id``: a digest of those weights (the file's sha256, or one over the DINOv3
+    config and weight files), so other weights under the same path never hit an old cache.
     """
 
     kind: str
@@ -183,7 +183,8 @@ class DenseEncoder(ABC):
 
     Subclasses provide :meth:`_features` ``(B, 3, S, S) -> (B, raw_channels, 16, 16)``; this
     base does preprocessing, batching, the fixed random projection and the channel
-    normalisation (module docstring).
+    normalisation (module docstring). ``batch_size`` images go through the backbone at a
+    time: on a 2-core CPU, 1–2 is fastest per image (larger batches spill the caches).
     """
 
     kind: str = ""
@@ -197,7 +198,7 @@ class DenseEncoder(ABC):
         seed: int = 0,
         channels: int = LATENT_CHANNELS,
         input_size: int = INPUT_SIZE,
-        batch_size: int = 16,
+        batch_size: int = 2,
     ) -> None:
         self.raw_channels = int(raw_channels)
         self.seed = int(seed)
@@ -264,7 +265,9 @@ class DenseEncoder(ABC):
         return out
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(name={self.name!r}, raw={self.raw_channels}, seed={self.seed})"
+        return (
+            f"{type(self).__name__}(name={self.name!r}, raw={self.raw_channels}, seed={self.seed})"
+        )
 
 
 # --------------------------------------------------------------------------- EfficientNet-Lite0
@@ -307,10 +310,12 @@ class EfficientNetLite0Encoder(DenseEncoder):
         weights: Path | None = None,
         seed: int = 0,
         input_size: int = INPUT_SIZE,
-        batch_size: int = 16,
+        batch_size: int = 2,
     ) -> None:
         if variant not in _EFFNET_CUTS:
-            raise EncoderError(f"unknown EfficientNet variant {variant!r}; one of {list(_EFFNET_CUTS)}")
+            raise EncoderError(
+                f"unknown EfficientNet variant {variant!r}; one of {list(_EFFNET_CUTS)}"
+            )
         n_blocks, raw, stride, pool = _EFFNET_CUTS[variant]
         if input_size // stride // pool != GRID:
             raise EncoderError(f"input size {input_size} does not give a {GRID}×{GRID} grid")
@@ -380,7 +385,7 @@ class DinoV3Encoder(DenseEncoder):
         *,
         seed: int = 0,
         input_size: int = INPUT_SIZE,
-        batch_size: int = 8,
+        batch_size: int = 2,
     ) -> None:
         folder = Path(weights_dir)
         config = self._read_config(folder)
@@ -408,7 +413,9 @@ class DinoV3Encoder(DenseEncoder):
                 "model.safetensors)"
             ) from exc
         hidden = int(model.config.hidden_size)
-        super().__init__(raw_channels=hidden, seed=seed, input_size=input_size, batch_size=batch_size)
+        super().__init__(
+            raw_channels=hidden, seed=seed, input_size=input_size, batch_size=batch_size
+        )
         self.model = model.eval()
         self.model.requires_grad_(False)
         self._folder = folder.resolve()
@@ -446,12 +453,13 @@ class DinoV3Encoder(DenseEncoder):
 
     @staticmethod
     def _digest(folder: Path) -> str:
+        """sha256 over config.json and every weight file (≈0.5 s for ViT-B's 340 MB), so a
+        copied folder matches and other weights under the same path do not."""
         h = hashlib.sha256((folder / "config.json").read_bytes())
         for f in sorted(folder.iterdir()):
             if f.suffix in (".safetensors", ".bin", ".pt", ".pth"):
-                st = f.stat()
-                h.update(f"{f.name}:{st.st_size}:{st.st_mtime_ns}".encode())
-        return f"cfg+files:{h.hexdigest()}"
+                h.update(f"{f.name}:{_sha256_file(f)}".encode())
+        return f"sha256:{h.hexdigest()}"
 
     @property
     def weights(self) -> str:
@@ -497,7 +505,9 @@ ENCODERS: dict[str, Callable[[Path | None, int], DenseEncoder]] = {
 DEFAULT_ENCODER = "effnet"
 
 
-def make_encoder(name: str = DEFAULT_ENCODER, *, weights: Path | None = None, seed: int = 0) -> DenseEncoder:
+def make_encoder(
+    name: str = DEFAULT_ENCODER, *, weights: Path | None = None, seed: int = 0
+) -> DenseEncoder:
     """Build a registered encoder: ``"effnet"`` (default), ``"effnet-shallow"`` or ``"dinov3"``
     (which needs ``weights``, a local folder)."""
     try:
@@ -507,11 +517,17 @@ def make_encoder(name: str = DEFAULT_ENCODER, *, weights: Path | None = None, se
     return factory(Path(weights) if weights is not None else None, seed)
 
 
-def encoder_from_spec(spec: EncoderSpec | dict[str, Any], *, weights: Path | None = None) -> DenseEncoder:
+def encoder_from_spec(
+    spec: EncoderSpec | dict[str, Any],
+    *,
+    weights: Path | None = None,
+    projection: torch.Tensor | np.ndarray | None = None,
+) -> DenseEncoder:
     """Rebuild the encoder a spec (e.g. from a checkpoint) describes, and check it is the same.
 
     ``weights`` overrides the recorded weights location (the checkpoint moved machines); the
-    weights themselves must still match ``weights_id``.
+    weights themselves must still match ``weights_id``. ``projection``: the matrix saved with a
+    checkpoint; if the seed no longer reproduces it (another numpy), the saved one is used.
     """
     spec = EncoderSpec.from_dict(spec) if isinstance(spec, dict) else spec
     if weights is None and spec.kind == "dinov3":
@@ -524,6 +540,19 @@ def encoder_from_spec(spec: EncoderSpec | dict[str, Any], *, weights: Path | Non
                 f"rebuilt encoder differs from its spec in {field}: "
                 f"{getattr(got, field)!r} != {getattr(spec, field)!r} (other weights?)"
             )
+    if projection is not None:
+        saved = torch.as_tensor(np.asarray(projection, dtype=np.float32))
+        if saved.shape != enc.projection.shape:
+            raise EncoderError(
+                f"saved projection {tuple(saved.shape)} does not fit {enc.name} "
+                f"({tuple(enc.projection.shape)})"
+            )
+        if not torch.equal(saved, enc.projection):
+            log.warning(
+                "projection seed %d no longer reproduces the saved matrix; using the saved one",
+                spec.projection_seed,
+            )
+            enc.projection = saved.clone()
     return enc
 
 

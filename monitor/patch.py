@@ -403,14 +403,7 @@ class PatchMonitor:
     def _box(self, region: np.ndarray | None) -> tuple[float, float, float, float] | None:
         if region is None or not np.any(region):
             return None
-        rows, cols = np.nonzero(region)
-        pw, ph = self.grid.patch_size
-        return (
-            float(cols.min() * pw),
-            float(rows.min() * ph),
-            float((cols.max() + 1) * pw),
-            float((rows.max() + 1) * ph),
-        )
+        return self.grid.box(region)
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: Path, extra: dict | None = None) -> None:

@@ -23,13 +23,14 @@ wrist latents, states, actions) are in these monitor ticks. Train and deploy wit
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import os
 import shutil
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -123,7 +124,10 @@ class LatentCache:
     def key(self, path: Path | str) -> str:
         p = Path(path).resolve()
         st = p.stat()
-        text = f"{p}|{st.st_size}|{st.st_mtime_ns}|{self.spec.digest()}|stride={self.stride}|v{CACHE_FORMAT}"
+        text = (
+            f"{p}|{st.st_size}|{st.st_mtime_ns}|{self.spec.digest()}"
+            f"|stride={self.stride}|v{CACHE_FORMAT}"
+        )
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
     def entry_dir(self, path: Path | str) -> Path:
@@ -204,7 +208,11 @@ class LatentCache:
                 if st is not None:
                     q[a], tau[a] = st.q, st.tau
                 if pol is not None:
-                    act[a], step[a], pid[a] = pol.chunk[pol.chunk_step], pol.chunk_step, pol.policy_id
+                    act[a], step[a], pid[a] = (
+                        pol.chunk[pol.chunk_step],
+                        pol.chunk_step,
+                        pol.policy_id,
+                    )
                 complete &= st is not None and pol is not None and fr.wrist.get(arm) is not None
             rows["q"].append(q)
             rows["tau"].append(tau)
@@ -220,7 +228,9 @@ class LatentCache:
         flush()
         bar.close()
         if reader.error is not None:
-            log.warning("%s; using the %d ticks read before the damage", reader.error, len(rows["seq"]))
+            log.warning(
+                "%s; using the %d ticks read before the damage", reader.error, len(rows["seq"])
+            )
         n = len(rows["seq"])
         if n == 0:
             raise TrainingError(f"{path} holds no readable frame")
@@ -264,7 +274,9 @@ class LatentCache:
         if meta.get("format") != CACHE_FORMAT:
             raise ValueError(f"cache format {meta.get('format')} != {CACHE_FORMAT}")
         arrays = {
-            k: np.load(d / f"{k}.npy", mmap_mode="r" if k.startswith("z_") else None, allow_pickle=False)
+            k: np.load(
+                d / f"{k}.npy", mmap_mode="r" if k.startswith("z_") else None, allow_pickle=False
+            )
             for k in _ARRAYS
         }
         return CacheEntry(source=meta["source"], meta=meta, **arrays)
@@ -300,7 +312,9 @@ class WindowSamples:
         z_wrist[t-L+1..t, arm]; ``states`` (B, n_states, 14) = q[t-n_states+1..t] (left, right);
         ``actions`` (B, n_actions, 7) = action[t-n_actions+1..t, arm]; ``z`` (B, C, h, w)."""
         a = self.arm_index
-        out: dict[str, list[np.ndarray]] = {k: [] for k in ("b_hist", "zw_hist", "states", "actions", "z")}
+        out: dict[str, list[np.ndarray]] = {
+            k: [] for k in ("b_hist", "zw_hist", "states", "actions", "z")
+        }
         for r in rows:
             e_i, t = self.index[r]
             e = self.entries[e_i]
@@ -359,7 +373,9 @@ def _batches(n: int, batch_size: int) -> Iterable[np.ndarray]:
         yield np.arange(i, min(i + batch_size, n))
 
 
-def _forward(model: LatentDynamics, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+def _forward(
+    model: LatentDynamics, b: dict[str, torch.Tensor]
+) -> tuple[torch.Tensor, torch.Tensor]:
     return model(b["b_hist"], b["zw_hist"], b["states"], b["actions"])
 
 
@@ -433,7 +449,8 @@ class TrainSummary:
             lines.append(f"  val NLL before training (Δ = 0, σ = 1): {self.initial_val_nll:.4f}")
         for h in self.history:
             lines.append(
-                f"  epoch {h['epoch']:3d}: train NLL {h['train_nll']:.4f}  val NLL {h['val_nll']:.4f}"
+                f"  epoch {h['epoch']:3d}: train NLL {h['train_nll']:.4f}"
+                f"  val NLL {h['val_nll']:.4f}"
                 f"  ({h['seconds']:.1f} s, {h['samples_per_s']:.0f} samples/s)"
             )
         if len(self.train_residuals):
@@ -443,7 +460,9 @@ class TrainSummary:
         return "\n".join(lines)
 
 
-def _split_episodes(paths: list[str], val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+def _split_episodes(
+    paths: list[str], val_fraction: float, seed: int
+) -> tuple[list[str], list[str]]:
     """Deterministic split by episode: a seeded permutation of the sorted paths."""
     n = len(paths)
     n_val = 0 if val_fraction <= 0 or n < 2 else min(n - 1, max(1, round(val_fraction * n)))
@@ -495,188 +514,212 @@ def train_dynamics(
     epoch (model and optimizer state, config, encoder spec and projection, epoch, history,
     normalisation statistics); ``resume=True`` continues from it. After training, the
     residuals ``e_t`` of all train and validation windows go to ``<out stem>.residuals.npz``
-    (``train``, ``val``: (N, 16, 16)) and into the summary.
+    (``train``, ``val``: (N, 16, 16)) and into the summary. ``threads``: torch intra-op
+    threads for this call (restored after); on a busy 2-core machine 1 is much faster than 2.
     """
-    t_start = time.perf_counter()
-    if threads is not None:
-        torch.set_num_threads(int(threads))
-    train_dir, out = Path(train_dir), Path(out)
-    cfg = config or DynamicsConfig.paper()
-    manifest = load_manifest(train_dir)
-    paths = sorted(e["path"] for e in episodes(manifest, "train"))
-    if max_episodes is not None:
-        paths = paths[: int(max_episodes)]
-    if not paths:
-        raise TrainingError(
-            f"{train_dir} has no episode in split 'train': build one with "
-            f"`patchmon sim dataset --out {train_dir}`"
-        )
-    train_eps, val_eps = _split_episodes(paths, val_fraction, seed)
-    if not val_eps:
-        log.warning("no validation episode (%d train episodes); val NLL will be NaN", len(paths))
+    with _torch_threads(threads):
+        t_start = time.perf_counter()
+        train_dir, out = Path(train_dir), Path(out)
+        cfg = config or DynamicsConfig.paper()
+        manifest = load_manifest(train_dir)
+        paths = sorted(e["path"] for e in episodes(manifest, "train"))
+        if max_episodes is not None:
+            paths = paths[: int(max_episodes)]
+        if not paths:
+            raise TrainingError(
+                f"{train_dir} has no episode in split 'train': build one with "
+                f"`patchmon sim dataset --out {train_dir}`"
+            )
+        train_eps, val_eps = _split_episodes(paths, val_fraction, seed)
+        if not val_eps:
+            log.warning(
+                "no validation episode (%d train episodes); val NLL will be NaN", len(paths)
+            )
 
-    encoder = make_encoder(encoder_name, weights=encoder_weights, seed=encoder_seed)
-    if encoder.channels != cfg.channels or encoder.grid != cfg.grid:
-        raise TrainingError(
-            f"encoder gives ({encoder.channels}, {encoder.grid}, {encoder.grid}) latents but the "
-            f"dynamics config expects ({cfg.channels}, {cfg.grid}, {cfg.grid})"
+        encoder = make_encoder(encoder_name, weights=encoder_weights, seed=encoder_seed)
+        if encoder.channels != cfg.channels or encoder.grid != cfg.grid:
+            raise TrainingError(
+                f"encoder gives ({encoder.channels}, {encoder.grid}, {encoder.grid}) latents "
+                f"but the dynamics config expects ({cfg.channels}, {cfg.grid}, {cfg.grid})"
+            )
+        cache = LatentCache(
+            cache_dir or train_dir / ".latent_cache", encoder, stride=stride, progress=progress
         )
-    cache = LatentCache(cache_dir or train_dir / ".latent_cache", encoder, stride=stride, progress=progress)
-    entries = cache.entries([train_dir / p for p in train_eps + val_eps])
-    n_tr = len(train_eps)
-    kw = {"n_states": cfg.n_states, "n_actions": cfg.n_actions}
-    train_s = build_samples(entries[:n_tr], arm, cfg.L, **kw)
-    val_s = build_samples(entries[n_tr:], arm, cfg.L, **kw)
-    if len(train_s) == 0:
-        raise TrainingError(
-            f"no training window for arm {arm!r}: episodes shorter than {cfg.L + 1} ticks at "
-            f"stride {stride}?"
-        )
+        entries = cache.entries([train_dir / p for p in train_eps + val_eps])
+        n_tr = len(train_eps)
+        kw = {"n_states": cfg.n_states, "n_actions": cfg.n_actions}
+        train_s = build_samples(entries[:n_tr], arm, cfg.L, **kw)
+        val_s = build_samples(entries[n_tr:], arm, cfg.L, **kw)
+        if len(train_s) == 0:
+            raise TrainingError(
+                f"no training window for arm {arm!r}: episodes shorter than {cfg.L + 1} ticks at "
+                f"stride {stride}?"
+            )
 
-    torch.manual_seed(seed)
-    np.random.seed(seed)
-    model = LatentDynamics(cfg)
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    spec = encoder.spec()
-    history: list[dict[str, float]] = []
-    start_epoch = 0
-    initial_val: float | None = None
-    identity = {
-        "arm": arm,
-        "config": cfg.to_dict(),
-        "encoder_digest": spec.digest(),
-        "stride": stride,
-        "seed": seed,
-        "train_episodes": train_eps,
-        "val_episodes": val_eps,
-    }
-    if resume and out.exists():
-        ckpt = torch.load(out, map_location="cpu", weights_only=True)
-        for k, v in identity.items():
-            if ckpt.get(k) != v:
-                raise TrainingError(
-                    f"cannot resume from {out}: its {k} ({_short(ckpt.get(k))}) differs from this "
-                    f"run's ({_short(v)}); train without resume or choose another --out"
-                )
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        history = list(ckpt["history"])
-        start_epoch = int(ckpt["epoch"])
-        initial_val = ckpt.get("initial_val_nll")
-        log.info("resuming %s from epoch %d", out, start_epoch)
-    else:
-        if out.exists():
-            log.info("%s exists; starting afresh (pass resume=True to continue it)", out)
-        model.set_normalization(*train_s.normalization_data())
-        initial_val = mean_nll(model, val_s) if len(val_s) else None
-
-    def checkpoint(epoch: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-        ckpt = {
-            "format": CHECKPOINT_FORMAT,
-            **identity,
-            "model": model.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "encoder": spec.to_dict(),
-            "projection": encoder.projection.clone(),
-            "epoch": epoch,
-            "epochs": epochs,
-            "lr": lr,
-            "batch_size": batch_size,
-            "history": history,
-            "initial_val_nll": initial_val,
-            "normalization": model.normalization(),
-            **(extra or {}),
+        # all numpy randomness goes through seeded Generators (split, per-epoch shuffles)
+        torch.manual_seed(seed)
+        model = LatentDynamics(cfg)
+        optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+        spec = encoder.spec()
+        history: list[dict[str, float]] = []
+        start_epoch = 0
+        initial_val: float | None = None
+        identity = {
+            "arm": arm,
+            "config": cfg.to_dict(),
+            "encoder_digest": spec.digest(),
+            "stride": stride,
+            "seed": seed,
+            "train_episodes": train_eps,
+            "val_episodes": val_eps,
         }
-        _atomic_save(ckpt, out)
-        return ckpt
+        if resume and out.exists():
+            ckpt = torch.load(out, map_location="cpu", weights_only=True)
+            for k, v in identity.items():
+                if ckpt.get(k) != v:
+                    raise TrainingError(
+                        f"cannot resume from {out}: its {k} ({_short(ckpt.get(k))}) differs "
+                        f"from this run's ({_short(v)}); train without resume or choose "
+                        "another --out"
+                    )
+            model.load_state_dict(ckpt["model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            history = list(ckpt["history"])
+            start_epoch = int(ckpt["epoch"])
+            initial_val = ckpt.get("initial_val_nll")
+            log.info("resuming %s from epoch %d", out, start_epoch)
+        else:
+            if out.exists():
+                log.info("%s exists; starting afresh (pass resume=True to continue it)", out)
+            model.set_normalization(*train_s.normalization_data())
+            initial_val = mean_nll(model, val_s) if len(val_s) else None
 
-    model.train()
-    for epoch in range(start_epoch, epochs):
-        t0 = time.perf_counter()
-        order = np.random.default_rng([seed, epoch]).permutation(len(train_s))
-        total, count = 0.0, 0
-        n_batches = -(-len(order) // batch_size)
-        bar = tqdm(total=n_batches, desc=f"{arm} epoch {epoch + 1}/{epochs}", leave=False, disable=not progress)
-        for i in range(0, len(order), batch_size):
-            rows = order[i : i + batch_size]
-            b = train_s.batch(rows)
-            mu, log_sigma = _forward(model, b)
-            loss = innovation(b["z"], mu, log_sigma).mean()
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            total += float(loss.detach()) * len(rows)
-            count += len(rows)
-            bar.update(1)
-            bar.set_postfix(nll=f"{total / count:.4f}")
-        bar.close()
-        train_time = time.perf_counter() - t0
-        val = mean_nll(model, val_s)
-        model.train()
-        history.append(
-            {
-                "epoch": epoch + 1,
-                "train_nll": total / count,
-                "val_nll": val,
-                "seconds": time.perf_counter() - t0,
-                "samples_per_s": count / max(train_time, 1e-9),
+        def checkpoint(epoch: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+            ckpt = {
+                "format": CHECKPOINT_FORMAT,
+                **identity,
+                "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "encoder": spec.to_dict(),
+                "projection": encoder.projection.clone(),
+                "epoch": epoch,
+                "epochs": epochs,
+                "lr": lr,
+                "batch_size": batch_size,
+                "history": history,
+                "initial_val_nll": initial_val,
+                "normalization": model.normalization(),
+                **(extra or {}),
             }
-        )
-        h = history[-1]
-        log.info(
-            "%s epoch %d/%d: train NLL %.4f, val NLL %.4f (%.1f s)",
-            arm,
-            epoch + 1,
-            epochs,
-            h["train_nll"],
-            val,
-            h["seconds"],
-        )
-        checkpoint(epoch + 1)
+            _atomic_save(ckpt, out)
+            return ckpt
 
-    r_train = residuals(model, train_s)
-    r_val = residuals(model, val_s)
-    res_path = residuals_path_for(out)
-    res_path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(
-        res_path,
-        train=r_train,
-        val=r_val,
-        train_index=train_s.index,
-        val_index=val_s.index,
-        train_episodes=np.array(train_eps, dtype=np.str_),
-        val_episodes=np.array(val_eps, dtype=np.str_),
-    )
-    quant = {
-        f"{name}_p{q}": float(np.percentile(r, q)) if len(r) else float("nan")
-        for name, r in (("train", r_train), ("val", r_val))
-        for q in (50, 99, 99.5)
-    }
-    checkpoint(max(start_epoch, epochs), {"residual_quantiles": quant})
-    summary = TrainSummary(
-        arm=arm,
-        checkpoint=out,
-        residuals_path=res_path,
-        epochs=len(history),
-        history=history,
-        wall_seconds=time.perf_counter() - t_start,
-        n_train_windows=len(train_s),
-        n_val_windows=len(val_s),
-        train_episodes=train_eps,
-        val_episodes=val_eps,
-        encoder=spec.to_dict(),
-        stride=stride,
-        initial_val_nll=initial_val,
-        resumed_from_epoch=start_epoch,
-        frames_encoded=cache.frames_encoded,
-        cache_hits=cache.hits,
-        train_residuals=r_train,
-        val_residuals=r_val,
-    )
-    log.info("%s", summary.format())
-    return summary
+        model.train()
+        for epoch in range(start_epoch, epochs):
+            t0 = time.perf_counter()
+            order = np.random.default_rng([seed, epoch]).permutation(len(train_s))
+            total, count = 0.0, 0
+            n_batches = -(-len(order) // batch_size)
+            bar = tqdm(
+                total=n_batches,
+                desc=f"{arm} epoch {epoch + 1}/{epochs}",
+                leave=False,
+                disable=not progress,
+            )
+            for i in range(0, len(order), batch_size):
+                rows = order[i : i + batch_size]
+                b = train_s.batch(rows)
+                mu, log_sigma = _forward(model, b)
+                loss = innovation(b["z"], mu, log_sigma).mean()
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                total += float(loss.detach()) * len(rows)
+                count += len(rows)
+                bar.update(1)
+                bar.set_postfix(nll=f"{total / count:.4f}")
+            bar.close()
+            train_time = time.perf_counter() - t0
+            val = mean_nll(model, val_s)
+            model.train()
+            history.append(
+                {
+                    "epoch": epoch + 1,
+                    "train_nll": total / count,
+                    "val_nll": val,
+                    "seconds": time.perf_counter() - t0,
+                    "samples_per_s": count / max(train_time, 1e-9),
+                }
+            )
+            h = history[-1]
+            log.info(
+                "%s epoch %d/%d: train NLL %.4f, val NLL %.4f (%.1f s)",
+                arm,
+                epoch + 1,
+                epochs,
+                h["train_nll"],
+                val,
+                h["seconds"],
+            )
+            checkpoint(epoch + 1)
+
+        r_train = residuals(model, train_s)
+        r_val = residuals(model, val_s)
+        res_path = residuals_path_for(out)
+        res_path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(
+            res_path,
+            train=r_train,
+            val=r_val,
+            train_index=train_s.index,
+            val_index=val_s.index,
+            train_episodes=np.array(train_eps, dtype=np.str_),
+            val_episodes=np.array(val_eps, dtype=np.str_),
+        )
+        quant = {
+            f"{name}_p{q}": float(np.percentile(r, q)) if len(r) else float("nan")
+            for name, r in (("train", r_train), ("val", r_val))
+            for q in (50, 99, 99.5)
+        }
+        checkpoint(max(start_epoch, epochs), {"residual_quantiles": quant})
+        summary = TrainSummary(
+            arm=arm,
+            checkpoint=out,
+            residuals_path=res_path,
+            epochs=len(history),
+            history=history,
+            wall_seconds=time.perf_counter() - t_start,
+            n_train_windows=len(train_s),
+            n_val_windows=len(val_s),
+            train_episodes=train_eps,
+            val_episodes=val_eps,
+            encoder=spec.to_dict(),
+            stride=stride,
+            initial_val_nll=initial_val,
+            resumed_from_epoch=start_epoch,
+            frames_encoded=cache.frames_encoded,
+            cache_hits=cache.hits,
+            train_residuals=r_train,
+            val_residuals=r_val,
+        )
+        log.info("%s", summary.format())
+        return summary
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None) -> Iterator[None]:
+    """Run with ``n`` torch intra-op threads (None: leave as is), restoring the count after."""
+    if n is None:
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def _short(v: Any) -> str:
@@ -710,7 +753,9 @@ def load_dynamics(path: Path, arm: str | None = None) -> tuple[LatentDynamics, d
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
     if "format" not in ckpt:
         if arm is None or arm not in ckpt:
-            raise TrainingError(f"{path} holds checkpoints for {sorted(ckpt)}; pass arm= one of them")
+            raise TrainingError(
+                f"{path} holds checkpoints for {sorted(ckpt)}; pass arm= one of them"
+            )
         ckpt = ckpt[arm]
     if ckpt.get("format") != CHECKPOINT_FORMAT:
         raise TrainingError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")

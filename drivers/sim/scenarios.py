@@ -42,6 +42,8 @@ VARIANTS = {
     ("rack", "train"): ("knock",),
     ("rack", "unseen"): ("knock",),
 }
+HANG_BELOW = {"hand": 0.021, "towel": 0.145, "foam": 0.089}
+"""How far each mocap obstacle reaches below its body origin (m)."""
 PARK_Y = 1.25
 """Mocap bodies wait beyond the far table edge, outside every camera."""
 HELD_OBJECT_DROP = 0.06
@@ -317,8 +319,8 @@ class Scenario:
             # a shove toward the robot at the top plate: the rack tips over its front edge
             self._push = (
                 t0 + enter,
-                t0 + enter + 0.12,
-                np.array([0.0, -float(rng.uniform(2.5, 3.5)), 0.0]),
+                t0 + enter + 0.15,
+                np.array([0.0, -float(rng.uniform(4.0, 5.0)), 0.0]),
             )
             p.t_onset = t0
             p.notes["knocker"] = "hand"
@@ -386,8 +388,9 @@ class Scenario:
         target = hit + np.array(
             [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.02)]
         )
-        if self.variant == "foam":
-            target[2] = max(target[2], 0.09)
+        # hover: the obstacle's lowest point stays clear of the table and the cloth on it, so a
+        # transient never drags the towel (it obstructs the path, it does not do the task harm)
+        target[2] = max(target[2], HANG_BELOW[self.variant] + 0.02)
         park = np.array([target[0] + rng.uniform(-0.1, 0.1), PARK_Y, target[2] + 0.12])
         enter = float(rng.uniform(0.45, 0.7))
         if self.name == "C4":

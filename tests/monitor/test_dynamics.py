@@ -65,7 +65,9 @@ def test_light_config_builds_and_is_smaller():
     assert (tiny.hidden, tiny.n_res) == (32, 1)
 
 
-@pytest.mark.parametrize("cfg", [DynamicsConfig.light(), DynamicsConfig.paper()], ids=["light", "paper"])
+@pytest.mark.parametrize(
+    "cfg", [DynamicsConfig.light(), DynamicsConfig.paper()], ids=["light", "paper"]
+)
 def test_output_shapes(cfg):
     m = LatentDynamics(cfg).eval()
     randomize_heads(m)
@@ -157,7 +159,9 @@ def test_gaussian_nll_and_innovation_eq3():
     torch.testing.assert_close(e, ref.mean(dim=1))
     # by hand: z = μ, σ = 1 → ½ log 2π in every patch
     zero = torch.zeros(1, 4, 2, 2)
-    torch.testing.assert_close(innovation(zero, zero, zero), torch.full((1, 2, 2), 0.5 * math.log(2 * math.pi)))
+    torch.testing.assert_close(
+        innovation(zero, zero, zero), torch.full((1, 2, 2), 0.5 * math.log(2 * math.pi))
+    )
     e_np = innovation(z.numpy(), mu.numpy(), log_sigma.numpy())
     assert isinstance(e_np, np.ndarray)
     np.testing.assert_allclose(e_np, e.numpy(), atol=1e-6)

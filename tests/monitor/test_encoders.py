@@ -143,6 +143,12 @@ def test_spec_round_trip_rebuilds_identically(effnet, images):
     assert EncoderSpec.from_dict(d) == spec
     rebuilt = encoder_from_spec(d)
     np.testing.assert_array_equal(rebuilt.encode(images["wrist"]), effnet.encode(images["wrist"]))
+    # a checkpoint's saved matrix wins over the seed (guards against another numpy's stream)
+    saved = random_projection(112, 128, seed=9)
+    forced = encoder_from_spec(d, projection=saved)
+    np.testing.assert_array_equal(forced.projection.numpy(), saved)
+    with pytest.raises(EncoderError, match="does not fit"):
+        encoder_from_spec(d, projection=np.zeros((128, 40), np.float32))
 
 
 def test_bad_inputs_and_names_fail_clearly(effnet):
@@ -198,9 +204,11 @@ def test_dinov3_tiny_random_round_trip(tmp_path, images):
     assert hidden.shape[1] == 1 + 4 + GRID * GRID
     np.testing.assert_allclose(raw[0, :, 0, 0], hidden[0, 5].numpy(), atol=1e-5)
     via_registry = make_encoder("dinov3", weights=folder)
-    np.testing.assert_array_equal(via_registry.encode(images["top"]), z)
+    # (another instance of the same weights may differ in the last float bit: SDPA kernels)
+    np.testing.assert_allclose(via_registry.encode(images["top"]), z, atol=1e-5)
     rebuilt = encoder_from_spec(enc.spec().to_dict())
-    np.testing.assert_array_equal(rebuilt.encode(images["top"]), z)
+    assert rebuilt.spec() == enc.spec()
+    np.testing.assert_allclose(rebuilt.encode(images["top"]), z, atol=1e-5)
 
 
 def test_dinov3_missing_or_wrong_folder_fails_clearly(tmp_path):

@@ -62,7 +62,9 @@ def test_signals_for_both_arms_with_maps_and_audit(cell, encoder, frames):
 def _with_arm(f: Frame, arm: str, **kw) -> Frame:
     arms = dict(f.arms)
     st = arms[arm]
-    arms[arm] = ArmState(kw.get("q", st.q), kw.get("tau", st.tau), kw.get("gripper_effort", st.gripper_effort))
+    arms[arm] = ArmState(
+        kw.get("q", st.q), kw.get("tau", st.tau), kw.get("gripper_effort", st.gripper_effort)
+    )
     return Frame(f.seq, f.t, f.top, f.wrist, arms, f.policy)
 
 
@@ -166,6 +168,17 @@ def test_replay_writes_scores_and_the_evidence_trace(cell, encoder, tmp_path):
     res = replay(rec, mon, out, snapshot_every=4)
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == 2 * 18 and {r["arm"] for r in rows} == {"left", "right"}
-    assert {"seq", "t", "arm", "y", "rho", "tau_innov", "overlap_fraction", "overlap_count", "corridor_count", "gt_class"} <= set(rows[0])
+    assert {
+        "seq",
+        "t",
+        "arm",
+        "y",
+        "rho",
+        "tau_innov",
+        "overlap_fraction",
+        "overlap_count",
+        "corridor_count",
+        "gt_class",
+    } <= set(rows[0])
     png = evidence_trace(res, tmp_path / "trace.png")
     assert png.stat().st_size > 10_000

@@ -32,7 +32,16 @@ torch.set_num_threads(2)
 
 STRIDE = 2  # 15 Hz monitor ticks from the 30 Hz recordings
 TINY = DynamicsConfig.light(hidden=32, n_res=1)
-TRAIN = {"config": TINY, "batch_size": 8, "lr": 3e-3, "stride": STRIDE, "progress": False}
+# one torch thread: the tiny model gains nothing from two, and a second thread makes a busy
+# 2-core machine (tests running beside other work) many times slower
+TRAIN = {
+    "config": TINY,
+    "batch_size": 8,
+    "lr": 3e-3,
+    "stride": STRIDE,
+    "progress": False,
+    "threads": 1,
+}
 
 
 @pytest.fixture(scope="session")
@@ -65,7 +74,16 @@ def test_validation_nll_falls_and_checkpoint_holds_everything(trained):
     assert len(s.train_episodes) == 2 and len(s.val_episodes) == 1  # split by episode
     assert not set(s.train_episodes) & set(s.val_episodes)
     ckpt = torch.load(s.checkpoint, map_location="cpu", weights_only=True)
-    for key in ("model", "optimizer", "config", "encoder", "projection", "epoch", "history", "normalization"):
+    for key in (
+        "model",
+        "optimizer",
+        "config",
+        "encoder",
+        "projection",
+        "epoch",
+        "history",
+        "normalization",
+    ):
         assert key in ckpt
     assert ckpt["epoch"] == 4 and ckpt["arm"] == "left" and ckpt["stride"] == STRIDE
     assert ckpt["encoder"]["name"] == "efficientnet-lite0/s16"
@@ -92,33 +110,45 @@ def test_residuals_for_calibration(trained, dataset, cache_dir):
 
 def test_cache_is_reused_and_same_seed_gives_same_result(trained, dataset, cache_dir, tmp_path):
     assert trained.frames_encoded > 0  # the first run encoded (3 episodes × 23 ticks)
-    again = train_dynamics(dataset, tmp_path / "again.pt", arm="left", epochs=4, seed=0, cache_dir=cache_dir, **TRAIN)
+    again = train_dynamics(
+        dataset, tmp_path / "again.pt", arm="left", epochs=4, seed=0, cache_dir=cache_dir, **TRAIN
+    )
     assert again.frames_encoded == 0 and again.cache_hits == 3
     assert again.train_nll == trained.train_nll
     assert again.val_nll == trained.val_nll
     a = torch.load(trained.checkpoint, weights_only=True)["model"]
     b = torch.load(again.checkpoint, weights_only=True)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
-    other = train_dynamics(dataset, tmp_path / "seed1.pt", arm="left", epochs=1, seed=1, cache_dir=cache_dir, **TRAIN)
+    other = train_dynamics(
+        dataset, tmp_path / "seed1.pt", arm="left", epochs=1, seed=1, cache_dir=cache_dir, **TRAIN
+    )
     assert other.frames_encoded == 0
     assert other.train_nll[0] != trained.train_nll[0]
 
 
 def test_resume_continues_from_the_saved_epoch(trained, dataset, cache_dir, tmp_path):
     out = tmp_path / "resumable.pt"
+    before = torch.get_num_threads()
     first = train_dynamics(dataset, out, arm="left", epochs=2, seed=0, cache_dir=cache_dir, **TRAIN)
+    assert torch.get_num_threads() == before  # `threads` holds for the call only
     assert torch.load(out, weights_only=True)["epoch"] == 2
-    resumed = train_dynamics(dataset, out, arm="left", epochs=4, seed=0, cache_dir=cache_dir, resume=True, **TRAIN)
+    resumed = train_dynamics(
+        dataset, out, arm="left", epochs=4, seed=0, cache_dir=cache_dir, resume=True, **TRAIN
+    )
     assert resumed.resumed_from_epoch == 2
     assert [h["epoch"] for h in resumed.history] == [1, 2, 3, 4]
     assert resumed.history[:2] == first.history
     # resuming visits the same batches as the uninterrupted run
     np.testing.assert_allclose(resumed.val_nll, trained.val_nll, rtol=1e-5)
     # a finished run resumed again trains nothing more
-    done = train_dynamics(dataset, out, arm="left", epochs=4, seed=0, cache_dir=cache_dir, resume=True, **TRAIN)
+    done = train_dynamics(
+        dataset, out, arm="left", epochs=4, seed=0, cache_dir=cache_dir, resume=True, **TRAIN
+    )
     assert done.resumed_from_epoch == 4 and len(done.history) == 4
     with pytest.raises(TrainingError, match="cannot resume"):
-        train_dynamics(dataset, out, arm="right", epochs=5, seed=0, cache_dir=cache_dir, resume=True, **TRAIN)
+        train_dynamics(
+            dataset, out, arm="right", epochs=5, seed=0, cache_dir=cache_dir, resume=True, **TRAIN
+        )
 
 
 def test_cache_entries_hold_the_recorded_streams(dataset, cache_dir):
