@@ -303,6 +303,12 @@ class Latch:
        target that always contains where the event was first localised, plus wherever the
        evidence is now). When y clears, ``K_t = region_now`` again.
 
+    7. *Occlusion* (``occluded=True``: the robot's own body covers the evidence region, so
+       the monitor cannot see whether the change is still there): while y is down, a
+       non-active occluded frame neither counts nor resets ``count_on``; while y is up, an
+       occluded frame is not a release frame (``gated = "occluded"``). Not seeing is never
+       evidence of clearance — the fail-safe reading of "clears after n_off release frames".
+
     ``q`` is taken for fidelity with eq. 8 and validated, but the default gating uses only τ
     (the effort measure); ``count_on`` is 0 while y is up.
     """
@@ -328,9 +334,11 @@ class Latch:
         tau: npt.ArrayLike,
         *,
         tau_ref: npt.ArrayLike | None = None,
+        occluded: bool = False,
     ) -> LatchState:
         """Advance one frame. ``R_bar`` (h, w), ``rho`` the score of eq. 7, ``q`` (7,),
-        ``tau`` (7,), ``tau_ref`` optional expected efforts (7,) or (6,)."""
+        ``tau`` (7,), ``tau_ref`` optional expected efforts (7,) or (6,); ``occluded``: the
+        evidence region is hidden by the robot itself this frame (rule 7)."""
         cfg = self.config
         R_bar = _map("R_bar", R_bar)
         q = np.asarray(q, dtype=np.float64)
@@ -351,6 +359,8 @@ class Latch:
                     gated = "transient"
                 else:
                     self.count_on += 1
+            elif occluded:
+                gated = "occluded"
             else:
                 self.count_on = 0
             if self.count_on >= cfg.n_on:
@@ -359,7 +369,10 @@ class Latch:
                 self.count_off = 0
                 self.region_rise = region_now.copy()
         else:
-            if rho < cfg.rho_off:
+            if occluded:
+                gated = "occluded"
+                self.count_off = 0
+            elif rho < cfg.rho_off:
                 if high:
                     gated = "contact"
                     self.count_off = 0

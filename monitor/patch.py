@@ -98,6 +98,8 @@ class PatchConfig:
     corridor_stride: int = 2
     blend_steps: int = 5
     self_motion_horizon: int = 15
+    occlusion_s: float = 0.5
+    """The evidence region counts as hidden by the robot when its mean S_t reaches this."""
     use_dynamics: bool = True
     use_self_motion: bool = True
     use_corridor: bool = True
@@ -125,6 +127,7 @@ class _ArmState:
     actions: deque
     R_bar: np.ndarray | None = None
     latch: Latch | None = None
+    region_prev: np.ndarray | None = None
 
 
 @dataclass
@@ -180,6 +183,34 @@ class PatchMonitor:
             )
             for arm in ARMS
         }
+
+    def fit(
+        self, train: Path, clean: Path | None = None, *, out: Path | None = None, **kwargs
+    ) -> dict:
+        """The common monitor interface: re-fit F_θ and (η, s_η) on D_train (``train``: a
+        dataset folder). PATCH uses no clean-rollout calibration (``clean`` is ignored, as in
+        the paper). Keeps this monitor's settings; returns the training summary."""
+        from monitor.fit import fit_patch
+
+        if self._frozen:
+            raise FrozenError("the monitor is frozen for scoring; it cannot be re-fitted")
+        out = Path(out) if out is not None else Path(train) / "patch.pt"
+        fitted, summary = fit_patch(
+            train,
+            out,
+            config=self.config,
+            dynamics=self.dyn_config,
+            stride=self.config.stride,
+            **kwargs,
+        )
+        self.encoder, self.models, self.calibration = (
+            fitted.encoder,
+            fitted.models,
+            fitted.calibration,
+        )
+        self.dyn_config = fitted.dyn_config
+        self.reset()
+        return summary
 
     def freeze(self) -> None:
         """Fix every threshold, percentile and latch length (assert before scoring)."""
@@ -372,11 +403,17 @@ class PatchMonitor:
         R, rho = corridor_evidence(X, P)
         st.R_bar = ema(st.R_bar, R, cfg.lam)
         if cfg.use_latch:
-            ls = st.latch.update(st.R_bar, rho, arm_state.q, arm_state.tau)
+            # the evidence region hidden under the robot itself cannot be seen to clear
+            ref = st.latch.region_rise if st.latch.y else st.region_prev
+            occluded = bool(
+                ref is not None and ref.any() and float(np.mean(S_use[ref])) >= cfg.occlusion_s
+            )
+            ls = st.latch.update(st.R_bar, rho, arm_state.q, arm_state.tau, occluded=occluded)
             y, region = ls.y, ls.region
         else:
             y = bool(rho >= cfg.latch.rho_on)
             region = st.R_bar >= cfg.latch.patch_on
+        st.region_prev = st.R_bar >= cfg.latch.patch_on
         a = audit(P, st.R_bar, cfg.latch.patch_on)
         self.timings["evidence"] += (t2 - t1) + (time.perf_counter() - t3)
         return InterventionSignal(

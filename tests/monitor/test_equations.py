@@ -330,3 +330,25 @@ def test_latch_config_validation():
         LatchConfig(rho_on=0.2, rho_off=0.2)
     with pytest.raises(ValueError, match="n_on"):
         LatchConfig(n_on=0)
+
+
+def test_latch_occlusion_neither_resets_the_rise_nor_counts_as_release():
+    from monitor.equations import Latch, LatchConfig
+
+    latch = Latch(LatchConfig(rho_on=0.3, rho_off=0.1, n_on=3, n_off=2, patch_on=0.5))
+    hot = np.full((4, 4), 0.9)
+    cold = np.zeros((4, 4))
+    q, tau = np.zeros(7), np.zeros(7)
+    latch.update(hot, 0.5, q, tau)
+    latch.update(hot, 0.5, q, tau)
+    s = latch.update(cold, 0.0, q, tau, occluded=True)  # hidden: the count is held, not reset
+    assert not s.y and s.count_on == 2 and s.gated == "occluded"
+    assert latch.update(hot, 0.5, q, tau).y  # the third active frame rises
+    for _ in range(5):  # evidence gone but the region is hidden under the robot: stays up
+        s = latch.update(cold, 0.0, q, tau, occluded=True)
+        assert s.y and s.gated == "occluded"
+    assert latch.update(cold, 0.0, q, tau).y
+    assert not latch.update(cold, 0.0, q, tau).y  # two visible quiet frames release it
+    latch.reset()
+    latch.update(hot, 0.5, q, tau)
+    assert latch.update(cold, 0.0, q, tau).count_on == 0  # a visible gap still resets
