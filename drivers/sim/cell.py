@@ -16,7 +16,6 @@ import logging
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -257,4 +256,4 @@ def episode_path_name(cfg: EpisodeConfig) -> str:
     return f"{cfg.task}_{cfg.scenario}{tgt}_{cfg.appearance}_s{cfg.seed:05d}.mcap"
 
 
-__all__ = ["EpisodeConfig", "EpisodeResult", "SimCell", "run_episode", "episode_path_name", "Path"]
+__all__ = ["EpisodeConfig", "EpisodeResult", "SimCell", "run_episode", "episode_path_name"]

@@ -44,9 +44,10 @@ def record_episode(
     progress: Callable[[int, int], None] | None = None,
     extra_meta: dict | None = None,
 ) -> EpisodeResult:
-    """Run one episode and write it to ``out`` (MCAP). The episode summary (success, scenario
-    plan) is stored in the file's episode metadata too... as far as it is known at the start;
-    the returned result carries the outcome."""
+    """Run one episode and write it to ``out`` (MCAP, written to ``out.part`` and renamed when
+    complete). The episode config is the file's episode metadata; the outcome (success per arm,
+    the scenario as it played out) is the last frame's ``/episode/result`` extra and the return
+    value."""
     from patchmon.recording import RecordingWriter
 
     cell = load_cell(cfg.cell_path)
