@@ -271,9 +271,13 @@ def bench_sim(
 
 # --------------------------------------------------------------------------- monitor
 
-DEFAULT_CKPT = (
-    Path(__file__).resolve().parent.parent / "monitor" / "checkpoints" / "patch_sim_default.pt"
-)
+def _default_ckpt() -> Path:
+    import monitor
+
+    return Path(monitor.__file__).resolve().parent / "checkpoints" / "patch_sim_default.pt"
+
+
+DEFAULT_CKPT = _default_ckpt()
 
 
 @app.command("train")

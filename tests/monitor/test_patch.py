@@ -182,3 +182,30 @@ def test_replay_writes_scores_and_the_evidence_trace(cell, encoder, tmp_path):
     } <= set(rows[0])
     png = evidence_trace(res, tmp_path / "trace.png")
     assert png.stat().st_size > 10_000
+
+
+def test_replay_cli_uses_the_shipped_checkpoint(tmp_path):
+    """`patchmon replay FILE --out scores.csv` with no --ckpt: the shipped sim checkpoint."""
+    import os
+    import subprocess
+    import sys
+
+    from drivers.sim.dataset import record_episode
+
+    rec = tmp_path / "ep.mcap"
+    record_episode(EpisodeConfig(scenario="C1", seed=8, seconds=0.8), rec)
+    out = tmp_path / "scores.csv"
+    r = subprocess.run(
+        [sys.executable, "-m", "backend.cli", "replay", str(rec), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, MUJOCO_GL="egl"),
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "shipped checkpoint" in r.stderr
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 2 * 12  # 24 frames at the checkpoint's stride 2, two arms
+    assert {r["arm"] for r in rows} == {"left", "right"} and {r["y"] for r in rows} <= {"0", "1"}
+    assert all(float(r["tau_innov"]) > 0 for r in rows)
+    assert out.with_suffix(".png").stat().st_size > 10_000
