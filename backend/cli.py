@@ -271,6 +271,7 @@ def bench_sim(
 
 # --------------------------------------------------------------------------- monitor
 
+
 def _default_ckpt() -> Path:
     import monitor
 

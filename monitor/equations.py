@@ -305,9 +305,12 @@ class Latch:
 
     7. *Occlusion* (``occluded=True``: the robot's own body covers the evidence region, so
        the monitor cannot see whether the change is still there): while y is down, a
-       non-active occluded frame neither counts nor resets ``count_on``; while y is up, an
-       occluded frame is not a release frame (``gated = "occluded"``). Not seeing is never
-       evidence of clearance — the fail-safe reading of "clears after n_off release frames".
+       non-active occluded frame neither counts nor resets ``count_on`` — unless the arm is in
+       sustained high-effort contact (a high-effort run longer than ``transient_frames``):
+       then it is pushing into the hidden region where the external change was localised, and
+       the frame counts (``gated = "occluded-contact"``). While y is up, an occluded frame is
+       not a release frame (``gated = "occluded"``). Not seeing is never evidence of clearance
+       — the fail-safe reading of "clears after n_off release frames".
 
     ``q`` is taken for fidelity with eq. 8 and validated, but the default gating uses only τ
     (the effort measure); ``count_on`` is 0 while y is up.
@@ -359,6 +362,9 @@ class Latch:
                     gated = "transient"
                 else:
                     self.count_on += 1
+            elif occluded and high and self.high_run > cfg.transient_frames:
+                gated = "occluded-contact"
+                self.count_on += 1
             elif occluded:
                 gated = "occluded"
             else:

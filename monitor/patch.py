@@ -127,7 +127,7 @@ class _ArmState:
     actions: deque
     R_bar: np.ndarray | None = None
     latch: Latch | None = None
-    region_prev: np.ndarray | None = None
+    region_mem: np.ndarray | None = None
 
 
 @dataclass
@@ -404,7 +404,7 @@ class PatchMonitor:
         st.R_bar = ema(st.R_bar, R, cfg.lam)
         if cfg.use_latch:
             # the evidence region hidden under the robot itself cannot be seen to clear
-            ref = st.latch.region_rise if st.latch.y else st.region_prev
+            ref = st.latch.region_rise if st.latch.y else st.region_mem
             occluded = bool(
                 ref is not None and ref.any() and float(np.mean(S_use[ref])) >= cfg.occlusion_s
             )
@@ -413,7 +413,14 @@ class PatchMonitor:
         else:
             y = bool(rho >= cfg.latch.rho_on)
             region = st.R_bar >= cfg.latch.patch_on
-        st.region_prev = st.R_bar >= cfg.latch.patch_on
+        # where the evidence has been localised during the rise being counted (for occlusion):
+        # the union over the run, so the robot covering it bit by bit is still seen as covering
+        now = st.R_bar >= cfg.latch.patch_on
+        counting = cfg.use_latch and (st.latch.count_on > 0 or st.latch.y)
+        if counting and st.region_mem is not None:
+            st.region_mem = st.region_mem | now
+        else:
+            st.region_mem = now if now.any() else None
         a = audit(P, st.R_bar, cfg.latch.patch_on)
         self.timings["evidence"] += (t2 - t1) + (time.perf_counter() - t3)
         return InterventionSignal(

@@ -352,3 +352,30 @@ def test_latch_occlusion_neither_resets_the_rise_nor_counts_as_release():
     latch.reset()
     latch.update(hot, 0.5, q, tau)
     assert latch.update(cold, 0.0, q, tau).count_on == 0  # a visible gap still resets
+
+
+def test_latch_counts_sustained_contact_inside_the_hidden_region():
+    from monitor.equations import Latch, LatchConfig
+
+    cfg = LatchConfig(
+        rho_on=0.3, rho_off=0.1, n_on=5, n_off=2, patch_on=0.5, effort_gate=10.0, transient_frames=2
+    )
+    latch = Latch(cfg)
+    hot, cold = np.full((4, 4), 0.9), np.zeros((4, 4))
+    q = np.zeros(7)
+    calm, push = np.zeros(7), np.r_[0, 15.0, 0, 0, 0, 0, 0]
+    latch.update(hot, 0.5, q, calm)
+    latch.update(hot, 0.5, q, calm)  # 2 counted, then the arm covers the region and pushes
+    s = latch.update(cold, 0.0, q, push, occluded=True)
+    s = latch.update(cold, 0.0, q, push, occluded=True)
+    assert s.count_on == 2 and s.gated == "occluded"  # still a possible transient
+    s = latch.update(cold, 0.0, q, push, occluded=True)  # sustained contact: counts
+    assert s.gated == "occluded-contact" and s.count_on == 3
+    latch.update(cold, 0.0, q, push, occluded=True)
+    assert latch.update(cold, 0.0, q, push, occluded=True).y
+    # hidden but not pushing: never counts
+    latch.reset()
+    latch.update(hot, 0.5, q, calm)
+    for _ in range(10):
+        s = latch.update(cold, 0.0, q, calm, occluded=True)
+    assert not s.y and s.count_on == 1
