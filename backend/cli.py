@@ -433,9 +433,10 @@ def demo(
     seed: Annotated[int, typer.Option()] = 7,
 ) -> None:
     """The main job on the embedded default: run the simulated cell (both tasks, a persistent
-    obstruction in the towel arm's corridor), record it, and summarise it.
+    obstruction in the towel arm's corridor), record it, summarise it, and run the PATCH monitor
+    over it (scores CSV + evidence trace beside the recording).
 
-    (The dashboard and the live monitor attach here once they exist.)
+    (The live executor, router and dashboard attach here once they exist.)
     """
     console.print(
         "[bold]patchmon demo[/]: simulated two-Piper cell, towel + cup-to-rack, C4 obstruction"
@@ -452,6 +453,10 @@ def demo(
         image_format="jpeg",
     )
     recording_info(out)
+    console.print("[bold]PATCH monitor[/] over the recording (shipped checkpoint):")
+    replay_cmd(
+        recording=out, out=out.with_suffix(".scores.csv"), ckpt=None, figure=None, arm="right"
+    )
 
 
 def main() -> None:
