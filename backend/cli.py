@@ -421,6 +421,47 @@ def bench_speed(
         console.print(line)
 
 
+@bench_app.command("offline")
+def bench_offline(
+    data: Annotated[
+        Path, typer.Option("--data", help="Dataset folder from `patchmon sim dataset`.")
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Output folder for tables and window CSVs.")
+    ],
+    ckpt: Annotated[
+        Path | None, typer.Option(help="PATCH checkpoint (default: the shipped one).")
+    ] = None,
+    splits: Annotated[str, typer.Option(help="Comma-separated splits to score.")] = "eval,unseen",
+    n_per_subset: Annotated[int, typer.Option(help="Windows per (task, class) subset.")] = 50,
+) -> None:
+    """The offline action-corridor trigger benchmark (docs/benchmark.md): Table-1 layout, mean ± std
+    over ten window-sampling seeds. Methods so far: PATCH; baselines plug in here."""
+    from monitor.bench.offline import run_offline
+
+    mon = _load_monitor(ckpt)
+    name = f"PATCH ({mon.encoder.spec().name}, {mon.dyn_config.hidden}-wide dynamics)"
+    for split in [s.strip() for s in splits.split(",") if s.strip()]:
+        with _progress() as prog:
+            tid = prog.add_task(f"{split}: scoring episodes", total=None)
+            res = run_offline(
+                data,
+                out,
+                {name: mon},
+                split=split,
+                n_per_subset=n_per_subset,
+                progress=lambda m, k, n, tid=tid: prog.update(tid, completed=k, total=n),
+            )
+        console.print(
+            f"[bold]{split}[/] ({res['n_episodes']} episodes, {res['wall_seconds'] / 60:.1f} min)"
+        )
+        console.print(res["table"])
+        console.print(f"candidate windows per subset: {res['candidates']}")
+        if res["flagged"]:
+            console.print(f"[yellow]sampled with replacement / empty:[/] {sorted(res['flagged'])}")
+        mon.reset()
+
+
 # --------------------------------------------------------------------------- demo
 
 
