@@ -116,6 +116,20 @@ def write_csv(rows: list[dict], out: Path) -> None:
         w.writerows(rows)
 
 
+def _overlay(ax, patch_map, extent, cmap: str, alpha: float) -> None:
+    """A patch map (h, w) in [0, 1] over the image, one flat cell per patch."""
+    if patch_map is not None:
+        ax.imshow(
+            patch_map,
+            extent=extent,
+            cmap=cmap,
+            vmin=0,
+            vmax=1,
+            alpha=alpha,
+            interpolation="nearest",
+        )
+
+
 def evidence_trace(
     result: ReplayResult, out_png: Path, *, arm: str = "right", n_cols: int = 6, title: str = ""
 ) -> Path:
@@ -147,39 +161,13 @@ def evidence_trace(
         ax.axis("off")
         ax = fig.add_subplot(gs[1, c])
         ax.imshow(img, alpha=0.45)
-        if s["X"] is not None:
-            ax.imshow(
-                s["X"],
-                extent=ext,
-                cmap="magma",
-                vmin=0,
-                vmax=1,
-                alpha=0.75,
-                interpolation="nearest",
-            )
+        _overlay(ax, s["X"], ext, "magma", 0.75)
         ax.axis("off")
         ax = fig.add_subplot(gs[2, c])
         ax.imshow(img, alpha=0.45)
-        if s["P"] is not None:
-            ax.imshow(
-                s["P"],
-                extent=ext,
-                cmap="Blues",
-                vmin=0,
-                vmax=1,
-                alpha=0.45,
-                interpolation="nearest",
-            )
+        _overlay(ax, s["P"], ext, "Blues", 0.45)
         if s["region"] is not None and np.any(s["region"]):
-            ax.imshow(
-                np.ma.masked_where(~s["region"], s["R_bar"]),
-                extent=ext,
-                cmap="autumn",
-                vmin=0,
-                vmax=1,
-                alpha=0.8,
-                interpolation="nearest",
-            )
+            _overlay(ax, np.ma.masked_where(~s["region"], s["R_bar"]), ext, "autumn", 0.8)
         if s["path"] is not None:
             uv = s["path"]
             ok = np.isfinite(uv).all(axis=1)
