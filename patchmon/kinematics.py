@@ -350,11 +350,22 @@ class PiperKinematics:
         traj = np.asarray(traj, dtype=np.float64)
         if traj.ndim != 2:
             raise KinematicsError(f"trajectory must be (T, 6|7), got {traj.shape}")
+        if traj.shape[1:] not in ((ARM_JOINTS,), (JOINT_DIM,)):
+            raise KinematicsError(f"trajectory must be (T, 6|7), got {traj.shape}")
+        if not np.all(np.isfinite(traj)):
+            raise KinematicsError("trajectory contains NaN or inf")
         fid = self._frame_ids[frame]
+        # validate once, build every Pinocchio configuration at once (a hot path: corridor,
+        # self-motion support and ground truth call this every frame)
+        full = np.zeros((len(traj), self.model.nq))
+        full[:, :ARM_JOINTS] = traj[:, :ARM_JOINTS]
+        if traj.shape[1] == JOINT_DIM:
+            opening = np.clip(traj[:, 6], 0.0, GRIPPER_MAX_OPENING)
+            full[:, 6], full[:, 7] = opening / 2, -opening / 2
         out = np.empty((len(traj), 3))
-        for k, q in enumerate(traj):
-            pin.framesForwardKinematics(self.model, self.data, self.q_full(q))
-            out[k] = self.data.oMf[fid].translation
+        for k in range(len(traj)):
+            pin.forwardKinematics(self.model, self.data, full[k])
+            out[k] = pin.updateFramePlacement(self.model, self.data, fid).translation
         return transform_points(self.base, out)
 
     def body_spheres(self, q: npt.ArrayLike, links: tuple[str, ...] | None = None):
