@@ -150,16 +150,16 @@ def sim_record(
 @sim_app.command("dataset")
 def sim_dataset(
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder.")],
-    train: Annotated[int, typer.Option(help="D_train episodes (clean rollouts).")] = 40,
-    clean: Annotated[int, typer.Option(help="D_clean episodes (baseline calibration).")] = 12,
+    train: Annotated[int, typer.Option(help="D_train episodes (clean rollouts).")] = 16,
+    clean: Annotated[int, typer.Option(help="D_clean episodes (baseline calibration).")] = 6,
     eval_per_class: Annotated[
         int, typer.Option(help="Eval episodes per class (and per target arm for C3/C4).")
-    ] = 12,
-    rack: Annotated[int, typer.Option(help="Eval rack-knocked-down episodes.")] = 6,
+    ] = 6,
+    rack: Annotated[int, typer.Option(help="Eval rack-knocked-down episodes.")] = 4,
     unseen_per_class: Annotated[
         int, typer.Option(help="Unseen-appearance episodes per class/arm.")
-    ] = 6,
-    unseen_rack: Annotated[int, typer.Option(help="Unseen-appearance rack episodes.")] = 3,
+    ] = 3,
+    unseen_rack: Annotated[int, typer.Option(help="Unseen-appearance rack episodes.")] = 2,
     seconds: Annotated[float, typer.Option(help="Episode length (sim seconds).")] = 13.0,
     seed: Annotated[int, typer.Option(help="Dataset seed (offsets every episode seed).")] = 0,
     workers: Annotated[int, typer.Option(help="Parallel episode processes.")] = 2,
@@ -427,39 +427,61 @@ def bench_offline(
         Path, typer.Option("--data", help="Dataset folder from `patchmon sim dataset`.")
     ],
     out: Annotated[
-        Path, typer.Option("--out", "-o", help="Output folder for tables and window CSVs.")
+        Path,
+        typer.Option("--out", "-o", help="Output folder: tables, window CSVs, models, figure."),
     ],
-    ckpt: Annotated[
-        Path | None, typer.Option(help="PATCH checkpoint (default: the shipped one).")
-    ] = None,
     splits: Annotated[str, typer.Option(help="Comma-separated splits to score.")] = "eval,unseen",
+    methods: Annotated[
+        str, typer.Option(help="Comma-separated method keys (default: all Table 1 rows).")
+    ] = "",
     n_per_subset: Annotated[int, typer.Option(help="Windows per (task, class) subset.")] = 50,
+    epochs: Annotated[int, typer.Option(help="Latent-dynamics training epochs.")] = 3,
+    workers: Annotated[
+        int, typer.Option(help="Worker processes (features, fitting, scoring).")
+    ] = 2,
+    refit: Annotated[
+        bool, typer.Option(help="Re-train PATCH models even if OUT has them.")
+    ] = False,
+    trace: Annotated[bool, typer.Option(help="Draw the C2→C4 evidence trace.")] = True,
 ) -> None:
-    """The offline action-corridor trigger benchmark (docs/benchmark.md): Table-1 layout, mean ± std
-    over ten window-sampling seeds. Methods so far: PATCH; baselines plug in here."""
-    from monitor.bench.offline import run_offline
+    """The offline action-corridor trigger benchmark (docs/benchmark.md): Table 1 (split eval)
+    and the unseen-appearance table, every method fitted on D_train (scalar baselines' operating
+    points on D_clean), mean ± std over ten window-sampling seeds."""
+    from monitor.bench.offline import METHODS, OfflineConfig, run_offline
 
-    mon = _load_monitor(ckpt)
-    name = f"PATCH ({mon.encoder.spec().name}, {mon.dyn_config.hidden}-wide dynamics)"
-    for split in [s.strip() for s in splits.split(",") if s.strip()]:
-        with _progress() as prog:
-            tid = prog.add_task(f"{split}: scoring episodes", total=None)
-            res = run_offline(
-                data,
-                out,
-                {name: mon},
-                split=split,
-                n_per_subset=n_per_subset,
-                progress=lambda m, k, n, tid=tid: prog.update(tid, completed=k, total=n),
-            )
-        console.print(
-            f"[bold]{split}[/] ({res['n_episodes']} episodes, {res['wall_seconds'] / 60:.1f} min)"
-        )
-        console.print(res["table"])
-        console.print(f"candidate windows per subset: {res['candidates']}")
-        if res["flagged"]:
-            console.print(f"[yellow]sampled with replacement / empty:[/] {sorted(res['flagged'])}")
-        mon.reset()
+    keys = tuple(m.strip() for m in methods.split(",") if m.strip()) or tuple(METHODS)
+    bad = sorted(set(keys) - set(METHODS))
+    if bad:
+        raise CliError(f"unknown methods {bad}; choose from {', '.join(METHODS)}")
+    cfg = OfflineConfig(
+        splits=tuple(s.strip() for s in splits.split(",") if s.strip()),
+        methods=keys,
+        n_per_subset=n_per_subset,
+        epochs=epochs,
+        workers=workers,
+        refit=refit,
+        trace=trace,
+    )
+    with _progress() as prog:
+        tasks: dict[str, int] = {}
+
+        def tick(stage: str, k: int, n: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = prog.add_task(stage, total=n)
+            prog.update(tasks[stage], completed=k, total=n)
+
+        res = run_offline(data, out, cfg, progress=tick)
+    for split, table in res["tables"].items():
+        info = res["splits"][split]
+        console.print(f"[bold]{split}[/] ({info['n_episodes']} episodes)")
+        console.print(table)
+        console.print(f"candidate windows per subset: {info['candidates']}")
+        if info["flagged"]:
+            console.print(f"[yellow]sampled with replacement / empty:[/] {sorted(info['flagged'])}")
+    t = res["timings_s"]
+    console.print(
+        "time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in t.items()) + f"  → {out}"
+    )
 
 
 # --------------------------------------------------------------------------- demo

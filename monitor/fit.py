@@ -41,6 +41,7 @@ def fit_patch(
     max_episodes: int | None = None,
     cache_dir: Path | None = None,
     progress: bool = True,
+    threads: int | None = None,
 ) -> tuple[PatchMonitor, dict]:
     """Train and calibrate PATCH; write the checkpoint ``out``; return (monitor, summary)."""
     from drivers.sim.dataset import load_manifest
@@ -72,6 +73,7 @@ def fit_patch(
             stride=stride,
             max_episodes=max_episodes,
             progress=progress,
+            threads=threads,
         )
         model, _ = load_dynamics(work / f"dynamics.{arm}.pt", arm)
         eta, s_eta = calibrate(s.train_residuals, s.val_residuals, percentile=cfg.percentile)

@@ -242,18 +242,71 @@ class PatchMonitor:
             log.exception("PATCH monitor failed on frame %s", getattr(frame, "seq", "?"))
             return {arm: self._failsafe(frame, arm, f"monitor error: {exc}") for arm in ARMS}
 
+    def step_features(self, tf) -> dict[str, InterventionSignal]:
+        """One tick from precomputed :class:`~monitor.features.TickFeatures` (latents of this
+        monitor's encoder, the arms' S and P maps, states, actions): the same decision as
+        :meth:`step` on the frame they came from, without encoding or geometry. Fail-safe on
+        an invalid tick, never raises."""
+        try:
+            return self._step_features(tf)
+        except Exception as exc:
+            log.exception("PATCH monitor failed on tick %s", getattr(tf, "seq", "?"))
+            return {arm: self._failsafe_values(arm, f"monitor error: {exc}") for arm in ARMS}
+
+    def _step_features(self, tf) -> dict[str, InterventionSignal]:
+        if not tf.valid:
+            reason = tf.reason or "incomplete tick"
+            return {arm: self._failsafe_tick(tf, arm, f"{reason}; holding") for arm in ARMS}
+        key = self.config.encoder
+        if key not in tf.z_top:
+            raise MonitorError(f"the features hold no latents of encoder {key!r}")
+        z_top = np.asarray(tf.z_top[key], np.float32)
+        z_wrist = {arm: np.asarray(tf.z_wrist[key][i], np.float32) for i, arm in enumerate(ARMS)}
+        self._push(self._states, np.concatenate([tf.q[0], tf.q[1]]).astype(np.float32))
+        S_arm = {arm: np.asarray(tf.S[i], np.float32) for i, arm in enumerate(ARMS)}
+        P_arm = {arm: np.asarray(tf.P[i], np.float32) for i, arm in enumerate(ARMS)}
+        S = self._combined_S(S_arm)
+        out = {}
+        for i, arm in enumerate(ARMS):
+            out[arm] = self._arm_step(
+                arm,
+                z_top,
+                z_wrist[arm],
+                S,
+                P_arm[arm] if self.config.use_corridor else None,
+                q=np.asarray(tf.q[i]),
+                tau=np.asarray(tf.tau[i]),
+                action=np.asarray(tf.action[i], np.float32),
+                policy_id=tf.policy_id[i],
+            )
+        return out
+
+    def _failsafe_tick(self, tf, arm: str, reason: str) -> InterventionSignal:
+        i = ARMS.index(arm)
+        self._arm[arm].latch.reset()
+        return self._failsafe_values(arm, reason, tf.policy_id[i], tf.q[i], tf.tau[i])
+
     def _failsafe(self, frame: Frame, arm: str, reason: str) -> InterventionSignal:
         st = frame.arms.get(arm) if frame is not None else None
         pol = frame.policy.get(arm) if frame is not None else None
-        q = st.q if st is not None else np.full(7, np.nan)
-        tau = st.tau if st is not None else np.full(7, np.nan)
+        return self._failsafe_values(
+            arm,
+            reason,
+            pol.policy_id if pol is not None else "",
+            st.q if st is not None else None,
+            st.tau if st is not None else None,
+        )
+
+    def _failsafe_values(
+        self, arm: str, reason: str, policy_id: str = "", q=None, tau=None
+    ) -> InterventionSignal:
         return InterventionSignal(
             arm=arm,
             y=True,
             rho=float("nan"),
-            policy_id=pol.policy_id if pol is not None else "",
-            q=q,
-            tau=tau,
+            policy_id=policy_id,
+            q=np.asarray(q) if q is not None else np.full(7, np.nan),
+            tau=np.asarray(tau) if tau is not None else np.full(7, np.nan),
             failsafe=True,
             reason=reason,
             tau_innov=self.calibration[arm].eta if arm in self.calibration else float("nan"),
@@ -273,6 +326,12 @@ class PatchMonitor:
         if frame.wrist.get(arm) is None:
             return f"camera 'wrist_{arm}' returned no frame; holding arm '{arm}'"
         return None
+
+    def _combined_S(self, S_arm: dict[str, np.ndarray]) -> np.ndarray:
+        zero = np.zeros(self.grid.shape, np.float32)
+        if not self.config.use_self_motion:
+            return zero
+        return combined_self_motion(S_arm.get("left", zero), S_arm.get("right", zero))
 
     def _step(self, frame: Frame) -> dict[str, InterventionSignal]:
         cfg = self.config
@@ -306,9 +365,7 @@ class PatchMonitor:
         S_arm = {}
         t0 = time.perf_counter()
         if cfg.use_self_motion:
-            for arm in ARMS:
-                if problems[arm] is not None:
-                    continue
+            for arm in ok_arms:
                 st, pol = frame.arms[arm], frame.policy[arm]
                 S_arm[arm] = self_motion_support(
                     self.kins[arm],
@@ -321,10 +378,7 @@ class PatchMonitor:
                     horizon_steps=cfg.self_motion_horizon,
                     blend_steps=cfg.blend_steps,
                 )
-            S = S_arm.get("left", np.zeros(self.grid.shape, np.float32))
-            S = combined_self_motion(S, S_arm.get("right", np.zeros(self.grid.shape, np.float32)))
-        else:
-            S = np.zeros(self.grid.shape, np.float32)
+        S = self._combined_S(S_arm)
         self.timings["geometry"] += time.perf_counter() - t0
 
         out: dict[str, InterventionSignal] = {}
@@ -333,7 +387,33 @@ class PatchMonitor:
                 out[arm] = self._failsafe(frame, arm, problems[arm])
                 self._arm[arm].latch.reset()
                 continue
-            out[arm] = self._arm_step(frame, arm, z_top, z_wrist[arm], S)
+            st, pol = frame.arms[arm], frame.policy[arm]
+            P = None
+            if cfg.use_corridor:
+                t0 = time.perf_counter()
+                P = corridor(
+                    self.kins[arm],
+                    self.top,
+                    st.q,
+                    pol.remaining,
+                    tolerance_m=self.cell.corridor_tolerance,
+                    grid=self.grid,
+                    roi=self.roi,
+                    stride=cfg.corridor_stride,
+                    blend_steps=cfg.blend_steps,
+                )
+                self.timings["geometry"] += time.perf_counter() - t0
+            out[arm] = self._arm_step(
+                arm,
+                z_top,
+                z_wrist[arm],
+                S,
+                P,
+                q=st.q,
+                tau=st.tau,
+                action=pol.chunk[pol.chunk_step].astype(np.float32),
+                policy_id=pol.policy_id,
+            )
         return out
 
     @staticmethod
@@ -355,14 +435,27 @@ class PatchMonitor:
             mu, log_sigma = model(b, zw, s, a)
         return mu[0].numpy(), log_sigma[0].numpy()
 
-    def _arm_step(self, frame: Frame, arm: str, z_top, z_wrist, S) -> InterventionSignal:
+    def _arm_step(
+        self,
+        arm: str,
+        z_top: np.ndarray,
+        z_wrist: np.ndarray,
+        S: np.ndarray,
+        P: np.ndarray | None,
+        *,
+        q: np.ndarray,
+        tau: np.ndarray,
+        action: np.ndarray,
+        policy_id: str,
+    ) -> InterventionSignal:
+        """Eqs. 2–4 and 6–9 for one arm; ``P`` is its corridor (None: the whole ROI, the
+        no-corridor ablation)."""
         cfg = self.config
         st = self._arm[arm]
-        arm_state, pol = frame.arms[arm], frame.policy[arm]
         if not st.b_hist:
             self._push(st.b_hist, z_top)
         self._push(st.zw_hist, z_wrist)
-        self._push(st.actions, pol.chunk[pol.chunk_step].astype(np.float32))
+        self._push(st.actions, action)
 
         cal = self.calibration[arm]
         t0 = time.perf_counter()
@@ -383,23 +476,9 @@ class PatchMonitor:
             b = z_top
         st.b_hist.append(np.asarray(b, dtype=np.float32))
 
-        t2 = time.perf_counter()
-        if cfg.use_corridor:
-            P = corridor(
-                self.kins[arm],
-                self.top,
-                arm_state.q,
-                pol.remaining,
-                tolerance_m=self.cell.corridor_tolerance,
-                grid=self.grid,
-                roi=self.roi,
-                stride=cfg.corridor_stride,
-                blend_steps=cfg.blend_steps,
-            )
-        else:
+        if P is None or not cfg.use_corridor:
             P = self.roi.astype(np.float32)
         t3 = time.perf_counter()
-        self.timings["geometry"] += t3 - t2
         R, rho = corridor_evidence(X, P)
         st.R_bar = ema(st.R_bar, R, cfg.lam)
         if cfg.use_latch:
@@ -408,7 +487,7 @@ class PatchMonitor:
             occluded = bool(
                 ref is not None and ref.any() and float(np.mean(S_use[ref])) >= cfg.occlusion_s
             )
-            ls = st.latch.update(st.R_bar, rho, arm_state.q, arm_state.tau, occluded=occluded)
+            ls = st.latch.update(st.R_bar, rho, q, tau, occluded=occluded)
             y, region = ls.y, ls.region
         else:
             y = bool(rho >= cfg.latch.rho_on)
@@ -422,14 +501,14 @@ class PatchMonitor:
         else:
             st.region_mem = now if now.any() else None
         a = audit(P, st.R_bar, cfg.latch.patch_on)
-        self.timings["evidence"] += (t2 - t1) + (time.perf_counter() - t3)
+        self.timings["evidence"] += (t3 - t1) + (time.perf_counter() - t3)
         return InterventionSignal(
             arm=arm,
             y=bool(y),
             rho=float(rho),
-            policy_id=pol.policy_id,
-            q=arm_state.q,
-            tau=arm_state.tau,
+            policy_id=policy_id,
+            q=q,
+            tau=tau,
             region=region,
             box=self._box(region),
             e=np.asarray(e, dtype=np.float32),

@@ -719,22 +719,27 @@ class RecordingReader:
     def __iter__(self) -> Iterator[RecordedFrame]:
         return self.frames()
 
-    def frames(self, *, strict: bool = False) -> Iterator[RecordedFrame]:
-        """Yield the frames in seq order.
+    def frames(self, *, strict: bool = False, every: int = 1) -> Iterator[RecordedFrame]:
+        """Yield the frames in seq order; ``every`` = k yields frames 0, k, 2k, ... only (the
+        others are still read and checked, but their images are not decoded).
 
         On damage (a truncated or corrupt file) the frames intact before it are yielded, then
         ``error`` is set and, with ``strict``, raised; without, a warning is logged and the
         iteration ends.
         """
+        if every < 1:
+            raise ValueError(f"every must be ≥ 1, got {every}")
         self.error = None
         count = 0
         carried: dict[str, tuple[int, np.ndarray | None]] = {}
         try:
             with self._open() as f:
-                for group in self._groups(f):
-                    recorded = self._decode(group, carried)
+                for i, group in enumerate(self._groups(f)):
+                    wanted = i % every == 0
+                    recorded = self._decode(group, carried, images=wanted)
                     count += 1
-                    yield recorded
+                    if wanted:
+                        yield recorded
         except _Damage as damage:
             self.error = RecordingError(
                 self.path,
@@ -909,7 +914,11 @@ class RecordingReader:
     # ------------------------------------------------------------------ decoding
 
     def _decode(
-        self, group: _Group, carried: dict[str, tuple[int, np.ndarray | None]]
+        self,
+        group: _Group,
+        carried: dict[str, tuple[int, np.ndarray | None]],
+        *,
+        images: bool = True,
     ) -> RecordedFrame:
         """Turn one frame's raw messages into contract objects; raises :class:`_Damage`."""
         h = group.header
@@ -918,12 +927,14 @@ class RecordingReader:
         try:
             t = float(_restore(h["t"]))
             topic = _image_topic("top")
-            top = self._image(group, "top") if "top" in h["cameras"] else None
+            top = self._image(group, "top") if images and "top" in h["cameras"] else None
             wrist: dict[str, np.ndarray | None] = {}
             for arm in h["wrist"]:
                 camera = f"wrist_{arm}"
                 topic = _image_topic(camera)
-                wrist[arm] = self._image(group, camera) if camera in h["cameras"] else None
+                wrist[arm] = (
+                    self._image(group, camera) if images and camera in h["cameras"] else None
+                )
             arms = {}
             for arm in h["arms"]:
                 topic = _joint_topic(arm)

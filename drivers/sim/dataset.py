@@ -82,13 +82,13 @@ def _result_dict(r: EpisodeResult) -> dict:
 
 @dataclass
 class DatasetSizes:
-    train: int = 40
-    clean: int = 12
-    eval_per_class: int = 12
+    train: int = 16
+    clean: int = 6
+    eval_per_class: int = 6
     """Episodes per (class, target arm) for C3/C4; per class for C1/C2 (both arms run)."""
-    rack: int = 6
-    unseen_per_class: int = 6
-    unseen_rack: int = 3
+    rack: int = 4
+    unseen_per_class: int = 3
+    unseen_rack: int = 2
     seconds: float = 13.0
 
 

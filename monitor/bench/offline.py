@@ -1,113 +1,568 @@
-"""``patchmon bench offline``: the action-corridor trigger benchmark (docs/benchmark.md).
+"""``patchmon bench offline``: the action-corridor trigger benchmark (docs/benchmark.md), Table 1.
 
-Every method runs causally over every evaluation episode (its operating point frozen before the
-first episode is scored, and checked unchanged after the last); windows are drawn from the
-per-tick ground truth by the protocol's rules, balanced 8 × ``n_per_subset``, for each of the
-window-sampling seeds — the same windows for every method within a seed — and scored with the
-paper's metrics (mean ± std over the seeds).
+One run, from a dataset built by ``patchmon sim dataset``:
 
-Methods so far: PATCH (the shipped or a given checkpoint). The baselines and ablation rows of
-Table 1 plug in here through the same ``reset``/``step`` interface.
+1. **Features** (:class:`~monitor.features.FeatureStore`): every recording of D_train, D_clean
+   and the scored splits is read once; both encoders' latents (one shared backbone pass), each
+   arm's corridor P_t and self-motion S_t, states, chunks and sampled-chunk endpoints are
+   cached under ``<data>/.bench_cache`` (parallel worker processes). Every method reads them.
+2. **Fit** on D_train only: PATCH's latent dynamics per arm for the default and the shallow
+   encoder (two processes) with their residual calibration; the persistence-model calibration
+   of the innovation-only rows; the baselines' models. D_clean sets the operating points of
+   the clean-calibrated baselines only. Fitted PATCH models are kept in ``OUT/models`` and
+   reused by a later run on the same dataset and settings (``refit=True`` re-trains).
+3. **Freeze**: every method's operating point is frozen and snapshotted
+   (:class:`~monitor.bench.metrics.FrozenThresholds`) before the first window is scored; the
+   worker processes report the operating point they scored with, and it is checked against
+   the snapshot after scoring (``ThresholdsChanged`` otherwise).
+4. **Score**: every method runs causally over every episode of a split, from its first tick;
+   windows are drawn by the protocol's rules (:mod:`monitor.bench.windows`), balanced
+   8 × ``n_per_subset`` for each of the ten seeds — the same windows for every method — and
+   summarised as mean ± std (:mod:`monitor.bench.metrics`).
+
+Outputs: ``OUT/table1.md`` / ``table1.csv`` (split ``eval``), ``OUT/table1_unseen.md`` /
+``.csv``, ``OUT/windows/<split>_<method>.csv`` (one row per seed and window, with the source
+episode id), ``OUT/evidence_trace_C2_C4.png`` (one rollout where the disturbance is first
+outside the corridor and then inside it) and ``OUT/run.json`` (timings, candidates, flags,
+fitted operating points).
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import logging
+import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from monitor.bench.metrics import FrozenThresholds, class_rates, format_table, summarize, write_csv
-from monitor.bench.windows import SEEDS, TickTruth, candidate_windows, decisions, sample_balanced
+from monitor.bench.windows import SEEDS, candidate_windows, decisions, sample_balanced
+from monitor.dynamics import DynamicsConfig
+from monitor.features import spawn_context
 from patchmon.contracts import ARMS
 
 log = logging.getLogger(__name__)
 
+Progress = Callable[[str, int, int], None]
 
-def _operating_point(mon) -> dict:
+# (key, row name, clean calib.) — names say which encoder each row really uses
+METHODS: dict[str, tuple[str, bool]] = {
+    "pca-kmeans": ("PCA-kmeans", True),
+    "rnd-a": ("RND-A", True),
+    "fiper": ("FIPER-style", True),
+    "li": ("EffNet-Latent Innovation", False),
+    "patch": ("PATCH (full)", False),
+    "li-corridor": ("+ Projected Corridor", False),
+    "ld-shallow": ("EffNet-shallow-Latent Dynamics + Corridor", False),
+    "ld": ("EffNet-Latent Dynamics + Corridor", False),
+}
+MAIN_BLOCK = ("pca-kmeans", "rnd-a", "fiper", "li", "patch")
+ABLATION_BLOCK = ("li", "li-corridor", "ld-shallow", "ld", "patch")
+
+# the PATCH-family rows: (encoder, PatchConfig changes, calibration source)
+# no self-motion filtering, no temporal accumulation (EMA, latch): a tick alarms when ρ_t ≥ ρ_on.
+# The belief memory (eq. 6) stays: it is what the predictor is conditioned on (eq. 2).
+_NO_PERSIST = {"use_self_motion": False, "use_latch": False, "lam": 0.0}
+PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
+    "li": ("effnet", {"use_dynamics": False, "use_corridor": False, **_NO_PERSIST}, "persist"),
+    "li-corridor": ("effnet", {"use_dynamics": False, **_NO_PERSIST}, "persist"),
+    "ld-shallow": ("effnet-shallow", dict(_NO_PERSIST), "model"),
+    "ld": ("effnet", dict(_NO_PERSIST), "model"),
+    "patch": ("effnet", {}, "model"),
+}
+
+
+@dataclass
+class OfflineConfig:
+    splits: tuple[str, ...] = ("eval", "unseen")
+    methods: tuple[str, ...] = tuple(METHODS)
+    seeds: tuple[int, ...] = SEEDS
+    n_per_subset: int = 50
+    workers: int = 2
+    epochs: int = 3
+    dynamics: DynamicsConfig = field(
+        default_factory=lambda: DynamicsConfig.light(log_sigma_min=-2.5)
+    )
+    refit: bool = False
+    trace: bool = True
+    cache_dir: Path | None = None
+    baseline_epochs: int | None = None
+    """Override the RND epochs of the baselines (tests use 1)."""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["cache_dir"] = str(self.cache_dir) if self.cache_dir else None
+        return d
+
+
+# --------------------------------------------------------------------------- fitting
+
+
+def _fit_patch_job(args: tuple) -> tuple[str, str, dict]:
+    data_dir, out, encoder, dyn_dict, epochs, cache_dir = args
+    from monitor.fit import fit_patch
+    from monitor.patch import PatchConfig
+
+    _, summary = fit_patch(
+        Path(data_dir),
+        Path(out),
+        config=PatchConfig(encoder=encoder),
+        dynamics=DynamicsConfig.from_dict(dyn_dict),
+        epochs=epochs,
+        stride=2,
+        cache_dir=Path(cache_dir),
+        progress=False,
+        threads=1,
+    )
+    return encoder, out, summary
+
+
+def _identity(manifest: dict, encoder: str, cfg: OfflineConfig) -> dict:
     return {
-        "config": mon.config.to_dict(),
-        "calibration": {a: asdict(c) for a, c in mon.calibration.items()},
+        "dataset_created": manifest.get("created"),
+        "dataset_seed": manifest.get("seed"),
+        "encoder": encoder,
+        "dynamics": cfg.dynamics.to_dict(),
+        "epochs": cfg.epochs,
     }
 
 
-def score_split(
+def fit_patch_models(
     data_dir: Path,
-    split: str,
-    monitors: dict[str, object],
-    *,
-    progress: Callable[[str, int, int], None] | None = None,
-) -> tuple[dict, dict, dict]:
-    """Run every monitor over every episode of ``split``. Returns (ticks truth, per-tick y per
-    method, episode meta)."""
-    from drivers.sim.dataset import episodes, load_manifest
-    from monitor.replay import replay
+    out_dir: Path,
+    manifest: dict,
+    cfg: OfflineConfig,
+    cache_dir: Path,
+    encoders: list[str],
+    progress: Progress | None = None,
+) -> dict[str, Path]:
+    """Train (or reuse) one PATCH checkpoint per encoder; two encoders train in parallel."""
+    import torch
 
-    manifest = load_manifest(data_dir)
-    eps = episodes(manifest, split)
-    if not eps:
-        raise ValueError(f"{data_dir} has no episode in split {split!r}")
-    meta = {
-        e["episode_id"]: {
-            "scenario": e["config"]["scenario"],
-            "target_arm": e["config"]["target_arm"],
-        }
-        for e in eps
-    }
-    truth: dict[str, dict[str, list[TickTruth]]] = {}
-    ys: dict[str, dict[tuple[str, str], np.ndarray]] = {m: {} for m in monitors}
-    rhos: dict[str, dict[tuple[str, str], np.ndarray]] = {m: {} for m in monitors}
-    for name, mon in monitors.items():
-        mon.freeze()
-        guard = FrozenThresholds.capture(_operating_point(mon))
-        for k, e in enumerate(eps):
-            res = replay(Path(data_dir) / e["path"], mon, None, stride=mon.config.stride)
-            if res.error:
-                log.warning("%s: %s (scored the intact part)", e["episode_id"], res.error)
-            for arm in ARMS:
-                rows = [r for r in res.rows if r["arm"] == arm]
-                ys[name][(e["episode_id"], arm)] = np.array([r["y"] for r in rows], dtype=bool)
-                rhos[name][(e["episode_id"], arm)] = np.array([r["rho"] for r in rows], dtype=float)
-                if e["episode_id"] not in truth or arm not in truth[e["episode_id"]]:
-                    truth.setdefault(e["episode_id"], {})[arm] = [
-                        TickTruth(
-                            r.get("gt_class") or None,
-                            bool(int(r["gt_present"])),
-                            bool(int(r["gt_in_corridor"])),
-                        )
-                        for r in rows
-                    ]
+    from monitor.patch import PatchMonitor
+
+    paths = {e: out_dir / "models" / f"patch_{e}.pt" for e in encoders}
+    todo = []
+    for enc, p in paths.items():
+        if p.is_file() and not cfg.refit:
+            try:
+                extra = PatchMonitor.from_checkpoint(p).extra
+                if extra.get("bench_identity") == _identity(manifest, enc, cfg):
+                    log.info("reusing %s", p)
+                    continue
+            except Exception as exc:  # unreadable: train again
+                log.warning("%s unusable (%s); re-training", p, exc)
+        todo.append(enc)
+    if progress:
+        progress("fit PATCH models", 0, len(todo))
+    jobs = [
+        (str(data_dir), str(paths[e]), e, cfg.dynamics.to_dict(), cfg.epochs, str(cache_dir))
+        for e in todo
+    ]
+    results = []
+    if cfg.workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(
+            max_workers=min(cfg.workers, len(jobs)), mp_context=spawn_context()
+        ) as pool:
+            futs = [pool.submit(_fit_patch_job, j) for j in jobs]
+            for k, f in enumerate(as_completed(futs), start=1):
+                results.append(f.result())
+                if progress:
+                    progress("fit PATCH models", k, len(jobs))
+    else:
+        threads = torch.get_num_threads()
+        for k, j in enumerate(jobs, start=1):
+            results.append(_fit_patch_job(j))
             if progress:
-                progress(name, k + 1, len(eps))
-        guard.check(_operating_point(mon))  # no threshold moved while scoring
-    return truth, {"y": ys, "rho": rhos}, meta
+                progress("fit PATCH models", k, len(jobs))
+        torch.set_num_threads(threads)
+    for enc, out, _summary in results:
+        mon = PatchMonitor.from_checkpoint(Path(out))
+        extra = dict(mon.extra)
+        extra["bench_identity"] = _identity(manifest, enc, cfg)
+        mon.save(Path(out), extra=extra)
+    return paths
+
+
+def persistence_calibration(
+    train_eps: list, encoder: str = "effnet", percentile: float = 99.5, seed: int = 0
+) -> tuple[float, float]:
+    """(η, s_η) of the persistence model ``μ_t = z_{t-1}``, ``σ = 1`` on D_train: η from the
+    training episodes, s_η from the held-out validation episodes (the same split rule as the
+    dynamics training)."""
+    from monitor.equations import LOG_2PI_HALF, calibrate
+    from monitor.training import _split_episodes
+
+    names = [e.source for e in train_eps]
+    tr, va = _split_episodes(sorted(names), 0.1, seed)
+    by = {e.source: e for e in train_eps}
+
+    def resid(ep) -> np.ndarray:
+        z = np.asarray(ep.latents[encoder].z_top, np.float32)
+        ok = ep.valid[1:] & ep.valid[:-1]
+        d = (z[1:] - z[:-1])[ok]
+        return LOG_2PI_HALF + 0.5 * (d * d).mean(axis=1)
+
+    r_tr = np.concatenate([resid(by[n]) for n in tr])
+    r_va = np.concatenate([resid(by[n]) for n in (va or tr)])
+    return calibrate(r_tr, r_va, percentile=percentile)
+
+
+# --------------------------------------------------------------------------- methods
+
+
+@dataclass
+class PatchRecipe:
+    """How a scoring process rebuilds one PATCH-family row."""
+
+    key: str
+    checkpoint: str
+    changes: dict
+    calibration: dict[str, tuple[float, float]] | None = None
+    rho_on: float | None = None
+    """The alarm threshold on ρ_t of a row without latch (set from D_train; None: PATCH's)."""
+
+    def build(self, *, freeze: bool = True):
+        from monitor.patch import PatchMonitor
+
+        mon = PatchMonitor.from_checkpoint(Path(self.checkpoint), **self.changes)
+        if self.calibration:
+            for arm, (eta, s) in self.calibration.items():
+                mon.set_calibration(arm, eta, s)
+        if self.rho_on is not None:
+            latch = replace(
+                mon.config.latch,
+                rho_on=float(self.rho_on),
+                rho_off=min(mon.config.latch.rho_off, 0.5 * float(self.rho_on)),
+            )
+            mon = mon.with_config(latch=latch)
+        if freeze:
+            mon.freeze()
+        return PatchRows(self.key, mon)
+
+
+class PatchRows:
+    """A PATCH-family row on the benchmark: causal ``step_features`` over an episode."""
+
+    def __init__(self, key: str, mon) -> None:
+        self.key, self.mon = key, mon
+        self.name, self.clean_calib = METHODS[key]
+
+    def operating_point(self) -> dict:
+        return {
+            "config": self.mon.config.to_dict(),
+            "calibration": {a: asdict(c) for a, c in self.mon.calibration.items()},
+        }
+
+    def run(self, ep) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        mon = self.mon
+        mon.reset()
+        n = ep.n_ticks
+        y = np.zeros((n, 2), bool)
+        s = np.zeros((n, 2))
+        enc = [mon.config.encoder]
+        for k in range(n):
+            sig = mon.step_features(ep.tick(k, enc))
+            for i, arm in enumerate(ARMS):
+                y[k, i], s[k, i] = sig[arm].y, sig[arm].rho
+        return {arm: (y[:, i], s[:, i]) for i, arm in enumerate(ARMS)}
+
+
+_SCORER: dict[str, Any] = {}
+
+
+def _scorer_init(store_args: tuple, recipes: list, baselines: bytes, freeze: bool = True) -> None:
+    import pickle
+
+    import torch
+
+    torch.set_num_threads(1)
+    from monitor.features import FeatureStore
+    from patchmon.cell import CellConfig
+
+    cache_dir, cell_dict, encoders, stride = store_args
+    _SCORER["store"] = FeatureStore(
+        cache_dir, CellConfig.from_dict(cell_dict), encoders, stride=stride
+    )
+    methods = {r.key: r.build(freeze=freeze) for r in recipes}
+    if baselines:
+        methods.update(pickle.loads(baselines))
+    _SCORER["methods"] = methods
+
+
+def _score_job(path: str) -> tuple[str, dict, dict, dict]:
+    ep = _SCORER["store"].load(Path(path))
+    out, ops = {}, {}
+    for key, m in _SCORER["methods"].items():
+        out[key] = m.run(ep)
+        ops[key] = m.operating_point()
+    truth = {arm: ep.truth(arm) for arm in ARMS}
+    return path, out, truth, ops
+
+
+RHO_PERCENTILE = 99.5
+"""Percentile of D_train ρ_t that sets an unlatched ablation row's alarm threshold."""
+
+
+def _rho_job(path: str) -> dict[str, np.ndarray]:
+    ep = _SCORER["store"].load(Path(path))
+    out = {}
+    for k, m in _SCORER["methods"].items():
+        res = m.run(ep)
+        out[k] = np.concatenate([s[ep.valid] for _, s in res.values()])
+    return out
+
+
+def _train_rhos(recipes, train, *, workers: int, progress: Progress | None) -> dict:
+    """ρ_t of each unlatched row over every valid D_train tick (both arms), rows unfrozen."""
+    store_args = _STORE_ARGS["current"]
+    paths = [e.source for e in train]
+    out: dict[str, list] = {r.key: [] for r in recipes}
+    if progress:
+        progress("fit ablation thresholds", 0, len(paths))
+
+    def add(res):
+        for k, v in res.items():
+            out[k].append(v[np.isfinite(v)])
+
+    if workers > 1 and len(paths) > 1:
+        with ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=spawn_context(),
+            initializer=_scorer_init,
+            initargs=(store_args, recipes, b"", False),
+        ) as pool:
+            for k, f in enumerate(as_completed([pool.submit(_rho_job, p) for p in paths]), 1):
+                add(f.result())
+                if progress:
+                    progress("fit ablation thresholds", k, len(paths))
+    else:
+        _scorer_init(store_args, recipes, b"", False)
+        for k, p in enumerate(paths, 1):
+            add(_rho_job(p))
+            if progress:
+                progress("fit ablation thresholds", k, len(paths))
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+_STORE_ARGS: dict[str, tuple] = {}
+
+
+# --------------------------------------------------------------------------- the run
 
 
 def run_offline(
     data_dir: Path,
     out_dir: Path,
-    monitors: dict[str, object],
+    cfg: OfflineConfig | None = None,
     *,
-    split: str = "eval",
-    seeds: tuple[int, ...] = SEEDS,
-    n_per_subset: int = 50,
-    clean_calib: dict[str, bool] | None = None,
-    progress: Callable[[str, int, int], None] | None = None,
+    progress: Progress | None = None,
 ) -> dict:
+    """The whole benchmark; returns a summary (tables, timings, candidates, flags)."""
+    import pickle
+
+    from drivers.sim.dataset import episodes, load_manifest
+    from monitor.baselines import BASELINES, RNDConfig
+    from monitor.features import BENCH_ENCODERS, FeatureStore
+    from patchmon.cell import CellConfig
+
+    cfg = cfg or OfflineConfig()
+    unknown = set(cfg.methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
     t0 = time.perf_counter()
-    out_dir = Path(out_dir)
+    timings: dict[str, float] = {}
+    data_dir, out_dir = Path(data_dir), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    truth, scored, meta = score_split(data_dir, split, monitors, progress=progress)
+    manifest = load_manifest(data_dir)
+    cell = CellConfig.from_dict(manifest["cell"])
+    split_eps = {s: episodes(manifest, s) for s in ("train", "clean", *cfg.splits)}
+    for s in ("train", *cfg.splits):
+        if not split_eps[s]:
+            raise ValueError(f"{data_dir} has no episode in split {s!r}")
+    needs_clean = any(METHODS[m][1] for m in cfg.methods)
+    if needs_clean and not split_eps["clean"]:
+        raise ValueError(f"{data_dir} has no D_clean episode; the clean-calibrated rows need one")
+    cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else data_dir / ".bench_cache"
+    store = FeatureStore(cache_dir, cell, BENCH_ENCODERS, stride=2)
+    _STORE_ARGS["current"] = (str(cache_dir), cell.to_dict(), BENCH_ENCODERS, 2)
+
+    # 1. features of every episode any method reads
+    paths = {s: [data_dir / e["path"] for e in v] for s, v in split_eps.items()}
+    every = [p for s in paths for p in paths[s]]
+    store.ensure(every, workers=cfg.workers, progress=progress)
+    timings["features"] = time.perf_counter() - t0
+
+    # 2. fit on D_train (+ D_clean operating points)
+    t1 = time.perf_counter()
+    patch_keys = [m for m in cfg.methods if m in PATCH_ROWS]
+    model_encs = sorted({PATCH_ROWS[m][0] for m in patch_keys if PATCH_ROWS[m][2] == "model"})
+    if any(PATCH_ROWS[m][2] == "persist" for m in patch_keys):
+        model_encs = sorted(set(model_encs) | {"effnet"})  # the persistence rows reuse its shell
+    ckpts = fit_patch_models(data_dir, out_dir, manifest, cfg, cache_dir, model_encs, progress)
+    timings["fit_patch"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    train = [store.load(p) for p in paths["train"]]
+    clean = [store.load(p) for p in paths["clean"]]
+    fitted: dict[str, Any] = {}
+    recipes = []
+    persist = None
+    for key in patch_keys:
+        enc, changes, cal = PATCH_ROWS[key]
+        calib = None
+        if cal == "persist":
+            persist = persist or persistence_calibration(train)
+            calib = {a: persist for a in ARMS}
+        recipes.append(PatchRecipe(key, str(ckpts[enc]), changes, calib))
+    # rows without the latch alarm on ρ_t ≥ their own D_train operating point: the
+    # RHO_PERCENTILE of their ρ_t over every D_train tick (ρ_on = 0.2 was set for the latch)
+    unlatched = [r for r in recipes if r.changes.get("use_latch") is False]
+    if unlatched:
+        t2 = time.perf_counter()
+        rhos = _train_rhos(unlatched, train, workers=cfg.workers, progress=progress)
+        for r in unlatched:
+            r.rho_on = max(float(np.percentile(rhos[r.key], RHO_PERCENTILE)), 1e-3)
+        timings["fit_rho_on"] = time.perf_counter() - t2
+    baselines = {}
+    for key in cfg.methods:
+        if key in BASELINES:
+            m = BASELINES[key]()
+            if cfg.baseline_epochs is not None and isinstance(getattr(m, "cfg", None), RNDConfig):
+                m.cfg = replace(m.cfg, epochs=cfg.baseline_epochs)
+            if progress:
+                progress(f"fit {m.name}", 0, 1)
+            fitted[key] = m.fit(train, clean)
+            if progress:
+                progress(f"fit {m.name}", 1, 1)
+            baselines[key] = m
+    del train, clean
+    timings["fit_baselines"] = time.perf_counter() - t1
+
+    # 3. freeze, snapshot the operating points
+    methods_main = {r.key: r.build() for r in recipes}
+    for m in baselines.values():
+        m.freeze()
+    methods_main.update(baselines)
+    guards = {k: FrozenThresholds.capture(m.operating_point()) for k, m in methods_main.items()}
+    for k, r in zip(patch_keys, recipes, strict=True):
+        fitted[k] = {"checkpoint": r.checkpoint, **methods_main[k].operating_point()}
+        if r.rho_on is not None:
+            fitted[k]["rho_on_from_train"] = r.rho_on
+    blob = pickle.dumps(baselines)
+    store_args = _STORE_ARGS["current"]
+
+    # 4. score each split
+    results: dict[str, Any] = {}
+    trace_pick = None
+    for split in cfg.splits:
+        t1 = time.perf_counter()
+        eps = split_eps[split]
+        by_path = {str(data_dir / e["path"]): e for e in eps}
+        truth, ys, scores = {}, {k: {} for k in methods_main}, {k: {} for k in methods_main}
+        meta = {
+            e["episode_id"]: {
+                "scenario": e["config"]["scenario"],
+                "target_arm": e["config"]["target_arm"],
+            }
+            for e in eps
+        }
+        if progress:
+            progress(f"score {split}", 0, len(eps))
+
+        def collect(path, out, tr, ops, _by=by_path, _truth=truth, _ys=ys, _sc=scores):
+            eid = _by[path]["episode_id"]
+            _truth[eid] = tr
+            for key, per_arm in out.items():
+                guards[key].check(ops[key])  # the operating point scored with is the frozen one
+                for arm, (y, s) in per_arm.items():
+                    _ys[key][(eid, arm)] = np.asarray(y, bool)
+                    _sc[key][(eid, arm)] = np.asarray(s, float)
+
+        if cfg.workers > 1 and len(eps) > 1:
+            with ProcessPoolExecutor(
+                max_workers=cfg.workers,
+                mp_context=spawn_context(),
+                initializer=_scorer_init,
+                initargs=(store_args, recipes, blob),
+            ) as pool:
+                futs = [pool.submit(_score_job, p) for p in by_path]
+                for k, f in enumerate(as_completed(futs), start=1):
+                    collect(*f.result())
+                    if progress:
+                        progress(f"score {split}", k, len(eps))
+        else:
+            _scorer_init(store_args, recipes, blob)
+            for k, p in enumerate(by_path, start=1):
+                collect(*_score_job(p))
+                if progress:
+                    progress(f"score {split}", k, len(eps))
+        for key, m in methods_main.items():
+            guards[key].check(m.operating_point())
+        timings[f"score_{split}"] = time.perf_counter() - t1
+        results[split] = _tables(split, truth, meta, ys, scores, cfg, out_dir)
+        if split == "eval" and trace_pick is None:
+            trace_pick = pick_trace_episode(truth, meta)
+    if cfg.trace and trace_pick is not None and "patch" in patch_keys:
+        t1 = time.perf_counter()
+        eid, arm = trace_pick
+        ep = next(e for e in split_eps["eval"] if e["episode_id"] == eid)
+        results["trace"] = {
+            "episode_id": eid,
+            "arm": arm,
+            "figure": str(draw_trace(data_dir / ep["path"], ckpts["effnet"], arm, out_dir)),
+        }
+        timings["trace"] = time.perf_counter() - t1
+    timings["total"] = time.perf_counter() - t0
+    summary = {
+        "config": cfg.to_dict(),
+        "data": str(data_dir),
+        "dataset": {k: manifest.get(k) for k in ("created", "seed", "sizes")},
+        "timings_s": timings,
+        "fitted": fitted,
+        "splits": {
+            s: {k: v for k, v in r.items() if k != "table"}
+            for s, r in results.items()
+            if s != "trace"
+        },
+        "trace": results.get("trace"),
+        "features_computed": store.computed,
+    }
+    (out_dir / "run.json").write_text(json.dumps(summary, indent=1, default=_json))
+    summary["tables"] = {s: r["table"] for s, r in results.items() if s != "trace"}
+    return summary
+
+
+def _json(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    return str(o)
+
+
+def _table_name(split: str) -> str:
+    return "table1" if split == "eval" else f"table1_{split}"
+
+
+def _tables(split, truth, meta, ys, scores, cfg: OfflineConfig, out_dir: Path) -> dict:
     cands = candidate_windows(truth, meta)
-    rows, report_all = [], {}
-    for name in monitors:
-        per_seed = []
-        with (out_dir / f"windows_{split}_{_slug(name)}.csv").open("w", newline="") as fh:
-            w = csv.writer(fh)
+    wdir = out_dir / "windows"
+    wdir.mkdir(parents=True, exist_ok=True)
+    per_seed: dict[str, list] = {k: [] for k in ys}
+    reports = {}
+    files = {k: (wdir / f"{split}_{k}.csv").open("w", newline="") for k in ys}
+    try:
+        writers = {k: csv.writer(fh) for k, fh in files.items()}
+        for w in writers.values():
             w.writerow(
                 [
                     "seed",
@@ -118,17 +573,20 @@ def run_offline(
                     "start_tick",
                     "n_ticks",
                     "trigger",
-                    "max_rho",
+                    "max_score",
                 ]
             )
-            for seed in seeds:
-                wins, report = sample_balanced(cands, n_per_subset, seed)
-                report_all[seed] = report
-                pred = decisions(wins, scored["y"][name])
-                per_seed.append(class_rates(pred, [x.cls for x in wins]))
+        for seed in cfg.seeds:
+            wins, report = sample_balanced(cands, cfg.n_per_subset, seed)
+            reports[seed] = report
+            cls = [x.cls for x in wins]
+            for k in ys:
+                pred = decisions(wins, ys[k])
+                per_seed[k].append(class_rates(pred, cls))
                 for x, p in zip(wins, pred, strict=True):
-                    rho = scored["rho"][name][(x.episode_id, x.arm)][x.start_tick : x.stop_tick]
-                    w.writerow(
+                    sc = scores[k][(x.episode_id, x.arm)][x.start_tick : x.stop_tick]
+                    mx = float(np.nanmax(sc)) if np.isfinite(sc).any() else math.nan
+                    writers[k].writerow(
                         [
                             seed,
                             x.episode_id,
@@ -138,27 +596,89 @@ def run_offline(
                             x.start_tick,
                             x.n_ticks,
                             int(p),
-                            f"{np.nanmax(rho):.4f}",
+                            f"{mx:.5g}",
                         ]
                     )
-        rows.append((name, bool((clean_calib or {}).get(name, False)), summarize(per_seed)))
-    table = format_table(rows)
-    (out_dir / f"table_{split}.md").write_text(table)
-    write_csv(rows, out_dir / f"table_{split}.csv")
-    candidates = {f"{t}/{c}": len(v) for (t, c), v in cands.items()}
-    flagged = {
-        f"{t}/{c}": r
-        for (t, c), r in report_all.get(seeds[0], {}).items()
-        if r["with_replacement"] or r["empty"]
-    }
+    finally:
+        for fh in files.values():
+            fh.close()
+    summaries = {k: summarize(v) for k, v in per_seed.items()}
+
+    def rows(keys):
+        return [(METHODS[k][0], METHODS[k][1], summaries[k]) for k in keys if k in summaries]
+
+    main = rows(MAIN_BLOCK)
+    abl = rows(ABLATION_BLOCK)
+    table = format_table(main)
+    if len(abl) > 1:
+        table += "\n**Component ablations**\n\n" + format_table(abl)
+    name = _table_name(split)
+    (out_dir / f"{name}.md").write_text(table)
+    write_csv(rows([k for k in METHODS if k in summaries]), out_dir / f"{name}.csv")
+    first = reports[cfg.seeds[0]]
     return {
         "table": table,
-        "candidates": candidates,
-        "flagged": flagged,
-        "n_episodes": len(meta),
-        "wall_seconds": time.perf_counter() - t0,
+        "n_episodes": len(truth),
+        "candidates": {f"{t}/{c}": len(v) for (t, c), v in cands.items()},
+        "flagged": {
+            f"{t}/{c}": r for (t, c), r in first.items() if r["with_replacement"] or r["empty"]
+        },
+        "summary": {METHODS[k][0]: v for k, v in summaries.items()},
     }
 
 
-def _slug(name: str) -> str:
-    return "".join(c if c.isalnum() else "_" for c in name).strip("_").lower()
+def pick_trace_episode(truth: dict, meta: dict) -> tuple[str, str] | None:
+    """The C4 rollout (and its target arm) whose disturbance spends longest present but outside
+    the corridor before it first enters it: a C2 → C4 evidence trace."""
+    best, best_n = None, -1
+    for eid, m in sorted(meta.items()):
+        if m["scenario"] != "C4":
+            continue
+        arm = m["target_arm"]
+        ticks = truth[eid][arm]
+        hits = [k for k, t in enumerate(ticks) if t.hit]
+        if not hits:
+            continue
+        n_out = sum(1 for t in ticks[: hits[0]] if t.event_present and not t.in_corridor)
+        if n_out > best_n:
+            best, best_n = (eid, arm), n_out
+    return best
+
+
+def draw_trace(recording: Path, ckpt: Path, arm: str, out_dir: Path) -> Path:
+    """Replay the full PATCH monitor over one recording (frames, X, corridor, trigger)."""
+    from monitor.patch import PatchMonitor
+    from monitor.replay import evidence_trace, replay
+
+    mon = PatchMonitor.from_checkpoint(ckpt)
+    stride = mon.config.stride
+    res = replay(
+        recording,
+        mon,
+        out_dir / "evidence_trace_C2_C4.csv",
+        snapshot_every=12 * stride,
+        snapshot_arm=arm,
+        stride=stride,
+    )
+    return evidence_trace(
+        res,
+        out_dir / "evidence_trace_C2_C4.png",
+        arm=arm,
+        n_cols=8,
+        title=f"{recording.name} — PATCH evidence trace ({arm} arm): outside → inside the corridor",
+    )
+
+
+__all__ = [
+    "ABLATION_BLOCK",
+    "MAIN_BLOCK",
+    "METHODS",
+    "OfflineConfig",
+    "PATCH_ROWS",
+    "PatchRecipe",
+    "PatchRows",
+    "fit_patch_models",
+    "persistence_calibration",
+    "pick_trace_episode",
+    "run_offline",
+]

@@ -1,4 +1,6 @@
-"""The offline benchmark pipeline end to end on two tiny real episodes (plumbing, not figures)."""
+"""The offline benchmark end to end on a tiny real dataset (plumbing, not figures): every
+Table 1 row is fitted, frozen, scored on the same windows, written out; a second run reuses the
+cached features and fitted models; an operating point that moves while scoring is caught."""
 
 from __future__ import annotations
 
@@ -6,52 +8,115 @@ import csv
 import json
 from dataclasses import asdict
 
-import torch
+import numpy as np
+import pytest
 
 from drivers.sim.cell import EpisodeConfig
 from drivers.sim.dataset import record_episode
-from monitor.bench.offline import run_offline
-from monitor.dynamics import DynamicsConfig, LatentDynamics
-from monitor.encoders import make_encoder
-from monitor.patch import Calibration, PatchConfig, PatchMonitor
-from patchmon.contracts import ARMS
+from monitor.baselines import PCAKMeans
+from monitor.bench.metrics import ThresholdsChanged
+from monitor.bench.offline import METHODS, OfflineConfig, persistence_calibration, run_offline
+from monitor.dynamics import DynamicsConfig
+from patchmon.cell import load_cell
 
 
-def test_offline_benchmark_writes_tables_and_window_scores(cell, tmp_path):
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench")
     entries = []
-    for cfg in (
-        EpisodeConfig(scenario="C1", seed=41, seconds=2.5),
-        EpisodeConfig(scenario="C2", seed=42, seconds=2.5),
+    for split, scenario, seed in (
+        ("train", "C1", 11),
+        ("train", "C1", 12),
+        ("clean", "C1", 21),
+        ("eval", "C1", 41),
+        ("eval", "C2", 42),
     ):
-        rel = f"eval/{cfg.scenario}_{cfg.seed}.mcap"
-        record_episode(cfg, tmp_path / rel)
+        cfg = EpisodeConfig(scenario=scenario, seed=seed, seconds=2.5)
+        rel = f"{split}/{scenario}_{seed}.mcap"
+        record_episode(cfg, root / rel)
         entries.append(
             {
                 "path": rel,
-                "split": "eval",
-                "episode_id": f"eval/{cfg.scenario}",
+                "split": split,
+                "episode_id": f"{split}/{scenario}_{seed}",
                 "config": asdict(cfg),
             }
         )
-    (tmp_path / "manifest.json").write_text(json.dumps({"version": 1, "episodes": entries}))
-    torch.manual_seed(0)
-    models = {arm: LatentDynamics(DynamicsConfig.light(hidden=32, n_res=1)) for arm in ARMS}
-    mon = PatchMonitor(
-        cell,
-        PatchConfig(),
-        make_encoder("effnet"),
-        models,
-        {a: Calibration(2.0, 0.5) for a in ARMS},
+    manifest = {
+        "version": 1,
+        "created": "test",
+        "seed": 0,
+        "cell": load_cell().to_dict(),
+        "episodes": entries,
+    }
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    return root
+
+
+def _cfg(**kw) -> OfflineConfig:
+    base = dict(
+        splits=("eval",),
+        seeds=(0, 1),
+        n_per_subset=3,
+        epochs=1,
+        dynamics=DynamicsConfig.light(hidden=16, n_res=1),
+        workers=1,
+        baseline_epochs=1,
+        trace=False,
     )
-    out = tmp_path / "bench"
-    res = run_offline(tmp_path, out, {"PATCH tiny": mon}, seeds=(0, 1), n_per_subset=3)
-    assert mon.frozen  # operating points frozen before scoring
-    table = (out / "table_eval.md").read_text()
-    assert "| PATCH tiny | No |" in table and "FPR" in table
-    # 2.5 s at 15 Hz = 37 ticks: C1 and C2 windows exist for both tasks, C3/C4 subsets are empty
-    assert res["candidates"]["towel/C1"] > 0 and res["candidates"]["cup_rack/C1"] > 0
-    assert res["candidates"]["towel/C4"] == 0 and "towel/C4" in res["flagged"]
-    rows = list(csv.DictReader((out / "windows_eval_patch_tiny.csv").open()))
-    assert {r["seed"] for r in rows} == {"0", "1"}
-    assert {r["class"] for r in rows} <= {"C1", "C2"}
-    assert all(r["trigger"] in ("0", "1") for r in rows)
+    base.update(kw)
+    return OfflineConfig(**base)
+
+
+def test_offline_benchmark_all_rows(dataset, tmp_path):
+    out = tmp_path / "out"
+    res = run_offline(dataset, out, _cfg())
+    table = (out / "table1.md").read_text()
+    for name, clean in METHODS.values():
+        assert f"| {name} | {'Yes' if clean else 'No'} |" in table
+    assert "Component ablations" in table
+    rows = list(csv.DictReader((out / "table1.csv").open()))
+    assert {r["method"] for r in rows} == {n for n, _ in METHODS.values()}
+    # 2.5 s at 15 Hz = 38 ticks: C1 windows for both tasks; C3/C4 subsets are empty
+    cands = res["splits"]["eval"]["candidates"]
+    assert cands["towel/C1"] > 0 and cands["cup_rack/C1"] > 0
+    assert cands["towel/C4"] == 0 and "towel/C4" in res["splits"]["eval"]["flagged"]
+    # the same windows for every method within a seed, with the source episode id
+    seen = None
+    for key in METHODS:
+        w = list(csv.DictReader((out / "windows" / f"eval_{key}.csv").open()))
+        assert {r["seed"] for r in w} == {"0", "1"}
+        assert all(r["trigger"] in ("0", "1") and r["episode_id"].startswith("eval/") for r in w)
+        ids = [(r["seed"], r["episode_id"], r["arm"], r["start_tick"]) for r in w]
+        assert seen is None or ids == seen
+        seen = ids
+    run = json.loads((out / "run.json").read_text())
+    assert run["fitted"]["pca-kmeans"]["threshold"] > 0
+    assert set(run["fitted"]["patch"]["calibration"]) == {"left", "right"}
+    assert run["features_computed"] == 5
+    # a second run: nothing re-encoded, models reused
+    res2 = run_offline(dataset, out, _cfg())
+    assert res2["features_computed"] == 0
+    assert res2["tables"]["eval"] == res["tables"]["eval"]
+
+
+def test_operating_point_moving_during_scoring_is_caught(dataset, tmp_path, monkeypatch):
+    original = PCAKMeans.run
+
+    def drifting(self, ep):
+        self.threshold = self.threshold * 1.5  # "re-tuning" while scoring
+        return original(self, ep)
+
+    monkeypatch.setattr(PCAKMeans, "run", drifting)
+    with pytest.raises(ThresholdsChanged):
+        run_offline(dataset, tmp_path / "o", _cfg(methods=("pca-kmeans",)))
+
+
+def test_persistence_calibration_is_from_train_residuals(dataset, cell):
+    from monitor.features import FeatureStore
+
+    store = FeatureStore(dataset / ".bench_cache", cell, stride=2)
+    eps = [store.get(dataset / "train" / f"C1_{s}.mcap") for s in (11, 12)]
+    eta, s_eta = persistence_calibration(eps)
+    assert np.isfinite(eta) and s_eta > 0
+    assert eta > 0.5 * np.log(2 * np.pi)  # the residual floor of a σ = 1 Gaussian

@@ -1,0 +1,582 @@
+"""Per-tick monitor features, computed once per recording and shared by every monitor.
+
+Everything a monitor of the offline benchmark reads is a function of the recorded frame alone,
+not of any monitor's state: the frozen encoders' latents of the top and wrist views, each
+arm's projected execution corridor P_t (eq. 5) and self-motion support S_t, the robot state,
+the executed action, the active chunk and the endpoints of the policy's sampled chunks (for
+FIPER's action-chunk entropy). :class:`FeatureExtractor` computes them for one frame (the
+live path: a baseline's ``step(frame)``); :class:`FeatureStore` computes them for whole
+recordings at the monitor's stride, in parallel worker processes, and keeps them on disk:
+
+- the latents go into :class:`~monitor.training.LatentCache` entries (one per encoder), so the
+  latent-dynamics training of the same run finds them cached;
+- ``effnet`` and ``effnet-shallow`` come out of **one** backbone pass
+  (:func:`~monitor.encoders.encode_shared`);
+- the rest (S, P, chunks, endpoints, effort, ground truth) is one ``<stem>-<key>.bench/``
+  folder per recording next to them, keyed by the file (path, size, mtime), the cell's
+  geometry and the geometry settings.
+
+A tick whose cameras, joint states or policy are missing or non-finite is stored with
+``valid = False`` (latents zero, maps zero); every monitor holds (fails safe) on such a tick.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from monitor.geometry import PatchGrid, corridor, roi_mask, self_motion_support
+from patchmon.cell import CellConfig
+from patchmon.contracts import ARMS, JOINT_DIM, Frame
+
+log = logging.getLogger(__name__)
+
+FEATURE_FORMAT = 1
+N_ENDS = 5
+"""Chunk endpoints kept per tick and arm: the active chunk's and up to four sampled chunks'."""
+BENCH_ENCODERS: tuple[str, ...] = ("effnet", "effnet-shallow")
+
+
+class FeatureError(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class GeometrySettings:
+    """The corridor / self-motion settings the maps are computed with (PatchConfig's)."""
+
+    corridor_stride: int = 2
+    blend_steps: int = 5
+    self_motion_horizon: int = 15
+
+    @classmethod
+    def of(cls, config: Any) -> GeometrySettings:
+        return cls(config.corridor_stride, config.blend_steps, config.self_motion_horizon)
+
+
+@dataclass
+class TickFeatures:
+    """The features of one monitor tick. ``z_top[enc]`` (C, h, w), ``z_wrist[enc]`` (2, C, h, w);
+    ``S``, ``P`` (2, h, w) per arm in ARMS order; ``q``, ``tau``, ``action`` (2, 7); ``effort``
+    (2,); ``chunk`` (2, H, 7); ``ends`` (2, N_ENDS, 3) TCP endpoints (NaN where absent)."""
+
+    seq: int
+    t: float
+    valid: bool
+    reason: str | None
+    z_top: dict[str, np.ndarray]
+    z_wrist: dict[str, np.ndarray]
+    S: np.ndarray
+    P: np.ndarray
+    q: np.ndarray
+    tau: np.ndarray
+    effort: np.ndarray
+    action: np.ndarray
+    chunk_step: np.ndarray
+    chunk: np.ndarray
+    ends: np.ndarray
+    policy_id: list[str] = field(default_factory=lambda: ["", ""])
+
+
+class FeatureExtractor:
+    """Frame → :class:`TickFeatures` for one cell and a set of encoders (by registry name)."""
+
+    def __init__(
+        self,
+        cell: CellConfig,
+        encoders: dict[str, Any],
+        geometry: GeometrySettings | None = None,
+    ) -> None:
+        self.cell = cell
+        self.encoders = dict(encoders)
+        self.geometry = geometry or GeometrySettings()
+        self.top = cell.top_camera()
+        self.grid = PatchGrid.for_camera(self.top)
+        self.roi = roi_mask(self.top, cell.workspace, self.grid)
+        self.kins = {arm: cell.arms[arm].kinematics() for arm in ARMS}
+        any_enc = next(iter(self.encoders.values()))
+        self.C, self.g = any_enc.channels, any_enc.grid
+
+    def problem(self, frame: Frame) -> str | None:
+        """Why this frame cannot be scored (the first reason), or None."""
+        if frame.top is None:
+            return "camera 'top' returned no frame"
+        for arm in ARMS:
+            st, pol = frame.arms.get(arm), frame.policy.get(arm)
+            if st is None or not st.finite():
+                return f"arm '{arm}' has no finite joint state"
+            if pol is None or not np.all(np.isfinite(pol.chunk)):
+                return f"arm '{arm}' has no finite policy chunk"
+            if frame.wrist.get(arm) is None:
+                return f"camera 'wrist_{arm}' returned no frame"
+        return None
+
+    def extract(self, frame: Frame) -> TickFeatures:
+        return self.extract_many([frame])[0]
+
+    def extract_many(self, frames: Sequence[Frame]) -> list[TickFeatures]:
+        from monitor.encoders import encode_shared
+
+        reasons = [self.problem(f) for f in frames]
+        ok = [f for f, r in zip(frames, reasons, strict=True) if r is None]
+        names = list(self.encoders)
+        z_top: dict[str, np.ndarray] = {}
+        z_wrist: dict[str, np.ndarray] = {}
+        if ok:
+            top = encode_shared([self.encoders[n] for n in names], [f.top for f in ok])
+            wrist = encode_shared(
+                [self.encoders[n] for n in names], [f.wrist[a] for f in ok for a in ARMS]
+            )
+            for n, zt, zw in zip(names, top, wrist, strict=True):
+                z_top[n] = zt
+                z_wrist[n] = zw.reshape(len(ok), len(ARMS), self.C, self.g, self.g)
+        out, k = [], 0
+        for f, reason in zip(frames, reasons, strict=True):
+            if reason is None:
+                out.append(
+                    self._tick(
+                        f, {n: z_top[n][k] for n in names}, {n: z_wrist[n][k] for n in names}
+                    )
+                )
+                k += 1
+            else:
+                out.append(self._invalid(f, reason))
+        return out
+
+    def _tick(self, f: Frame, zt: dict, zw: dict) -> TickFeatures:
+        gs = self.geometry
+        n = len(ARMS)
+        S = np.zeros((n, *self.grid.shape), np.float32)
+        P = np.zeros_like(S)
+        ends = np.full((n, N_ENDS, 3), np.nan, np.float32)
+        H = max(len(f.policy[a].chunk) for a in ARMS)
+        chunk = np.zeros((n, H, JOINT_DIM), np.float32)
+        for i, arm in enumerate(ARMS):
+            st, pol = f.arms[arm], f.policy[arm]
+            kin = self.kins[arm]
+            S[i] = self_motion_support(
+                kin,
+                self.top,
+                st.q,
+                pol.remaining,
+                grid=self.grid,
+                gripper_effort=st.gripper_effort,
+                holding_threshold=self.cell.arms[arm].holding_effort,
+                horizon_steps=gs.self_motion_horizon,
+                blend_steps=gs.blend_steps,
+            )
+            P[i] = corridor(
+                kin,
+                self.top,
+                st.q,
+                pol.remaining,
+                tolerance_m=self.cell.corridor_tolerance,
+                grid=self.grid,
+                roi=self.roi,
+                stride=gs.corridor_stride,
+                blend_steps=gs.blend_steps,
+            )
+            rows = [pol.chunk[-1]]
+            if pol.samples is not None:
+                rows += [s[-1] for s in pol.samples[: N_ENDS - 1]]
+            rows_arr = np.asarray(rows, np.float64)
+            if np.all(np.isfinite(rows_arr)):
+                ends[i, : len(rows)] = kin.tcp_path(rows_arr)
+            chunk[i, : len(pol.chunk)] = pol.chunk
+        return TickFeatures(
+            seq=f.seq,
+            t=f.t,
+            valid=True,
+            reason=None,
+            z_top=zt,
+            z_wrist=zw,
+            S=S,
+            P=P,
+            q=np.stack([f.arms[a].q for a in ARMS]).astype(np.float32),
+            tau=np.stack([f.arms[a].tau for a in ARMS]).astype(np.float32),
+            effort=np.array([f.arms[a].gripper_effort for a in ARMS], np.float32),
+            action=np.stack([f.policy[a].chunk[f.policy[a].chunk_step] for a in ARMS]).astype(
+                np.float32
+            ),
+            chunk_step=np.array([f.policy[a].chunk_step for a in ARMS], np.int32),
+            chunk=chunk,
+            ends=ends,
+            policy_id=[f.policy[a].policy_id for a in ARMS],
+        )
+
+    def _invalid(self, f: Frame, reason: str) -> TickFeatures:
+        n = len(ARMS)
+        nanv = np.full((n, JOINT_DIM), np.nan, np.float32)
+        q, tau, act = nanv.copy(), nanv.copy(), nanv.copy()
+        step = np.full(n, -1, np.int32)
+        pid = ["", ""]
+        for i, arm in enumerate(ARMS):
+            st, pol = f.arms.get(arm), f.policy.get(arm)
+            if st is not None:
+                q[i], tau[i] = st.q, st.tau
+            if pol is not None:
+                act[i], step[i], pid[i] = pol.chunk[pol.chunk_step], pol.chunk_step, pol.policy_id
+        zeros = np.zeros((self.C, self.g, self.g), np.float32)
+        return TickFeatures(
+            seq=f.seq,
+            t=f.t,
+            valid=False,
+            reason=reason,
+            z_top={k: zeros for k in self.encoders},
+            z_wrist={k: np.zeros((n, self.C, self.g, self.g), np.float32) for k in self.encoders},
+            S=np.zeros((n, *self.grid.shape), np.float32),
+            P=np.zeros((n, *self.grid.shape), np.float32),
+            q=q,
+            tau=tau,
+            effort=np.full(n, np.nan, np.float32),
+            action=act,
+            chunk_step=step,
+            chunk=np.zeros((n, 1, JOINT_DIM), np.float32),
+            ends=np.full((n, N_ENDS, 3), np.nan, np.float32),
+            policy_id=pid,
+        )
+
+
+# --------------------------------------------------------------------------- episodes
+
+_EXTRA = ("S", "P", "effort", "chunk", "ends", "gt_class", "gt_present", "gt_in_corridor")
+
+
+@dataclass
+class EpisodeFeatures:
+    """The features of one recording at one stride: T ticks.
+
+    ``latents[enc]`` is the encoder's :class:`~monitor.training.CacheEntry` (z_top, z_wrist,
+    q, tau, action, chunk_step, policy_id, seq, t, valid); ``S``, ``P`` (T, 2, h, w) float16;
+    ``effort`` (T, 2); ``chunk`` (T, 2, H, 7) float16; ``ends`` (T, 2, N_ENDS, 3);
+    ``gt_class`` (T, 2) str ("" = none), ``gt_present``, ``gt_in_corridor`` (T, 2) bool.
+    """
+
+    source: str
+    latents: dict[str, Any]
+    S: npt.NDArray
+    P: npt.NDArray
+    effort: npt.NDArray
+    chunk: npt.NDArray
+    ends: npt.NDArray
+    gt_class: npt.NDArray
+    gt_present: npt.NDArray
+    gt_in_corridor: npt.NDArray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def base(self):
+        return next(iter(self.latents.values()))
+
+    @property
+    def n_ticks(self) -> int:
+        return int(self.base.n_frames)
+
+    @property
+    def valid(self) -> np.ndarray:
+        return np.asarray(self.base.valid, bool)
+
+    def tick(self, k: int, encoders: Sequence[str] | None = None) -> TickFeatures:
+        b = self.base
+        names = list(encoders) if encoders is not None else list(self.latents)
+        return TickFeatures(
+            seq=int(b.seq[k]),
+            t=float(b.t[k]),
+            valid=bool(b.valid[k]),
+            reason=None if b.valid[k] else "recorded tick incomplete (camera, state or chunk)",
+            z_top={n: np.asarray(self.latents[n].z_top[k], np.float32) for n in names},
+            z_wrist={n: np.asarray(self.latents[n].z_wrist[k], np.float32) for n in names},
+            S=np.asarray(self.S[k], np.float32),
+            P=np.asarray(self.P[k], np.float32),
+            q=np.asarray(b.q[k]),
+            tau=np.asarray(b.tau[k]),
+            effort=np.asarray(self.effort[k]),
+            action=np.asarray(b.action[k]),
+            chunk_step=np.asarray(b.chunk_step[k]),
+            chunk=np.asarray(self.chunk[k], np.float32),
+            ends=np.asarray(self.ends[k]),
+            policy_id=[str(x) for x in b.policy_id[k]],
+        )
+
+    def truth(self, arm: str) -> list:
+        from monitor.bench.windows import TickTruth
+
+        i = ARMS.index(arm)
+        return [
+            TickTruth(str(c) or None, bool(p), bool(ic))
+            for c, p, ic in zip(
+                self.gt_class[:, i], self.gt_present[:, i], self.gt_in_corridor[:, i], strict=True
+            )
+        ]
+
+
+class FeatureStore:
+    """Features of recordings, computed once (in parallel) and cached under ``cache_dir``."""
+
+    def __init__(
+        self,
+        cache_dir: Path | str,
+        cell: CellConfig,
+        encoders: Sequence[str] = BENCH_ENCODERS,
+        *,
+        stride: int = 2,
+        geometry: GeometrySettings | None = None,
+    ) -> None:
+        from monitor.encoders import make_encoder
+        from monitor.training import LatentCache
+
+        self.dir = Path(cache_dir)
+        self.cell = cell
+        self.stride = int(stride)
+        self.geometry = geometry or GeometrySettings()
+        self.encoder_names = tuple(encoders)
+        self.encoders = {n: make_encoder(n) for n in self.encoder_names}
+        self.caches = {
+            n: LatentCache(self.dir, e, stride=self.stride, progress=False)
+            for n, e in self.encoders.items()
+        }
+        self._extractor: FeatureExtractor | None = None
+        self.computed = 0
+
+    @property
+    def extractor(self) -> FeatureExtractor:
+        if self._extractor is None:
+            self._extractor = FeatureExtractor(self.cell, self.encoders, self.geometry)
+        return self._extractor
+
+    def _extra_dir(self, path: Path) -> Path:
+        p = Path(path).resolve()
+        st = p.stat()
+        geo = json.dumps(
+            {
+                "cell": self.cell.to_dict(),
+                "geometry": self.geometry.__dict__,
+                "stride": self.stride,
+                "format": FEATURE_FORMAT,
+            },
+            sort_keys=True,
+            default=str,
+        )
+        key = hashlib.sha256(f"{p}|{st.st_size}|{st.st_mtime_ns}|{geo}".encode()).hexdigest()
+        return self.dir / f"{p.stem}-{key[:20]}.bench"
+
+    def cached(self, path: Path) -> bool:
+        return (self._extra_dir(path) / "meta.json").is_file() and all(
+            (c.entry_dir(path) / "meta.json").is_file() for c in self.caches.values()
+        )
+
+    def get(self, path: Path | str) -> EpisodeFeatures:
+        path = Path(path)
+        if not self.cached(path):
+            self.compute(path)
+        return self.load(path)
+
+    def load(self, path: Path | str) -> EpisodeFeatures:
+        path = Path(path)
+        latents = {n: c.get(path) for n, c in self.caches.items()}  # cached: no encoding
+        d = self._extra_dir(path)
+        meta = json.loads((d / "meta.json").read_text())
+        arrays = {
+            k: np.load(d / f"{k}.npy", mmap_mode="r" if k in ("S", "P", "chunk") else None)
+            for k in _EXTRA
+        }
+        ep = EpisodeFeatures(source=str(path), latents=latents, meta=meta, **arrays)
+        if any(len(e.seq) != ep.n_ticks for e in latents.values()) or len(ep.S) != ep.n_ticks:
+            raise FeatureError(f"cached features of {path} disagree in length; delete {self.dir}")
+        return ep
+
+    def compute(self, path: Path, progress: Callable[[int, int], None] | None = None) -> None:
+        """Read the recording once, extract every stride-th frame, write the cache entries."""
+        from patchmon.recording import RecordingReader
+
+        reader = RecordingReader(path)
+        ticks, truths = [], []
+        batch: list[Frame] = []
+        batch_truth: list = []
+
+        def flush() -> None:
+            ticks.extend(self.extractor.extract_many(batch))
+            truths.extend(batch_truth)
+            batch.clear()
+            batch_truth.clear()
+
+        total = -(-reader.n_frames // self.stride)
+        for rf in reader.frames(every=self.stride):
+            batch.append(rf.frame)
+            batch_truth.append(rf.truth)
+            if len(batch) >= 2:
+                flush()
+                if progress:
+                    progress(len(ticks), total)
+        flush()
+        if not ticks:
+            raise FeatureError(f"{path} holds no readable frame")
+        if reader.error is not None:
+            log.warning("%s; using the %d ticks read before the damage", reader.error, len(ticks))
+        self._save(path, ticks, truths, reader)
+        self.computed += 1
+
+    def _save(self, path: Path, ticks: list[TickFeatures], truths: list, reader) -> None:
+        from monitor.training import CACHE_FORMAT
+
+        n = len(ticks)
+        common = {
+            "q": np.stack([t.q for t in ticks]),
+            "tau": np.stack([t.tau for t in ticks]),
+            "action": np.stack([t.action for t in ticks]),
+            "chunk_step": np.stack([t.chunk_step for t in ticks]),
+            "policy_id": np.array([t.policy_id for t in ticks], dtype=np.str_).reshape(n, 2),
+            "seq": np.array([t.seq for t in ticks], np.int64),
+            "t": np.array([t.t for t in ticks], np.float64),
+            "valid": np.array([t.valid for t in ticks], bool),
+        }
+        for name, cache in self.caches.items():
+            arrays = {
+                "z_top": np.stack([t.z_top[name] for t in ticks]).astype(np.float16),
+                "z_wrist": np.stack([t.z_wrist[name] for t in ticks]).astype(np.float16),
+                **common,
+            }
+            meta = {
+                "format": CACHE_FORMAT,
+                "source": str(Path(path).resolve()),
+                "encoder": cache.spec.to_dict(),
+                "stride": self.stride,
+                "n_frames": n,
+                "arms": list(ARMS),
+                "episode": reader.meta,
+                "damaged": str(reader.error) if reader.error else None,
+            }
+            cache._save(cache.entry_dir(path), arrays, meta)
+        H = max(t.chunk.shape[1] for t in ticks)
+        chunk = np.zeros((n, len(ARMS), H, JOINT_DIM), np.float16)
+        for k, t in enumerate(ticks):
+            chunk[k, :, : t.chunk.shape[1]] = t.chunk
+        gt_class = np.full((n, len(ARMS)), "", dtype="<U4")
+        gt_present = np.zeros((n, len(ARMS)), bool)
+        gt_in = np.zeros((n, len(ARMS)), bool)
+        for k, tr in enumerate(truths):
+            if tr is None:
+                continue
+            for i, arm in enumerate(ARMS):
+                at = tr.arms[arm]
+                gt_class[k, i] = at.event_class or ""
+                gt_present[k, i] = bool(at.event_present)
+                gt_in[k, i] = bool(at.in_corridor)
+        extra = {
+            "S": np.stack([t.S for t in ticks]).astype(np.float16),
+            "P": np.stack([t.P for t in ticks]).astype(np.float16),
+            "effort": np.stack([t.effort for t in ticks]).astype(np.float32),
+            "chunk": chunk,
+            "ends": np.stack([t.ends for t in ticks]).astype(np.float32),
+            "gt_class": gt_class,
+            "gt_present": gt_present,
+            "gt_in_corridor": gt_in,
+        }
+        d = self._extra_dir(path)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        tmp = d.with_name(f"{d.name}.part{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        for k, v in extra.items():
+            np.save(tmp / f"{k}.npy", v, allow_pickle=False)
+        meta = {
+            "format": FEATURE_FORMAT,
+            "source": str(Path(path).resolve()),
+            "n_ticks": n,
+            "stride": self.stride,
+            "episode": reader.meta,
+            "damaged": str(reader.error) if reader.error else None,
+            "has_truth": any(t is not None for t in truths),
+        }
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
+        shutil.rmtree(d, ignore_errors=True)
+        os.replace(tmp, d)
+
+    def ensure(
+        self,
+        paths: Sequence[Path],
+        *,
+        workers: int = 2,
+        progress: Callable[[str, int, int], None] | None = None,
+    ) -> int:
+        """Compute the features of every recording not cached yet (``workers`` processes, one
+        torch thread each). Returns how many were computed."""
+        todo = [Path(p) for p in paths if not self.cached(Path(p))]
+        done = 0
+        if progress:
+            progress("features", 0, len(todo))
+        if not todo:
+            return 0
+        if workers <= 1 or len(todo) == 1:
+            import torch
+
+            threads = torch.get_num_threads()
+            for p in todo:
+                self.compute(p)
+                done += 1
+                if progress:
+                    progress("features", done, len(todo))
+            torch.set_num_threads(threads)
+            return done
+        args = (str(self.dir), self.cell.to_dict(), self.encoder_names, self.stride, self.geometry)
+        with ProcessPoolExecutor(
+            max_workers=workers, mp_context=spawn_context(), initializer=_worker_init, initargs=args
+        ) as pool:
+            futs = {pool.submit(_worker_compute, str(p)): p for p in todo}
+            for fut in as_completed(futs):
+                fut.result()  # a worker's failure is this run's failure, with its traceback
+                done += 1
+                if progress:
+                    progress("features", done, len(todo))
+        return done
+
+
+def spawn_context():
+    """Worker processes are *spawned*: a forked child inherits the parent's OpenMP thread pool
+    and can hang in its first multi-threaded torch call."""
+    import multiprocessing
+
+    return multiprocessing.get_context("spawn")
+
+
+_WORKER: FeatureStore | None = None
+
+
+def _worker_init(cache_dir, cell_dict, encoders, stride, geometry) -> None:
+    global _WORKER
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    _WORKER = FeatureStore(
+        cache_dir, CellConfig.from_dict(cell_dict), encoders, stride=stride, geometry=geometry
+    )
+
+
+def _worker_compute(path: str) -> str:
+    assert _WORKER is not None
+    _WORKER.compute(Path(path))
+    return path
+
+
+__all__ = [
+    "BENCH_ENCODERS",
+    "spawn_context",
+    "EpisodeFeatures",
+    "FeatureError",
+    "FeatureExtractor",
+    "FeatureStore",
+    "GeometrySettings",
+    "TickFeatures",
+]

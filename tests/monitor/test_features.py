@@ -1,0 +1,123 @@
+"""Shared per-tick features: one backbone pass for both encoders, the on-disk store (real MCAP
+recording, real encoder, real geometry), and PATCH from features = PATCH from frames."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from drivers.sim.cell import EpisodeConfig
+from drivers.sim.dataset import record_episode
+from monitor.dynamics import DynamicsConfig, LatentDynamics
+from monitor.encoders import encode_shared, make_encoder
+from monitor.features import FeatureExtractor, FeatureStore
+from monitor.geometry import corridor
+from monitor.patch import Calibration, PatchConfig, PatchMonitor
+from patchmon.contracts import ARMS
+from patchmon.recording import RecordingReader
+
+
+@pytest.fixture(scope="module")
+def encoders():
+    return {"effnet": make_encoder("effnet"), "effnet-shallow": make_encoder("effnet-shallow")}
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    path = tmp_path_factory.mktemp("feat") / "c2.mcap"
+    record_episode(EpisodeConfig(scenario="C2", seed=5, seconds=1.6), path)
+    return path
+
+
+def test_shared_pass_equals_separate_encoders(encoders):
+    rng = np.random.default_rng(0)
+    imgs = rng.integers(0, 255, (3, 120, 160, 3), dtype=np.uint8)
+    shared = encode_shared(list(encoders.values()), imgs)
+    for enc, z in zip(encoders.values(), shared, strict=True):
+        np.testing.assert_allclose(z, enc.encode(imgs), atol=1e-5)
+    # the two cuts are different features
+    assert not np.allclose(shared[0], shared[1], atol=0.1)
+
+
+def test_store_round_trip_and_latent_cache_hits(cell, recording, encoders, tmp_path):
+    store = FeatureStore(tmp_path / "cache", cell, list(encoders), stride=2)
+    assert not store.cached(recording)
+    ep = store.get(recording)
+    assert store.cached(recording) and store.computed == 1
+    n_frames = RecordingReader(recording).n_frames
+    assert ep.n_ticks == -(-n_frames // 2)
+    assert ep.valid.all()
+    # tick 3 = recorded frame 6: latents and corridor match a direct computation
+    rf = list(RecordingReader(recording).frames())[6]
+    f = rf.frame
+    z = encoders["effnet"].encode([f.top])[0]
+    np.testing.assert_allclose(np.asarray(ep.latents["effnet"].z_top[3], np.float32), z, atol=2e-2)
+    ext = FeatureExtractor(cell, encoders)
+    P = corridor(
+        ext.kins["left"],
+        ext.top,
+        f.arms["left"].q,
+        f.policy["left"].remaining,
+        tolerance_m=cell.corridor_tolerance,
+        grid=ext.grid,
+        roi=ext.roi,
+        stride=2,
+        blend_steps=5,
+    )
+    np.testing.assert_allclose(np.asarray(ep.P[3, 0], np.float32), P, atol=1e-3)
+    assert np.isfinite(ep.ends[3]).all()  # the chunk and its four samples have endpoints
+    truth = ep.truth("left")
+    assert all(t.event_class == "C2" for t in truth)
+    # a second store on the same folder loads without encoding anything
+    again = FeatureStore(tmp_path / "cache", cell, list(encoders), stride=2)
+    ep2 = again.get(recording)
+    assert again.computed == 0
+    assert all(c.frames_encoded == 0 for c in again.caches.values())
+    np.testing.assert_array_equal(ep2.S, ep.S)
+
+
+def test_patch_from_features_matches_patch_from_frames(cell, recording, encoders, tmp_path):
+    torch.manual_seed(0)
+    models = {a: LatentDynamics(DynamicsConfig.light(hidden=32, n_res=1)) for a in ARMS}
+    cal = {a: Calibration(1.0, 0.3) for a in ARMS}
+    mon = PatchMonitor(cell, PatchConfig(), encoders["effnet"], models, cal)
+    live = []
+    for k, rf in enumerate(RecordingReader(recording).frames()):
+        if k % 2 == 0:
+            s = mon.step(rf.frame)
+            live.append([(s[a].y, s[a].rho) for a in ARMS])
+    ep = FeatureStore(tmp_path / "c", cell, list(encoders), stride=2).get(recording)
+    mon.reset()
+    from_feat = []
+    for k in range(ep.n_ticks):
+        s = mon.step_features(ep.tick(k, ["effnet"]))
+        assert not s["left"].failsafe
+        from_feat.append([(s[a].y, s[a].rho) for a in ARMS])
+    live_rho = np.array([[r for _, r in t] for t in live])
+    feat_rho = np.array([[r for _, r in t] for t in from_feat])
+    # the stored latents are float16 (as the training cache): equal up to that rounding
+    np.testing.assert_allclose(feat_rho, live_rho, atol=0.02)
+    assert feat_rho.max() > 0  # the comparison is not between two all-zero traces
+
+
+def test_invalid_tick_holds(cell, recording, encoders):
+    mon = PatchMonitor(
+        cell,
+        PatchConfig(),
+        encoders["effnet"],
+        {a: LatentDynamics(DynamicsConfig.light(hidden=32, n_res=1)) for a in ARMS},
+        {a: Calibration(1.0, 0.3) for a in ARMS},
+    )
+    f = next(iter(RecordingReader(recording).frames())).frame
+    ext = FeatureExtractor(cell, encoders)
+    tf = ext.extract(replace(f, top=None))
+    assert not tf.valid and "top" in tf.reason
+    sig = mon.step_features(tf)
+    assert all(sig[a].y and sig[a].failsafe for a in ARMS)
+    ok = ext.extract(f)
+    assert ok.valid
+    sig = mon.step_features(ok)
+    assert not any(sig[a].failsafe for a in ARMS)
