@@ -435,7 +435,7 @@ def bench_offline(
         str, typer.Option(help="Comma-separated method keys (default: all Table 1 rows).")
     ] = "",
     n_per_subset: Annotated[int, typer.Option(help="Windows per (task, class) subset.")] = 50,
-    epochs: Annotated[int, typer.Option(help="Latent-dynamics training epochs.")] = 3,
+    epochs: Annotated[int, typer.Option(help="Latent-dynamics training epochs.")] = 2,
     workers: Annotated[
         int, typer.Option(help="Worker processes (features, fitting, scoring).")
     ] = 2,

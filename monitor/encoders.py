@@ -351,9 +351,11 @@ class _FusedMBConv(nn.Module):
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         x = inputs
+        # in place: the activations are fresh convolution outputs (and out-of-place ReLU6 on
+        # channels-last tensors cost as much as the convolutions)
         if self.expand is not None:
-            x = F.relu6(self.expand(x))
-        x = F.relu6(self.depthwise(x))
+            x = F.relu6(self.expand(x), inplace=True)
+        x = F.relu6(self.depthwise(x), inplace=True)
         x = self.project(x)
         return x + inputs if self.skip else x
 
@@ -407,7 +409,7 @@ class EfficientNetLite0Encoder(DenseEncoder):
         # inference form: every BatchNorm folded into its convolution, symmetric "same"
         # padding folded into the convolution (same function; BatchNorm and padding were half
         # of the CPU time)
-        self.stem = nn.Sequential(_fuse_conv_bn(net._conv_stem, net._bn0), nn.ReLU6())
+        self.stem = nn.Sequential(_fuse_conv_bn(net._conv_stem, net._bn0), nn.ReLU6(inplace=True))
         self.blocks = nn.ModuleList(_FusedMBConv(b) for b in list(net._blocks)[:n_blocks])
         self.module = nn.ModuleDict({"stem": self.stem, "blocks": self.blocks}).eval()
         self.module.requires_grad_(False)

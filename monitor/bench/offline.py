@@ -86,7 +86,7 @@ class OfflineConfig:
     seeds: tuple[int, ...] = SEEDS
     n_per_subset: int = 50
     workers: int = 2
-    epochs: int = 3
+    epochs: int = 2
     dynamics: DynamicsConfig = field(
         default_factory=lambda: DynamicsConfig.light(log_sigma_min=-2.5)
     )
@@ -458,57 +458,40 @@ def run_offline(
     blob = pickle.dumps(baselines)
     store_args = _STORE_ARGS["current"]
 
-    # 4. score each split
+    # 4. score each split, in one pool of scoring processes (each builds the methods once)
+    pool = None
+    if cfg.workers > 1 and sum(len(split_eps[x]) for x in cfg.splits) > 1:
+        pool = ProcessPoolExecutor(
+            max_workers=cfg.workers,
+            mp_context=spawn_context(),
+            initializer=_scorer_init,
+            initargs=(store_args, recipes, blob),
+        )
+    else:
+        _scorer_init(store_args, recipes, blob)
     results: dict[str, Any] = {}
     trace_pick = None
-    for split in cfg.splits:
-        t1 = time.perf_counter()
-        eps = split_eps[split]
-        by_path = {str(data_dir / e["path"]): e for e in eps}
-        truth, ys, scores = {}, {k: {} for k in methods_main}, {k: {} for k in methods_main}
-        meta = {
-            e["episode_id"]: {
-                "scenario": e["config"]["scenario"],
-                "target_arm": e["config"]["target_arm"],
+    try:
+        for split in cfg.splits:
+            t1 = time.perf_counter()
+            eps = split_eps[split]
+            truth, ys, scores = _score_split(split, eps, data_dir, guards, pool, progress)
+            for key, m in methods_main.items():
+                guards[key].check(m.operating_point())
+            timings[f"score_{split}"] = time.perf_counter() - t1
+            meta = {
+                e["episode_id"]: {
+                    "scenario": e["config"]["scenario"],
+                    "target_arm": e["config"]["target_arm"],
+                }
+                for e in eps
             }
-            for e in eps
-        }
-        if progress:
-            progress(f"score {split}", 0, len(eps))
-
-        def collect(path, out, tr, ops, _by=by_path, _truth=truth, _ys=ys, _sc=scores):
-            eid = _by[path]["episode_id"]
-            _truth[eid] = tr
-            for key, per_arm in out.items():
-                guards[key].check(ops[key])  # the operating point scored with is the frozen one
-                for arm, (y, s) in per_arm.items():
-                    _ys[key][(eid, arm)] = np.asarray(y, bool)
-                    _sc[key][(eid, arm)] = np.asarray(s, float)
-
-        if cfg.workers > 1 and len(eps) > 1:
-            with ProcessPoolExecutor(
-                max_workers=cfg.workers,
-                mp_context=spawn_context(),
-                initializer=_scorer_init,
-                initargs=(store_args, recipes, blob),
-            ) as pool:
-                futs = [pool.submit(_score_job, p) for p in by_path]
-                for k, f in enumerate(as_completed(futs), start=1):
-                    collect(*f.result())
-                    if progress:
-                        progress(f"score {split}", k, len(eps))
-        else:
-            _scorer_init(store_args, recipes, blob)
-            for k, p in enumerate(by_path, start=1):
-                collect(*_score_job(p))
-                if progress:
-                    progress(f"score {split}", k, len(eps))
-        for key, m in methods_main.items():
-            guards[key].check(m.operating_point())
-        timings[f"score_{split}"] = time.perf_counter() - t1
-        results[split] = _tables(split, truth, meta, ys, scores, cfg, out_dir)
-        if split == "eval" and trace_pick is None:
-            trace_pick = pick_trace_episode(truth, meta)
+            results[split] = _tables(split, truth, meta, ys, scores, cfg, out_dir)
+            if split == "eval" and trace_pick is None:
+                trace_pick = pick_trace_episode(truth, meta)
+    finally:
+        if pool is not None:
+            pool.shutdown()
     if cfg.trace and trace_pick is not None and "patch" in patch_keys:
         t1 = time.perf_counter()
         eid, arm = trace_pick
@@ -537,6 +520,38 @@ def run_offline(
     (out_dir / "run.json").write_text(json.dumps(summary, indent=1, default=_json))
     summary["tables"] = {s: r["table"] for s, r in results.items() if s != "trace"}
     return summary
+
+
+def _score_split(split, eps, data_dir, guards, pool, progress):
+    """Every method over every episode of one split: (truth, y, scores) by episode and arm.
+    Each scoring process returns the operating point it scored with; it must be the frozen
+    one (``ThresholdsChanged`` otherwise)."""
+    by_path = {str(Path(data_dir) / e["path"]): e for e in eps}
+    truth: dict = {}
+    ys: dict = {k: {} for k in guards}
+    scores: dict = {k: {} for k in guards}
+    if progress:
+        progress(f"score {split}", 0, len(eps))
+
+    def collect(path, out, tr, ops):
+        eid = by_path[path]["episode_id"]
+        truth[eid] = tr
+        for key, per_arm in out.items():
+            guards[key].check(ops[key])
+            for arm, (y, s) in per_arm.items():
+                ys[key][(eid, arm)] = np.asarray(y, bool)
+                scores[key][(eid, arm)] = np.asarray(s, float)
+
+    if pool is not None:
+        futs = [pool.submit(_score_job, p) for p in by_path]
+        done = (f.result() for f in as_completed(futs))
+    else:
+        done = (_score_job(p) for p in by_path)
+    for k, res in enumerate(done, start=1):
+        collect(*res)
+        if progress:
+            progress(f"score {split}", k, len(eps))
+    return truth, ys, scores
 
 
 def _json(o):

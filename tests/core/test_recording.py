@@ -241,6 +241,19 @@ def test_png_round_trip_is_exact(png_recording: Written, cell: CellConfig) -> No
     assert reader.error is None
 
 
+def test_every_kth_frame_is_the_same_as_reading_all(png_recording: Written) -> None:
+    """``frames(every=3)``: frames 0, 3, 6, ... exactly as a full read gives them (the policy
+    chunks stored as changes since earlier frames still resolve); ``every < 1`` is refused."""
+    reader = RecordingReader(png_recording.path)
+    got = list(reader.frames(strict=True, every=3))
+    assert [r.frame.seq for r in got] == list(range(0, N_FRAMES, 3))
+    for r in got:
+        i = r.frame.seq
+        _assert_same(r, png_recording.frames[i], png_recording.truths[i], png_recording.extras[i])
+    with pytest.raises(ValueError, match="every"):
+        list(reader.frames(every=0))
+
+
 def test_samples_are_stored_only_when_they_change(png_recording: Written) -> None:
     with open(png_recording.path, "rb") as f:
         stored = [

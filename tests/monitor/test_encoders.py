@@ -101,17 +101,37 @@ def test_per_patch_channel_normalisation(effnet, images):
     assert torch.allclose(y.std(1, unbiased=False), torch.ones(3, 4, 4), atol=1e-4)
 
 
-def test_pretrained_weights_are_loaded_not_init(effnet):
+def test_pretrained_weights_are_loaded_not_init(effnet, images):
+    """The fused inference form (BatchNorm folded into the convolutions) computes what the
+    library network computes with the released weights — and not what a fresh one does."""
+    from efficientnet_lite_pytorch import EfficientNet
+
+    from monitor.encoders import effnet_weights_path, preprocess
+
     spec = effnet.spec()
     assert spec.weights_id.startswith("sha256:57934424")  # the released lite0 file
-    bn = effnet.stem[1]
-    # a freshly built network has running_mean 0 / running_var 1 everywhere
-    assert bn.running_var.std() > 1.0 and bn.running_mean.abs().max() > 0.1
-    deep_bn = effnet.blocks[10]._bn2
-    assert deep_bn.running_mean.abs().mean() > 0.1
-    stem_w = effnet.stem[0].weight
-    assert stem_w.std() > 0.5  # init std ≈ 0.1 (kaiming-uniform on 27 inputs)
     assert not any(p.requires_grad for p in effnet.module.parameters())
+    x = preprocess(images["top"][:1])
+
+    def reference(net):
+        net.eval()
+        with torch.inference_mode():
+            r = net._swish(net._bn0(net._conv_stem(x)))
+            for block in net._blocks[:11]:
+                r = block(r)
+        return r
+
+    released = EfficientNet.from_name("efficientnet-lite0", image_size=256)
+    released.load_state_dict(
+        torch.load(effnet_weights_path(), map_location="cpu", weights_only=True)
+    )
+    torch.manual_seed(0)
+    fresh = EfficientNet.from_name("efficientnet-lite0", image_size=256)
+    with torch.inference_mode():
+        ours = effnet._features(x)
+    want = reference(released)
+    assert torch.allclose(ours, want, atol=1e-3 * float(want.abs().max()))
+    assert not torch.allclose(ours, reference(fresh), atol=0.1)
 
 
 def test_different_images_give_different_latents(effnet, images):
