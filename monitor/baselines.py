@@ -64,6 +64,8 @@ class EpisodeMonitor(ABC):
     name: str = ""
     clean_calib: bool = False
     encoder: str = "effnet"
+    context_ticks: int = 1
+    """How many past ticks (this one included) a tick's score depends on."""
 
     def __init__(self) -> None:
         self._frozen = False
@@ -360,6 +362,7 @@ class FIPERStyle(EpisodeMonitor):
     def __init__(self, window: int = 15, cfg: RNDConfig | None = None, ace_cell_m: float = 0.02):
         super().__init__()
         self.window = int(window)
+        self.context_ticks = self.window
         self.cfg = cfg or RNDConfig(epochs=20)
         self.ace_cell_m = ace_cell_m
         self.rnd: RND | None = None
@@ -408,6 +411,104 @@ class FIPERStyle(EpisodeMonitor):
         return np.nan_to_num(scores, nan=np.inf) > 1.0
 
 
+# --------------------------------------------------------------------------- live
+
+
+def episode_from_ticks(ticks: Sequence[Any], encoders: Sequence[str]):
+    """Stack per-tick :class:`~monitor.features.TickFeatures` into an
+    :class:`~monitor.features.EpisodeFeatures` (what :meth:`EpisodeMonitor.run` reads)."""
+    from monitor.features import EpisodeFeatures, stack_common
+    from monitor.training import CacheEntry
+
+    n = len(ticks)
+    common = stack_common(ticks)
+    latents = {
+        e: CacheEntry(
+            source="live",
+            z_top=np.stack([t.z_top[e] for t in ticks]),
+            z_wrist=np.stack([t.z_wrist[e] for t in ticks]),
+            **common,
+        )
+        for e in encoders
+    }
+    H = max(t.chunk.shape[1] for t in ticks)
+    chunk = np.zeros((n, 2, H, ticks[0].chunk.shape[2]), np.float32)
+    for k, t in enumerate(ticks):
+        chunk[k, :, : t.chunk.shape[1]] = t.chunk
+    return EpisodeFeatures(
+        source="live",
+        latents=latents,
+        S=np.stack([t.S for t in ticks]),
+        P=np.stack([t.P for t in ticks]),
+        effort=np.stack([t.effort for t in ticks]),
+        chunk=chunk,
+        ends=np.stack([t.ends for t in ticks]),
+        gt_class=np.full((n, 2), "", dtype="<U4"),
+        gt_present=np.zeros((n, 2), bool),
+        gt_in_corridor=np.zeros((n, 2), bool),
+    )
+
+
+class StreamingMonitor:
+    """A fitted, frozen baseline behind the live monitor interface: ``reset()`` and
+    ``step(frame) -> {arm: InterventionSignal}``. Each frame goes through the
+    :class:`~monitor.features.FeatureExtractor`; the last ``context_ticks`` ticks are scored
+    with the same code as the offline benchmark, so a live tick gets the decision the benchmark
+    gives it. A frame that cannot be scored holds (fail-safe, with the reason)."""
+
+    def __init__(self, monitor: EpisodeMonitor, extractor) -> None:
+        from collections import deque
+
+        if not monitor.frozen:
+            raise BaselineError(f"{monitor.name}: freeze the fitted monitor before running it live")
+        self.monitor = monitor
+        self.extractor = extractor
+        self.name = monitor.name
+        self._buf: deque = deque(maxlen=max(1, int(monitor.context_ticks)))
+
+    def reset(self) -> None:
+        self._buf.clear()
+
+    def step(self, frame) -> dict:
+        from patchmon.contracts import InterventionSignal
+
+        try:
+            tf = self.extractor.extract(frame)
+            self._buf.append(tf)
+            res = self.monitor.run(episode_from_ticks(list(self._buf), [self.monitor.encoder]))
+            reason = "" if tf.valid else f"{tf.reason}; holding"
+            out = {}
+            for i, arm in enumerate(ARMS):
+                y, sc = res[arm]
+                out[arm] = InterventionSignal(
+                    arm=arm,
+                    y=bool(y[-1]),
+                    rho=float(sc[-1]),
+                    policy_id=tf.policy_id[i],
+                    q=tf.q[i],
+                    tau=tf.tau[i],
+                    failsafe=not tf.valid,
+                    reason=reason,
+                    score=float(sc[-1]),
+                )
+            return out
+        except Exception as exc:  # a monitor that cannot decide holds, never crashes the loop
+            log.exception("%s failed on frame %s", self.name, getattr(frame, "seq", "?"))
+            return {
+                arm: InterventionSignal(
+                    arm=arm,
+                    y=True,
+                    rho=float("nan"),
+                    policy_id="",
+                    q=np.full(7, np.nan),
+                    tau=np.full(7, np.nan),
+                    failsafe=True,
+                    reason=f"{self.name} error: {exc}",
+                )
+                for arm in ARMS
+            }
+
+
 BASELINES = {"pca-kmeans": PCAKMeans, "rnd-a": RNDA, "fiper": FIPERStyle}
 
 __all__ = [
@@ -419,9 +520,11 @@ __all__ = [
     "RND",
     "RNDA",
     "RNDConfig",
+    "StreamingMonitor",
     "ace",
     "action_input",
     "clean_threshold",
+    "episode_from_ticks",
     "obs_embedding",
     "window_sum",
 ]

@@ -321,6 +321,22 @@ class EpisodeFeatures:
         ]
 
 
+def stack_common(ticks: Sequence[TickFeatures]) -> dict[str, np.ndarray]:
+    """The per-tick arrays every encoder's cache entry shares: q, tau, action, chunk_step,
+    policy_id, seq, t, valid (stacked over ``ticks``)."""
+    n = len(ticks)
+    return {
+        "q": np.stack([t.q for t in ticks]),
+        "tau": np.stack([t.tau for t in ticks]),
+        "action": np.stack([t.action for t in ticks]),
+        "chunk_step": np.stack([t.chunk_step for t in ticks]),
+        "policy_id": np.array([t.policy_id for t in ticks], dtype=np.str_).reshape(n, 2),
+        "seq": np.array([t.seq for t in ticks], np.int64),
+        "t": np.array([t.t for t in ticks], np.float64),
+        "valid": np.array([t.valid for t in ticks], bool),
+    }
+
+
 class FeatureStore:
     """Features of recordings, computed once (in parallel) and cached under ``cache_dir``."""
 
@@ -431,16 +447,7 @@ class FeatureStore:
         from monitor.training import CACHE_FORMAT
 
         n = len(ticks)
-        common = {
-            "q": np.stack([t.q for t in ticks]),
-            "tau": np.stack([t.tau for t in ticks]),
-            "action": np.stack([t.action for t in ticks]),
-            "chunk_step": np.stack([t.chunk_step for t in ticks]),
-            "policy_id": np.array([t.policy_id for t in ticks], dtype=np.str_).reshape(n, 2),
-            "seq": np.array([t.seq for t in ticks], np.int64),
-            "t": np.array([t.t for t in ticks], np.float64),
-            "valid": np.array([t.valid for t in ticks], bool),
-        }
+        common = stack_common(ticks)
         for name, cache in self.caches.items():
             arrays = {
                 "z_top": np.stack([t.z_top[name] for t in ticks]).astype(np.float16),
@@ -573,6 +580,7 @@ def _worker_compute(path: str) -> str:
 __all__ = [
     "BENCH_ENCODERS",
     "spawn_context",
+    "stack_common",
     "EpisodeFeatures",
     "FeatureError",
     "FeatureExtractor",
