@@ -38,6 +38,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from monitor.patch import FrozenError
 from patchmon.contracts import ARMS
 
 log = logging.getLogger(__name__)
@@ -47,10 +48,6 @@ CLEAN_QUANTILE = 0.95
 
 
 class BaselineError(RuntimeError):
-    pass
-
-
-class FrozenError(RuntimeError):
     pass
 
 

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from monitor.geometry import PatchGrid, corridor, roi_mask, self_motion_support
+from monitor.geometry import CellGeometry
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS, JOINT_DIM, Frame
 
@@ -101,10 +101,9 @@ class FeatureExtractor:
         self.cell = cell
         self.encoders = dict(encoders)
         self.geometry = geometry or GeometrySettings()
-        self.top = cell.top_camera()
-        self.grid = PatchGrid.for_camera(self.top)
-        self.roi = roi_mask(self.top, cell.workspace, self.grid)
-        self.kins = {arm: cell.arms[arm].kinematics() for arm in ARMS}
+        self.geo = CellGeometry(cell)
+        self.top, self.grid = self.geo.top, self.geo.grid
+        self.roi, self.kins = self.geo.roi, self.geo.kins
         any_enc = next(iter(self.encoders.values()))
         self.C, self.g = any_enc.channels, any_enc.grid
 
@@ -165,27 +164,11 @@ class FeatureExtractor:
         for i, arm in enumerate(ARMS):
             st, pol = f.arms[arm], f.policy[arm]
             kin = self.kins[arm]
-            S[i] = self_motion_support(
-                kin,
-                self.top,
-                st.q,
-                pol.remaining,
-                grid=self.grid,
-                gripper_effort=st.gripper_effort,
-                holding_threshold=self.cell.arms[arm].holding_effort,
-                horizon_steps=gs.self_motion_horizon,
-                blend_steps=gs.blend_steps,
+            S[i] = self.geo.self_motion(
+                arm, st, pol, horizon_steps=gs.self_motion_horizon, blend_steps=gs.blend_steps
             )
-            P[i] = corridor(
-                kin,
-                self.top,
-                st.q,
-                pol.remaining,
-                tolerance_m=self.cell.corridor_tolerance,
-                grid=self.grid,
-                roi=self.roi,
-                stride=gs.corridor_stride,
-                blend_steps=gs.blend_steps,
+            P[i] = self.geo.corridor(
+                arm, st, pol, stride=gs.corridor_stride, blend_steps=gs.blend_steps
             )
             rows = [pol.chunk[-1]]
             if pol.samples is not None:
@@ -526,15 +509,11 @@ class FeatureStore:
         if not todo:
             return 0
         if workers <= 1 or len(todo) == 1:
-            import torch
-
-            threads = torch.get_num_threads()
             for p in todo:
                 self.compute(p)
                 done += 1
                 if progress:
                     progress("features", done, len(todo))
-            torch.set_num_threads(threads)
             return done
         args = (str(self.dir), self.cell.to_dict(), self.encoder_names, self.stride, self.geometry)
         with ProcessPoolExecutor(

@@ -496,7 +496,51 @@ def combined_self_motion(S_left: npt.ArrayLike, S_right: npt.ArrayLike) -> Map32
     return np.maximum(S_left, S_right).astype(np.float32)
 
 
+class CellGeometry:
+    """One cell's top-view geometry: the camera, its patch grid, the workspace ROI and both
+    arms' kinematics; and each arm's corridor P_t (eq. 5) and self-motion support S_t from its
+    joint state and active chunk. Shared by the monitor and the feature extractor."""
+
+    def __init__(self, cell) -> None:
+        from patchmon.contracts import ARMS
+
+        self.cell = cell
+        self.top = cell.top_camera()
+        self.grid = PatchGrid.for_camera(self.top)
+        self.roi = roi_mask(self.top, cell.workspace, self.grid)
+        self.kins = {arm: cell.arms[arm].kinematics() for arm in ARMS}
+
+    def self_motion(
+        self, arm: str, state, ctx, *, horizon_steps: int = 15, blend_steps: int = 5
+    ) -> Map32:
+        return self_motion_support(
+            self.kins[arm],
+            self.top,
+            state.q,
+            ctx.remaining,
+            grid=self.grid,
+            gripper_effort=state.gripper_effort,
+            holding_threshold=self.cell.arms[arm].holding_effort,
+            horizon_steps=horizon_steps,
+            blend_steps=blend_steps,
+        )
+
+    def corridor(self, arm: str, state, ctx, *, stride: int = 2, blend_steps: int = 5) -> Map32:
+        return corridor(
+            self.kins[arm],
+            self.top,
+            state.q,
+            ctx.remaining,
+            tolerance_m=self.cell.corridor_tolerance,
+            grid=self.grid,
+            roi=self.roi,
+            stride=stride,
+            blend_steps=blend_steps,
+        )
+
+
 __all__ = [
+    "CellGeometry",
     "PatchGrid",
     "combined_self_motion",
     "corridor",

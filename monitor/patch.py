@@ -47,13 +47,7 @@ from monitor.equations import (
     innovation,
     psi,
 )
-from monitor.geometry import (
-    PatchGrid,
-    combined_self_motion,
-    corridor,
-    roi_mask,
-    self_motion_support,
-)
+from monitor.geometry import CellGeometry, combined_self_motion
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS, Frame, InterventionSignal
 
@@ -157,10 +151,9 @@ class PatchMonitor:
         for m in models.values():
             m.eval()
         self.calibration = calibration
-        self.top = cell.top_camera()
-        self.grid = PatchGrid.for_camera(self.top)
-        self.roi = roi_mask(self.top, cell.workspace, self.grid)
-        self.kins = {arm: cell.arms[arm].kinematics() for arm in ARMS}
+        self.geometry = CellGeometry(cell)
+        self.top, self.grid = self.geometry.top, self.geometry.grid
+        self.roi, self.kins = self.geometry.roi, self.geometry.kins
         self._states: deque = deque(maxlen=5)
         self._arm: dict[str, _ArmState] = {}
         self._frozen = False
@@ -367,14 +360,10 @@ class PatchMonitor:
         if cfg.use_self_motion:
             for arm in ok_arms:
                 st, pol = frame.arms[arm], frame.policy[arm]
-                S_arm[arm] = self_motion_support(
-                    self.kins[arm],
-                    self.top,
-                    st.q,
-                    pol.remaining,
-                    grid=self.grid,
-                    gripper_effort=st.gripper_effort,
-                    holding_threshold=self.cell.arms[arm].holding_effort,
+                S_arm[arm] = self.geometry.self_motion(
+                    arm,
+                    frame.arms[arm],
+                    frame.policy[arm],
                     horizon_steps=cfg.self_motion_horizon,
                     blend_steps=cfg.blend_steps,
                 )
@@ -391,16 +380,8 @@ class PatchMonitor:
             P = None
             if cfg.use_corridor:
                 t0 = time.perf_counter()
-                P = corridor(
-                    self.kins[arm],
-                    self.top,
-                    st.q,
-                    pol.remaining,
-                    tolerance_m=self.cell.corridor_tolerance,
-                    grid=self.grid,
-                    roi=self.roi,
-                    stride=cfg.corridor_stride,
-                    blend_steps=cfg.blend_steps,
+                P = self.geometry.corridor(
+                    arm, st, pol, stride=cfg.corridor_stride, blend_steps=cfg.blend_steps
                 )
                 self.timings["geometry"] += time.perf_counter() - t0
             out[arm] = self._arm_step(

@@ -144,8 +144,6 @@ def fit_patch_models(
     progress: Progress | None = None,
 ) -> dict[str, Path]:
     """Train (or reuse) one PATCH checkpoint per encoder; two encoders train in parallel."""
-    import torch
-
     from monitor.patch import PatchMonitor
 
     paths = {e: out_dir / "models" / f"patch_{e}.pt" for e in encoders}
@@ -176,13 +174,11 @@ def fit_patch_models(
                 results.append(f.result())
                 if progress:
                     progress("fit PATCH models", k, len(jobs))
-    else:
-        threads = torch.get_num_threads()
+    else:  # fit_patch restores the caller's torch thread count itself
         for k, j in enumerate(jobs, start=1):
             results.append(_fit_patch_job(j))
             if progress:
                 progress("fit PATCH models", k, len(jobs))
-        torch.set_num_threads(threads)
     for enc, out, _summary in results:
         mon = PatchMonitor.from_checkpoint(Path(out))
         extra = dict(mon.extra)
@@ -320,9 +316,10 @@ def _rho_job(path: str) -> dict[str, np.ndarray]:
     return out
 
 
-def _train_rhos(recipes, train, *, workers: int, progress: Progress | None) -> dict:
+def _train_rhos(
+    recipes, train, store_args: tuple, *, workers: int, progress: Progress | None
+) -> dict:
     """ρ_t of each unlatched row over every valid D_train tick (both arms), rows unfrozen."""
-    store_args = _STORE_ARGS["current"]
     paths = [e.source for e in train]
     out: dict[str, list] = {r.key: [] for r in recipes}
     if progress:
@@ -350,9 +347,6 @@ def _train_rhos(recipes, train, *, workers: int, progress: Progress | None) -> d
             if progress:
                 progress("fit ablation thresholds", k, len(paths))
     return {k: np.concatenate(v) for k, v in out.items()}
-
-
-_STORE_ARGS: dict[str, tuple] = {}
 
 
 # --------------------------------------------------------------------------- the run
@@ -392,7 +386,7 @@ def run_offline(
         raise ValueError(f"{data_dir} has no D_clean episode; the clean-calibrated rows need one")
     cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else data_dir / ".bench_cache"
     store = FeatureStore(cache_dir, cell, BENCH_ENCODERS, stride=2)
-    _STORE_ARGS["current"] = (str(cache_dir), cell.to_dict(), BENCH_ENCODERS, 2)
+    store_args = (str(cache_dir), cell.to_dict(), BENCH_ENCODERS, 2)
 
     # 1. features of every episode any method reads
     paths = {s: [data_dir / e["path"] for e in v] for s, v in split_eps.items()}
@@ -426,7 +420,7 @@ def run_offline(
     unlatched = [r for r in recipes if r.changes.get("use_latch") is False]
     if unlatched:
         t2 = time.perf_counter()
-        rhos = _train_rhos(unlatched, train, workers=cfg.workers, progress=progress)
+        rhos = _train_rhos(unlatched, train, store_args, workers=cfg.workers, progress=progress)
         for r in unlatched:
             r.rho_on = max(float(np.percentile(rhos[r.key], RHO_PERCENTILE)), 1e-3)
         timings["fit_rho_on"] = time.perf_counter() - t2
@@ -456,7 +450,6 @@ def run_offline(
         if r.rho_on is not None:
             fitted[k]["rho_on_from_train"] = r.rho_on
     blob = pickle.dumps(baselines)
-    store_args = _STORE_ARGS["current"]
 
     # 4. score each split, in one pool of scoring processes (each builds the methods once)
     pool = None
