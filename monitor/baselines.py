@@ -40,6 +40,7 @@ from torch import nn
 
 from monitor.patch import FrozenError
 from patchmon.contracts import ARMS
+from patchmon.errors import PatchmonError
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +48,7 @@ CLEAN_QUANTILE = 0.95
 """Operating points: this quantile of the per-rollout maxima over D_clean."""
 
 
-class BaselineError(RuntimeError):
+class BaselineError(PatchmonError, RuntimeError):
     pass
 
 

@@ -52,6 +52,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from patchmon.errors import PatchmonError
+
 log = logging.getLogger(__name__)
 
 INPUT_SIZE = 256
@@ -69,7 +71,7 @@ ImageBatch = npt.NDArray[np.uint8] | Sequence[npt.NDArray[np.uint8]]
 Latents = npt.NDArray[np.float32]
 
 
-class EncoderError(ValueError):
+class EncoderError(PatchmonError, ValueError):
     """An encoder could not be built or was fed something it cannot encode."""
 
 

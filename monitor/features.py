@@ -39,6 +39,7 @@ import numpy.typing as npt
 from monitor.geometry import CellGeometry
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS, JOINT_DIM, Frame
+from patchmon.errors import PatchmonError
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +49,7 @@ N_ENDS = 5
 BENCH_ENCODERS: tuple[str, ...] = ("effnet", "effnet-shallow")
 
 
-class FeatureError(RuntimeError):
+class FeatureError(PatchmonError, RuntimeError):
     pass
 
 

@@ -44,8 +44,8 @@ def fit_patch(
     threads: int | None = None,
 ) -> tuple[PatchMonitor, dict]:
     """Train and calibrate PATCH; write the checkpoint ``out``; return (monitor, summary)."""
-    from drivers.sim.dataset import load_manifest
     from monitor.encoders import make_encoder
+    from patchmon.dataset import load_manifest
 
     t0 = time.perf_counter()
     data_dir, out = Path(data_dir), Path(out)

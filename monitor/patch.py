@@ -50,18 +50,15 @@ from monitor.equations import (
 from monitor.geometry import CellGeometry, combined_self_motion
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS, Frame, InterventionSignal
+from patchmon.errors import FrozenError, PatchmonError
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "patchmon.patch/1"
 
 
-class MonitorError(RuntimeError):
+class MonitorError(PatchmonError, RuntimeError):
     pass
-
-
-class FrozenError(RuntimeError):
-    """A threshold was about to change after the monitor was frozen for scoring."""
 
 
 @dataclass(frozen=True)

@@ -40,10 +40,11 @@ import numpy.typing as npt
 import torch
 from tqdm.auto import tqdm
 
-from drivers.sim.dataset import episodes, load_manifest
 from monitor.dynamics import DynamicsConfig, LatentDynamics, innovation
 from monitor.encoders import DenseEncoder, EncoderSpec, make_encoder
 from patchmon.contracts import ARMS, JOINT_DIM
+from patchmon.dataset import episodes, load_manifest
+from patchmon.errors import PatchmonError
 from patchmon.recording import RecordingReader
 
 log = logging.getLogger(__name__)
@@ -53,7 +54,7 @@ CHECKPOINT_FORMAT = "patchmon.dynamics/1"
 _ARRAYS = ("z_top", "z_wrist", "q", "tau", "action", "chunk_step", "policy_id", "seq", "t", "valid")
 
 
-class TrainingError(RuntimeError):
+class TrainingError(PatchmonError, RuntimeError):
     """Training could not start or continue (no data, a checkpoint that does not match...)."""
 
 

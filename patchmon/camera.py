@@ -15,11 +15,13 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from patchmon.errors import PatchmonError
+
 PINHOLE = "pinhole"
 FISHEYE = "fisheye"
 
 
-class CameraError(ValueError):
+class CameraError(PatchmonError, ValueError):
     pass
 
 

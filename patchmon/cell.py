@@ -20,13 +20,14 @@ import numpy.typing as npt
 
 from patchmon.camera import FISHEYE, PINHOLE, Camera, CameraError, Intrinsics, look_rotation
 from patchmon.contracts import ARMS, JOINT_DIM
+from patchmon.errors import PatchmonError
 from patchmon.kinematics import PIPER_URDF, PiperKinematics, make_transform, pose_xyz_rpy
 
 CELLS_DIR = Path(__file__).parent / "cells"
 DEFAULT_CELL = CELLS_DIR / "sim_two_piper.toml"
 
 
-class CellConfigError(ValueError):
+class CellConfigError(PatchmonError, ValueError):
     pass
 
 

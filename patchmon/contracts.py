@@ -31,6 +31,8 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from patchmon.errors import PatchmonError
+
 ArmId = Literal["left", "right"]
 ARMS: tuple[ArmId, ArmId] = ("left", "right")
 JOINT_DIM = 7
@@ -47,7 +49,7 @@ FloatArray = npt.NDArray[np.float64]
 ImageArray = npt.NDArray[np.uint8]
 
 
-class ContractError(ValueError):
+class ContractError(PatchmonError, ValueError):
     """A value does not have the shape or type its contract promises."""
 
 

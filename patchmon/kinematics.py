@@ -21,6 +21,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from patchmon.contracts import ARM_JOINTS, JOINT_DIM
+from patchmon.errors import PatchmonError
 
 PIPER_URDF = Path(__file__).parent / "assets" / "piper.urdf"
 GRIPPER_MAX_OPENING = 0.07
@@ -31,7 +32,7 @@ WRIST_CAM_FRAME = "wrist_cam_mount"
 Mat4 = npt.NDArray[np.float64]
 
 
-class KinematicsError(ValueError):
+class KinematicsError(PatchmonError, ValueError):
     pass
 
 

@@ -18,9 +18,10 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from patchmon.contracts import ArmState, PolicyContext
+from patchmon.errors import PatchmonError
 
 
-class PolicyError(RuntimeError):
+class PolicyError(PatchmonError, RuntimeError):
     pass
 
 

@@ -53,6 +53,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from patchmon.cell import CellConfig, CellConfigError
 from patchmon.contracts import ArmState, ArmTruth, ContractError, Frame, FrameTruth, PolicyContext
+from patchmon.errors import PatchmonError
 
 logger = logging.getLogger(__name__)
 
@@ -151,7 +152,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
-class RecordingError(RuntimeError):
+class RecordingError(PatchmonError, RuntimeError):
     """A recording could not be written or read. The message names the file (and the byte
     offset where the damage was found, when known); ``frames_read`` counts the intact frames
     read before it."""

@@ -21,19 +21,18 @@ import json
 import logging
 import os
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from drivers.sim.cell import EpisodeConfig, EpisodeResult, episode_path_name, run_episode
 from patchmon.cell import load_cell
+from patchmon.dataset import MANIFEST, MANIFEST_VERSION, episodes, load_manifest
 
 log = logging.getLogger(__name__)
 
 SPLIT_SEED_BASE = {"train": 100_000, "clean": 200_000, "eval": 300_000, "unseen": 400_000}
-MANIFEST = "manifest.json"
-MANIFEST_VERSION = 1
 
 
 def record_episode(
@@ -200,18 +199,13 @@ def build_dataset(
     return save()
 
 
-def load_manifest(root: Path) -> dict:
-    p = Path(root) / MANIFEST
-    try:
-        return json.loads(p.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(
-            f"{p} not found: build a dataset first with `patchmon sim dataset --out {root}`"
-        ) from None
-    except ValueError as exc:
-        raise ValueError(f"{p} is not valid JSON ({exc}); rebuild the dataset") from exc
-
-
-def episodes(manifest: dict, split: str | Iterable[str]) -> list[dict]:
-    splits = {split} if isinstance(split, str) else set(split)
-    return [e for e in manifest["episodes"] if e["split"] in splits]
+__all__ = [
+    "DatasetSizes",
+    "MANIFEST",
+    "MANIFEST_VERSION",
+    "build_dataset",
+    "episodes",
+    "load_manifest",
+    "plan_dataset",
+    "record_episode",
+]

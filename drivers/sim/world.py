@@ -25,11 +25,12 @@ from drivers.sim.scene import (
 )
 from patchmon.camera import fisheye_remap_tables
 from patchmon.contracts import ARM_JOINTS, ARMS, JOINT_DIM, ArmState
+from patchmon.errors import DriverError
 
 ARM_JOINT_NAMES = tuple(f"joint{k}" for k in range(1, ARM_JOINTS + 1))
 
 
-class SimError(RuntimeError):
+class SimError(DriverError):
     pass
 
 

@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from patchmon.errors import PatchmonError
+
 METRICS: tuple[str, ...] = ("FPR_C1", "FPR_C2", "FPR_C3", "TNR", "TPR_C4", "BalAcc")
 _HEADERS = {
     "FPR_C1": "FPR_C1 ↓",
@@ -96,7 +98,7 @@ def write_csv(
             w.writerow(row)
 
 
-class ThresholdsChanged(RuntimeError):
+class ThresholdsChanged(PatchmonError, RuntimeError):
     """An operating point changed after it was frozen."""
 
 

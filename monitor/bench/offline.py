@@ -362,10 +362,10 @@ def run_offline(
     """The whole benchmark; returns a summary (tables, timings, candidates, flags)."""
     import pickle
 
-    from drivers.sim.dataset import episodes, load_manifest
     from monitor.baselines import BASELINES, RNDConfig
     from monitor.features import BENCH_ENCODERS, FeatureStore
     from patchmon.cell import CellConfig
+    from patchmon.dataset import episodes, load_manifest
 
     cfg = cfg or OfflineConfig()
     unknown = set(cfg.methods) - set(METHODS)

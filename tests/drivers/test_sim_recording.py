@@ -18,6 +18,7 @@ from drivers.sim.dataset import (
     plan_dataset,
     record_episode,
 )
+from patchmon.errors import DatasetError
 from patchmon.recording import RecordingReader
 
 
@@ -91,7 +92,7 @@ def test_dataset_builder_writes_all_splits_with_a_manifest(tmp_path):
 
 
 def test_missing_manifest_says_how_to_build_one(tmp_path):
-    with pytest.raises(FileNotFoundError, match="patchmon sim dataset"):
+    with pytest.raises(DatasetError, match="patchmon sim dataset"):
         load_manifest(tmp_path)
 
 
