@@ -4,17 +4,28 @@
     patchmon sim record ...               record one simulated episode to MCAP
     patchmon sim dataset --out DIR        build the benchmark dataset (train/clean/eval/unseen)
     patchmon recording info FILE.mcap     what a recording holds (and whether it is intact)
-    patchmon bench sim                    frame-generation speed and scripted-policy success
+    patchmon train / replay               fit PATCH on a dataset / run it over a recording
+    patchmon bench sim|speed|offline      benchmarks
 
-Errors are reported as one clear line (exit code 2), never a bare traceback.
+Errors are reported as one clear line on stderr (``error: ...``, exit code 2), never a bare
+traceback: every :class:`patchmon.errors.PatchmonError`, a usage error, and the stdlib errors
+of a bad input (a missing file, a bad value). Anything else is a bug and keeps its traceback.
+
+Outputs: options are checked before any work starts, and an existing output file is replaced
+only with ``--force``. The folders of ``sim dataset`` and ``bench offline`` are resumable: an
+existing folder of the same kind is continued without ``--force``. ``demo`` replaces its own
+default outputs (``out/demo.*``). Shared defaults (monitor stride, threads, workers, data
+folder) come from :func:`patchmon.settings.get_settings` (``PATCHMON_*`` environment variables).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated
 
@@ -22,11 +33,33 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import typer  # noqa: E402
 from rich.console import Console  # noqa: E402
+from rich.markup import escape  # noqa: E402
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn  # noqa: E402
 from rich.table import Table  # noqa: E402
 
+# typer (>= 0.2x) vendors click: its usage errors are these classes, not the `click` package's
+from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError  # noqa: E402
+
+from patchmon.errors import CheckpointError, ConfigError, PatchmonError  # noqa: E402
+from patchmon.outputs import atomic_output, check_output, check_resumable_dir  # noqa: E402
+from patchmon.settings import DEFAULTS, Settings, get_settings  # noqa: E402
+
 console = Console(stderr=False)
 err = Console(stderr=True)
+
+
+def _settings() -> tuple[Settings, ConfigError | None]:
+    """The settings for the options' defaults; a bad value is reported by :func:`main`."""
+    try:
+        return get_settings(), None
+    except ConfigError as exc:
+        return DEFAULTS, exc
+
+
+SETTINGS, _SETTINGS_ERROR = _settings()
+DATA = SETTINGS.data_dir / "sim"
+"""The simulated dataset's default folder (``<data_dir>/sim``)."""
+DEMO_OUT = Path("out/demo.mcap")
 
 app = typer.Typer(
     add_completion=False,
@@ -40,9 +73,87 @@ app.add_typer(sim_app, name="sim")
 app.add_typer(rec_app, name="recording")
 app.add_typer(bench_app, name="bench")
 
+CliError = ConfigError
+"""Kept for callers of the old name: a bad option is a :class:`~patchmon.errors.ConfigError`."""
 
-class CliError(Exception):
-    pass
+ForceOpt = Annotated[bool, typer.Option("--force", help="Replace an existing output.")]
+ThreadsOpt = Annotated[
+    int, typer.Option(min=1, help="Torch threads (PATCHMON_THREADS; 1 on a busy machine).")
+]
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _choice(option: str, value: str, allowed: Iterable[str]) -> str:
+    allowed = list(allowed)
+    if value not in allowed:
+        raise ConfigError(f"{option} {value!r} is not allowed; choose one of: {', '.join(allowed)}")
+    return value
+
+
+def _seconds(option: str, seconds: float, rate_hz: float = 30.0) -> float:
+    """An episode length that holds at least one frame at ``rate_hz``."""
+    if not (math.isfinite(seconds) and seconds > 0 and round(seconds * rate_hz) >= 1):
+        raise ConfigError(
+            f"{option} {seconds:g} is too short for one frame at {rate_hz:g} Hz; "
+            f"give at least {1 / rate_hz:.3f} s"
+        )
+    return seconds
+
+
+def _image_format(value: str) -> str:
+    from patchmon.recording import IMAGE_FORMATS
+
+    return _choice("--image-format", value, IMAGE_FORMATS)
+
+
+def _existing_file(option: str, path: Path, what: str) -> Path:
+    if not path.exists():
+        raise ConfigError(f"{option} {path} not found; give the path of {what}")
+    if not path.is_file():
+        raise ConfigError(f"{option} {path} is not a file; give the path of {what}")
+    return path
+
+
+def _recording(path: Path):
+    """Open a recording that holds at least one frame (a clear error otherwise)."""
+    from patchmon.recording import RecordingError, RecordingReader
+
+    _existing_file("recording", path, "an .mcap recording")
+    reader = RecordingReader(path)
+    if reader.n_frames == 0:
+        raise RecordingError(path, "holds no frames; record an episode with `patchmon sim record`")
+    return reader
+
+
+def _train_dataset(data: Path, splits: Iterable[str] = ()):
+    """Open a dataset that has D_train episodes (and every one of ``splits``)."""
+    from patchmon.dataset import Dataset
+
+    ds = Dataset.open(data)
+    for split in ("train", *splits):
+        ds.paths(split, require=True)
+    return ds
+
+
+def _check_ckpt(path: Path) -> Path:
+    """A cheap look at a checkpoint before a long job: a file in torch's (zip) format. Its kind
+    is checked by the loader."""
+    import zipfile
+
+    _existing_file("--ckpt", path, "a PATCH checkpoint (.pt from `patchmon train`)")
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(
+            f"{path} is not a torch checkpoint file; give a .pt written by `patchmon train`"
+        )
+    return path
+
+
+def _threads(n: int) -> None:
+    import torch
+
+    torch.set_num_threads(n)
 
 
 def _progress() -> Progress:
@@ -75,7 +186,7 @@ def _episode_config(**kw):
     try:
         return EpisodeConfig(**kw)
     except ValueError as exc:
-        raise CliError(str(exc)) from exc
+        raise ConfigError(str(exc)) from exc
 
 
 def _print_result(result, out: Path | None = None) -> None:
@@ -123,10 +234,17 @@ def sim_record(
         str | None, typer.Option(help="Obstacle variant (hand, towel, box, foam, clutter...).")
     ] = None,
     image_format: Annotated[str, typer.Option(help="jpeg | png (lossless)")] = "jpeg",
+    force: ForceOpt = False,
 ) -> None:
     """Record one simulated episode to an MCAP file."""
     from drivers.sim.dataset import record_episode
+    from patchmon.contracts import ARMS
 
+    _seconds("--seconds", seconds)
+    _image_format(image_format)
+    if target_arm is not None:
+        _choice("--target-arm", target_arm, ARMS)
+    check_output(out, force=force)
     cfg = _episode_config(
         task=task,
         scenario=scenario,
@@ -136,41 +254,65 @@ def sim_record(
         target_arm=target_arm,
         variant=variant,
     )
-    with _progress() as prog:
-        tid = prog.add_task(f"{scenario} {task} seed {seed}", total=int(seconds * 30))
-        result = record_episode(
-            cfg,
-            out,
-            image_format=image_format,
-            progress=lambda k, n: prog.update(tid, completed=k, total=n),
-        )
+    part = out.with_name(out.name + ".part")  # record_episode's temporary
+    try:
+        with _progress() as prog:
+            tid = prog.add_task(f"{scenario} {task} seed {seed}", total=int(seconds * 30))
+            result = record_episode(
+                cfg,
+                out,
+                image_format=image_format,
+                progress=lambda k, n: prog.update(tid, completed=k, total=n),
+            )
+    except BaseException:  # an error or Ctrl-C: no half-written .part left behind
+        part.unlink(missing_ok=True)
+        raise
     _print_result(result, out)
 
 
 @sim_app.command("dataset")
 def sim_dataset(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder.")],
-    train: Annotated[int, typer.Option(help="D_train episodes (clean rollouts).")] = 16,
-    clean: Annotated[int, typer.Option(help="D_clean episodes (baseline calibration).")] = 6,
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Dataset folder (PATCHMON_DATA_DIR/sim).")
+    ] = DATA,
+    train: Annotated[int, typer.Option(min=0, help="D_train episodes (clean rollouts).")] = 16,
+    clean: Annotated[int, typer.Option(min=0, help="D_clean episodes (baseline calibration).")] = 6,
     eval_per_class: Annotated[
-        int, typer.Option(help="Eval episodes per class (and per target arm for C3/C4).")
+        int, typer.Option(min=0, help="Eval episodes per class (and per target arm for C3/C4).")
     ] = 6,
-    rack: Annotated[int, typer.Option(help="Eval rack-knocked-down episodes.")] = 4,
+    rack: Annotated[int, typer.Option(min=0, help="Eval rack-knocked-down episodes.")] = 4,
     unseen_per_class: Annotated[
-        int, typer.Option(help="Unseen-appearance episodes per class/arm.")
+        int, typer.Option(min=0, help="Unseen-appearance episodes per class/arm.")
     ] = 3,
-    unseen_rack: Annotated[int, typer.Option(help="Unseen-appearance rack episodes.")] = 2,
+    unseen_rack: Annotated[int, typer.Option(min=0, help="Unseen-appearance rack episodes.")] = 2,
     seconds: Annotated[float, typer.Option(help="Episode length (sim seconds).")] = 13.0,
     seed: Annotated[int, typer.Option(help="Dataset seed (offsets every episode seed).")] = 0,
-    workers: Annotated[int, typer.Option(help="Parallel episode processes.")] = 2,
+    workers: Annotated[
+        int, typer.Option(min=1, help="Parallel episode processes (PATCHMON_WORKERS).")
+    ] = SETTINGS.workers,
     image_format: Annotated[str, typer.Option(help="jpeg | png")] = "jpeg",
     fresh: Annotated[bool, typer.Option(help="Rebuild episodes already on disk.")] = False,
+    force: Annotated[
+        bool, typer.Option("--force", help="Write into an existing folder that is not a dataset.")
+    ] = False,
 ) -> None:
-    """Build D_train, D_clean, labelled C1–C4/rack evaluation episodes and the unseen split."""
-    from drivers.sim.dataset import DatasetSizes, build_dataset, plan_dataset
+    """Build D_train, D_clean, labelled C1–C4/rack evaluation episodes and the unseen split.
 
+    Resumable: run it again with the same options and it keeps the episodes already on disk
+    and records the rest (--fresh rebuilds them). An existing dataset folder (one with a
+    manifest.json, or only split folders) is continued without --force; any other non-empty
+    folder needs --force.
+    """
+    from drivers.sim.dataset import DatasetSizes, build_dataset, plan_dataset
+    from patchmon.dataset import MANIFEST, SPLITS
+
+    _seconds("--seconds", seconds)
+    _image_format(image_format)
+    check_resumable_dir(out, what="dataset folder", marker=MANIFEST, allowed=SPLITS, force=force)
     sizes = DatasetSizes(train, clean, eval_per_class, rack, unseen_per_class, unseen_rack, seconds)
     total = len(plan_dataset(sizes, seed))
+    if total == 0:
+        raise ConfigError("nothing to build: every episode count is 0")
     with _progress() as prog:
         tid = prog.add_task("episodes", total=total)
 
@@ -211,7 +353,7 @@ def recording_info(path: Annotated[Path, typer.Argument(help="An .mcap recording
     """Summarise a recording: cell, episode, frames, labels; reports damage with its offset."""
     from patchmon.recording import RecordingReader
 
-    reader = RecordingReader(path)
+    reader: RecordingReader = _recording(path)
     n, classes, present = 0, {}, 0
     t_last = 0.0
     for rf in reader.frames():
@@ -243,12 +385,16 @@ def recording_info(path: Annotated[Path, typer.Argument(help="An .mcap recording
 
 @bench_app.command("sim")
 def bench_sim(
-    episodes: Annotated[int, typer.Option(help="Clean episodes for the policy success rate.")] = 30,
+    episodes: Annotated[
+        int, typer.Option(min=1, help="Clean episodes for the policy success rate.")
+    ] = 30,
     seconds: Annotated[float, typer.Option(help="Length of the speed-test episode.")] = 10.0,
     seed: Annotated[int, typer.Option(help="First seed.")] = 0,
 ) -> None:
     """Frame-generation speed (all three cameras) and the scripted policies' clean success."""
     from drivers.sim.bench import frame_speed, machine, policy_success
+
+    _seconds("--seconds", seconds)
 
     console.print(f"machine: {machine()}")
     for record in (False, True):
@@ -283,36 +429,51 @@ DEFAULT_CKPT = _default_ckpt()
 
 @app.command("train")
 def train(
+    out: Annotated[Path, typer.Option("--out", "-o", help="PATCH checkpoint to write.")],
     data: Annotated[
         Path, typer.Option("--data", help="Dataset folder from `patchmon sim dataset`.")
-    ],
-    out: Annotated[Path, typer.Option("--out", "-o", help="PATCH checkpoint to write.")],
+    ] = DATA,
     dynamics: Annotated[
         str, typer.Option(help="light | paper (the appendix architecture).")
     ] = "light",
     encoder: Annotated[str, typer.Option(help="effnet | effnet-shallow | dinov3")] = "effnet",
     encoder_weights: Annotated[Path | None, typer.Option(help="DINOv3 weights folder.")] = None,
-    epochs: Annotated[int, typer.Option()] = 8,
-    batch_size: Annotated[int, typer.Option()] = 32,
-    lr: Annotated[float, typer.Option()] = 1e-3,
-    stride: Annotated[int, typer.Option(help="Monitor every k-th camera frame (2 → 15 Hz).")] = 2,
+    epochs: Annotated[int, typer.Option(min=1)] = 8,
+    batch_size: Annotated[int, typer.Option(min=1)] = 32,
+    lr: Annotated[float, typer.Option(help="Learning rate (> 0).")] = 1e-3,
+    stride: Annotated[
+        int,
+        typer.Option(min=1, help="Monitor every k-th camera frame (PATCHMON_MONITOR_STRIDE)."),
+    ] = SETTINGS.monitor_stride,
     seed: Annotated[int, typer.Option()] = 0,
     resume: Annotated[bool, typer.Option(help="Continue an interrupted run.")] = False,
     max_episodes: Annotated[
-        int | None, typer.Option(help="Use at most N training episodes.")
+        int | None, typer.Option(min=1, help="Use at most N training episodes.")
     ] = None,
     log_sigma_min: Annotated[
         float, typer.Option(help="Floor of log σ (sensor-noise level).")
     ] = -2.5,
-    threads: Annotated[int, typer.Option(help="Torch threads (1 on a busy machine).")] = 2,
+    threads: ThreadsOpt = SETTINGS.threads,
+    force: ForceOpt = False,
 ) -> None:
     """Fit PATCH on D_train (no labels): F_θ per arm, then η (p99.5) and s_η; one checkpoint."""
-    import torch
+    from monitor.encoders import ENCODERS
+    from monitor.fit import DYNAMICS_PRESETS
 
-    from monitor.fit import DYNAMICS_PRESETS, fit_patch
+    if not lr > 0:
+        raise ConfigError(f"--lr {lr:g} must be positive (e.g. 1e-3)")
+    _choice("--dynamics", dynamics, DYNAMICS_PRESETS)
+    _choice("--encoder", encoder, ENCODERS)
+    if encoder == "dinov3" and encoder_weights is None:
+        raise ConfigError("--encoder dinov3 needs --encoder-weights DIR (a local DINOv3 folder)")
+    if encoder_weights is not None and not encoder_weights.is_dir():
+        raise ConfigError(f"--encoder-weights {encoder_weights} is not a folder")
+    _train_dataset(data)
+    check_output(out, force=force)
+    _threads(threads)
+    from monitor.fit import fit_patch
     from monitor.patch import PatchConfig
 
-    torch.set_num_threads(threads)
     dynamics = DYNAMICS_PRESETS[dynamics](log_sigma_min=log_sigma_min)
 
     cfg = PatchConfig(
@@ -330,6 +491,7 @@ def train(
         seed=seed,
         resume=resume,
         max_episodes=max_episodes,
+        threads=threads,
     )
     t = Table(title=f"PATCH checkpoint → {out}")
     for col in ("arm", "windows (train/val)", "val NLL first → last", "η", "s_η"):
@@ -356,9 +518,11 @@ def _load_monitor(ckpt: Path | None):
     from monitor.patch import PatchMonitor
 
     path = ckpt or DEFAULT_CKPT
-    if ckpt is None:
+    if ckpt is not None:
+        _check_ckpt(ckpt)
+    else:
         if not path.exists():
-            raise CliError(
+            raise ConfigError(
                 f"no --ckpt given and the shipped checkpoint {path} is missing; train one with "
                 "`patchmon sim dataset --out data/sim` and "
                 "`patchmon train --data data/sim --out CKPT`"
@@ -377,27 +541,41 @@ def replay_cmd(
     figure: Annotated[
         Path | None, typer.Option(help="Evidence-trace PNG (default: beside --out).")
     ] = None,
-    arm: Annotated[str, typer.Option(help="Arm for the evidence trace.")] = "right",
+    arm: Annotated[str, typer.Option(help="Arm for the evidence trace: left | right.")] = "right",
+    threads: ThreadsOpt = SETTINGS.threads,
+    force: ForceOpt = False,
 ) -> None:
     """Run the PATCH monitor over a recording: a scores CSV (a row per frame and arm) and the
     evidence trace."""
     from monitor.replay import evidence_trace, replay
+    from patchmon.contracts import ARMS
 
+    _choice("--arm", arm, ARMS)
+    fig = figure or out.with_suffix(".png")
+    if fig.absolute() == out.absolute():
+        raise ConfigError(f"--figure and --out are the same file ({out}); give two names")
+    _recording(recording)
+    check_output(out, force=force)
+    check_output(fig, force=force)
+    _threads(threads)
     mon = _load_monitor(ckpt)
     stride = mon.config.stride
-    with _progress() as prog:
-        tid = prog.add_task(f"replay {recording.name}", total=None)
-        res = replay(
-            recording,
-            mon,
-            out,
-            snapshot_every=15 * stride,
-            snapshot_arm=arm,
-            stride=stride,
-            progress=lambda k, n: prog.update(tid, completed=k, total=n),
+    # both outputs appear together, complete, or not at all
+    with atomic_output(out, force=force) as out_tmp, atomic_output(fig, force=force) as fig_tmp:
+        with _progress() as prog:
+            tid = prog.add_task(f"replay {recording.name}", total=None)
+            res = replay(
+                recording,
+                mon,
+                out_tmp,
+                snapshot_every=15 * stride,
+                snapshot_arm=arm,
+                stride=stride,
+                progress=lambda k, n: prog.update(tid, completed=k, total=n),
+            )
+        evidence_trace(
+            res, fig_tmp, arm=arm, title=f"{recording.name} — PATCH evidence trace ({arm} arm)"
         )
-    fig = figure or out.with_suffix(".png")
-    evidence_trace(res, fig, arm=arm, title=f"{recording.name} — PATCH evidence trace ({arm} arm)")
     for a in ("left", "right"):
         rows = [r for r in res.rows if r["arm"] == a]
         trig = [r for r in rows if r["y"]]
@@ -410,12 +588,17 @@ def replay_cmd(
 
 @bench_app.command("speed")
 def bench_speed(
-    frames: Annotated[int, typer.Option(help="Monitor ticks to time (after warm-up).")] = 40,
+    frames: Annotated[int, typer.Option(min=1, help="Monitor ticks to time (after warm-up).")] = 40,
     ckpt: Annotated[Path | None, typer.Option(help="Time this checkpoint too.")] = None,
+    threads: ThreadsOpt = SETTINGS.threads,
 ) -> None:
     """Per-frame milliseconds of PATCH's stages (encode / dynamics / corridor+S / evidence+latch)
     for both arms, for the paper-sized and the light latent dynamics, on this CPU."""
     from monitor.speed import speed_report
+
+    if ckpt is not None:
+        _load_monitor(ckpt)  # a bad checkpoint fails now, not after the timing runs
+    _threads(threads)
 
     for line in speed_report(frames=frames, ckpt=ckpt):
         console.print(line)
@@ -423,38 +606,63 @@ def bench_speed(
 
 @bench_app.command("offline")
 def bench_offline(
-    data: Annotated[
-        Path, typer.Option("--data", help="Dataset folder from `patchmon sim dataset`.")
-    ],
     out: Annotated[
         Path,
         typer.Option("--out", "-o", help="Output folder: tables, window CSVs, models, figure."),
     ],
+    data: Annotated[
+        Path, typer.Option("--data", help="Dataset folder from `patchmon sim dataset`.")
+    ] = DATA,
     splits: Annotated[str, typer.Option(help="Comma-separated splits to score.")] = "eval,unseen",
     methods: Annotated[
         str, typer.Option(help="Comma-separated method keys (default: all Table 1 rows).")
     ] = "",
-    n_per_subset: Annotated[int, typer.Option(help="Windows per (task, class) subset.")] = 50,
-    epochs: Annotated[int, typer.Option(help="Latent-dynamics training epochs.")] = 2,
+    n_per_subset: Annotated[
+        int, typer.Option(min=1, help="Windows per (task, class) subset.")
+    ] = 50,
+    epochs: Annotated[int, typer.Option(min=1, help="Latent-dynamics training epochs.")] = 2,
     workers: Annotated[
-        int, typer.Option(help="Worker processes (features, fitting, scoring).")
-    ] = 2,
+        int,
+        typer.Option(min=1, help="Processes for features, fitting, scoring (PATCHMON_WORKERS)."),
+    ] = SETTINGS.workers,
     refit: Annotated[
         bool, typer.Option(help="Re-train PATCH models even if OUT has them.")
     ] = False,
     trace: Annotated[bool, typer.Option(help="Draw the C2→C4 evidence trace.")] = True,
+    threads: ThreadsOpt = SETTINGS.threads,
+    force: Annotated[
+        bool,
+        typer.Option("--force", help="Write into an existing folder that is not a benchmark run."),
+    ] = False,
 ) -> None:
     """The offline action-corridor trigger benchmark (docs/benchmark.md): Table 1 (split eval)
     and the unseen-appearance table, every method fitted on D_train (scalar baselines' operating
-    points on D_clean), mean ± std over ten window-sampling seeds."""
+    points on D_clean), mean ± std over ten window-sampling seeds.
+
+    Resumable: OUT keeps the fitted models and a rerun reuses them (--refit retrains). An
+    existing benchmark folder (run.json, models/, windows/, tables) is continued without
+    --force; any other non-empty folder needs --force.
+    """
     from monitor.bench.offline import METHODS, OfflineConfig, run_offline
 
     keys = tuple(m.strip() for m in methods.split(",") if m.strip()) or tuple(METHODS)
     bad = sorted(set(keys) - set(METHODS))
     if bad:
-        raise CliError(f"unknown methods {bad}; choose from {', '.join(METHODS)}")
+        raise ConfigError(f"unknown methods {bad}; choose from {', '.join(METHODS)}")
+    split_names = tuple(s.strip() for s in splits.split(",") if s.strip())
+    if not split_names:
+        raise ConfigError("--splits is empty; give e.g. eval,unseen")
+    _train_dataset(data, split_names)
+    check_resumable_dir(
+        out,
+        what="benchmark folder",
+        marker="run.json",
+        allowed=("models", "windows", "table1*", "evidence_trace*"),
+        force=force,
+    )
+    _threads(threads)
     cfg = OfflineConfig(
-        splits=tuple(s.strip() for s in splits.split(",") if s.strip()),
+        splits=split_names,
         methods=keys,
         n_per_subset=n_per_subset,
         epochs=epochs,
@@ -489,18 +697,27 @@ def bench_offline(
 
 @app.command("demo")
 def demo(
-    out: Annotated[Path, typer.Option(help="Where the demo recording goes.")] = Path(
-        "out/demo.mcap"
-    ),
+    out: Annotated[Path, typer.Option(help="Where the demo recording goes.")] = DEMO_OUT,
     seconds: Annotated[float, typer.Option(help="Episode length.")] = 13.0,
     seed: Annotated[int, typer.Option()] = 7,
+    threads: ThreadsOpt = SETTINGS.threads,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace existing outputs at a non-default --out.")
+    ] = False,
 ) -> None:
     """The main job on the embedded default: run the simulated cell (both tasks, a persistent
     obstruction in the towel arm's corridor), record it, summarise it, and run the PATCH monitor
     over it (scores CSV + evidence trace beside the recording).
 
+    The demo replaces its own default outputs (out/demo.*) on every run; at another --out,
+    existing files are replaced only with --force.
+
     (The live executor, router and dashboard attach here once they exist.)
     """
+    force = force or out.absolute() == DEMO_OUT.absolute()
+    scores = out.with_suffix(".scores.csv")
+    for path in (out, scores, scores.with_suffix(".png")):  # all refused before any work
+        check_output(path, force=force)
     console.print(
         "[bold]patchmon demo[/]: simulated two-Piper cell, towel + cup-to-rack, C4 obstruction"
     )
@@ -514,27 +731,57 @@ def demo(
         target_arm="right",
         variant=None,
         image_format="jpeg",
+        force=force,
     )
     recording_info(out)
     console.print("[bold]PATCH monitor[/] over the recording (shipped checkpoint):")
     replay_cmd(
-        recording=out, out=out.with_suffix(".scores.csv"), ckpt=None, figure=None, arm="right"
+        recording=out,
+        out=scores,
+        ckpt=None,
+        figure=None,
+        arm="right",
+        threads=threads,
+        force=force,
     )
 
 
-def main() -> None:
-    try:
-        app()
-    except CliError as exc:
-        err.print(f"[red]error:[/] {exc}")
-        sys.exit(2)
-    except Exception as exc:  # the last line of defence: one clear line, no traceback
-        from patchmon.recording import RecordingError
+def _fail(message: str, code: int = 2) -> None:
+    err.print(f"[red]error:[/] {escape(message)}", soft_wrap=True, highlight=False)
+    sys.exit(code)
 
-        if isinstance(exc, RecordingError | FileNotFoundError | ValueError | OSError):
-            err.print(f"[red]error:[/] {exc}")
-            sys.exit(2)
-        raise
+
+def _one_line(exc: BaseException | str) -> str:
+    if isinstance(exc, BaseException):
+        logging.getLogger(__name__).debug("the error in full", exc_info=exc)  # -v shows it
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the CLI: user errors become one ``error: ...`` line on stderr and exit code 2
+    (a :class:`~patchmon.errors.PatchmonError`, a usage error, a bad value or a file problem);
+    anything else is a bug and keeps its traceback."""
+    try:
+        if _SETTINGS_ERROR is not None:
+            raise _SETTINGS_ERROR
+        rv = app(args=argv, prog_name="patchmon", standalone_mode=False)
+    except NoArgsIsHelpError as exc:  # the help is already printed (typer's rich help)
+        if exc.message.strip():
+            print(exc.message)
+        sys.exit(exc.exit_code)
+    except UsageError as exc:  # typer's own: unknown option, missing value, out of range
+        hint = f" (see `{exc.ctx.command_path} --help`)" if exc.ctx is not None else ""
+        _fail(_one_line(exc.format_message()) + hint, exc.exit_code)
+    except ClickException as exc:
+        _fail(_one_line(exc.format_message()), exc.exit_code)
+    except typer.Abort:
+        err.print("aborted")
+        sys.exit(1)
+    except PatchmonError as exc:
+        _fail(_one_line(exc), exc.exit_code)
+    except (ValueError, OSError) as exc:  # a bad value, a missing or unreadable file, disk full
+        _fail(_one_line(exc))
+    sys.exit(rv if isinstance(rv, int) else 0)
 
 
 if __name__ == "__main__":

@@ -331,6 +331,12 @@ class RecordingWriter:
 
     Frames must be written in increasing ``seq`` order, and extras (:meth:`write_json`) for a
     frame after that frame and before the next one (or ahead of it, for a later seq).
+
+    ``atomic=True`` (a finished artefact, e.g. a dataset episode): the file is written to
+    ``<path>.part`` and renamed onto ``path`` by :meth:`close`; when the ``with`` block ends in
+    an exception (Ctrl-C included) or :meth:`discard` is called, the ``.part`` is removed and
+    ``path`` is left as it was. ``atomic=False`` (default, a live session): the file is written
+    in place and an exception still finishes it, so a crash keeps every frame written so far.
     """
 
     def __init__(
@@ -343,12 +349,17 @@ class RecordingWriter:
         jpeg_quality: int = 90,
         start_time_ns: int | None = None,
         chunk_size: int = 1 << 20,
+        atomic: bool = False,
     ) -> None:
         if image_format not in IMAGE_FORMATS:
             raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
         if not 1 <= int(jpeg_quality) <= 100:
             raise ValueError(f"jpeg_quality must be in 1..100, got {jpeg_quality}")
         self.path = Path(path)
+        self.atomic = bool(atomic)
+        self._write_path = (
+            self.path.with_name(self.path.name + ".part") if self.atomic else self.path
+        )
         self.cell = cell
         self.image_format = image_format
         self.jpeg_quality = int(jpeg_quality)
@@ -365,7 +376,7 @@ class RecordingWriter:
         self._camera_names = {"top": cell.top.name if "top" in cell.cameras else "top"}
         episode = _dumps(_jsonable(dict(meta or {}), f"{self.path}: episode metadata"))
         try:
-            self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+            self._file: IO[bytes] = open(self._write_path, "wb")  # noqa: SIM115 (see close())
         except OSError as exc:
             raise RecordingError(self.path, f"cannot create the recording file: {exc}") from exc
         try:
@@ -385,13 +396,18 @@ class RecordingWriter:
             )
         except (OSError, McapError) as exc:
             self._file.close()
+            if self.atomic:
+                self._write_path.unlink(missing_ok=True)
             raise RecordingError(self.path, f"cannot start the recording: {exc}") from exc
 
     def __enter__(self) -> RecordingWriter:
         return self
 
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: type[BaseException] | None, *exc_info: object) -> None:
+        if exc_type is not None and self.atomic:
+            self.discard()
+        else:
+            self.close()
 
     # ------------------------------------------------------------------ public
 
@@ -521,10 +537,28 @@ class RecordingWriter:
         try:
             self._mcap.finish()
         except (OSError, McapError) as exc:
-            raise RecordingError(self.path, f"cannot finish the recording: {exc}") from exc
-        finally:
             self._file.close()
+            if self.atomic:
+                self._write_path.unlink(missing_ok=True)
+            raise RecordingError(self.path, f"cannot finish the recording: {exc}") from exc
+        self._file.close()
+        if self.atomic:
+            try:
+                self._write_path.replace(self.path)
+            except OSError as exc:
+                self._write_path.unlink(missing_ok=True)
+                raise RecordingError(self.path, f"cannot rename the finished file: {exc}") from exc
         logger.debug("closed recording %s (%d frames)", self.path, self.frames_written)
+
+    def discard(self) -> None:
+        """Stop writing and drop the file: an atomic writer removes its ``.part`` (``path`` is
+        untouched); a plain writer removes ``path``. Safe after :meth:`close` (then a no-op)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._file.close()
+        self._write_path.unlink(missing_ok=True)
+        logger.debug("discarded recording %s (%d frames)", self.path, self.frames_written)
 
     # ------------------------------------------------------------------ internals
 

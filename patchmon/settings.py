@@ -17,7 +17,12 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import Field, ValidationError
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic.fields import FieldInfo
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+)
 
 from patchmon.errors import ConfigError
 
@@ -43,6 +48,18 @@ class Settings(BaseSettings):
     )
     workers: int = Field(2, ge=1, description="Worker processes for dataset and benchmark jobs.")
 
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        """Highest first: explicit values, the environment, the TOML settings file."""
+        return (init_settings, env_settings, _FileSource(settings_cls))
+
 
 def _from_file() -> dict[str, Any]:
     name = os.environ.get("PATCHMON_SETTINGS_FILE")
@@ -58,17 +75,32 @@ def _from_file() -> dict[str, Any]:
     return data.get("patchmon", data)
 
 
+class _FileSource(PydanticBaseSettingsSource):
+    """The values of the TOML file named by ``PATCHMON_SETTINGS_FILE`` (a ``[patchmon]`` table
+    or top-level keys)."""
+
+    def get_field_value(self, field: FieldInfo, field_name: str) -> tuple[Any, str, bool]:
+        return None, field_name, False  # unused: __call__ returns the whole table
+
+    def __call__(self) -> dict[str, Any]:
+        return _from_file()
+
+
 def load_settings(**overrides: Any) -> Settings:
-    """Settings from (lowest first) the defaults, the TOML file, the environment, ``overrides``."""
-    file_values = _from_file()
+    """Settings from (lowest first) the defaults, the TOML file, the environment, ``overrides``.
+
+    An invalid value raises :class:`~patchmon.errors.ConfigError` naming the setting, its
+    environment variable and the value given.
+    """
     try:
-        env = Settings()
-        merged = {**file_values, **env.model_dump(exclude_defaults=True), **overrides}
-        return Settings(**merged)
+        return Settings(**overrides)
     except ValidationError as exc:
         first = exc.errors()[0]
-        where = ".".join(str(p) for p in first.get("loc", ()))
-        raise ConfigError(f"invalid setting {where}: {first.get('msg')}") from None
+        name = ".".join(str(p) for p in first.get("loc", ())) or "?"
+        raise ConfigError(
+            f"invalid setting {name} (PATCHMON_{name.upper()} or the settings file): "
+            f"{first.get('msg')}, got {first.get('input')!r}"
+        ) from None
 
 
 @lru_cache(maxsize=1)

@@ -417,6 +417,50 @@ def test_writer_refuses_out_of_order_and_reserved(tmp_path: Path, cell: CellConf
         w.write(frames[2])
 
 
+def test_atomic_writer_renames_when_complete(tmp_path: Path, cell: CellConfig) -> None:
+    frames, truths = _make_frames(np.random.default_rng(5), n=3)
+    path = tmp_path / "ep.mcap"
+    with RecordingWriter(path, cell, META, atomic=True) as w:
+        w.write(frames[0], truths[0])
+        assert not path.exists() and (tmp_path / "ep.mcap.part").exists()
+        w.write(frames[1], truths[1])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ep.mcap"]
+    assert RecordingReader(path).n_frames == 2
+
+
+@pytest.mark.parametrize("stop", [RuntimeError("physics exploded"), KeyboardInterrupt()])
+def test_atomic_writer_failure_leaves_no_part_and_the_old_file(
+    tmp_path: Path, cell: CellConfig, stop: BaseException
+) -> None:
+    frames, truths = _make_frames(np.random.default_rng(6), n=2)
+    path = tmp_path / "ep.mcap"
+    path.write_bytes(b"the previous recording")
+    with pytest.raises(type(stop)), RecordingWriter(path, cell, META, atomic=True) as w:
+        w.write(frames[0], truths[0])
+        raise stop
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ep.mcap"]
+    assert path.read_bytes() == b"the previous recording"
+
+
+def test_plain_writer_keeps_what_a_crash_left(tmp_path: Path, cell: CellConfig) -> None:
+    """A live session (atomic=False): an exception still finishes the file, frames kept."""
+    frames, truths = _make_frames(np.random.default_rng(7), n=2)
+    path = tmp_path / "live.mcap"
+    with pytest.raises(RuntimeError), RecordingWriter(path, cell, META) as w:
+        w.write(frames[0], truths[0])
+        raise RuntimeError("crash")
+    assert RecordingReader(path).n_frames == 1
+
+
+def test_discard(tmp_path: Path, cell: CellConfig) -> None:
+    frames, _ = _make_frames(np.random.default_rng(8), n=1)
+    w = RecordingWriter(tmp_path / "x.mcap", cell, atomic=True)
+    w.write(frames[0])
+    w.discard()
+    w.close()  # a no-op after discard
+    assert list(tmp_path.iterdir()) == []
+
+
 # --------------------------------------------------------------------------- interoperability
 
 
