@@ -53,6 +53,19 @@ def load_manifest(root: Path | str) -> dict[str, Any]:
     return m
 
 
+def write_manifest(root: Path | str, manifest: dict[str, Any]) -> Path:
+    """Write ``root/manifest.json`` whole (temporary name, then rename): a crash or Ctrl-C
+    leaves the previous manifest or none, never a truncated one. Returns its path."""
+    from patchmon.outputs import atomic_output
+
+    if not isinstance(manifest.get("episodes"), list):
+        raise DatasetError("a manifest needs an 'episodes' list")
+    path = Path(root) / MANIFEST
+    with atomic_output(path, force=True) as tmp:
+        tmp.write_text(json.dumps(manifest, indent=1))
+    return path
+
+
 def episodes(manifest: dict[str, Any], split: str | Iterable[str]) -> list[dict[str, Any]]:
     """The manifest entries of one split (or several)."""
     splits = {split} if isinstance(split, str) else set(split)
@@ -116,4 +129,5 @@ __all__ = [
     "as_dataset",
     "episodes",
     "load_manifest",
+    "write_manifest",
 ]

@@ -8,7 +8,14 @@ from pathlib import Path
 import pytest
 
 from patchmon.cell import CellConfig
-from patchmon.dataset import MANIFEST, Dataset, as_dataset, episodes, load_manifest
+from patchmon.dataset import (
+    MANIFEST,
+    Dataset,
+    as_dataset,
+    episodes,
+    load_manifest,
+    write_manifest,
+)
 from patchmon.errors import DatasetError
 
 
@@ -77,3 +84,22 @@ def test_no_cell(tmp_path: Path) -> None:
     ds = Dataset.open(write(tmp_path / "ds", {"episodes": []}))
     with pytest.raises(DatasetError, match="no 'cell'"):
         _ = ds.cell
+
+
+def test_write_manifest_is_whole_or_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    m = {"version": 1, "episodes": [{"path": "train/a.mcap", "split": "train"}]}
+    path = write_manifest(tmp_path, m)
+    assert path == tmp_path / MANIFEST and load_manifest(tmp_path) == m
+
+    def fail(*args: object, **kwargs: object) -> str:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(json, "dumps", fail)
+    with pytest.raises(KeyboardInterrupt):
+        write_manifest(tmp_path, {"episodes": []})
+    monkeypatch.undo()
+    assert load_manifest(tmp_path) == m and sorted(p.name for p in tmp_path.iterdir()) == [MANIFEST]
+    with pytest.raises(DatasetError, match="episodes"):
+        write_manifest(tmp_path, {"splits": {}})
