@@ -22,7 +22,9 @@ from patchmon.errors import PatchmonError
 
 
 class PolicyError(PatchmonError, RuntimeError):
-    pass
+    """A policy was used out of order (stepped before :meth:`ChunkPolicy.reset`, asked for its
+    context before its first step) or could not produce an action. The message names the policy
+    and its arm and says which call to make first."""
 
 
 @runtime_checkable

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.sim.scene import Appearance
+from patchmon.errors import ConfigError
 
 APPEARANCES = ("train", "unseen")
 
@@ -71,4 +72,4 @@ def make_appearance(kind: str, rng: np.random.Generator) -> Appearance:
         return train_appearance(rng)
     if kind == "unseen":
         return unseen_appearance(rng)
-    raise ValueError(f"appearance must be one of {APPEARANCES}, got {kind!r}")
+    raise ConfigError(f"appearance must be one of {APPEARANCES}, got {kind!r}")

@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from drivers.sim.cell import EpisodeConfig, run_episode
+from drivers.sim.episode import EpisodeConfig, run_episode
 
 
 @dataclass

@@ -23,12 +23,13 @@ import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-from drivers.sim.cell import EpisodeConfig, EpisodeResult, episode_path_name, run_episode
+from drivers.sim.episode import EpisodeConfig, EpisodeResult, episode_path_name, run_episode
 from patchmon.cell import load_cell
 from patchmon.dataset import MANIFEST, MANIFEST_VERSION, episodes, load_manifest
+from patchmon.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +90,19 @@ class DatasetSizes:
     unseen_per_class: int = 3
     unseen_rack: int = 2
     seconds: float = 13.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "seconds":
+                if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0:
+                    raise ConfigError(
+                        f"dataset seconds must be a positive episode length, got {v!r}"
+                    )
+            elif isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ConfigError(
+                    f"dataset size {f.name} must be a whole number of episodes ≥ 0, got {v!r}"
+                )
 
 
 def plan_dataset(sizes: DatasetSizes, seed: int = 0) -> list[tuple[str, EpisodeConfig]]:

@@ -27,6 +27,7 @@ import numpy as np
 
 from patchmon.contracts import ARM_JOINTS, CHUNK_HORIZON, JOINT_DIM, ArmState, PolicyContext
 from patchmon.kinematics import PiperKinematics
+from patchmon.policy import PolicyError
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +159,10 @@ class ScriptedChunkPolicy:
 
     def context(self) -> PolicyContext:
         if self._ctx is None:
-            raise RuntimeError("policy has not stepped yet")
+            raise PolicyError(
+                f"policy {self.policy_id!r} ({self.arm} arm) has no context yet: "
+                "call reset(state) and step(state) once before context()"
+            )
         if self._ctx.paused != self._paused:
             c = self._ctx
             self._ctx = PolicyContext(c.policy_id, c.chunk, c.chunk_step, c.samples, self._paused)
@@ -166,6 +170,11 @@ class ScriptedChunkPolicy:
 
     # ------------------------------------------------------------------ stepping
     def step(self, state: ArmState) -> PolicyContext:
+        if not hasattr(self, "_plan"):
+            raise PolicyError(
+                f"policy {self.policy_id!r} ({self.arm} arm) was stepped before reset(state); "
+                "reset it at the arm's current state first"
+            )
         if self._paused:
             return self.context()
         self._advance(state)

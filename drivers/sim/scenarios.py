@@ -27,8 +27,9 @@ import numpy as np
 
 from drivers.sim.policies import ScriptedChunkPolicy, min_jerk
 from drivers.sim.scene import ALL_BITS, ENV_BIT, RACK_TOP_Z, Body, SceneSpec, _f, _rgba
-from drivers.sim.world import SimWorld
+from drivers.sim.world import SimError, SimWorld
 from patchmon.contracts import ARMS, ArmTruth, FrameTruth, PolicyContext, peer_of
+from patchmon.errors import ConfigError
 from patchmon.kinematics import PiperKinematics
 
 SCENARIOS = ("C1", "C2", "C3", "C4", "rack")
@@ -225,7 +226,7 @@ class Scenario:
         active_arms: tuple[str, ...] = ARMS,
     ) -> None:
         if name not in SCENARIOS:
-            raise ValueError(f"scenario must be one of {SCENARIOS}, got {name!r}")
+            raise ConfigError(f"scenario must be one of {SCENARIOS}, got {name!r}")
         self.name = name
         self.rng = rng
         self.appearance = appearance
@@ -235,7 +236,10 @@ class Scenario:
             if target_arm is None:
                 target_arm = active_arms[int(rng.integers(len(active_arms)))]
             if target_arm not in active_arms:
-                raise ValueError(f"target arm {target_arm!r} has no task in this episode")
+                raise ConfigError(
+                    f"target arm {target_arm!r} has no task in this episode; choose one of "
+                    f"{active_arms}"
+                )
         else:
             target_arm = None
         options = VARIANTS.get((name, appearance), ("none",))
@@ -280,7 +284,10 @@ class Scenario:
                 )
                 p.notes["box_half"] = list(half)
             else:
-                raise ValueError(f"unknown {self.name} variant {v!r}")
+                raise ConfigError(
+                    f"unknown {self.name} variant {v!r}; known: hand, towel, foam (C3), "
+                    "hand, box, foam (C4)"
+                )
             p.obstacles.append("obstacle")
         elif self.name == "rack":
             # the knocking hand is shown; the knock itself is a push applied to the rack when the
@@ -295,12 +302,15 @@ class Scenario:
         policies: dict[str, ScriptedChunkPolicy],
         kins: dict[str, PiperKinematics],
     ) -> None:
-        """Plan the disturbance on the policies' nominal paths (call after their first step)."""
-        self.world, self.policies, self.kins = world, policies, kins
+        """Plan the disturbance on the policies' nominal paths (call after their first step).
+
+        The policies are only read here (their plans); the scenario keeps no reference to them.
+        """
+        self.world, self.kins = world, kins
         self._obstacle_geoms = {o: world.geoms_of(o) for o in self.plan.obstacles}
         rng, p = self.rng, self.plan
         if self.name == "C2":
-            self._plan_clutter()
+            self._plan_clutter(policies)
         elif self.name in ("C3", "C4"):
             arm = p.target_arm
             pol = policies[arm]
@@ -325,9 +335,11 @@ class Scenario:
             p.t_onset = t0
             p.notes["knocker"] = "hand"
 
-    def _arm_path_points(self, arm: str, step: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    def _arm_path_points(
+        self, arm: str, policies: dict[str, ScriptedChunkPolicy], step: float = 0.2
+    ) -> tuple[np.ndarray, np.ndarray]:
         """TCP path and arm body sphere centres over the arm's whole remaining nominal plan."""
-        pol = self.policies.get(arm)
+        pol = policies.get(arm)
         kin = self.kins[arm]
         if not isinstance(pol, ScriptedChunkPolicy):
             q = self.world.arm_q(arm)
@@ -340,11 +352,11 @@ class Scenario:
         bodies = np.vstack([kin.body_spheres(q)[0] for q in traj[::2]])
         return tcp, bodies
 
-    def _plan_clutter(self) -> None:
+    def _plan_clutter(self, policies: dict[str, ScriptedChunkPolicy]) -> None:
         rng, p, w = self.rng, self.plan, self.world
         paths, bodies = [], []
         for arm in ARMS:
-            tcp, body = self._arm_path_points(arm)
+            tcp, body = self._arm_path_points(arm, policies)
             paths.append(tcp)
             bodies.append(body)
         path = np.vstack(paths)[:, :2]
@@ -363,9 +375,7 @@ class Scenario:
                 ):
                     break
             else:
-                raise RuntimeError(
-                    "could not place C2 clutter outside the corridors; change the seed"
-                )
+                raise SimError("could not place C2 clutter outside the corridors; change the seed")
             placed.append(xy)
             t0 = float(rng.uniform(0.8, 5.0))
             yaw = rng.uniform(0, 2 * math.pi)

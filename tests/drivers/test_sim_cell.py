@@ -1,6 +1,8 @@
 """The simulated cell: chunked policies, pause/resume, scenarios and their ground truth.
 
-Every episode here is real MuJoCo physics (rendering off where images are not needed).
+Every episode here is real MuJoCo physics (rendering off where images are not needed). The
+policies are created beside the world (``make_policies``) and stepped here, like the executor
+does; the cell never owns them.
 """
 
 from __future__ import annotations
@@ -8,9 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.sim.cell import EpisodeConfig, SimCell, run_episode
+from drivers.sim.cell import EpisodeConfig, SimCell, make_policies, run_episode
 from drivers.sim.policies import ScriptedChunkPolicy
 from patchmon.contracts import ARMS, CHUNK_HORIZON, Frame
+from patchmon.errors import ConfigError
 
 
 def _run(cfg: EpisodeConfig):
@@ -156,24 +159,26 @@ def test_obstacles_are_physical():
     cfg = EpisodeConfig(
         scenario="C4", seed=14, target_arm="left", variant="hand", render=False, seconds=8.0
     )
-    sim = SimCell(cfg)
-    arm_geoms = sim.world.geoms_of("left/")
-    hand = sim.world.geoms_of("obstacle")
     peak = 0.0
-    for _ in range(int(cfg.seconds * 30)):
-        obs = sim.read()
-        ctx = {a: sim.policies[a].step(obs.arms[a]) for a in ARMS}
-        sim.prepare_scenario()
-        sim.send({a: c.chunk[c.chunk_step] for a, c in ctx.items()})
-        peak = max(peak, sim.world.contact_force_between(arm_geoms, hand))
-    sim.disconnect()
+    with SimCell(cfg) as sim:
+        policies = make_policies(sim)
+        arm_geoms = sim.world.geoms_of("left/")
+        hand = sim.world.geoms_of("obstacle")
+        for _ in range(int(cfg.seconds * 30)):
+            obs = sim.read()
+            ctx = {a: policies[a].step(obs.arms[a]) for a in ARMS}
+            sim.prepare_scenario(policies)
+            sim.send({a: c.chunk[c.chunk_step] for a, c in ctx.items()})
+            peak = max(peak, sim.world.contact_force_between(arm_geoms, hand))
     assert peak > 1.0
 
 
 def test_pause_and_resume_mid_chunk_without_reset():
     cfg = EpisodeConfig(scenario="C1", task="cup_rack", seed=21, render=False)
     sim = SimCell(cfg)
-    pol = sim.policies["left"]
+    sim.connect()
+    policies = make_policies(sim)
+    pol = policies["left"]
     assert isinstance(pol, ScriptedChunkPolicy)
     held = None
     phase_before = None
@@ -185,7 +190,7 @@ def test_pause_and_resume_mid_chunk_without_reset():
             held = obs.arms["left"].q.copy()
         if k == 105:
             pol.resume(obs.arms["left"])
-        ctx = {a: sim.policies[a].step(obs.arms[a]) for a in ARMS}
+        ctx = {a: policies[a].step(obs.arms[a]) for a in ARMS}
         if pol.paused:
             assert ctx["left"].paused and ctx["left"].chunk_step == ctx_before.chunk_step
             assert pol.phase == phase_before
@@ -215,30 +220,40 @@ def test_unseen_appearance_is_never_the_training_one():
 
 
 def test_unseen_split_uses_the_foam_obstacle():
-    sim = SimCell(
-        EpisodeConfig(
-            scenario="C4",
-            appearance="unseen",
-            seed=3,
-            target_arm="right",
-            render=False,
-            seconds=1.0,
-        )
+    cfg = EpisodeConfig(
+        scenario="C4", appearance="unseen", seed=3, target_arm="right", render=False, seconds=1.0
     )
-    assert sim.scenario.variant == "foam"
-    sim.disconnect()
-    sim = SimCell(
-        EpisodeConfig(scenario="C2", appearance="unseen", seed=3, render=False, seconds=1.0)
-    )
-    shapes = {c["shape"] for c in sim.scenario.plan.notes["clutter"]}
+    with SimCell(cfg) as sim:
+        assert sim.scenario.variant == "foam"
+    cfg = EpisodeConfig(scenario="C2", appearance="unseen", seed=3, render=False, seconds=1.0)
+    with SimCell(cfg) as sim:
+        shapes = {c["shape"] for c in sim.scenario.plan.notes["clutter"]}
     assert shapes <= {"capsule", "ellipsoid", "ell"}
-    sim.disconnect()
 
 
-def test_bad_configs_are_rejected_clearly():
-    with pytest.raises(ValueError, match="scenario must be one of"):
-        EpisodeConfig(scenario="C9")
-    with pytest.raises(ValueError, match="rack"):
-        EpisodeConfig(scenario="rack", task="towel")
-    with pytest.raises(ValueError, match="no task"):
-        SimCell(EpisodeConfig(scenario="C4", task="towel", target_arm="left", render=False))
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"scenario": "C9"}, "scenario must be one of"),
+        ({"scenario": "rack", "task": "towel"}, "rack"),
+        ({"scenario": "C4", "task": "towel", "target_arm": "left"}, "no task"),
+        ({"task": "laundry"}, "task must be one of"),
+        ({"appearance": "night"}, "appearance must be one of"),
+        ({"scenario": "C3", "variant": "box"}, r"variant must be one of \('hand', 'towel'"),
+        ({"target_arm": "middle"}, "target_arm must be one of"),
+        ({"seconds": 0}, "seconds must be a positive"),
+        ({"seconds": -2.0}, "seconds must be a positive"),
+        ({"seconds": float("nan")}, "seconds must be a positive"),
+        ({"seconds": 0.01}, r"shorter than one frame at 30 Hz: use at least 0\.033 s"),
+        ({"replan_every": 0}, "replan_every must be"),
+        ({"n_samples": -1}, "n_samples must be"),
+    ],
+)
+def test_bad_configs_are_rejected_clearly(settings, message):
+    with pytest.raises(ConfigError, match=message):
+        EpisodeConfig(**settings)
+
+
+def test_a_one_frame_episode_is_allowed():
+    r = run_episode(EpisodeConfig(seconds=1 / 30, render=False))
+    assert r.n_frames == 1

@@ -151,3 +151,11 @@ def test_manifest_is_json_with_outcomes(tmp_path):
     m = json.loads((tmp_path / "manifest.json").read_text())
     (e,) = m["episodes"]
     assert set(e["success"]) == {"left", "right"} and e["split"] == "train" and e["bytes"] > 0
+
+
+def test_cli_too_short_or_negative_settings_are_one_clear_line(tmp_path):
+    r = _cli("sim", "record", "--seconds", "0.01", "--out", str(tmp_path / "x.mcap"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "0.033" in r.stderr and not (tmp_path / "x.mcap").exists()
+    r = _cli("sim", "dataset", "--train", "-1", "--out", str(tmp_path / "ds"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "train" in r.stderr

@@ -1,0 +1,206 @@
+"""SimCell: the simulated two-Piper cell as a driver — the world only.
+
+It is the physical cell in MuJoCo: two position-servoed Pipers, the task objects, the cameras,
+and the scenario's disturbance (a hand, a box, clutter, a knocked rack). It produces the same
+streams as the real rig: a top image, one fisheye wrist image per arm, q, τ and gripper effort
+per arm, at the cell's rate (30 Hz) of sim time.
+
+It owns no policy. Whoever runs the loop creates the scripted policies beside it
+(:func:`drivers.sim.episode.make_policies`), steps them, and tells the world once they have
+planned (:meth:`SimCell.prepare_scenario`), so the scenario can place its disturbance on their
+paths. Ground truth is a separate call beside the frame (:meth:`SimCell.truth`), never inside
+an observation; task success is a world query (:meth:`SimCell.success`).
+
+``connect()`` builds the episode's world from the config (same seed → same world);
+``disconnect()`` releases its renderers. A new ``connect()`` starts the episode over.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from drivers.base import Cell, Observation, register_driver
+from drivers.sim.appearance import make_appearance
+from drivers.sim.config_sim_cell import SimCellConfig
+from drivers.sim.policies import ScriptedChunkPolicy
+from drivers.sim.scenarios import Scenario
+from drivers.sim.scene import SceneSpec
+from drivers.sim.tasks import TASK_ARM, TASK_CLASSES, apply_placement, random_placement
+from drivers.sim.world import SimWorld
+from patchmon.camera import Camera
+from patchmon.cell import CellConfig, load_cell
+from patchmon.contracts import ARMS, ArmState, FloatArray, FrameTruth, PolicyContext
+from patchmon.kinematics import PiperKinematics
+from patchmon.policy import ChunkPolicy
+
+SETTLE_FRAMES = 6
+"""Frames of physics before the clock starts, so objects come to rest on the table."""
+
+
+@register_driver("sim", SimCellConfig)
+class SimCell(Cell):
+    """The simulated cell for one episode (see the module docstring)."""
+
+    config: SimCellConfig
+
+    def __init__(self, config: SimCellConfig, cell: CellConfig | None = None) -> None:
+        super().__init__(config)
+        self.cell = cell or load_cell(config.cell_path)
+        self.kins: dict[str, PiperKinematics] = {
+            arm: self.cell.arms[arm].kinematics() for arm in ARMS
+        }
+        self.top_camera: Camera = self.cell.top_camera()
+        self.n_frames = config.frames_at(self.cell.rate_hz)
+        """Frames in the episode (``config.seconds`` at the cell's rate)."""
+        self._world: SimWorld | None = None
+        self._scenario: Scenario | None = None
+        self._tasks: dict = {}
+        self._policy_seeds: dict[str, int] = {}
+        self._scenario_ready = False
+        self.seq = 0
+
+    @property
+    def cfg(self) -> SimCellConfig:
+        """The config (older name)."""
+        return self.config
+
+    # ------------------------------------------------------------------ device
+    def _connect(self) -> None:
+        cfg = self.config
+        rng = np.random.default_rng(cfg.seed)
+        rng_scene, rng_task, rng_scen = (
+            np.random.default_rng(s) for s in rng.integers(0, 2**31, 3)
+        )
+        spec = SceneSpec(self.cell, appearance=make_appearance(cfg.appearance, rng_scene))
+        apply_placement(spec, random_placement(rng_scene))
+        scenario = Scenario(
+            cfg.scenario,
+            rng_scen,
+            appearance=cfg.appearance,
+            target_arm=cfg.target_arm,
+            variant=cfg.variant,
+            active_arms=cfg.active_arms,
+        )
+        scenario.add_bodies(spec)
+        world = SimWorld(spec, render=cfg.render)
+        for arm in ARMS:
+            world.set_arm_q(arm, self.cell.arms[arm].home_q)
+        for _ in range(SETTLE_FRAMES):
+            world.step_frame()
+        world.data.time = 0.0
+        self._world, self._scenario = world, scenario
+        self._tasks = {TASK_ARM[t]: TASK_CLASSES[t](world, rng_task) for t in cfg.tasks}
+        # drawn from the same stream as the tasks' jitter, so the episode seed fixes them too
+        self._policy_seeds = {
+            arm: int(rng_task.integers(2**31)) for arm in ARMS if arm in self._tasks
+        }
+        self._scenario_ready = False
+        self.seq = 0
+
+    def _read(self) -> Observation:
+        w = self.world
+        render = self.config.render
+        return Observation(
+            seq=self.seq,
+            t=w.time,
+            top=w.render_top() if render else None,
+            wrist={arm: (w.render_wrist(arm) if render else None) for arm in ARMS},
+            arms={arm: w.arm_state(arm) for arm in ARMS},
+        )
+
+    def _send(self, actions: dict[str, FloatArray]) -> None:
+        w = self.world
+        for arm, a in actions.items():
+            w.command(arm, a)
+        if self._scenario_ready:
+            self.scenario.update(w.time)
+        w.update_pinch()
+        w.step_frame()
+        self.seq += 1
+
+    def _disconnect(self) -> None:
+        if self._world is not None:
+            self._world.close()
+
+    # ------------------------------------------------------------------ the world
+    @property
+    def world(self) -> SimWorld:
+        """The MuJoCo world (physics, objects, cameras) of the connected episode."""
+        self.require_connected("the world")
+        assert self._world is not None
+        return self._world
+
+    @property
+    def scenario(self) -> Scenario:
+        """The episode's disturbance (its plan, bodies and ground truth)."""
+        self.require_connected("the scenario")
+        assert self._scenario is not None
+        return self._scenario
+
+    @property
+    def tasks(self) -> dict:
+        """The task objects by arm (``CupRackTask`` left, ``TowelTask`` right): their segments
+        drive the scripted policies, their ``success()`` is the world's verdict."""
+        self.require_connected("the tasks")
+        return self._tasks
+
+    @property
+    def policy_seeds(self) -> dict[str, int]:
+        """Per arm with a task, the seed its scripted policy samples alternative chunks with."""
+        self.require_connected("the policy seeds")
+        return dict(self._policy_seeds)
+
+    @property
+    def time(self) -> float:
+        """Sim time (s) of the connected episode."""
+        return self.world.time
+
+    def arm_states(self) -> dict[str, ArmState]:
+        """Each arm's proprioception now (no images; for resetting policies)."""
+        return {arm: self.world.arm_state(arm) for arm in ARMS}
+
+    @property
+    def scenario_ready(self) -> bool:
+        return self._scenario_ready
+
+    def prepare_scenario(self, policies: Mapping[str, ChunkPolicy]) -> None:
+        """Plan the disturbance on the policies' nominal paths, once (call every tick after the
+        policies stepped; only the first call plans). Scripted policies expose their plan
+        (``preview``); any other policy counts as an arm that stays where it is."""
+        self.require_connected("prepare_scenario()")
+        if self._scenario_ready:
+            return
+        scripted = {a: p for a, p in policies.items() if isinstance(p, ScriptedChunkPolicy)}
+        self.scenario.setup(self.world, scripted, self.kins)
+        self._scenario_ready = True
+
+    def success(self) -> dict[str, bool]:
+        """Task success right now (physical state), per arm with a task."""
+        self.require_connected("success()")
+        return {arm: task.success() for arm, task in self._tasks.items()}
+
+    def truth(
+        self,
+        contexts: Mapping[str, PolicyContext],
+        phases: Mapping[str, str] | None = None,
+    ) -> FrameTruth:
+        """Ground truth for the current instant, beside (never inside) the observation.
+
+        ``contexts``: each arm's active policy context (the corridor is the TCP sweep of its
+        remaining chunk); ``phases``: each arm's task phase name, reported as
+        ``ArmTruth.phase`` ("" where not given).
+        """
+        self.require_connected("truth()")
+        return self.scenario.truth(
+            self.world.time,
+            dict(contexts),
+            dict(phases or {}),
+            self.success(),
+            self.top_camera,
+            self.cell.corridor_tolerance,
+        )
+
+
+__all__ = ["SETTLE_FRAMES", "SimCell", "SimCellConfig"]
