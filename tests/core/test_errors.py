@@ -68,7 +68,7 @@ def test_every_error_class_derives_from_patchmon_error(name: str) -> None:
         for v in vars(module).values()
         if inspect.isclass(v)
         and issubclass(v, Exception)
-        and v.__module__ == module.__name__
+        and v.__module__.startswith(module.__name__)
         and v.__name__.endswith("Error")
     ]
     assert found or name not in CORE, f"{name} defines no error class"
