@@ -298,10 +298,11 @@ def sim_dataset(
 ) -> None:
     """Build D_train, D_clean, labelled C1–C4/rack evaluation episodes and the unseen split.
 
-    Resumable: run it again with the same options and it keeps the episodes already on disk
-    and records the rest (--fresh rebuilds them). An existing dataset folder (one with a
-    manifest.json, or only split folders) is continued without --force; any other non-empty
-    folder needs --force.
+    Resumable: a rerun keeps the episodes on disk and records the rest (--fresh rebuilds them).
+
+    An existing dataset folder (manifest.json or split folders) is continued without --force.
+
+    Any other non-empty folder needs --force.
     """
     from drivers.sim.dataset import DatasetSizes, build_dataset, plan_dataset
     from patchmon.dataset import MANIFEST, SPLITS
@@ -639,9 +640,11 @@ def bench_offline(
     and the unseen-appearance table, every method fitted on D_train (scalar baselines' operating
     points on D_clean), mean ± std over ten window-sampling seeds.
 
-    Resumable: OUT keeps the fitted models and a rerun reuses them (--refit retrains). An
-    existing benchmark folder (run.json, models/, windows/, tables) is continued without
-    --force; any other non-empty folder needs --force.
+    Resumable: OUT keeps the fitted models and a rerun reuses them (--refit retrains).
+
+    An existing benchmark folder (run.json, models/, windows/, tables) continues without --force.
+
+    Any other non-empty folder needs --force.
     """
     from monitor.bench.offline import METHODS, OfflineConfig, run_offline
 
@@ -709,8 +712,9 @@ def demo(
     obstruction in the towel arm's corridor), record it, summarise it, and run the PATCH monitor
     over it (scores CSV + evidence trace beside the recording).
 
-    The demo replaces its own default outputs (out/demo.*) on every run; at another --out,
-    existing files are replaced only with --force.
+    The demo replaces its own default outputs (out/demo.*) on every run.
+
+    At another --out, existing files are replaced only with --force.
 
     (The live executor, router and dashboard attach here once they exist.)
     """
