@@ -20,6 +20,7 @@ folder) come from :func:`patchmon.settings.get_settings` (``PATCHMON_*`` environ
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import logging
 import math
@@ -420,9 +421,10 @@ def bench_sim(
 
 
 def _default_ckpt() -> Path:
-    import monitor
-
-    return Path(monitor.__file__).resolve().parent / "checkpoints" / "patch_sim_default.pt"
+    """``monitor.DEFAULT_CHECKPOINT``, found without importing the monitor (and torch)."""
+    spec = importlib.util.find_spec("monitor")
+    root = Path(next(iter(spec.submodule_search_locations)))
+    return root.resolve() / "checkpoints" / "patch_sim_default.pt"
 
 
 DEFAULT_CKPT = _default_ckpt()
@@ -472,8 +474,7 @@ def train(
     _train_dataset(data)
     check_output(out, force=force)
     _threads(threads)
-    from monitor.fit import fit_patch
-    from monitor.patch import PatchConfig
+    from monitor.patch import PatchConfig, fit_patch
 
     dynamics = DYNAMICS_PRESETS[dynamics](log_sigma_min=log_sigma_min)
 
@@ -595,13 +596,18 @@ def bench_speed(
 ) -> None:
     """Per-frame milliseconds of PATCH's stages (encode / dynamics / corridor+S / evidence+latch)
     for both arms, for the paper-sized and the light latent dynamics, on this CPU."""
+    from drivers.sim.cell import EpisodeConfig, run_episode
     from monitor.speed import speed_report
+    from patchmon.cell import load_cell
 
     if ckpt is not None:
         _load_monitor(ckpt)  # a bad checkpoint fails now, not after the timing runs
     _threads(threads)
-
-    for line in speed_report(frames=frames, ckpt=ckpt):
+    n = frames + 5  # 5 warm-up ticks
+    recorded: list = []
+    cfg = EpisodeConfig(scenario="C4", seed=3, seconds=n / 30.0 + 0.1)
+    run_episode(cfg, lambda f, t: recorded.append(f))
+    for line in speed_report(recorded[:n], load_cell(cfg.cell_path), ckpt=ckpt, threads=threads):
         console.print(line)
 
 

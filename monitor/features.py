@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import multiprocessing
 import os
 import shutil
 from collections.abc import Callable, Sequence
@@ -35,11 +36,16 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import torch
 
+from monitor.encoders import encode_shared, make_encoder
 from monitor.geometry import CellGeometry
+from monitor.training import CACHE_FORMAT, LatentCache
 from patchmon.cell import CellConfig
-from patchmon.contracts import ARMS, JOINT_DIM, Frame
+from patchmon.contracts import ARMS, JOINT_DIM, ArmTruth, Frame
 from patchmon.errors import PatchmonError
+from patchmon.recording import RecordingReader
+from patchmon.settings import DEFAULTS
 
 log = logging.getLogger(__name__)
 
@@ -54,12 +60,31 @@ class FeatureError(PatchmonError, RuntimeError):
 
 
 @dataclass(frozen=True)
+class TickTruth:
+    """Ground truth of one arm at one monitor tick (a slice of :class:`ArmTruth`), for
+    scoring only: monitors never see it."""
+
+    event_class: str | None
+    event_present: bool
+    in_corridor: bool
+
+    @classmethod
+    def of(cls, at: ArmTruth) -> TickTruth:
+        return cls(at.event_class, bool(at.event_present), bool(at.in_corridor))
+
+    @property
+    def hit(self) -> bool:
+        """The disturbance is present and inside this arm's corridor."""
+        return self.event_present and self.in_corridor
+
+
+@dataclass(frozen=True)
 class GeometrySettings:
     """The corridor / self-motion settings the maps are computed with (PatchConfig's)."""
 
-    corridor_stride: int = 2
-    blend_steps: int = 5
-    self_motion_horizon: int = 15
+    corridor_stride: int = DEFAULTS.corridor_stride
+    blend_steps: int = DEFAULTS.blend_steps
+    self_motion_horizon: int = DEFAULTS.self_motion_horizon
 
     @classmethod
     def of(cls, config: Any) -> GeometrySettings:
@@ -126,7 +151,6 @@ class FeatureExtractor:
         return self.extract_many([frame])[0]
 
     def extract_many(self, frames: Sequence[Frame]) -> list[TickFeatures]:
-        from monitor.encoders import encode_shared
 
         reasons = [self.problem(f) for f in frames]
         ok = [f for f, r in zip(frames, reasons, strict=True) if r is None]
@@ -294,7 +318,6 @@ class EpisodeFeatures:
         )
 
     def truth(self, arm: str) -> list:
-        from monitor.bench.windows import TickTruth
 
         i = ARMS.index(arm)
         return [
@@ -330,11 +353,9 @@ class FeatureStore:
         cell: CellConfig,
         encoders: Sequence[str] = BENCH_ENCODERS,
         *,
-        stride: int = 2,
+        stride: int = DEFAULTS.monitor_stride,
         geometry: GeometrySettings | None = None,
     ) -> None:
-        from monitor.encoders import make_encoder
-        from monitor.training import LatentCache
 
         self.dir = Path(cache_dir)
         self.cell = cell
@@ -398,7 +419,6 @@ class FeatureStore:
 
     def compute(self, path: Path, progress: Callable[[int, int], None] | None = None) -> None:
         """Read the recording once, extract every stride-th frame, write the cache entries."""
-        from patchmon.recording import RecordingReader
 
         reader = RecordingReader(path)
         ticks, truths = [], []
@@ -428,7 +448,6 @@ class FeatureStore:
         self.computed += 1
 
     def _save(self, path: Path, ticks: list[TickFeatures], truths: list, reader) -> None:
-        from monitor.training import CACHE_FORMAT
 
         n = len(ticks)
         common = stack_common(ticks)
@@ -498,7 +517,7 @@ class FeatureStore:
         self,
         paths: Sequence[Path],
         *,
-        workers: int = 2,
+        workers: int = DEFAULTS.workers,
         progress: Callable[[str, int, int], None] | None = None,
     ) -> int:
         """Compute the features of every recording not cached yet (``workers`` processes, one
@@ -532,7 +551,6 @@ class FeatureStore:
 def spawn_context():
     """Worker processes are *spawned*: a forked child inherits the parent's OpenMP thread pool
     and can hang in its first multi-threaded torch call."""
-    import multiprocessing
 
     return multiprocessing.get_context("spawn")
 
@@ -542,7 +560,6 @@ _WORKER: FeatureStore | None = None
 
 def _worker_init(cache_dir, cell_dict, encoders, stride, geometry) -> None:
     global _WORKER
-    import torch
 
     torch.set_num_threads(1)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -559,6 +576,7 @@ def _worker_compute(path: str) -> str:
 
 __all__ = [
     "BENCH_ENCODERS",
+    "TickTruth",
     "spawn_context",
     "stack_common",
     "EpisodeFeatures",

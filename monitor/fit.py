@@ -1,69 +1,93 @@
 """Fitting PATCH on D_train: latent dynamics per arm, then the residual calibration (η, s_η).
 
-``fit_patch`` is what ``patchmon train`` runs. It uses the ``train`` split only and no labels:
-F_θ is fitted per arm (:func:`monitor.training.train_dynamics`, resumable, latents cached),
-η is the p99.5 of the training residuals and s_η the validation residual scale
-(:func:`monitor.equations.calibrate`); everything goes into one PATCH checkpoint with the
-encoder spec and the monitor configuration.
+:func:`train_patch` uses the ``train`` split only and no labels: F_θ is fitted per arm
+(:func:`monitor.training.train_dynamics`, resumable, latents cached), η is the p99.5 of the
+training residuals and s_η the validation residual scale (:func:`monitor.equations.calibrate`).
+It returns the fitted parts; :func:`monitor.patch.fit_patch` (what ``patchmon train`` runs)
+and :meth:`monitor.patch.PatchMonitor.fit` put them into a monitor and its checkpoint. This
+module knows nothing of the monitor class, so the two never import each other.
 """
 
 from __future__ import annotations
 
 import logging
+import shutil
+import tempfile
 import time
-from dataclasses import replace
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from monitor.dynamics import DynamicsConfig
+from monitor.dynamics import DynamicsConfig, LatentDynamics
+from monitor.encoders import DenseEncoder, make_encoder
 from monitor.equations import calibrate
-from monitor.patch import Calibration, PatchConfig, PatchMonitor
 from monitor.training import load_dynamics, train_dynamics
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS
+from patchmon.dataset import Dataset, as_dataset
+from patchmon.settings import DEFAULTS
 
 log = logging.getLogger(__name__)
 
 DYNAMICS_PRESETS = {"light": DynamicsConfig.light, "paper": DynamicsConfig.paper}
 
 
-def fit_patch(
-    data_dir: Path,
-    out: Path,
+@dataclass
+class FitResult:
+    """What :func:`train_patch` fitted: the encoder, F_θ and (η, s_η) per arm, the cell and
+    stride of the data, and a summary. ``work_dir`` holds the per-arm training checkpoints
+    (kept for ``resume`` until :meth:`cleanup`)."""
+
+    cell: CellConfig
+    encoder: DenseEncoder
+    models: dict[str, LatentDynamics]
+    calibration: dict[str, tuple[float, float]]
+    dyn_config: DynamicsConfig
+    stride: int
+    summary: dict[str, Any]
+    work_dir: Path
+
+    def cleanup(self) -> None:
+        """Remove the per-arm training checkpoints (after the monitor is saved)."""
+        shutil.rmtree(self.work_dir, ignore_errors=True)
+
+
+def train_patch(
+    dataset: Dataset | Path | str,
     *,
-    config: PatchConfig | None = None,
-    dynamics: str | DynamicsConfig = "light",
+    encoder: str = "effnet",
+    encoder_weights: str | Path | None = None,
+    percentile: float = 99.5,
+    dynamics: DynamicsConfig | None = None,
     epochs: int = 8,
     batch_size: int = 32,
     lr: float = 1e-3,
-    stride: int = 2,
+    stride: int = DEFAULTS.monitor_stride,
     seed: int = 0,
     resume: bool = False,
     max_episodes: int | None = None,
     cache_dir: Path | None = None,
     progress: bool = True,
     threads: int | None = None,
-) -> tuple[PatchMonitor, dict]:
-    """Train and calibrate PATCH; write the checkpoint ``out``; return (monitor, summary)."""
-    from monitor.encoders import make_encoder
-    from patchmon.dataset import load_manifest
-
+    work_dir: Path | None = None,
+) -> FitResult:
+    """Fit F_θ per arm on D_train and calibrate (η, s_η); see the module docstring."""
     t0 = time.perf_counter()
-    data_dir, out = Path(data_dir), Path(out)
-    manifest = load_manifest(data_dir)
-    cell = CellConfig.from_dict(manifest["cell"])
-    cfg = config or PatchConfig()
-    dyn = DYNAMICS_PRESETS[dynamics]() if isinstance(dynamics, str) else dynamics
-    work = out.with_name(out.stem + ".work")
+    ds = as_dataset(dataset)
+    cell = ds.cell
+    dyn = dynamics or DynamicsConfig.light()
+    work = Path(work_dir) if work_dir else Path(tempfile.mkdtemp(prefix="patch-fit-"))
     work.mkdir(parents=True, exist_ok=True)
+    weights = Path(encoder_weights) if encoder_weights else None
     models, calibration, summaries = {}, {}, {}
     for arm in ARMS:
         s = train_dynamics(
-            data_dir,
+            ds.root,
             work / f"dynamics.{arm}.pt",
             arm=arm,
             config=dyn,
-            encoder_name=cfg.encoder,
-            encoder_weights=Path(cfg.encoder_weights) if cfg.encoder_weights else None,
+            encoder_name=encoder,
+            encoder_weights=weights,
             epochs=epochs,
             batch_size=batch_size,
             lr=lr,
@@ -76,9 +100,9 @@ def fit_patch(
             threads=threads,
         )
         model, _ = load_dynamics(work / f"dynamics.{arm}.pt", arm)
-        eta, s_eta = calibrate(s.train_residuals, s.val_residuals, percentile=cfg.percentile)
+        eta, s_eta = calibrate(s.train_residuals, s.val_residuals, percentile=percentile)
         models[arm] = model
-        calibration[arm] = Calibration(eta, s_eta)
+        calibration[arm] = (eta, s_eta)
         summaries[arm] = {
             "epochs": s.epochs,
             "history": s.history,
@@ -90,17 +114,15 @@ def fit_patch(
             "frames_encoded": s.frames_encoded,
             "wall_seconds": s.wall_seconds,
         }
-    encoder = make_encoder(
-        cfg.encoder, weights=Path(cfg.encoder_weights) if cfg.encoder_weights else None
-    )
-    cfg = replace(cfg, stride=stride, rate_hz=cell.rate_hz / stride)
-    monitor = PatchMonitor(cell, cfg, encoder, models, calibration)
+    enc = make_encoder(encoder, weights=weights)
     summary = {
-        "data": str(data_dir),
+        "data": str(ds.root),
         "dynamics": dyn.to_dict(),
         "stride": stride,
         "arms": summaries,
         "wall_seconds": time.perf_counter() - t0,
     }
-    monitor.save(out, extra={"train_summary": summary})
-    return monitor, summary
+    return FitResult(cell, enc, models, calibration, dyn, stride, summary, work)
+
+
+__all__ = ["DYNAMICS_PRESETS", "FitResult", "train_patch"]

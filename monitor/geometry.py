@@ -30,8 +30,9 @@ import numpy.typing as npt
 
 from patchmon.camera import Camera
 from patchmon.cell import Workspace
-from patchmon.contracts import ARM_JOINTS, JOINT_DIM
+from patchmon.contracts import ARM_JOINTS, ARMS, JOINT_DIM
 from patchmon.kinematics import KinematicsError, PiperKinematics
+from patchmon.settings import DEFAULTS
 
 FloatArray = npt.NDArray[np.float64]
 Map32 = npt.NDArray[np.float32]
@@ -289,8 +290,8 @@ def predicted_trajectory(
     q: npt.ArrayLike,
     chunk_remaining: npt.ArrayLike,
     *,
-    stride: int = 2,
-    blend_steps: int = 5,
+    stride: int = DEFAULTS.corridor_stride,
+    blend_steps: int = DEFAULTS.blend_steps,
 ) -> FloatArray:
     """D_a(q_t, U_t) of eq. 5: the predicted joint trajectory ``(n, 7)``.
 
@@ -333,8 +334,8 @@ def corridor(
     tolerance_m: float,
     grid: PatchGrid,
     roi: npt.ArrayLike | None = None,
-    stride: int = 2,
-    blend_steps: int = 5,
+    stride: int = DEFAULTS.corridor_stride,
+    blend_steps: int = DEFAULTS.blend_steps,
     held_drop: float = 0.06,
 ) -> Map32:
     """The projected execution corridor P_t (eq. 5, ``eq:corridor``).
@@ -406,11 +407,11 @@ def self_motion_support(
     grid: PatchGrid,
     gripper_effort: float,
     holding_threshold: float,
-    horizon_steps: int = 15,
+    horizon_steps: int = DEFAULTS.self_motion_horizon,
     margin_px: float = 4.0,
     held_radius_m: float = 0.05,
     body_every: int = 5,
-    blend_steps: int = 5,
+    blend_steps: int = DEFAULTS.blend_steps,
     saturation: float = 0.5,
 ) -> Map32:
     """Self-motion support S_t ∈ [0, 1]^{h×w} of one arm (eq. 4, ``eq:evidence``).
@@ -502,8 +503,6 @@ class CellGeometry:
     joint state and active chunk. Shared by the monitor and the feature extractor."""
 
     def __init__(self, cell) -> None:
-        from patchmon.contracts import ARMS
-
         self.cell = cell
         self.top = cell.top_camera()
         self.grid = PatchGrid.for_camera(self.top)
@@ -511,7 +510,13 @@ class CellGeometry:
         self.kins = {arm: cell.arms[arm].kinematics() for arm in ARMS}
 
     def self_motion(
-        self, arm: str, state, ctx, *, horizon_steps: int = 15, blend_steps: int = 5
+        self,
+        arm: str,
+        state,
+        ctx,
+        *,
+        horizon_steps: int = DEFAULTS.self_motion_horizon,
+        blend_steps: int = DEFAULTS.blend_steps,
     ) -> Map32:
         return self_motion_support(
             self.kins[arm],
@@ -525,7 +530,15 @@ class CellGeometry:
             blend_steps=blend_steps,
         )
 
-    def corridor(self, arm: str, state, ctx, *, stride: int = 2, blend_steps: int = 5) -> Map32:
+    def corridor(
+        self,
+        arm: str,
+        state,
+        ctx,
+        *,
+        stride: int = DEFAULTS.corridor_stride,
+        blend_steps: int = DEFAULTS.blend_steps,
+    ) -> Map32:
         return corridor(
             self.kins[arm],
             self.top,

@@ -13,6 +13,9 @@ and returns one :class:`~patchmon.contracts.InterventionSignal` per arm:
    chunk (eq. 5), intersect (eq. 7), accumulate with the EMA and latch (eq. 8), and emit the
    intervention signal (eq. 9) with its maps and audit fields.
 
+``PatchMonitor`` is a :class:`~monitor.base.Monitor` (fit / freeze / reset / step / save /
+load); its ablations are the same class with other switches and another ``name``.
+
 A monitor that cannot decide fails safe: a missing camera image, NaN joint states, a broken
 chunk or any internal error gives that arm (or both, for the top camera) a signal with
 ``y=True``, ``failsafe=True`` and the reason — never an exception into the control loop and
@@ -26,7 +29,6 @@ calibration; :meth:`freeze` makes them immutable before an evaluation is scored.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections import defaultdict, deque
 from dataclasses import asdict, dataclass, field, replace
@@ -36,6 +38,19 @@ from typing import Any
 import numpy as np
 import torch
 
+from monitor.base import (
+    Monitor,
+    MonitorError,
+    Signals,
+    failsafe_frame,
+    failsafe_signal,
+    read_blob,
+    register_format,
+    save_blob,
+    stamp,
+)
+from monitor.dynamics import DynamicsConfig, LatentDynamics
+from monitor.encoders import encoder_from_spec
 from monitor.equations import (
     Latch,
     LatchConfig,
@@ -47,18 +62,18 @@ from monitor.equations import (
     innovation,
     psi,
 )
+from monitor.features import TickFeatures
+from monitor.fit import DYNAMICS_PRESETS, train_patch
 from monitor.geometry import CellGeometry, combined_self_motion
 from patchmon.cell import CellConfig
-from patchmon.contracts import ARMS, Frame, InterventionSignal
-from patchmon.errors import FrozenError, PatchmonError
+from patchmon.contracts import ARMS, Frame, InterventionSignal, LatchStatus
+from patchmon.dataset import as_dataset
+from patchmon.errors import CheckpointError, ConfigError
+from patchmon.settings import DEFAULTS
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "patchmon.patch/1"
-
-
-class MonitorError(PatchmonError, RuntimeError):
-    pass
 
 
 @dataclass(frozen=True)
@@ -69,6 +84,8 @@ class PatchConfig:
     frames. ``percentile``: η = this percentile of D_train residuals (eq. 4). The ``use_*``
     switches give the paper's ablations (the full monitor uses all)."""
 
+    name: str = "patch"
+    """The monitor's name (ablation rows carry their own: ``ld``, ``li``...)."""
     encoder: str = "effnet"
     encoder_weights: str | None = None
     lam: float = 0.7
@@ -86,9 +103,9 @@ class PatchConfig:
             effort_gate=12.0,
         )
     )
-    corridor_stride: int = 2
-    blend_steps: int = 5
-    self_motion_horizon: int = 15
+    corridor_stride: int = DEFAULTS.corridor_stride
+    blend_steps: int = DEFAULTS.blend_steps
+    self_motion_horizon: int = DEFAULTS.self_motion_horizon
     occlusion_s: float = 0.5
     """The evidence region counts as hidden by the robot when its mean S_t reaches this."""
     use_dynamics: bool = True
@@ -96,7 +113,7 @@ class PatchConfig:
     use_corridor: bool = True
     use_belief: bool = True
     use_latch: bool = True
-    stride: int = 2
+    stride: int = DEFAULTS.monitor_stride
     """The monitor sees every ``stride``-th camera frame (its rate is ``rate_hz``)."""
     rate_hz: float = 15.0
 
@@ -108,6 +125,10 @@ class PatchConfig:
     def from_dict(d: dict[str, Any]) -> PatchConfig:
         d = dict(d)
         d["latch"] = LatchConfig(**d.get("latch", {}))
+        known = set(PatchConfig.__dataclass_fields__)
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown PATCH settings {unknown}; known: {sorted(known)}")
         return PatchConfig(**d)
 
 
@@ -127,11 +148,12 @@ class Calibration:
     s_eta: float
 
 
-class PatchMonitor:
-    """The PATCH monitor for a two-arm cell. Build with :meth:`from_checkpoint`, or construct
-    with an encoder, per-arm models and calibrations."""
+class PatchMonitor(Monitor):
+    """The PATCH monitor for a two-arm cell. Build with :meth:`from_checkpoint` (or
+    :meth:`Monitor.load`), train with :func:`fit_patch`, or construct with an encoder, per-arm
+    models and calibrations."""
 
-    name = "PATCH"
+    title = "PATCH"
 
     def __init__(
         self,
@@ -141,6 +163,7 @@ class PatchMonitor:
         models: dict[str, torch.nn.Module],
         calibration: dict[str, Calibration],
     ) -> None:
+        super().__init__()
         self.cell = cell
         self.config = config
         self.encoder = encoder
@@ -158,7 +181,22 @@ class PatchMonitor:
         """Accumulated seconds per stage: encode, dynamics, geometry (corridor + S), evidence."""
         any_model = next(iter(models.values()))
         self.dyn_config = any_model.config
+        self.extra: dict[str, Any] = {}
         self.reset()
+
+    @property
+    def name(self) -> str:  # type: ignore[override]
+        return self.config.name
+
+    @property
+    def encoders(self) -> tuple[str, ...]:  # type: ignore[override]
+        return (self.config.encoder,)
+
+    def operating_point(self) -> dict:
+        return {
+            "config": self.config.to_dict(),
+            "calibration": {a: asdict(c) for a, c in self.calibration.items()},
+        }
 
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
@@ -174,74 +212,75 @@ class PatchMonitor:
             for arm in ARMS
         }
 
-    def fit(
-        self, train: Path, clean: Path | None = None, *, out: Path | None = None, **kwargs
-    ) -> dict:
-        """The common monitor interface: re-fit F_θ and (η, s_η) on D_train (``train``: a
-        dataset folder). PATCH uses no clean-rollout calibration (``clean`` is ignored, as in
-        the paper). Keeps this monitor's settings; returns the training summary."""
-        from monitor.fit import fit_patch
-
-        if self._frozen:
-            raise FrozenError("the monitor is frozen for scoring; it cannot be re-fitted")
-        out = Path(out) if out is not None else Path(train) / "patch.pt"
-        fitted, summary = fit_patch(
-            train,
-            out,
-            config=self.config,
-            dynamics=self.dyn_config,
-            stride=self.config.stride,
-            **kwargs,
+    def fit(self, dataset: Any, clean: Any = None, **options: Any) -> dict:
+        """Re-fit F_θ per arm and (η, s_η) on the ``train`` split of ``dataset`` (a
+        :class:`~patchmon.dataset.Dataset` or its folder), keeping this monitor's settings.
+        PATCH uses no clean-rollout calibration (``clean`` is ignored, as in the paper).
+        ``options`` go to :func:`~monitor.fit.train_patch` (epochs, cache_dir, threads...);
+        ``out`` also writes the checkpoint. Returns the training summary."""
+        self._check_unfrozen()
+        out = options.pop("out", None)
+        options.setdefault("stride", self.config.stride)
+        options.setdefault("dynamics", self.dyn_config)
+        res = train_patch(
+            as_dataset(dataset),
+            encoder=self.config.encoder,
+            encoder_weights=self.config.encoder_weights,
+            percentile=self.config.percentile,
+            work_dir=Path(out).with_name(Path(out).stem + ".work") if out else None,
+            **options,
         )
-        self.encoder, self.models, self.calibration = (
-            fitted.encoder,
-            fitted.models,
-            fitted.calibration,
+        self.encoder, self.models = res.encoder, res.models
+        self.calibration = {a: Calibration(*c) for a, c in res.calibration.items()}
+        self.dyn_config = res.dyn_config
+        self.cell = res.cell
+        self.geometry = CellGeometry(self.cell)
+        self.top, self.grid = self.geometry.top, self.geometry.grid
+        self.roi, self.kins = self.geometry.roi, self.geometry.kins
+        self.config = replace(
+            self.config, stride=res.stride, rate_hz=self.cell.rate_hz / res.stride
         )
-        self.dyn_config = fitted.dyn_config
         self.reset()
-        return summary
-
-    def freeze(self) -> None:
-        """Fix every threshold, percentile and latch length (assert before scoring)."""
-        self._frozen = True
-
-    @property
-    def frozen(self) -> bool:
-        return self._frozen
+        if out is not None:
+            self.save(Path(out), extra={"train_summary": res.summary})
+        res.cleanup()
+        return res.summary
 
     def with_config(self, **changes) -> PatchMonitor:
         """A copy with other settings (ablations); refused once frozen."""
-        if self._frozen:
-            raise FrozenError("the monitor is frozen for scoring; its thresholds cannot change")
-        return PatchMonitor(
-            self.cell, replace(self.config, **changes), self.encoder, self.models, self.calibration
+        self._check_unfrozen("given other settings")
+        mon = PatchMonitor(
+            self.cell,
+            replace(self.config, **changes),
+            self.encoder,
+            self.models,
+            dict(self.calibration),
         )
+        mon.extra = dict(self.extra)
+        return mon
 
     def set_calibration(self, arm: str, eta: float, s_eta: float) -> None:
-        if self._frozen:
-            raise FrozenError("the monitor is frozen for scoring; its calibration cannot change")
+        self._check_unfrozen("re-calibrated")
         self.calibration[arm] = Calibration(float(eta), float(s_eta))
 
     # ------------------------------------------------------------------ stepping
-    def step(self, frame: Frame) -> dict[str, InterventionSignal]:
-        """One monitor tick: a signal per arm (fail-safe on bad input, never raises)."""
-        try:
-            return self._step(frame)
-        except Exception as exc:  # an internal failure must hold the arms, not crash the loop
-            log.exception("PATCH monitor failed on frame %s", getattr(frame, "seq", "?"))
-            return {arm: self._failsafe(frame, arm, f"monitor error: {exc}") for arm in ARMS}
+    def _step_frame(self, frame: Frame) -> Signals:
+        return self._step(frame)
 
-    def step_features(self, tf) -> dict[str, InterventionSignal]:
+    def step_features(self, tf: TickFeatures) -> Signals:
         """One tick from precomputed :class:`~monitor.features.TickFeatures` (latents of this
         monitor's encoder, the arms' S and P maps, states, actions): the same decision as
         :meth:`step` on the frame they came from, without encoding or geometry. Fail-safe on
         an invalid tick, never raises."""
         try:
-            return self._step_features(tf)
+            sigs = self._step_features(tf)
         except Exception as exc:
             log.exception("PATCH monitor failed on tick %s", getattr(tf, "seq", "?"))
-            return {arm: self._failsafe_values(arm, f"monitor error: {exc}") for arm in ARMS}
+            sigs = {
+                arm: failsafe_signal(arm, f"monitor error: {exc}", monitor=self.name)
+                for arm in ARMS
+            }
+        return stamp(sigs, tf.seq, tf.t, self.name)
 
     def _step_features(self, tf) -> dict[str, InterventionSignal]:
         if not tf.valid:
@@ -271,36 +310,25 @@ class PatchMonitor:
             )
         return out
 
+    def _eta(self, arm: str) -> float:
+        return self.calibration[arm].eta if arm in self.calibration else float("nan")
+
     def _failsafe_tick(self, tf, arm: str, reason: str) -> InterventionSignal:
         i = ARMS.index(arm)
         self._arm[arm].latch.reset()
-        return self._failsafe_values(arm, reason, tf.policy_id[i], tf.q[i], tf.tau[i])
-
-    def _failsafe(self, frame: Frame, arm: str, reason: str) -> InterventionSignal:
-        st = frame.arms.get(arm) if frame is not None else None
-        pol = frame.policy.get(arm) if frame is not None else None
-        return self._failsafe_values(
+        return failsafe_signal(
             arm,
             reason,
-            pol.policy_id if pol is not None else "",
-            st.q if st is not None else None,
-            st.tau if st is not None else None,
+            monitor=self.name,
+            policy_id=tf.policy_id[i],
+            q=tf.q[i],
+            tau=tf.tau[i],
+            tau_innov=self._eta(arm),
         )
 
-    def _failsafe_values(
-        self, arm: str, reason: str, policy_id: str = "", q=None, tau=None
-    ) -> InterventionSignal:
-        return InterventionSignal(
-            arm=arm,
-            y=True,
-            rho=float("nan"),
-            policy_id=policy_id,
-            q=np.asarray(q) if q is not None else np.full(7, np.nan),
-            tau=np.asarray(tau) if tau is not None else np.full(7, np.nan),
-            failsafe=True,
-            reason=reason,
-            tau_innov=self.calibration[arm].eta if arm in self.calibration else float("nan"),
-        )
+    def _failsafe(self, frame: Frame, arm: str, reason: str) -> InterventionSignal:
+        sig = failsafe_frame(frame, reason, monitor=self.name)[arm]
+        return replace(sig, tau_innov=self._eta(arm))
 
     def _check_arm(self, frame: Frame, arm: str) -> str | None:
         st = frame.arms.get(arm)
@@ -467,9 +495,13 @@ class PatchMonitor:
             )
             ls = st.latch.update(st.R_bar, rho, q, tau, occluded=occluded)
             y, region = ls.y, ls.region
+            latch = LatchStatus(
+                ls.count_on, ls.count_off, cfg.latch.n_on, cfg.latch.n_off, ls.gated
+            )
         else:
             y = bool(rho >= cfg.latch.rho_on)
             region = st.R_bar >= cfg.latch.patch_on
+            latch = LatchStatus(int(y), int(not y))
         # where the evidence has been localised during the rise being counted (for occlusion):
         # the union over the run, so the robot covering it bit by bit is still seen as covering
         now = st.R_bar >= cfg.latch.patch_on
@@ -499,6 +531,9 @@ class PatchMonitor:
             overlap_count=int(a["overlap_count"]),
             corridor_count=int(a["corridor_count"]),
             score=float(rho),
+            monitor=self.name,
+            latch=latch,
+            threshold=cfg.latch.rho_on,
         )
 
     def _box(self, region: np.ndarray | None) -> tuple[float, float, float, float] | None:
@@ -508,8 +543,8 @@ class PatchMonitor:
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: Path, extra: dict | None = None) -> None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        """Write a weights-only checkpoint (atomically)."""
+        extra = self.extra if extra is None else extra
         blob = {
             "format": CHECKPOINT_FORMAT,
             "cell": self.cell.to_dict(),
@@ -522,9 +557,7 @@ class PatchMonitor:
             "calibration": {arm: asdict(c) for arm, c in self.calibration.items()},
             "extra": extra or {},
         }
-        tmp = path.with_suffix(path.suffix + ".part")
-        torch.save(blob, tmp)
-        tmp.replace(path)
+        save_blob(blob, Path(path))
 
     @staticmethod
     def from_checkpoint(
@@ -534,22 +567,28 @@ class PatchMonitor:
         encoder_weights: Path | None = None,
         **config_changes,
     ) -> PatchMonitor:
-        from monitor.dynamics import DynamicsConfig, LatentDynamics
-        from monitor.encoders import encoder_from_spec
-
+        """Load a PATCH checkpoint (``torch.load(weights_only=True)``: no code is unpickled);
+        ``config_changes`` override its settings (ablations)."""
         path = Path(path)
-        try:
-            blob = torch.load(path, map_location="cpu", weights_only=False)
-        except FileNotFoundError:
-            raise MonitorError(
-                f"checkpoint {path} not found; train one with `patchmon train`"
-            ) from None
-        except Exception as exc:
-            raise MonitorError(f"{path} is not a readable PATCH checkpoint: {exc}") from exc
-        if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
-            raise MonitorError(
-                f"{path} is not a PATCH checkpoint (format {CHECKPOINT_FORMAT!r} expected)"
+        blob = read_blob(path)
+        if blob.get("format") != CHECKPOINT_FORMAT:
+            raise CheckpointError(
+                f"{path} is not a PATCH checkpoint (format {CHECKPOINT_FORMAT!r} expected, "
+                f"found {blob.get('format')!r})"
             )
+        return _from_blob(blob, path, cell=cell, encoder_weights=encoder_weights, **config_changes)
+
+
+@register_format(CHECKPOINT_FORMAT)
+def _from_blob(
+    blob: dict,
+    path: Path,
+    *,
+    cell: CellConfig | None = None,
+    encoder_weights: Path | None = None,
+    **config_changes,
+) -> PatchMonitor:
+    try:
         cell = cell or CellConfig.from_dict(blob["cell"])
         config = PatchConfig.from_dict(blob["config"])
         if config_changes:
@@ -561,28 +600,48 @@ class PatchMonitor:
             net.load_state_dict(m["state_dict"])
             models[arm] = net
         calibration = {arm: Calibration(**c) for arm, c in blob["calibration"].items()}
-        mon = PatchMonitor(cell, config, encoder, models, calibration)
-        mon.extra = blob.get("extra", {})
-        return mon
+    except (KeyError, TypeError, RuntimeError) as exc:
+        raise CheckpointError(f"{path} is a damaged PATCH checkpoint ({exc})") from None
+    missing = [a for a in ARMS if a not in models or a not in calibration]
+    if missing:
+        raise CheckpointError(f"{path} has no model or calibration for arm(s) {missing}")
+    mon = PatchMonitor(cell, config, encoder, models, calibration)
+    mon.extra = blob.get("extra", {})
+    return mon
 
 
-def signal_row(seq: int, t: float, sig: InterventionSignal) -> dict[str, Any]:
-    """One CSV/log row of a signal (the per-frame audit log of the paper's appendix)."""
-    return {
-        "seq": seq,
-        "t": round(t, 4),
-        "arm": sig.arm,
-        "y": int(sig.y),
-        "rho": sig.rho,
-        "policy_id": sig.policy_id,
-        "failsafe": int(sig.failsafe),
-        "reason": sig.reason,
-        "tau_innov": sig.tau_innov,
-        "overlap_fraction": sig.overlap_fraction,
-        "overlap_count": sig.overlap_count,
-        "corridor_count": sig.corridor_count,
-        "region_patches": int(sig.region.sum()) if sig.region is not None else 0,
-        "box": "" if sig.box is None else " ".join(f"{v:.0f}" for v in sig.box),
-        "e_max": float(np.max(sig.e)) if sig.e is not None else math.nan,
-        "X_max": float(np.max(sig.X)) if sig.X is not None else math.nan,
-    }
+def fit_patch(
+    dataset: Any,
+    out: Path,
+    *,
+    config: PatchConfig | None = None,
+    dynamics: str | DynamicsConfig = "light",
+    **options: Any,
+) -> tuple[PatchMonitor, dict]:
+    """Train and calibrate PATCH on D_train; write the checkpoint ``out``; return
+    (monitor, summary). ``options`` go to :func:`~monitor.fit.train_patch`."""
+    cfg = config or PatchConfig()
+    if isinstance(dynamics, str):
+        if dynamics not in DYNAMICS_PRESETS:
+            raise ConfigError(
+                f"unknown dynamics {dynamics!r}; choose one of {', '.join(DYNAMICS_PRESETS)}"
+            )
+        dynamics = DYNAMICS_PRESETS[dynamics]()
+    options.setdefault("stride", cfg.stride)
+    out = Path(out)
+    res = train_patch(
+        as_dataset(dataset),
+        encoder=cfg.encoder,
+        encoder_weights=cfg.encoder_weights,
+        percentile=cfg.percentile,
+        dynamics=dynamics,
+        work_dir=out.with_name(out.stem + ".work"),
+        **options,
+    )
+    cfg = replace(cfg, stride=res.stride, rate_hz=res.cell.rate_hz / res.stride)
+    calibration = {a: Calibration(*c) for a, c in res.calibration.items()}
+    monitor = PatchMonitor(res.cell, cfg, res.encoder, res.models, calibration)
+    monitor.extra = {"train_summary": res.summary}
+    monitor.save(out)
+    res.cleanup()
+    return monitor, res.summary

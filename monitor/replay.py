@@ -17,9 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from monitor.patch import signal_row
+from monitor.base import Monitor, signal_row
+from monitor.geometry import CellGeometry
 from patchmon.contracts import ARMS
-from patchmon.recording import RecordingReader
+from patchmon.outputs import atomic_output
+from patchmon.recording import RecordingError, RecordingReader
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +36,7 @@ class ReplayResult:
 
 def replay(
     path: Path,
-    monitor,
+    monitor: Monitor,
     out_csv: Path | None = None,
     *,
     snapshot_every: int = 0,
@@ -42,10 +44,14 @@ def replay(
     progress: Callable[[int, int], None] | None = None,
     stride: int = 1,
 ) -> ReplayResult:
-    """Run ``monitor`` over a recording. ``snapshot_every`` > 0 keeps every n-th frame's
-    image and maps (for the evidence trace)."""
+    """Run any :class:`~monitor.base.Monitor` over a recording, every ``stride``-th frame.
+    ``snapshot_every`` > 0 keeps every n-th frame's image and maps (for the evidence trace).
+    A recording with no intact frame is a :class:`~patchmon.recording.RecordingError`."""
     reader = RecordingReader(path)
     n_total = reader.n_frames
+    geometry = getattr(monitor, "geometry", None)
+    if snapshot_every and geometry is None:
+        geometry = CellGeometry(reader.cell)
     monitor.reset()
     rows, snaps = [], []
     k = 0
@@ -79,38 +85,39 @@ def replay(
                     "region": s.region,
                     "y": s.y,
                     "rho": s.rho,
-                    "path": _tcp_uv(monitor, snapshot_arm, f),
+                    "path": _tcp_uv(geometry, snapshot_arm, f),
                 }
             )
         if progress:
             progress(k + 1, n_total)
+    err = str(reader.error) if reader.error is not None else None
+    if not rows:
+        raise RecordingError(f"{path} has no intact frame to replay" + (f" ({err})" if err else ""))
     if out_csv is not None:
         write_csv(rows, out_csv)
-    err = str(reader.error) if reader.error is not None else None
     return ReplayResult(rows, k + 1 if n_total else 0, err, snaps)
 
 
-def _tcp_uv(monitor, arm: str, frame) -> np.ndarray | None:
+def _tcp_uv(geometry: CellGeometry, arm: str, frame) -> np.ndarray | None:
     try:
         pol, st = frame.policy[arm], frame.arms[arm]
         if not st.finite():
             return None
-        path = monitor.kins[arm].tcp_path(pol.remaining[::3])
-        uv, _ = monitor.top.project(path)
+        path = geometry.kins[arm].tcp_path(pol.remaining[::3])
+        uv, _ = geometry.top.project(path)
         return uv
     except Exception:  # a drawing aid only
         return None
 
 
 def write_csv(rows: list[dict], out: Path) -> None:
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    """The rows as a CSV (columns in first-seen order), written atomically."""
     keys: list[str] = []
     for r in rows:
         for k in r:
             if k not in keys:
                 keys.append(k)
-    with out.open("w", newline="") as fh:
+    with atomic_output(Path(out)) as tmp, tmp.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
@@ -205,7 +212,9 @@ def evidence_trace(
         fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0.015, 0, 1, 0.97))
     out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=90)
-    plt.close(fig)
+    try:
+        with atomic_output(out_png) as tmp:
+            fig.savefig(tmp, dpi=90, format="png")
+    finally:
+        plt.close(fig)
     return out_png

@@ -461,9 +461,7 @@ class TrainSummary:
         return "\n".join(lines)
 
 
-def _split_episodes(
-    paths: list[str], val_fraction: float, seed: int
-) -> tuple[list[str], list[str]]:
+def split_episodes(paths: list[str], val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
     """Deterministic split by episode: a seeded permutation of the sorted paths."""
     n = len(paths)
     n_val = 0 if val_fraction <= 0 or n < 2 else min(n - 1, max(1, round(val_fraction * n)))
@@ -531,7 +529,7 @@ def train_dynamics(
                 f"{train_dir} has no episode in split 'train': build one with "
                 f"`patchmon sim dataset --out {train_dir}`"
             )
-        train_eps, val_eps = _split_episodes(paths, val_fraction, seed)
+        train_eps, val_eps = split_episodes(paths, val_fraction, seed)
         if not val_eps:
             log.warning(
                 "no validation episode (%d train episodes); val NLL will be NaN", len(paths)

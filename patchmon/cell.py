@@ -18,10 +18,18 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from patchmon.camera import FISHEYE, PINHOLE, Camera, CameraError, Intrinsics, look_rotation
+from patchmon.camera import (
+    FISHEYE,
+    PINHOLE,
+    Camera,
+    CameraError,
+    Intrinsics,
+    fisheye_for_fov,
+    look_rotation,
+)
 from patchmon.contracts import ARMS, JOINT_DIM
 from patchmon.errors import PatchmonError
-from patchmon.kinematics import PIPER_URDF, PiperKinematics, make_transform, pose_xyz_rpy
+from patchmon.kinematics import PIPER_URDF, PiperKinematics, load_urdf, make_transform, pose_xyz_rpy
 
 CELLS_DIR = Path(__file__).parent / "cells"
 DEFAULT_CELL = CELLS_DIR / "sim_two_piper.toml"
@@ -226,8 +234,6 @@ def _resolve_urdf(name: str, base_dir: Path | None) -> Path:
 
 
 def _urdf_frames(urdf: Path) -> set[str]:
-    from patchmon.kinematics import load_urdf
-
     return set(load_urdf(urdf).links)
 
 
@@ -250,8 +256,6 @@ def _intrinsics(d: dict, where: str) -> Intrinsics:
             PINHOLE, w, h, base.fx, base.fy, base.cx, base.cy, tuple(d.get("dist", ()))
         )
     if "diagonal_fov_deg" in d and model == FISHEYE:
-        from patchmon.camera import fisheye_for_fov
-
         dist = tuple(float(v) for v in d.get("dist", (0.0, 0.0, 0.0, 0.0)))
         return fisheye_for_fov(w, h, float(d["diagonal_fov_deg"]), dist)
     try:

@@ -205,6 +205,24 @@ class FrameTruth:
 
 
 @dataclass(frozen=True)
+class LatchStatus:
+    """Where a monitor's trigger latch stands (eq. 8), for the router's release rule and the UI.
+
+    ``count_on`` / ``n_on``: counted active frames toward a rise, and how many it needs;
+    ``count_off`` / ``n_off``: consecutive release frames toward clearing y, and how many it
+    needs (the release window). ``gated``: ``""`` or why this frame was not counted
+    (``"transient"``, ``"contact"``, ``"occluded"``, ``"occluded-contact"``).
+    A monitor without a latch reports ``n_on = n_off = 1``.
+    """
+
+    count_on: int = 0
+    count_off: int = 0
+    n_on: int = 1
+    n_off: int = 1
+    gated: str = ""
+
+
+@dataclass(frozen=True)
 class InterventionSignal:
     """The structured intervention signal I_t of one arm (paper eq. 9) plus its audit trail.
 
@@ -212,6 +230,9 @@ class InterventionSignal:
     ``(h, w)``; ``box``: the same region in top-image pixels ``(x0, y0, x1, y1)`` or None.
     ``rho``: corridor evidence score (eq. 7). ``reason``: set when the monitor could not
     decide and failed safe (``y`` is then True and ``failsafe`` is True).
+    ``seq`` / ``t``: the frame the signal decides (-1 / NaN when unknown); ``monitor``: the
+    name of the monitor that produced it; ``latch``: its latch state (None: no latch);
+    ``threshold``: the operating point ``score`` is compared with (ρ_on for PATCH).
     The maps (``e``, ``X``, ``S``, ``P``, ``R_bar``) are optional ``(h, w)`` arrays that explain
     the decision; ``tau_innov``/``overlap_*``/``corridor_count`` are the paper's audit fields.
     """
@@ -237,6 +258,16 @@ class InterventionSignal:
     corridor_count: int = 0
     score: float = 0.0
     """A method's raw scalar score before latching (for baselines and ROC-style audits)."""
+    seq: int = -1
+    t: float = float("nan")
+    monitor: str = ""
+    latch: LatchStatus | None = None
+    threshold: float = float("nan")
+
+    @property
+    def clear(self) -> bool:
+        """The monitor decided and sees nothing: not triggered and not failed safe."""
+        return not self.y and not self.failsafe
 
 
 DecisionMode = Literal["run", "hold", "self_recovery", "peer_robot_int", "human_int"]

@@ -25,6 +25,7 @@ from typing import Any
 
 from patchmon.cell import CellConfig
 from patchmon.errors import DatasetError
+from patchmon.outputs import atomic_output
 
 MANIFEST = "manifest.json"
 MANIFEST_VERSION = 1
@@ -56,8 +57,6 @@ def load_manifest(root: Path | str) -> dict[str, Any]:
 def write_manifest(root: Path | str, manifest: dict[str, Any]) -> Path:
     """Write ``root/manifest.json`` whole (temporary name, then rename): a crash or Ctrl-C
     leaves the previous manifest or none, never a truncated one. Returns its path."""
-    from patchmon.outputs import atomic_output
-
     if not isinstance(manifest.get("episodes"), list):
         raise DatasetError("a manifest needs an 'episodes' list")
     path = Path(root) / MANIFEST

@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from drivers.sim.dataset import record_episode
 from drivers.sim.episode import EpisodeConfig, run_episode
 
 
@@ -71,8 +72,6 @@ def frame_speed(
     cfg = EpisodeConfig(scenario="C1", seed=seed, seconds=seconds, render=True)
     t0 = time.perf_counter()
     if record:
-        from drivers.sim.dataset import record_episode
-
         with tempfile.TemporaryDirectory() as d:
             r = record_episode(cfg, Path(d) / "speed.mcap", image_format=image_format)
     else:

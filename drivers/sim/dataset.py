@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -28,8 +27,9 @@ from pathlib import Path
 
 from drivers.sim.episode import EpisodeConfig, EpisodeResult, episode_path_name, run_episode
 from patchmon.cell import load_cell
-from patchmon.dataset import MANIFEST, MANIFEST_VERSION, episodes, load_manifest
+from patchmon.dataset import MANIFEST, MANIFEST_VERSION, episodes, load_manifest, write_manifest
 from patchmon.errors import ConfigError
+from patchmon.recording import RecordingWriter
 
 log = logging.getLogger(__name__)
 
@@ -48,14 +48,12 @@ def record_episode(
     complete). The episode config is the file's episode metadata; the outcome (success per arm,
     the scenario as it played out) is the last frame's ``/episode/result`` extra and the return
     value."""
-    from patchmon.recording import RecordingWriter
-
     cell = load_cell(cfg.cell_path)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".part")
     meta = {"source": "sim", "episode": asdict(cfg), **(extra_meta or {})}
-    with RecordingWriter(tmp, cell, meta, image_format=image_format) as writer:
+    # atomic: written to a .part beside ``out``, renamed when complete, removed on failure
+    with RecordingWriter(out, cell, meta, image_format=image_format, atomic=True) as writer:
         result = run_episode(cfg, writer.write, progress=progress)
         writer.write_json(
             "/episode/result",
@@ -64,7 +62,6 @@ def record_episode(
             t=result.sim_seconds,
             seq=result.n_frames - 1,
         )
-    os.replace(tmp, out)  # a crash never leaves a half-written file under the final name
     return result
 
 
@@ -188,9 +185,7 @@ def build_dataset(
             "episodes": sorted(entries, key=lambda e: e["path"]),
             "build_seconds": time.perf_counter() - t0,
         }
-        tmp = manifest_path.with_suffix(".json.part")
-        tmp.write_text(json.dumps(m, indent=1))
-        os.replace(tmp, manifest_path)
+        write_manifest(out, m)
         return m
 
     n_total = len(jobs)

@@ -18,7 +18,7 @@ from xml.sax.saxutils import quoteattr
 import mujoco
 import numpy as np
 
-from patchmon.camera import PINHOLE, Intrinsics
+from patchmon.camera import PINHOLE, Camera, Intrinsics
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS
 from patchmon.kinematics import RobotDescription, load_urdf
@@ -238,8 +238,6 @@ def mj_camera_quat(T_world_cam_cv: np.ndarray) -> np.ndarray:
 def wrist_render_intrinsics(fisheye: Intrinsics, scale: float = 0.75) -> Intrinsics:
     """The wide pinhole MuJoCo renders a wrist view with, before it is remapped to the
     fisheye: it must see every ray of the fisheye's border."""
-    from patchmon.camera import Camera
-
     cam = Camera(fisheye, np.eye(4))
     w, h = fisheye.width, fisheye.height
     border = np.concatenate(

@@ -33,6 +33,7 @@ import csv
 import json
 import logging
 import math
+import pickle
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -41,12 +42,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from monitor.base import Monitor
+from monitor.baselines import BASELINES, RNDConfig
 from monitor.bench.metrics import FrozenThresholds, class_rates, format_table, summarize, write_csv
 from monitor.bench.windows import SEEDS, candidate_windows, decisions, sample_balanced
 from monitor.dynamics import DynamicsConfig
-from monitor.features import spawn_context
+from monitor.equations import LOG_2PI_HALF, calibrate
+from monitor.features import BENCH_ENCODERS, FeatureStore, spawn_context
+from monitor.patch import PatchConfig, PatchMonitor, fit_patch
+from monitor.replay import evidence_trace, replay
+from monitor.training import split_episodes
+from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS
+from patchmon.dataset import Dataset
+from patchmon.errors import DatasetError
+from patchmon.settings import DEFAULTS
 
 log = logging.getLogger(__name__)
 
@@ -107,16 +119,13 @@ class OfflineConfig:
 
 def _fit_patch_job(args: tuple) -> tuple[str, str, dict]:
     data_dir, out, encoder, dyn_dict, epochs, cache_dir = args
-    from monitor.fit import fit_patch
-    from monitor.patch import PatchConfig
-
     _, summary = fit_patch(
         Path(data_dir),
         Path(out),
         config=PatchConfig(encoder=encoder),
         dynamics=DynamicsConfig.from_dict(dyn_dict),
         epochs=epochs,
-        stride=2,
+        stride=DEFAULTS.monitor_stride,
         cache_dir=Path(cache_dir),
         progress=False,
         threads=1,
@@ -144,8 +153,6 @@ def fit_patch_models(
     progress: Progress | None = None,
 ) -> dict[str, Path]:
     """Train (or reuse) one PATCH checkpoint per encoder; two encoders train in parallel."""
-    from monitor.patch import PatchMonitor
-
     paths = {e: out_dir / "models" / f"patch_{e}.pt" for e in encoders}
     todo = []
     for enc, p in paths.items():
@@ -193,11 +200,8 @@ def persistence_calibration(
     """(η, s_η) of the persistence model ``μ_t = z_{t-1}``, ``σ = 1`` on D_train: η from the
     training episodes, s_η from the held-out validation episodes (the same split rule as the
     dynamics training)."""
-    from monitor.equations import LOG_2PI_HALF, calibrate
-    from monitor.training import _split_episodes
-
     names = [e.source for e in train_eps]
-    tr, va = _split_episodes(sorted(names), 0.1, seed)
+    tr, va = split_episodes(sorted(names), 0.1, seed)
     by = {e.source: e for e in train_eps}
 
     def resid(ep) -> np.ndarray:
@@ -216,7 +220,8 @@ def persistence_calibration(
 
 @dataclass
 class PatchRecipe:
-    """How a scoring process rebuilds one PATCH-family row."""
+    """How a scoring process rebuilds one PATCH-family row (a :class:`PatchMonitor` named by
+    the row's key)."""
 
     key: str
     checkpoint: str
@@ -225,10 +230,8 @@ class PatchRecipe:
     rho_on: float | None = None
     """The alarm threshold on ρ_t of a row without latch (set from D_train; None: PATCH's)."""
 
-    def build(self, *, freeze: bool = True):
-        from monitor.patch import PatchMonitor
-
-        mon = PatchMonitor.from_checkpoint(Path(self.checkpoint), **self.changes)
+    def build(self, *, freeze: bool = True) -> PatchMonitor:
+        mon = PatchMonitor.from_checkpoint(Path(self.checkpoint), name=self.key, **self.changes)
         if self.calibration:
             for arm, (eta, s) in self.calibration.items():
                 mon.set_calibration(arm, eta, s)
@@ -241,53 +244,19 @@ class PatchRecipe:
             mon = mon.with_config(latch=latch)
         if freeze:
             mon.freeze()
-        return PatchRows(self.key, mon)
-
-
-class PatchRows:
-    """A PATCH-family row on the benchmark: causal ``step_features`` over an episode."""
-
-    def __init__(self, key: str, mon) -> None:
-        self.key, self.mon = key, mon
-        self.name, self.clean_calib = METHODS[key]
-
-    def operating_point(self) -> dict:
-        return {
-            "config": self.mon.config.to_dict(),
-            "calibration": {a: asdict(c) for a, c in self.mon.calibration.items()},
-        }
-
-    def run(self, ep) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        mon = self.mon
-        mon.reset()
-        n = ep.n_ticks
-        y = np.zeros((n, 2), bool)
-        s = np.zeros((n, 2))
-        enc = [mon.config.encoder]
-        for k in range(n):
-            sig = mon.step_features(ep.tick(k, enc))
-            for i, arm in enumerate(ARMS):
-                y[k, i], s[k, i] = sig[arm].y, sig[arm].rho
-        return {arm: (y[:, i], s[:, i]) for i, arm in enumerate(ARMS)}
+        return mon
 
 
 _SCORER: dict[str, Any] = {}
 
 
 def _scorer_init(store_args: tuple, recipes: list, baselines: bytes, freeze: bool = True) -> None:
-    import pickle
-
-    import torch
-
     torch.set_num_threads(1)
-    from monitor.features import FeatureStore
-    from patchmon.cell import CellConfig
-
     cache_dir, cell_dict, encoders, stride = store_args
     _SCORER["store"] = FeatureStore(
         cache_dir, CellConfig.from_dict(cell_dict), encoders, stride=stride
     )
-    methods = {r.key: r.build(freeze=freeze) for r in recipes}
+    methods: dict[str, Monitor] = {r.key: r.build(freeze=freeze) for r in recipes}
     if baselines:
         methods.update(pickle.loads(baselines))
     _SCORER["methods"] = methods
@@ -297,7 +266,7 @@ def _score_job(path: str) -> tuple[str, dict, dict, dict]:
     ep = _SCORER["store"].load(Path(path))
     out, ops = {}, {}
     for key, m in _SCORER["methods"].items():
-        out[key] = m.run(ep)
+        out[key] = m.run_features(ep)
         ops[key] = m.operating_point()
     truth = {arm: ep.truth(arm) for arm in ARMS}
     return path, out, truth, ops
@@ -311,7 +280,7 @@ def _rho_job(path: str) -> dict[str, np.ndarray]:
     ep = _SCORER["store"].load(Path(path))
     out = {}
     for k, m in _SCORER["methods"].items():
-        res = m.run(ep)
+        res = m.run_features(ep)
         out[k] = np.concatenate([s[ep.valid] for _, s in res.values()])
     return out
 
@@ -360,33 +329,28 @@ def run_offline(
     progress: Progress | None = None,
 ) -> dict:
     """The whole benchmark; returns a summary (tables, timings, candidates, flags)."""
-    import pickle
-
-    from monitor.baselines import BASELINES, RNDConfig
-    from monitor.features import BENCH_ENCODERS, FeatureStore
-    from patchmon.cell import CellConfig
-    from patchmon.dataset import episodes, load_manifest
-
     cfg = cfg or OfflineConfig()
     unknown = set(cfg.methods) - set(METHODS)
     if unknown:
-        raise ValueError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
+        raise DatasetError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    manifest = load_manifest(data_dir)
-    cell = CellConfig.from_dict(manifest["cell"])
-    split_eps = {s: episodes(manifest, s) for s in ("train", "clean", *cfg.splits)}
+    dataset = Dataset.open(data_dir)
+    manifest = dataset.manifest
+    cell = dataset.cell
+    split_eps = {s: dataset.entries(s) for s in ("train", "clean", *cfg.splits)}
     for s in ("train", *cfg.splits):
         if not split_eps[s]:
-            raise ValueError(f"{data_dir} has no episode in split {s!r}")
+            raise DatasetError(f"{data_dir} has no episode in split {s!r}")
     needs_clean = any(METHODS[m][1] for m in cfg.methods)
     if needs_clean and not split_eps["clean"]:
-        raise ValueError(f"{data_dir} has no D_clean episode; the clean-calibrated rows need one")
+        raise DatasetError(f"{data_dir} has no D_clean episode; the clean-calibrated rows need one")
     cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else data_dir / ".bench_cache"
-    store = FeatureStore(cache_dir, cell, BENCH_ENCODERS, stride=2)
-    store_args = (str(cache_dir), cell.to_dict(), BENCH_ENCODERS, 2)
+    stride = DEFAULTS.monitor_stride
+    store = FeatureStore(cache_dir, cell, BENCH_ENCODERS, stride=stride)
+    store_args = (str(cache_dir), cell.to_dict(), BENCH_ENCODERS, stride)
 
     # 1. features of every episode any method reads
     paths = {s: [data_dir / e["path"] for e in v] for s, v in split_eps.items()}
@@ -432,7 +396,7 @@ def run_offline(
                 m.cfg = replace(m.cfg, epochs=cfg.baseline_epochs)
             if progress:
                 progress(f"fit {m.name}", 0, 1)
-            fitted[key] = m.fit(train, clean)
+            fitted[key] = m.fit_features(train, clean, cell)
             if progress:
                 progress(f"fit {m.name}", 1, 1)
             baselines[key] = m
@@ -655,9 +619,6 @@ def pick_trace_episode(truth: dict, meta: dict) -> tuple[str, str] | None:
 
 def draw_trace(recording: Path, ckpt: Path, arm: str, out_dir: Path) -> Path:
     """Replay the full PATCH monitor over one recording (frames, X, corridor, trigger)."""
-    from monitor.patch import PatchMonitor
-    from monitor.replay import evidence_trace, replay
-
     mon = PatchMonitor.from_checkpoint(ckpt)
     stride = mon.config.stride
     res = replay(
@@ -684,7 +645,6 @@ __all__ = [
     "OfflineConfig",
     "PATCH_ROWS",
     "PatchRecipe",
-    "PatchRows",
     "fit_patch_models",
     "persistence_calibration",
     "pick_trace_episode",

@@ -15,33 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from patchmon.contracts import ARMS, EVENT_CLASSES, ArmTruth
+from monitor.features import TickTruth
+from patchmon.contracts import ARMS, EVENT_CLASSES
+from patchmon.recording import RecordingReader
+from patchmon.settings import DEFAULTS
 
 TASK_OF_ARM: dict[str, str] = {"left": "cup_rack", "right": "towel"}
 TASKS: tuple[str, ...] = ("cup_rack", "towel")
-MONITOR_STRIDE = 2
+MONITOR_STRIDE = DEFAULTS.monitor_stride
 """Recorded frames per monitor tick (30 Hz recording, 15 Hz monitor)."""
 SEEDS: tuple[int, ...] = tuple(range(10))
 """The ten window-sampling seeds."""
 RACK_TARGET_ARM = "left"
-
-
-@dataclass(frozen=True)
-class TickTruth:
-    """Ground truth of one arm at one monitor tick (a slice of :class:`ArmTruth`)."""
-
-    event_class: str | None
-    event_present: bool
-    in_corridor: bool
-
-    @classmethod
-    def of(cls, at: ArmTruth) -> TickTruth:
-        return cls(at.event_class, bool(at.event_present), bool(at.in_corridor))
-
-    @property
-    def hit(self) -> bool:
-        """The disturbance is present and inside this arm's corridor."""
-        return self.event_present and self.in_corridor
 
 
 @dataclass(frozen=True, order=True)
@@ -209,7 +194,6 @@ def ticks_from_recording(
     This is the same frame selection as ``monitor.replay.replay(path, ..., stride=stride)``,
     so tick k here is row k (per arm) of that replay's scores.
     """
-    from patchmon.recording import RecordingReader
 
     reader = RecordingReader(path)
     out: dict[str, list[TickTruth]] = {arm: [] for arm in ARMS}

@@ -105,7 +105,7 @@ def data():
 
 def _fitted(cls, data, **kw):
     m = cls(**kw)
-    m.fit(*data)
+    m.fit_features(*data)
     m.freeze()
     return m
 
@@ -121,7 +121,7 @@ def _fitted(cls, data, **kw):
 )
 def test_baseline_is_causal_flags_anomaly_and_holds_on_invalid(make, data):
     m = make()
-    info = m.fit(*data)
+    info = m.fit_features(*data)
     assert info
     m.freeze()
     ep = _episode(99, shift=3.0, at=25, invalid=(5,))
@@ -129,7 +129,7 @@ def test_baseline_is_causal_flags_anomaly_and_holds_on_invalid(make, data):
     # causal: scoring a prefix gives the prefix of the scores
     for n in (12, 26, 33):
         np.testing.assert_allclose(m.scores(_prefix(ep, n)), s[:n], rtol=1e-5, atol=1e-6)
-    res = m.run(ep)
+    res = m.run_features(ep)
     for arm in ("left", "right"):
         y, sc = res[arm]
         assert y.shape == (T,) and sc.shape == (T,)
@@ -138,7 +138,7 @@ def test_baseline_is_causal_flags_anomaly_and_holds_on_invalid(make, data):
         assert not y[:5].any()  # the clean start stays quiet
     # frozen: cannot be re-fitted
     with pytest.raises(FrozenError):
-        m.fit(*data)
+        m.fit_features(*data)
 
 
 def test_operating_point_comes_from_clean_maxima(data):
@@ -177,3 +177,54 @@ def test_ace_counts_distinct_cells():
 def test_obs_embedding_shape():
     e = obs_embedding(_episode(2))
     assert e.shape == (T, 2, 128 * 16 + 128 * 4)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: PCAKMeans(n_components=4, k=3),
+        lambda: RNDA(RNDConfig(epochs=2)),
+        lambda: FIPERStyle(window=5, cfg=RNDConfig(epochs=2)),
+    ],
+    ids=["pca-kmeans", "rnd-a", "fiper"],
+)
+def test_stepping_equals_the_batch_fast_path_and_survives_save_load(make, data, tmp_path):
+    """``step_features`` tick by tick (streaming state: FIPER's running window sums) gives the
+    decisions and scores of ``run_features``; a saved and re-loaded monitor gives them too."""
+    from monitor.base import load_monitor
+
+    m = _fitted(lambda: make(), data)
+    ep = _episode(98, shift=2.0, at=20, invalid=(7,))
+    batch = m.run_features(ep)
+    m.reset()
+    steps = [m.step_features(ep.tick(k, ["effnet"])) for k in range(T)]
+    for arm in ("left", "right"):
+        y, sc = batch[arm]
+        assert [s[arm].y for s in steps] == list(y)
+        np.testing.assert_allclose([s[arm].score for s in steps], sc, rtol=1e-5, atol=1e-7)
+        assert steps[7][arm].failsafe and "holding" in steps[7][arm].reason
+        assert not steps[3][arm].failsafe and steps[3][arm].monitor == m.name
+        assert steps[3][arm].seq == int(ep.base.seq[3])
+    # a second episode after reset starts from empty windows
+    m.reset()
+    again = [m.step_features(ep.tick(k, ["effnet"]))["left"].score for k in range(T)]
+    np.testing.assert_allclose(again, batch["left"][1], rtol=1e-5, atol=1e-7)
+    path = tmp_path / f"{m.name}.pt"
+    m.save(path)
+    back = load_monitor(path)
+    assert type(back) is type(m) and back.frozen
+    assert back.operating_point() == m.operating_point()
+    got = back.run_features(ep)
+    np.testing.assert_allclose(got["right"][1], batch["right"][1], rtol=1e-6, atol=1e-7)
+    assert (got["right"][0] == batch["right"][0]).all()
+
+
+def test_running_window_sum_is_the_batch_sum_to_the_bit():
+    from monitor.baselines import RunningWindowSum
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(50, 2))
+    x[4, 1] = np.nan
+    w = RunningWindowSum(7)
+    got = np.stack([w.push(v) for v in x])
+    assert np.array_equal(got, window_sum(x, 7))

@@ -101,13 +101,13 @@ def test_offline_benchmark_all_rows(dataset, tmp_path):
 
 
 def test_operating_point_moving_during_scoring_is_caught(dataset, tmp_path, monkeypatch):
-    original = PCAKMeans.run
+    original = PCAKMeans.run_features
 
     def drifting(self, ep):
         self.threshold = self.threshold * 1.5  # "re-tuning" while scoring
         return original(self, ep)
 
-    monkeypatch.setattr(PCAKMeans, "run", drifting)
+    monkeypatch.setattr(PCAKMeans, "run_features", drifting)
     with pytest.raises(ThresholdsChanged):
         run_offline(dataset, tmp_path / "o", _cfg(methods=("pca-kmeans",)))
 

@@ -124,21 +124,22 @@ def test_invalid_tick_holds(cell, recording, encoders):
 
 
 def test_streaming_baseline_matches_the_offline_scores(cell, recording, encoders, tmp_path):
-    """A baseline live (``step(frame)``) gives the scores the benchmark computes offline for the
-    same ticks (up to the float16 storage of cached latents); a bad frame holds."""
-    from monitor.baselines import FIPERStyle, PCAKMeans, RNDConfig, StreamingMonitor
+    """A baseline live (``step(frame)``: its own feature pass, streaming windows) gives the
+    scores the benchmark computes offline for the same ticks (up to the float16 storage of
+    cached latents); a bad frame holds."""
+    from monitor.baselines import FIPERStyle, PCAKMeans, RNDConfig
 
     ep = FeatureStore(tmp_path / "c", cell, list(encoders), stride=2).get(recording)
-    ext = FeatureExtractor(cell, encoders)
     frames = [rf.frame for rf in RecordingReader(recording).frames(every=2)]
     for mon in (PCAKMeans(n_components=4, k=2), FIPERStyle(window=4, cfg=RNDConfig(epochs=2))):
-        mon.fit([ep], [ep])
+        mon.fit_features([ep], [ep], cell)
         mon.freeze()
-        offline = mon.run(ep)
-        live = StreamingMonitor(mon, ext)
-        sigs = [live.step(f) for f in frames]
+        offline = mon.run_features(ep)
+        mon.reset()
+        sigs = [mon.step(f) for f in frames]
         got = np.array([[sig[a].score for a in ARMS] for sig in sigs])
         want = np.stack([offline[a][1] for a in ARMS], axis=1)
         np.testing.assert_allclose(got, want, rtol=0.05, atol=1e-3)
-        sig = live.step(replace(frames[0], top=None))
+        assert [s["left"].seq for s in sigs] == [f.seq for f in frames]
+        sig = mon.step(replace(frames[0], top=None))
         assert all(sig[a].y and sig[a].failsafe for a in ARMS)

@@ -17,8 +17,9 @@ import torch
 from drivers.sim.cell import EpisodeConfig, run_episode
 from monitor.dynamics import DynamicsConfig, LatentDynamics
 from monitor.encoders import make_encoder
-from monitor.patch import Calibration, FrozenError, PatchConfig, PatchMonitor
+from monitor.patch import Calibration, PatchConfig, PatchMonitor
 from patchmon.contracts import ARMS, ArmState, Frame
+from patchmon.errors import FrozenError
 
 
 @pytest.fixture(scope="module")
@@ -119,15 +120,64 @@ def test_checkpoint_round_trip_gives_the_same_signals(cell, encoder, frames, tmp
         assert a[arm].rho == pytest.approx(b[arm].rho, abs=1e-6)
 
 
-def test_not_a_checkpoint_is_a_clear_error(tmp_path):
-    from monitor.patch import MonitorError
+class _Payload:
+    """Any pickled object: a weights-only load must refuse to build it."""
+
+    def __reduce__(self):
+        return (print, ("this ran while loading a checkpoint",))
+
+
+def test_not_a_checkpoint_is_a_clear_error(tmp_path, cell, encoder):
+    from monitor.base import load_monitor
+    from patchmon.errors import CheckpointError, PatchmonError
 
     bad = tmp_path / "x.pt"
     bad.write_text("nope")
-    with pytest.raises(MonitorError, match="not a readable PATCH checkpoint"):
+    with pytest.raises(CheckpointError, match="not a readable patchmon checkpoint"):
         PatchMonitor.from_checkpoint(bad)
-    with pytest.raises(MonitorError, match="not found"):
+    with pytest.raises(CheckpointError, match="not found"):
         PatchMonitor.from_checkpoint(tmp_path / "missing.pt")
+    with pytest.raises(CheckpointError, match="directory"):
+        PatchMonitor.from_checkpoint(tmp_path)
+    noise = tmp_path / "noise.pt"
+    noise.write_bytes(np.random.default_rng(0).bytes(4096))
+    with pytest.raises(CheckpointError):
+        load_monitor(noise)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)  # a torch file of another kind
+    with pytest.raises(CheckpointError, match="not a patchmon monitor checkpoint"):
+        PatchMonitor.from_checkpoint(other)
+    wrong = tmp_path / "wrong.pt"
+    torch.save({"format": "someone.else/3"}, wrong)
+    with pytest.raises(CheckpointError, match="someone.else/3"):
+        load_monitor(wrong)
+    with pytest.raises(CheckpointError, match="not a PATCH checkpoint"):
+        PatchMonitor.from_checkpoint(wrong)
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "patchmon.patch/1", "x": _Payload()}, evil)
+    with pytest.raises(CheckpointError):  # weights_only: nothing is unpickled
+        PatchMonitor.from_checkpoint(evil)
+    assert issubclass(CheckpointError, PatchmonError)
+
+
+def test_signals_carry_seq_t_name_and_latch_state(cell, encoder, frames, tmp_path):
+    from monitor.base import load_monitor
+
+    mon = _monitor(cell, encoder)
+    sigs = [mon.step(f) for f in frames[:4]]
+    for f, s in zip(frames, sigs, strict=False):
+        for arm in ARMS:
+            assert s[arm].seq == f.seq and s[arm].t == f.t and s[arm].monitor == "patch"
+            assert s[arm].latch.n_on == mon.config.latch.n_on
+            assert s[arm].latch.n_off == mon.config.latch.n_off
+            assert s[arm].threshold == mon.config.latch.rho_on
+    bad = mon.step(replace(frames[4], top=None))
+    assert bad["left"].seq == frames[4].seq and bad["left"].failsafe
+    path = tmp_path / "p.pt"
+    mon.save(path)
+    back = load_monitor(path)  # any monitor by its checkpoint's format
+    assert isinstance(back, PatchMonitor) and back.spec.name == "patch"
+    assert back.spec.operating_point == mon.spec.operating_point
 
 
 def test_frozen_monitor_refuses_threshold_changes(cell, encoder):

@@ -217,5 +217,7 @@ def test_train_both_arms_into_one_file(dataset, cache_dir, tmp_path):
 
 
 def test_no_train_split_fails_clearly(tmp_path):
-    with pytest.raises(FileNotFoundError, match="patchmon sim dataset"):
+    from patchmon.errors import DatasetError
+
+    with pytest.raises(DatasetError, match="patchmon sim dataset"):
         train_dynamics(tmp_path, tmp_path / "x.pt", arm="left", epochs=1, progress=False)
