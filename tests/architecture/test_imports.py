@@ -26,8 +26,8 @@ MAY_IMPORT: dict[str, set[str]] = {
     "backend": {"patchmon", "drivers", "monitor", "router", "backend"},
     "frontend": {"patchmon", "backend", "frontend"},
 }
-ROUTER_CORE = {"patchmon", "patchmon.contracts", "patchmon.errors"}
-"""The router imports the contracts (and the error base) only."""
+ROUTER_CORE = {"patchmon", "patchmon.contracts", "patchmon.errors", "patchmon.skills"}
+"""The router imports the contracts only (with the error base and the skill interface)."""
 LAZY_ALLOWED = {"backend", "frontend"}
 """The CLI and app may import heavy layers at call time (start-up speed), nobody else."""
 
