@@ -465,6 +465,22 @@ class Scenario:
                 self._rack_knocked_at = t
                 self.plan.notes["t_rack_down"] = t
 
+    def withdraw(self, body: str, t: float, exit_s: float = 0.8) -> bool:
+        """A person takes a mocap obstacle (their hand, the sheet they hold) away: from where it
+        is at ``t`` back to its parking spot over ``exit_s``. False if ``body`` has no motion."""
+        for k, m in enumerate(self.plan.motions):
+            if m.body == body:
+                here = np.array(m.pos(t), dtype=np.float64)
+                self.plan.motions[k] = Motion(body, m.park, here, t - 1e-6, 1e-6, 0.0, exit_s)
+                self.plan.t_offset = t + exit_s
+                self.plan.notes["withdrawn_at"] = t
+                return True
+        return False
+
+    def present(self, obstacle: str, t: float) -> bool:
+        """Whether an obstacle is in the workspace at ``t`` (the rack: knocked over)."""
+        return self._present(obstacle, t)
+
     def _present(self, obstacle: str, t: float) -> bool:
         if self.name == "rack":
             return self._rack_knocked_at is not None

@@ -123,6 +123,9 @@ class SceneSpec:
     towel_yaw: float = 0.0
     bodies: list[Body] = field(default_factory=list)
     with_towel: bool = True
+    equalities: list[str] = field(default_factory=list)
+    """Extra MJCF equality constraints (e.g. the recovery skills' inactive grasp welds), placed
+    after the cloth pinch constraints so those keep their ids."""
 
 
 # --------------------------------------------------------------------------- arms
@@ -391,6 +394,13 @@ def build_mjcf(spec: SceneSpec) -> str:
                 for c in towel_corners()
             )
             + "</equality>"
+        )
+    if spec.equalities:
+        extra = "".join(spec.equalities)
+        pinch_xml = (
+            pinch_xml.replace("</equality>", extra + "</equality>")
+            if pinch_xml
+            else f"<equality>{extra}</equality>"
         )
     mark = ""
     if ap.mat_mark != "none":

@@ -24,6 +24,7 @@ import numpy as np
 from drivers.base import Cell, Observation, register_driver
 from drivers.sim.appearance import make_appearance
 from drivers.sim.config_sim_cell import SimCellConfig
+from drivers.sim.human import add_intervention_bodies, grasp_weld
 from drivers.sim.policies import ScriptedChunkPolicy
 from drivers.sim.scenarios import Scenario
 from drivers.sim.scene import SceneSpec
@@ -84,6 +85,7 @@ class SimCell(Cell):
             active_arms=cfg.active_arms,
         )
         scenario.add_bodies(spec)
+        add_intervention_bodies(spec)  # inert unless a recovery skill uses them
         world = SimWorld(spec, render=cfg.render)
         for arm in ARMS:
             world.set_arm_q(arm, self.cell.arms[arm].home_q)
@@ -175,6 +177,30 @@ class SimCell(Cell):
         scripted = {a: p for a, p in policies.items() if isinstance(p, ScriptedChunkPolicy)}
         self.scenario.setup(self.world, scripted, self.kins)
         self._scenario_ready = True
+
+    def holding_object(self, arm: str) -> bool:
+        """Whether the arm holds something now (physical state): a cloth corner in its pinch,
+        the rack in its grasp weld, or one body squeezed between both of its fingers."""
+        self.require_connected("holding_object()")
+        m, d = self.world.model, self.world.data
+        flange = m.body(f"{arm}/link6").id
+        for i in range(m.neq):
+            name = m.equality(i).name
+            mine = name == grasp_weld(arm) or (
+                name.startswith("pinch") and int(m.eq_obj1id[i]) == flange
+            )
+            if mine and d.eq_active[i]:
+                return True
+        fingers = {m.body(f"{arm}/link7").id: 0, m.body(f"{arm}/link8").id: 1}
+        touched: list[set[int]] = [set(), set()]
+        for k in range(d.ncon):
+            c = d.contact[k]
+            b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
+            for fb, other in ((b1, b2), (b2, b1)):
+                root = int(m.body_rootid[other])
+                if fb in fingers and root != 0 and not m.body(root).name.startswith(f"{arm}/"):
+                    touched[fingers[fb]].add(root)
+        return bool(touched[0] & touched[1])
 
     def success(self) -> dict[str, bool]:
         """Task success right now (physical state), per arm with a task."""
