@@ -701,6 +701,76 @@ def bench_offline(
     )
 
 
+@bench_app.command("closed-loop")
+def bench_closed_loop(
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Output folder: table2.md|csv, episodes, models.")
+    ],
+    episodes: Annotated[
+        int, typer.Option(min=1, help="Disturbed episodes per monitor (plus N//4 C3 and C2).")
+    ] = 20,
+    monitors: Annotated[
+        str, typer.Option(help="Comma-separated: patch, fiper, rnd-a, none.")
+    ] = "patch,fiper,rnd-a,none",
+    data: Annotated[
+        Path | None,
+        typer.Option("--data", help="Dataset to fit the baselines on (if OUT/models has none)."),
+    ] = None,
+    seconds: Annotated[float, typer.Option(min=5.0, help="Longest episode (sim seconds).")] = 30.0,
+    approve_after: Annotated[
+        float, typer.Option(min=0.0, help="Auto-approve a human intervention after (s).")
+    ] = 1.0,
+    ckpt: Annotated[
+        Path | None, typer.Option(help="PATCH checkpoint (default: the shipped one).")
+    ] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel sessions.")] = SETTINGS.workers,
+    record: Annotated[
+        bool, typer.Option(help="Record one PATCH session per disturbance kind (MCAP).")
+    ] = True,
+    force: ForceOpt = False,
+) -> None:
+    """The closed-loop study (Table 2): matched disturbed episodes through the same router,
+    executor and recovery skills for each monitor; Intervention Signal / Resume / Task
+    Completion accuracy, false holds on C2/C3, reaction times, inference ms (docs/benchmark.md)."""
+    from backend.closed_loop import MONITORS, ClosedLoopConfig, format_table, run_closed_loop
+    from monitor import DEFAULT_CHECKPOINT
+
+    keys = tuple(m.strip() for m in monitors.split(",") if m.strip())
+    _choice_all = sorted(set(keys) - set(MONITORS))
+    if _choice_all or not keys:
+        raise ConfigError(f"--monitors {monitors!r}: choose from {', '.join(MONITORS)}")
+    if ckpt is not None:
+        _check_ckpt(ckpt)
+    check_resumable_dir(
+        out,
+        what="closed-loop folder",
+        marker="run.json",
+        allowed=("models", "recordings", "table2*", "episodes.json"),
+        force=force,
+    )
+    cfg = ClosedLoopConfig(
+        episodes=episodes,
+        monitors=keys,
+        seconds=seconds,
+        approve_after_s=approve_after,
+        workers=workers,
+        data=data,
+        checkpoint=ckpt or DEFAULT_CHECKPOINT,
+        record=record,
+    )
+    with _progress() as prog:
+        tasks: dict[str, int] = {}
+
+        def tick(stage: str, k: int, n: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = prog.add_task(stage, total=n)
+            prog.update(tasks[stage], completed=k, total=n)
+
+        res = run_closed_loop(out, cfg, progress=tick)
+    console.print(format_table(res["table"]))
+    console.print(f"{len(res['results'])} sessions in {res['wall_s'] / 60:.1f} min → {out}")
+
+
 # --------------------------------------------------------------------------- demo
 
 

@@ -42,6 +42,9 @@ from typing import Any
 
 import numpy as np
 import torch
+from sklearn.cluster import KMeans
+from sklearn.decomposition import PCA
+from sklearn.metrics.pairwise import euclidean_distances
 from torch import nn
 
 from monitor.base import (
@@ -351,9 +354,9 @@ def _n(t: Any) -> np.ndarray:
 class PCAKMeans(Baseline):
     """Observation OOD: distance to the nearest k-means centre in a PCA space of the embedding.
 
-    Fitted with scikit-learn; scored with numpy from the fitted arrays (standardise, project on
-    the principal axes, Euclidean distance to each centre), so a saved monitor needs nothing
-    but its arrays."""
+    Fitted with scikit-learn; scored from the fitted arrays with scikit-learn's own arithmetic
+    (standardise, project on the principal axes, Euclidean distance to each centre), so a saved
+    monitor is a few arrays (no pickled estimator) and scores like the fitted one."""
 
     name = "pca-kmeans"
     title = "PCA-kmeans"
@@ -367,30 +370,27 @@ class PCAKMeans(Baseline):
         self.threshold: float | None = None
 
     def _project(self, emb: np.ndarray) -> np.ndarray:
-        z = ((np.asarray(emb, np.float32) - self.mean) / self.std).astype(np.float64)
-        return (z - self.pca_mean) @ self.components.T
+        """Standardise and project on the principal axes: scikit-learn's ``PCA.transform``
+        arithmetic on the stored arrays (so a loaded monitor scores to the bit)."""
+        z = (np.asarray(emb, np.float32) - self.mean) / self.std
+        p = z @ self.components.T
+        p -= self.pca_mean.reshape(1, -1) @ self.components.T
+        return p
 
     def _distance(self, emb: np.ndarray) -> np.ndarray:
-        p = self._project(emb)
-        d2 = ((p[:, None, :] - self.centers[None]) ** 2).sum(axis=2)
-        return np.sqrt(d2).min(axis=1)
+        return euclidean_distances(self._project(emb), self.centers).min(axis=1)
 
     def fit_features(self, train, clean, cell=None) -> dict:
-        from sklearn.cluster import KMeans
-        from sklearn.decomposition import PCA
-
         self._check_unfrozen()
         self.cell = cell or self.cell
         X = np.concatenate(
             [obs_embedding(e, self.encoder)[_valid_mask(e)].reshape(-1, 2560) for e in train]
         )
         self.mean, self.std = X.mean(0), X.std(0) + 1e-6
-        Z = (X - self.mean) / self.std
-        pca = PCA(self.n_components, random_state=self.seed).fit(Z)
-        self.pca_mean = np.asarray(pca.mean_, np.float64)
-        self.components = np.asarray(pca.components_, np.float64)
+        pca = PCA(self.n_components, random_state=self.seed).fit((X - self.mean) / self.std)
+        self.pca_mean, self.components = pca.mean_, pca.components_
         km = KMeans(self.k, n_init=4, random_state=self.seed).fit(self._project(X))
-        self.centers = np.asarray(km.cluster_centers_, np.float64)
+        self.centers = km.cluster_centers_
         maxima = [np.nanmax(self.scores(e)[:, i]) for e in clean for i in range(len(ARMS))]
         self.threshold = clean_threshold(maxima)
         return {"n_train": len(X), "threshold": self.threshold}

@@ -112,6 +112,11 @@ class PatchConfig:
     use_self_motion: bool = True
     use_corridor: bool = True
     use_belief: bool = True
+    belief_fill: str = "prediction"
+    """What eq. 6 writes where external innovation is active: ``"prediction"`` — the
+    predicted normal latent μ_t, as the paper; ``"memory"`` — the previous belief b_{t−1}
+    (the last accepted view of that patch), so the belief cannot drift by integrating its own
+    predictions while an event lasts and the region can be seen to return to it (release)."""
     use_latch: bool = True
     stride: int = DEFAULTS.monitor_stride
     """The monitor sees every ``stride``-th camera frame (its rate is ``rate_hz``)."""
@@ -125,6 +130,10 @@ class PatchConfig:
     def from_dict(d: dict[str, Any]) -> PatchConfig:
         d = dict(d)
         d["latch"] = LatchConfig(**d.get("latch", {}))
+        if d.get("belief_fill", "prediction") not in ("prediction", "memory"):
+            raise ConfigError(
+                f"belief_fill must be 'prediction' or 'memory', got {d['belief_fill']!r}"
+            )
         known = set(PatchConfig.__dataclass_fields__)
         unknown = sorted(set(d) - known)
         if unknown:
@@ -477,7 +486,8 @@ class PatchMonitor(Monitor):
         S_use = S if cfg.use_self_motion else np.zeros_like(S)
         X = external_evidence(psi_map, S_use)
         if cfg.use_belief:
-            b, _alpha = belief_update(z_top, mu, psi_map, S_use)
+            fill = mu if cfg.belief_fill == "prediction" else st.b_hist[-1]
+            b, _alpha = belief_update(z_top, fill, psi_map, S_use)
         else:
             b = z_top
         st.b_hist.append(np.asarray(b, dtype=np.float32))

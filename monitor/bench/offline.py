@@ -74,9 +74,10 @@ METHODS: dict[str, tuple[str, bool]] = {
     "li-corridor": ("+ Projected Corridor", False),
     "ld-shallow": ("EffNet-shallow-Latent Dynamics + Corridor", False),
     "ld": ("EffNet-Latent Dynamics + Corridor", False),
+    "patch-memory": ("PATCH (belief memory fill)", False),
 }
 MAIN_BLOCK = ("pca-kmeans", "rnd-a", "fiper", "li", "patch")
-ABLATION_BLOCK = ("li", "li-corridor", "ld-shallow", "ld", "patch")
+ABLATION_BLOCK = ("li", "li-corridor", "ld-shallow", "ld", "patch", "patch-memory")
 
 # the PATCH-family rows: (encoder, PatchConfig changes, calibration source)
 # no self-motion filtering, no temporal accumulation (EMA, latch): a tick alarms when ρ_t ≥ ρ_on.
@@ -88,6 +89,7 @@ PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
     "ld-shallow": ("effnet-shallow", dict(_NO_PERSIST), "model"),
     "ld": ("effnet", dict(_NO_PERSIST), "model"),
     "patch": ("effnet", {}, "model"),
+    "patch-memory": ("effnet", {"belief_fill": "memory"}, "model"),
 }
 
 
