@@ -727,6 +727,9 @@ def bench_closed_loop(
     record: Annotated[
         bool, typer.Option(help="Record one PATCH session per disturbance kind (MCAP).")
     ] = True,
+    belief_fill: Annotated[
+        str, typer.Option(help="PATCH's eq. 6 fill: memory | prediction (the paper's).")
+    ] = "memory",
     force: ForceOpt = False,
 ) -> None:
     """The closed-loop study (Table 2): matched disturbed episodes through the same router,
@@ -735,6 +738,7 @@ def bench_closed_loop(
     from backend.closed_loop import MONITORS, ClosedLoopConfig, format_table, run_closed_loop
     from monitor import DEFAULT_CHECKPOINT
 
+    _choice("--belief-fill", belief_fill, ("memory", "prediction"))
     keys = tuple(m.strip() for m in monitors.split(",") if m.strip())
     _choice_all = sorted(set(keys) - set(MONITORS))
     if _choice_all or not keys:
@@ -757,6 +761,7 @@ def bench_closed_loop(
         data=data,
         checkpoint=ckpt or DEFAULT_CHECKPOINT,
         record=record,
+        belief_fill=belief_fill,
     )
     with _progress() as prog:
         tasks: dict[str, int] = {}

@@ -54,6 +54,15 @@ log = logging.getLogger(__name__)
 Progress = Callable[[str, int, int], None]
 MONITORS: tuple[str, ...] = ("patch", "fiper", "rnd-a", "none")
 TITLES = {"patch": "PATCH", "fiper": "FIPER-style", "rnd-a": "RND-A", "none": "no monitor"}
+
+
+def title(name: str, belief_fill: str = "memory") -> str:
+    """A monitor's row name in Table 2 (PATCH says which belief fill it ran with)."""
+    if name == "patch":
+        return f"PATCH (belief {belief_fill} fill)"
+    return TITLES.get(name, name)
+
+
 DISTURBED = (
     ("C4", "hand", "right", "both"),
     ("C4", "box", "right", "both"),
@@ -76,6 +85,10 @@ class ClosedLoopConfig:
     checkpoint: Path = DEFAULT_CHECKPOINT
     record: bool = True
     """Record one session per intervention mode (PATCH) for the dashboard's review."""
+    belief_fill: str = "memory"
+    """PATCH's eq. 6 fill for the study (``memory``: the previous belief, which lets the
+    monitor see a cleared region return to it; ``prediction``: the paper's, whose belief
+    drifts while an event lasts and then never clears — see docs/BENCHMARKS.md)."""
 
 
 @dataclass(frozen=True)
@@ -235,17 +248,21 @@ def _why(signal_ok, early, t_hit, t_hold, t_resume, clear_at_resume, completed, 
 _W: dict[str, Any] = {}
 
 
-def _worker_init(models: dict[str, str]) -> None:
+def _worker_init(models: dict[str, str], belief_fill: str = "memory") -> None:
     torch.set_num_threads(1)
     logging.getLogger("monitor").setLevel(logging.ERROR)
     _W["paths"] = models
+    _W["belief_fill"] = belief_fill
 
 
 def _monitor(name: str) -> Monitor:
     paths = _W.get("paths", {})
     key = f"mon:{name}"
     if key not in _W:
-        _W[key] = make_monitor(name, checkpoint=paths.get(name))
+        mon = make_monitor(name, checkpoint=paths.get(name))
+        if name == "patch":
+            mon = mon.with_config(belief_fill=_W.get("belief_fill", "memory"))
+        _W[key] = mon
     return _W[key]
 
 
@@ -334,7 +351,7 @@ def run_closed_loop(out: Path, cfg: ClosedLoopConfig, *, progress: Progress | No
             max_workers=cfg.workers,
             mp_context=spawn_context(),
             initializer=_worker_init,
-            initargs=(models,),
+            initargs=(models, cfg.belief_fill),
         ) as pool:
             futs = [pool.submit(_job, j) for j in jobs]
             for k, f in enumerate(as_completed(futs), 1):
@@ -342,7 +359,7 @@ def run_closed_loop(out: Path, cfg: ClosedLoopConfig, *, progress: Progress | No
                 if progress:
                     progress("sessions", k, len(jobs))
     else:
-        _worker_init(models)
+        _worker_init(models, cfg.belief_fill)
         for k, j in enumerate(jobs, 1):
             results.append(_job(j))
             if progress:
@@ -390,7 +407,7 @@ def summarize(results: Sequence[dict], cfg: ClosedLoopConfig) -> list[dict]:
         ]
         rows.append(
             {
-                "monitor": TITLES.get(name, name),
+                "monitor": title(name, cfg.belief_fill),
                 "key": name,
                 "ms": ms,
                 "hz": 1e3 / ms if ms and math.isfinite(ms) and ms > 0 else math.nan,
@@ -442,7 +459,7 @@ def _write(out: Path, results, table, cfg: ClosedLoopConfig, wall: float) -> Non
             ep = r["episode"]
             label = f"{ep['scenario']}{'-' + ep['variant'] if ep['variant'] else ''}"
             fails.append(
-                f"| {TITLES.get(r['monitor'], r['monitor'])} | {label} | {ep['target_arm']} | "
+                f"| {title(r['monitor'], cfg.belief_fill)} | {label} | {ep['target_arm']} | "
                 f"{ep['seed']} | {r['why']} |"
             )
     if fails:
