@@ -207,6 +207,33 @@ def test_latch_needs_persistence(cell, encoder, frames):
     assert ys[n_on - 1] is True
 
 
+@pytest.mark.parametrize("fill", ["prediction", "memory"])
+def test_belief_fill_where_innovation_is_external(cell, encoder, frames, fill):
+    """Eq. 6 with ψ saturated (η far below the residuals): outside the self-motion support
+    the belief takes the predicted latent μ_t (``prediction``, the paper) or keeps the previous
+    belief b_{t−1} (``memory``); where S = 1 it takes the observation either way."""
+    from monitor import DEFAULT_CHECKPOINT
+
+    base = PatchMonitor.from_checkpoint(DEFAULT_CHECKPOINT, belief_fill=fill)  # a trained F_θ
+    mon = PatchMonitor(
+        cell, base.config, base.encoder, base.models, {a: Calibration(-100.0, 1.0) for a in ARMS}
+    )
+    for f in frames[:3]:
+        mon.step(f)
+    st = mon._arm["right"]
+    b_prev = np.array(st.b_hist[-1])
+    sig = mon.step(frames[3])["right"]
+    b_now = np.array(st.b_hist[-1])
+    ext = sig.S < 1e-6  # not self-explained: α = max(1 − ψ, S) = 0 there
+    assert ext.sum() > 50
+    if fill == "memory":
+        np.testing.assert_allclose(b_now[:, ext], b_prev[:, ext], atol=1e-6)
+    else:
+        assert not np.allclose(b_now[:, ext], b_prev[:, ext], atol=1e-6)
+    with pytest.raises(Exception, match="belief_fill"):
+        PatchConfig.from_dict({**base.config.to_dict(), "belief_fill": "guess"})
+
+
 def test_replay_writes_scores_and_the_evidence_trace(cell, encoder, tmp_path):
     from drivers.sim.dataset import record_episode
     from monitor.replay import evidence_trace, replay
