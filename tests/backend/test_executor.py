@@ -429,3 +429,23 @@ def test_peer_mode_end_to_end():
     peer = _transitions(res, "right")
     assert ("run", "peer_robot_int") in peer and peer[-1][1] == "run", peer
     assert res.success["left"], (res.success, tr)
+
+
+@pytest.mark.slow
+def test_patch_closes_the_loop_with_a_human_intervention():
+    """The real monitor: PATCH (shipped checkpoint, memory belief fill) triggers on the box on
+    the towel's fold target, the router asks for a human (both arms hold task objects), the
+    simulated human takes the box away, PATCH sees the region clear, the towel policy resumes
+    without reset and the fold completes."""
+    from monitor import make_monitor
+
+    mon = make_monitor("patch").with_config(belief_fill="memory")
+    cfg = EpisodeConfig(task="both", scenario="C4", target_arm="right", seed=7, seconds=20.0)
+    res = run_sim_session(cfg, mon, executor=ExecutorConfig(approve_after_s=1.0))
+    tr = _transitions(res, "right")
+    assert tr[:2] == [("run", "hold"), ("hold", "human_int")], tr
+    assert tr[-1] == ("human_int", "run"), tr
+    resume = [e for e in res.events if e.arm == "right" and e.to_mode == "run"][-1]
+    assert "resuming" in resume.reason
+    assert res.success == {"left": True, "right": True}
+    assert not any(k.mode["left"] != "run" for k in res.ticks)  # the cup arm never held
