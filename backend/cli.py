@@ -168,6 +168,18 @@ def _progress() -> Progress:
     )
 
 
+def _stage_ticker(prog: Progress):
+    """A ``progress(stage, k, n)`` callback drawing one bar per stage."""
+    tasks: dict[str, int] = {}
+
+    def tick(stage: str, k: int, n: int) -> None:
+        if stage not in tasks:
+            tasks[stage] = prog.add_task(stage, total=n)
+        prog.update(tasks[stage], completed=k, total=n)
+
+    return tick
+
+
 @app.callback()
 def _main(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
@@ -680,14 +692,7 @@ def bench_offline(
         trace=trace,
     )
     with _progress() as prog:
-        tasks: dict[str, int] = {}
-
-        def tick(stage: str, k: int, n: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = prog.add_task(stage, total=n)
-            prog.update(tasks[stage], completed=k, total=n)
-
-        res = run_offline(data, out, cfg, progress=tick)
+        res = run_offline(data, out, cfg, progress=_stage_ticker(prog))
     for split, table in res["tables"].items():
         info = res["splits"][split]
         console.print(f"[bold]{split}[/] ({info['n_episodes']} episodes)")
@@ -764,14 +769,7 @@ def bench_closed_loop(
         belief_fill=belief_fill,
     )
     with _progress() as prog:
-        tasks: dict[str, int] = {}
-
-        def tick(stage: str, k: int, n: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = prog.add_task(stage, total=n)
-            prog.update(tasks[stage], completed=k, total=n)
-
-        res = run_closed_loop(out, cfg, progress=tick)
+        res = run_closed_loop(out, cfg, progress=_stage_ticker(prog))
     console.print(format_table(res["table"]))
     console.print(f"{len(res['results'])} sessions in {res['wall_s'] / 60:.1f} min → {out}")
 

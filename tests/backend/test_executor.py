@@ -37,15 +37,8 @@ from router import RouterConfig
 ROOT = Path(__file__).resolve().parents[2]
 
 
-class TruthMonitor(Monitor):
-    """Ground truth as the monitor (test stand-in, see the module docstring): y while the
-    obstacle is present inside the arm's corridor, its image box as the region."""
-
-    name = "truth"
-
-    def __init__(self, cell: SimCell, policies) -> None:
-        super().__init__()
-        self.sim, self.policies = cell, policies
+class _StandIn(Monitor):
+    """The parts of the monitor interface a frame-only test monitor does not use."""
 
     def fit(self, dataset, clean=None, **options):
         return {}
@@ -61,6 +54,17 @@ class TruthMonitor(Monitor):
 
     def save(self, path) -> None:  # pragma: no cover
         raise NotImplementedError
+
+
+class TruthMonitor(_StandIn):
+    """Ground truth as the monitor (test stand-in, see the module docstring): y while the
+    obstacle is present inside the arm's corridor, its image box as the region."""
+
+    name = "truth"
+
+    def __init__(self, cell: SimCell, policies) -> None:
+        super().__init__()
+        self.sim, self.policies = cell, policies
 
     def _step_frame(self, frame):
         truth = self.sim.truth(frame.policy, policy_phases(self.policies))
@@ -81,7 +85,7 @@ class TruthMonitor(Monitor):
         return out
 
 
-class ScriptedMonitor(Monitor):
+class ScriptedMonitor(_StandIn):
     """Triggers ``arm`` between two times (a test stand-in for a monitor's decisions)."""
 
     name = "scripted"
@@ -91,21 +95,6 @@ class ScriptedMonitor(Monitor):
         self.arm, self.t_on, self.t_off, self.box = arm, t_on, t_off, box
         self.calls = 0
         self.delay = 0.0
-
-    def fit(self, dataset, clean=None, **options):
-        return {}
-
-    def reset(self) -> None:
-        pass
-
-    def operating_point(self) -> dict:
-        return {}
-
-    def step_features(self, tf):  # pragma: no cover
-        raise NotImplementedError
-
-    def save(self, path) -> None:  # pragma: no cover
-        raise NotImplementedError
 
     def _step_frame(self, frame):
         self.calls += 1
