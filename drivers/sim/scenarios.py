@@ -48,6 +48,9 @@ HANG_BELOW = {"hand": 0.021, "towel": 0.145, "foam": 0.089}
 PARK_Y = 1.25
 """Mocap bodies wait beyond the far table edge, outside every camera."""
 HELD_OBJECT_DROP = 0.06
+RACK_RESTORED_TOL = 0.05
+"""A knocked rack upright again within this distance (m) of where it stood is restored: the
+rack event ends (only an intervention does that; a knocked rack never rights itself)."""
 """The corridor also sweeps a point this far below the TCP (fingers + held object)."""
 
 
@@ -247,6 +250,9 @@ class Scenario:
         self.plan = ScenarioPlan(name, self.variant, target_arm)
         self.active_arms = active_arms
         self._rack_knocked_at: float | None = None
+        self._rack_home: np.ndarray | None = None
+        self._rack_restored_at: float | None = None
+        """When a knocked rack stood upright at its spot again (an intervention): the event ends."""
         self._push: tuple[float, float, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ scene bodies
@@ -459,11 +465,19 @@ class Scenario:
                 w.data.xfrc_applied[bid, 3:] = np.cross(r, force)
             else:
                 w.data.xfrc_applied[bid] = 0.0
-        if self.name == "rack" and self._rack_knocked_at is None:
+        if self.name == "rack":
             up = w.body_rot("rack")[:, 2]
-            if up[2] < math.cos(math.radians(30)):
-                self._rack_knocked_at = t
-                self.plan.notes["t_rack_down"] = t
+            if self._rack_home is None:
+                self._rack_home = w.body_pos("rack").copy()
+            if self._rack_knocked_at is None:
+                if up[2] < math.cos(math.radians(30)):
+                    self._rack_knocked_at = t
+                    self.plan.notes["t_rack_down"] = t
+            elif self._rack_restored_at is None:
+                off = float(np.linalg.norm(w.body_pos("rack")[:2] - self._rack_home[:2]))
+                if up[2] > math.cos(math.radians(20)) and off < RACK_RESTORED_TOL:
+                    self._rack_restored_at = t
+                    self.plan.notes["t_rack_restored"] = t
 
     def withdraw(self, body: str, t: float, exit_s: float = 0.8) -> bool:
         """A person takes a mocap obstacle (their hand, the sheet they hold) away: from where it
@@ -483,7 +497,7 @@ class Scenario:
 
     def _present(self, obstacle: str, t: float) -> bool:
         if self.name == "rack":
-            return self._rack_knocked_at is not None
+            return self._rack_knocked_at is not None and self._rack_restored_at is None
         for m in self.plan.motions:
             if m.body == obstacle:
                 return m.present(t)

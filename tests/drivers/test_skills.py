@@ -293,6 +293,8 @@ def test_human_stands_knocked_rack_back_up_and_cup_task_completes():
         while cell.time < 5.0:
             _tick(cell, pols)
         assert not rack_restored(cell)
+        ctx = {a: pols[a].context() for a in ARMS}
+        assert cell.truth(ctx).arms["left"].event_present  # the knocked rack is the event
         lib = sim_skill_library(cell)
         tgt = Target("left", None, tuple(cell.tasks["left"].rack_pos0))
         # the knock throws this rack onto the robots' table edge: out of the towel arm's reach
@@ -303,6 +305,10 @@ def test_human_stands_knocked_rack_back_up_and_cup_task_completes():
         assert run.ok, run.reason
         _assert_physical(track)
         assert rack_restored(cell)
+        _tick(cell, pols)
+        ctx = {a: pols[a].context() for a in ARMS}
+        assert not cell.truth(ctx).arms["left"].event_present  # stood up again: the event ended
+        assert cell.scenario.plan.notes.get("t_rack_restored") is not None
         assert _resume_and_finish(cell, pols)["left"]
     finally:
         cell.disconnect()
