@@ -438,3 +438,17 @@ def test_patch_closes_the_loop_with_a_human_intervention():
     assert "resuming" in resume.reason
     assert res.success == {"left": True, "right": True}
     assert not any(k.mode["left"] != "run" for k in res.ticks)  # the cup arm never held
+
+
+def test_table_point_inverts_the_top_camera_projection():
+    from backend.executor import table_point
+    from patchmon.cell import load_cell
+
+    cell = load_cell()
+    cam = cell.top_camera()
+    z = float(cell.workspace.z)
+    for xy in ((0.1, 0.05), (-0.3, 0.2), (0.4, -0.25)):
+        uv, _ = cam.project(np.array([[xy[0], xy[1], z]]))
+        u, v = uv[0]
+        p = table_point(cam, (u - 6, v - 4, u + 6, v + 4), z)
+        assert np.allclose(p[:2], xy, atol=1e-3) and p[2] == z
