@@ -239,7 +239,28 @@ def _hold_ctx(policy_id: str, q: np.ndarray) -> PolicyContext:
     return PolicyContext(policy_id, np.tile(np.asarray(q, dtype=np.float64), (HOLD_ROWS, 1)), 0)
 
 
-class ArmSkillRun:
+class _RunStatus:
+    """The ``done`` / ``ok`` / ``reason`` of a :class:`patchmon.skills.SkillRun`, from the
+    ``_done``, ``_ok`` and ``_reason`` its subclass keeps."""
+
+    _done: bool
+    _ok: bool
+    _reason: str
+
+    @property
+    def done(self) -> bool:
+        return self._done
+
+    @property
+    def ok(self) -> bool:
+        return self._done and self._ok
+
+    @property
+    def reason(self) -> str:
+        return self._reason
+
+
+class ArmSkillRun(_RunStatus):
     """One execution of a scripted arm skill (a :class:`patchmon.skills.SkillRun`).
 
     Plays ``moves`` then a return to the start configuration; gives up (and returns) when a
@@ -296,18 +317,6 @@ class ArmSkillRun:
     @property
     def phase(self) -> str:
         return "done" if self._done else self._pol.phase
-
-    @property
-    def done(self) -> bool:
-        return self._done
-
-    @property
-    def ok(self) -> bool:
-        return self._done and self._ok
-
-    @property
-    def reason(self) -> str:
-        return self._reason
 
     def abort(self, reason: str, state: ArmState) -> None:
         """Give up: back off upward, then return to the start configuration."""
@@ -836,7 +845,7 @@ class _Key:
     event: str = ""
 
 
-class HumanRun:
+class HumanRun(_RunStatus):
     """A person's intervention (a :class:`patchmon.skills.SkillRun` stepped with None)."""
 
     actor = HUMAN
@@ -961,18 +970,6 @@ class HumanRun:
         self._ok = not in_corridor(self._cell, self._blocked, self._ob)
         if not self._ok:
             self._reason = f"{self._ob.name} is still in the {self._blocked} arm's way"
-
-    @property
-    def done(self) -> bool:
-        return self._done
-
-    @property
-    def ok(self) -> bool:
-        return self._done and self._ok
-
-    @property
-    def reason(self) -> str:
-        return self._reason
 
 
 @dataclass

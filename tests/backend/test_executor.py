@@ -55,6 +55,20 @@ class _StandIn(Monitor):
     def save(self, path) -> None:  # pragma: no cover
         raise NotImplementedError
 
+    @staticmethod
+    def _signal(frame, arm: str, y: bool, box) -> InterventionSignal:
+        st = frame.arms[arm]
+        return InterventionSignal(
+            arm=arm,
+            y=y,
+            rho=float(y),
+            policy_id=frame.policy[arm].policy_id,
+            q=st.q,
+            tau=st.tau,
+            box=box if y else None,
+            score=float(y),
+        )
+
 
 class TruthMonitor(_StandIn):
     """Ground truth as the monitor (test stand-in, see the module docstring): y while the
@@ -68,21 +82,15 @@ class TruthMonitor(_StandIn):
 
     def _step_frame(self, frame):
         truth = self.sim.truth(frame.policy, policy_phases(self.policies))
-        out = {}
-        for arm in ARMS:
-            at, st = truth.arms[arm], frame.arms[arm]
-            hit = bool(at.event_present and at.in_corridor)
-            out[arm] = InterventionSignal(
-                arm=arm,
-                y=hit,
-                rho=float(hit),
-                policy_id=frame.policy[arm].policy_id,
-                q=st.q,
-                tau=st.tau,
-                box=at.obstacle_box if hit else None,
-                score=float(hit),
+        return {
+            arm: self._signal(
+                frame,
+                arm,
+                bool(truth.arms[arm].event_present and truth.arms[arm].in_corridor),
+                truth.arms[arm].obstacle_box,
             )
-        return out
+            for arm in ARMS
+        }
 
 
 class ScriptedMonitor(_StandIn):
@@ -100,21 +108,8 @@ class ScriptedMonitor(_StandIn):
         self.calls += 1
         if self.delay:
             time.sleep(self.delay)
-        out = {}
-        for arm in ARMS:
-            y = arm == self.arm and self.t_on <= frame.t < self.t_off
-            st = frame.arms[arm]
-            out[arm] = InterventionSignal(
-                arm=arm,
-                y=y,
-                rho=float(y),
-                policy_id=frame.policy[arm].policy_id,
-                q=st.q,
-                tau=st.tau,
-                box=self.box if y else None,
-                score=float(y),
-            )
-        return out
+        on = self.t_on <= frame.t < self.t_off
+        return {arm: self._signal(frame, arm, on and arm == self.arm, self.box) for arm in ARMS}
 
 
 def _setup(**kw):
