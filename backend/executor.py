@@ -47,7 +47,15 @@ import numpy as np
 from drivers.base import Cell, Observation
 from monitor.base import Monitor, failsafe_frame
 from patchmon.camera import Camera
-from patchmon.contracts import ARMS, Decision, Frame, FrameTruth, InterventionSignal, PolicyContext
+from patchmon.contracts import (
+    ARMS,
+    Decision,
+    Frame,
+    FrameTruth,
+    InterventionSignal,
+    LatchStatus,
+    PolicyContext,
+)
 from patchmon.errors import ConfigError, PatchmonError
 from patchmon.policy import ChunkPolicy
 from patchmon.recording import RecordingWriter
@@ -636,6 +644,58 @@ def signal_json(s: InterventionSignal, *, maps: bool = True) -> dict[str, Any]:
     return out
 
 
+def signal_from_json(d: Mapping[str, Any]) -> InterventionSignal:
+    """The signal back from its ``/monitor/<arm>`` message (:func:`signal_json`): the maps come
+    back on the 0–1 scale from their 8-bit form, the region as a boolean mask; the arm's q and
+    tau are not recorded there (zeros)."""
+    grid = d.get("grid")
+    shape = tuple(int(x) for x in grid) if grid else None
+
+    def grid_map(name: str) -> np.ndarray | None:
+        v = d.get(name)
+        if v is None or shape is None or len(v) != shape[0] * shape[1]:
+            return None
+        return np.asarray(v, np.float64).reshape(shape) / 255.0
+
+    region = None
+    if shape is not None and d.get("region") is not None:
+        region = np.zeros(shape[0] * shape[1], bool)
+        region[np.asarray(d["region"], np.int64)] = True
+        region = region.reshape(shape)
+    latch = d.get("latch")
+
+    def num(key: str) -> float:
+        v = d.get(key)
+        return float("nan") if v is None else float(v)
+
+    return InterventionSignal(
+        arm=str(d["arm"]),
+        y=bool(d["y"]),
+        rho=num("rho"),
+        policy_id=str(d.get("policy_id", "")),
+        q=np.zeros(7),
+        tau=np.zeros(7),
+        region=region,
+        box=tuple(float(x) for x in d["box"]) if d.get("box") is not None else None,
+        failsafe=bool(d.get("failsafe", False)),
+        reason=str(d.get("reason", "")),
+        X=grid_map("X"),
+        P=grid_map("P"),
+        S=grid_map("S"),
+        R_bar=grid_map("R_bar"),
+        tau_innov=num("tau_innov"),
+        overlap_fraction=float(d.get("overlap_fraction", 0.0)),
+        overlap_count=int(d.get("overlap_count", 0)),
+        corridor_count=int(d.get("corridor_count", 0)),
+        score=num("score") if d.get("score") is not None else 0.0,
+        seq=int(d.get("seq", -1)),
+        t=num("t"),
+        monitor=str(d.get("monitor", "")),
+        latch=LatchStatus(**latch) if isinstance(latch, dict) else None,
+        threshold=num("threshold"),
+    )
+
+
 def decision_json(d: Decision) -> dict[str, Any]:
     return {
         "arm": d.arm,
@@ -667,6 +727,7 @@ __all__ = [
     "Fault",
     "TickResult",
     "decision_json",
+    "signal_from_json",
     "signal_json",
     "table_point",
 ]

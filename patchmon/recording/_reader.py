@@ -133,9 +133,12 @@ class RecordingReader:
     def __iter__(self) -> Iterator[RecordedFrame]:
         return self.frames()
 
-    def frames(self, *, strict: bool = False, every: int = 1) -> Iterator[RecordedFrame]:
+    def frames(
+        self, *, strict: bool = False, every: int = 1, images: bool = True
+    ) -> Iterator[RecordedFrame]:
         """Yield the frames in seq order; ``every`` = k yields frames 0, k, 2k, ... only (the
-        others are still read and checked, but their images are not decoded).
+        others are still read and checked, but their images are not decoded); ``images=False``
+        decodes no image at all (``top`` and the wrist views are None: timelines).
 
         On damage (a truncated or corrupt file) the frames intact before it are yielded, then
         ``error`` is set and, with ``strict``, raised; without, a warning is logged and the
@@ -150,7 +153,7 @@ class RecordingReader:
             with self._open() as f:
                 for i, group in enumerate(self._groups(f)):
                     wanted = i % every == 0
-                    recorded = self._decode(group, carried, images=wanted)
+                    recorded = self._decode(group, carried, images=wanted and images)
                     count += 1
                     if wanted:
                         yield recorded

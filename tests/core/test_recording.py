@@ -254,6 +254,19 @@ def test_every_kth_frame_is_the_same_as_reading_all(png_recording: Written) -> N
         list(reader.frames(every=0))
 
 
+def test_reading_without_images_keeps_everything_else(png_recording: Written) -> None:
+    """``frames(images=False)``: every frame, no image decoded, the rest exactly as stored."""
+    got = list(RecordingReader(png_recording.path).frames(strict=True, images=False))
+    assert [r.frame.seq for r in got] == list(range(N_FRAMES))
+    for r in got:
+        i = r.frame.seq
+        assert r.frame.top is None and all(v is None for v in r.frame.wrist.values())
+        want = png_recording.frames[i]
+        for arm, st in want.arms.items():
+            np.testing.assert_array_equal(r.frame.arms[arm].q, st.q)
+        assert r.extras == png_recording.extras[i]
+
+
 def test_samples_are_stored_only_when_they_change(png_recording: Written) -> None:
     with open(png_recording.path, "rb") as f:
         stored = [
