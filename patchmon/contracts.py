@@ -169,6 +169,23 @@ class Frame:
                 raise ContractError(f"Frame.arms has unknown arm id {arm!r}")
 
 
+@dataclass(frozen=True)
+class SceneObject:
+    """A known object of the cell in world coordinates, for the 3D view. ``shape`` and ``size``
+    follow MuJoCo's geom conventions: ``box`` half-extents (3), ``cylinder`` / ``capsule``
+    (radius, half-length), ``sphere`` (radius,). ``quat`` is w, x, y, z.
+
+    Drivers that know their scene (the simulator) list these; ``backend.live`` passes them to
+    the view in each snapshot."""
+
+    name: str
+    shape: str
+    size: tuple[float, ...]
+    pos: tuple[float, float, float]
+    quat: tuple[float, float, float, float]
+    rgba: tuple[float, float, float, float]
+
+
 # --------------------------------------------------------------------------- ground truth
 
 

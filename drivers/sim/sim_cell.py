@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+import mujoco
 import numpy as np
 
 from drivers.base import Cell, Observation, register_driver
@@ -27,17 +28,36 @@ from drivers.sim.config_sim_cell import SimCellConfig
 from drivers.sim.human import add_intervention_bodies, grasp_weld
 from drivers.sim.policies import ScriptedChunkPolicy
 from drivers.sim.scenarios import Scenario
-from drivers.sim.scene import SceneSpec
+from drivers.sim.scene import TOWEL_COUNT, TOWEL_RADIUS, SceneSpec, towel_corners
 from drivers.sim.tasks import TASK_ARM, TASK_CLASSES, apply_placement, random_placement
 from drivers.sim.world import SimWorld
 from patchmon.camera import Camera
 from patchmon.cell import CellConfig, load_cell
-from patchmon.contracts import ARMS, ArmState, FloatArray, FrameTruth, PolicyContext
+from patchmon.contracts import (
+    ARMS,
+    ArmState,
+    FloatArray,
+    FrameTruth,
+    PolicyContext,
+    SceneObject,
+)
 from patchmon.kinematics import PiperKinematics
 from patchmon.policy import ChunkPolicy
 
 SETTLE_FRAMES = 6
 """Frames of physics before the clock starts, so objects come to rest on the table."""
+SCENE_MARGIN = 0.2
+"""How far beyond the table's edge (m) a body still counts as in the scene (parked
+disturbance bodies wait far outside it)."""
+HIDDEN_GEOM_GROUP = 3
+"""Geoms in this MuJoCo group or above are not drawn (the inert intervention hand)."""
+_SHAPES = {
+    int(mujoco.mjtGeom.mjGEOM_BOX): "box",
+    int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder",
+    int(mujoco.mjtGeom.mjGEOM_CAPSULE): "capsule",
+    int(mujoco.mjtGeom.mjGEOM_SPHERE): "sphere",
+    int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): "ellipsoid",
+}
 
 
 @register_driver("sim", SimCellConfig)
@@ -201,6 +221,90 @@ class SimCell(Cell):
                 if fb in fingers and root != 0 and not m.body(root).name.startswith(f"{arm}/"):
                     touched[fingers[fb]].add(root)
         return bool(touched[0] & touched[1])
+
+    def scene_objects(self) -> tuple[SceneObject, ...]:
+        """What the 3D view draws besides the arms, as it stands now: the table, the task
+        objects (cup, rack, towel) and any disturbance body inside the scene (parked bodies
+        and hidden geoms are left out), one :class:`SceneObject` per MuJoCo geom, named
+        ``<body>/<geom>`` (stable across ticks). The towel is a cloth; it is given as one thin
+        box spanning its four corners."""
+        self.require_connected("scene_objects()")
+        w = self.world
+        m, d = w.model, w.data
+        ws = self.cell.workspace
+        out: list[SceneObject] = []
+        per_body: dict[int, int] = {}
+        quat = np.zeros(4)
+        for g in range(m.ngeom):
+            body = int(m.geom_bodyid[g])
+            k = per_body.get(body, 0)
+            per_body[body] = k + 1
+            shape = _SHAPES.get(int(m.geom_type[g]))
+            if shape is None or int(m.geom_group[g]) >= HIDDEN_GEOM_GROUP:
+                continue  # the floor plane, meshes, hidden bodies
+            bname = m.body(body).name
+            if bname.startswith(tuple(f"{a}/" for a in ARMS)):
+                continue  # the arms are drawn from the URDF
+            pos = d.geom_xpos[g]
+            root = int(m.body_rootid[body])
+            anchor = d.xpos[root] if root != 0 else pos
+            if not (
+                ws.x[0] - SCENE_MARGIN <= anchor[0] <= ws.x[1] + SCENE_MARGIN
+                and ws.y[0] - SCENE_MARGIN <= anchor[1] <= ws.y[1] + SCENE_MARGIN
+                and anchor[2] > ws.z - SCENE_MARGIN
+            ):
+                continue
+            size = m.geom_size[g]
+            if shape == "sphere":
+                dims: tuple[float, ...] = (float(size[0]),)
+            elif shape == "ellipsoid":
+                shape, dims = "sphere", (float(np.max(size)),)
+            elif shape == "box":
+                dims = tuple(float(v) for v in size[:3])
+            else:
+                dims = (float(size[0]), float(size[1]))
+            mujoco.mju_mat2Quat(quat, d.geom_xmat[g])
+            gname = m.geom(g).name or str(k)
+            gname = gname.split("/", 1)[1] if gname.startswith(f"{bname}/") else gname
+            rgba = m.geom_rgba[g]
+            if bname == "world" and gname == "table":
+                rgba = (*w.spec.appearance.mat_rgb1, 1.0)  # its material is a texture
+            out.append(
+                SceneObject(
+                    name=f"{bname}/{gname}",
+                    shape=shape,
+                    size=dims,
+                    pos=(float(pos[0]), float(pos[1]), float(pos[2])),
+                    quat=(float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])),
+                    rgba=tuple(float(v) for v in rgba),
+                )
+            )
+        if len(w.towel_bodies):
+            out.append(self._towel_object())
+        return tuple(out)
+
+    def _towel_object(self) -> SceneObject:
+        w = self.world
+        verts = w.towel_vertices()
+        c00, c01, c10, _ = (verts[i] for i in towel_corners(TOWEL_COUNT))
+        ax, ay = c01 - c00, c10 - c00
+        x = ax / max(float(np.linalg.norm(ax)), 1e-9)
+        y = ay - x * float(ay @ x)
+        y = y / max(float(np.linalg.norm(y)), 1e-9)
+        R = np.column_stack([x, y, np.cross(x, y)])
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, R.ravel())
+        centre = verts.mean(axis=0)
+        half = (float(np.linalg.norm(ax)) / 2, float(np.linalg.norm(ay)) / 2, TOWEL_RADIUS)
+        rgb = w.spec.appearance.towel_rgb
+        return SceneObject(
+            name="towel",
+            shape="box",
+            size=half,
+            pos=(float(centre[0]), float(centre[1]), float(centre[2])),
+            quat=tuple(float(v) for v in quat),
+            rgba=(float(rgb[0]), float(rgb[1]), float(rgb[2]), 1.0),
+        )
 
     def success(self) -> dict[str, bool]:
         """Task success right now (physical state), per arm with a task."""
