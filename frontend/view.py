@@ -1,0 +1,436 @@
+"""The live view (docs/dashboard.md, "The live view"): a viser scene fed by live snapshots.
+
+:class:`LiveView` runs a viser server on a loopback port (setting ``PATCHMON_VISER_PORT``,
+default 8081); the app reaches it only through the authenticated proxy at ``/view/``
+(:mod:`backend.view_proxy`). The executor thread hands it each tick's
+:class:`~backend.live.LiveSnapshot` with :meth:`LiveView.update` (cheap: it keeps the newest,
+the ρ history and any trigger edge); a publisher thread pushes the newest snapshot to viser at
+most ``image_hz`` times a second, in one atomic batch per publish:
+
+- 3D: both arms from the project URDF's primitives (one node per link, posed by Pinocchio FK),
+  the table and the known objects (``snapshot.objects``), each arm's active-chunk TCP path,
+  each arm's evidence box on the table;
+- panel: the frame's time and wall time (``Frame wall time``, seconds since the epoch, for
+  latency measurements in a browser), the top view with the overlays (checkboxes P / X / K;
+  :func:`frontend.overlay.compose_top`), both wrist views, per arm its router mode, trigger and
+  latch state and a live ρ_t plot with its threshold;
+- a notification to every connected client when an arm's trigger rises.
+
+Images travel as JPEG (``jpeg_quality``) at the bounded rate; several clients can watch at once
+(viser broadcasts every node and panel update).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import viser
+import viser.uplot as vup
+
+from backend.live import LiveSnapshot
+from frontend._scene import SceneNodes
+from frontend.overlay import ARM_COLORS, LAYERS, compose_top
+from patchmon.cell import CellConfig
+from patchmon.contracts import ARMS, InterventionSignal
+from patchmon.errors import PatchmonError
+
+log = logging.getLogger(__name__)
+
+RHO_WINDOW_S = 30.0
+"""Seconds of ρ history each plot shows."""
+RHO_MAX_POINTS = 2000
+"""Upper bound on the points a plot holds (the monitor runs at ≤ 30 Hz)."""
+LAYER_TITLES = {"P": "corridor P", "X": "innovation X", "K": "evidence 𝒦"}
+MODE_TITLES = {
+    "run": "run",
+    "hold": "hold",
+    "self_recovery": "self recovery",
+    "peer_robot_int": "peer robot",
+    "human_int": "human",
+}
+
+
+class LiveViewError(PatchmonError, RuntimeError):
+    """The live view cannot start (or was used before it started)."""
+
+
+@dataclass
+class _Trigger:
+    arm: str
+    t: float
+    rho: float
+    reason: str
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _fmt(v: float, digits: int = 3) -> str:
+    return "–" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
+
+
+class LiveView:
+    """The viser live view of one cell (see the module docstring).
+
+    ``host`` must be a loopback address (the view is reachable only through the app's
+    authenticated ``/view/`` proxy); ``port`` 0 picks a free port (tests), read it back from
+    :attr:`port`. ``image_hz`` bounds the publish rate (images, poses, plots);
+    ``jpeg_quality`` is the images' JPEG quality (1–100).
+    """
+
+    def __init__(
+        self,
+        cell: CellConfig,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8081,
+        image_hz: float = 10.0,
+        jpeg_quality: int = 75,
+    ) -> None:
+        if not _is_loopback(host):
+            raise LiveViewError(
+                f"the live view must bind a loopback address, got {host!r}: browsers reach it "
+                "through the app's authenticated /view/ proxy"
+            )
+        if not 0 <= int(port) <= 65535:
+            raise LiveViewError(f"viser port {port} is outside 0–65535 (PATCHMON_VISER_PORT)")
+        if not image_hz > 0:
+            raise LiveViewError(f"image_hz must be > 0, got {image_hz}")
+        if not 1 <= int(jpeg_quality) <= 100:
+            raise LiveViewError(f"jpeg_quality must be 1–100, got {jpeg_quality}")
+        self.cell = cell
+        self.host = host
+        self.requested_port = int(port)
+        self.image_hz = float(image_hz)
+        self.jpeg_quality = int(jpeg_quality)
+        self.colors: dict[str, tuple[int, int, int]] = {a: ARM_COLORS[a] for a in ARMS}
+
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._latest: LiveSnapshot | None = None
+        self._dirty = False
+        self._rho: dict[str, deque[tuple[float, float, float]]] = {
+            a: deque(maxlen=RHO_MAX_POINTS) for a in ARMS
+        }
+        self._last_sig_key: dict[str, tuple[int, float]] = {}
+        self._last_y: dict[str, bool] = {}
+        self._triggers: list[_Trigger] = []
+        self._layers: set[str] = set(LAYERS)
+
+        self._server: viser.ViserServer | None = None
+        self._thread: threading.Thread | None = None
+        self._scene: SceneNodes | None = None
+        self._gui: dict[str, Any] = {}
+        self._n_updates = 0
+        self._n_published = 0
+        self._n_notifications = 0
+        self._last_publish_wall: float | None = None
+        self._last_frame_wall: float | None = None
+        self._last_seq: int | None = None
+        self._publish_errors = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def port(self) -> int:
+        """The port viser listens on (after :meth:`start`)."""
+        if self._server is None:
+            raise LiveViewError("the live view is not started")
+        return int(self._server.get_port())
+
+    @property
+    def running(self) -> bool:
+        return self._server is not None
+
+    def start(self) -> None:
+        """Start viser and the publisher thread (idempotent)."""
+        if self._server is not None:
+            return
+        server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
+        bound = int(server.get_port())
+        if self.requested_port and bound != self.requested_port:
+            # viser quietly moves on to the next free port; the proxy would not find it there
+            server.stop()
+            raise LiveViewError(
+                f"viser port {self.requested_port} on {self.host} is in use; free it or set "
+                f"PATCHMON_VISER_PORT to another port"
+            )
+        self._server = server
+        try:
+            self._build_gui(server)
+            self._scene = SceneNodes(server, self.cell, self.colors)
+            self._set_camera(server)
+        except Exception:
+            server.stop()
+            self._server = None
+            raise
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
+        self._thread.start()
+        log.info("live view (viser) on http://%s:%d", self.host, bound)
+
+    def stop(self) -> None:
+        """Stop the publisher and the viser server (idempotent)."""
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+
+    def __enter__(self) -> LiveView:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ input
+    def update(self, snapshot: LiveSnapshot) -> None:
+        """Hand the view the newest snapshot (thread-safe, cheap: no drawing happens here).
+
+        The ρ history and trigger edges are taken from every snapshot, so a plot or a
+        notification does not depend on which snapshots the publisher gets to draw."""
+        with self._lock:
+            self._latest = snapshot
+            self._n_updates += 1
+            for arm, sig in snapshot.signals.items():
+                key = (int(sig.seq), float(sig.t) if math.isfinite(sig.t) else snapshot.t)
+                if self._last_sig_key.get(arm) == key:
+                    continue
+                self._last_sig_key[arm] = key
+                self._rho.setdefault(arm, deque(maxlen=RHO_MAX_POINTS)).append(
+                    (key[1], float(sig.rho), float(sig.threshold))
+                )
+                y = bool(sig.y)
+                if y and not self._last_y.get(arm, False):
+                    self._triggers.append(_Trigger(arm, key[1], float(sig.rho), sig.reason))
+                self._last_y[arm] = y
+        self._wake.set()
+
+    def stats(self) -> dict[str, Any]:
+        """Counters for tests and latency measurements: ``frames_published``,
+        ``last_publish_wall`` (``time.time()`` of the last publish), ``last_frame_wall`` (the
+        published snapshot's ``wall``), ``last_seq``, ``clients``, ``updates`` (snapshots
+        handed in), ``nodes_created`` (3D nodes created so far), ``notifications``,
+        ``publish_errors``, ``port``."""
+        server = self._server
+        with self._lock:
+            return {
+                "frames_published": self._n_published,
+                "last_publish_wall": self._last_publish_wall,
+                "last_frame_wall": self._last_frame_wall,
+                "last_seq": self._last_seq,
+                "clients": len(server.get_clients()) if server is not None else 0,
+                "updates": self._n_updates,
+                "nodes_created": self._scene.created if self._scene is not None else 0,
+                "notifications": self._n_notifications,
+                "publish_errors": self._publish_errors,
+                "port": int(server.get_port()) if server is not None else None,
+            }
+
+    # ------------------------------------------------------------------ GUI
+    def _set_camera(self, server: viser.ViserServer) -> None:
+        ws = self.cell.workspace
+        centre = np.array([(ws.x[0] + ws.x[1]) / 2, (ws.y[0] + ws.y[1]) / 2, ws.z])
+        server.initial_camera.position = tuple(centre + np.array([0.0, -1.3, 1.0]))
+        server.initial_camera.look_at = tuple(centre)
+        server.initial_camera.up = (0.0, 0.0, 1.0)
+
+    def _build_gui(self, server: viser.ViserServer) -> None:
+        gui = server.gui
+        gui.set_panel_label("patchmon · live")
+        g = self._gui
+        g["status"] = gui.add_markdown("**waiting for the first frame…**")
+        g["frame_t"] = gui.add_text("Frame t (s)", initial_value="", disabled=True)
+        g["frame_wall"] = gui.add_text("Frame wall time", initial_value="", disabled=True)
+        with gui.add_folder("Top view"):
+            for layer in ("P", "X", "K"):
+                box = gui.add_checkbox(LAYER_TITLES[layer], initial_value=layer in self._layers)
+                box.on_update(lambda _e, layer=layer, box=box: self._set_layer(layer, box.value))
+                g[f"layer_{layer}"] = box
+            blank = np.zeros(
+                (self.cell.top.intrinsics.height, self.cell.top.intrinsics.width, 3), np.uint8
+            )
+            g["top"] = gui.add_image(
+                blank, label="top", format="jpeg", jpeg_quality=self.jpeg_quality
+            )
+        for arm in ARMS:
+            color = "#{:02x}{:02x}{:02x}".format(*self.colors[arm])
+            with gui.add_folder(f"{arm.capitalize()} arm"):
+                g[f"arm_{arm}"] = gui.add_markdown(f"**{arm}** – no signal yet")
+                g[f"plot_{arm}"] = gui.add_uplot(
+                    data=(np.zeros(1), np.zeros(1), np.full(1, np.nan)),
+                    series=(
+                        vup.Series(label="t (s)"),
+                        vup.Series(label="ρ", stroke=color, width=2),
+                        vup.Series(label="threshold", stroke="#d62828", width=1, dash=[6, 4]),
+                    ),
+                    scales={"x": vup.Scale(time=False), "y": vup.Scale(auto=True)},
+                    title=f"ρ_t · {arm}",
+                    aspect=2.0,
+                )
+                intr = self.cell.wrist(arm).intrinsics
+                g[f"wrist_{arm}"] = gui.add_image(
+                    np.zeros((intr.height, intr.width, 3), np.uint8),
+                    label=f"wrist · {arm}",
+                    format="jpeg",
+                    jpeg_quality=self.jpeg_quality,
+                )
+
+    def _set_layer(self, layer: str, on: bool) -> None:
+        with self._lock:
+            if on:
+                self._layers.add(layer)
+            else:
+                self._layers.discard(layer)
+            self._dirty = True  # redraw the top view even if no new frame comes
+        self._wake.set()
+
+    # ------------------------------------------------------------------ publisher
+    def _run(self) -> None:
+        period = 1.0 / self.image_hz
+        last = 0.0
+        drawn: LiveSnapshot | None = None
+        while not self._stop.is_set():
+            self._wake.wait(timeout=0.5)
+            if self._stop.is_set():
+                return
+            wait = last + period - time.monotonic()
+            if wait > 0 and self._stop.wait(wait):
+                return
+            self._wake.clear()
+            with self._lock:
+                snap, dirty = self._latest, self._dirty
+                self._dirty = False
+                layers = set(self._layers)
+                triggers, self._triggers = self._triggers, []
+                history = {a: list(h) for a, h in self._rho.items()}
+            if snap is None or (snap is drawn and not dirty and not triggers):
+                continue
+            last = time.monotonic()
+            try:
+                self._publish(snap, layers, history, triggers)
+            except Exception:  # one bad snapshot must not end the view
+                self._publish_errors += 1
+                log.exception("the live view could not publish frame %s", snap.seq)
+                continue
+            drawn = snap
+
+    def _publish(
+        self,
+        snap: LiveSnapshot,
+        layers: set[str],
+        history: Mapping[str, list[tuple[float, float, float]]],
+        triggers: list[_Trigger],
+    ) -> None:
+        server, scene, g = self._server, self._scene, self._gui
+        assert server is not None and scene is not None
+        frame = snap.frame
+        top = None
+        if frame.top is not None:
+            top = compose_top(frame.top, snap.signals, layers, self.colors)
+        with server.atomic():
+            scene.update_arms(frame)
+            scene.update_objects(tuple(snap.objects))
+            scene.update_paths(frame, snap.tcp_paths)
+            scene.update_evidence(snap.signals)
+            if top is not None:
+                g["top"].image = top
+            for arm in ARMS:
+                wrist = frame.wrist.get(arm)
+                if wrist is not None:
+                    g[f"wrist_{arm}"].image = wrist
+                g[f"arm_{arm}"].content = self._arm_markdown(
+                    arm, snap.signals.get(arm), snap.decisions.get(arm)
+                )
+                pts = [p for p in history.get(arm, []) if p[0] >= snap.t - RHO_WINDOW_S]
+                if pts:
+                    arr = np.asarray(pts, dtype=np.float64)
+                    g[f"plot_{arm}"].data = (arr[:, 0], arr[:, 1], arr[:, 2])
+            g["status"].content = self._status_markdown(snap)
+            g["frame_t"].value = f"{snap.t:.3f}"
+            g["frame_wall"].value = f"{snap.wall:.6f}"
+        for trig in triggers:
+            self._notify(server, trig)
+        with self._lock:
+            self._n_published += 1
+            self._last_publish_wall = time.time()
+            self._last_frame_wall = snap.wall
+            self._last_seq = snap.seq
+
+    def _notify(self, server: viser.ViserServer, trig: _Trigger) -> None:
+        body = f"t = {trig.t:.2f} s, ρ = {_fmt(trig.rho)}"
+        if trig.reason:
+            body += f" — {trig.reason}"
+        for client in list(server.get_clients().values()):
+            try:
+                client.add_notification(
+                    f"Trigger: {trig.arm} arm",
+                    body,
+                    color="red",
+                    auto_close_seconds=10.0,
+                    with_close_button=True,
+                )
+            except Exception:  # a client that just left
+                log.debug("could not notify a viser client", exc_info=True)
+        with self._lock:
+            self._n_notifications += 1
+
+    @staticmethod
+    def _status_markdown(snap: LiveSnapshot) -> str:
+        ep = snap.episode or {}
+        session = f"session {snap.session_id}" if snap.session_id is not None else "no session"
+        parts = [f"**{session}**", f"t = {snap.t:.2f} s", f"frame {snap.seq}"]
+        if ep.get("scenario"):
+            target = f" → {ep['target_arm']}" if ep.get("target_arm") else ""
+            parts.append(f"scenario {ep['scenario']}{target}")
+        return " · ".join(parts)
+
+    @staticmethod
+    def _arm_markdown(arm: str, sig: InterventionSignal | None, dec: Any) -> str:
+        mode = getattr(dec, "mode", None)
+        mode_txt = MODE_TITLES.get(mode, mode) if mode else "–"
+        if sig is None:
+            return f"**{arm}** · mode **{mode_txt}** · no signal yet"
+        if sig.failsafe:
+            head = f"🟥 **FAIL-SAFE HOLD** ({sig.reason or 'monitor could not decide'})"
+        elif sig.y:
+            head = "🟥 **TRIGGER** – evidence in the corridor"
+        else:
+            head = "🟩 clear"
+        lines = [
+            f"**{arm}** · mode **{mode_txt}** · {head}",
+            f"ρ = {_fmt(sig.rho)} · threshold {_fmt(sig.threshold)} · "
+            f"monitor `{sig.monitor or '?'}`",
+        ]
+        if sig.latch is not None:
+            la = sig.latch
+            gated = f" · gated: {la.gated}" if la.gated else ""
+            lines.append(f"latch on {la.count_on}/{la.n_on} · off {la.count_off}/{la.n_off}{gated}")
+        else:
+            lines.append("latch: –")
+        reason = getattr(dec, "reason", "")
+        if reason:
+            lines.append(f"router: {reason}")
+        return "  \n".join(lines)
+
+
+__all__ = ["LiveView", "LiveViewError"]
