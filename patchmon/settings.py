@@ -16,7 +16,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, model_validator
 from pydantic.fields import FieldInfo
 from pydantic_settings import (
     BaseSettings,
@@ -47,6 +47,31 @@ class Settings(BaseSettings):
         2, ge=1, description="Torch / ONNX threads per process (1 on a busy machine)."
     )
     workers: int = Field(2, ge=1, description="Worker processes for dataset and benchmark jobs.")
+
+    # the dashboard (backend/app.py, backend/store.py, backend/auth.py)
+    database_url: str = Field(
+        "",
+        description="SQLAlchemy URL of the dashboard's database; empty: "
+        "sqlite:///<data_dir>/patchmon.db.",
+    )
+    session_ttl_s: int = Field(
+        12 * 3600, ge=60, description="Lifetime of a dashboard login (seconds)."
+    )
+    secure_cookies: bool = Field(
+        False, description="Send the login cookie only over HTTPS (set behind a TLS proxy)."
+    )
+    host: str = Field("127.0.0.1", description="Address the dashboard listens on.")
+    port: int = Field(8000, ge=1, le=65535, description="Port the dashboard listens on.")
+    viser_port: int = Field(
+        8081, ge=1, le=65535, description="Loopback port of the viser live view (behind /view/)."
+    )
+
+    @model_validator(mode="after")
+    def _default_database_url(self) -> Settings:
+        """An unset ``database_url`` is the SQLite file ``<data_dir>/patchmon.db``."""
+        if not self.database_url:
+            object.__setattr__(self, "database_url", f"sqlite:///{self.data_dir / 'patchmon.db'}")
+        return self
 
     @classmethod
     def settings_customise_sources(
