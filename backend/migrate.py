@@ -23,14 +23,14 @@ MIGRATIONS = Path(__file__).resolve().parents[1] / "migrations"
 """The Alembic environment (``env.py``, ``versions/``)."""
 
 
-def _config() -> Config:
+def alembic_config() -> Config:
     cfg = Config()
     cfg.set_main_option("script_location", str(MIGRATIONS))
     return cfg
 
 
 def _run(url: str, action: str, rev: str) -> None:
-    cfg = _config()
+    cfg = alembic_config()
     engine = make_engine(url)
     try:
         with engine.begin() as conn:
@@ -67,10 +67,10 @@ def current(url: str) -> str | None:
 
 def head() -> str:
     """The newest revision in ``migrations/versions``."""
-    head_rev = ScriptDirectory.from_config(_config()).get_current_head()
+    head_rev = ScriptDirectory.from_config(alembic_config()).get_current_head()
     if head_rev is None:  # pragma: no cover - the repository ships versions
         raise ConfigError(f"no migration versions in {MIGRATIONS / 'versions'}")
     return head_rev
 
 
-__all__ = ["MIGRATIONS", "current", "downgrade", "head", "upgrade"]
+__all__ = ["MIGRATIONS", "alembic_config", "current", "downgrade", "head", "upgrade"]

@@ -8,13 +8,12 @@ from pathlib import Path
 
 import pytest
 from alembic.autogenerate import compare_metadata
-from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Column, Integer, MetaData, String, Table, inspect
 
 from backend.db import Base, make_engine
-from backend.migrate import MIGRATIONS, current, downgrade, head, upgrade
+from backend.migrate import MIGRATIONS, alembic_config, current, downgrade, head, upgrade
 from patchmon.errors import ConfigError
 
 TABLES = {
@@ -79,9 +78,8 @@ def test_the_comparison_sees_a_schema_that_differs(url: str) -> None:
 
 
 def test_one_linear_history() -> None:
-    cfg = Config()
-    cfg.set_main_option("script_location", str(MIGRATIONS))
-    script = ScriptDirectory.from_config(cfg)
+    script = ScriptDirectory.from_config(alembic_config())
+    assert Path(script.dir) == MIGRATIONS
     assert script.get_heads() == ["0001"]
     assert [r.revision for r in script.walk_revisions()] == ["0001"]
 
