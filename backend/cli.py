@@ -41,6 +41,7 @@ from rich.table import Table  # noqa: E402
 # typer (>= 0.2x) vendors click: its usage errors are these classes, not the `click` package's
 from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError  # noqa: E402
 
+from backend import cli_admin  # noqa: E402
 from patchmon.errors import CheckpointError, ConfigError, PatchmonError  # noqa: E402
 from patchmon.outputs import atomic_output, check_output, check_resumable_dir  # noqa: E402
 from patchmon.settings import DEFAULTS, Settings, get_settings  # noqa: E402
@@ -73,6 +74,8 @@ bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (print figures)."
 app.add_typer(sim_app, name="sim")
 app.add_typer(rec_app, name="recording")
 app.add_typer(bench_app, name="bench")
+app.add_typer(cli_admin.db_app, name="db")
+app.add_typer(cli_admin.users_app, name="users")
 
 CliError = ConfigError
 """Kept for callers of the old name: a bad option is a :class:`~patchmon.errors.ConfigError`."""
