@@ -1,6 +1,8 @@
 """``patchmon``: the one command-line entry point.
 
-    patchmon demo                         the main job on the embedded default (simulated cell)
+    patchmon demo                         the main job: the dashboard on the simulated cell
+    patchmon serve                        the dashboard (REST app, live cell, live view)
+    patchmon demo --headless              record + score one simulated episode (no browser)
     patchmon sim record ...               record one simulated episode to MCAP
     patchmon sim dataset --out DIR        build the benchmark dataset (train/clean/eval/unseen)
     patchmon recording info FILE.mcap     what a recording holds (and whether it is intact)
@@ -780,8 +782,59 @@ def bench_closed_loop(
 # --------------------------------------------------------------------------- demo
 
 
+# --------------------------------------------------------------------------- serve
+
+
+@app.command("serve")
+def serve_cmd(
+    host: Annotated[
+        str | None, typer.Option(help="Address to bind (default 127.0.0.1: this machine only).")
+    ] = None,
+    port: Annotated[int | None, typer.Option(min=1, max=65535, help="HTTP port.")] = None,
+    driver: Annotated[str, typer.Option(help="The cell to drive: sim.")] = "sim",
+    cell: Annotated[
+        Path | None, typer.Option("--cell", help="A real rig's CELL.toml (issue #12).")
+    ] = None,
+    monitor: Annotated[str, typer.Option(help="patch, none, or a fitted baseline.")] = "patch",
+    ckpt: Annotated[
+        Path | None, typer.Option(help="The monitor's checkpoint (default: the shipped one).")
+    ] = None,
+    threads: ThreadsOpt = SETTINGS.threads,
+    autostart: Annotated[
+        bool, typer.Option(help="Start the simulated cell's episode loop at once.")
+    ] = True,
+) -> None:
+    """The operator dashboard: the REST app, the live cell (executor, monitor, router) and the
+    live 3D / image view, in one process, until Ctrl-C. Data (database, recordings) go to
+    PATCHMON_DATA_DIR (default ./data)."""
+    from backend.serve import serve
+
+    _threads(threads)
+    if ckpt is not None:
+        _check_ckpt(ckpt)
+    serve(
+        get_settings(),
+        host=host,
+        port=port,
+        driver=_choice("--driver", driver, ("sim", "replay", "piper")),
+        cell_path=cell,
+        monitor=monitor,
+        checkpoint=ckpt,
+        autostart=autostart,
+        echo=console.print,
+    )
+
+
 @app.command("demo")
 def demo(
+    headless: Annotated[
+        bool,
+        typer.Option(
+            "--headless",
+            help="No dashboard: record one episode and score it with PATCH (no browser needed).",
+        ),
+    ] = False,
+    port: Annotated[int | None, typer.Option(min=1, max=65535, help="Dashboard port.")] = None,
     out: Annotated[Path, typer.Option(help="Where the demo recording goes.")] = DEMO_OUT,
     seconds: Annotated[float, typer.Option(help="Episode length.")] = 13.0,
     seed: Annotated[int, typer.Option()] = 7,
@@ -790,16 +843,26 @@ def demo(
         bool, typer.Option("--force", help="Replace existing outputs at a non-default --out.")
     ] = False,
 ) -> None:
-    """The main job on the embedded default: run the simulated cell (both tasks, a persistent
-    obstruction in the towel arm's corridor), record it, summarise it, and run the PATCH monitor
-    over it (scores CSV + evidence trace beside the recording).
+    """The main job on the embedded default: the operator dashboard on the simulated two-Piper
+    cell with the shipped PATCH checkpoint (`patchmon serve`; open the printed URL and log in).
 
-    The demo replaces its own default outputs (out/demo.*) on every run.
-
-    At another --out, existing files are replaced only with --force.
-
-    (The live executor, router and dashboard attach here once they exist.)
+    With --headless: run the simulated cell once (both tasks, a persistent obstruction in the
+    towel arm's corridor), record it, summarise it, and run the PATCH monitor over it (scores
+    CSV + evidence trace beside the recording). It replaces its own default outputs
+    (out/demo.*) on every run; at another --out, existing files are replaced only with --force.
     """
+    if not headless:
+        serve_cmd(
+            host=None,
+            port=port,
+            driver="sim",
+            cell=None,
+            monitor="patch",
+            ckpt=None,
+            threads=threads,
+            autostart=True,
+        )
+        return
     force = force or out.absolute() == DEMO_OUT.absolute()
     scores = out.with_suffix(".scores.csv")
     for path in (out, scores, scores.with_suffix(".png")):  # all refused before any work

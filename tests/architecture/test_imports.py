@@ -28,6 +28,9 @@ MAY_IMPORT: dict[str, set[str]] = {
 }
 ROUTER_CORE = {"patchmon", "patchmon.contracts", "patchmon.errors", "patchmon.skills"}
 """The router imports the contracts only (with the error base and the skill interface)."""
+COMPOSITION_ROOTS: dict[str, set[str]] = {"backend.serve": {"frontend"}}
+"""Named exceptions: ``patchmon serve`` assembles the app and the viser view in one process, so
+its module (and only it) may import the frontend (docs/dashboard.md)."""
 LAZY_ALLOWED = {"backend", "frontend"}
 """The CLI and app may import heavy layers at call time (start-up speed), nobody else."""
 
@@ -101,7 +104,7 @@ def test_folder_rules_of_design_md(pkg):
             continue
         for target, line, _ in imps:
             top = target.split(".")[0]
-            if top not in MAY_IMPORT[pkg]:
+            if top not in MAY_IMPORT[pkg] | COMPOSITION_ROOTS.get(mod, set()):
                 bad.append(f"{mod}:{line} imports {target}")
             elif pkg == "router" and top == "patchmon" and target not in ROUTER_CORE:
                 bad.append(f"{mod}:{line} imports {target} (the router may use the contracts only)")

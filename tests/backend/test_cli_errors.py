@@ -163,8 +163,13 @@ def test_existing_output_needs_force(capsys, tmp_path: Path, recording: Path) ->
         ["replay", recording, "--out", old],
         ["replay", recording, "--out", tmp_path / "s.csv", "--figure", old],
         ["train", "--out", old, "--data", ds],
-        ["demo", "--out", old],
-        ["demo", "--out", tmp_path / "old.mcap"],  # its scores file would be old.scores.csv
+        ["demo", "--headless", "--out", old],
+        [
+            "demo",
+            "--headless",
+            "--out",
+            tmp_path / "old.mcap",
+        ],  # its scores file would be old.scores.csv
     ):
         if args[-1] == tmp_path / "old.mcap":
             (tmp_path / "old.scores.csv").write_bytes(b"precious")

@@ -1,0 +1,681 @@
+"""The live service: the dashboard's executor loop, in its own thread.
+
+One :class:`LiveService` per served cell. ``start()`` runs episodes of the simulated two-Piper
+cell back to back (both tasks; clean by default) through the real executor in real-time pacing
+(the monitor in its own worker, the router on the newest signal); every episode is one session:
+a row in the database (``backend.store``), an MCAP recording under ``data_dir/sessions/``, and
+its transitions (triggers, decisions, releases, faults, approvals) as events. Nothing is
+written to the database at frame rate: frames and per-tick signals go to the recording.
+
+An operator acts through it: :meth:`inject` ends the running episode and starts the next with a
+disturbance (C2/C3/C4/rack, which arm, which obstacle); when the router selects ``human_int``
+a pending intervention is opened, and :meth:`approve` / :meth:`deny` (the dashboard's buttons
+and the REST API) decide it — approving starts the simulated human; the arm resumes only when
+the monitor reports the region clear. Every operator action records who and when.
+
+The live view reads :meth:`latest` (the newest :class:`LiveSnapshot`) or subscribes with
+:meth:`subscribe` (called from the loop thread: keep it cheap).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from backend.executor import Executor, ExecutorConfig, TickResult
+from patchmon.contracts import ARMS, Decision, Frame, InterventionSignal, SceneObject
+from patchmon.errors import ConfigError, PatchmonError
+
+log = logging.getLogger(__name__)
+
+LIVE_SCENARIOS = ("C1", "C2", "C3", "C4", "rack")
+
+
+@dataclass(frozen=True)
+class LiveSnapshot:
+    """The newest control tick, as the live view and ``GET /api/live`` see it.
+
+    ``signals`` are each arm's newest monitor signal (it may come from an earlier tick than
+    ``frame``: the monitor runs at its own rate); ``wall`` is ``time.time()`` when the frame was
+    read from the cell (frame-to-browser latency is measured from it)."""
+
+    seq: int
+    t: float
+    wall: float
+    session_id: int | None
+    frame: Frame
+    signals: Mapping[str, InterventionSignal]
+    decisions: Mapping[str, Decision]
+    objects: tuple[SceneObject, ...] = ()
+    episode: Mapping[str, Any] = field(default_factory=dict)
+    tcp_paths: Mapping[str, np.ndarray] = field(default_factory=dict)
+    """Per arm the world-frame TCP path (N, 3) of the active chunk (empty: the view computes
+    it from ``frame.policy[arm].chunk`` with the cell's FK)."""
+
+
+@dataclass
+class LiveConfig:
+    """How the served cell runs. ``belief_fill``: PATCH's belief fill during a hold (eq. 6;
+    ``memory`` is the closed-loop study's choice, see docs/BENCHMARKS.md "Closed loop")."""
+
+    monitor: str = "patch"
+    checkpoint: Path | None = None
+    belief_fill: str | None = "memory"
+    seed: int = 7
+    """The first episode's seed; every later episode takes the next one."""
+    seconds: float = 20.0
+    """Episode length in sim seconds (an episode also ends once both tasks are done)."""
+    task: str = "both"
+    scenario: str = "C1"
+    """The scenario of episodes nobody injected into."""
+    realtime: bool = True
+    record: bool = True
+    monitor_stride: int | None = None
+    approve_after_s: float | None = None
+    """Approve pending human interventions automatically after this long (None: the operator)."""
+    modes: tuple[str, ...] | None = None
+    """Which recovery sources the cell offers (``self_recovery``, ``peer_robot_int``,
+    ``human_int``); None: all the simulator's skills."""
+    render: bool = True
+    """Render the cameras (False: proprioception only — for monitors that need no images)."""
+    pause_s: float = 1.0
+    """Wall seconds between episodes."""
+    max_episodes: int | None = None
+    """Stop after this many episodes (None: until stopped)."""
+
+    def __post_init__(self) -> None:
+        if self.scenario not in LIVE_SCENARIOS:
+            raise ConfigError(f"scenario must be one of {LIVE_SCENARIOS}, got {self.scenario!r}")
+        if not (math.isfinite(self.seconds) and self.seconds > 0):
+            raise ConfigError(f"seconds must be > 0, got {self.seconds!r}")
+
+
+def _box(b) -> list[float] | None:
+    return None if b is None else [float(x) for x in b]
+
+
+def _num(x: float) -> float | None:
+    return float(x) if x is not None and math.isfinite(float(x)) else None
+
+
+class LiveService:
+    """The served cell's executor loop (see the module docstring).
+
+    ``store``: a :class:`backend.store.Store` (or None: nothing is persisted — for the
+    headless tools); ``data_dir``: where ``sessions/<id>.mcap`` go."""
+
+    def __init__(
+        self,
+        store,
+        data_dir: Path | str,
+        config: LiveConfig | None = None,
+        *,
+        monitor_factory: Callable[[Any, Mapping[str, Any]], Any] | None = None,
+    ) -> None:
+        self.store = store
+        self.monitor_factory = monitor_factory
+        """Builds the monitor per episode from the connected cell and its policies (tests use
+        a ground-truth stand-in); None: ``config.monitor`` by name, built once."""
+        self.data_dir = Path(data_dir)
+        self.config = config or LiveConfig()
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._restart = threading.Event()
+        self._next: dict[str, Any] | None = None
+        self._seed = int(self.config.seed)
+        self._episode: dict[str, Any] = {}
+        self._session_id: int | None = None
+        self._executor: Executor | None = None
+        self._cell = None
+        self._snapshot: LiveSnapshot | None = None
+        self._subscribers: list[Callable[[LiveSnapshot], None]] = []
+        self._open: dict[str, int] = {}  # arm → pending/approved intervention id
+        self._status_of: dict[int, str] = {}
+        self._last_trigger: dict[str, Any] | None = None
+        self._error = ""
+        self._episodes = 0
+        self._tick_wall: float | None = None
+        self._loop_hz = 0.0
+        self._mon_seq: int | None = None
+        self._mon_wall: float | None = None
+        self._monitor_hz = 0.0
+        self._monitor = None
+
+    # ------------------------------------------------------------------ control
+    @property
+    def running(self) -> bool:
+        t = self._thread
+        return t is not None and t.is_alive()
+
+    def start(self) -> dict[str, Any]:
+        """Start the episode loop (no-op when it runs)."""
+        with self._lock:
+            if not self.running:
+                self._stop.clear()
+                self._restart.clear()
+                self._error = ""
+                self._thread = threading.Thread(
+                    target=self._loop, name="patchmon-live", daemon=True
+                )
+                self._thread.start()
+        return self.status()
+
+    def stop(self, timeout: float = 30.0) -> dict[str, Any]:
+        """Stop after the current tick; the session ends as ``stopped``."""
+        self._stop.set()
+        t = self._thread
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout)
+        return self.status()
+
+    def inject(
+        self,
+        scenario: str,
+        arm: str | None = None,
+        variant: str | None = None,
+        *,
+        user: Mapping[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """End the running episode and run the next with ``scenario`` on ``arm`` (C3/C4:
+        the blocked arm, default drawn by the seed; rack: the cup arm) and ``variant``."""
+        from drivers.sim.config_sim_cell import SimCellConfig
+
+        if scenario not in LIVE_SCENARIOS:
+            raise ConfigError(f"scenario must be one of {LIVE_SCENARIOS}, got {scenario!r}")
+        if arm is not None and arm not in ARMS:
+            raise ConfigError(f"arm must be one of {ARMS}, got {arm!r}")
+        plan = {"scenario": scenario, "target_arm": arm, "variant": variant}
+        # validate now (a bad variant is the caller's error, not the loop's)
+        SimCellConfig(
+            task=self.config.task,
+            scenario=scenario,
+            target_arm=arm if scenario in ("C3", "C4") else None,
+            variant=variant if scenario in ("C3", "C4") else None,
+            render=False,
+        )
+        with self._lock:
+            self._next = plan
+            self._restart.set()
+            if self.store is not None:
+                self.store.audit(
+                    user_id=_uid(user), action="inject", target="live", detail=dict(plan)
+                )
+        if not self.running:
+            self.start()
+        return self.status()
+
+    def approve(self, intervention_id: int, *, user: Mapping[str, Any] | None = None) -> dict:
+        """Approve a pending human intervention: the simulated human starts next tick."""
+        arm = self._pending_arm(intervention_id)
+        ex = self._executor
+        if ex is None:
+            raise ValueError("no episode is running; the intervention can no longer be approved")
+        ex.approve(arm)
+        with self._lock:
+            self._status_of[intervention_id] = "approved"
+        out = self._close(intervention_id, "approved", user, "")
+        self._event(
+            arm, "approval", {"intervention": intervention_id, "approved": True, "by": _uname(user)}
+        )
+        return out
+
+    def deny(
+        self, intervention_id: int, *, user: Mapping[str, Any] | None = None, reason: str = ""
+    ) -> dict:
+        """Deny a pending human intervention: the arm stays held (the router decides next)."""
+        arm = self._pending_arm(intervention_id)
+        ex = self._executor
+        why = reason or "denied by the operator"
+        if ex is not None:
+            ex.deny(arm, why)
+        with self._lock:
+            self._status_of[intervention_id] = "denied"
+            self._open.pop(arm, None)
+        out = self._close(intervention_id, "denied", user, why)
+        self._event(
+            arm,
+            "approval",
+            {"intervention": intervention_id, "approved": False, "by": _uname(user), "reason": why},
+        )
+        return out
+
+    # ------------------------------------------------------------------ reading
+    def latest(self) -> LiveSnapshot | None:
+        return self._snapshot
+
+    def subscribe(self, fn: Callable[[LiveSnapshot], None]) -> None:
+        with self._lock:
+            self._subscribers.append(fn)
+
+    def unsubscribe(self, fn: Callable[[LiveSnapshot], None]) -> None:
+        with self._lock:
+            if fn in self._subscribers:
+                self._subscribers.remove(fn)
+
+    def status(self) -> dict[str, Any]:
+        """``GET /api/live`` (docs/dashboard.md)."""
+        snap = self._snapshot
+        arms: dict[str, Any] = {}
+        ex = self._executor
+        for arm in ARMS:
+            s = snap.signals.get(arm) if snap else None
+            d = snap.decisions.get(arm) if snap else None
+            latch = s.latch if s is not None else None
+            arms[arm] = {
+                "mode": d.mode if d else "run",
+                "skill": d.skill if d else None,
+                "actor": d.actor if d else None,
+                "reason": (s.reason if s is not None and s.failsafe else (d.reason if d else "")),
+                "rho": _num(s.rho) if s is not None else None,
+                "threshold": _num(s.threshold) if s is not None else None,
+                "y": bool(s.y) if s is not None else False,
+                "failsafe": bool(s.failsafe) if s is not None else False,
+                "box": _box(s.box) if s is not None else None,
+                "latch": None
+                if latch is None
+                else {
+                    "count_on": int(latch.count_on),
+                    "count_off": int(latch.count_off),
+                    "n_on": int(latch.n_on),
+                    "n_off": int(latch.n_off),
+                },
+                "approval": d.extras.get("approval") if d else None,
+                "pending_intervention": self._open.get(arm)
+                if self._status_of.get(self._open.get(arm, -1)) == "pending"
+                else None,
+                "policy_step": int(snap.frame.policy[arm].chunk_step)
+                if snap and arm in snap.frame.policy
+                else None,
+            }
+        pending = [
+            {"id": i, "arm": a, "session_id": self._session_id}
+            for a, i in self._open.items()
+            if self._status_of.get(i) == "pending"
+        ]
+        return {
+            "running": self.running,
+            "session_id": self._session_id,
+            "t": snap.t if snap else None,
+            "seq": snap.seq if snap else None,
+            "episode": dict(self._episode),
+            "episodes": self._episodes,
+            "arms": arms,
+            "pending": pending,
+            "last_trigger": self._last_trigger,
+            "monitor": self._monitor.name if self._monitor is not None else self.config.monitor,
+            "loop_hz": round(self._loop_hz, 2),
+            "monitor_hz": round(self._monitor_hz, 2),
+            "error": self._error,
+            "ticks": ex.n_ticks if ex is not None else 0,
+        }
+
+    # ------------------------------------------------------------------ the loop
+    def _build_monitor(self, cell, policies):
+        if self.monitor_factory is not None:
+            self._monitor = self.monitor_factory(cell, policies)
+            return self._monitor
+        if self._monitor is not None:
+            return self._monitor
+        from monitor import make_monitor
+
+        mon = make_monitor(self.config.monitor, checkpoint=self.config.checkpoint, cell=cell.cell)
+        if self.config.belief_fill and hasattr(mon, "with_config"):
+            mon = mon.with_config(belief_fill=self.config.belief_fill)
+        self._monitor = mon
+        return mon
+
+    def _loop(self) -> None:
+        try:
+            while not self._stop.is_set():
+                cap = self.config.max_episodes
+                if cap is not None and self._episodes >= cap:
+                    break
+                self._run_episode()
+                self._episodes += 1
+                if self._stop.wait(self.config.pause_s if not self._restart.is_set() else 0.0):
+                    break
+        except Exception as exc:  # the loop cannot go on: say so in the status
+            log.exception("the live loop stopped")
+            self._error = f"the live loop stopped: {exc}"
+        finally:
+            self._executor = None
+
+    def _episode_config(self):
+        from drivers.sim.episode import EpisodeConfig
+
+        with self._lock:
+            plan, self._next = self._next, None
+            self._restart.clear()
+        plan = plan or {"scenario": self.config.scenario, "target_arm": None, "variant": None}
+        sc = plan["scenario"]
+        targeted = sc in ("C3", "C4")
+        cfg = EpisodeConfig(
+            task=self.config.task,
+            scenario=sc,
+            seed=self._seed,
+            seconds=self.config.seconds,
+            target_arm=plan["target_arm"] if targeted else None,
+            variant=plan["variant"] if targeted else None,
+            render=self.config.render,
+        )
+        self._seed += 1
+        return cfg
+
+    def _run_episode(self) -> None:
+        from drivers.sim.episode import make_policies, policy_phases
+        from drivers.sim.sim_cell import SimCell
+        from patchmon.recording import RecordingWriter
+        from router import Router, RouterConfig
+
+        cfg = self._episode_config()
+        cell = SimCell(cfg)
+        cell.connect()
+        writer = None
+        sid = None
+        outcome: dict[str, Any] = {}
+        status = "ended"
+        try:
+            policies = make_policies(cell, replan_every=cfg.replan_every, n_samples=cfg.n_samples)
+            monitor = self._build_monitor(cell, policies)
+            cc = cell.cell
+            episode = {
+                "scenario": cfg.scenario,
+                "target_arm": cfg.target_arm,
+                "variant": cfg.variant,
+                "seed": cfg.seed,
+                "task": cfg.task,
+                "seconds": cfg.seconds,
+            }
+            rec_path = None
+            if self.config.record:
+                folder = self.data_dir / "sessions"
+                folder.mkdir(parents=True, exist_ok=True)
+                stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+                rec_path = folder / f"{stamp}-s{cfg.seed}-{cfg.scenario}-{os.getpid()}.mcap"
+            if self.store is not None:
+                sid = self.store.begin_session(
+                    cell=cc.name,
+                    driver="sim",
+                    monitor=monitor.name,
+                    checkpoint=str(self.config.checkpoint or _default_ckpt(monitor.name)),
+                    recording=str(rec_path) if rec_path is not None else None,
+                    episode=episode,
+                    pid=os.getpid(),
+                )
+            if rec_path is not None:
+                meta = {
+                    "source": "sim",
+                    "episode": cfg.__dict__,
+                    "monitor": monitor.name,
+                    "session_id": sid,
+                }
+                writer = RecordingWriter(rec_path, cc, meta)
+            ex_cfg = ExecutorConfig(
+                realtime=self.config.realtime,
+                approve_after_s=self.config.approve_after_s,
+                **(
+                    {"monitor_stride": self.config.monitor_stride}
+                    if self.config.monitor_stride
+                    else {}
+                ),
+            )
+            ex = Executor(
+                cell,
+                policies,
+                monitor,
+                router=Router(
+                    RouterConfig(gripper_thresholds={a: cc.arms[a].holding_effort for a in ARMS})
+                ),
+                library=self._library(cell),
+                config=ex_cfg,
+                recorder=writer,
+                truth=lambda ctx: cell.truth(ctx, policy_phases(policies)),
+                holding=cell.holding_object,
+                before_frame=lambda ctx: cell.prepare_scenario(policies),
+                on_tick=self._on_tick,
+            )
+            with self._lock:
+                self._cell = cell
+                self._executor = ex
+                self._episode = episode
+                self._session_id = sid
+                self._open.clear()
+            done_for = [0]
+            why = ["timeout"]
+
+            def stop(res: TickResult) -> bool:
+                if self._stop.is_set():
+                    why[0] = "stopped"
+                    return True
+                if self._restart.is_set():
+                    why[0] = "injected"
+                    return True
+                calm = all(d.mode == "run" for d in res.decisions.values())
+                if calm and all(p.done for p in policies.values()):
+                    done_for[0] += 1
+                    if done_for[0] >= 15:
+                        why[0] = "completed"
+                        return True
+                else:
+                    done_for[0] = 0
+                return False
+
+            ex.run(int(round(cfg.seconds * cc.rate_hz)), stop=stop)
+            outcome = {
+                "success": cell.success(),
+                "end": why[0],
+                "ticks": ex.n_ticks,
+                "sim_seconds": cell.time,
+                "faults": len(ex.faults),
+                "interventions": len(self._status_of),
+            }
+        except Exception as exc:
+            status = "ended_abnormally"
+            outcome = {"end": "error", "error": str(exc)}
+            self._error = f"episode failed: {exc}"
+            log.exception("live episode failed")
+            if not isinstance(exc, PatchmonError | OSError):
+                raise
+        finally:
+            with self._lock:
+                ex = self._executor
+                self._executor = None
+                for iid in list(self._open.values()):
+                    if self._status_of.get(iid) == "pending":
+                        self._status_of[iid] = "cancelled"
+                        self._close(iid, "cancelled", None, "the episode ended")
+                self._open.clear()
+            if ex is not None:
+                ex.close()
+            if writer is not None:
+                writer.close()
+            cell.disconnect()
+            if self.store is not None and sid is not None:
+                self.store.end_session(sid, status=status, outcome=outcome)
+
+    def _library(self, cell):
+        from drivers.sim.skills import sim_skill_library
+        from patchmon.skills import SkillLibrary
+
+        lib = sim_skill_library(cell)
+        if self.config.modes is not None:
+            lib = SkillLibrary([sk for sk in lib if sk.mode in set(self.config.modes)])
+        return lib
+
+    # ------------------------------------------------------------------ per tick
+    def _on_tick(self, res: TickResult) -> None:
+        now = time.time()
+        if self._tick_wall is not None:
+            dt = now - self._tick_wall
+            if dt > 0:
+                self._loop_hz = 1.0 / dt if self._loop_hz == 0 else 0.95 * self._loop_hz + 0.05 / dt
+        self._tick_wall = now
+        ex = self._executor
+        sigs = dict(ex.signals) if ex is not None else {}
+        if sigs:
+            seq = next(iter(sigs.values())).seq
+            if self._mon_seq is not None and seq != self._mon_seq and self._mon_wall is not None:
+                dt = now - self._mon_wall
+                if dt > 0:
+                    hz = 1.0 / dt
+                    self._monitor_hz = (
+                        hz if self._monitor_hz == 0 else 0.8 * self._monitor_hz + 0.2 * hz
+                    )
+            if seq != self._mon_seq:
+                self._mon_seq, self._mon_wall = seq, now
+        objects: tuple[SceneObject, ...] = ()
+        cell = self._cell
+        if cell is not None and hasattr(cell, "scene_objects"):
+            try:
+                objects = tuple(cell.scene_objects())
+            except Exception:  # the view is best-effort; the loop is not
+                objects = ()
+        snap = LiveSnapshot(
+            seq=res.frame.seq,
+            t=res.frame.t,
+            wall=now,
+            session_id=self._session_id,
+            frame=res.frame,
+            signals=sigs,
+            decisions=dict(res.decisions),
+            objects=objects,
+            episode=dict(self._episode),
+        )
+        self._snapshot = snap
+        self._persist(res)  # after the snapshot: a pending intervention's arm shows its mode
+        for fn in list(self._subscribers):
+            try:
+                fn(snap)
+            except Exception:
+                log.exception("a live-view subscriber failed")
+
+    def _persist(self, res: TickResult) -> None:
+        """Transitions, faults and interventions to the database (never per frame)."""
+        sid = self._session_id
+        evs: list[dict[str, Any]] = []
+        for e in res.events:
+            if e.to_mode != "run" and e.from_mode == "run":
+                kind = "trigger"
+                self._last_trigger = {"arm": e.arm, "t": e.t, "session_id": sid}
+            elif e.to_mode == "run":
+                kind = "resume"
+            else:
+                kind = "decision"
+            evs.append(
+                {
+                    "t": float(e.t),
+                    "arm": e.arm,
+                    "kind": kind,
+                    "data": {
+                        "from": e.from_mode,
+                        "to": e.to_mode,
+                        "reason": e.reason,
+                        "seq": int(e.seq),
+                        "rho": _num(e.rho),
+                        "box": _box(e.box),
+                        "failsafe": bool(e.failsafe),
+                        "monitor": e.monitor,
+                        "skill": e.skill,
+                        "actor": e.actor,
+                    },
+                }
+            )
+        for f in res.faults:
+            evs.append(
+                {
+                    "t": float(f.t),
+                    "arm": f.arm,
+                    "kind": "fault",
+                    "data": {"kind": f.kind, "message": f.message},
+                }
+            )
+        for arm in ARMS:  # human interventions waiting for an operator
+            d = res.decisions[arm]
+            iid = self._open.get(arm)
+            if d.mode == "human_int" and d.extras.get("approval") == "pending" and iid is None:
+                box = d.target_box
+                if self.store is not None and sid is not None:
+                    iid = self.store.open_intervention(
+                        session_id=sid,
+                        arm=arm,
+                        t=float(res.frame.t),
+                        mode=d.mode,
+                        box=_box(box),
+                        data={"skill": d.skill, "reason": d.reason},
+                    )
+                else:
+                    iid = -(len(self._status_of) + 1)
+                with self._lock:
+                    self._open[arm] = iid
+                    self._status_of[iid] = "pending"
+            elif d.mode != "human_int" and iid is not None:
+                with self._lock:
+                    self._open.pop(arm, None)
+                    st = self._status_of.get(iid)
+                if st == "pending":
+                    self._status_of[iid] = "cancelled"
+                    self._close(iid, "cancelled", None, f"the router left human_int ({d.mode})")
+                elif st == "approved":
+                    self._status_of[iid] = "done"
+                    try:
+                        self._close(iid, "done", None, f"evidence cleared; arm back to {d.mode}")
+                    except (PatchmonError, ValueError, LookupError) as exc:
+                        log.warning("intervention %s could not be marked done: %s", iid, exc)
+        if evs and self.store is not None and sid is not None:
+            self.store.add_events(sid, evs)
+
+    # ------------------------------------------------------------------ helpers
+    def _pending_arm(self, intervention_id: int) -> str:
+        with self._lock:
+            st = self._status_of.get(intervention_id)
+            arm = next((a for a, i in self._open.items() if i == intervention_id), None)
+        if st is None:
+            if self.store is not None and self.store.get_intervention(intervention_id) is not None:
+                raise ValueError(
+                    f"intervention {intervention_id} is not pending in the running episode"
+                )
+            raise LookupError(f"no intervention {intervention_id}")
+        if st != "pending" or arm is None:
+            raise ValueError(f"intervention {intervention_id} is {st}, not pending")
+        return arm
+
+    def _close(self, iid: int, status: str, user, reason: str) -> dict:
+        if self.store is None or iid < 0:
+            return {"id": iid, "status": status, "reason": reason}
+        return self.store.close_intervention(iid, status=status, user_id=_uid(user), reason=reason)
+
+    def _event(self, arm: str | None, kind: str, data: dict) -> None:
+        sid = self._session_id
+        snap = self._snapshot
+        if self.store is not None and sid is not None:
+            t = float(snap.t) if snap is not None else 0.0
+            self.store.add_events(sid, [{"t": t, "arm": arm, "kind": kind, "data": data}])
+
+
+def _default_ckpt(monitor: str) -> str:
+    if monitor.startswith("patch"):
+        from monitor import DEFAULT_CHECKPOINT
+
+        return str(DEFAULT_CHECKPOINT)
+    return ""
+
+
+def _uid(user: Mapping[str, Any] | None) -> int | None:
+    return None if user is None else user.get("id")
+
+
+def _uname(user: Mapping[str, Any] | None) -> str | None:
+    return None if user is None else user.get("username")
+
+
+__all__ = ["LIVE_SCENARIOS", "LiveConfig", "LiveService", "LiveSnapshot", "SceneObject"]

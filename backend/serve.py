@@ -1,0 +1,162 @@
+"""``patchmon serve``: the dashboard in one process.
+
+The FastAPI app under uvicorn (REST API, pages, the authenticated ``/view/`` proxy), the live
+service's executor loop in its own thread, and the viser live view bound to loopback (reached
+only through ``/view/``). Everything lives under the settings' ``data_dir``.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from patchmon.errors import ConfigError
+from patchmon.settings import Settings
+
+log = logging.getLogger(__name__)
+
+DRIVERS = ("sim",)
+"""Cells ``serve`` can drive today (the Piper CAN driver and replay-as-live are issue #12)."""
+
+
+@dataclass
+class Server:
+    """What :func:`build_server` assembled; :meth:`close` stops it all."""
+
+    app: Any
+    store: Any
+    live: Any
+    view: Any
+    admin_password: str | None
+    settings: Settings
+
+    def close(self) -> None:
+        try:
+            if self.live is not None:
+                self.live.stop()
+        finally:
+            try:
+                if self.view is not None:
+                    self.view.stop()
+            finally:
+                self.store.close()
+
+
+def _port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def build_server(
+    settings: Settings,
+    *,
+    driver: str = "sim",
+    cell_path: Path | None = None,
+    monitor: str = "patch",
+    checkpoint: Path | None = None,
+    view: bool = True,
+    live_config: Any = None,
+) -> Server:
+    """Migrate the database, create the first admin if there is none, and build the app, the
+    live service and the view (nothing runs yet: :func:`serve` starts them)."""
+    from backend.app import create_app
+    from backend.auth import user_from_connection
+    from backend.live import LiveConfig, LiveService
+    from backend.migrate import upgrade
+    from backend.store import Store
+
+    if driver not in DRIVERS:
+        raise ConfigError(
+            f"driver {driver!r} cannot be served yet; choose one of {DRIVERS} "
+            "(the Piper CAN driver and replay-as-live are issue #12)"
+        )
+    data = Path(settings.data_dir)
+    data.mkdir(parents=True, exist_ok=True)
+    url = settings.database_url
+    upgrade(url)
+    store = Store(url)
+    password = store.ensure_admin()
+    cfg = live_config or LiveConfig(monitor=monitor, checkpoint=checkpoint)
+    if cell_path is not None:
+        raise ConfigError(
+            "--cell is for real rigs (issue #12); the simulated cell uses its shipped cell file"
+        )
+    live = LiveService(store, data, cfg)
+    lv = None
+    proxy = None
+    if view:
+        from backend.view_proxy import make_view_router
+        from frontend.view import LiveView
+        from patchmon.cell import load_cell
+
+        port = int(settings.viser_port)
+        if not _port_free("127.0.0.1", port):
+            store.close()
+            raise ConfigError(
+                f"the live view's port {port} on 127.0.0.1 is in use; set PATCHMON_VISER_PORT "
+                "to a free port"
+            )
+        lv = LiveView(load_cell(), host="127.0.0.1", port=port)
+        live.subscribe(lv.update)
+
+        async def authorize(conn) -> bool:
+            return await user_from_connection(conn) is not None
+
+        proxy = make_view_router(port, authorize)
+    app = create_app(settings=settings, store=store, live=live, view_proxy=proxy)
+    return Server(app, store, live, lv, password, settings)
+
+
+def serve(
+    settings: Settings,
+    *,
+    host: str | None = None,
+    port: int | None = None,
+    driver: str = "sim",
+    cell_path: Path | None = None,
+    monitor: str = "patch",
+    checkpoint: Path | None = None,
+    autostart: bool = True,
+    echo=print,
+) -> None:
+    """Run the dashboard until Ctrl-C."""
+    import uvicorn
+
+    host = host or settings.host
+    port = int(port or settings.port)
+    if not _port_free(host, port):
+        raise ConfigError(f"port {port} on {host} is in use; pass --port or set PATCHMON_PORT")
+    srv = build_server(
+        settings, driver=driver, cell_path=cell_path, monitor=monitor, checkpoint=checkpoint
+    )
+    try:
+        if srv.view is not None:
+            srv.view.start()
+        url = f"http://{host}:{port}/"
+        echo(f"patchmon dashboard: {url}  (data in {Path(settings.data_dir).absolute()})")
+        if srv.admin_password:
+            echo(
+                "first start: created the account 'admin' with password "
+                f"{srv.admin_password}  (shown once; add operators with `patchmon users add NAME`)"
+            )
+        else:
+            echo("log in with your patchmon account (`patchmon users add NAME` creates one)")
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            echo(f"warning: serving on {host}, reachable from the network; use HTTPS in front")
+        if autostart:
+            srv.live.start()
+        echo("Ctrl-C stops it.")
+        uvicorn.run(srv.app, host=host, port=port, log_level="warning")
+    finally:
+        srv.close()
+
+
+__all__ = ["DRIVERS", "Server", "build_server", "serve"]
