@@ -628,6 +628,63 @@ def bench_speed(
         console.print(line)
 
 
+@bench_app.command("dashboard")
+def bench_dashboard(
+    out: Annotated[Path, typer.Option(help="Folder for dashboard.json and the server log.")] = Path(
+        "out/bench_dashboard"
+    ),
+    minutes: Annotated[
+        float, typer.Option(min=0.1, help="Whole run, split over the phases.")
+    ] = 10.0,
+    clients: Annotated[str, typer.Option(help="Browser clients per phase, e.g. 1,3.")] = "1,3",
+    monitor: Annotated[str, typer.Option(help="The served monitor.")] = "patch",
+    threads: ThreadsOpt = 1,
+) -> None:
+    """Frame-to-browser latency (p50/p95), image rate per client, control-loop and monitor
+    rates, backend CPU and memory of a real `patchmon serve` watched by headless Chromium."""
+    from backend.bench_dashboard import run
+
+    try:
+        counts = tuple(int(x) for x in clients.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError(
+            f"--clients must be counts separated by commas, got {clients!r}"
+        ) from None
+    res = run(
+        minutes=minutes,
+        clients=counts,
+        out=out,
+        monitor=monitor,
+        threads=threads,
+        echo=console.print,
+    )
+    t = Table(title=f"dashboard, {res['monitor']} monitor, {res['minutes']:g} min")
+    for col in (
+        "clients",
+        "latency p50 ms",
+        "p95 ms",
+        "image Hz/client",
+        "loop Hz (min)",
+        "monitor Hz",
+        "CPU %",
+        "RSS MB first→last",
+    ):
+        t.add_column(col)
+    for ph in res["phases"]:
+        t.add_row(
+            str(ph["clients"]),
+            f"{ph['latency_ms_p50']:.0f}" if ph["latency_ms_p50"] is not None else "–",
+            f"{ph['latency_ms_p95']:.0f}" if ph["latency_ms_p95"] is not None else "–",
+            ", ".join(f"{x:.1f}" for x in ph["image_hz_per_client"]),
+            f"{ph['loop_hz_mean']:.1f} ({ph['loop_hz_min']:.1f})",
+            f"{ph['monitor_hz_mean']:.1f}",
+            f"{ph['cpu_pct_mean']:.0f}",
+            f"{ph['rss_mb_first']:.0f}→{ph['rss_mb_last']:.0f}",
+        )
+    console.print(t)
+    console.print(f"wrote {out / 'dashboard.json'}")
+
+
 @bench_app.command("offline")
 def bench_offline(
     out: Annotated[
