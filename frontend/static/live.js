@@ -21,10 +21,10 @@ import {
 const POLL_MS = 250;
 const VARIANTS = {
   C1: [],
-  C2: ["clutter", "clutter_unseen"],
+  C2: [],
   C3: ["hand", "towel", "foam"],
   C4: ["hand", "box", "foam"],
-  rack: ["knock"],
+  rack: [],
 };
 /** Scenarios that take a target arm (rack always knocks the left arm's rack). */
 const TARGETED = new Set(["C3", "C4"]);
@@ -38,6 +38,9 @@ const view = {
   items: new Map(),
   arms: {},
   pollCount: 0,
+  banner: null,
+  /** id → the intervention's row from GET /api/interventions (t, mode, box, requested_at) */
+  details: new Map(),
 };
 
 // ------------------------------------------------------------------ arm cards
@@ -52,8 +55,8 @@ function buildArmCards() {
     const part = (role) => card.querySelector(`[data-role="${role}"]`);
     part("name").textContent = arm;
     part("name").title = `the ${arm} arm`;
-    const ids = ["mode", "rho", "latch", "y", "failsafe", "pending", "box", "approve", "deny"];
-    for (const role of ids) part(role).dataset.testid = `${role}-${arm}`;
+    const roles = ["mode", "rho", "latch", "y", "skill", "failsafe", "pending", "box"];
+    for (const role of [...roles, "approve", "deny"]) part(role).dataset.testid = `${role}-${arm}`;
     part("approve").addEventListener("click", (ev) => decideForArm(arm, "approve", ev.target));
     part("deny").addEventListener("click", (ev) => decideForArm(arm, "deny", ev.target));
     host.append(card);
@@ -86,8 +89,16 @@ function renderArm(arm, a, pending) {
     : "–";
   part("y").textContent = a ? (a.y ? "TRIGGERED" : "clear") : "–";
   part("y").dataset.y = a?.y ? "true" : "false";
+  const skill = [a?.skill, a?.actor && a.actor !== a.skill ? `by ${a.actor}` : null]
+    .filter(Boolean)
+    .join(" ");
+  part("skill").textContent = skill;
+  part("skill-row").hidden = !skill;
   const reason = a?.failsafe ? `fail-safe: ${a.reason || "holding"}` : a?.reason || "";
   part("failsafe").textContent = reason;
+  part("failsafe").title = reason;
+  part("failsafe").classList.toggle("muted", !a?.failsafe);
+  part("failsafe").dataset.failsafe = a?.failsafe ? "true" : "false";
   card.classList.toggle("triggered", !!a?.y);
 
   const p = pending;
@@ -108,11 +119,17 @@ function showBanner(arm, a, t) {
   const banner = $("trigger-banner");
   const when = typeof t === "number" ? ` at t = ${t.toFixed(1)} s` : "";
   const rho = a && typeof a.rho === "number" ? ` · ρ ${fmt(a.rho)} > ${fmt(a.threshold)}` : "";
-  const mode = a?.mode ? ` → ${a.mode}` : "";
-  $("trigger-text").textContent = `Trigger: ${arm} arm${when}${rho}${mode}`;
+  view.banner = { arm, head: `Trigger: ${arm} arm${when}${rho}` };
   banner.dataset.arm = arm;
   banner.classList.remove("resolved");
   banner.hidden = false;
+  bannerText(a);
+}
+
+function bannerText(a, cleared = false) {
+  if (!view.banner) return;
+  const mode = a?.mode ? ` → ${a.mode}` : "";
+  $("trigger-text").textContent = `${view.banner.head}${mode}${cleared ? " · signal cleared" : ""}`;
 }
 
 function updateBanner(s) {
@@ -131,11 +148,10 @@ function updateBanner(s) {
   }
   view.lastTriggerKey = key;
   const banner = $("trigger-banner");
-  if (!banner.hidden && !ARMS.some((arm) => arms[arm]?.y)) {
-    if (!banner.classList.contains("resolved")) {
-      banner.classList.add("resolved");
-      $("trigger-text").textContent += " · signal cleared";
-    }
+  if (!banner.hidden && view.banner) {
+    const cleared = !ARMS.some((arm) => arms[arm]?.y);
+    banner.classList.toggle("resolved", cleared);
+    bannerText(arms[view.banner.arm], cleared);
   }
 }
 
@@ -236,6 +252,8 @@ function render(s) {
   const loop = typeof s.loop_hz === "number" ? `loop ${s.loop_hz.toFixed(1)} Hz` : null;
   const mon = typeof s.monitor_hz === "number" ? `monitor ${s.monitor_hz.toFixed(1)} Hz` : null;
   $("live-rates").textContent = [loop, mon].filter(Boolean).join(" · ") || "–";
+  $("live-error").textContent = s.error ? `live cell: ${s.error}` : "";
+  $("live-error").hidden = !s.error;
   $("live-start").disabled = !!s.running;
   $("live-stop").disabled = !s.running;
 
@@ -267,9 +285,14 @@ async function pollOnce() {
   const s = await api("/api/live");
   render(s);
   let pending = s.pending;
-  if (!Array.isArray(pending)) {
-    pending = await api("/api/interventions", { query: { status: "pending" } });
+  const missing = Array.isArray(pending) && pending.some((iv) => !view.details.has(iv.id));
+  if (!Array.isArray(pending) || missing || (pending.length && view.pollCount % 4 === 0)) {
+    // the full rows (t, mode, box, requested_at) at ~1 Hz while any is pending
+    const rows = await api("/api/interventions", { query: { status: "pending" } });
+    view.details = new Map(rows.map((iv) => [iv.id, iv]));
+    if (!Array.isArray(pending)) pending = rows;
   }
+  pending = pending.map((iv) => ({ ...view.details.get(iv.id), ...iv }));
   renderPending(pending.filter((iv) => (iv.status ?? "pending") === "pending"));
   setConnection(true, s.running ? "live" : "idle");
 }
@@ -290,7 +313,26 @@ async function pollLoop() {
 
 // ------------------------------------------------------------------ controls
 
+/** Pause / show the viser view: a paused view's iframe is removed (no rendering, no websocket)
+ * and made anew on show. */
+function setupViewToggle() {
+  const wrap = $("view-wrap");
+  const toggle = $("view-toggle");
+  const note = $("view-paused");
+  const template = $("view-frame").cloneNode(false);
+  toggle.addEventListener("click", () => {
+    const pause = wrap.dataset.paused !== "true";
+    wrap.dataset.paused = pause ? "true" : "false";
+    if (pause) $("view-frame")?.remove();
+    else wrap.prepend(template.cloneNode(false));
+    note.hidden = !pause;
+    toggle.textContent = pause ? "Show view" : "Pause view";
+    toggle.title = pause ? "Show the 3D view again" : "Pause the 3D view (the cell keeps running)";
+  });
+}
+
 function setupControls() {
+  setupViewToggle();
   $("trigger-dismiss").addEventListener("click", () => ($("trigger-banner").hidden = true));
   for (const verb of ["start", "stop"]) {
     const b = $(`live-${verb}`);

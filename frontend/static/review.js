@@ -481,6 +481,7 @@ async function exportSessions(button, sessionIds) {
       h("div", {}, "Exported to "),
       h("div", { testid: "export-path" }, r.path),
       h("div", { class: "muted" }, `${r.n_episodes} episode(s) · ${r.n_windows} labelled window(s)`),
+      r.splits ? h("div", { class: "muted" }, `splits: ${JSON.stringify(r.splits)}`) : null,
     );
     out.hidden = false;
   });
