@@ -288,6 +288,76 @@ def sim_record(
     _print_result(result, out)
 
 
+@sim_app.command("session")
+def sim_session(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output .mcap file.")],
+    task: Annotated[str, typer.Option(help="towel | cup_rack | both")] = "both",
+    scenario: Annotated[str, typer.Option(help="C1 | C2 | C3 | C4 | rack")] = "C4",
+    seconds: Annotated[float, typer.Option(help="Longest episode (sim seconds).")] = 20.0,
+    seed: Annotated[int, typer.Option(help="Randomises objects and the disturbance.")] = 7,
+    target_arm: Annotated[
+        str | None, typer.Option(help="C3/C4: left | right (default: by seed).")
+    ] = None,
+    variant: Annotated[str | None, typer.Option(help="Obstacle variant (hand, box, ...).")] = None,
+    monitor: Annotated[str, typer.Option(help="patch, none, or a fitted baseline.")] = "patch",
+    ckpt: Annotated[Path | None, typer.Option(help="The monitor's checkpoint.")] = None,
+    modes: Annotated[
+        str, typer.Option(help="Recovery sources offered: self_recovery,peer_robot_int,human_int")
+    ] = "self_recovery,peer_robot_int,human_int",
+    approve_after: Annotated[
+        float, typer.Option(min=0.0, help="Approve a human intervention after this many s.")
+    ] = 1.0,
+    belief_fill: Annotated[str, typer.Option(help="PATCH's belief fill: memory | prediction")] = (
+        "memory"
+    ),
+    jpeg_quality: Annotated[int, typer.Option(min=1, max=100, help="Image quality.")] = 90,
+    threads: ThreadsOpt = SETTINGS.threads,
+    force: ForceOpt = False,
+) -> None:
+    """Record one closed-loop session of the simulated cell: the monitor, the router and the
+    recovery skills acting (frames + /monitor/<arm> + /router/<arm>), for review."""
+    from backend.executor import ExecutorConfig
+    from backend.sim_session import run_sim_session
+    from monitor import make_monitor
+    from patchmon.contracts import ARMS, DECISION_MODES
+
+    _seconds("--seconds", seconds)
+    if target_arm is not None:
+        _choice("--target-arm", target_arm, ARMS)
+    chosen = tuple(m.strip() for m in modes.split(",") if m.strip())
+    for m in chosen:
+        _choice("--modes", m, [x for x in DECISION_MODES if x not in ("run", "hold")])
+    _choice("--belief-fill", belief_fill, ("memory", "prediction"))
+    check_output(out, force=force)
+    _threads(threads)
+    cfg = _episode_config(
+        task=task,
+        scenario=scenario,
+        seconds=seconds,
+        seed=seed,
+        target_arm=target_arm,
+        variant=variant,
+    )
+    mon = make_monitor(monitor, checkpoint=ckpt)
+    if hasattr(mon, "with_config"):
+        mon = mon.with_config(belief_fill=belief_fill)
+    with atomic_output(out, force=force) as tmp:
+        res = run_sim_session(
+            cfg,
+            mon,
+            executor=ExecutorConfig(approve_after_s=approve_after),
+            modes=chosen,
+            record=tmp,
+            jpeg_quality=jpeg_quality,
+        )
+    for e in res.events:
+        console.print(f"{e.t:6.2f} s  {e.arm:5s}  {e.from_mode} → {e.to_mode}  {escape(e.reason)}")
+    console.print(
+        f"success {res.success}; {res.n_ticks} ticks, {res.wall_seconds:.0f} s; wrote {out} "
+        f"({out.stat().st_size / 2**20:.1f} MB)"
+    )
+
+
 @sim_app.command("dataset")
 def sim_dataset(
     out: Annotated[

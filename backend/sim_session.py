@@ -80,6 +80,7 @@ def run_sim_session(
     library: SkillLibrary | None = None,
     modes: Sequence[str] | None = None,
     record: Path | None = None,
+    jpeg_quality: int = 90,
     stop_when_done: bool = True,
     on_tick=None,
 ) -> SessionResult:
@@ -102,7 +103,7 @@ def run_sim_session(
             monitor = monitor_factory(cell, policies)
         if record is not None:
             meta = {"source": "sim", "episode": cfg.__dict__, "monitor": monitor.name}
-            writer = RecordingWriter(Path(record), cell.cell, meta)
+            writer = RecordingWriter(Path(record), cell.cell, meta, jpeg_quality=jpeg_quality)
         cc = cell.cell
         rcfg = router or RouterConfig(
             gripper_thresholds={a: cc.arms[a].holding_effort for a in ARMS}
