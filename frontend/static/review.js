@@ -268,13 +268,21 @@ function pause() {
 
 // ------------------------------------------------------------------ events
 
+/** An event's data in a few words (the whole of it on hover). */
 function eventSummary(e) {
-  const d = e.data;
-  if (d == null) return "";
-  if (typeof d !== "object") return String(d);
-  const keys = ["mode", "from", "to", "reason", "rho", "skill", "intervention_id", "status"];
-  const parts = keys.filter((k) => k in d).map((k) => `${k}=${typeof d[k] === "number" ? fmt(d[k]) : d[k]}`);
-  return parts.length ? parts.join(" ") : JSON.stringify(d).slice(0, 120);
+  const d = e.data ?? e;
+  if (d == null || typeof d !== "object") return d == null ? "" : String(d);
+  const parts = [];
+  if (d.from !== undefined || d.to !== undefined) parts.push(`${d.from ?? "?"} → ${d.to ?? "?"}`);
+  else if (d.mode) parts.push(d.mode);
+  if (typeof d.rho === "number") parts.push(`ρ ${fmt(d.rho)}`);
+  for (const k of ["skill", "intervention_id", "status"]) if (d[k] != null) parts.push(`${k} ${d[k]}`);
+  return parts.join(" · ");
+}
+
+function eventTitle(e) {
+  const d = e.data ?? {};
+  return typeof d === "object" && d.reason ? d.reason : JSON.stringify(d);
 }
 
 function renderEvents() {
@@ -290,7 +298,7 @@ function renderEvents() {
       h("td", { class: "mono" }, fmt(e.t, 2)),
       h("td", {}, e.arm ?? "–"),
       h("td", { style: `color:${EVENT_COLORS[e.kind] ?? "inherit"}` }, e.kind),
-      h("td", { class: "mono" }, eventSummary(e)),
+      h("td", { class: "mono ellipsis", title: eventTitle(e) }, eventSummary(e)),
     ),
   );
   host.replaceChildren(
