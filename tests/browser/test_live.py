@@ -17,21 +17,28 @@ pytestmark = pytest.mark.slow
 
 TRIGGER_MS = 300_000
 """For the injected episode to begin and the monitor to trigger on it."""
+RESUME_MS = 300_000
+"""For the human skill to clear the hand and the monitor and router to release the arm."""
 ATTEMPTS = 3
-"""Injected C4 episodes to try: one may end before the latch fills on a starved CPU (the
-monitor's detection rate is the benchmark's business, not this test's)."""
+"""Injected C4 episodes to try. On a starved CPU an episode (20 s of simulation) may end
+before the latch fills, or before the monitor releases the arm after the human cleared the
+hand; each such episode is reported and the next one (another seed) tried. The monitor's
+detection and release rates are the benchmark's business; this test needs one full cycle."""
 PENDING_OR_NEXT_EPISODE = """([sid]) => {
   const approve = document.querySelector('[data-testid="approve-right"]');
   const now = document.querySelector('[data-testid="live-session"]').textContent;
   return (approve !== null && approve.checkVisibility()) || now !== sid;
+}"""
+RESUMED_OR_NEXT_EPISODE = """([sid]) => {
+  const mode = document.querySelector('[data-testid="mode-right"]').textContent;
+  const now = document.querySelector('[data-testid="live-session"]').textContent;
+  return mode === "run" || now !== sid;
 }"""
 NEW_C4_EPISODE = """([before]) => {
   const sid = document.querySelector('[data-testid="live-session"]').textContent;
   const ep = document.querySelector('[data-testid="live-episode"]').textContent;
   return sid !== before && sid !== "–" && ep.startsWith("C4");
 }"""
-RESUME_MS = 300_000
-"""For the human skill to clear the hand and the router to release the arm."""
 
 
 def _view_connected(page, action) -> None:
@@ -58,41 +65,64 @@ def test_inject_trigger_approve_resume(page, server, login, shot):
     expect(page.get_by_test_id("mode-right")).not_to_have_text("–")
     _pause_view(page)
 
-    # inject C4 (a hand that stays on the right arm's path); the monitor triggers and the
-    # router holds the arm and asks a human (pending until approved)
-    approve = page.get_by_test_id("approve-right")
+    misses = []
+    figure_taken = False
     for attempt in range(1, ATTEMPTS + 1):
-        before = page.get_by_test_id("live-session").text_content()
-        page.get_by_test_id("inject-scenario").select_option("C4")
-        page.get_by_test_id("inject-arm").select_option("right")
-        page.get_by_test_id("inject-variant").select_option("hand")
-        page.get_by_test_id("inject-submit").click()
-        expect(page.get_by_test_id("inject-result")).to_be_visible()
-        page.wait_for_function(NEW_C4_EPISODE, arg=[before], timeout=TRIGGER_MS)
-        sid = page.get_by_test_id("live-session").text_content()
+        sid = _inject_c4_right(page)
+        # the monitor triggers; the router holds the arm and asks a human (pending until
+        # approved, so the checks below cannot race the episode)
         page.wait_for_function(PENDING_OR_NEXT_EPISODE, arg=[sid], timeout=TRIGGER_MS)
-        if approve.is_visible():
+        if not page.get_by_test_id("approve-right").is_visible():
+            misses.append(f"attempt {attempt}: session {sid} ended without an intervention")
+            continue
+        _check_pending(page)
+        if not figure_taken:
+            figure_taken = True
+            _view_connected(page, lambda: page.get_by_test_id("view-toggle").click())
+            expect(page.get_by_test_id("view-paused")).to_be_hidden()
+            page.locator(".panel").evaluate("panel => panel.scrollTo(0, 0)")  # inject scrolled
+            shot(page, "live_pending_intervention", figure="dashboard_live.png")
+            _pause_view(page)
+
+        page.get_by_test_id("approve-right").click()
+        expect(page.get_by_test_id("notice")).to_contain_text("approved")
+        expect(page.locator('[data-testid^="intervention-"][data-arm="right"]')).to_have_count(0)
+        # the arm resumes in the same episode
+        page.wait_for_function(RESUMED_OR_NEXT_EPISODE, arg=[sid], timeout=RESUME_MS)
+        if page.get_by_test_id("live-session").text_content() == sid:
+            expect(page.get_by_test_id("mode-right")).to_have_text("run")
+            expect(page.get_by_test_id("pending-count")).to_have_text("0")
+            shot(page, "live_resumed")
             break
-        print(f"attempt {attempt}: C4 episode (session {sid}) ended without an intervention")
-    expect(approve).to_be_visible()
+        misses.append(
+            f"attempt {attempt}: approved, but session {sid} ended before the right arm resumed"
+        )
+    else:
+        pytest.fail("no injected C4 episode ran the whole cycle:\n" + "\n".join(misses))
+    for miss in misses:
+        print(miss)
+    assert not [p for p in page.problems if p.startswith("pageerror")], page.problems
+
+
+def _inject_c4_right(page) -> str:
+    """Inject C4 (a hand that stays on the right arm's path); its episode's session id."""
+    before = page.get_by_test_id("live-session").text_content()
+    page.get_by_test_id("inject-scenario").select_option("C4")
+    page.get_by_test_id("inject-arm").select_option("right")
+    page.get_by_test_id("inject-variant").select_option("hand")
+    page.get_by_test_id("inject-submit").click()
+    expect(page.get_by_test_id("inject-result")).to_be_visible()
+    page.wait_for_function(NEW_C4_EPISODE, arg=[before], timeout=TRIGGER_MS)
+    return page.get_by_test_id("live-session").text_content()
+
+
+def _check_pending(page) -> None:
+    """The trigger banner, the held arm and its pending intervention."""
+    expect(page.get_by_test_id("approve-right")).to_be_visible()
     expect(page.get_by_test_id("mode-right")).to_have_text(re.compile(r"^(human_int|hold)$"))
     banner = page.get_by_test_id("trigger-banner")
     expect(banner).to_be_visible()
     expect(banner).to_have_attribute("data-arm", "right")
     expect(page.get_by_test_id("arm-right")).to_have_class(re.compile(r"\bpending\b"))
-    item = page.locator('[data-testid^="intervention-"][data-arm="right"]')
-    expect(item).to_have_count(1)
+    expect(page.locator('[data-testid^="intervention-"][data-arm="right"]')).to_have_count(1)
     expect(page.get_by_test_id("pending-count")).to_have_text("1")
-
-    _view_connected(page, lambda: page.get_by_test_id("view-toggle").click())
-    expect(page.get_by_test_id("view-paused")).to_be_hidden()
-    shot(page, "live_pending_intervention", figure="dashboard_live.png")
-    _pause_view(page)
-
-    approve.click()
-    expect(page.get_by_test_id("notice")).to_contain_text("approved")
-    expect(item).to_have_count(0)
-    expect(page.get_by_test_id("mode-right")).to_have_text("run", timeout=RESUME_MS)
-    expect(page.get_by_test_id("pending-count")).to_have_text("0")
-    shot(page, "live_resumed")
-    assert not [p for p in page.problems if p.startswith("pageerror")], page.problems
