@@ -13,12 +13,16 @@ produced the frame, published in the same message batch as the images) every tim
 - backend CPU (% of one core, from ``/proc/<pid>/stat``) and resident memory (``VmRSS``),
   sampled every few seconds over the whole run.
 
+The browsers run at ``nice 19`` by default (``nice=False`` to turn it off): they stand in for
+operators' machines, and their software WebGL would otherwise take the server's cores.
+
 Phases run back to back: for ``--clients 1,3`` the first half of ``--minutes`` with one
 client, the second half with three. It prints a table and writes ``OUT/dashboard.json``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -68,6 +72,77 @@ WATCH_JS = """
 """
 
 
+WALL_RE = re.compile(rb"1[0-9]{9}\.[0-9]{6}")
+
+
+class _BrowserClient:
+    """A headless Chromium page on ``/view/`` that notes every change of the frame wall time."""
+
+    def __init__(self, browser, base: str, cookies: list[dict], viewport: tuple[int, int]) -> None:
+        ctx = browser.new_context(viewport={"width": viewport[0], "height": viewport[1]})
+        ctx.add_cookies(cookies)
+        self.page = ctx.new_page()
+        self.page.goto(f"{base}/view/")
+        self.page.evaluate(WATCH_JS)
+
+    def take(self) -> list[tuple[float, float]]:
+        return [
+            tuple(x)
+            for x in self.page.evaluate(
+                "() => { const l = window.__lat; window.__lat = []; return l; }"
+            )
+        ]
+
+
+class _WireClient:
+    """A client that speaks viser's websocket through the authenticated proxy and renders
+    nothing: it finds the frame wall time in each message batch it receives (the value travels
+    as text inside viser's msgpack), so it measures the server and the transport alone."""
+
+    def __init__(self, url: str, cookie: str) -> None:
+        import threading
+
+        import viser
+        from websockets.sync.client import connect
+
+        self.points: list[tuple[float, float]] = []
+        self._ws = connect(
+            url,
+            additional_headers={"Cookie": cookie},
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+        )
+        self._stop = False
+        self._last = b""
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop:
+            try:
+                msg = self._ws.recv(timeout=1.0)
+            except TimeoutError:
+                continue
+            except Exception:
+                return
+            now = time.time()
+            if isinstance(msg, str):
+                msg = msg.encode()
+            found = WALL_RE.findall(msg)
+            if found and found[-1] != self._last:
+                self._last = found[-1]
+                self.points.append((now, float(found[-1])))
+
+    def take(self) -> list[tuple[float, float]]:
+        pts, self.points = self.points, []
+        return pts
+
+    def close(self) -> None:
+        self._stop = True
+        self._ws.close()
+        self._thread.join(5)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -95,9 +170,21 @@ def _pct(xs: list[float], q: float) -> float | None:
     return xs[k]
 
 
+def _niced(exe: str, folder: Path) -> str:
+    """A launcher that runs Chromium at the lowest CPU priority (the clients stand in for
+    browsers on other machines: on this box they may take only what the server leaves)."""
+    path = folder / "chromium-nice"
+    path.write_text(f'#!/bin/sh\nexec nice -n 19 "{exe}" "$@"\n')
+    path.chmod(0o755)
+    return str(path)
+
+
 def run(
     *,
     minutes: float = 10.0,
+    viewport: tuple[int, int] = (1280, 800),
+    nice: bool = True,
+    client: str = "browser",
     clients: tuple[int, ...] = (1, 3),
     out: Path,
     monitor: str = "patch",
@@ -112,15 +199,18 @@ def run(
             "the dashboard benchmark needs playwright (`pip install -e '.[dev]'`)"
         ) from exc
     exe = next((p for p in CHROMIUM if Path(p).is_file()), None)
-    if exe is None:
+    if exe is None and client == "browser":
         raise ConfigError(
             "no Chromium found: install Debian's chromium-headless-shell "
             "(`apt-get install chromium-headless-shell`)"
         )
+    if client not in ("browser", "wire"):
+        raise ConfigError(f"--client must be browser or wire, got {client!r}")
     if minutes <= 0 or not clients or min(clients) < 1:
         raise ConfigError("--minutes must be > 0 and --clients a list of counts ≥ 1")
     out.mkdir(parents=True, exist_ok=True)
     data = Path(tempfile.mkdtemp(prefix="patchmon-bench-dash-"))
+    launcher = (_niced(exe, data) if nice else exe) if exe else None
     port, viser = _free_port(), _free_port()
     base = f"http://127.0.0.1:{port}"
     log = out / "serve.log"
@@ -165,20 +255,25 @@ def run(
         phase_s = 60.0 * minutes / len(clients)
         cpu0, _ = _proc_sample(proc.pid)
         w0 = time.monotonic()
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
-            pages = []
+        with contextlib.ExitStack() as stack:
+            browser = None
+            if client == "browser":
+                pw = stack.enter_context(sync_playwright())
+                browser = pw.chromium.launch(executable_path=launcher, args=CHROMIUM_ARGS)
+                stack.callback(browser.close)
+            watchers: list[Any] = []
             for n in clients:
-                while len(pages) < n:
-                    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
-                    ctx.add_cookies(cookies)
-                    page = ctx.new_page()
-                    page.goto(f"{base}/view/")
-                    page.evaluate(WATCH_JS)
-                    pages.append(page)
-                for p in pages:
-                    p.evaluate("() => { window.__lat = []; }")
-                echo(f"phase: {n} client(s) for {phase_s / 60:.1f} min")
+                while len(watchers) < n:
+                    if browser is not None:
+                        watchers.append(_BrowserClient(browser, base, cookies, viewport))
+                    else:
+                        jar = "; ".join(f"{k}={v}" for k, v in api.cookies.items())
+                        w = _WireClient(f"ws://127.0.0.1:{port}/view", jar)
+                        stack.callback(w.close)
+                        watchers.append(w)
+                for w in watchers:
+                    w.take()
+                echo(f"phase: {n} {client} client(s) for {phase_s / 60:.1f} min")
                 start = time.monotonic()
                 live: list[dict[str, Any]] = []
                 last = (cpu0, w0)
@@ -202,9 +297,9 @@ def run(
                 dur = time.monotonic() - start
                 lat: list[float] = []
                 rates: list[float] = []
-                for p in pages:
-                    pts = p.evaluate("() => window.__lat")
-                    lat += [1e3 * (b - w) for b, w in pts]
+                for w in watchers:
+                    pts = w.take()
+                    lat += [1e3 * (b - fw) for b, fw in pts]
                     rates.append(len(pts) / dur)
                 ph = [s for s in samples if s["clients"] == n]
                 phases.append(
@@ -224,7 +319,6 @@ def run(
                         "episodes": live[-1].get("episodes"),
                     }
                 )
-            browser.close()
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         try:
@@ -235,6 +329,9 @@ def run(
         "minutes": minutes,
         "monitor": monitor,
         "threads": threads,
+        "viewport": list(viewport),
+        "client": client,
+        "browsers_niced": nice if client == "browser" else None,
         "phases": phases,
         "samples": samples,
         "rss_mb_min": min(s["rss_mb"] for s in samples),

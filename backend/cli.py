@@ -708,6 +708,16 @@ def bench_dashboard(
     ] = 10.0,
     clients: Annotated[str, typer.Option(help="Browser clients per phase, e.g. 1,3.")] = "1,3",
     monitor: Annotated[str, typer.Option(help="The served monitor.")] = "patch",
+    viewport: Annotated[str, typer.Option(help="Browser window WxH.")] = "1280x800",
+    client: Annotated[
+        str,
+        typer.Option(
+            help="browser (headless Chromium on /view/) or wire (viser's websocket, no rendering)."
+        ),
+    ] = "browser",
+    nice: Annotated[
+        bool, typer.Option(help="Run the browsers at nice 19 (they stand in for other machines).")
+    ] = True,
     threads: ThreadsOpt = 1,
 ) -> None:
     """Frame-to-browser latency (p50/p95), image rate per client, control-loop and monitor
@@ -720,15 +730,25 @@ def bench_dashboard(
         raise ConfigError(
             f"--clients must be counts separated by commas, got {clients!r}"
         ) from None
+    try:
+        w, h = (int(x) for x in viewport.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--viewport must be WxH, e.g. 1280x800, got {viewport!r}") from None
     res = run(
         minutes=minutes,
         clients=counts,
         out=out,
         monitor=monitor,
         threads=threads,
+        viewport=(w, h),
+        nice=nice,
+        client=_choice("--client", client, ("browser", "wire")),
         echo=console.print,
     )
-    t = Table(title=f"dashboard, {res['monitor']} monitor, {res['minutes']:g} min")
+    t = Table(
+        title=f"dashboard, {res['monitor']} monitor, {res['client']} clients, "
+        f"{res['minutes']:g} min"
+    )
     for col in (
         "clients",
         "latency p50 ms",

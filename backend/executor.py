@@ -36,6 +36,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -82,6 +83,10 @@ class ExecutorConfig:
     realtime: bool = False
     approve_after_s: float | None = None
     record_maps: bool = True
+    monitor_nice: int = 5
+    """Real-time pacing: the monitor thread's CPU priority below the control loop's (Linux
+    ``nice`` increment of that thread; 0 keeps it equal). On a busy machine the scheduler then
+    gives the control loop its ticks first and the monitor the rest."""
 
     def __post_init__(self) -> None:
         if self.monitor_stride < 1:
@@ -227,7 +232,7 @@ class Executor:
         """Run up to ``n_ticks`` control ticks (``stop(tick)`` True ends early)."""
         period = 1.0 / float(self.cell.cell.rate_hz)
         if self.config.realtime and self._worker is None:
-            self._worker = _MonitorWorker(self.monitor)
+            self._worker = _MonitorWorker(self.monitor, nice=self.config.monitor_nice)
             self._worker.start()
         out: list[TickResult] = []
         try:
@@ -561,8 +566,10 @@ class _MonitorWorker:
     """The monitor in its own thread for real-time pacing: it always works on the newest
     submitted frame (older ones are dropped) and publishes the newest signals."""
 
-    def __init__(self, monitor: Monitor) -> None:
+    def __init__(self, monitor: Monitor, nice: int = 0) -> None:
         self.monitor = monitor
+        self.nice = int(nice)
+        self.native_id: int | None = None
         self._frame: Frame | None = None
         self._signals: dict[str, InterventionSignal] | None = None
         self._cv = threading.Condition()
@@ -589,6 +596,13 @@ class _MonitorWorker:
         self._thread.join(timeout=5.0)
 
     def _loop(self) -> None:
+        self.native_id = threading.get_native_id()
+        if self.nice > 0 and hasattr(os, "setpriority"):
+            try:  # Linux: a thread is a task; this lowers only the monitor thread
+                base = os.getpriority(os.PRIO_PROCESS, self.native_id)
+                os.setpriority(os.PRIO_PROCESS, self.native_id, min(19, base + self.nice))
+            except OSError as exc:
+                log.warning("could not lower the monitor thread's priority: %s", exc)
         while True:
             with self._cv:
                 while self._frame is None and not self._stop:

@@ -141,6 +141,7 @@ class LiveService:
         self._subscribers: list[Callable[[LiveSnapshot], None]] = []
         self._open: dict[str, int] = {}  # arm → pending/approved intervention id
         self._status_of: dict[int, str] = {}
+        self._info: dict[int, dict[str, Any]] = {}  # id → t, mode, box, skill of an intervention
         self._last_trigger: dict[str, Any] | None = None
         self._error = ""
         self._episodes = 0
@@ -298,7 +299,7 @@ class LiveService:
                 else None,
             }
         pending = [
-            {"id": i, "arm": a, "session_id": self._session_id}
+            {"id": i, "arm": a, "session_id": self._session_id, **self._info.get(i, {})}
             for a, i in self._open.items()
             if self._status_of.get(i) == "pending"
         ]
@@ -618,6 +619,13 @@ class LiveService:
                 with self._lock:
                     self._open[arm] = iid
                     self._status_of[iid] = "pending"
+                    self._info[iid] = {
+                        "t": float(res.frame.t),
+                        "mode": d.mode,
+                        "box": _box(box),
+                        "skill": d.skill,
+                        "status": "pending",
+                    }
             elif d.mode != "human_int" and iid is not None:
                 with self._lock:
                     self._open.pop(arm, None)

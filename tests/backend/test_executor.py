@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -304,6 +305,31 @@ def test_batch_mode_is_deterministic():
     a, ma = once()
     b, mb = once()
     assert ma == mb and np.array_equal(a, b)
+
+
+def test_the_monitor_thread_runs_below_the_control_loop():
+    """Real-time pacing lowers the monitor thread's CPU priority (Linux nice of that thread
+    only), so a busy machine gives the control loop its ticks first."""
+    from backend.executor import _MonitorWorker
+
+    seen = {}
+
+    class Probe(ScriptedMonitor):
+        def _step_frame(self, frame):
+            tid = threading.get_native_id()
+            seen["tid"], seen["nice"] = tid, os.getpriority(os.PRIO_PROCESS, tid)
+            return super()._step_frame(frame)
+
+    cfg, cell, pols = _setup(seconds=1.0, render=False)
+    try:
+        ex = _executor(cell, pols, Probe("left", 9.0, 9.5), config=ExecutorConfig(realtime=True))
+        ex.run(10)
+    finally:
+        cell.disconnect()
+    here = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    assert seen["tid"] != threading.get_native_id()
+    assert seen["nice"] == min(19, here + ExecutorConfig().monitor_nice)
+    assert _MonitorWorker(Probe("left", 0, 1), nice=0).nice == 0
 
 
 def test_realtime_control_never_waits_for_a_slow_monitor():

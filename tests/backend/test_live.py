@@ -116,7 +116,8 @@ def test_an_operator_approves_the_human_intervention(store, operator, tmp_path):
     try:
         pending = _wait(lambda: svc.status()["pending"], timeout=90)
         iid = pending[0]["id"]
-        assert pending[0]["arm"] == "right"
+        assert pending[0]["arm"] == "right" and pending[0]["mode"] == "human_int"
+        assert pending[0]["box"] is not None and pending[0]["t"] > 0
         assert svc.status()["arms"]["right"]["mode"] == "human_int"
         row = store.get_intervention(iid)
         assert row["status"] == "pending" and row["arm"] == "right"
