@@ -938,7 +938,13 @@ def serve_cmd(
         str | None, typer.Option(help="Address to bind (default 127.0.0.1: this machine only).")
     ] = None,
     port: Annotated[int | None, typer.Option(min=1, max=65535, help="HTTP port.")] = None,
-    driver: Annotated[str, typer.Option(help="The cell to drive: sim.")] = "sim",
+    driver: Annotated[
+        str, typer.Option(help="sim (the simulated cell) or replay (recordings played back).")
+    ] = "sim",
+    recording: Annotated[
+        Path | None,
+        typer.Option(help="--driver replay: an .mcap recording or a folder of them."),
+    ] = None,
     cell: Annotated[
         Path | None, typer.Option("--cell", help="A real rig's CELL.toml (issue #12).")
     ] = None,
@@ -959,6 +965,18 @@ def serve_cmd(
     _threads(threads)
     if ckpt is not None:
         _check_ckpt(ckpt)
+    recordings: tuple[Path, ...] = ()
+    if recording is not None:
+        if driver != "replay":
+            raise ConfigError("--recording is for --driver replay")
+        if recording.is_dir():
+            recordings = tuple(sorted(recording.glob("*.mcap")))
+            if not recordings:
+                raise ConfigError(f"{recording} holds no .mcap recording")
+        else:
+            recordings = (_recording(recording).path,)
+    elif driver == "replay":
+        raise ConfigError("--driver replay needs --recording FILE.mcap (or a folder of them)")
     serve(
         get_settings(),
         host=host,
@@ -968,6 +986,7 @@ def serve_cmd(
         monitor=monitor,
         checkpoint=ckpt,
         autostart=autostart,
+        recordings=recordings,
         echo=console.print,
     )
 
@@ -1003,6 +1022,7 @@ def demo(
             host=None,
             port=port,
             driver="sim",
+            recording=None,
             cell=None,
             monitor="patch",
             ckpt=None,

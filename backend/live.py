@@ -34,6 +34,7 @@ import numpy as np
 from backend.executor import Executor, ExecutorConfig, TickResult
 from patchmon.contracts import ARMS, Decision, Frame, InterventionSignal, SceneObject
 from patchmon.errors import ConfigError, PatchmonError
+from patchmon.skills import SkillLibrary
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +70,11 @@ class LiveConfig:
 
     monitor: str = "patch"
     checkpoint: Path | None = None
+    driver: str = "sim"
+    """``sim`` (the simulated cell, steered by the router) or ``replay`` (recordings played back
+    through the live monitor, router and view; a recording cannot be steered)."""
+    recordings: tuple[Path, ...] = ()
+    """``replay``: the recordings, played in turn."""
     belief_fill: str | None = "memory"
     seed: int = 7
     """The first episode's seed; every later episode takes the next one."""
@@ -93,6 +99,15 @@ class LiveConfig:
     """Stop after this many episodes (None: until stopped)."""
 
     def __post_init__(self) -> None:
+        if self.driver not in ("sim", "replay"):
+            raise ConfigError(f"driver must be sim or replay, got {self.driver!r}")
+        if self.driver == "replay":
+            if not self.recordings:
+                raise ConfigError("the replay driver needs recordings (--recording FILE|FOLDER)")
+            self.recordings = tuple(Path(p) for p in self.recordings)
+            missing = [str(p) for p in self.recordings if not p.is_file()]
+            if missing:
+                raise ConfigError(f"recordings not found: {', '.join(missing)}")
         if self.scenario not in LIVE_SCENARIOS:
             raise ConfigError(f"scenario must be one of {LIVE_SCENARIOS}, got {self.scenario!r}")
         if not (math.isfinite(self.seconds) and self.seconds > 0):
@@ -191,6 +206,8 @@ class LiveService:
         the blocked arm, default drawn by the seed; rack: the cup arm) and ``variant``."""
         from drivers.sim.config_sim_cell import SimCellConfig
 
+        if self.config.driver != "sim":
+            raise ConfigError("disturbances can be injected into the simulated cell only")
         if scenario not in LIVE_SCENARIOS:
             raise ConfigError(f"scenario must be one of {LIVE_SCENARIOS}, got {scenario!r}")
         if arm is not None and arm not in ARMS:
@@ -372,41 +389,83 @@ class LiveService:
         self._seed += 1
         return cfg
 
-    def _run_episode(self) -> None:
+    def _open_cell(self) -> dict[str, Any]:
+        """The next episode's connected cell and what the executor needs around it."""
+        if self.config.driver == "replay":
+            from drivers.replay import RecordedPolicy, ReplayCell, ReplayConfig
+
+            paths = self.config.recordings
+            path = Path(paths[self._episodes % len(paths)])
+            cell = ReplayCell(ReplayConfig(path=path))
+            cell.connect()
+            policies = {a: RecordedPolicy(cell, a) for a in ARMS}
+            return {
+                "cell": cell,
+                "policies": policies,
+                "episode": {"recording": str(path), "scenario": None, "source": cell.meta},
+                "meta": {"source": "replay", "recording": str(path)},
+                "truth": lambda ctx: cell.truth(),
+                "holding": None,
+                "before_frame": None,
+                "library": SkillLibrary(),
+                "n_ticks": cell.n_frames,
+                "name": f"replay-{path.stem}",
+            }
         from drivers.sim.episode import make_policies, policy_phases
         from drivers.sim.sim_cell import SimCell
-        from patchmon.recording import RecordingWriter
-        from router import Router, RouterConfig
 
         cfg = self._episode_config()
         cell = SimCell(cfg)
         cell.connect()
-        writer = None
-        sid = None
-        outcome: dict[str, Any] = {}
-        status = "ended"
         try:
             policies = make_policies(cell, replan_every=cfg.replan_every, n_samples=cfg.n_samples)
-            monitor = self._build_monitor(cell, policies)
-            cc = cell.cell
-            episode = {
+        except BaseException:
+            cell.disconnect()
+            raise
+        return {
+            "cell": cell,
+            "policies": policies,
+            "episode": {
                 "scenario": cfg.scenario,
                 "target_arm": cfg.target_arm,
                 "variant": cfg.variant,
                 "seed": cfg.seed,
                 "task": cfg.task,
                 "seconds": cfg.seconds,
-            }
+            },
+            "meta": {"source": "sim", "episode": cfg.__dict__},
+            "truth": lambda ctx: cell.truth(ctx, policy_phases(policies)),
+            "holding": cell.holding_object,
+            "before_frame": lambda ctx: cell.prepare_scenario(policies),
+            "library": self._library(cell),
+            "n_ticks": int(round(cfg.seconds * cell.cell.rate_hz)),
+            "name": f"s{cfg.seed}-{cfg.scenario}",
+        }
+
+    def _run_episode(self) -> None:
+        from patchmon.recording import RecordingWriter
+        from router import Router, RouterConfig
+
+        opened = self._open_cell()
+        cell, policies = opened["cell"], opened["policies"]
+        writer = None
+        sid = None
+        outcome: dict[str, Any] = {}
+        status = "ended"
+        try:
+            monitor = self._build_monitor(cell, policies)
+            cc = cell.cell
+            episode = opened["episode"]
             rec_path = None
             if self.config.record:
                 folder = self.data_dir / "sessions"
                 folder.mkdir(parents=True, exist_ok=True)
                 stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-                rec_path = folder / f"{stamp}-s{cfg.seed}-{cfg.scenario}-{os.getpid()}.mcap"
+                rec_path = folder / f"{stamp}-{opened['name']}-{os.getpid()}.mcap"
             if self.store is not None:
                 sid = self.store.begin_session(
                     cell=cc.name,
-                    driver="sim",
+                    driver=self.config.driver,
                     monitor=monitor.name,
                     checkpoint=str(self.config.checkpoint or _default_ckpt(monitor.name)),
                     recording=str(rec_path) if rec_path is not None else None,
@@ -414,12 +473,7 @@ class LiveService:
                     pid=os.getpid(),
                 )
             if rec_path is not None:
-                meta = {
-                    "source": "sim",
-                    "episode": cfg.__dict__,
-                    "monitor": monitor.name,
-                    "session_id": sid,
-                }
+                meta = {**opened["meta"], "monitor": monitor.name, "session_id": sid}
                 writer = RecordingWriter(rec_path, cc, meta)
             ex_cfg = ExecutorConfig(
                 realtime=self.config.realtime,
@@ -437,12 +491,12 @@ class LiveService:
                 router=Router(
                     RouterConfig(gripper_thresholds={a: cc.arms[a].holding_effort for a in ARMS})
                 ),
-                library=self._library(cell),
+                library=opened["library"],
                 config=ex_cfg,
                 recorder=writer,
-                truth=lambda ctx: cell.truth(ctx, policy_phases(policies)),
-                holding=cell.holding_object,
-                before_frame=lambda ctx: cell.prepare_scenario(policies),
+                truth=opened["truth"],
+                holding=opened["holding"],
+                before_frame=opened["before_frame"],
                 on_tick=self._on_tick,
             )
             with self._lock:
@@ -471,12 +525,12 @@ class LiveService:
                     done_for[0] = 0
                 return False
 
-            ex.run(int(round(cfg.seconds * cc.rate_hz)), stop=stop)
+            ex.run(opened["n_ticks"], stop=stop)
             outcome = {
-                "success": cell.success(),
+                "success": cell.success() if hasattr(cell, "success") else None,
                 "end": why[0],
                 "ticks": ex.n_ticks,
-                "sim_seconds": cell.time,
+                "cell_seconds": float(self._snapshot.t) if self._snapshot else 0.0,
                 "faults": len(ex.faults),
                 "interventions": len(self._status_of),
             }
@@ -506,7 +560,6 @@ class LiveService:
 
     def _library(self, cell):
         from drivers.sim.skills import sim_skill_library
-        from patchmon.skills import SkillLibrary
 
         lib = sim_skill_library(cell)
         if self.config.modes is not None:

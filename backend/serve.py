@@ -18,8 +18,9 @@ from patchmon.settings import Settings
 
 log = logging.getLogger(__name__)
 
-DRIVERS = ("sim",)
-"""Cells ``serve`` can drive today (the Piper CAN driver and replay-as-live are issue #12)."""
+DRIVERS = ("sim", "replay")
+"""Cells ``serve`` can drive today: the simulated cell, or recordings played back (the Piper CAN
+driver is issue #12)."""
 
 
 @dataclass
@@ -64,6 +65,7 @@ def build_server(
     checkpoint: Path | None = None,
     view: bool = True,
     live_config: Any = None,
+    recordings: tuple[Path, ...] = (),
 ) -> Server:
     """Migrate the database, create the first admin if there is none, and build the app, the
     live service and the view (nothing runs yet: :func:`serve` starts them)."""
@@ -76,7 +78,7 @@ def build_server(
     if driver not in DRIVERS:
         raise ConfigError(
             f"driver {driver!r} cannot be served yet; choose one of {DRIVERS} "
-            "(the Piper CAN driver and replay-as-live are issue #12)"
+            "(the Piper CAN driver is issue #12)"
         )
     data = Path(settings.data_dir)
     data.mkdir(parents=True, exist_ok=True)
@@ -84,7 +86,9 @@ def build_server(
     upgrade(url)
     store = Store(url)
     password = store.ensure_admin()
-    cfg = live_config or LiveConfig(monitor=monitor, checkpoint=checkpoint)
+    cfg = live_config or LiveConfig(
+        monitor=monitor, checkpoint=checkpoint, driver=driver, recordings=tuple(recordings)
+    )
     if cell_path is not None:
         raise ConfigError(
             "--cell is for real rigs (issue #12); the simulated cell uses its shipped cell file"
@@ -104,7 +108,13 @@ def build_server(
                 f"the live view's port {port} on 127.0.0.1 is in use; set PATCHMON_VISER_PORT "
                 "to a free port"
             )
-        lv = LiveView(load_cell(), host="127.0.0.1", port=port)
+        if driver == "replay":
+            from patchmon.recording import RecordingReader
+
+            view_cell = RecordingReader(cfg.recordings[0]).cell
+        else:
+            view_cell = load_cell()
+        lv = LiveView(view_cell, host="127.0.0.1", port=port)
         live.subscribe(lv.update)
 
         async def authorize(conn) -> bool:
@@ -125,6 +135,7 @@ def serve(
     monitor: str = "patch",
     checkpoint: Path | None = None,
     autostart: bool = True,
+    recordings: tuple[Path, ...] = (),
     echo=print,
 ) -> None:
     """Run the dashboard until Ctrl-C."""
@@ -135,7 +146,12 @@ def serve(
     if not _port_free(host, port):
         raise ConfigError(f"port {port} on {host} is in use; pass --port or set PATCHMON_PORT")
     srv = build_server(
-        settings, driver=driver, cell_path=cell_path, monitor=monitor, checkpoint=checkpoint
+        settings,
+        driver=driver,
+        cell_path=cell_path,
+        monitor=monitor,
+        checkpoint=checkpoint,
+        recordings=recordings,
     )
     try:
         if srv.view is not None:

@@ -155,4 +155,52 @@ class ReplayCell(Cell):
         )
 
 
-__all__ = ["ReplayCell", "ReplayConfig", "ReplayError", "ReplayExhaustedError"]
+class RecordedPolicy:
+    """The recorded policy of one arm, played back beside a :class:`ReplayCell`.
+
+    ``step()`` returns the recorded context of the cell's current frame (a recording cannot be
+    steered: pausing marks the context paused for the monitor and the router, but the recorded
+    arm moves on). ``done`` once the recording is exhausted. Used by ``patchmon serve --driver
+    replay`` to watch a recorded session through the live monitor, router and view."""
+
+    def __init__(self, cell: ReplayCell, arm: str) -> None:
+        self.cell, self.arm = cell, arm
+        self._paused = False
+        self._last: PolicyContext | None = None
+        self.policy_id = ""
+
+    def reset(self, state) -> None:
+        self._paused, self._last = False, None
+
+    def step(self, state) -> PolicyContext:
+        ctx = self.cell.policy_contexts()[self.arm]
+        self.policy_id = ctx.policy_id
+        self._last = ctx
+        return ctx
+
+    def pause(self) -> None:
+        self._paused = True
+
+    def resume(self, state) -> None:
+        self._paused = False
+
+    def context(self) -> PolicyContext:
+        ctx = self.step(None)
+        return PolicyContext(ctx.policy_id, ctx.chunk, ctx.chunk_step, ctx.samples, paused=True)
+
+    @property
+    def paused(self) -> bool:
+        return self._paused
+
+    @property
+    def done(self) -> bool:
+        return self.cell.exhausted
+
+
+__all__ = [
+    "RecordedPolicy",
+    "ReplayCell",
+    "ReplayConfig",
+    "ReplayError",
+    "ReplayExhaustedError",
+]

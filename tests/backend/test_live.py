@@ -175,3 +175,39 @@ def test_a_failing_monitor_build_ends_the_session_abnormally(store, tmp_path):
     st = svc.status()
     assert "checkpoint is unreadable" in st["error"] and not st["running"]
     assert store.list_sessions() == [] or store.list_sessions()[0]["status"] == "ended_abnormally"
+
+
+def test_a_recording_plays_through_the_live_loop(store, operator, tmp_path):
+    """``--driver replay``: a recorded session played back through the live monitor, router
+    and recorder as its own session (a recording cannot be steered, nor disturbed)."""
+    src = LiveService(
+        None,
+        tmp_path / "src",
+        LiveConfig(monitor="none", realtime=False, seconds=1.0, max_episodes=1),
+    )
+    src.start()
+    src._thread.join(120)
+    (rec,) = sorted((tmp_path / "src" / "sessions").glob("*.mcap"))
+    with pytest.raises(ConfigError, match="recordings not found"):
+        LiveConfig(driver="replay", recordings=(tmp_path / "nope.mcap",))
+    svc = LiveService(
+        store,
+        tmp_path,
+        LiveConfig(
+            driver="replay",
+            recordings=(rec,),
+            monitor="none",
+            realtime=False,
+            max_episodes=1,
+            pause_s=0,
+        ),
+    )
+    with pytest.raises(ConfigError, match="simulated cell only"):
+        svc.inject("C4", "right", user=operator)
+    svc.start()
+    svc._thread.join(120)
+    assert svc.status()["error"] == ""
+    (s,) = store.list_sessions()
+    assert s["driver"] == "replay" and s["status"] == "ended"
+    assert s["episode"]["recording"] == str(rec) and s["outcome"]["ticks"] == 30
+    assert RecordingReader(s["recording"]).n_frames == 30
