@@ -107,7 +107,7 @@ def no_train_dataset(tmp_path: Path) -> Path:
         (["sim", "record", "--out", "OUT/e.mcap", "--target-arm", "up"], ["left, right"]),
         (["sim", "record", "--out", "OUT/e.mcap", "--scenario", "C9"], ["scenario", "C4"]),
         (["bench", "sim", "--seconds", "0"], ["too short"]),
-        (["sim", "session", "--out", "OUT/s.mcap", "--modes", "teleport"], ["--modes", "human_int"]),
+        (["sim", "session", "--out", "OUT/s.mcap", "--modes", "x"], ["--modes", "human_int"]),
         (["sim", "session", "--out", "OUT/s.mcap", "--belief-fill", "x"], ["memory, prediction"]),
         (["serve", "--driver", "ros"], ["--driver", "sim"]),
         (["bench", "dashboard", "--clients", "a,b"], ["--clients"]),
