@@ -83,6 +83,11 @@ class ExecutorConfig:
     realtime: bool = False
     approve_after_s: float | None = None
     record_maps: bool = True
+    paced: bool = False
+    """Batch mode only: still no faster than the cell's rate (wall clock). The simulated cell
+    in the dashboard runs this way — the monitor sees exactly the frames it sees in the
+    benchmarks (every ``monitor_stride``-th) and the world waits for it when the CPU is short,
+    which a simulator may do and a real rig may not (real rigs use ``realtime``)."""
     monitor_nice: int = 5
     """Real-time pacing: the monitor thread's CPU priority below the control loop's (Linux
     ``nice`` increment of that thread; 0 keeps it equal). On a busy machine the scheduler then
@@ -242,7 +247,7 @@ class Executor:
                 out.append(res)
                 if stop is not None and stop(res):
                     break
-                if self.config.realtime:
+                if self.config.realtime or self.config.paced:
                     t_next += period
                     delay = t_next - time.perf_counter()
                     if delay > 0:

@@ -78,12 +78,18 @@ class LiveConfig:
     belief_fill: str | None = "memory"
     seed: int = 7
     """The first episode's seed; every later episode takes the next one."""
-    seconds: float = 20.0
-    """Episode length in sim seconds (an episode also ends once both tasks are done)."""
+    seconds: float = 30.0
+    """Longest episode in sim seconds (an episode ends once both tasks are done and both arms
+    run: 30 s leaves an operator time to approve a human intervention and the arm to finish)."""
     task: str = "both"
     scenario: str = "C1"
     """The scenario of episodes nobody injected into."""
     realtime: bool = True
+    """Wall-clock pacing. With ``lockstep`` (the default) the monitor runs in the loop on every
+    ``monitor_stride``-th frame and the simulated world waits for it when the CPU is short;
+    without, the executor's real-time mode (the monitor in its own thread on the newest frame;
+    what a real rig needs)."""
+    lockstep: bool = True
     record: bool = True
     monitor_stride: int | None = None
     approve_after_s: float | None = None
@@ -201,9 +207,11 @@ class LiveService:
         variant: str | None = None,
         *,
         user: Mapping[str, Any] | None = None,
+        seed: int | None = None,
     ) -> dict[str, Any]:
         """End the running episode and run the next with ``scenario`` on ``arm`` (C3/C4:
-        the blocked arm, default drawn by the seed; rack: the cup arm) and ``variant``."""
+        the blocked arm, default drawn by the seed; rack: the cup arm) and ``variant``;
+        ``seed``: that episode's seed (default: the next one; later episodes go on from it)."""
         from drivers.sim.config_sim_cell import SimCellConfig
 
         if self.config.driver != "sim":
@@ -212,7 +220,9 @@ class LiveService:
             raise ConfigError(f"scenario must be one of {LIVE_SCENARIOS}, got {scenario!r}")
         if arm is not None and arm not in ARMS:
             raise ConfigError(f"arm must be one of {ARMS}, got {arm!r}")
-        plan = {"scenario": scenario, "target_arm": arm, "variant": variant}
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+            raise ConfigError(f"seed must be a whole number ≥ 0, got {seed!r}")
+        plan = {"scenario": scenario, "target_arm": arm, "variant": variant, "seed": seed}
         # validate now (a bad variant is the caller's error, not the loop's)
         SimCellConfig(
             task=self.config.task,
@@ -375,6 +385,8 @@ class LiveService:
             plan, self._next = self._next, None
             self._restart.clear()
         plan = plan or {"scenario": self.config.scenario, "target_arm": None, "variant": None}
+        if plan.get("seed") is not None:
+            self._seed = int(plan["seed"])
         sc = plan["scenario"]
         targeted = sc in ("C3", "C4")
         cfg = EpisodeConfig(
@@ -475,8 +487,10 @@ class LiveService:
             if rec_path is not None:
                 meta = {**opened["meta"], "monitor": monitor.name, "session_id": sid}
                 writer = RecordingWriter(rec_path, cc, meta)
+            lock = self.config.realtime and self.config.lockstep
             ex_cfg = ExecutorConfig(
-                realtime=self.config.realtime,
+                realtime=self.config.realtime and not lock,
+                paced=lock,
                 approve_after_s=self.config.approve_after_s,
                 **(
                     {"monitor_stride": self.config.monitor_stride}

@@ -134,7 +134,8 @@ def get_settings() -> Settings:
     return load_settings()
 
 
-DEFAULTS = Settings.model_construct()
-"""The built-in defaults (no environment): dataclass defaults that must not drift."""
+DEFAULTS = Settings.model_construct()._default_database_url()
+"""The built-in defaults (no environment): dataclass defaults that must not drift (the derived
+``database_url`` filled in as validation would)."""
 
 __all__ = ["DEFAULTS", "Settings", "get_settings", "load_settings"]

@@ -3,7 +3,7 @@
 The live routes call the LiveService given to :func:`backend.app.create_app` as ``live``:
 
     live.status() -> dict                     live.start() -> dict      live.stop() -> dict
-    live.inject(scenario, arm, variant, *, user) -> dict   (ConfigError: bad scenario/arm)
+    live.inject(scenario, arm, variant, *, user[, seed]) -> dict   (ConfigError: bad values)
     live.approve(intervention_id, *, user) -> dict
     live.deny(intervention_id, *, user, reason) -> dict
       (LookupError: unknown id → 404; ValueError / ConfigError: not pending → 409)
@@ -33,6 +33,9 @@ class InjectBody(BaseModel):
     scenario: str = Field(min_length=1, max_length=32, description="C1, C2, C3, C4 or rack.")
     arm: str | None = Field(None, max_length=16, description="left or right (the target arm).")
     variant: str | None = Field(None, max_length=64)
+    seed: int | None = Field(
+        None, ge=0, le=2**31 - 1, description="The episode's seed (default: the next one)."
+    )
 
 
 class DenyBody(BaseModel):
@@ -67,7 +70,8 @@ def live_inject(body: InjectBody, user: OperatorUser, live: LiveDep) -> dict[str
     """End the current episode; the next one runs this disturbance scenario. 422 for a
     scenario or arm the cell does not know."""
     try:
-        return live.inject(body.scenario, body.arm, body.variant, user=user)
+        extra = {"seed": body.seed} if body.seed is not None else {}
+        return live.inject(body.scenario, body.arm, body.variant, user=user, **extra)
     except ConfigError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
 

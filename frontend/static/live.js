@@ -364,12 +364,16 @@ function setupControls() {
     const body = { scenario: scenario.value };
     if (!arm.disabled && arm.value) body.arm = arm.value;
     if (!variant.disabled && variant.value) body.variant = variant.value;
+    const seed = $("inject-seed").value.trim();
+    if (seed !== "") body.seed = Number(seed);
     const result = $("inject-result");
     result.hidden = true;
     await withButton($("inject-submit"), async () => {
       const s = await api("/api/live/inject", { method: "POST", body });
       render(s);
-      const what = [body.scenario, body.arm, body.variant].filter(Boolean).join(" · ");
+      const what = [body.scenario, body.arm, body.variant, body.seed !== undefined ? `seed ${body.seed}` : ""]
+        .filter(Boolean)
+        .join(" · ");
       result.textContent = `Injected ${what}: the next episode runs it.`;
       result.hidden = false;
     });

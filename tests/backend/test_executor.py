@@ -332,6 +332,22 @@ def test_the_monitor_thread_runs_below_the_control_loop():
     assert _MonitorWorker(Probe("left", 0, 1), nice=0).nice == 0
 
 
+def test_paced_batch_mode_keeps_to_the_cell_rate_and_sees_every_strided_frame():
+    """``paced``: the monitor in the loop on every second frame (as in the benchmarks), and no
+    faster than 30 Hz of wall clock (the dashboard's simulated cell)."""
+    cfg, cell, pols = _setup(seconds=2.0, render=False)
+    try:
+        mon = ScriptedMonitor("left", 99.0, 100.0)
+        ex = _executor(cell, pols, mon, config=ExecutorConfig(paced=True))
+        t0 = time.perf_counter()
+        ex.run(45)
+        wall = time.perf_counter() - t0
+    finally:
+        cell.disconnect()
+    assert wall >= 44 / 30.0 - 0.05
+    assert mon.calls == 23  # frames 0, 2, ..., 44: none dropped
+
+
 def test_realtime_control_never_waits_for_a_slow_monitor():
     # no rendering: the ticks' own cost stays far below the 33 ms period on a busy machine
     cfg, cell, pols = _setup(seconds=5.0, render=False)
