@@ -10,31 +10,16 @@ from pathlib import Path
 
 import pytest
 
-from backend.cli import main
 from backend.migrate import current, upgrade
 from backend.store import Store
+from tests.backend.test_cli_errors import assert_one_error as one_error
+from tests.backend.test_cli_errors import cli as run_cli
 
 
 def cli(capsys, monkeypatch, *args: object, stdin: str = "") -> tuple[int, str, str]:
     """Run ``patchmon ARGS`` in-process with ``stdin``; (exit code, stdout, stderr)."""
     monkeypatch.setattr("sys.stdin", io.StringIO(stdin))
-    capsys.readouterr()
-    try:
-        main([str(a) for a in args])
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def one_error(code: int, err: str, *needles: str) -> None:
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert code == 2, err
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert "Traceback" not in err
-    for needle in needles:
-        assert needle in lines[0], lines[0]
+    return run_cli(capsys, *args)
 
 
 @pytest.fixture
