@@ -107,6 +107,16 @@ def test_inject_trigger_approve_resume(page, server, login, shot):
         pytest.fail("no injected C4 episode ran the whole cycle:\n" + "\n".join(misses))
     for miss in misses:
         print(miss)
+    # the operator stops the cell (the running session ends) and starts it again
+    page.get_by_test_id("live-stop").click()
+    expect(page.get_by_test_id("live-running")).to_have_attribute(
+        "data-running", "false", timeout=90_000
+    )
+    expect(page.get_by_test_id("live-start")).to_be_enabled()
+    page.get_by_test_id("live-start").click()
+    expect(page.get_by_test_id("live-running")).to_have_attribute(
+        "data-running", "true", timeout=90_000
+    )
     assert not [p for p in page.problems if p.startswith("pageerror")], page.problems
 
 
