@@ -163,6 +163,7 @@ class LiveService:
         self._open: dict[str, int] = {}  # arm → pending/approved intervention id
         self._status_of: dict[int, str] = {}
         self._info: dict[int, dict[str, Any]] = {}  # id → t, mode, box, skill of an intervention
+        self._this_episode: set[int] = set()  # the interventions the running episode opened
         self._last_trigger: dict[str, Any] | None = None
         self._error = ""
         self._episodes = 0
@@ -514,6 +515,7 @@ class LiveService:
                 on_tick=self._on_tick,
             )
             with self._lock:
+                self._this_episode = set()
                 self._cell = cell
                 self._executor = ex
                 self._episode = episode
@@ -546,7 +548,7 @@ class LiveService:
                 "ticks": ex.n_ticks,
                 "cell_seconds": float(self._snapshot.t) if self._snapshot else 0.0,
                 "faults": len(ex.faults),
-                "interventions": len(self._status_of),
+                "interventions": sum(1 for i in self._info if i in self._this_episode),
             }
         except Exception as exc:
             status = "ended_abnormally"
@@ -686,6 +688,7 @@ class LiveService:
                 with self._lock:
                     self._open[arm] = iid
                     self._status_of[iid] = "pending"
+                    self._this_episode.add(iid)
                     self._info[iid] = {
                         "t": float(res.frame.t),
                         "mode": d.mode,

@@ -144,6 +144,7 @@ def test_an_operator_approves_the_human_intervention(store, operator, tmp_path):
     assert store.get_intervention(iid)["status"] == "done"
     s = store.get_session(sid)
     assert s["status"] == "ended" and s["outcome"]["success"]["right"] is True
+    assert s["outcome"]["interventions"] == 1
     assert any(a["action"] == "intervention.approved" for a in store.list_audit())
 
 
