@@ -24,6 +24,7 @@ import math
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -167,10 +168,10 @@ class LiveService:
         self._last_trigger: dict[str, Any] | None = None
         self._error = ""
         self._episodes = 0
-        self._tick_wall: float | None = None
+        self._loop_rate = _Rate()
         self._loop_hz = 0.0
         self._mon_seq: int | None = None
-        self._mon_wall: float | None = None
+        self._monitor_rate = _Rate()
         self._monitor_hz = 0.0
         self._monitor = None
 
@@ -585,24 +586,16 @@ class LiveService:
     # ------------------------------------------------------------------ per tick
     def _on_tick(self, res: TickResult) -> None:
         now = time.time()
-        if self._tick_wall is not None:
-            dt = now - self._tick_wall
-            if dt > 0:
-                self._loop_hz = 1.0 / dt if self._loop_hz == 0 else 0.95 * self._loop_hz + 0.05 / dt
-        self._tick_wall = now
+        self._loop_rate.add(now)
+        self._loop_hz = self._loop_rate.hz(now)
         ex = self._executor
         sigs = dict(ex.signals) if ex is not None else {}
         if sigs:
             seq = next(iter(sigs.values())).seq
-            if self._mon_seq is not None and seq != self._mon_seq and self._mon_wall is not None:
-                dt = now - self._mon_wall
-                if dt > 0:
-                    hz = 1.0 / dt
-                    self._monitor_hz = (
-                        hz if self._monitor_hz == 0 else 0.8 * self._monitor_hz + 0.2 * hz
-                    )
             if seq != self._mon_seq:
-                self._mon_seq, self._mon_wall = seq, now
+                self._mon_seq = seq
+                self._monitor_rate.add(now)
+        self._monitor_hz = self._monitor_rate.hz(now)
         objects: tuple[SceneObject, ...] = ()
         cell = self._cell
         if cell is not None and hasattr(cell, "scene_objects"):
@@ -738,6 +731,25 @@ class LiveService:
         if self.store is not None and sid is not None:
             t = float(snap.t) if snap is not None else 0.0
             self.store.add_events(sid, [{"t": t, "arm": arm, "kind": kind, "data": data}])
+
+
+class _Rate:
+    """Events per second over the last ``window_s`` of wall time (the status's loop and
+    monitor rates: a count over a window, not a smoothed inverse interval, which reads low)."""
+
+    def __init__(self, window_s: float = 3.0) -> None:
+        self.window_s = window_s
+        self._times: deque[float] = deque()
+
+    def add(self, t: float) -> None:
+        self._times.append(t)
+
+    def hz(self, now: float) -> float:
+        while self._times and now - self._times[0] > self.window_s:
+            self._times.popleft()
+        if len(self._times) < 2:
+            return 0.0
+        return (len(self._times) - 1) / max(self._times[-1] - self._times[0], 1e-9)
 
 
 def _default_ckpt(monitor: str) -> str:

@@ -212,3 +212,17 @@ def test_a_recording_plays_through_the_live_loop(store, operator, tmp_path):
     assert s["driver"] == "replay" and s["status"] == "ended"
     assert s["episode"]["recording"] == str(rec) and s["outcome"]["ticks"] == 30
     assert RecordingReader(s["recording"]).n_frames == 30
+
+
+def test_the_status_rates_count_events_over_a_window():
+    from backend.live import _Rate
+
+    r = _Rate(window_s=3.0)
+    assert r.hz(0.0) == 0.0
+    for k in range(31):  # 30 Hz for one second
+        r.add(100.0 + k / 30.0)
+    assert r.hz(101.0) == pytest.approx(30.0)
+    for k in range(1, 29):  # then 7 Hz for four seconds: the window forgets the fast second
+        r.add(101.0 + k / 7.0)
+    assert r.hz(105.0) == pytest.approx(7.0, rel=0.05)
+    assert r.hz(200.0) == 0.0
