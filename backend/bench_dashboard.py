@@ -38,18 +38,8 @@ from typing import Any
 
 import httpx
 
+from backend.chromium import CHROMIUM_ARGS, chromium_executable
 from patchmon.errors import ConfigError
-
-CHROMIUM = ("/usr/bin/chromium-headless-shell", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 # in the page: watch every text input; each time the one holding the frame's wall time changes,
 # record (browser time, frame wall time)
@@ -198,7 +188,7 @@ def run(
         raise ConfigError(
             "the dashboard benchmark needs playwright (`pip install -e '.[dev]'`)"
         ) from exc
-    exe = next((p for p in CHROMIUM if Path(p).is_file()), None)
+    exe = chromium_executable()
     if exe is None and client == "browser":
         raise ConfigError(
             "no Chromium found: install Debian's chromium-headless-shell "

@@ -58,6 +58,16 @@ def db_url(tmp_path: Path, template_db: Path) -> str:
 
 
 @pytest.fixture
+def empty_store(tmp_path: Path) -> Iterator[Store]:
+    """A freshly migrated store with no account at all (the live-service and export tests)."""
+    url = f"sqlite:///{tmp_path / 'empty.db'}"
+    upgrade(url)
+    st = Store(url)
+    yield st
+    st.close()
+
+
+@pytest.fixture
 def store(db_url: str) -> Iterator[Store]:
     s = Store(db_url)
     yield s

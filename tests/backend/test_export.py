@@ -9,19 +9,13 @@ import pytest
 
 from backend.export import ExportError, export_dataset
 from backend.live import LiveConfig, LiveService
-from backend.migrate import upgrade
-from backend.store import Store
 from patchmon.dataset import Dataset
 from patchmon.recording import RecordingReader
 
 
 @pytest.fixture
-def store(tmp_path):
-    url = f"sqlite:///{tmp_path / 'patchmon.db'}"
-    upgrade(url)
-    st = Store(url)
-    yield st
-    st.close()
+def store(empty_store):
+    return empty_store
 
 
 def _two_sessions(store, tmp_path):

@@ -14,20 +14,14 @@ import time
 import pytest
 
 from backend.live import LiveConfig, LiveService
-from backend.migrate import upgrade
-from backend.store import Store
 from patchmon.errors import ConfigError, PatchmonError
 from patchmon.recording import RecordingReader
 from tests.backend.test_executor import TruthMonitor
 
 
 @pytest.fixture
-def store(tmp_path):
-    url = f"sqlite:///{tmp_path / 'patchmon.db'}"
-    upgrade(url)
-    st = Store(url)
-    yield st
-    st.close()
+def store(empty_store):
+    return empty_store
 
 
 @pytest.fixture

@@ -26,20 +26,12 @@ from pathlib import Path
 import httpx
 import pytest
 
+from backend.chromium import CHROMIUM_ARGS, chromium_executable
+
 ROOT = Path(__file__).resolve().parents[2]
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
 FIGURES = ROOT / "docs" / "figures"
 
-CHROMIUM_CANDIDATES = ("/usr/bin/chromium-headless-shell", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 VIEWPORT = {"width": 1280, "height": 800}
 DEFAULT_TIMEOUT_MS = 20_000
 """For any one page action or expectation (the machine running the server is busy)."""
@@ -49,21 +41,6 @@ STARTUP_TIMEOUT_S = 240.0
 2-core machine)."""
 
 OPERATOR = ("operator", "op-browser-test-pw-1")
-
-
-def chromium_executable() -> str | None:
-    """The Chromium the tests drive (None: there is none on this machine)."""
-    env = os.environ.get("PATCHMON_CHROMIUM")
-    if env:
-        return env if Path(env).is_file() else None
-    for path in CHROMIUM_CANDIDATES:
-        if Path(path).is_file():
-            return path
-    for name in ("chromium-headless-shell", "chromium"):
-        found = shutil.which(name)
-        if found:
-            return found
-    return None
 
 
 def free_port() -> int:
