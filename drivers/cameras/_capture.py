@@ -346,7 +346,7 @@ class Grabber:
             else:
                 self._set(
                     "failed",
-                    f"cannot be reopened: {exc}; retrying every {self.settings.retry_s:.1f} s",
+                    f"cannot be reopened ({exc}); retrying every {self.settings.retry_s:.1f} s",
                 )
             return None
 
