@@ -82,6 +82,7 @@ DRIVERS: dict[str, DriverSpec] = {}
 BUILTIN_DRIVERS: dict[str, str] = {
     "sim": "drivers.sim.sim_cell",
     "replay": "drivers.replay.replay",
+    "piper": "drivers.piper.piper",
 }
 """The module that registers each built-in driver. :func:`make_driver` imports it on first use,
 so naming a driver loads only that driver's dependencies (``replay`` never loads MuJoCo)."""
