@@ -112,6 +112,65 @@ class Body:
 
 
 @dataclass
+class BoardBody:
+    """A flat calibration board (off unless a :class:`SceneSpec` carries one).
+
+    Built from geoms, so its geometry is exact: a white plate covering ``extent`` and one thin
+    black box per rectangle of ``black`` (``(x0, y0, x1, y1)`` m), both in the board frame
+    (OpenCV's: +x right, +y down, +z into the board; the printed face is z = 0 and faces -z).
+    ``parent`` is ``"world"`` (a mocap body named ``board``, posed with
+    :meth:`~drivers.sim.world.SimWorld.set_mocap`) or ``"<arm>/<fixed URDF frame>"`` (rides on
+    the arm, e.g. ``"left/tcp"``); ``pose`` is ``T_parent_board``. It has no mass and collides
+    with nothing."""
+
+    black: list[tuple[float, float, float, float]]
+    extent: tuple[float, float, float, float]
+    parent: str = "world"
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4))
+    thickness: float = 0.004
+
+    @property
+    def arm(self) -> str | None:
+        return None if self.parent == "world" else self.parent.split("/", 1)[0]
+
+    @property
+    def frame(self) -> str | None:
+        return None if self.parent == "world" else self.parent.split("/", 1)[1]
+
+
+BOARD_OFFSAMPLES = 4
+"""Multisampling of scenes with a board (antialiased edges locate corners as a real camera's
+optics do; task scenes render without, unchanged)."""
+BOARD_FACE_OFFSET = 0.0001
+"""The black squares stand this far (m) in front of the white plate (no z-fighting)."""
+
+
+def board_geoms_xml(board: BoardBody) -> str:
+    """The board's geoms in its own frame (materials ``board_white`` / ``board_black``)."""
+    x0, y0, x1, y1 = board.extent
+    t = board.thickness
+    parts = [
+        f'<geom name="board/plate" type="box" size="{_f([(x1 - x0) / 2, (y1 - y0) / 2, t / 2])}" '
+        f'pos="{_f([(x0 + x1) / 2, (y0 + y1) / 2, t / 2])}" material="board_white" mass="0" '
+        f'contype="0" conaffinity="0"/>'
+    ]
+    d = BOARD_FACE_OFFSET
+    for k, (a0, b0, a1, b1) in enumerate(board.black):
+        parts.append(
+            f'<geom name="board/black{k}" type="box" size="{_f([(a1 - a0) / 2, (b1 - b0) / 2, d])}" '
+            f'pos="{_f([(a0 + a1) / 2, (b0 + b1) / 2, 0.0])}" material="board_black" mass="0" '
+            f'contype="0" conaffinity="0"/>'
+        )
+    return "".join(parts)
+
+
+BOARD_ASSETS = (
+    '\n    <material name="board_white" rgba="0.92 0.92 0.92 1" specular="0" shininess="0"/>'
+    '\n    <material name="board_black" rgba="0.04 0.04 0.04 1" specular="0" shininess="0"/>'
+)
+
+
+@dataclass
 class SceneSpec:
     cell: CellConfig
     appearance: Appearance = field(default_factory=Appearance)
@@ -126,6 +185,8 @@ class SceneSpec:
     equalities: list[str] = field(default_factory=list)
     """Extra MJCF equality constraints (e.g. the recovery skills' inactive grasp welds), placed
     after the cloth pinch constraints so those keep their ids."""
+    board: BoardBody | None = None
+    """A calibration board (none by default: the scene is then exactly the task scene)."""
 
 
 # --------------------------------------------------------------------------- arms
@@ -350,8 +411,24 @@ def build_mjcf(spec: SceneSpec) -> str:
             f'<camera name="{arm}/wrist" pos="{_f(wc.T_parent_cam[:3, 3])}" '
             f'quat="{_f(mj_camera_quat(wc.T_parent_cam))}" fovy="{ri.fovy_deg:.8g}"/>'
         )
+    board = spec.board
+    if board is not None and board.arm is not None and board.arm not in ARMS:
+        raise ValueError(f"board parent {board.parent!r} names no arm of the cell {ARMS}")
     for arm in ARMS:
         mounts = {cell.wrist(arm).parent_frame: wrist_cams[arm]}
+        if board is not None and board.arm == arm:
+            fixed = {j.child for j in desc[arm].joints if j.kind == "fixed"}
+            if board.frame not in fixed:
+                raise ValueError(
+                    f"board parent {board.parent!r}: {board.frame!r} is not a fixed frame of "
+                    f"the arm's URDF; use one of {sorted(fixed)}"
+                )
+            T = board.pose
+            board_xml = (
+                f'<frame pos="{_f(T[:3, 3])}" quat="{_f(_quat(T[:3, :3]))}">'
+                f"{board_geoms_xml(board)}</frame>"
+            )
+            mounts[board.frame] = mounts.get(board.frame, "") + board_xml
         b, a = arm_xml(desc[arm], arm, cell.arms[arm].base, mounts)
         arms_xml.append(b)
         acts_xml.append(a)
@@ -379,6 +456,12 @@ def build_mjcf(spec: SceneSpec) -> str:
         mocap = ' mocap="true"' if b.mocap else ""
         objects.append(
             f'<body name="{b.name}" pos="{_f(b.pos)}" quat="{_f(b.quat)}"{mocap}>{joint}{b.xml}</body>'
+        )
+    if board is not None and board.arm is None:
+        T = board.pose
+        objects.append(
+            f'<body name="board" pos="{_f(T[:3, 3])}" quat="{_f(_quat(T[:3, :3]))}" mocap="true">'
+            f"{board_geoms_xml(board)}</body>"
         )
 
     # Cloth pinch: MuJoCo's rigid fingers cannot hold a flex shell reliably (they pierce it and
@@ -410,7 +493,7 @@ def build_mjcf(spec: SceneSpec) -> str:
   <option timestep="{1.0 / (cell.rate_hz * SUBSTEPS):.8g}" integrator="implicitfast" cone="elliptic"
           impratio="10"/>
   <visual>
-    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="4" numquads="1"/>
+    <quality shadowsize="0" offsamples="{BOARD_OFFSAMPLES if board is not None else 0}" numslices="12" numstacks="4" numquads="1"/>
     <global offwidth="{offw}" offheight="{offh}"/>
     <headlight ambient="{ap.ambient} {ap.ambient} {ap.ambient}" diffuse="0.15 0.15 0.15" specular="0 0 0"/>
   </visual>
@@ -421,7 +504,7 @@ def build_mjcf(spec: SceneSpec) -> str:
              width="256" height="256"{mark}/>
     <material name="mat" texture="mat" texrepeat="4 3" specular="0.05" shininess="0.05"/>
     <material name="floor" rgba="0.38 0.36 0.34 1"/>
-    <material name="legs" rgba="0.3 0.3 0.3 1"/>
+    <material name="legs" rgba="0.3 0.3 0.3 1"/>{BOARD_ASSETS if board is not None else ""}
   </asset>
   <worldbody>
     <light name="key" pos="{_f(light_pos)}" dir="{_f(ld)}" directional="true" diffuse="{diffuse}"
