@@ -322,3 +322,31 @@ def test_a_tick_time_off_the_monotonic_clock_is_explained(tmp_path: Path) -> Non
         r = rig.read(now=1.0)  # a session clock, not time.monotonic()
     assert not r.ok and r.now == 1.0
     assert "is `now` on the time.monotonic() clock?" in r.problems["top"]
+
+
+def test_the_camera_check_command(tmp_path: Path, capsys) -> None:
+    """python -m drivers.cameras CELL.toml: per-camera report, exit 0; a missing file: exit 2
+    with one line naming it; a simulated cell: exit 2 (no sources)."""
+    from drivers.cameras.__main__ import main
+
+    text = ""
+    for name, tag in TAGS.items():
+        write_video(tmp_path / f"{name}.avi", 30, 30.0, tag=tag)
+        text += f'[cameras.{name}]\nwidth = {W}\nheight = {H}\nsource = "{name}.avi"\n'
+    cell = tmp_path / "cell.toml"
+    cell.write_text(text)
+    assert main([str(cell), "--seconds", "0.3"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 3 and out[0].startswith("top") and "images/s, 64x48" in out[0]
+    (tmp_path / "top.avi").unlink()
+    assert main([str(cell), "--seconds", "0.3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert (
+        len(err) == 1
+        and "camera 'top' could not be opened" in err[0]
+        and "does not exist" in err[0]
+    )
+    sim = tmp_path / "sim.toml"
+    sim.write_text(f"[cameras.top]\nwidth = {W}\nheight = {H}\n")
+    assert main([str(sim)]) == 2
+    assert "names no camera sources" in capsys.readouterr().err
