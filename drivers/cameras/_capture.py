@@ -36,7 +36,9 @@ log = logging.getLogger(__name__)
 ASPECT_TOLERANCE = 0.01
 """Relative aspect-ratio difference up to which a device's size is resized to the cell's."""
 LIVE_READ_TIMEOUT_MS = 1000
-"""How long one ``grab()`` of a device or stream may block before it counts as a failure."""
+"""How long one ``grab()`` of a device or stream is asked to block at most before it counts as
+a failure (``CAP_PROP_READ_TIMEOUT_MSEC``; FFmpeg honours it, a backend that ignores it keeps
+its own timeout, which only delays the failure report: the rig's reads never wait on it)."""
 
 _API = {
     "any": cv2.CAP_ANY,
