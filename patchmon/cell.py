@@ -11,6 +11,12 @@ Camera extrinsics are given in the parent frame (``"world"`` or ``"<arm>/<urdf f
 
 from __future__ import annotations
 
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +34,7 @@ from patchmon.camera import (
     look_rotation,
 )
 from patchmon.contracts import ARMS, JOINT_DIM
-from patchmon.errors import PatchmonError
+from patchmon.errors import OutputExistsError, PatchmonError
 from patchmon.kinematics import PIPER_URDF, PiperKinematics, load_urdf, make_transform, pose_xyz_rpy
 
 CELLS_DIR = Path(__file__).parent / "cells"
@@ -331,3 +337,230 @@ def load_cell(path: Path | str = DEFAULT_CELL) -> CellConfig:
         raise CellConfigError(f"{path}: missing field {exc}") from exc
     except CameraError as exc:
         raise CellConfigError(f"{path}: {exc}") from exc
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def rpy_deg_from_matrix(R: npt.ArrayLike) -> tuple[float, float, float]:
+    """URDF roll/pitch/yaw (degrees) of a rotation: the inverse of ``pose_xyz_rpy``'s
+    ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (at pitch ±90° the roll is set to 0)."""
+    R = np.asarray(R, dtype=np.float64)
+    pitch = math.asin(float(np.clip(-R[2, 0], -1.0, 1.0)))
+    if math.cos(pitch) > 1e-9:
+        roll = math.atan2(R[2, 1], R[2, 2])
+        yaw = math.atan2(R[1, 0], R[0, 0])
+    else:
+        roll, yaw = 0.0, math.atan2(-R[0, 1], R[1, 1])
+    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
+
+
+def intrinsics_toml(intr: Intrinsics) -> dict:
+    """A ``[cameras.<name>]`` entry's intrinsics keys (explicit fx/fy/cx/cy, px)."""
+    return {
+        "model": intr.model,
+        "width": intr.width,
+        "height": intr.height,
+        "fx": float(intr.fx),
+        "fy": float(intr.fy),
+        "cx": float(intr.cx),
+        "cy": float(intr.cy),
+        "dist": [float(d) for d in intr.dist],
+    }
+
+
+def pose_toml(T: npt.ArrayLike, prefix: str = "") -> dict:
+    """``{prefix}xyz`` (m) and ``{prefix}rpy_deg`` of a 4×4 pose (``base_`` for an arm)."""
+    T = np.asarray(T, dtype=np.float64)
+    return {
+        f"{prefix}xyz": [float(v) + 0.0 for v in T[:3, 3]],  # + 0.0: no "-0.0"
+        f"{prefix}rpy_deg": [v + 0.0 for v in rpy_deg_from_matrix(T[:3, :3])],
+    }
+
+
+_INTRINSICS_KEYS = ("model", "width", "height", "fx", "fy", "cx", "cy", "dist")
+_INTRINSICS_SHORTCUTS = ("fovy_deg", "diagonal_fov_deg")
+_POSE_KEYS = ("xyz", "forward", "down", "rpy_deg")
+
+
+def _urdf_toml(urdf: Path) -> str:
+    return urdf.name if urdf.parent == PIPER_URDF.parent else str(urdf.resolve())
+
+
+def cell_toml_dict(cell: CellConfig) -> dict:
+    """The TOML tables of a :class:`CellConfig` (poses as xyz + rpy_deg, intrinsics explicit)."""
+    skip = ("name", "rate_hz", "corridor_tolerance")
+    out: dict = {
+        "name": cell.name,
+        "rate_hz": float(cell.rate_hz),
+        "corridor_tolerance": float(cell.corridor_tolerance),
+    }
+    out.update({k: v for k, v in cell.extras.items() if k not in skip})
+    ws = cell.workspace
+    out["workspace"] = {"x": list(ws.x), "y": list(ws.y), "z": float(ws.z)}
+    out["arms"] = {
+        a.name: {
+            "urdf": _urdf_toml(a.urdf),
+            **pose_toml(a.base, "base_"),
+            "can_channel": a.can_channel,
+            "home_q": [float(v) for v in a.home_q],
+            "holding_effort": float(a.holding_effort),
+        }
+        for a in cell.arms.values()
+    }
+    out["cameras"] = {
+        c.name: {
+            **intrinsics_toml(c.intrinsics),
+            "parent": c.parent,
+            **pose_toml(c.T_parent_cam),
+            "rate_hz": float(c.rate_hz),
+        }
+        for c in cell.cameras.values()
+    }
+    return out
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, np.generic):
+        return _toml_value(v.item())
+    raise CellConfigError(f"cannot write a {type(v).__name__} value to a cell TOML file")
+
+
+def _toml_key(k: str) -> str:
+    return k if k and all(c.isalnum() or c in "_-" for c in k) else json.dumps(k)
+
+
+def dumps_cell_toml(raw: dict, header: str = "") -> str:
+    """TOML text of a cell's tables (``header`` lines become ``#`` comments at the top)."""
+    lines = [f"# {h}" if h else "#" for h in header.splitlines()]
+
+    def table(d: dict, path: list[str]) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        subs = {k: v for k, v in d.items() if isinstance(v, dict)}
+        if path and (scalars or not subs):
+            lines.append("")
+            lines.append("[" + ".".join(_toml_key(p) for p in path) + "]")
+        lines.extend(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in scalars.items())
+        for k, v in subs.items():
+            table(v, [*path, k])
+
+    table(raw, [])
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def write_cell_toml(cell: CellConfig | dict, path: Path | str, *, overwrite: bool = False) -> Path:
+    """Write a cell (a :class:`CellConfig` or raw TOML tables) to ``path``; it is checked by
+    :func:`load_cell` before it replaces anything. An existing ``path`` is replaced only with
+    ``overwrite``."""
+    raw = cell_toml_dict(cell) if isinstance(cell, CellConfig) else cell
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise OutputExistsError(f"{path} exists; choose another output or allow overwriting")
+    _write_checked(dumps_cell_toml(raw), path)
+    return path
+
+
+def _write_checked(text: str, path: Path, backup: Path | None = None) -> None:
+    """Write ``text`` to ``path`` atomically, only if it loads as a cell (and after copying
+    the file there to ``backup``, when given)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".toml", dir=path.parent)
+    tmp = Path(tmp_name)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        try:
+            load_cell(tmp)
+        except CellConfigError as exc:
+            raise CellConfigError(
+                f"the updated cell would not load, nothing was written to {path}: {exc}"
+            ) from exc
+        if backup is not None:
+            shutil.copy2(path, backup)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def backup_path(path: Path) -> Path:
+    """``<name>.bak`` beside ``path``, or ``<name>.<timestamp>.bak`` when that exists."""
+    bak = path.with_name(path.name + ".bak")
+    if bak.exists():
+        bak = path.with_name(f"{path.name}.{time.strftime('%Y%m%d-%H%M%S')}.bak")
+    return bak
+
+
+def update_cell_toml(
+    src: Path | str,
+    dst: Path | str | None = None,
+    *,
+    cameras: dict[str, dict] | None = None,
+    arms: dict[str, dict] | None = None,
+    note: str = "",
+    overwrite: bool = False,
+) -> Path | None:
+    """Update camera / arm entries of the cell file ``src`` and write it to ``dst``.
+
+    ``cameras``: name → keys of ``[cameras.<name>]`` (e.g. :func:`intrinsics_toml`; giving any
+    intrinsics key replaces the entry's intrinsics, ``fovy_deg``/``diagonal_fov_deg``
+    included; any pose key replaces its pose); ``arms``: name → keys of ``[arms.<name>]``
+    (e.g. :func:`pose_toml` with prefix ``base_``). ``dst`` defaults to ``src`` (in place): the
+    original is first copied to :func:`backup_path`. An existing other ``dst`` is replaced only
+    with ``overwrite``. The new file is checked by :func:`load_cell` before anything is
+    replaced; on any error the original stays as it was. The original's comments are not
+    kept (``note`` becomes the header). Returns the backup's path (``None`` if none)."""
+    src = Path(src)
+    dst = Path(dst) if dst is not None else src
+    in_place = dst.resolve() == src.resolve() if dst.exists() else False
+    if dst.exists() and not in_place and not overwrite:
+        raise OutputExistsError(f"{dst} exists; choose another output or allow overwriting")
+    try:
+        raw = tomllib.loads(src.read_text())
+    except OSError as exc:
+        raise CellConfigError(f"cannot read cell config {src}: {exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise CellConfigError(f"{src} is not valid TOML: {exc}") from exc
+    load_cell(src)  # the input must be a valid cell to begin with
+    for name, entry in (cameras or {}).items():
+        cam = raw.setdefault("cameras", {}).setdefault(name, {})
+        if any(k in entry for k in _INTRINSICS_KEYS):
+            for k in (*_INTRINSICS_KEYS, *_INTRINSICS_SHORTCUTS):
+                cam.pop(k, None)
+        if any(k in entry for k in _POSE_KEYS):
+            for k in _POSE_KEYS:
+                cam.pop(k, None)
+        cam.update(entry)
+    for name, entry in (arms or {}).items():
+        if name not in raw.get("arms", {}):
+            raise CellConfigError(f"{src} has no arm {name!r} (arms: {', '.join(raw['arms'])})")
+        raw["arms"][name].update(entry)
+    if not in_place:  # URDFs named relative to the source must still be found from dst
+        for a in raw.get("arms", {}).values():
+            u = Path(a.get("urdf", "piper.urdf"))
+            if not u.is_absolute() and (src.parent / u).exists():
+                resolved = (src.parent / u).resolve()
+                if resolved.parent != PIPER_URDF.parent:
+                    a["urdf"] = str(resolved)
+    header = (note + "\n" if note else "") + (
+        f"Written by patchmon from {src.name} on {time.strftime('%Y-%m-%d %H:%M:%S')}."
+    )
+    text = dumps_cell_toml(raw, header)
+    backup = backup_path(src) if in_place else None
+    _write_checked(text, dst, backup)
+    return backup

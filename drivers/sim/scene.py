@@ -18,6 +18,7 @@ from xml.sax.saxutils import quoteattr
 import mujoco
 import numpy as np
 
+from patchmon.calibration import Board
 from patchmon.camera import PINHOLE, Camera, Intrinsics
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS
@@ -136,6 +137,21 @@ class BoardBody:
     @property
     def frame(self) -> str | None:
         return None if self.parent == "world" else self.parent.split("/", 1)[1]
+
+    @staticmethod
+    def from_board(
+        board: Board,
+        parent: str = "world",
+        pose: np.ndarray | None = None,
+        margin: float | None = None,
+    ) -> BoardBody:
+        """The sim body of a :class:`patchmon.calibration.Board` with a white ``margin`` (m,
+        default one square) around its grid."""
+        m = board.square if margin is None else margin
+        w, h = board.size
+        return BoardBody(
+            board.black_rects(), (-m, -m, w + m, h + m), parent, np.eye(4) if pose is None else pose
+        )
 
 
 BOARD_OFFSAMPLES = 4

@@ -1,0 +1,363 @@
+"""Calibration on images the simulated cell renders (MuJoCo, offscreen) of a board whose
+geometry and poses are known: intrinsics of the top camera (pinhole, chessboard and ChArUco),
+a fisheye (a wide pinhole render remapped through the fisheye model, as the sim's wrist
+cameras are), and an arm's base pose from a board on its gripper. Plus the errors a user meets
+and the sim board's default-off guarantee."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from drivers.sim.scene import (
+    BOARD_ASSETS,
+    BOARD_OFFSAMPLES,
+    BoardBody,
+    SceneSpec,
+    _quat,
+    board_geoms_xml,
+    build_mjcf,
+    wrist_render_intrinsics,
+)
+from drivers.sim.world import SimWorld
+from patchmon.calibration import (
+    Board,
+    CalibrationError,
+    board_from_mm,
+    calibrate_arm_base,
+    calibrate_intrinsics,
+    calibrate_intrinsics_from_images,
+    detect_all,
+    load_poses,
+)
+from patchmon.camera import PINHOLE, Camera, fisheye_for_fov, fisheye_remap_tables
+from patchmon.kinematics import PiperKinematics, make_transform
+
+CHESS = Board("chessboard", 9, 6, 0.035)
+CHARUCO = Board("charuco", 7, 5, 0.045, 0.033)
+GRIPPER_BOARD = Board("charuco", 5, 4, 0.035, 0.026)
+
+
+def board_poses_in_camera(board: Board, n: int = 12, scale: float = 1.0) -> list[np.ndarray]:
+    """``T_cam_board`` for n views: the board's centre over a 3×3 grid of the image at 0.4-0.6 m,
+    tilted up to 40° about alternating axes and turned in-plane."""
+    W, H = board.size
+    grid = [(-1, -1), (1, -1), (-1, 1), (1, 1), (0, 0), (0, -1)]
+    grid += [(0, 1), (-1, 0), (1, 0), (0, 0), (-1, -1), (1, 1)]
+    out = []
+    for k in range(n):
+        gx, gy = grid[k % len(grid)]
+        z = 0.5 + 0.1 * ((k % 3) - 1)
+        ax = 40 * gy if k % 2 == 0 else -25 * gy
+        ay = -40 * gx if k % 2 == 1 else 25 * gx
+        if gx == 0 and gy == 0:
+            ax, ay = (35, 0) if k < 6 else (0, 35)
+        R = Rotation.from_euler("xyz", [ax, ay, 15 * ((k % 5) - 2)], degrees=True).as_matrix()
+        c = np.array([gx * 0.13 * z / 0.5 * scale, gy * 0.09 * z / 0.5 * scale, z])
+        out.append(make_transform(c - R @ [W / 2, H / 2, 0], R))
+    return out
+
+
+def render_board_views(cell, board: Board, poses: list[np.ndarray]) -> list[np.ndarray]:
+    """The top camera's RGB images of a world-mounted board at each ``T_cam_board``."""
+    world = SimWorld(SceneSpec(cell, with_towel=False, board=BoardBody.from_board(board)))
+    T_wc = cell.top.T_parent_cam
+    images = []
+    try:
+        for T_cb in poses:
+            T = T_wc @ T_cb
+            world.set_mocap("board", T[:3, 3], _quat(T[:3, :3]))
+            world.forward()
+            images.append(world.render_top())
+        world.set_mocap("board", [5.0, 5.0, -3.0])  # out of view: an image without a board
+        world.forward()
+        images.append(world.render_top())
+    finally:
+        world.close()
+    return images
+
+
+def gray(img: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def rel_err(a: float, b: float) -> float:
+    return abs(a / b - 1)
+
+
+@pytest.fixture(scope="session")
+def chess_views(cell):
+    poses = board_poses_in_camera(CHESS)
+    return poses, render_board_views(cell, CHESS, poses)
+
+
+@pytest.fixture(scope="session")
+def charuco_views(cell):
+    poses = board_poses_in_camera(CHARUCO)
+    return poses, render_board_views(cell, CHARUCO, poses)
+
+
+# --------------------------------------------------------------------------- the render
+
+
+def test_rendered_corners_are_where_the_true_camera_projects_them(cell, chess_views):
+    """The sim board is exact: detected corners lie on the true projection (no bias)."""
+    poses, images = chess_views
+    cam = cell.top_camera()
+    checked = 0
+    for T_cb, img in zip(poses, images, strict=False):
+        det = CHESS.detect(gray(img))
+        if det is None:
+            continue
+        T = cam.T_world_cam @ T_cb
+        uv, _ = cam.project(det.object_points @ T[:3, :3].T + T[:3, 3])
+        d = det.image_points - uv
+        assert np.sqrt(np.mean(np.sum(d**2, axis=1))) < 0.3
+        assert np.all(np.abs(d.mean(0)) < 0.15)
+        checked += 1
+    assert checked >= 10
+
+
+def test_chessboard_turned_by_180_degrees_keeps_its_corner_ids(cell):
+    """A 9×6 board (odd + even) seen upside down: corner ids still name the same corners."""
+    W, H = CHESS.size
+    R = Rotation.from_euler("xyz", [10, -8, 180], degrees=True).as_matrix()
+    T_cb = make_transform(np.array([0.0, 0.0, 0.5]) - R @ [W / 2, H / 2, 0], R)
+    (img, _) = render_board_views(cell, CHESS, [T_cb])
+    det = CHESS.detect(gray(img))
+    cam = cell.top_camera()
+    T = cam.T_world_cam @ T_cb
+    uv, _ = cam.project(det.object_points @ T[:3, :3].T + T[:3, 3])
+    assert np.abs(det.image_points - uv).max() < 1.0
+
+
+# --------------------------------------------------------------------------- intrinsics
+
+
+@pytest.mark.parametrize("which", ["chessboard", "charuco"])
+def test_pinhole_intrinsics_within_one_percent(cell, chess_views, charuco_views, which):
+    board, (_, images) = (CHESS, chess_views) if which == "chessboard" else (CHARUCO, charuco_views)
+    named = [(f"img_{k:02d}.png", gray(im)) for k, im in enumerate(images)]
+    res = calibrate_intrinsics_from_images(named, board, PINHOLE)
+    true, got = cell.top.intrinsics, res.intrinsics
+    for key in ("fx", "fy", "cx", "cy"):
+        assert rel_err(getattr(got, key), getattr(true, key)) < 0.01, (key, got, true)
+    assert (got.width, got.height) == (640, 480) and got.model == PINHOLE
+    assert res.rms_px < 0.5
+    assert set(res.per_image_px) | set(res.skipped) == {n for n, _ in named}
+    assert max(res.per_image_px.values()) < 1.0
+    assert res.skipped[named[-1][0]] == "board not found"  # the empty view is listed, skipped
+    assert len(res.per_image_px) >= 10
+
+
+def test_fisheye_intrinsics_on_remapped_renders(cell):
+    """MuJoCo renders pinhole only: a wide pinhole render remapped through a fisheye model
+    (as the sim's wrist cameras are) is a true fisheye image of the board."""
+    fish = fisheye_for_fov(640, 480, 120.0, (0.02, -0.005, 0.0, 0.0))
+    pin = wrist_render_intrinsics(fish)
+    top = dataclasses.replace(cell.top, intrinsics=pin)
+    wide = dataclasses.replace(cell, cameras={**cell.cameras, "top": top})
+    poses = board_poses_in_camera(CHESS, 12, scale=2.2)
+    mx, my = fisheye_remap_tables(fish, pin)
+    images = [
+        cv2.remap(im, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        for im in render_board_views(wide, CHESS, poses)
+    ]
+    named = [(f"f{k:02d}", gray(im)) for k, im in enumerate(images)]
+    res = calibrate_intrinsics_from_images(named, CHESS, "fisheye")
+    got = res.intrinsics
+    assert got.model == "fisheye" and len(got.dist) == 4
+    for key in ("fx", "fy", "cx", "cy"):
+        assert rel_err(getattr(got, key), getattr(fish, key)) < 0.01, (key, got, fish)
+    assert res.rms_px < 0.6
+    # the fitted model maps pixels to rays like the true one wherever the board was seen
+    seen = np.concatenate([CHESS.detect(g).image_points for n, g in named if n in res.per_image_px])
+    off_axis = [
+        np.degrees(np.arctan(np.linalg.norm(Camera(i, np.eye(4)).rays(seen), axis=1)))
+        for i in (fish, got)
+    ]
+    assert off_axis[0].max() > 40  # the views reach far off the axis
+    assert np.abs(off_axis[0] - off_axis[1]).max() < 0.4
+
+
+def test_too_few_images_says_how_many_are_needed(chess_views):
+    _, images = chess_views
+    named = [(f"i{k}", gray(im)) for k, im in enumerate(images[1:4])] + [("blank", None)]
+    with pytest.raises(CalibrationError, match=r"found in 3 of 4 images.*at least 4"):
+        calibrate_intrinsics_from_images(named, CHESS, PINHOLE)
+    found, skipped, size = detect_all(named, CHESS)
+    assert skipped == {"blank": "not a readable image"} and size == (640, 480)
+    with pytest.raises(CalibrationError, match="at least 6"):
+        calibrate_intrinsics(found, size, "fisheye", skipped=skipped)
+
+
+def test_board_errors_are_clear():
+    with pytest.raises(CalibrationError, match="marker-mm"):
+        board_from_mm("charuco", 7, 5, 30.0)
+    with pytest.raises(CalibrationError, match="smaller than its square"):
+        Board("charuco", 7, 5, 0.03, 0.04)
+    with pytest.raises(CalibrationError, match="unknown ArUco dictionary"):
+        Board("charuco", 7, 5, 0.03, 0.02, "9X9_1")
+    with pytest.raises(CalibrationError, match="board must be one of"):
+        Board("circles", 7, 5, 0.03)
+    with pytest.raises(CalibrationError, match="at least 3 squares"):
+        Board("chessboard", 2, 5, 0.03)
+
+
+# --------------------------------------------------------------------------- extrinsics
+
+
+def gripper_mount(board: Board) -> np.ndarray:
+    """``T_tcp_board``: the board beside the fingers, facing up when the arm is at home."""
+    bx = np.array([0.0, -1.0, 0.0])
+    bz = np.array([0.757, 0.0, 0.654]) / np.linalg.norm([0.757, 0.0, 0.654])
+    by = np.cross(bz, bx)
+    R = np.column_stack([bx, by, bz])
+    return make_transform(np.array([0.0, -0.07, 0.0]) - by * board.size[1] / 2, R)
+
+
+@pytest.fixture(scope="session")
+def gripper_views(cell):
+    """The top camera's images of a board on the left gripper at 12 recorded configurations."""
+    arm = "left"
+    mount = gripper_mount(GRIPPER_BOARD)
+    body = BoardBody.from_board(GRIPPER_BOARD, f"{arm}/tcp", mount, margin=0.012)
+    world = SimWorld(SceneSpec(cell, with_towel=False, board=body))
+    kin = cell.arms[arm].kinematics()
+    home = cell.arms[arm].home_q
+    rng = np.random.default_rng(2)
+    span = np.array([0.35, 0.3, 0.3, 0.4, 0.3, 0.5])
+    images, qs = [], {}
+    try:
+        for k in range(12):
+            q = np.r_[np.clip(home[:6] + rng.uniform(-1, 1, 6) * span, kin.lower, kin.upper), 0.04]
+            world.set_arm_q(arm, q)
+            images.append((f"pose_{k:02d}.png", world.render_top()))
+            qs[f"pose_{k:02d}.png"] = q
+    finally:
+        world.close()
+    return arm, mount, images, qs
+
+
+def pose_error(T_true: np.ndarray, T: np.ndarray) -> tuple[float, float]:
+    d = np.linalg.inv(T_true) @ T
+    return float(np.linalg.norm(d[:3, 3]) * 1e3), float(
+        np.degrees(np.linalg.norm(Rotation.from_matrix(d[:3, :3]).as_rotvec()))
+    )
+
+
+@pytest.mark.parametrize("refine_mount", [False, True])
+def test_arm_base_within_5mm_and_half_a_degree(cell, gripper_views, refine_mount):
+    arm, mount, images, qs = gripper_views
+    dets, skipped, _ = detect_all([(n, gray(im)) for n, im in images], GRIPPER_BOARD)
+    assert len(dets) >= 10, skipped
+    guess = mount
+    if refine_mount:  # the mount known only roughly: 1.4 cm and 5.4° off
+        rough = Rotation.from_euler("xyz", [2, -3, 4], degrees=True).as_matrix()
+        guess = mount @ make_transform([0.01, -0.008, 0.005], rough)
+    kin = PiperKinematics(np.eye(4), cell.arms[arm].urdf)
+    res = calibrate_arm_base(
+        {n: (d, qs[n]) for n, d in dets.items()},
+        cell.top_camera(),
+        GRIPPER_BOARD,
+        guess,
+        kinematics=kin,
+        refine_mount=refine_mount,
+    )
+    mm, deg = pose_error(cell.arms[arm].base, res.base)
+    assert mm < 5.0 and deg < 0.5, (mm, deg)
+    assert res.rms_px < 0.6 and max(res.per_image_px.values()) < 1.5
+    assert set(res.per_image_mm) == set(dets) and res.rms_mm < 5.0
+    if refine_mount:
+        assert pose_error(mount, res.mount)[0] < 5.0
+    else:
+        np.testing.assert_array_equal(res.mount, mount)
+
+
+def test_arm_base_with_a_wrong_joint_record_shows_in_the_residuals(cell, gripper_views):
+    arm, mount, images, qs = gripper_views
+    dets, _, _ = detect_all([(n, gray(im)) for n, im in images], GRIPPER_BOARD)
+    bad = dict(qs)
+    first = sorted(dets)[0]
+    bad[first] = bad[first] + np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.3, 0.0]
+    res = calibrate_arm_base(
+        {n: (d, bad[n]) for n, d in dets.items()}, cell.top_camera(), GRIPPER_BOARD, mount
+    )
+    worst = max(res.per_image_px, key=res.per_image_px.get)
+    assert worst == first and res.per_image_px[first] > 5 * np.median(
+        list(res.per_image_px.values())
+    )
+
+
+def test_extrinsics_errors(cell, gripper_views):
+    arm, mount, images, qs = gripper_views
+    dets, _, _ = detect_all([(n, gray(im)) for n, im in images[:2]], GRIPPER_BOARD)
+    obs = {n: (d, qs[n]) for n, d in dets.items()}
+    with pytest.raises(CalibrationError, match="needs at least 3"):
+        calibrate_arm_base(obs, cell.top_camera(), GRIPPER_BOARD, mount)
+    with pytest.raises(CalibrationError, match="looks the same turned by 180"):
+        calibrate_arm_base(obs, cell.top_camera(), Board("chessboard", 8, 6, 0.03), mount)
+    # poses that all turn the gripper about one axis cannot tell the mount from the base
+    dets, _, _ = detect_all([(n, gray(im)) for n, im in images], GRIPPER_BOARD)
+    same = {n: (d, cell.arms[arm].home_q) for n, d in dets.items()}
+    with pytest.raises(CalibrationError, match="too little"):
+        calibrate_arm_base(same, cell.top_camera(), GRIPPER_BOARD, mount, refine_mount=True)
+
+
+def test_pose_file_formats_and_errors(tmp_path):
+    p = tmp_path / "poses.json"
+    p.write_text('{"a.png": [0, 0.5, -0.9, 0, 1.2, 0, 0.05], "b.png": [0, 0, 0, 0, 0, 0]}')
+    poses = load_poses(p)
+    assert poses["a.png"].shape == (7,) and poses["b.png"].shape == (6,)
+    p.write_text('{"poses": [{"image": "a.png", "q": [0, 0, 0, 0, 0, 0]}]}')
+    assert list(load_poses(p)) == ["a.png"]
+    for text, match in [
+        ("{", "not valid JSON"),
+        ('{"a.png": [0, 1]}', "must be 6 joint angles"),
+        ('{"a.png": [0, 0, 0, 0, 0, "x"]}', "must be 6 joint angles"),
+        ("[1, 2]", "expected"),
+        ("{}", "lists no poses"),
+    ]:
+        p.write_text(text)
+        with pytest.raises(CalibrationError, match=match):
+            load_poses(p)
+    with pytest.raises(CalibrationError, match="cannot read"):
+        load_poses(tmp_path / "missing.json")
+
+
+# --------------------------------------------------------------------------- sim board off
+
+
+def test_sim_board_is_off_by_default_and_adds_only_itself(cell):
+    """Without a board the MJCF is the task scene's (no board geoms, materials or
+    multisampling); with one, removing the board's own text gives back that same MJCF."""
+    for base in (SceneSpec(cell), SceneSpec(cell, with_towel=False)):
+        off = build_mjcf(base)
+        assert base.board is None and "board" not in off and 'offsamples="0"' in off
+        for body, wrappers in (
+            (BoardBody.from_board(CHESS), 1),  # a mocap body
+            # a frame at the URDF frame and one for the mount pose
+            (BoardBody.from_board(GRIPPER_BOARD, "left/tcp", gripper_mount(GRIPPER_BOARD)), 2),
+        ):
+            on = build_mjcf(dataclasses.replace(base, board=body))
+            assert on != off
+            stripped = on.replace(BOARD_ASSETS, "").replace(
+                f'offsamples="{BOARD_OFFSAMPLES}"', 'offsamples="0"'
+            )
+            start = stripped.index(board_geoms_xml(body))
+            end = start + len(board_geoms_xml(body))
+            for _ in range(wrappers):
+                start = stripped.rindex("<", 0, start)
+                end = stripped.index(">", end) + 1
+            assert stripped[:start] + stripped[end:] == off
+
+
+def test_sim_board_parent_errors(cell):
+    with pytest.raises(ValueError, match="not a fixed frame"):
+        build_mjcf(SceneSpec(cell, board=BoardBody.from_board(CHESS, "left/link3")))
+    with pytest.raises(ValueError, match="names no arm"):
+        build_mjcf(SceneSpec(cell, board=BoardBody.from_board(CHESS, "middle/tcp")))
