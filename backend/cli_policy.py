@@ -32,6 +32,11 @@ policy_app = typer.Typer(
 log = logging.getLogger(__name__)
 
 
+@policy_app.callback()
+def _group() -> None:
+    """Remote policies (LeRobot async inference over gRPC)."""
+
+
 @policy_app.command("serve")
 def serve_cmd(
     host: Annotated[

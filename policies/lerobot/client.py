@@ -27,6 +27,7 @@ import logging
 import math
 import threading
 import time
+import uuid
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
@@ -55,6 +56,9 @@ log = logging.getLogger(__name__)
 
 SIM_POLICY_TYPE = "patchmon_sim"
 """The policy type ``patchmon policy serve`` answers (the simulated cell's scripted policies)."""
+CLIENT_METADATA = "patchmon-client"
+"""gRPC metadata key naming the client (one id per RemotePolicy): ``patchmon policy serve`` keeps
+one session per id, so two arms may share one server. LeRobot's server ignores it."""
 EVENTS_KEY = "patchmon.events"
 """Raw-observation key with the policy's step/pause/resume log (sent to the sim server only)."""
 DEFAULT_STATE_NAMES = (
@@ -178,7 +182,9 @@ class RemotePolicy:
         self._channel: grpc.Channel | None = None
         self._stub: pb_grpc.AsyncInferenceStub | None = None
         self._session = False
+        self._meta = ((CLIENT_METADATA, uuid.uuid4().hex),)
         self._reset_done = False
+        self._q0: np.ndarray | None = None
         self._paused = False
         self._ctx: PolicyContext | None = None
         self._t = 0
@@ -206,6 +212,7 @@ class RemotePolicy:
     def reset(self, state: ArmState) -> None:
         """Start over: a fresh server session on the next step (``Ready`` resets the server)."""
         self._reset_done = True
+        self._q0 = np.asarray(state.q, dtype=np.float64).copy()
         self._paused = False
         self._ctx = None
         self._t = 0
@@ -228,11 +235,18 @@ class RemotePolicy:
         self._since_replan = self.options.replan_every
 
     def context(self) -> PolicyContext:
+        """The current context without advancing. Before the first chunk came (reset, but the
+        first step failed): a constant chunk at the state the policy was reset at."""
         if self._ctx is None:
-            raise PolicyError(
-                f"remote policy {self.policy_id!r} ({self.arm} arm) has no chunk yet: "
-                "reset(state) and step(state) it once before context()"
-            )
+            if self._q0 is None:
+                raise PolicyError(
+                    f"remote policy {self.policy_id!r} ({self.arm} arm) has no chunk yet: "
+                    "reset(state) and step(state) it once before context()"
+                )
+            return PolicyContext(
+                self.policy_id, np.tile(self._q0, (self.options.replan_every, 1)), 0,
+                paused=self._paused,
+            )  # fmt: skip
         c = self._ctx
         if c.paused != self._paused:
             c = PolicyContext(c.policy_id, c.chunk, c.chunk_step, c.samples, self._paused)
@@ -345,9 +359,11 @@ class RemotePolicy:
         )
         deadline = time.monotonic() + o.connect_timeout_s
         try:
-            self._stub.Ready(pb.Empty(), timeout=o.connect_timeout_s, wait_for_ready=False)
+            self._stub.Ready(pb.Empty(), timeout=o.connect_timeout_s, metadata=self._meta)
             left = max(deadline - time.monotonic(), 1e-3)
-            self._stub.SendPolicyInstructions(pb.PolicySetup(data=dumps(config)), timeout=left)
+            self._stub.SendPolicyInstructions(
+                pb.PolicySetup(data=dumps(config)), timeout=left, metadata=self._meta
+            )
         except grpc.RpcError as exc:
             raise self._fail("the handshake (Ready, SendPolicyInstructions)", exc) from None
         self._session = True
@@ -408,7 +424,9 @@ class RemotePolicy:
         )
         deadline = time.monotonic() + o.timeout_s
         try:
-            self._stub.SendObservations(split(dumps(obs), pb.Observation), timeout=o.timeout_s)
+            self._stub.SendObservations(
+                split(dumps(obs), pb.Observation), timeout=o.timeout_s, metadata=self._meta
+            )
         except grpc.RpcError as exc:
             raise self._fail("the observation", exc) from None
         while True:
@@ -419,7 +437,7 @@ class RemotePolicy:
                     f"timeout_s={o.timeout_s:g} s; holding the {self.arm} arm"
                 )
             try:
-                reply = self._stub.GetActions(pb.Empty(), timeout=left)
+                reply = self._stub.GetActions(pb.Empty(), timeout=left, metadata=self._meta)
             except grpc.RpcError as exc:
                 raise self._fail("GetActions", exc) from None
             if not reply.data:
@@ -445,6 +463,7 @@ class RemotePolicy:
 
 __all__ = [
     "DEFAULT_STATE_NAMES",
+    "CLIENT_METADATA",
     "EVENTS_KEY",
     "SIM_POLICY_TYPE",
     "ImageSource",

@@ -18,8 +18,9 @@ active chunk as LeRobot ``TimedAction`` s (torch tensors, as LeRobot's server se
 
 What this server does not do: its world is not stepped — object poses are those the episode
 starts with (the scripted policy is privileged: its targets come from the world), so a cup the
-real (client's) arm nudged is not seen. Sessions are kept per client connection (gRPC peer);
-LeRobot's own server keeps one.
+real (client's) arm nudged is not seen. Sessions are kept per client (its ``patchmon-client``
+gRPC metadata, else its connection), so both arms may share one server; LeRobot's own server
+keeps one session.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from patchmon.errors import ConfigError, PatchmonError
 from patchmon.policy import ChunkPolicy
 from policies.lerobot import services_pb2 as pb
 from policies.lerobot import services_pb2_grpc as pb_grpc
-from policies.lerobot.client import EVENTS_KEY, SIM_POLICY_TYPE
+from policies.lerobot.client import CLIENT_METADATA, EVENTS_KEY, SIM_POLICY_TYPE
 from policies.lerobot.wire import (
     MAX_MESSAGE_BYTES,
     RemotePolicyConfig,
@@ -121,6 +122,14 @@ class _Session:
         self.cell.disconnect()
 
 
+def _client(context: grpc.ServicerContext) -> str:
+    """The session key: the client's ``patchmon-client`` metadata, else its connection."""
+    for key, value in context.invocation_metadata() or ():
+        if key == CLIENT_METADATA and value:
+            return f"id:{value}"
+    return f"peer:{context.peer()}"
+
+
 def _arm_state(q: object) -> ArmState:
     v = np.asarray(q, dtype=np.float64).reshape(-1)
     if v.shape != (JOINT_DIM,) or not np.all(np.isfinite(v)):
@@ -157,7 +166,7 @@ class SimPolicyServicer(pb_grpc.AsyncInferenceServicer):
 
     def _session(self, context: grpc.ServicerContext) -> _Session:
         with self._lock:
-            s = self._sessions.get(context.peer())
+            s = self._sessions.get(_client(context))
         if s is None:
             context.abort(
                 grpc.StatusCode.FAILED_PRECONDITION,
@@ -168,7 +177,7 @@ class SimPolicyServicer(pb_grpc.AsyncInferenceServicer):
 
     # ------------------------------------------------------------------ the service
     def Ready(self, request, context):  # noqa: N802 (gRPC method name)
-        peer = context.peer()
+        peer = _client(context)
         log.info("client %s ready", peer)
         with self._lock:
             self._drop(peer)
@@ -178,7 +187,7 @@ class SimPolicyServicer(pb_grpc.AsyncInferenceServicer):
         return pb.Empty()
 
     def SendPolicyInstructions(self, request, context):  # noqa: N802
-        peer = context.peer()
+        peer = _client(context)
         try:
             cfg = loads(request.data, what="the policy instructions")
             if not isinstance(cfg, RemotePolicyConfig):

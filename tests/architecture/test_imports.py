@@ -4,7 +4,8 @@ Every ``import`` / ``from ... import`` in every module (at any depth: a function
 counts like a top-level one) is collected with :mod:`ast`; the rules are the table "Folders"
 of DESIGN.md. Also: no import cycle between our modules, no call-time import of our own
 modules in the layers below the backend (a cycle dodged at call time is still a cycle), and
-importing the monitor, the router and the backend does not load the simulator.
+importing the monitor, the router, the remote-policy client and the backend does not load the
+simulator.
 """
 
 from __future__ import annotations
@@ -17,13 +18,14 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-PACKAGES = ("patchmon", "drivers", "monitor", "router", "backend", "frontend")
+PACKAGES = ("patchmon", "drivers", "monitor", "router", "policies", "backend", "frontend")
 MAY_IMPORT: dict[str, set[str]] = {
     "patchmon": {"patchmon"},
     "drivers": {"patchmon", "drivers"},
     "monitor": {"patchmon", "monitor"},
     "router": {"patchmon", "router"},
-    "backend": {"patchmon", "drivers", "monitor", "router", "backend"},
+    "policies": {"patchmon", "drivers", "policies"},
+    "backend": {"patchmon", "drivers", "monitor", "router", "policies", "backend"},
     "frontend": {"patchmon", "backend", "frontend"},
 }
 ROUTER_CORE = {"patchmon", "patchmon.contracts", "patchmon.errors", "patchmon.skills"}
@@ -175,7 +177,7 @@ def _lazy_registry(mod: str, target: str) -> bool:
 def test_monitor_router_and_backend_do_not_load_the_simulator():
     code = (
         "import sys, patchmon, monitor, monitor.bench.offline, router, backend, drivers.base\n"
-        "import drivers.replay\n"
+        "import drivers.replay, policies, policies.lerobot, backend.cli_policy\n"
         "bad = [m for m in ('mujoco', 'drivers.sim') if m in sys.modules]\n"
         "assert not bad, bad\n"
     )
