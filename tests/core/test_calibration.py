@@ -7,6 +7,7 @@ and the sim board's default-off guarantee."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import cv2
 import numpy as np
@@ -35,6 +36,8 @@ from patchmon.calibration import (
     load_poses,
 )
 from patchmon.camera import PINHOLE, Camera, fisheye_for_fov, fisheye_remap_tables
+from patchmon.cell import rpy_deg_from_matrix
+from patchmon.errors import OutputExistsError, PatchmonError
 from patchmon.kinematics import PiperKinematics, make_transform
 
 CHESS = Board("chessboard", 9, 6, 0.035)
@@ -361,3 +364,115 @@ def test_sim_board_parent_errors(cell):
         build_mjcf(SceneSpec(cell, board=BoardBody.from_board(CHESS, "left/link3")))
     with pytest.raises(ValueError, match="names no arm"):
         build_mjcf(SceneSpec(cell, board=BoardBody.from_board(CHESS, "middle/tcp")))
+
+
+# --------------------------------------------------------------------------- the CLI
+
+
+def _write_images(folder, images) -> None:
+    folder.mkdir()
+    for name, img in images:
+        cv2.imwrite(str(folder / name), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+
+
+def test_cli_intrinsics_then_extrinsics_into_the_cell(cell, tmp_path, charuco_views, gripper_views):
+    """``patchmon calibrate intrinsics`` then ``extrinsics`` on PNG files, each updating the
+    cell TOML the monitor loads (a wrong starting base is corrected)."""
+    from typer.testing import CliRunner
+
+    from backend.cli_calibrate import calibrate_app
+    from patchmon.cell import DEFAULT_CELL, load_cell, pose_toml, update_cell_toml
+
+    runner = CliRunner()
+    _, views = charuco_views
+    _write_images(tmp_path / "intr", [(f"v{k:02d}.png", im) for k, im in enumerate(views)])
+    rig = tmp_path / "rig.toml"
+    wrong = cell.arms["left"].base @ make_transform([0.03, -0.02, 0.01])
+    update_cell_toml(DEFAULT_CELL, rig, arms={"left": pose_toml(wrong, "base_")})
+    args = ["intrinsics", "--images", str(tmp_path / "intr"), "--board", "charuco"]
+    args += ["--cols", "7", "--rows", "5", "--square-mm", "45", "--marker-mm", "33"]
+    args += [
+        "--cell",
+        str(rig),
+        "--out",
+        str(tmp_path / "a.toml"),
+        "--report",
+        str(tmp_path / "r.json"),
+    ]
+    r = runner.invoke(calibrate_app, args)
+    assert r.exit_code == 0, r.output
+    assert "skipped: board not found" in r.output and "rms" in r.output
+    got = load_cell(tmp_path / "a.toml").top.intrinsics
+    assert rel_err(got.fx, cell.top.intrinsics.fx) < 0.01
+    assert json.loads((tmp_path / "r.json").read_text())["skipped"] == {
+        "v12.png": "board not found"
+    }
+    # the same output again: refused without --force, before any work
+    r = runner.invoke(calibrate_app, args)
+    assert isinstance(r.exception, OutputExistsError) and "--force" in str(r.exception)
+
+    arm, mount, images, qs = gripper_views
+    _write_images(tmp_path / "ext", images)
+    poses = tmp_path / "poses.json"
+    poses.write_text(json.dumps({n: q.tolist() for n, q in qs.items()}))
+    xyz = ",".join(f"{v:.9f}" for v in mount[:3, 3])
+    rpy = ",".join(f"{v:.9f}" for v in rpy_deg_from_matrix(mount[:3, :3]))
+    args = ["extrinsics", "--images", str(tmp_path / "ext"), "--poses", str(poses)]
+    args += ["--arm", arm, "--board", "charuco", "--cols", "5", "--rows", "4"]
+    args += ["--square-mm", "35", "--marker-mm", "26", "--mount-xyz", xyz, "--mount-rpy-deg", rpy]
+    args += ["--cell", str(rig), "--in-place"]
+    r = runner.invoke(calibrate_app, args)
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "rig.toml.bak").exists() and "rig.toml.bak" in r.output
+    mm, deg = pose_error(cell.arms[arm].base, load_cell(rig).arms[arm].base)
+    assert mm < 5.0 and deg < 0.5
+
+
+def test_cli_errors_are_clear(tmp_path):
+    from typer.testing import CliRunner
+
+    from backend.cli_calibrate import calibrate_app
+    from patchmon.cell import DEFAULT_CELL
+
+    runner = CliRunner()
+    (tmp_path / "empty").mkdir()
+    base = ["intrinsics", "--images", str(tmp_path / "empty"), "--cell", str(DEFAULT_CELL)]
+    cases = [
+        (base, "give --out"),
+        (base + ["--out", str(tmp_path / "o.toml")], "holds no images"),
+        (base + ["--out", str(tmp_path / "o.toml"), "--board", "charuco"], "--marker-mm"),
+        (base + ["--out", str(tmp_path / "o.toml"), "--model", "kb8"], "--model must be"),
+        (base + ["--out", str(tmp_path / "o.toml"), "--camera", "side"], "no camera 'side'"),
+        (
+            [
+                "extrinsics",
+                "--images",
+                str(tmp_path),
+                "--poses",
+                str(tmp_path / "p.json"),
+                "--arm",
+                "left",
+                "--marker-mm",
+                "26",
+                "--cell",
+                str(DEFAULT_CELL),
+                "--out",
+                str(tmp_path / "o.toml"),
+                "--mount-xyz",
+                "1,2",
+            ],
+            "takes 3 comma-separated",
+        ),
+    ]
+    for args, match in cases:
+        r = runner.invoke(calibrate_app, args)
+        assert r.exception is not None and match in str(r.exception), (args, r.output)
+        assert isinstance(r.exception, PatchmonError)
+    assert not (tmp_path / "o.toml").exists()
+    r = runner.invoke(
+        calibrate_app, ["board", "--out", str(tmp_path / "b.png"), "--marker-mm", "22"]
+    )
+    assert r.exit_code == 0, r.output
+    img = cv2.imread(str(tmp_path / "b.png"), cv2.IMREAD_GRAYSCALE)
+    det = Board("charuco", 7, 5, 0.03, 0.022).detect(img)  # the defaults: 7x5, 30 mm squares
+    assert det is not None and len(det.ids) == 24
