@@ -199,7 +199,7 @@ def intrinsics_cmd(
     force: ForceOpt = False,
     report: ReportOpt = None,
 ) -> None:
-    """Fit a camera's intrinsics to board images and write them into [cameras.CAMERA]."""
+    """Fit a camera's intrinsics to board images; write them into the cell's cameras.CAMERA."""
     if model not in MODELS:
         raise CalibrationError(f"--model must be one of {MODELS}, got {model!r}")
     b = _board(board, cols, rows, square_mm, marker_mm, dictionary)
@@ -282,7 +282,7 @@ def extrinsics_cmd(
     report: ReportOpt = None,
 ) -> None:
     """Fit an arm's base pose (world frame of the cell's CAMERA pose) from images of a board on
-    its gripper and the joint positions recorded with them; write [arms.ARM] base_xyz/rpy."""
+    its gripper and the joints recorded with them; write arms.ARM base_xyz / base_rpy_deg."""
     b = _board(board, cols, rows, square_mm, marker_mm, dictionary)
     dst = _out(cell, out, in_place, force, report)
     cfg = load_cell(cell)
