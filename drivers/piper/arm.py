@@ -569,11 +569,14 @@ class PiperArm:
         recv_bus, send_bus = can_obj.recv_bus, can_obj.send_bus
         drain = self.config.interface == "virtual" and send_bus is not recv_bus
         while not self._stop.is_set():
-            try:
-                msg = recv_bus.recv(timeout=0.02)
-                if drain:  # a virtual send bus queues every frame and nobody reads it
+            if drain:  # a virtual send bus queues every frame and nobody reads it
+                try:
                     while send_bus.recv(timeout=0) is not None:
                         pass
+                except Exception:  # closed: sends fail and are counted where they happen
+                    drain = False
+            try:
+                msg = recv_bus.recv(timeout=0.02)
             except Exception as exc:
                 if self._stop.is_set():
                     return

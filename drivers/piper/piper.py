@@ -21,8 +21,15 @@ import time
 
 from drivers.base import Cell, Observation, register_driver
 from drivers.cameras import CameraRig
-from drivers.piper.arm import ArmCounters, ArmFaultError, JointLimits, PiperArm
-from drivers.piper.config_piper import PiperConfig
+from drivers.piper.arm import (
+    ArmCounters,
+    ArmFaultError,
+    CanInterfaceError,
+    JointLimits,
+    PiperArm,
+    check_can_interface,
+)
+from drivers.piper.config_piper import INTERFACES_CHECKED, PiperConfig
 from patchmon.cell import CellConfig, load_cell
 from patchmon.contracts import ARMS, FloatArray
 from patchmon.errors import DriverError
@@ -61,6 +68,15 @@ class PiperCell(Cell):
 
     # ------------------------------------------------------------------ device
     def _connect(self) -> None:
+        if self.config.interface in INTERFACES_CHECKED:  # every arm's interface, before any bus
+            problems = []
+            for arm, io in self.arms_io.items():
+                try:
+                    check_can_interface(io.channel, self.config.bitrate)
+                except CanInterfaceError as exc:
+                    problems.append(f"arm '{arm}': {exc}")
+            if problems:
+                raise CanInterfaceError("piper: " + "\n".join(problems))
         done: list[PiperArm] = []
         for arm in ARMS:
             io = self.arms_io[arm]

@@ -1,0 +1,195 @@
+"""PiperCell (driver ``piper``): both arms through ``make_driver``, and the real executor
+(``backend.executor``) running it against two emulated Pipers on python-can's virtual bus.
+
+Only the arms are emulated (``piper_emulator.PiperEmulator``; a physical Piper cannot run
+here); the driver, ``piper_sdk``, python-can, the executor and the router are the real ones.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import itertools
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backend.executor import Executor
+from drivers import make_driver
+from drivers.piper import ArmFaultError, CanInterfaceError, PiperCell
+from monitor.base import NullMonitor
+from patchmon.contracts import ARMS
+from patchmon.errors import DriverError
+from patchmon.policy import HoldPolicy
+
+
+def _load_emulator():
+    if "piper_emulator" in sys.modules:
+        return sys.modules["piper_emulator"]
+    path = Path(__file__).with_name("piper_emulator.py")
+    spec = importlib.util.spec_from_file_location("piper_emulator", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["piper_emulator"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+PiperEmulator = _load_emulator().PiperEmulator
+_ids = itertools.count()
+FAST = {"interface": "virtual", "connect_timeout_s": 1.0, "watchdog_s": 0.3}
+
+
+@pytest.fixture
+def channels(request) -> dict[str, str]:
+    n = next(_ids)
+    return {a: f"piper-cell-{n}-{a}-{request.node.name}" for a in ARMS}
+
+
+@pytest.fixture
+def emulators(channels):
+    emus = {
+        "left": PiperEmulator(channels["left"], q0=np.array([0.1, 0.5, -0.9, 0.0, 1.2, 0.0])),
+        "right": PiperEmulator(channels["right"], q0=np.array([-0.1, 0.6, -1.0, 0.0, 1.1, 0.2])),
+    }
+    for e in emus.values():
+        e.start()
+    yield emus
+    for e in emus.values():
+        e.stop()
+
+
+def wait_for(cond, timeout=1.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.005)
+    return cond()
+
+
+def test_make_driver_reads_and_sends_both_arms(channels, emulators, caplog):
+    cell = make_driver("piper", channels=channels, **FAST)
+    assert isinstance(cell, PiperCell)
+    assert cell.cell.arms["left"].can_channel == "can_left"  # the TOML's; overridden here
+    with caplog.at_level(logging.WARNING, logger="drivers.piper.piper"), cell:
+        time.sleep(0.02)
+        obs = cell.read()
+        assert obs.top is None and obs.wrist == {"left": None, "right": None}
+        for arm in ARMS:
+            assert np.allclose(obs.arms[arm].q[:6], emulators[arm].q, atol=1e-4)
+        cell.send({a: obs.arms[a].q for a in ARMS})
+        obs2 = cell.read()
+        assert obs2.seq == obs.seq + 1 and obs2.t >= obs.t
+        assert cell.fault_reason() is None
+        assert all(c.feedback > 0 and c.malformed == 0 for c in cell.counters().values())
+    assert sum("no camera configured" in r.message for r in caplog.records) == 1  # once
+
+
+def test_one_arm_failing_to_connect_names_it_and_leaves_the_other_safe(channels):
+    with PiperEmulator(channels["left"]) as left:  # no right arm on the bus
+        cell = make_driver("piper", channels=channels, **{**FAST, "connect_timeout_s": 0.3})
+        with pytest.raises(DriverError) as err:
+            cell.connect()
+        msg = str(err.value)
+        assert "'right'" in msg and channels["right"] in msg and "no feedback" in msg
+        assert "left were left holding" in msg
+        assert not cell.is_connected
+        time.sleep(0.02)
+        assert left.enabled and "disable" not in left.kinds()  # left: enabled, holding
+        assert left.kinds()[-1] == "gripper"
+
+
+def test_missing_interface_on_a_rig_is_a_clear_error():
+    cell = make_driver(
+        "piper", interface="socketcan", channels={"left": "can_pm_gone_l", "right": "can_pm_gone_r"}
+    )
+    with pytest.raises(CanInterfaceError) as err:
+        cell.connect()
+    msg = str(err.value)
+    assert "sudo ip link set can_pm_gone_l up type can" in msg
+    assert "sudo ip link set can_pm_gone_r up type can" in msg  # both named at once
+    assert not cell.is_connected
+
+
+def test_a_faulted_arm_makes_read_raise_and_send_still_holds_the_other(channels, emulators):
+    with make_driver("piper", channels=channels, **FAST) as cell:
+        obs = cell.read()
+        emulators["left"].go_silent()
+        time.sleep(0.45)
+        with pytest.raises(ArmFaultError) as err:
+            cell.read()
+        assert err.value.arm == "left" and channels["left"] in str(err.value)
+        assert "left" in cell.fault_reason() and cell.faults()["right"] is None
+        right = emulators["right"]
+        right.clear()
+        n_left = len(emulators["left"].commands("joint"))
+        cell.send({a: obs.arms[a].q for a in ARMS})  # what the executor does on a fault
+        assert wait_for(lambda: len(right.commands("joint")) >= 3)
+        assert len(emulators["left"].commands("joint")) == n_left
+        emulators["left"].go_silent(False)
+        time.sleep(0.05)
+        with pytest.raises(ArmFaultError):
+            cell.read()  # still latched
+        cell.reconnect()
+        assert cell.fault_reason() is None
+        cell.read()
+
+
+class _Clear(NullMonitor):
+    """The no-monitor baseline, minus its camera check: this cell has no cameras, and the test
+    is about the driver's fault path, not the monitor's."""
+
+    def _step_frame(self, frame):
+        return {
+            a: self._clear(a, frame.policy[a].policy_id, frame.arms[a].q, frame.arms[a].tau)
+            for a in ARMS
+        }
+
+
+def test_the_executor_holds_both_arms_when_an_arm_goes_silent(channels, emulators):
+    with make_driver("piper", channels=channels, **FAST) as cell:
+        obs = cell.read()
+        goal = {
+            "left": np.array([0.3, 0.6, -0.8, 0.1, 1.0, 0.1, 0.05]),
+            "right": np.array([-0.3, 0.7, -0.9, 0.0, 1.0, 0.3, 0.02]),
+        }
+        pols = {a: HoldPolicy(a, goal[a]) for a in ARMS}
+        ex = Executor(cell, pols, _Clear(cell.cell))
+        res = []
+        for _ in range(8):
+            res += ex.run(1)
+            time.sleep(0.01)
+        assert all(r.decisions[a].mode == "run" for r in res for a in ARMS)
+        assert not ex.faults
+        # the arms moved toward the policy's target, step-limited
+        for a in ARMS:
+            moved = res[-1].frame.arms[a].q - obs.arms[a].q
+            assert np.linalg.norm(moved[:6]) > 0.01
+
+        emulators["left"].go_silent()
+        time.sleep(0.45)
+        right = emulators["right"]
+        right.clear()
+        held = ex.run(4)
+        for r in held:
+            for a in ARMS:
+                assert r.decisions[a].mode == "hold"
+                assert "no joint/gripper feedback" in r.decisions[a].reason
+        assert any(f.kind == "driver" and "'left'" in f.message for f in ex.faults)
+        # the healthy arm keeps receiving its hold target
+        assert wait_for(lambda: len(right.commands("joint")) >= 12)
+        targets = [c.values["q"] for c in right.commands("joint") if c.values["index"] == 0]
+        assert np.allclose(targets, targets[0])
+
+
+def test_executor_with_the_none_monitor_fails_safe_without_cameras(channels, emulators):
+    with make_driver("piper", channels=channels, **FAST) as cell:
+        obs = cell.read()
+        pols = {a: HoldPolicy(a, obs.arms[a].q) for a in ARMS}
+        ex = Executor(cell, pols, NullMonitor(cell.cell))
+        res = ex.run(3)
+        assert all(r.decisions[a].mode == "hold" for r in res for a in ARMS)
+        assert "camera" in res[-1].decisions["left"].reason
