@@ -14,13 +14,15 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from backend.executor import Executor
 from drivers import make_driver
-from drivers.piper import ArmFaultError, CanInterfaceError, PiperCell
+from drivers.piper import ArmFaultError, CanInterfaceError, PiperCell, PiperConfig
 from monitor.base import NullMonitor
+from patchmon.cell import DEFAULT_CELL
 from patchmon.contracts import ARMS
 from patchmon.errors import DriverError
 from patchmon.policy import HoldPolicy
@@ -193,3 +195,40 @@ def test_executor_with_the_none_monitor_fails_safe_without_cameras(channels, emu
         res = ex.run(3)
         assert all(r.decisions[a].mode == "hold" for r in res for a in ARMS)
         assert "camera" in res[-1].decisions["left"].reason
+
+
+def _video(path: Path, size: tuple[int, int], n: int = 30) -> None:
+    w, h = size
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 30.0, (w, h))
+    assert out.isOpened(), "OpenCV cannot write FFV1 here"
+    for k in range(n):
+        out.write(np.full((h, w, 3), 40 + 4 * k, np.uint8))
+    out.release()
+
+
+def test_a_rig_cell_toml_with_cameras_and_a_piper_table(tmp_path, channels, emulators):
+    """The whole rig from one cell TOML: [piper] settings, the arms' channels, and the cameras
+    (real OpenCV capture of real video files through drivers.cameras.CameraRig)."""
+    text = DEFAULT_CELL.read_text()
+    sizes = {"top": (64, 48), "wrist_left": (32, 24), "wrist_right": (32, 24)}
+    for name, size in sizes.items():
+        _video(tmp_path / f"{name}.avi", size)
+        text = text.replace(f"[cameras.{name}]\n", f'[cameras.{name}]\nsource = "{name}.avi"\n')
+    for arm in ARMS:
+        text = text.replace(f'can_channel = "can_{arm}"', f'can_channel = "{channels[arm]}"')
+    text += '\n[capture]\nloop_video = true\n\n[piper]\ninterface = "virtual"\nwatchdog_s = 0.3\n'
+    path = tmp_path / "rig.toml"
+    path.write_text(text)
+    cfg = PiperConfig.from_cell_toml(path, connect_timeout_s=1.0)
+    assert cfg.cameras is not None and cfg.interface == "virtual" and cfg.channels is None
+    with make_driver(cfg) as cell:
+        assert cell.channels == channels
+        obs = None
+        for _ in range(60):  # the grabbers deliver their first images shortly after connect
+            obs = cell.read()
+            if obs.top is not None and all(obs.wrist[a] is not None for a in ARMS):
+                break
+            time.sleep(0.02)
+        assert obs.top.shape == (480, 640, 3) and obs.top.dtype == np.uint8
+        assert all(obs.wrist[a].shape == (240, 320, 3) for a in ARMS)
+        assert np.allclose(obs.arms["left"].q[:6], emulators["left"].q, atol=1e-4)
