@@ -536,7 +536,12 @@ class PiperArm:
                     "arm's emergency-stop button released and its power supply on?"
                 )
             sdk.EnableArm(7)
-            sdk.GripperCtrl(abs(opening_to_raw(q0[ARM_JOINTS])), 0, 0x01, 0x00)
+            sdk.GripperCtrl(
+                abs(opening_to_raw(q0[ARM_JOINTS])),
+                force_to_gripper_raw(cfg.gripper_effort_nm),
+                0x01,
+                0x00,
+            )
             time.sleep(0.02)
         self._send_target(q0)
 
