@@ -8,6 +8,8 @@
     patchmon recording info FILE.mcap     what a recording holds (and whether it is intact)
     patchmon train / replay               fit PATCH on a dataset / run it over a recording
     patchmon bench sim|speed|offline      benchmarks
+    patchmon policy serve                 the simulated cell's policies over LeRobot's gRPC protocol
+    patchmon calibrate intrinsics|extrinsics  camera model / arm base poses into the cell TOML
 
 Errors are reported as one clear line on stderr (``error: ...``, exit code 2), never a bare
 traceback: every :class:`patchmon.errors.PatchmonError`, a usage error, and the stdlib errors
@@ -43,7 +45,7 @@ from rich.table import Table  # noqa: E402
 # typer (>= 0.2x) vendors click: its usage errors are these classes, not the `click` package's
 from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError  # noqa: E402
 
-from backend import cli_admin  # noqa: E402
+from backend import cli_admin, cli_calibrate, cli_policy  # noqa: E402
 from patchmon.errors import CheckpointError, ConfigError, PatchmonError  # noqa: E402
 from patchmon.outputs import atomic_output, check_output, check_resumable_dir  # noqa: E402
 from patchmon.settings import DEFAULTS, Settings, get_settings  # noqa: E402
@@ -78,6 +80,8 @@ app.add_typer(rec_app, name="recording")
 app.add_typer(bench_app, name="bench")
 app.add_typer(cli_admin.db_app, name="db")
 app.add_typer(cli_admin.users_app, name="users")
+app.add_typer(cli_policy.policy_app, name="policy")
+app.add_typer(cli_calibrate.calibrate_app, name="calibrate")
 
 CliError = ConfigError
 """Kept for callers of the old name: a bad option is a :class:`~patchmon.errors.ConfigError`."""

@@ -268,6 +268,7 @@ class Executor:
         except Exception as exc:  # the driver could not read: hold everything we can
             return self._driver_fault(exc)
         self._last_obs = obs
+        self._feed_policies(obs)
         self._report_to_router(obs.t)
 
         # 1. contexts (the active chunk of every arm at this tick)
@@ -503,6 +504,14 @@ class Executor:
                 return hold
         row = np.asarray(ctx.chunk[ctx.chunk_step], np.float64)
         return row if np.all(np.isfinite(row)) else hold
+
+    def _feed_policies(self, obs) -> None:
+        """Hand each policy that sees the cameras (``observe``: a remote or learned policy)
+        this tick's images of its arm before it is stepped; a scripted policy has no ``observe``."""
+        for arm in ARMS:
+            observe = getattr(self.policies[arm], "observe", None)
+            if observe is not None:
+                observe({"top": obs.top, "wrist": obs.wrist.get(arm)})
 
     def _driver_fault(self, exc: Exception) -> TickResult:
         msg = f"the driver could not read the cell: {exc}; holding both arms"
