@@ -891,6 +891,14 @@ def bench_closed_loop(
     belief_fill: Annotated[
         str, typer.Option(help="PATCH's eq. 6 fill: memory | prediction (the paper's).")
     ] = "memory",
+    seed: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="Episode split: 0 = the study split (seeds 500000+, the committed Table 2); "
+            "1, 2, ... are development splits (seeds 500000 + 1000*N) to tune on.",
+        ),
+    ] = 0,
     force: ForceOpt = False,
 ) -> None:
     """The closed-loop study (Table 2): matched disturbed episodes through the same router,
@@ -923,6 +931,7 @@ def bench_closed_loop(
         checkpoint=ckpt or DEFAULT_CHECKPOINT,
         record=record,
         belief_fill=belief_fill,
+        seed=seed,
     )
     with _progress() as prog:
         res = run_closed_loop(out, cfg, progress=_stage_ticker(prog))

@@ -100,3 +100,34 @@ def test_distractor_false_holds_and_the_summary():
     assert r["ms"] == pytest.approx(12.5) and r["hz"] == pytest.approx(80.0)
     assert r["t_obstruction_to_hold_s"] == pytest.approx(2 * DT)
     assert math.isfinite(r["t_clear_to_resume_s"])
+
+
+def test_development_splits_are_disjoint_from_the_study_split():
+    study = {e.seed for e in plan_episodes(20)}
+    dev1 = plan_episodes(20, seed=1)
+    assert min(e.seed for e in dev1) == 501_000
+    assert not study & {e.seed for e in dev1}
+    assert not {e.seed for e in dev1} & {e.seed for e in plan_episodes(20, seed=2)}
+    # the same scenario cycle on every split
+    assert [e.scenario for e in dev1] == [e.scenario for e in plan_episodes(20)]
+
+
+def test_cli_seed_selects_the_split(monkeypatch, tmp_path, capsys):
+    import backend.closed_loop as cl
+    from backend.cli import main
+
+    seen = {}
+
+    def fake_run(out, cfg, progress=None):
+        seen["seed"] = cfg.seed
+        return {"table": [], "results": [], "wall_s": 0.0}
+
+    monkeypatch.setattr(cl, "run_closed_loop", fake_run)
+    monkeypatch.setattr(cl, "format_table", lambda rows: "")
+    for args, want in (([], 0), (["--seed", "1"], 1)):
+        out = tmp_path / f"o{want}"
+        try:
+            main(["bench", "closed-loop", "--out", str(out), "--monitors", "patch", *args])
+        except SystemExit as exc:
+            assert not exc.code, capsys.readouterr()
+        assert seen.pop("seed") == want
