@@ -952,14 +952,23 @@ def serve_cmd(
     ] = None,
     port: Annotated[int | None, typer.Option(min=1, max=65535, help="HTTP port.")] = None,
     driver: Annotated[
-        str, typer.Option(help="sim (the simulated cell) or replay (recordings played back).")
+        str,
+        typer.Option(
+            help="sim (the simulated cell), replay (recordings played back) or piper (a real "
+            "rig of two Pipers over CAN: --cell; docs/hardware.md)."
+        ),
     ] = "sim",
     recording: Annotated[
         Path | None,
         typer.Option(help="--driver replay: an .mcap recording or a folder of them."),
     ] = None,
     cell: Annotated[
-        Path | None, typer.Option("--cell", help="A real rig's CELL.toml (issue #12).")
+        Path | None,
+        typer.Option(
+            "--cell",
+            help="--driver piper: the rig's CELL.toml (arms, CAN channels, cameras, [piper], "
+            "[policy.<arm>]; default: the shipped cell file).",
+        ),
     ] = None,
     monitor: Annotated[str, typer.Option(help="patch, none, or a fitted baseline.")] = "patch",
     ckpt: Annotated[
@@ -967,7 +976,7 @@ def serve_cmd(
     ] = None,
     threads: ThreadsOpt = SETTINGS.threads,
     autostart: Annotated[
-        bool, typer.Option(help="Start the simulated cell's episode loop at once.")
+        bool, typer.Option(help="Start the live cell's loop at once (sim, replay or rig).")
     ] = True,
 ) -> None:
     """The operator dashboard: the REST app, the live cell (executor, monitor, router) and the

@@ -215,6 +215,8 @@ class Executor:
         self._lock = threading.Lock()
         self._worker: _MonitorWorker | None = None
         self._last_obs: Observation | None = None
+        self._driver_fault_kind: str | None = None
+        self._last_seq: int | None = None
         self.monitor.reset()
 
     # ------------------------------------------------------------------ operator actions
@@ -267,7 +269,13 @@ class Executor:
             obs = self.cell.read()
         except Exception as exc:  # the driver could not read: hold everything we can
             return self._driver_fault(exc)
+        if self._last_seq is not None and obs.seq <= self._last_seq:
+            # ticks the driver could not read took seq numbers of their own (their holds are
+            # recorded): keep every tick's seq unique and increasing
+            obs = replace(obs, seq=self._last_seq + 1)
+        self._last_seq = obs.seq
         self._last_obs = obs
+        self._driver_fault_kind = None
         self._feed_policies(obs)
         self._report_to_router(obs.t)
 
@@ -515,10 +523,16 @@ class Executor:
 
     def _driver_fault(self, exc: Exception) -> TickResult:
         msg = f"the driver could not read the cell: {exc}; holding both arms"
-        log.error(msg)
+        kind = type(exc).__name__
+        if self._driver_fault_kind != kind:  # once per streak, not at the control rate
+            log.error(msg)
+            self._driver_fault_kind = kind
+        else:
+            log.debug(msg)
         last = self._last_obs
         t = last.t + 1.0 / self.cell.cell.rate_hz if last is not None else 0.0
-        seq = last.seq + 1 if last is not None else 0
+        seq = self._last_seq + 1 if self._last_seq is not None else 0
+        self._last_seq = seq
         fault = Fault(t, seq, None, "driver", msg)
         self.faults.append(fault)
         sigs = failsafe_frame(None, msg, monitor=self.monitor.name)
@@ -532,17 +546,30 @@ class Executor:
             self.cell.send(dict(self._last_action))
         except Exception as exc2:
             raise ExecutorError(f"{msg}; and the hold could not be sent: {exc2}") from exc2
+        self.signals = dict(sigs)
         frame = Frame(seq, t, None, {}, {}, {})
-        return TickResult(
+        res = TickResult(
             frame, dict(self._last_action), dict(self.decisions), sigs, self.router.events, [fault]
         )
+        self._record_decisions(res)
+        self.n_ticks += 1
+        if self.on_tick is not None:
+            self.on_tick(res)
+        return res
 
     def _record(self, res: TickResult) -> None:
+        if self.recorder is None:
+            return
+        self.recorder.write(res.frame, res.truth)
+        self._record_decisions(res)
+
+    def _record_decisions(self, res: TickResult) -> None:
+        """The tick's monitor signals and router decisions (a driver-fault tick has no frame
+        to record, but its hold and its reason are)."""
         rec = self.recorder
         if rec is None:
             return
         f = res.frame
-        rec.write(f, res.truth)
         if res.signals is not None:
             for arm, s in res.signals.items():
                 rec.write_json(

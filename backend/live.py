@@ -40,6 +40,7 @@ from patchmon.skills import SkillLibrary
 log = logging.getLogger(__name__)
 
 LIVE_SCENARIOS = ("C1", "C2", "C3", "C4", "rack")
+LIVE_DRIVERS = ("sim", "replay", "piper")
 
 
 @dataclass(frozen=True)
@@ -72,8 +73,13 @@ class LiveConfig:
     monitor: str = "patch"
     checkpoint: Path | None = None
     driver: str = "sim"
-    """``sim`` (the simulated cell, steered by the router) or ``replay`` (recordings played back
-    through the live monitor, router and view; a recording cannot be steered)."""
+    """``sim`` (the simulated cell, steered by the router), ``replay`` (recordings played back
+    through the live monitor, router and view; a recording cannot be steered) or ``piper`` (a
+    real rig: two Pipers over CAN, its cameras and remote policies, all from ``cell``)."""
+    cell: Path | None = None
+    """``piper``: the rig's cell TOML (arms and CAN channels, cameras and their sources, the
+    ``[piper]`` driver settings, one ``[policy.<arm>]`` table per arm with a policy server;
+    docs/hardware.md). Default: the shipped cell file."""
     recordings: tuple[Path, ...] = ()
     """``replay``: the recordings, played in turn."""
     belief_fill: str | None = "memory"
@@ -106,8 +112,18 @@ class LiveConfig:
     """Stop after this many episodes (None: until stopped)."""
 
     def __post_init__(self) -> None:
-        if self.driver not in ("sim", "replay"):
-            raise ConfigError(f"driver must be sim or replay, got {self.driver!r}")
+        if self.driver not in LIVE_DRIVERS:
+            raise ConfigError(
+                f"driver must be one of {', '.join(LIVE_DRIVERS)}, got {self.driver!r}"
+            )
+        if self.cell is not None and self.driver != "piper":
+            raise ConfigError("a cell file is for the piper driver (a real rig)")
+        if self.driver == "piper":
+            from patchmon.cell import DEFAULT_CELL
+
+            self.cell = Path(self.cell or DEFAULT_CELL)
+            if not self.cell.is_file():
+                raise ConfigError(f"the rig's cell file {self.cell} does not exist")
         if self.driver == "replay":
             if not self.recordings:
                 raise ConfigError("the replay driver needs recordings (--recording FILE|FOLDER)")
@@ -174,6 +190,7 @@ class LiveService:
         self._monitor_rate = _Rate()
         self._monitor_hz = 0.0
         self._monitor = None
+        self._ongoing_faults: set[tuple[str | None, str]] = set()
 
     # ------------------------------------------------------------------ control
     @property
@@ -347,7 +364,20 @@ class LiveService:
             "monitor_hz": round(self._monitor_hz, 2),
             "error": self._error,
             "ticks": ex.n_ticks if ex is not None else 0,
+            "driver": self.config.driver,
+            "arm_faults": self._arm_faults(),
         }
+
+    def _arm_faults(self) -> dict[str, str | None]:
+        """A rig's latched arm faults (watchdog, e-stop, bus errors), reconnect clears them."""
+        cell = self._cell
+        if cell is None or not hasattr(cell, "faults"):
+            return {}
+        try:
+            return dict(cell.faults())
+        except Exception:  # status must answer even when the driver is in trouble
+            log.debug("could not read the rig's faults", exc_info=True)
+            return {}
 
     # ------------------------------------------------------------------ the loop
     def _build_monitor(self, cell, policies):
@@ -405,6 +435,8 @@ class LiveService:
 
     def _open_cell(self) -> dict[str, Any]:
         """The next episode's connected cell and what the executor needs around it."""
+        if self.config.driver == "piper":
+            return self._open_rig()
         if self.config.driver == "replay":
             from drivers.replay import RecordedPolicy, ReplayCell, ReplayConfig
 
@@ -456,6 +488,82 @@ class LiveService:
             "name": f"s{cfg.seed}-{cfg.scenario}",
         }
 
+    def _open_rig(self) -> dict[str, Any]:
+        """A real rig (``driver="piper"``): the Pipers and cameras of the cell file, each arm's
+        remote policy (``[policy.<arm>]``; an arm without one is held where it stands). One
+        session runs until the operator stops it; nothing is simulated (no truth, no scripted
+        skills: the router's only recovery is an approved human)."""
+        from drivers.piper import PiperCell, PiperConfig
+        from patchmon.policy import HoldPolicy
+        from policies.lerobot import RemotePolicy
+        from policies.lerobot.config import remote_policies_from_cell_toml
+
+        path = Path(self.config.cell)
+        specs = remote_policies_from_cell_toml(path)
+        cell = PiperCell(PiperConfig.from_cell_toml(path))
+        cell.connect()
+        policies: dict[str, Any] = {}
+        try:
+            obs = cell.read()
+            for arm in ARMS:
+                st = obs.arms[arm]
+                if not st.finite():
+                    raise ConfigError(
+                        f"the {arm} arm reports a non-finite joint state at start "
+                        f"({st.q.tolist()}); check its feedback before serving"
+                    )
+                spec = specs.get(arm)
+                if spec is None:
+                    log.warning("%s arm: no [policy.%s] in %s; held still", arm, arm, path)
+                    pol: Any = HoldPolicy(arm, st.q, policy_id="hold")
+                else:
+                    pol = RemotePolicy(arm, spec.server, spec.options)
+                pol.reset(st)
+                policies[arm] = pol
+        except BaseException:
+            _close_policies(policies)
+            cell.disconnect()
+            raise
+        return {
+            "cell": cell,
+            "policies": policies,
+            "episode": {
+                "rig": str(path),
+                "scenario": None,
+                "channels": dict(cell.channels),
+                "policies": {a: getattr(p, "address", None) for a, p in policies.items()},
+            },
+            "meta": {"source": "piper", "cell_file": str(path)},
+            "truth": None,
+            "holding": None,
+            "before_frame": None,
+            "library": SkillLibrary(),
+            "n_ticks": 10**12,
+            "ends_when_done": False,
+            "name": f"rig-{cell.cell.name}",
+        }
+
+    def reconnect(
+        self, arm: str | None = None, *, user: Mapping[str, Any] | None = None
+    ) -> dict[str, Any]:
+        """Reconnect a faulted rig arm (``None``: every faulted arm). An explicit operator action:
+        the driver never reconnects by itself after its watchdog fired."""
+        if arm is not None and arm not in ARMS:
+            raise ConfigError(f"arm must be one of {ARMS}, got {arm!r}")
+        cell = self._cell
+        if self.config.driver != "piper":
+            raise ConfigError("only a rig's arms (--driver piper) can be reconnected")
+        if cell is None or not self.running or not hasattr(cell, "reconnect"):
+            raise ValueError("no rig session is running; start the live cell first")
+        before = cell.faults()
+        cell.reconnect(arm)
+        after = cell.faults()
+        detail = {"arm": arm, "faults_before": before, "faults_after": after}
+        if self.store is not None:
+            self.store.audit(user_id=_uid(user), action="reconnect", target="live", detail=detail)
+        self._event(arm, "reconnect", {**detail, "by": _uname(user)})
+        return self.status()
+
     def _run_episode(self) -> None:
         from patchmon.recording import RecordingWriter
         from router import Router, RouterConfig
@@ -489,7 +597,8 @@ class LiveService:
             if rec_path is not None:
                 meta = {**opened["meta"], "monitor": monitor.name, "session_id": sid}
                 writer = RecordingWriter(rec_path, cc, meta)
-            lock = self.config.realtime and self.config.lockstep
+            # a real rig cannot wait for the monitor: the executor's threaded real-time mode
+            lock = self.config.realtime and self.config.lockstep and self.config.driver != "piper"
             ex_cfg = ExecutorConfig(
                 realtime=self.config.realtime and not lock,
                 paced=lock,
@@ -533,7 +642,8 @@ class LiveService:
                     why[0] = "injected"
                     return True
                 calm = all(d.mode == "run" for d in res.decisions.values())
-                if calm and all(p.done for p in policies.values()):
+                ends = opened.get("ends_when_done", True)
+                if ends and calm and all(p.done for p in policies.values()):
                     done_for[0] += 1
                     if done_for[0] >= 15:
                         why[0] = "completed"
@@ -571,6 +681,7 @@ class LiveService:
                 ex.close()
             if writer is not None:
                 writer.close()
+            _close_policies(policies)
             cell.disconnect()
             if self.store is not None and sid is not None:
                 self.store.end_session(sid, status=status, outcome=outcome)
@@ -603,12 +714,16 @@ class LiveService:
                 objects = tuple(cell.scene_objects())
             except Exception:  # the view is best-effort; the loop is not
                 objects = ()
+        frame = res.frame
+        prev = self._snapshot
+        if not frame.arms and prev is not None:  # the driver could not read: show the last view
+            frame = prev.frame
         snap = LiveSnapshot(
             seq=res.frame.seq,
             t=res.frame.t,
             wall=now,
             session_id=self._session_id,
-            frame=res.frame,
+            frame=frame,
             signals=sigs,
             decisions=dict(res.decisions),
             objects=objects,
@@ -653,7 +768,12 @@ class LiveService:
                     },
                 }
             )
-        for f in res.faults:
+        ongoing = set()
+        for f in res.faults:  # a fault that lasts (a silent arm) is stored once, when it starts
+            key = (f.arm, f.kind)
+            ongoing.add(key)
+            if key in self._ongoing_faults:
+                continue
             evs.append(
                 {
                     "t": float(f.t),
@@ -662,6 +782,7 @@ class LiveService:
                     "data": {"kind": f.kind, "message": f.message},
                 }
             )
+        self._ongoing_faults = ongoing
         for arm in ARMS:  # human interventions waiting for an operator
             d = res.decisions[arm]
             iid = self._open.get(arm)
@@ -731,6 +852,16 @@ class LiveService:
         if self.store is not None and sid is not None:
             t = float(snap.t) if snap is not None else 0.0
             self.store.add_events(sid, [{"t": t, "arm": arm, "kind": kind, "data": data}])
+
+
+def _close_policies(policies: Mapping[str, Any]) -> None:
+    for p in policies.values():
+        close = getattr(p, "close", None)
+        if close is not None:
+            try:
+                close()
+            except Exception:
+                log.warning("closing the %s policy failed", getattr(p, "arm", "?"), exc_info=True)
 
 
 class _Rate:

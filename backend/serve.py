@@ -18,9 +18,9 @@ from patchmon.settings import Settings
 
 log = logging.getLogger(__name__)
 
-DRIVERS = ("sim", "replay")
-"""Cells ``serve`` can drive today: the simulated cell, or recordings played back (the Piper CAN
-driver is issue #12)."""
+DRIVERS = ("sim", "replay", "piper")
+"""Cells ``serve`` drives: the simulated cell, recordings played back, or a real rig of two
+Pipers (``--driver piper --cell CELL.toml``, docs/hardware.md)."""
 
 
 @dataclass
@@ -56,6 +56,24 @@ def _port_free(host: str, port: int) -> bool:
     return True
 
 
+def preflight_rig(cell_path: Path | None) -> Path:
+    """Everything about a rig that can be checked before an arm moves, so that ``serve`` fails
+    at once with one clear message, not in the live thread: the cell file (arms, cameras and
+    their sources, ``[piper]``, ``[policy.<arm>]``) parses, and every arm's CAN interface
+    exists and is up. Returns the cell file's path (default: the shipped cell file)."""
+    from drivers.piper import PiperCell, PiperConfig
+    from patchmon.cell import DEFAULT_CELL, load_cell
+    from policies.lerobot.config import remote_policies_from_cell_toml
+
+    path = Path(cell_path) if cell_path is not None else DEFAULT_CELL
+    if not path.is_file():
+        raise ConfigError(f"the rig's cell file {path} does not exist (--cell CELL.toml)")
+    load_cell(path)
+    remote_policies_from_cell_toml(path)
+    PiperCell(PiperConfig.from_cell_toml(path)).preflight()
+    return path
+
+
 def build_server(
     settings: Settings,
     *,
@@ -76,10 +94,14 @@ def build_server(
     from backend.store import Store
 
     if driver not in DRIVERS:
+        raise ConfigError(f"driver {driver!r} cannot be served; choose one of {DRIVERS}")
+    if cell_path is not None and driver != "piper":
         raise ConfigError(
-            f"driver {driver!r} cannot be served yet; choose one of {DRIVERS} "
-            "(the Piper CAN driver is issue #12)"
+            "--cell is for a real rig (--driver piper); the simulated cell uses its shipped "
+            "cell file and replay the cell inside each recording"
         )
+    if driver == "piper":
+        cell_path = preflight_rig(cell_path)
     data = Path(settings.data_dir)
     data.mkdir(parents=True, exist_ok=True)
     url = settings.database_url
@@ -87,12 +109,12 @@ def build_server(
     store = Store(url)
     password = store.ensure_admin()
     cfg = live_config or LiveConfig(
-        monitor=monitor, checkpoint=checkpoint, driver=driver, recordings=tuple(recordings)
+        monitor=monitor,
+        checkpoint=checkpoint,
+        driver=driver,
+        recordings=tuple(recordings),
+        cell=cell_path,
     )
-    if cell_path is not None:
-        raise ConfigError(
-            "--cell is for real rigs (issue #12); the simulated cell uses its shipped cell file"
-        )
     live = LiveService(store, data, cfg)
     lv = None
     proxy = None
@@ -112,6 +134,8 @@ def build_server(
             from patchmon.recording import RecordingReader
 
             view_cell = RecordingReader(cfg.recordings[0]).cell
+        elif driver == "piper":
+            view_cell = load_cell(cfg.cell)
         else:
             view_cell = load_cell()
         lv = LiveView(view_cell, host="127.0.0.1", port=port)
@@ -175,4 +199,4 @@ def serve(
         srv.close()
 
 
-__all__ = ["DRIVERS", "Server", "build_server", "serve"]
+__all__ = ["DRIVERS", "Server", "build_server", "preflight_rig", "serve"]

@@ -4,6 +4,8 @@ The live routes call the LiveService given to :func:`backend.app.create_app` as 
 
     live.status() -> dict                     live.start() -> dict      live.stop() -> dict
     live.inject(scenario, arm, variant, *, user[, seed]) -> dict   (ConfigError: bad values)
+    live.reconnect(arm, *, user) -> dict      (a rig's faulted arm; ConfigError → 422,
+                                              ValueError: no rig session → 409)
     live.approve(intervention_id, *, user) -> dict
     live.deny(intervention_id, *, user, reason) -> dict
       (LookupError: unknown id → 404; ValueError / ConfigError: not pending → 409)
@@ -23,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from backend.auth import CurrentUser, OperatorUser
 from backend.db import INTERVENTION_STATUSES
 from backend.routes.deps import LiveDep, StoreDep
-from patchmon.errors import ConfigError
+from patchmon.errors import ConfigError, DriverError
 
 router = APIRouter(prefix="/api", tags=["live"])
 
@@ -35,6 +37,13 @@ class InjectBody(BaseModel):
     variant: str | None = Field(None, max_length=64)
     seed: int | None = Field(
         None, ge=0, le=2**31 - 1, description="The episode's seed (default: the next one)."
+    )
+
+
+class ReconnectBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    arm: str | None = Field(
+        None, max_length=16, description="left or right (default: every faulted arm)."
     )
 
 
@@ -74,6 +83,20 @@ def live_inject(body: InjectBody, user: OperatorUser, live: LiveDep) -> dict[str
         return live.inject(body.scenario, body.arm, body.variant, user=user, **extra)
     except ConfigError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
+
+
+@router.post("/live/reconnect")
+def live_reconnect(body: ReconnectBody, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
+    """Reconnect a real rig's faulted arm (after its watchdog fired or an e-stop): never
+    automatic, always an operator's action (audited). 422 off a rig, 409 with no session."""
+    try:
+        return live.reconnect(body.arm, user=user)
+    except ConfigError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
+    except DriverError as exc:  # the driver could not reconnect: say why, the arm stays faulted
+        raise HTTPException(status.HTTP_409_CONFLICT, f"reconnect failed: {exc}") from None
+    except ValueError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
 
 
 @router.get("/interventions", tags=["interventions"])

@@ -67,7 +67,10 @@ class PiperCell(Cell):
         self._problems: dict[str, str] = {}
 
     # ------------------------------------------------------------------ device
-    def _connect(self) -> None:
+    def preflight(self) -> None:
+        """Check what can be checked without touching an arm: every arm's CAN interface exists,
+        is up and runs at the bitrate (socketcan). Raises :class:`CanInterfaceError` naming each
+        missing interface and how to bring it up (``patchmon serve`` calls it before starting)."""
         if self.config.interface in INTERFACES_CHECKED:  # every arm's interface, before any bus
             problems = []
             for arm, io in self.arms_io.items():
@@ -77,6 +80,9 @@ class PiperCell(Cell):
                     problems.append(f"arm '{arm}': {exc}")
             if problems:
                 raise CanInterfaceError("piper: " + "\n".join(problems))
+
+    def _connect(self) -> None:
+        self.preflight()
         done: list[PiperArm] = []
         for arm in ARMS:
             io = self.arms_io[arm]
@@ -117,10 +123,9 @@ class PiperCell(Cell):
         if self._rig is not None:
             r = self._rig.read(now)
             top, wrist = r.top, {a: r.wrist.get(a) for a in ARMS}
-            if dict(r.problems) != self._problems:
-                self._problems = dict(r.problems)
-                for cam, why in self._problems.items():
-                    log.warning("piper cell: camera %s: %s", cam, why)
+            # the camera rig logs each camera going missing and coming back once; here only
+            # which cameras are missing is kept (the strings carry a growing duration)
+            self._problems = dict(r.problems)
         elif not self._told_no_cameras:
             self._told_no_cameras = True
             log.warning(

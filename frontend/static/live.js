@@ -256,6 +256,10 @@ function render(s) {
   $("live-error").hidden = !s.error;
   $("live-start").disabled = !!s.running;
   $("live-stop").disabled = !s.running;
+  // a real rig's latched arm faults (watchdog, e-stop): reconnecting is the operator's call
+  const faults = Object.entries(s.arm_faults ?? {}).filter(([, why]) => why);
+  $("arm-faults").hidden = faults.length === 0;
+  $("arm-faults-text").textContent = faults.map(([arm, why]) => `${arm} arm faulted: ${why}`).join("\n");
 
   updateBanner(s);
   view.pollCount += 1;
@@ -333,6 +337,13 @@ function setupViewToggle() {
 
 function setupControls() {
   setupViewToggle();
+  const reconnect = $("reconnect");
+  reconnect.addEventListener("click", () =>
+    withButton(reconnect, async () => {
+      render(await api("/api/live/reconnect", { method: "POST", body: {} }));
+      showNotice("Reconnected the faulted arm(s).");
+    }),
+  );
   $("trigger-dismiss").addEventListener("click", () => ($("trigger-banner").hidden = true));
   for (const verb of ["start", "stop"]) {
     const b = $(`live-${verb}`);

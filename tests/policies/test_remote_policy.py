@@ -87,23 +87,7 @@ def _remote(port: int, cell: SimCell, local_ids: dict, **kw) -> dict[str, Remote
         )
         pols[arm] = RemotePolicy(arm, f"127.0.0.1:{port}", opts)
         pols[arm].reset(cell.arm_states()[arm])
-    _feed(cell, pols)
-    return pols
-
-
-def _feed(cell: SimCell, pols) -> None:
-    """Give each remote policy the images of every frame the cell reads (what the executor is
-    to do: see docs/hardware.md, "Remote policies")."""
-    read = cell.read
-
-    def read_and_feed():
-        obs = read()
-        for arm, p in pols.items():
-            if isinstance(p, RemotePolicy):
-                p.observe({"top": obs.top, "wrist": obs.wrist.get(arm)})
-        return obs
-
-    cell.read = read_and_feed
+    return pols  # the executor hands them each tick's images (Executor._feed_policies)
 
 
 def _episode(port: int | None, n: int, **kw):
@@ -294,7 +278,6 @@ def test_a_malformed_reply_holds_the_arm_with_a_clear_reason(canned, reply, matc
         opts = RemotePolicyOptions(cameras={}, timeout_s=1.0)
         pols["left"] = RemotePolicy("left", f"127.0.0.1:{port}", opts)
         pols["left"].reset(cell.arm_states()["left"])
-        _feed(cell, pols)
         ex = Executor(cell, pols, _Clear(cell.cell))
         res = ex.run(4)
         assert [f.arm for f in ex.faults if f.kind == "policy"][:1] == ["left"]
