@@ -14,17 +14,27 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from drivers.sim.calibration_views import (
+    SIM_CHARUCO,
+    SIM_CHESSBOARD,
+    SIM_FISHEYE,
+    SIM_GRIPPER_BOARD,
+    fisheye_views,
+    gripper_mount,
+    pose_error,
+    render_board_views,
+    to_gray,
+    top_camera_views,
+)
+from drivers.sim.calibration_views import gripper_views as render_gripper_views
 from drivers.sim.scene import (
     BOARD_ASSETS,
     BOARD_OFFSAMPLES,
     BoardBody,
     SceneSpec,
-    _quat,
     board_geoms_xml,
     build_mjcf,
-    wrist_render_intrinsics,
 )
-from drivers.sim.world import SimWorld
 from patchmon.calibration import (
     Board,
     CalibrationError,
@@ -35,57 +45,12 @@ from patchmon.calibration import (
     detect_all,
     load_poses,
 )
-from patchmon.camera import PINHOLE, Camera, fisheye_for_fov, fisheye_remap_tables
+from patchmon.camera import PINHOLE, Camera
 from patchmon.cell import rpy_deg_from_matrix
 from patchmon.errors import OutputExistsError, PatchmonError
 from patchmon.kinematics import PiperKinematics, make_transform
 
-CHESS = Board("chessboard", 9, 6, 0.035)
-CHARUCO = Board("charuco", 7, 5, 0.045, 0.033)
-GRIPPER_BOARD = Board("charuco", 5, 4, 0.035, 0.026)
-
-
-def board_poses_in_camera(board: Board, n: int = 12, scale: float = 1.0) -> list[np.ndarray]:
-    """``T_cam_board`` for n views: the board's centre over a 3×3 grid of the image at 0.4-0.6 m,
-    tilted up to 40° about alternating axes and turned in-plane."""
-    W, H = board.size
-    grid = [(-1, -1), (1, -1), (-1, 1), (1, 1), (0, 0), (0, -1)]
-    grid += [(0, 1), (-1, 0), (1, 0), (0, 0), (-1, -1), (1, 1)]
-    out = []
-    for k in range(n):
-        gx, gy = grid[k % len(grid)]
-        z = 0.5 + 0.1 * ((k % 3) - 1)
-        ax = 40 * gy if k % 2 == 0 else -25 * gy
-        ay = -40 * gx if k % 2 == 1 else 25 * gx
-        if gx == 0 and gy == 0:
-            ax, ay = (35, 0) if k < 6 else (0, 35)
-        R = Rotation.from_euler("xyz", [ax, ay, 15 * ((k % 5) - 2)], degrees=True).as_matrix()
-        c = np.array([gx * 0.13 * z / 0.5 * scale, gy * 0.09 * z / 0.5 * scale, z])
-        out.append(make_transform(c - R @ [W / 2, H / 2, 0], R))
-    return out
-
-
-def render_board_views(cell, board: Board, poses: list[np.ndarray]) -> list[np.ndarray]:
-    """The top camera's RGB images of a world-mounted board at each ``T_cam_board``."""
-    world = SimWorld(SceneSpec(cell, with_towel=False, board=BoardBody.from_board(board)))
-    T_wc = cell.top.T_parent_cam
-    images = []
-    try:
-        for T_cb in poses:
-            T = T_wc @ T_cb
-            world.set_mocap("board", T[:3, 3], _quat(T[:3, :3]))
-            world.forward()
-            images.append(world.render_top())
-        world.set_mocap("board", [5.0, 5.0, -3.0])  # out of view: an image without a board
-        world.forward()
-        images.append(world.render_top())
-    finally:
-        world.close()
-    return images
-
-
-def gray(img: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+CHESS, CHARUCO, GRIPPER_BOARD = SIM_CHESSBOARD, SIM_CHARUCO, SIM_GRIPPER_BOARD
 
 
 def rel_err(a: float, b: float) -> float:
@@ -94,14 +59,14 @@ def rel_err(a: float, b: float) -> float:
 
 @pytest.fixture(scope="session")
 def chess_views(cell):
-    poses = board_poses_in_camera(CHESS)
-    return poses, render_board_views(cell, CHESS, poses)
+    v = top_camera_views(cell, CHESS)
+    return v.T_cam_board[:-1], v.images
 
 
 @pytest.fixture(scope="session")
 def charuco_views(cell):
-    poses = board_poses_in_camera(CHARUCO)
-    return poses, render_board_views(cell, CHARUCO, poses)
+    v = top_camera_views(cell, CHARUCO)
+    return v.T_cam_board[:-1], v.images
 
 
 # --------------------------------------------------------------------------- the render
@@ -113,7 +78,7 @@ def test_rendered_corners_are_where_the_true_camera_projects_them(cell, chess_vi
     cam = cell.top_camera()
     checked = 0
     for T_cb, img in zip(poses, images, strict=False):
-        det = CHESS.detect(gray(img))
+        det = CHESS.detect(to_gray(img))
         if det is None:
             continue
         T = cam.T_world_cam @ T_cb
@@ -131,7 +96,7 @@ def test_chessboard_turned_by_180_degrees_keeps_its_corner_ids(cell):
     R = Rotation.from_euler("xyz", [10, -8, 180], degrees=True).as_matrix()
     T_cb = make_transform(np.array([0.0, 0.0, 0.5]) - R @ [W / 2, H / 2, 0], R)
     (img, _) = render_board_views(cell, CHESS, [T_cb])
-    det = CHESS.detect(gray(img))
+    det = CHESS.detect(to_gray(img))
     cam = cell.top_camera()
     T = cam.T_world_cam @ T_cb
     uv, _ = cam.project(det.object_points @ T[:3, :3].T + T[:3, 3])
@@ -144,7 +109,7 @@ def test_chessboard_turned_by_180_degrees_keeps_its_corner_ids(cell):
 @pytest.mark.parametrize("which", ["chessboard", "charuco"])
 def test_pinhole_intrinsics_within_one_percent(cell, chess_views, charuco_views, which):
     board, (_, images) = (CHESS, chess_views) if which == "chessboard" else (CHARUCO, charuco_views)
-    named = [(f"img_{k:02d}.png", gray(im)) for k, im in enumerate(images)]
+    named = [(f"img_{k:02d}.png", to_gray(im)) for k, im in enumerate(images)]
     res = calibrate_intrinsics_from_images(named, board, PINHOLE)
     true, got = cell.top.intrinsics, res.intrinsics
     for key in ("fx", "fy", "cx", "cy"):
@@ -160,17 +125,10 @@ def test_pinhole_intrinsics_within_one_percent(cell, chess_views, charuco_views,
 def test_fisheye_intrinsics_on_remapped_renders(cell):
     """MuJoCo renders pinhole only: a wide pinhole render remapped through a fisheye model
     (as the sim's wrist cameras are) is a true fisheye image of the board."""
-    fish = fisheye_for_fov(640, 480, 120.0, (0.02, -0.005, 0.0, 0.0))
-    pin = wrist_render_intrinsics(fish)
-    top = dataclasses.replace(cell.top, intrinsics=pin)
-    wide = dataclasses.replace(cell, cameras={**cell.cameras, "top": top})
-    poses = board_poses_in_camera(CHESS, 12, scale=2.2)
-    mx, my = fisheye_remap_tables(fish, pin)
-    images = [
-        cv2.remap(im, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        for im in render_board_views(wide, CHESS, poses)
-    ]
-    named = [(f"f{k:02d}", gray(im)) for k, im in enumerate(images)]
+    views = fisheye_views(cell, CHESS, 12)
+    fish = views.intrinsics
+    assert fish == SIM_FISHEYE
+    named = views.gray()
     res = calibrate_intrinsics_from_images(named, CHESS, "fisheye")
     got = res.intrinsics
     assert got.model == "fisheye" and len(got.dist) == 4
@@ -189,7 +147,7 @@ def test_fisheye_intrinsics_on_remapped_renders(cell):
 
 def test_too_few_images_says_how_many_are_needed(chess_views):
     _, images = chess_views
-    named = [(f"i{k}", gray(im)) for k, im in enumerate(images[1:4])] + [("blank", None)]
+    named = [(f"i{k}", to_gray(im)) for k, im in enumerate(images[1:4])] + [("blank", None)]
     with pytest.raises(CalibrationError, match=r"found in 3 of 4 images.*at least 4"):
         calibrate_intrinsics_from_images(named, CHESS, PINHOLE)
     found, skipped, size = detect_all(named, CHESS)
@@ -214,49 +172,18 @@ def test_board_errors_are_clear():
 # --------------------------------------------------------------------------- extrinsics
 
 
-def gripper_mount(board: Board) -> np.ndarray:
-    """``T_tcp_board``: the board beside the fingers, facing up when the arm is at home."""
-    bx = np.array([0.0, -1.0, 0.0])
-    bz = np.array([0.757, 0.0, 0.654]) / np.linalg.norm([0.757, 0.0, 0.654])
-    by = np.cross(bz, bx)
-    R = np.column_stack([bx, by, bz])
-    return make_transform(np.array([0.0, -0.07, 0.0]) - by * board.size[1] / 2, R)
-
-
 @pytest.fixture(scope="session")
 def gripper_views(cell):
     """The top camera's images of a board on the left gripper at 12 recorded configurations."""
-    arm = "left"
-    mount = gripper_mount(GRIPPER_BOARD)
-    body = BoardBody.from_board(GRIPPER_BOARD, f"{arm}/tcp", mount, margin=0.012)
-    world = SimWorld(SceneSpec(cell, with_towel=False, board=body))
-    kin = cell.arms[arm].kinematics()
-    home = cell.arms[arm].home_q
-    rng = np.random.default_rng(2)
-    span = np.array([0.35, 0.3, 0.3, 0.4, 0.3, 0.5])
-    images, qs = [], {}
-    try:
-        for k in range(12):
-            q = np.r_[np.clip(home[:6] + rng.uniform(-1, 1, 6) * span, kin.lower, kin.upper), 0.04]
-            world.set_arm_q(arm, q)
-            images.append((f"pose_{k:02d}.png", world.render_top()))
-            qs[f"pose_{k:02d}.png"] = q
-    finally:
-        world.close()
-    return arm, mount, images, qs
-
-
-def pose_error(T_true: np.ndarray, T: np.ndarray) -> tuple[float, float]:
-    d = np.linalg.inv(T_true) @ T
-    return float(np.linalg.norm(d[:3, 3]) * 1e3), float(
-        np.degrees(np.linalg.norm(Rotation.from_matrix(d[:3, :3]).as_rotvec()))
-    )
+    v = render_gripper_views(cell, "left", 12, board=GRIPPER_BOARD)
+    assert np.array_equal(v.mount, gripper_mount(GRIPPER_BOARD))
+    return v.arm, v.mount, list(zip(v.names, v.images, strict=True)), v.qs
 
 
 @pytest.mark.parametrize("refine_mount", [False, True])
 def test_arm_base_within_5mm_and_half_a_degree(cell, gripper_views, refine_mount):
     arm, mount, images, qs = gripper_views
-    dets, skipped, _ = detect_all([(n, gray(im)) for n, im in images], GRIPPER_BOARD)
+    dets, skipped, _ = detect_all([(n, to_gray(im)) for n, im in images], GRIPPER_BOARD)
     assert len(dets) >= 10, skipped
     guess = mount
     if refine_mount:  # the mount known only roughly: 1.4 cm and 5.4° off
@@ -283,7 +210,7 @@ def test_arm_base_within_5mm_and_half_a_degree(cell, gripper_views, refine_mount
 
 def test_arm_base_with_a_wrong_joint_record_shows_in_the_residuals(cell, gripper_views):
     arm, mount, images, qs = gripper_views
-    dets, _, _ = detect_all([(n, gray(im)) for n, im in images], GRIPPER_BOARD)
+    dets, _, _ = detect_all([(n, to_gray(im)) for n, im in images], GRIPPER_BOARD)
     bad = dict(qs)
     first = sorted(dets)[0]
     bad[first] = bad[first] + np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.3, 0.0]
@@ -298,14 +225,14 @@ def test_arm_base_with_a_wrong_joint_record_shows_in_the_residuals(cell, gripper
 
 def test_extrinsics_errors(cell, gripper_views):
     arm, mount, images, qs = gripper_views
-    dets, _, _ = detect_all([(n, gray(im)) for n, im in images[:2]], GRIPPER_BOARD)
+    dets, _, _ = detect_all([(n, to_gray(im)) for n, im in images[:2]], GRIPPER_BOARD)
     obs = {n: (d, qs[n]) for n, d in dets.items()}
     with pytest.raises(CalibrationError, match="needs at least 3"):
         calibrate_arm_base(obs, cell.top_camera(), GRIPPER_BOARD, mount)
     with pytest.raises(CalibrationError, match="looks the same turned by 180"):
         calibrate_arm_base(obs, cell.top_camera(), Board("chessboard", 8, 6, 0.03), mount)
     # poses that all turn the gripper about one axis cannot tell the mount from the base
-    dets, _, _ = detect_all([(n, gray(im)) for n, im in images], GRIPPER_BOARD)
+    dets, _, _ = detect_all([(n, to_gray(im)) for n, im in images], GRIPPER_BOARD)
     same = {n: (d, cell.arms[arm].home_q) for n, d in dets.items()}
     with pytest.raises(CalibrationError, match="too little"):
         calibrate_arm_base(same, cell.top_camera(), GRIPPER_BOARD, mount, refine_mount=True)
