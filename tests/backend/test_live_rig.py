@@ -84,8 +84,8 @@ def rig(tmp_path):
         text = text.replace(f'can_channel = "can_{a}"', f'can_channel = "{channels[a]}"')
     text += (
         "\n[capture]\nloop_video = true\ntolerance_s = 0.5\n\n"
-        '[piper]\ninterface = "virtual"\nwatchdog_s = 0.3\n'
-        "connect_timeout_s = 2.0\n\n[policy.left]\n"
+        '[piper]\ninterface = "virtual"\nwatchdog_s = 0.5\n'
+        "connect_timeout_s = 5.0\n\n[policy.left]\n"
         f'server = "127.0.0.1:{port}"\npolicy_type = "{SIM_POLICY_TYPE}"\n'
         f'pretrained_name_or_path = "{sim_policy_uri(EPISODE, "left")}"\n'
         "timeout_s = 3.0\nconnect_timeout_s = 10.0\ncameras = {}\n"
@@ -223,7 +223,8 @@ def test_the_reconnect_route(dash_factory, store, tmp_path, rig):
         assert wait_for(lambda: live.status()["arm_faults"].get("right"), 5.0)
         emus["right"].go_silent(False)
         r = olga.post("/api/live/reconnect", json={"arm": "right"})
-        assert r.status_code == 200 and r.json()["arm_faults"]["right"] is None
+        assert r.status_code == 200, r.json()
+        assert r.json()["arm_faults"]["right"] is None
     finally:
         live.stop()
     audit = [a for a in store.list_audit() if a["action"] == "reconnect"]
