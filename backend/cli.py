@@ -508,6 +508,29 @@ def bench_sim(
         )
 
 
+@bench_app.command("calibration")
+def bench_calibration(
+    views: Annotated[int, typer.Option(min=6, help="Board views per fit (the tests use 12).")] = 16,
+    out: Annotated[Path, typer.Option("--out", "-o", help="The figures as JSON.")] = Path(
+        "out/bench_calibration.json"
+    ),
+    force: ForceOpt = False,
+) -> None:
+    """Calibration accuracy on images of the simulated cell with known truth: top-camera
+    intrinsics (chessboard, ChArUco), fisheye intrinsics, each arm's base pose from a board on
+    its gripper (exact mount; rough mount + refine)."""
+    from backend.bench_calibration import run, tables
+
+    check_output(out, force=force)
+    with _progress() as prog:
+        res = run(views, progress=_stage_ticker(prog))
+    with atomic_output(out, force=force) as tmp:
+        tmp.write_text(json.dumps(res, indent=2) + "\n")
+    for t in tables(res):
+        console.print(t)
+    console.print(f"{res['wall_s']:.0f} s on {res['machine']} → {out}")
+
+
 # --------------------------------------------------------------------------- monitor
 
 

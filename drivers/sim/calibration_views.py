@@ -201,13 +201,33 @@ def fisheye_views(
 # --------------------------------------------------------------------------- on the gripper
 
 
-def gripper_mount(board: Board) -> npt.NDArray[np.float64]:
-    """``T_tcp_board``: the board beside the fingers, facing up when the arm is at home."""
-    bx = np.array([0.0, -1.0, 0.0])
+MOUNT_SIDE = {"left": -1, "right": 1}
+"""The side of the tcp's y axis the board is mounted on per arm of the sim cell: the side that
+faces the middle of the cell at home (the other side leaves the top camera's image)."""
+
+
+def gripper_mount(board: Board, side: int = -1) -> npt.NDArray[np.float64]:
+    """``T_tcp_board``: the board beside the fingers on the tcp's ``side`` (-1: -y, +1: +y),
+    facing up when the arm is at home."""
+    if side not in (-1, 1):
+        raise ValueError(f"side must be -1 or +1, got {side!r}")
+    bx = np.array([0.0, float(side), 0.0])
     bz = np.array([0.757, 0.0, 0.654]) / np.linalg.norm([0.757, 0.0, 0.654])
     by = np.cross(bz, bx)
     R = np.column_stack([bx, by, bz])
-    return make_transform(np.array([0.0, -0.07, 0.0]) - by * board.size[1] / 2, R)
+    return make_transform(np.array([0.0, 0.07 * side, 0.0]) - by * board.size[1] / 2, R)
+
+
+ROUGH_MOUNT_OFFSET = make_transform(
+    [0.01, -0.008, 0.005], Rotation.from_euler("xyz", [2, -3, 4], degrees=True).as_matrix()
+)
+"""``T_true_rough``: how far a roughly known mount is off the true one (1.4 cm and 5.4°)."""
+
+
+def rough_mount(mount: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """A guess of ``mount`` as a user measuring it by hand might give it
+    (:data:`ROUGH_MOUNT_OFFSET` off), the start for ``refine_mount``."""
+    return np.asarray(mount, dtype=np.float64) @ ROUGH_MOUNT_OFFSET
 
 
 GRIPPER_SPAN = (0.35, 0.3, 0.3, 0.4, 0.3, 0.5)
@@ -224,11 +244,11 @@ def gripper_views(
     progress: Progress | None = None,
 ) -> GripperViews:
     """The top camera's images of ``board`` on ``arm``'s gripper (:func:`gripper_mount` on the
-    ``tcp`` frame) at n joint configurations drawn uniformly within :data:`GRIPPER_SPAN` of
-    home (``seed``), named ``pose_00.png`` ...; a view may hide the board (it is then
-    skipped by the calibration)."""
+    ``tcp`` frame, on the arm's :data:`MOUNT_SIDE`) at n joint configurations drawn uniformly
+    within :data:`GRIPPER_SPAN` of home (``seed``), named ``pose_00.png`` ...; a view may hide
+    the board (it is then skipped by the calibration)."""
     frame = TCP_FRAME
-    mount = gripper_mount(board)
+    mount = gripper_mount(board, MOUNT_SIDE.get(arm, -1))
     body = BoardBody.from_board(board, f"{arm}/{frame}", mount, margin=0.012)
     world = SimWorld(SceneSpec(cell, with_towel=False, board=body))
     kin = cell.arms[arm].kinematics()
@@ -253,7 +273,9 @@ def gripper_views(
 
 __all__ = [
     "GRIPPER_SPAN",
+    "MOUNT_SIDE",
     "OUT_OF_VIEW",
+    "ROUGH_MOUNT_OFFSET",
     "SIM_CHARUCO",
     "SIM_CHESSBOARD",
     "SIM_FISHEYE",
@@ -266,6 +288,7 @@ __all__ = [
     "gripper_views",
     "pose_error",
     "render_board_views",
+    "rough_mount",
     "to_gray",
     "top_camera_views",
 ]

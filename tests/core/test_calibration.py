@@ -23,6 +23,7 @@ from drivers.sim.calibration_views import (
     gripper_mount,
     pose_error,
     render_board_views,
+    rough_mount,
     to_gray,
     top_camera_views,
 )
@@ -187,8 +188,8 @@ def test_arm_base_within_5mm_and_half_a_degree(cell, gripper_views, refine_mount
     assert len(dets) >= 10, skipped
     guess = mount
     if refine_mount:  # the mount known only roughly: 1.4 cm and 5.4° off
-        rough = Rotation.from_euler("xyz", [2, -3, 4], degrees=True).as_matrix()
-        guess = mount @ make_transform([0.01, -0.008, 0.005], rough)
+        guess = rough_mount(mount)
+        assert 5.0 < pose_error(mount, guess)[1] < 6.0
     kin = PiperKinematics(np.eye(4), cell.arms[arm].urdf)
     res = calibrate_arm_base(
         {n: (d, qs[n]) for n, d in dets.items()},
