@@ -124,6 +124,8 @@ class TickResult:
     events: tuple[RouterEvent, ...] = ()
     faults: list[Fault] = field(default_factory=list)
     truth: FrameTruth | None = None
+    problems: Mapping[str, str] = field(default_factory=dict)
+    """Per sensor, why its data is missing this tick (the driver's words, ``Observation``)."""
 
 
 @dataclass
@@ -355,7 +357,9 @@ class Executor:
 
         # 3. actions
         actions = {arm: self._action(arm, obs, contexts) for arm in ARMS}
-        res = TickResult(frame, actions, dict(self.decisions), signals, events, faults, truth)
+        res = TickResult(
+            frame, actions, dict(self.decisions), signals, events, faults, truth, obs.problems
+        )
         self._record(res)
         try:
             self.cell.send(actions)

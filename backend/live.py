@@ -191,6 +191,7 @@ class LiveService:
         self._monitor_hz = 0.0
         self._monitor = None
         self._ongoing_faults: set[tuple[str | None, str]] = set()
+        self._problems: dict[str, str] = {}
 
     # ------------------------------------------------------------------ control
     @property
@@ -366,6 +367,7 @@ class LiveService:
             "ticks": ex.n_ticks if ex is not None else 0,
             "driver": self.config.driver,
             "arm_faults": self._arm_faults(),
+            "sensor_problems": dict(self._problems) if self.running else {},
         }
 
     def _arm_faults(self) -> dict[str, str | None]:
@@ -714,6 +716,7 @@ class LiveService:
                 objects = tuple(cell.scene_objects())
             except Exception:  # the view is best-effort; the loop is not
                 objects = ()
+        self._problems = dict(res.problems)
         frame = res.frame
         prev = self._snapshot
         if not frame.arms and prev is not None:  # the driver could not read: show the last view

@@ -29,7 +29,7 @@ import dataclasses
 import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -46,13 +46,17 @@ class ActionError(DriverError, ValueError):
 @dataclass(frozen=True)
 class Observation:
     """What a cell reports at one instant: ``top`` ``(H, W, 3)`` uint8 or None (no frame this
-    tick), ``wrist[arm]`` likewise, ``arms[arm]`` the arm's proprioception."""
+    tick), ``wrist[arm]`` likewise, ``arms[arm]`` the arm's proprioception. ``problems``: per
+    sensor (a camera name) why its data is missing this tick, in the driver's words (e.g.
+    ``camera 'top' delivered nothing for 0.52 s``); empty when nothing is missing or the driver
+    cannot tell."""
 
     seq: int
     t: float
     top: ImageArray | None
     wrist: Mapping[str, ImageArray | None]
     arms: Mapping[str, ArmState]
+    problems: Mapping[str, str] = field(default_factory=dict)
 
 
 @dataclass

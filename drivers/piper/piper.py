@@ -36,6 +36,12 @@ from patchmon.errors import DriverError
 
 log = logging.getLogger(__name__)
 
+NO_CAMERA = {
+    cam: "no camera configured (give each [cameras.<name>] of the cell file a source)"
+    for cam in ("top", "wrist_left", "wrist_right")
+}
+"""The observation's problems when the cell file names no camera source."""
+
 
 @register_driver("piper", PiperConfig)
 class PiperCell(Cell):
@@ -133,7 +139,10 @@ class PiperCell(Cell):
                 "no images, so the monitor fails safe and holds the arms",
                 self.config.cell,
             )
-        obs = Observation(seq=self._seq, t=now - self._t0, top=top, wrist=wrist, arms=states)
+        problems = dict(self._problems) if self._rig is not None else dict(NO_CAMERA)
+        obs = Observation(
+            seq=self._seq, t=now - self._t0, top=top, wrist=wrist, arms=states, problems=problems
+        )
         self._seq += 1
         return obs
 

@@ -260,6 +260,10 @@ function render(s) {
   const faults = Object.entries(s.arm_faults ?? {}).filter(([, why]) => why);
   $("arm-faults").hidden = faults.length === 0;
   $("arm-faults-text").textContent = faults.map(([arm, why]) => `${arm} arm faulted: ${why}`).join("\n");
+  // why a camera's image is missing, in the driver's words (the monitor then holds)
+  const problems = Object.values(s.sensor_problems ?? {});
+  $("sensor-problems").hidden = problems.length === 0;
+  $("sensor-problems").textContent = problems.join("\n");
 
   updateBanner(s);
   view.pollCount += 1;

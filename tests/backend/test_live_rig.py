@@ -69,7 +69,9 @@ def wait_for(cond, timeout: float) -> bool:
 @pytest.fixture
 def rig(tmp_path):
     """A rig cell file (channels of two started emulators, video-file cameras, [piper],
-    [policy.left] on a running sim policy server) and the emulators."""
+    [policy.left] on a running sim policy server) and the emulators. The emulators, cameras,
+    policy server and live loop share this one process (the virtual bus is in-process), so the
+    watchdog has room for a loaded machine."""
     n = next(_ids)
     channels = {a: f"live-rig-{n}-{a}" for a in ARMS}
     Emu = _emulator_class()
@@ -84,7 +86,7 @@ def rig(tmp_path):
         text = text.replace(f'can_channel = "can_{a}"', f'can_channel = "{channels[a]}"')
     text += (
         "\n[capture]\nloop_video = true\ntolerance_s = 0.5\n\n"
-        '[piper]\ninterface = "virtual"\nwatchdog_s = 0.5\n'
+        '[piper]\ninterface = "virtual"\nwatchdog_s = 1.5\n'
         "connect_timeout_s = 5.0\n\n[policy.left]\n"
         f'server = "127.0.0.1:{port}"\npolicy_type = "{SIM_POLICY_TYPE}"\n'
         f'pretrained_name_or_path = "{sim_policy_uri(EPISODE, "left")}"\n'
@@ -118,6 +120,7 @@ def test_a_rig_session_runs_faults_and_reconnects(rig, tmp_path, empty_store):
         st = live.status()
         assert st["driver"] == "piper" and st["error"] == ""
         assert st["arm_faults"] == {"left": None, "right": None}
+        assert st["sensor_problems"] == {}
         assert all(st["arms"][a]["mode"] == "run" for a in ARMS), st["arms"]
         assert np.allclose(emus["right"].q, [0.0, 0.5, -0.9, 0.0, 1.2, 0.0], atol=1e-3)
         with pytest.raises(ConfigError, match="inject"):

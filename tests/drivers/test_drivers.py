@@ -55,7 +55,9 @@ def test_registry_knows_sim_and_replay():
 
 
 def test_unknown_driver_lists_the_known_ones():
-    with pytest.raises(ConfigError, match=r"unknown driver 'piper9'; known drivers: replay, sim"):
+    with pytest.raises(
+        ConfigError, match=r"unknown driver 'piper9'; known drivers: piper, replay, sim"
+    ):
         make_driver("piper9")
 
 

@@ -195,6 +195,9 @@ def test_executor_with_the_none_monitor_fails_safe_without_cameras(channels, emu
         res = ex.run(3)
         assert all(r.decisions[a].mode == "hold" for r in res for a in ARMS)
         assert "camera" in res[-1].decisions["left"].reason
+        # the tick says why, in the driver's words (the live status shows it to the operator)
+        assert set(res[-1].problems) == {"top", "wrist_left", "wrist_right"}
+        assert "no camera configured" in res[-1].problems["top"]
 
 
 def _video(path: Path, size: tuple[int, int], n: int = 30) -> None:
