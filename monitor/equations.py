@@ -97,13 +97,22 @@ def external_evidence(psi_map: npt.ArrayLike, S: npt.ArrayLike) -> FloatArray:
 
 
 def belief_update(
-    z: npt.ArrayLike, mu: npt.ArrayLike, psi_map: npt.ArrayLike, S: npt.ArrayLike
+    z: npt.ArrayLike,
+    mu: npt.ArrayLike,
+    psi_map: npt.ArrayLike,
+    S: npt.ArrayLike,
+    settled: npt.ArrayLike | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Belief memory b_t (eq. 6, ``eq:belief``).
 
     ``α(i,j) = max(1 − ψ(e(i,j)), S(i,j))``, ``b(c,i,j) = α z(c,i,j) + (1 − α) μ(c,i,j)``:
     the observed latent is kept where innovation is low or self-explained, the predicted
     normal latent is written where external innovation is active.
+
+    ``settled`` (optional boolean ``(h, w)``, see :func:`settled_patches`): patches of a
+    latched event whose change has receded while the robot holds still; the observation is
+    accepted there too (``α = 1``), so a region that re-settled close to — but not exactly at
+    — its pre-event view becomes the monitor's context again instead of staying frozen.
 
     ``z``, ``mu``: ``(C, h, w)``; ``psi_map``, ``S``: ``(h, w)``. Returns ``(b (C, h, w),
     alpha (h, w))``.
@@ -115,8 +124,43 @@ def belief_update(
         raise ValueError(f"z and mu must share one (C, h, w) shape, got {z.shape}, {mu.shape}")
     _same_shape(psi=psi_map, S=S, z=z[0])
     alpha = np.maximum(1.0 - psi_map, S)
+    if settled is not None:
+        settled = np.asarray(settled, dtype=bool)
+        _same_shape(psi=psi_map, settled=settled)
+        alpha = np.where(settled, 1.0, alpha)
     b = alpha[None] * z + (1.0 - alpha[None]) * mu
     return b, alpha
+
+
+def latent_change(z: npt.ArrayLike, ref: npt.ArrayLike) -> FloatArray:
+    """Per-patch squared latent change ``d(i,j) = 1/C · Σ_c (z(c,i,j) − ref(c,i,j))²``.
+
+    ``z``, ``ref``: ``(C, h, w)``. Returns ``(h, w)``."""
+    z = np.asarray(z, dtype=np.float64)
+    ref = np.asarray(ref, dtype=np.float64)
+    if z.ndim != 3 or ref.shape != z.shape:
+        raise ValueError(f"z and ref must share one (C, h, w) shape, got {z.shape}, {ref.shape}")
+    d = z - ref
+    return (d * d).mean(axis=0)
+
+
+def settled_patches(
+    change_now: npt.ArrayLike, change_event: npt.ArrayLike, kappa: float
+) -> BoolArray:
+    """Where a latched event has receded (the release side of eq. 6 and the latch, eq. 8).
+
+    ``change_now``: :func:`latent_change` of the current observation from the belief held
+    before the event began; ``change_event``: the largest such change each patch showed while
+    the event was being localised (up to the latch rising). A patch is settled when the event
+    changed it (``change_event > 0``) and what is left of that change is at most the fraction
+    ``kappa`` of it: ``change_now ≤ κ · change_event``. Relative to the event's own change, so
+    no absolute latent scale enters (obstacle colour, lighting and camera set the scale).
+    """
+    now, ev = _map("change_now", change_now), _map("change_event", change_event)
+    _same_shape(change_now=now, change_event=ev)
+    if not 0.0 <= kappa < 1.0:
+        raise ValueError(f"kappa must lie in [0, 1), got {kappa}")
+    return (ev > 0.0) & (now <= kappa * ev)
 
 
 # --------------------------------------------------------------------------- eq. 7
@@ -251,8 +295,9 @@ class LatchState:
     frame met the rise condition (before effort gating). ``count_on`` / ``count_off``: the
     current consecutive-frame counters. ``effort``: the effort measure (N·m). ``gated``: ``""``
     (no gating this frame), ``"transient"`` (an active frame inside a short high-effort
-    transient was not counted) or ``"contact"`` (a release frame during high-effort contact
-    was not counted).
+    transient was not counted), ``"contact"`` (a release frame during high-effort contact
+    was not counted), ``"occluded"`` / ``"occluded-contact"`` (rule 7) or ``"contact-hold"``
+    (rule 8: a rise count held through a non-active frame of sustained contact).
     """
 
     y: bool
@@ -312,6 +357,16 @@ class Latch:
        not a release frame (``gated = "occluded"``). Not seeing is never evidence of clearance
        — the fail-safe reading of "clears after n_off release frames".
 
+    8. *Contact* (y down, a rise being counted, ``count_on ≥ 1``): during sustained
+       high-effort contact (a high-effort run longer than ``transient_frames``) a non-active
+       frame neither counts nor resets ``count_on`` (``gated = "contact-hold"``). An arm
+       pushing into the corridor where external evidence was being counted covers that
+       evidence with its own body (S_t explains it away, X = ψ(1 − S) drops) while it is
+       stalled against the change; the dimming is the contact, not the change going away.
+       Measured (development split, a hand on the towel arm's path): the count reached 22 of
+       24 before the arm's body covered the hand and ρ fell below ρ_on, with the effort
+       measure at 40 N·m against a 12 N·m gate.
+
     ``q`` is taken for fidelity with eq. 8 and validated, but the default gating uses only τ
     (the effort measure); ``count_on`` is 0 while y is up.
     """
@@ -367,6 +422,8 @@ class Latch:
                 self.count_on += 1
             elif occluded:
                 gated = "occluded"
+            elif self.count_on > 0 and high and self.high_run > cfg.transient_frames:
+                gated = "contact-hold"
             else:
                 self.count_on = 0
             if self.count_on >= cfg.n_on:

@@ -60,7 +60,9 @@ from monitor.equations import (
     ema,
     external_evidence,
     innovation,
+    latent_change,
     psi,
+    settled_patches,
 )
 from monitor.features import TickFeatures
 from monitor.fit import DYNAMICS_PRESETS, train_patch
@@ -117,6 +119,17 @@ class PatchConfig:
     predicted normal latent μ_t, as the paper; ``"memory"`` — the previous belief b_{t−1}
     (the last accepted view of that patch), so the belief cannot drift by integrating its own
     predictions while an event lasts and the region can be seen to return to it (release)."""
+    settle_kappa: float = 0.2
+    """Re-settling during a hold (eq. 6 on the release side; 0 turns it off). While the latch
+    is up and the arm's policy is paused (the robot holds still, so it changes nothing in the
+    scene), a patch whose change from the pre-event belief has receded to at most this
+    fraction of the change it showed while the event was localised (up to the rise) is
+    accepted into the belief (α = 1). Without it a patch that re-settles close to but not
+    exactly at its pre-event view — a cloth the arm pulled before the hold, a rack stood up
+    a centimetre off — keeps ψ saturated, so α = 0 freezes its memory and the evidence never
+    clears. Measured on the development split (docs/results/closed_loop/dev/): residual
+    changes after removal 0.03–0.07 of the event's change; 0.46–0.79 while an obstacle
+    stays."""
     use_latch: bool = True
     stride: int = DEFAULTS.monitor_stride
     """The monitor sees every ``stride``-th camera frame (its rate is ``rate_hz``)."""
@@ -149,6 +162,10 @@ class _ArmState:
     R_bar: np.ndarray | None = None
     latch: Latch | None = None
     region_mem: np.ndarray | None = None
+    bg: np.ndarray | None = None
+    """(C, h, w): the belief before the current event began (re-settling reference)."""
+    change_event: np.ndarray | None = None
+    """(h, w): the largest latent change from ``bg`` per patch while the event was localised."""
 
 
 @dataclass
@@ -428,6 +445,7 @@ class PatchMonitor(Monitor):
                 tau=st.tau,
                 action=pol.chunk[pol.chunk_step].astype(np.float32),
                 policy_id=pol.policy_id,
+                paused=bool(pol.paused),
             )
         return out
 
@@ -462,9 +480,10 @@ class PatchMonitor(Monitor):
         tau: np.ndarray,
         action: np.ndarray,
         policy_id: str,
+        paused: bool = False,
     ) -> InterventionSignal:
         """Eqs. 2–4 and 6–9 for one arm; ``P`` is its corridor (None: the whole ROI, the
-        no-corridor ablation)."""
+        no-corridor ablation). ``paused``: the arm's policy is held (re-settling applies)."""
         cfg = self.config
         st = self._arm[arm]
         if not st.b_hist:
@@ -485,9 +504,10 @@ class PatchMonitor(Monitor):
         psi_map = psi(e, cal.eta, cal.s_eta)
         S_use = S if cfg.use_self_motion else np.zeros_like(S)
         X = external_evidence(psi_map, S_use)
+        settled = self._settled(st, z_top, paused)
         if cfg.use_belief:
             fill = mu if cfg.belief_fill == "prediction" else st.b_hist[-1]
-            b, _alpha = belief_update(z_top, fill, psi_map, S_use)
+            b, _alpha = belief_update(z_top, fill, psi_map, S_use, settled)
         else:
             b = z_top
         st.b_hist.append(np.asarray(b, dtype=np.float32))
@@ -545,6 +565,30 @@ class PatchMonitor(Monitor):
             latch=latch,
             threshold=cfg.latch.rho_on,
         )
+
+    def _settled(self, st: _ArmState, z_top: np.ndarray, paused: bool) -> np.ndarray | None:
+        """Track the event's change from the pre-event belief and return the patches that have
+        re-settled (see ``PatchConfig.settle_kappa``), or None where re-settling does not apply.
+
+        The reference ``bg`` is the belief b_{t−1} of the last tick on which the latch was idle
+        (y down, no active frame counted); ``change_event`` is the per-patch maximum of
+        :func:`~monitor.equations.latent_change` from it over the ticks that localised the
+        event, up to and including the rise — frozen from then on, so what happens during an
+        intervention (a hand reaching in) does not become the yardstick."""
+        cfg = self.config
+        if not (cfg.use_belief and cfg.use_latch and cfg.settle_kappa > 0):
+            return None
+        latch = st.latch
+        if (not latch.y and latch.count_on == 0) or st.bg is None:
+            st.bg = np.array(st.b_hist[-1], dtype=np.float32)
+            st.change_event = np.zeros(self.grid.shape, np.float64)
+        change = latent_change(z_top, st.bg)
+        if not latch.y:
+            st.change_event = np.maximum(st.change_event, change)
+            return None
+        if not paused:
+            return None
+        return settled_patches(change, st.change_event, cfg.settle_kappa)
 
     def _box(self, region: np.ndarray | None) -> tuple[float, float, float, float] | None:
         if region is None or not np.any(region):

@@ -20,7 +20,9 @@ from monitor.equations import (
     ema,
     external_evidence,
     innovation,
+    latent_change,
     psi,
+    settled_patches,
 )
 
 # --------------------------------------------------------------------------- eq. 3
@@ -91,6 +93,38 @@ def test_belief_keeps_self_explained_and_low_innovation_patches():
     np.testing.assert_allclose(b[:, 0, 0], 10.0)
     np.testing.assert_allclose(b[:, 0, 1], 0.0)
     np.testing.assert_allclose(b[:, 0, 2], 10.0)
+
+
+def test_belief_accepts_the_observation_where_the_event_settled():
+    z = np.ones((2, 1, 2))
+    mu = np.zeros((2, 1, 2))
+    ps = np.ones((1, 2))  # saturated innovation: alpha = 0 everywhere
+    S = np.zeros((1, 2))
+    settled = np.array([[True, False]])
+    b, alpha = belief_update(z, mu, ps, S, settled)
+    np.testing.assert_allclose(alpha, [[1.0, 0.0]])
+    np.testing.assert_allclose(b[:, 0, 0], 1.0)  # the settled patch takes z
+    np.testing.assert_allclose(b[:, 0, 1], 0.0)  # the other keeps the fill
+    with pytest.raises(ValueError):
+        belief_update(z, mu, ps, S, np.zeros((2, 2), bool))
+
+
+def test_latent_change_and_settled_patches_by_hand():
+    z = np.zeros((2, 1, 3))
+    ref = np.zeros((2, 1, 3))
+    ref[:, 0, 0] = 1.0  # (1² + 1²)/2 = 1
+    ref[:, 0, 1] = [0.2, 0.0]  # 0.04/2 = 0.02
+    d = latent_change(z, ref)
+    np.testing.assert_allclose(d, [[1.0, 0.02, 0.0]])
+    ev = np.array([[1.0, 0.5, 0.0]])
+    # patch 0: all of the event's change is left; patch 1: 4% of it; patch 2: the event never
+    # changed it (never "settled", whatever it shows)
+    assert settled_patches(d, ev, 0.2).tolist() == [[False, True, False]]
+    assert settled_patches(d, ev, 0.0).tolist() == [[False, False, False]]
+    with pytest.raises(ValueError):
+        settled_patches(d, ev, 1.0)
+    with pytest.raises(ValueError):
+        latent_change(z, ref[:1])
 
 
 def test_belief_blends_by_alpha():
@@ -379,3 +413,22 @@ def test_latch_counts_sustained_contact_inside_the_hidden_region():
     for _ in range(10):
         s = latch.update(cold, 0.0, q, calm, occluded=True)
     assert not s.y and s.count_on == 1
+
+
+def test_latch_sustained_contact_holds_a_rise_count_through_dimmed_frames():
+    """Rule 8: the arm stalls against the change it was approaching; its body covers the
+    evidence (rho drops) while the effort stays high — the count is held, not reset."""
+    latch = Latch(CFG)
+    out = _run(latch, _active(1) + _active(3, tau=TAU_HIGH))  # 1 + (2 transient) + 1 counted
+    assert out[-1].count_on == 2
+    out = _run(latch, _quiet(4, tau=TAU_HIGH))
+    assert all(s.gated == "contact-hold" and s.count_on == 2 and not s.y for s in out)
+    assert _run(latch, _active(1, tau=TAU_HIGH))[0].y  # the third counted frame rises
+    # the same dimmed frames at low effort reset the count (rule 4)
+    latch = Latch(CFG)
+    _run(latch, _active(2))
+    assert _run(latch, _quiet(1))[0].count_on == 0
+    # sustained contact alone, with nothing being counted, never starts a count
+    latch = Latch(CFG)
+    out = _run(latch, _quiet(8, tau=TAU_HIGH))
+    assert all(s.count_on == 0 and s.gated == "" for s in out)

@@ -17,6 +17,7 @@ import torch
 from drivers.sim.cell import EpisodeConfig, run_episode
 from monitor.dynamics import DynamicsConfig, LatentDynamics
 from monitor.encoders import make_encoder
+from monitor.equations import LatchConfig
 from monitor.patch import Calibration, PatchConfig, PatchMonitor
 from patchmon.contracts import ARMS, ArmState, Frame
 from patchmon.errors import FrozenError
@@ -286,3 +287,82 @@ def test_replay_cli_uses_the_shipped_checkpoint(tmp_path):
     assert {r["arm"] for r in rows} == {"left", "right"} and {r["y"] for r in rows} <= {"0", "1"}
     assert all(float(r["tau_innov"]) > 0 for r in rows)
     assert out.with_suffix(".png").stat().st_size > 10_000
+
+
+def _held_event(mon, *, after, paused=True, n_before=4, n_event=12, n_after=30):
+    """Drive one arm of ``mon`` through background → a strong change on a 2×2 block of its
+    corridor (the latch rises) → ``after`` (the scene once the change is over) for
+    ``n_after`` ticks with the policy ``paused`` (held). Returns the y of every tick."""
+    rng = np.random.default_rng(0)
+    C, h, w = 128, 16, 16
+    bg = rng.normal(size=(C, h, w)).astype(np.float32)
+    obstacle = bg.copy()
+    obstacle[:, 6:8, 6:8] += 2.0  # latent change 4.0 per patch
+    P = np.zeros((h, w), np.float32)
+    P[5:9, 5:9] = 1.0  # a 4×4 corridor around it
+    S = np.zeros((h, w), np.float32)
+    zw = np.zeros((C, h, w), np.float32)
+    q, a = np.zeros(7), np.zeros(7, np.float32)
+    ys = []
+    frames = [(bg, False)] * n_before + [(obstacle, False)] * n_event
+    frames += [(after(bg), paused)] * n_after
+    for z, held in frames:
+        s = mon._arm_step(
+            "right", z, zw, S, P, q=q, tau=np.zeros(7), action=a, policy_id="p", paused=held
+        )
+        ys.append(s.y)
+    return ys
+
+
+def _persistence_monitor(cell, encoder, **cfg):
+    """F_θ replaced by the persistence model (μ = b_{t−1}, σ = 1) so the test controls e:
+    e = 0.92 + d/2 with d the latent change; η = 1.0, s_η = 0.1 saturate ψ at d ≥ 0.36."""
+    latch = LatchConfig(
+        rho_on=0.2, rho_off=0.08, n_on=4, n_off=5, patch_on=0.25, min_region_patches=2
+    )
+    mon = _monitor(cell, encoder, use_dynamics=False, belief_fill="memory", latch=latch, **cfg)
+    mon.calibration = {a: Calibration(1.0, 0.1) for a in ARMS}
+    return mon
+
+
+def _residual(bg):
+    """The region once the obstacle is gone, 0.8 off its pre-event view in every channel:
+    latent change 0.64 (ψ saturated), 16% of the obstacle's 4.0."""
+    z = bg.copy()
+    z[:, 6:8, 6:8] += 0.8
+    return z
+
+
+def test_a_held_region_that_resettles_near_its_pre_event_view_releases(cell, encoder):
+    """Issue #9: after the obstacle is removed, a patch that comes back *close to* its
+    pre-event view (here 16% of the obstacle's latent change, which still saturates ψ) is
+    accepted into the belief while the arm is held, so the evidence clears and y drops after
+    n_off release frames; with re-settling off (``settle_kappa=0``) the memory fill freezes
+    the patch and y never clears."""
+    ys = _held_event(_persistence_monitor(cell, encoder), after=_residual)
+    assert ys.index(True) < 16 and ys[15] and not ys[-1]  # risen on the obstacle, released
+    assert ys[16:].index(False) <= 5 + 2  # n_off release frames after the first settled tick
+    ys = _held_event(_persistence_monitor(cell, encoder, settle_kappa=0.0), after=_residual)
+    assert ys[-1] and all(ys[ys.index(True) :])
+
+
+def test_resettling_never_releases_an_obstacle_that_stays(cell, encoder):
+    """The obstacle still there during the hold (its full change left) keeps y up."""
+
+    def stays(bg):
+        z = bg.copy()
+        z[:, 6:8, 6:8] += 2.0
+        return z
+
+    ys = _held_event(_persistence_monitor(cell, encoder), after=stays)
+    assert all(ys[ys.index(True) :])
+    # nor one that moved a little (more than a fifth of its change is left everywhere)
+    ys = _held_event(_persistence_monitor(cell, encoder), after=lambda bg: stays(bg) - 1.05)
+    assert all(ys[ys.index(True) :])
+
+
+def test_resettling_applies_only_while_the_arm_is_held(cell, encoder):
+    """A running arm (policy not paused) changes the scene itself: the re-settling test does
+    not apply, the residual stays evidence (the offline windows, never paused, are unchanged)."""
+    ys = _held_event(_persistence_monitor(cell, encoder), after=_residual, paused=False)
+    assert all(ys[ys.index(True) :])
