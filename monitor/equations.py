@@ -359,7 +359,9 @@ class Latch:
 
     8. *Contact* (y down, a rise being counted, ``count_on ≥ 1``): during sustained
        high-effort contact (a high-effort run longer than ``transient_frames``) a non-active
-       frame neither counts nor resets ``count_on`` (``gated = "contact-hold"``). An arm
+       frame that is ``covered`` — the innovation is still there, only the self-motion
+       support S_t discounts it — neither counts nor resets ``count_on``
+       (``gated = "contact-hold"``). An arm
        pushing into the corridor where external evidence was being counted covers that
        evidence with its own body (S_t explains it away, X = ψ(1 − S) drops) while it is
        stalled against the change; the dimming is the contact, not the change going away.
@@ -393,10 +395,13 @@ class Latch:
         *,
         tau_ref: npt.ArrayLike | None = None,
         occluded: bool = False,
+        covered: bool = False,
     ) -> LatchState:
         """Advance one frame. ``R_bar`` (h, w), ``rho`` the score of eq. 7, ``q`` (7,),
         ``tau`` (7,), ``tau_ref`` optional expected efforts (7,) or (6,); ``occluded``: the
-        evidence region is hidden by the robot itself this frame (rule 7)."""
+        evidence region is hidden by the robot itself this frame (rule 7); ``covered``: the frame
+        would be active without the self-motion discount — ρ of ψ rather than of X = ψ(1 − S)
+        reaches ``rho_on`` (rule 8)."""
         cfg = self.config
         R_bar = _map("R_bar", R_bar)
         q = np.asarray(q, dtype=np.float64)
@@ -422,7 +427,7 @@ class Latch:
                 self.count_on += 1
             elif occluded:
                 gated = "occluded"
-            elif self.count_on > 0 and high and self.high_run > cfg.transient_frames:
+            elif covered and self.count_on > 0 and high and self.high_run > cfg.transient_frames:
                 gated = "contact-hold"
             else:
                 self.count_on = 0

@@ -523,7 +523,9 @@ class PatchMonitor(Monitor):
             occluded = bool(
                 ref is not None and ref.any() and float(np.mean(S_use[ref])) >= cfg.occlusion_s
             )
-            ls = st.latch.update(st.R_bar, rho, q, tau, occluded=occluded)
+            # rule 8: would the frame be active without the self-motion discount?
+            covered = corridor_evidence(psi_map, P)[1] >= cfg.latch.rho_on
+            ls = st.latch.update(st.R_bar, rho, q, tau, occluded=occluded, covered=covered)
             y, region = ls.y, ls.region
             latch = LatchStatus(
                 ls.count_on, ls.count_off, cfg.latch.n_on, cfg.latch.n_off, ls.gated

@@ -418,17 +418,25 @@ def test_latch_counts_sustained_contact_inside_the_hidden_region():
 def test_latch_sustained_contact_holds_a_rise_count_through_dimmed_frames():
     """Rule 8: the arm stalls against the change it was approaching; its body covers the
     evidence (rho drops) while the effort stays high — the count is held, not reset."""
+
+    def dimmed(latch, n, tau=TAU_HIGH, covered=True):
+        return [latch.update(COLD, 0.0, Q, tau, covered=covered) for _ in range(n)]
+
     latch = Latch(CFG)
     out = _run(latch, _active(1) + _active(3, tau=TAU_HIGH))  # 1 + (2 transient) + 1 counted
     assert out[-1].count_on == 2
-    out = _run(latch, _quiet(4, tau=TAU_HIGH))
+    out = dimmed(latch, 4)
     assert all(s.gated == "contact-hold" and s.count_on == 2 and not s.y for s in out)
     assert _run(latch, _active(1, tau=TAU_HIGH))[0].y  # the third counted frame rises
-    # the same dimmed frames at low effort reset the count (rule 4)
+    # the innovation itself gone (not covered by the arm, e.g. the change withdrew): reset
+    latch = Latch(CFG)
+    _run(latch, _active(1) + _active(3, tau=TAU_HIGH))
+    assert dimmed(latch, 1, covered=False)[0].count_on == 0
+    # the same covered frames at low effort reset the count (rule 4)
     latch = Latch(CFG)
     _run(latch, _active(2))
-    assert _run(latch, _quiet(1))[0].count_on == 0
+    assert dimmed(latch, 1, tau=TAU_LOW)[0].count_on == 0
     # sustained contact alone, with nothing being counted, never starts a count
     latch = Latch(CFG)
-    out = _run(latch, _quiet(8, tau=TAU_HIGH))
+    out = dimmed(latch, 8)
     assert all(s.count_on == 0 and s.gated == "" for s in out)
