@@ -279,15 +279,24 @@ def _intrinsics(d: dict, where: str) -> Intrinsics:
         raise CellConfigError(f"{where}: missing intrinsics field {exc}") from exc
 
 
+def read_cell_toml(
+    path: Path | str, *, error: type[Exception] = CellConfigError, prefix: str = ""
+) -> dict:
+    """The parsed cell file at ``path`` (every table, also those only a driver reads), or
+    ``error`` saying it cannot be read or is not TOML (``prefix`` names the reader)."""
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise error(f"{prefix}cannot read cell config {path}: {exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{prefix}{path} is not valid TOML: {exc}") from exc
+
+
 def load_cell(path: Path | str = DEFAULT_CELL) -> CellConfig:
     """Read a cell TOML file; errors name the file and the field."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise CellConfigError(f"cannot read cell config {path}: {exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise CellConfigError(f"{path} is not valid TOML: {exc}") from exc
+    raw = read_cell_toml(path)
     try:
         arms = {}
         for name in ARMS:

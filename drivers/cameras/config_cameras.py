@@ -26,12 +26,12 @@ from __future__ import annotations
 
 import difflib
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
 
+from patchmon.cell import read_cell_toml
 from patchmon.errors import ConfigError
 
 SourceKind = Literal["index", "device", "file", "stream"]
@@ -226,12 +226,7 @@ class CamerasConfig:
         ``source`` (a simulated cell). A cell that gives some cameras a source must give one
         to each of ``top``, ``wrist_left`` and ``wrist_right``."""
         path = Path(path)
-        try:
-            raw = tomllib.loads(path.read_text())
-        except OSError as exc:
-            raise CameraConfigError(f"cannot read cell config {path}: {exc}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise CameraConfigError(f"{path} is not valid TOML: {exc}") from exc
+        raw = read_cell_toml(path, error=CameraConfigError)
         try:
             return CamerasConfig.from_mapping(raw, base_dir=path.parent.resolve(), path=path)
         except CameraConfigError as exc:

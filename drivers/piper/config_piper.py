@@ -9,14 +9,13 @@ same file sets the fields below (:meth:`PiperConfig.from_cell_toml`), and keywor
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from drivers.base import DriverConfig
 from drivers.cameras import CamerasConfig
-from patchmon.cell import DEFAULT_CELL
+from patchmon.cell import DEFAULT_CELL, read_cell_toml
 from patchmon.contracts import ARMS
 from patchmon.errors import ConfigError
 
@@ -116,12 +115,7 @@ class PiperConfig(DriverConfig):
         The cameras come from the same file (``drivers.cameras.CamerasConfig.from_cell_toml``)
         unless ``cameras`` is overridden."""
         path = Path(path)
-        try:
-            raw = tomllib.loads(path.read_text())
-        except OSError as exc:
-            raise ConfigError(f"piper: cannot read the cell file {path}: {exc}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"piper: {path} is not valid TOML: {exc}") from exc
+        raw = read_cell_toml(path, error=ConfigError, prefix="piper: ")
         table = raw.get("piper", {})
         if not isinstance(table, dict):
             raise ConfigError(f"{path}: [piper] must be a table of settings")

@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from patchmon.cell import read_cell_toml
 from patchmon.contracts import ARMS
 from patchmon.errors import ConfigError
 from policies.lerobot.client import RemotePolicyOptions
@@ -86,12 +86,7 @@ def remote_policies_from_mapping(
 def remote_policies_from_cell_toml(path: Path | str) -> dict[str, RemotePolicySpec]:
     """:func:`remote_policies_from_mapping` of the cell TOML at ``path``."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"cannot read cell config {path}: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path} is not valid TOML: {exc}") from None
+    raw = read_cell_toml(path, error=ConfigError)
     return remote_policies_from_mapping(raw, where=str(path))
 
 
