@@ -484,11 +484,36 @@ def bench_sim(
     ] = 30,
     seconds: Annotated[float, typer.Option(help="Length of the speed-test episode.")] = 10.0,
     seed: Annotated[int, typer.Option(help="First seed.")] = 0,
+    policy: Annotated[
+        str, typer.Option(help="scripted | learned (the ACT-style policies, beside the experts)")
+    ] = "scripted",
+    checkpoints: Annotated[
+        Path | None,
+        typer.Option(help="--policy learned: folder of act_<task>.pt (default: the shipped ones)."),
+    ] = None,
+    task: Annotated[str, typer.Option(help="towel | cup_rack | both")] = "both",
+    replan_every: Annotated[
+        int, typer.Option(min=1, max=100, help="--policy learned: ticks between re-plans.")
+    ] = 10,
+    threads: Annotated[
+        int, typer.Option(min=1, help="--policy learned: torch threads (1 on a busy machine).")
+    ] = SETTINGS.threads,
 ) -> None:
-    """Frame-generation speed (all three cameras) and the scripted policies' clean success."""
+    """Frame-generation speed (all three cameras) and the scripted policies' clean success;
+    with ``--policy learned``, the learned policies' clean success beside the scripted experts'
+    on the same seeds (rendered episodes; no speed test)."""
     from drivers.sim.bench import frame_speed, machine, policy_success
 
     _seconds("--seconds", seconds)
+    _choice("--task", task, ("towel", "cup_rack", "both"))
+    if _choice("--policy", policy, ("scripted", "learned")) == "scripted" and checkpoints:
+        raise ConfigError("--checkpoints is for --policy learned (the scripted experts have none)")
+    if policy == "learned":
+        cli_train_policy.bench_sim_learned(
+            episodes, seed, folder=checkpoints, task=task, replan_every=replan_every,
+            threads=threads,
+        )  # fmt: skip
+        return
 
     console.print(f"machine: {machine()}")
     for record in (False, True):
@@ -500,10 +525,14 @@ def bench_sim(
         )
     with _progress() as prog:
         tid = prog.add_task("clean episodes", total=episodes)
-        rep = policy_success(episodes, seed, progress=lambda k, n: prog.update(tid, completed=k))
-    for arm, task in (("left", "cup_rack"), ("right", "towel")):
+        rep = policy_success(
+            episodes, seed, task=task, progress=lambda k, n: prog.update(tid, completed=k)
+        )
+    for arm, name in (("left", "cup_rack"), ("right", "towel")):
+        if arm not in rep.successes:
+            continue
         console.print(
-            f"{task} ({arm}) clean success: "
+            f"{name} ({arm}) clean success: "
             f"[bold]{rep.successes[arm]}/{rep.n} = {rep.rate(arm):.1%}[/]"
             + (f"  failed seeds {rep.failures[arm]}" if rep.failures[arm] else "")
         )

@@ -4,6 +4,7 @@ learned side of ``patchmon bench sim --policy learned``.
     patchmon sim dataset --out DIR --train 60 --clean 0 --eval-per-class 0 --rack 0 \\
         --unseen-per-class 0 --unseen-rack 0          # clean scripted demonstrations
     patchmon train-policy --task towel --data DIR --out towel.pt [--steps N] [--resume]
+    patchmon bench sim --policy learned [--checkpoints DIR]   # clean success vs the experts
 
 The demonstrations are the dataset's clean episodes (splits ``train`` and ``clean``) in which
 the task's arm succeeded; their image features (frozen EfficientNet-Lite0) are computed once and
@@ -24,6 +25,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
 
 from patchmon.errors import ConfigError
 from patchmon.outputs import check_output
@@ -51,6 +53,12 @@ def _progress() -> Progress:
         TextColumn("{task.fields[figures]}"),
         console=err,
     )
+
+
+def _bar(prog: Progress, name: str, total: int | None = None):
+    """A new bar on ``prog`` and its ``progress(k, n)`` callback."""
+    tid = prog.add_task(name, total=total, figures="")
+    return lambda k, n: prog.update(tid, completed=k, total=n)
 
 
 def train_policy_cmd(
@@ -110,14 +118,7 @@ def train_policy_cmd(
     encoder = make_encoder("effnet")
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
     with _progress() as prog:
-        fid = prog.add_task("demo features", total=None, figures="")
-        demos = load_demos(
-            data,
-            arm,
-            encoder,
-            every=every,
-            progress=lambda k, n: prog.update(fid, completed=k, total=n),
-        )
+        demos = load_demos(data, arm, encoder, every=every, progress=_bar(prog, "demo features"))
         features_s = time.perf_counter() - t0
         tid = prog.add_task(f"training {task}", total=steps, figures="")
 
@@ -151,22 +152,111 @@ def train_policy_cmd(
 
 
 def learned_success(
-    episodes: int, seed: int, progress=None, checkpoints: dict[str, Path] | None = None
+    episodes: int,
+    seed: int,
+    checkpoints,
+    *,
+    task: str = "both",
+    replan_every: int = 10,
+    progress=None,
 ):
     """Clean success of the learned policies (``bench sim --policy learned``): a
-    :class:`drivers.sim.bench.SuccessReport` over ``episodes`` randomised C1 episodes."""
+    :class:`drivers.sim.bench.SuccessReport` over ``episodes`` randomised C1 episodes (seeds
+    ``seed …``); ``checkpoints`` from :func:`policies.act.sim.load_task_checkpoints`."""
     from drivers.sim.bench import policy_success
     from monitor.encoders import make_encoder
-    from policies.act.sim import load_task_checkpoints, make_learned_policies
+    from policies.act.sim import make_learned_policies
 
     encoder = make_encoder("effnet")
-    cks = load_task_checkpoints(checkpoints)
     return policy_success(
         episodes,
         seed,
         progress=progress,
-        policies=lambda cell: make_learned_policies(cell, encoder, cks),
+        task=task,
+        policies=lambda cell: make_learned_policies(
+            cell, encoder, checkpoints, replan_every=replan_every
+        ),
     )
 
 
-__all__ = ["learned_success", "train_policy_cmd"]
+def _rate(rep, arm: str) -> str:
+    return f"{rep.successes[arm]}/{rep.n} = {rep.rate(arm):.1%}"
+
+
+def bench_sim_learned(
+    episodes: int,
+    seed: int,
+    *,
+    folder: Path | None = None,
+    task: str = "both",
+    replan_every: int = 10,
+    threads: int = 1,
+) -> dict:
+    """``patchmon bench sim --policy learned``: the learned policies' clean success beside the
+    scripted experts' on the same seeds, printed as a table; returns the figures. The
+    checkpoints (``<folder>/act_<task>.pt``) are loaded and checked before any episode runs,
+    so a missing or damaged one is one error line, not a failure minutes in."""
+    import torch
+
+    from drivers.sim.bench import machine, policy_success
+    from drivers.sim.tasks import TASK_ARM
+    from policies.act.sim import default_checkpoint, load_task_checkpoints
+
+    if task not in (*TASKS, "both"):
+        raise ConfigError(f"--task must be one of {(*TASKS, 'both')}, got {task!r}")
+    tasks = list(TASKS) if task == "both" else [task]
+    cks = load_task_checkpoints(tasks=tasks, folder=folder)
+    torch.set_num_threads(threads)
+    load0 = os.getloadavg()[0]
+    console.print(
+        f"machine: {machine()}; torch threads {threads}; load average {load0:.2f}", soft_wrap=True
+    )
+    for t in tasks:
+        m = cks[t].meta
+        console.print(
+            f"{cks[t].policy_id}: {default_checkpoint(t, folder)} ({m.get('step', '?')} steps, "
+            f"{m.get('wall_s', 0) / 60:.1f} min training wall)",
+            soft_wrap=True,
+        )
+    with _progress() as prog:
+        scripted = policy_success(
+            episodes, seed, task=task, progress=_bar(prog, "scripted experts", episodes)
+        )
+        learned = learned_success(
+            episodes,
+            seed,
+            cks,
+            task=task,
+            replan_every=replan_every,
+            progress=_bar(prog, "learned policies", episodes),
+        )
+    table = Table(
+        title=f"clean (C1) success, {episodes} randomised episodes, seeds {seed}–"
+        f"{seed + episodes - 1}, re-plan every {replan_every} ticks"
+    )
+    for col in ("task", "arm", "learned", "scripted", "learned failed seeds"):
+        table.add_column(col)
+    figures = {}
+    for t in tasks:
+        arm = TASK_ARM[t]
+        table.add_row(
+            t, arm, _rate(learned, arm), _rate(scripted, arm), str(learned.failures[arm] or "—")
+        )
+        figures[t] = {
+            "learned": learned.successes[arm],
+            "scripted": scripted.successes[arm],
+            "n": episodes,
+            "learned_failed": learned.failures[arm],
+            "scripted_failed": scripted.failures[arm],
+        }
+    console.print(table)
+    console.print(
+        f"learned: {learned.wall_seconds / 60:.1f} min wall ({learned.wall_seconds / episodes:.1f}"
+        f" s/episode, rendered); scripted: {scripted.wall_seconds:.1f} s; load average "
+        f"{load0:.2f} at start, {os.getloadavg()[0]:.2f} now",
+        soft_wrap=True,
+    )
+    return figures
+
+
+__all__ = ["bench_sim_learned", "learned_success", "train_policy_cmd"]

@@ -9,7 +9,7 @@ Each arm with a task gets an :class:`~policies.act.policy.ACTPolicy` from its ta
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from drivers.sim.sim_cell import SimCell
@@ -23,16 +23,24 @@ from policies.act.policy import ACTCheckpoint, ACTPolicy, FeatureCache, load_che
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 
 
-def default_checkpoint(task: str) -> Path:
-    """The shipped checkpoint of a task (``policies/act/checkpoints/act_<task>.pt``)."""
-    return CHECKPOINT_DIR / f"act_{task}.pt"
+def default_checkpoint(task: str, folder: Path | str | None = None) -> Path:
+    """A task's checkpoint in ``folder`` (``<folder>/act_<task>.pt``; default the shipped
+    ``policies/act/checkpoints/``)."""
+    return Path(folder or CHECKPOINT_DIR) / f"act_{task}.pt"
 
 
 def load_task_checkpoints(
     checkpoints: Mapping[str, Path | str] | None = None,
+    *,
+    tasks: Sequence[str] | None = None,
+    folder: Path | str | None = None,
 ) -> dict[str, ACTCheckpoint]:
-    """Every task's checkpoint, checked against the task it is given for."""
-    paths = {t: default_checkpoint(t) for t in TASK_ARM}
+    """The checkpoints of ``tasks`` (default: every task), checked against the task each is
+    given for: ``checkpoints[task]`` where given, else ``<folder>/act_<task>.pt``."""
+    for task in tasks or ():
+        if task not in TASK_ARM:
+            raise CheckpointError(f"unknown task {task!r}; the cell's tasks are {sorted(TASK_ARM)}")
+    paths = {t: default_checkpoint(t, folder) for t in (tasks or TASK_ARM)}
     paths.update({t: Path(p) for t, p in (checkpoints or {}).items()})
     out = {}
     for task, path in paths.items():
