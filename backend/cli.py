@@ -495,6 +495,15 @@ def bench_sim(
     replan_every: Annotated[
         int, typer.Option(min=1, max=100, help="--policy learned: ticks between re-plans.")
     ] = 10,
+    ensemble: Annotated[
+        float | None,
+        typer.Option(
+            min=0, help="--policy learned: temporal-ensembling weight decay (default ACT's 0.01)."
+        ),
+    ] = None,
+    no_ensemble: Annotated[
+        bool, typer.Option("--no-ensemble", help="--policy learned: play each chunk as planned.")
+    ] = False,
     threads: Annotated[
         int, typer.Option(min=1, help="--policy learned: torch threads (1 on a busy machine).")
     ] = SETTINGS.threads,
@@ -511,7 +520,7 @@ def bench_sim(
     if policy == "learned":
         cli_train_policy.bench_sim_learned(
             episodes, seed, folder=checkpoints, task=task, replan_every=replan_every,
-            threads=threads,
+            ensemble=ensemble, no_ensemble=no_ensemble, threads=threads,
         )  # fmt: skip
         return
 

@@ -158,6 +158,7 @@ def learned_success(
     *,
     task: str = "both",
     replan_every: int = 10,
+    ensemble: float | None = None,
     progress=None,
 ):
     """Clean success of the learned policies (``bench sim --policy learned``): a
@@ -174,7 +175,7 @@ def learned_success(
         progress=progress,
         task=task,
         policies=lambda cell: make_learned_policies(
-            cell, encoder, checkpoints, replan_every=replan_every
+            cell, encoder, checkpoints, replan_every=replan_every, ensemble=ensemble
         ),
     )
 
@@ -190,17 +191,25 @@ def bench_sim_learned(
     folder: Path | None = None,
     task: str = "both",
     replan_every: int = 10,
+    ensemble: float | None = None,
+    no_ensemble: bool = False,
     threads: int = 1,
 ) -> dict:
     """``patchmon bench sim --policy learned``: the learned policies' clean success beside the
     scripted experts' on the same seeds, printed as a table; returns the figures. The
     checkpoints (``<folder>/act_<task>.pt``) are loaded and checked before any episode runs,
-    so a missing or damaged one is one error line, not a failure minutes in."""
+    so a missing or damaged one is one error line, not a failure minutes in. ``ensemble``:
+    the temporal-ensembling weight decay (None: the cell's default,
+    :data:`policies.act.sim.ENSEMBLE`), ``no_ensemble``: play each chunk as planned."""
     import torch
 
     from drivers.sim.bench import machine, policy_success
     from drivers.sim.tasks import TASK_ARM
-    from policies.act.sim import default_checkpoint, load_task_checkpoints
+    from policies.act.sim import ENSEMBLE, default_checkpoint, load_task_checkpoints
+
+    if no_ensemble and ensemble is not None:
+        raise ConfigError("give --ensemble M or --no-ensemble, not both")
+    ensemble = None if no_ensemble else ENSEMBLE if ensemble is None else ensemble
 
     if task not in (*TASKS, "both"):
         raise ConfigError(f"--task must be one of {(*TASKS, 'both')}, got {task!r}")
@@ -228,11 +237,13 @@ def bench_sim_learned(
             cks,
             task=task,
             replan_every=replan_every,
+            ensemble=ensemble,
             progress=_bar(prog, "learned policies", episodes),
         )
     table = Table(
         title=f"clean (C1) success, {episodes} randomised episodes, seeds {seed}–"
-        f"{seed + episodes - 1}, re-plan every {replan_every} ticks"
+        f"{seed + episodes - 1}, re-plan every {replan_every} ticks, temporal ensembling "
+        + ("off" if ensemble is None else f"m = {ensemble:g}")
     )
     for col in ("task", "arm", "learned", "scripted", "learned failed seeds"):
         table.add_column(col)
@@ -243,6 +254,8 @@ def bench_sim_learned(
             t, arm, _rate(learned, arm), _rate(scripted, arm), str(learned.failures[arm] or "—")
         )
         figures[t] = {
+            "replan_every": replan_every,
+            "ensemble": ensemble,
             "learned": learned.successes[arm],
             "scripted": scripted.successes[arm],
             "n": episodes,

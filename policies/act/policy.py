@@ -8,6 +8,9 @@ prior mean) gives the chunk; ``n_samples`` draws ``z ~ N(0, I)`` give
 :attr:`PolicyContext.samples`, the alternative chunks the FIPER-style baseline reads. It can be
 paused and resumed mid-chunk without a reset: while paused the preserved context is reported;
 the first step after :meth:`~ACTPolicy.resume` re-plans from the arm's state and images then.
+With ``ensemble`` = m (ACT's temporal ensembling, at re-plan granularity) the chunk played after
+a re-plan is, row by row, the ``exp(-m·i)``-weighted mean of every earlier plan that reaches
+that tick (the oldest weighing most): a re-plan refines the motion instead of restarting it.
 
 Images come through :meth:`~ACTPolicy.observe` (the executor calls it before each step with
 ``{"top": ..., "wrist": ...}``). The frozen encoder is given by whoever builds the policy (the
@@ -319,6 +322,7 @@ class ACTPolicy:
         replan_every: int = 10,
         n_samples: int = 4,
         seed: int = 0,
+        ensemble: float | None = None,
     ) -> None:
         if not isinstance(features, FeatureCache):
             features = FeatureCache(features, ckpt.grid)
@@ -334,12 +338,18 @@ class ACTPolicy:
             )
         if n_samples < 0:
             raise PolicyError(f"n_samples must be ≥ 0, got {n_samples}")
+        if ensemble is not None and not (np.isfinite(ensemble) and ensemble >= 0):
+            raise PolicyError(f"ensemble must be a weight decay ≥ 0 (ACT: 0.01), got {ensemble}")
         ckpt.model.eval()  # no dropout at run time
         self.ckpt = ckpt
         self.arm = arm or ckpt.arm
         self.policy_id = ckpt.policy_id
         self.replan_every = int(replan_every)
         self.n_samples = int(n_samples)
+        self.ensemble = None if ensemble is None else float(ensemble)
+        self._plans: list[tuple[int, np.ndarray]] = []
+        """Past chunks still reaching into the future, ``(tick planned, (H, 7))`` (ensembling)."""
+        self._tick = 0
         self._features = features
         self._gen = torch.Generator().manual_seed(int(seed))
         self._images: dict[str, ImageArray | None] = {}
@@ -367,6 +377,7 @@ class ACTPolicy:
         self._ctx = None
         self._since_replan = self.replan_every
         self.replans = 0
+        self._plans, self._tick = [], 0
 
     def pause(self) -> None:
         self._paused = True
@@ -377,6 +388,7 @@ class ACTPolicy:
             return
         self._paused = False
         self._since_replan = self.replan_every
+        self._plans = []  # planned before the hold, from a scene that may have changed
 
     def context(self) -> PolicyContext:
         if self._ctx is None:
@@ -411,14 +423,35 @@ class ACTPolicy:
             return self.context()
         if self._ctx is None or self._since_replan >= self.replan_every:
             chunk, samples = self.plan(state)
+            if self.ensemble is not None:
+                chunk = self._ensembled(chunk)
             self._ctx = PolicyContext(self.policy_id, chunk, 0, samples)
             self._since_replan = 1
             self.replans += 1
+            self._tick += 1
             return self._ctx
         c = self._ctx
         self._ctx = replace(c, chunk_step=min(c.chunk_step + 1, len(c.chunk) - 1))
         self._since_replan += 1
+        self._tick += 1
         return self._ctx
+
+    def _ensembled(self, chunk: np.ndarray) -> np.ndarray:
+        """ACT's temporal ensembling at re-plan granularity: each row of the chunk to play is
+        the weighted mean of every stored plan's prediction for that tick, weights
+        ``exp(-ensemble · i)`` with ``i = 0`` the oldest plan (ACT's convention: the older
+        predictions dominate, so a re-plan refines the motion instead of restarting it)."""
+        horizon = len(chunk)
+        self._plans = [(t, c) for t, c in self._plans if self._tick - t < horizon]
+        self._plans.append((self._tick, chunk))
+        total = np.zeros_like(chunk)
+        weight = np.zeros((horizon, 1))
+        for i, (t, c) in enumerate(self._plans):
+            lag = self._tick - t  # row `lag` of that plan is this tick's
+            w = np.exp(-self.ensemble * i)
+            total[: horizon - lag] += w * c[lag:]
+            weight[: horizon - lag] += w
+        return total / weight
 
     def plan(self, state: ArmState) -> tuple[np.ndarray, np.ndarray | None]:
         """The chunk (``z = 0``) ``(H, 7)`` and ``n_samples`` alternative chunks

@@ -21,6 +21,9 @@ from policies.act.demos import FeatureEncoder
 from policies.act.policy import ACTCheckpoint, ACTPolicy, FeatureCache, load_checkpoint
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+ENSEMBLE = 0.01
+"""The temporal-ensembling weight decay the learned policies run with on the cell (ACT's
+``m``); without ensembling the towel pinch closed ≈ 2 cm above the corner (docs/act_policy.md)."""
 
 
 def default_checkpoint(task: str, folder: Path | str | None = None) -> Path:
@@ -63,9 +66,11 @@ def make_learned_policies(
     *,
     replan_every: int = 10,
     n_samples: int = 4,
+    ensemble: float | None = ENSEMBLE,
 ) -> dict[str, ChunkPolicy]:
     """The episode's policies, one per arm, reset at the arms' current state (call right after
-    ``cell.connect()``); ``checkpoints`` from :func:`load_task_checkpoints`."""
+    ``cell.connect()``); ``checkpoints`` from :func:`load_task_checkpoints`; ``ensemble``: the
+    temporal-ensembling weight decay (:class:`~policies.act.policy.ACTPolicy`), None for off."""
     states = cell.arm_states()
     seeds = cell.policy_seeds
     grids = {ck.grid for ck in checkpoints.values()}
@@ -89,10 +94,17 @@ def make_learned_policies(
                 replan_every=replan_every,
                 n_samples=n_samples,
                 seed=seeds[arm],
+                ensemble=ensemble,
             )
         pol.reset(states[arm])
         policies[arm] = pol
     return policies
 
 
-__all__ = ["CHECKPOINT_DIR", "default_checkpoint", "load_task_checkpoints", "make_learned_policies"]
+__all__ = [
+    "CHECKPOINT_DIR",
+    "ENSEMBLE",
+    "default_checkpoint",
+    "load_task_checkpoints",
+    "make_learned_policies",
+]

@@ -302,6 +302,38 @@ def test_pause_and_resume_mid_chunk_without_reset(tiny_ckpt, tiny_data, encoder)
     assert pol.step(state2).chunk_step == 1
 
 
+def test_temporal_ensembling_averages_the_plans_that_reach_each_tick(tiny_ckpt, tiny_data, encoder):
+    ck, _ = tiny_ckpt
+    m = 0.5
+    ens = ACTPolicy(ck, encoder, replan_every=4, n_samples=0, ensemble=m)
+    raw = ACTPolicy(ck, encoder, replan_every=4, n_samples=0)
+    frames = [_images(tiny_data, k) for k in (0, 20, 40)]
+    plans, played = [], []
+    for pol, out in ((raw, plans), (ens, played)):
+        pol.reset(frames[0][1])
+        for images, state in frames:
+            for _ in range(4):  # one re-plan, then three ticks playing it
+                pol.observe(images)
+                ctx = pol.step(state)
+                if ctx.chunk_step == 0:
+                    out.append(ctx.chunk)
+    c1, c2, c3 = plans
+    np.testing.assert_allclose(played[0], c1)  # nothing to average with yet
+    w1, w2, w3 = 1.0, np.exp(-m), np.exp(-2 * m)  # the oldest plan weighs most (ACT)
+    np.testing.assert_allclose(played[1][:96], (w1 * c1[4:] + w2 * c2[:96]) / (w1 + w2))
+    np.testing.assert_allclose(played[1][96:], c2[96:])  # only the new plan reaches these
+    both = (w1 * c1[8:] + w2 * c2[4:96] + w3 * c3[:92]) / (w1 + w2 + w3)
+    np.testing.assert_allclose(played[2][:92], both, rtol=1e-6)
+    assert not np.allclose(played[2], c3), "the ensembled chunk is not the newest plan"
+    # a resumed policy starts a fresh history: the scene may have changed during the hold
+    ens.pause()
+    ens.resume(frames[2][1])
+    ens.observe(frames[2][0])
+    np.testing.assert_allclose(ens.step(frames[2][1]).chunk, c3, rtol=1e-6)
+    with pytest.raises(PolicyError, match="ensemble"):
+        ACTPolicy(ck, encoder, ensemble=-1.0)
+
+
 def test_bad_input_is_a_policy_error_and_nothing_advances(tiny_ckpt, tiny_data, encoder):
     ck, _ = tiny_ckpt
     pol = ACTPolicy(ck, encoder)

@@ -36,6 +36,7 @@ def test_learned_success_is_printed_beside_the_scripted_experts(capsys, towel_di
     assert cells[4] == "[0]"
     assert "cup_rack" not in out  # --task towel: the other arm holds and is not scored
     assert "s/episode, rendered" in out
+    assert "re-plan every 10 ticks, temporal ensembling m = 0.01" in " ".join(out.split())
 
 
 def test_a_missing_checkpoint_is_one_error_before_any_episode(capsys, tmp_path):
@@ -65,3 +66,7 @@ def test_wrong_options_are_one_error(capsys, towel_dir):
     assert_one_error(code, err, "--policy", "scripted, learned")
     code, _, err = cli(capsys, "bench", "sim", "--policy", "learned", "--task", "cups")
     assert_one_error(code, err, "--task", "towel, cup_rack, both")
+    code, _, err = cli(
+        capsys, "bench", "sim", "--policy", "learned", "--ensemble", "0.1", "--no-ensemble"
+    )
+    assert_one_error(code, err, "--ensemble M or --no-ensemble")
