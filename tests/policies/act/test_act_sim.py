@@ -69,3 +69,17 @@ def test_task_checkpoints_are_checked_against_their_task(tiny_pair):
     got = load_task_checkpoints(paths)
     assert {t: c.arm for t, c in got.items()} == {"towel": "right", "cup_rack": "left"}
     assert default_checkpoint("towel").name == "act_towel.pt"
+
+
+def test_the_shipped_checkpoints_load_for_their_tasks(encoder):
+    """The files in policies/act/checkpoints: intact (weights digest), one per task and arm,
+    on the encoder the cell's backend builds, with their training record."""
+    cks = load_task_checkpoints()
+    assert {t: (c.arm, c.policy_id) for t, c in cks.items()} == {
+        "towel": ("right", "act_learned_towel_v1"),
+        "cup_rack": ("left", "act_learned_cup_rack_v1"),
+    }
+    for ck in cks.values():
+        ACTPolicy(ck, encoder)  # refuses another encoder
+        assert ck.meta["step"] >= 6000 and 0 < ck.meta["wall_s"] <= 60 * 60
+        assert ck.meta["history"][-1]["val"] < 0.05
