@@ -149,6 +149,7 @@ def settled_patches(
     change_event: npt.ArrayLike,
     kappa: float,
     core: npt.ArrayLike | None = None,
+    at_rest: npt.ArrayLike | None = None,
 ) -> BoolArray:
     """Where a latched event has receded (the release side of eq. 6 and the latch, eq. 8).
 
@@ -160,12 +161,17 @@ def settled_patches(
     no absolute latent scale enters (obstacle colour, lighting and camera set the scale).
 
     ``core`` (optional boolean ``(h, w)``): the region where the event was localised (the
-    latch's K at the rise). Once *every* core patch has settled — the event itself has gone —
-    the patches around it that the event changed are settled too where what is left is at
-    most κ of the core's largest change (``change_now ≤ κ · max_core change_event``): a cloth
-    the arm pulled aside under a box, the box's edge, are small beside what the event did and
-    stay put, so their own ratio never falls. While any core patch is unsettled (an obstacle
-    that stays) nothing is settled this way.
+    latch's K at the rise). Once what is left in *every* core patch is at most κ of the
+    core's largest change (``change_now ≤ κ · max_core change_event`` — the event itself has
+    gone), every patch the event changed is settled where that holds too, core or periphery:
+    a cloth the arm carried or pulled aside under a box, the box's edge, are small beside what
+    the event did and stay put, so their own ratio never falls. The core patch with the
+    largest change must come down to κ of its *own* change, so an obstacle that stays (its
+    strongest patch still changed) settles nothing this way. Where a core patch has not
+    settled by its own ratio, this needs the view at rest (``at_rest``, boolean ``(h, w)``;
+    None: everywhere): a person still standing a rack up passes through views that are, for
+    a moment, close to the pre-event one (development split 3, rack 503008: released while
+    the hand was still moving, then re-triggered on the rack's final pose).
     """
     now, ev = _map("change_now", change_now), _map("change_event", change_event)
     _same_shape(change_now=now, change_event=ev)
@@ -176,10 +182,18 @@ def settled_patches(
         return settled
     core = np.asarray(core, dtype=bool)
     _same_shape(change_now=now, core=core)
-    if not core.any() or not settled[core].all():
+    if not core.any():
         return settled
     peak = float(ev[core].max())
-    return settled | ((ev > 0.0) & (now <= kappa * peak))
+    receded = (ev > 0.0) & (now <= kappa * peak)
+    if settled[core].all():
+        return settled | receded
+    rest = np.ones(now.shape, bool) if at_rest is None else np.asarray(at_rest, dtype=bool)
+    _same_shape(change_now=now, at_rest=rest)
+    receded &= rest
+    if not (settled | receded)[core].all():
+        return settled
+    return settled | receded
 
 
 # --------------------------------------------------------------------------- eq. 7

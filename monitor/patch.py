@@ -125,12 +125,19 @@ class PatchConfig:
     is up and the arm's policy is paused (the robot holds still, so it changes nothing in the
     scene), a patch whose change from the pre-event belief has receded to at most this
     fraction of the change it showed while the event was localised (up to the rise) is
-    accepted into the belief (α = 1). Without it a patch that re-settles close to but not
+    accepted into the belief (α = 1); and once every patch of the event's core (K at the
+    rise) is down to κ of the core's largest change, so is every patch the event changed where
+    that holds (the obstacle has gone; what is left is the cloth the arm carried before the
+    hold). Without it a patch that re-settles close to but not
     exactly at its pre-event view — a cloth the arm pulled before the hold, a rack stood up
     a centimetre off — keeps ψ saturated, so α = 0 freezes its memory and the evidence never
     clears. Measured on the development split (docs/results/closed_loop/dev/): residual
     changes after removal 0.03–0.07 of the event's change; 0.46–0.79 while an obstacle
     stays."""
+    settle_rest: float = 0.02
+    """At rest, for re-settling by the core's largest change: a patch changed by at most this
+    fraction of that change over the last ``settle_rest_ticks`` monitor frames."""
+    settle_rest_ticks: int = 8
     stall_gate: bool = True
     """An arm in high-effort contact explains no change (eq. 4's S_t, the contact side).
     While an arm's effort measure is above ``latch.effort_gate`` — which no clean rollout
@@ -185,6 +192,8 @@ class _ArmState:
     """(C, h, w): the belief before the current event began (re-settling reference)."""
     change_event: np.ndarray | None = None
     """(h, w): the largest latent change from ``bg`` per patch while the event was localised."""
+    recent: deque | None = None
+    """The last ``settle_rest_ticks + 1`` observations (is the held scene at rest?)."""
 
 
 @dataclass
@@ -628,6 +637,9 @@ class PatchMonitor(Monitor):
         if not (cfg.use_belief and cfg.use_latch and cfg.settle_kappa > 0):
             return None
         latch = st.latch
+        if st.recent is None:
+            st.recent = deque(maxlen=max(1, cfg.settle_rest_ticks) + 1)
+        st.recent.append(np.asarray(z_top, dtype=np.float32))
         if (not latch.y and latch.count_on == 0) or st.bg is None:
             st.bg = np.array(st.b_hist[-1], dtype=np.float32)
             st.change_event = np.zeros(self.grid.shape, np.float64)
@@ -637,7 +649,14 @@ class PatchMonitor(Monitor):
             return None
         if not paused:
             return None
-        return settled_patches(change, st.change_event, cfg.settle_kappa, core=latch.region_rise)
+        core = latch.region_rise
+        at_rest = np.zeros(self.grid.shape, bool)
+        if core is not None and core.any() and len(st.recent) == st.recent.maxlen:
+            peak = float(st.change_event[core].max())
+            at_rest = latent_change(z_top, st.recent[0]) <= cfg.settle_rest * peak
+        return settled_patches(
+            change, st.change_event, cfg.settle_kappa, core=core, at_rest=at_rest
+        )
 
     def _box(self, region: np.ndarray | None) -> tuple[float, float, float, float] | None:
         if region is None or not np.any(region):

@@ -481,3 +481,21 @@ def test_latch_counts_occluded_frames_of_a_rise_being_counted():
     for _ in range(10):  # hidden, but nothing was ever counted
         s = latch.update(cold, 0.0, q, tau, occluded=True)
     assert not s.y and s.count_on == 0
+
+
+def test_settled_core_follows_its_largest_change():
+    """A weak core patch whose own ratio stays high (the towel the arm carried lies elsewhere
+    once the box on it is gone: 0.25 of an event change of 0.3) settles with the rest once
+    every core patch is down to κ of the core's largest change (2.0) — never while the
+    strongest patch still shows the obstacle."""
+    ev = np.array([[2.0, 0.3, 0.5]])
+    core = np.array([[True, True, False]])
+    gone = np.array([[0.1, 0.25, 0.4]])
+    assert settled_patches(gone, ev, 0.375).tolist() == [[True, False, False]]
+    assert settled_patches(gone, ev, 0.375, core=core).tolist() == [[True, True, True]]
+    stays = np.array([[1.9, 0.05, 0.4]])
+    assert settled_patches(stays, ev, 0.375, core=core).tolist() == [[False, True, False]]
+    # a view still moving (a person's hand passing through) settles nothing this way
+    moving = np.array([[True, False, True]])
+    out = settled_patches(gone, ev, 0.375, core=core, at_rest=moving)
+    assert out.tolist() == [[True, False, False]]

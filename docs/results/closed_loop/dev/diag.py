@@ -69,7 +69,8 @@ def main() -> None:
         return mon
 
     rows = []
-    state = {"z_pre": None, "towel_pre": None, "q_hold": None, "present_seen": False}
+    state = {"z_pre": None, "towel_pre": None, "q_hold": None, "present_seen": False,
+             "z_rise": None, "z_hist": []}  # fmt: skip
 
     def on_tick(res):
         if not res.signals:
@@ -88,6 +89,11 @@ def main() -> None:
         if mode != "run" and state["q_hold"] is None:
             state["q_hold"] = w.arm_q(arm).copy()
         st = mon._arm[arm]
+        state["z_hist"] = (state["z_hist"] + [z.copy()])[-16:]
+        if st.latch.y and state["z_rise"] is None:
+            state["z_rise"] = z.copy()
+        if not st.latch.y:
+            state["z_rise"] = None
         K = st.latch.region_rise if st.latch.y and st.latch.region_rise is not None else None
         P = sig.P
         mask = K if K is not None and K.any() else (P > 0.5)
@@ -158,6 +164,7 @@ def main() -> None:
             dzp, dbp = d2(z, zp), d2(b_prev, zp)
             sg = np.exp(grab[f"ls_{arm}"]).mean(0)
             ce = st.change_event if st.change_event is not None else np.zeros_like(dzb)
+            zr = state["z_rise"] if state["z_rise"] is not None else z
             now_bg = d2(z, st.bg) if st.bg is not None else np.zeros_like(dzb)
             row["Kp"] = [
                 dict(
@@ -171,6 +178,10 @@ def main() -> None:
                     b_pre=round(float(dbp[i, j]), 4),
                     sig=round(float(sg[i, j]), 4),
                     ratio=round(float(now_bg[i, j] / max(ce[i, j], 1e-9)), 3),
+                    # away from the view at the rise, relative to the rise's own change
+                    gone=round(float(d2(z, zr)[i, j] / max(float(d2(zr, st.bg)[i, j]), 1e-9)), 3),
+                    gone_ev=round(float(d2(z, zr)[i, j] / max(ce[i, j], 1e-9)), 3),
+                    still=round(float(d2(z, state["z_hist"][0])[i, j]), 4),
                 )
                 for i, j in zip(*np.nonzero(K), strict=True)
             ]
