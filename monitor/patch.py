@@ -639,7 +639,7 @@ class PatchMonitor(Monitor):
         latch = st.latch
         if st.recent is None:
             st.recent = deque(maxlen=max(1, cfg.settle_rest_ticks) + 1)
-        st.recent.append(np.asarray(z_top, dtype=np.float32))
+        st.recent.append(np.array(z_top, dtype=np.float32))  # a copy: never a reused buffer
         if (not latch.y and latch.count_on == 0) or st.bg is None:
             st.bg = np.array(st.b_hist[-1], dtype=np.float32)
             st.change_event = np.zeros(self.grid.shape, np.float64)
