@@ -88,6 +88,19 @@ CliError = ConfigError
 """Kept for callers of the old name: a bad option is a :class:`~patchmon.errors.ConfigError`."""
 
 ForceOpt = Annotated[bool, typer.Option("--force", help="Replace an existing output.")]
+PolicyOpt = Annotated[
+    str,
+    typer.Option(
+        help="Who acts: scripted (the tasks' experts) | learned (the ACT-style policies)."
+    ),
+]
+PolicyCkptOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--checkpoints",
+        help="--policy learned: folder of act_<task>.pt (default: the shipped ones).",
+    ),
+]
 ThreadsOpt = Annotated[
     int, typer.Option(min=1, help="Torch threads (PATCHMON_THREADS; 1 on a busy machine).")
 ]
@@ -138,11 +151,14 @@ def _recording(path: Path):
     return reader
 
 
-def _train_dataset(data: Path, splits: Iterable[str] = ()):
-    """Open a dataset that has D_train episodes (and every one of ``splits``)."""
+def _train_dataset(data: Path, splits: Iterable[str] = (), policy: str | None = None):
+    """Open a dataset that has D_train episodes (and every one of ``splits``), of the
+    ``policy`` kind where given."""
     from patchmon.dataset import Dataset
 
     ds = Dataset.open(data)
+    if policy is not None:
+        ds.require_policy(policy)
     for split in ("train", *splits):
         ds.paths(split, require=True)
     return ds
@@ -203,6 +219,13 @@ def _main(
 # --------------------------------------------------------------------------- sim
 
 
+def _policies(policy: str, checkpoints: Path | None, threads: int = 1):
+    """The policy factory of ``--policy`` (None: the scripted experts), checked now."""
+    from backend.policy_kinds import policy_factory
+
+    return policy_factory(policy, checkpoints=checkpoints, threads=threads)
+
+
 def _episode_config(**kw):
     from drivers.sim.cell import EpisodeConfig
 
@@ -257,9 +280,12 @@ def sim_record(
         str | None, typer.Option(help="Obstacle variant (hand, towel, box, foam, clutter...).")
     ] = None,
     image_format: Annotated[str, typer.Option(help="jpeg | png (lossless)")] = "jpeg",
+    policy: PolicyOpt = "scripted",
+    checkpoints: PolicyCkptOpt = None,
+    threads: ThreadsOpt = 1,
     force: ForceOpt = False,
 ) -> None:
-    """Record one simulated episode to an MCAP file."""
+    """Record one simulated episode to an MCAP file (its metadata says which policy acted)."""
     from drivers.sim.dataset import record_episode
     from patchmon.contracts import ARMS
 
@@ -268,6 +294,7 @@ def sim_record(
     if target_arm is not None:
         _choice("--target-arm", target_arm, ARMS)
     check_output(out, force=force)
+    factory = _policies(policy, checkpoints, threads)
     cfg = _episode_config(
         task=task,
         scenario=scenario,
@@ -276,6 +303,7 @@ def sim_record(
         appearance=appearance,
         target_arm=target_arm,
         variant=variant,
+        policy=policy,
     )
     part = out.with_name(out.name + ".part")  # record_episode's temporary
     try:
@@ -286,6 +314,7 @@ def sim_record(
                 out,
                 image_format=image_format,
                 progress=lambda k, n: prog.update(tid, completed=k, total=n),
+                policies=factory,
             )
     except BaseException:  # an error or Ctrl-C: no half-written .part left behind
         part.unlink(missing_ok=True)
@@ -316,6 +345,8 @@ def sim_session(
         "memory"
     ),
     jpeg_quality: Annotated[int, typer.Option(min=1, max=100, help="Image quality.")] = 90,
+    policy: PolicyOpt = "scripted",
+    checkpoints: PolicyCkptOpt = None,
     threads: ThreadsOpt = SETTINGS.threads,
     force: ForceOpt = False,
 ) -> None:
@@ -335,6 +366,7 @@ def sim_session(
     _choice("--belief-fill", belief_fill, ("memory", "prediction"))
     check_output(out, force=force)
     _threads(threads)
+    factory = _policies(policy, checkpoints, threads)
     cfg = _episode_config(
         task=task,
         scenario=scenario,
@@ -342,6 +374,7 @@ def sim_session(
         seed=seed,
         target_arm=target_arm,
         variant=variant,
+        policy=policy,
     )
     mon = make_monitor(monitor, checkpoint=ckpt)
     if hasattr(mon, "with_config"):
@@ -354,6 +387,7 @@ def sim_session(
             modes=chosen,
             record=tmp,
             jpeg_quality=jpeg_quality,
+            policies=factory,
         )
     for e in res.events:
         console.print(f"{e.t:6.2f} s  {e.arm:5s}  {e.from_mode} → {e.to_mode}  {escape(e.reason)}")
@@ -384,6 +418,8 @@ def sim_dataset(
         int, typer.Option(min=1, help="Parallel episode processes (PATCHMON_WORKERS).")
     ] = SETTINGS.workers,
     image_format: Annotated[str, typer.Option(help="jpeg | png")] = "jpeg",
+    policy: PolicyOpt = "scripted",
+    checkpoints: PolicyCkptOpt = None,
     fresh: Annotated[bool, typer.Option(help="Rebuild episodes already on disk.")] = False,
     force: Annotated[
         bool, typer.Option("--force", help="Write into an existing folder that is not a dataset.")
@@ -404,7 +440,8 @@ def sim_dataset(
     _image_format(image_format)
     check_resumable_dir(out, what="dataset folder", marker=MANIFEST, allowed=SPLITS, force=force)
     sizes = DatasetSizes(train, clean, eval_per_class, rack, unseen_per_class, unseen_rack, seconds)
-    total = len(plan_dataset(sizes, seed))
+    factory = _policies(policy, checkpoints)
+    total = len(plan_dataset(sizes, seed, policy))
     if total == 0:
         raise ConfigError("nothing to build: every episode count is 0")
     with _progress() as prog:
@@ -421,8 +458,10 @@ def sim_dataset(
             image_format=image_format,
             progress=tick,
             resume=not fresh,
+            policy=policy,
+            policies=factory,
         )
-    t = Table(title=f"dataset → {out}")
+    t = Table(title=f"dataset → {out} ({policy} policy)")
     t.add_column("split")
     t.add_column("episodes", justify="right")
     t.add_column("left success", justify="right")
@@ -463,7 +502,10 @@ def recording_info(path: Annotated[Path, typer.Argument(help="An .mcap recording
     t.add_row(
         "episode",
         json.dumps(
-            {k: ep.get(k) for k in ("task", "scenario", "seed", "appearance", "target_arm")}
+            {
+                **{k: ep.get(k) for k in ("task", "scenario", "seed", "appearance", "target_arm")},
+                "policy": ep.get("policy", "scripted"),
+            }
         ),
     )
     t.add_row("frames", f"{n} intact ({t_last:.2f} s)")
@@ -900,6 +942,13 @@ def bench_offline(
         bool, typer.Option(help="Re-train PATCH models even if OUT has them.")
     ] = False,
     trace: Annotated[bool, typer.Option(help="Draw the C2→C4 evidence trace.")] = True,
+    policy: Annotated[
+        str,
+        typer.Option(
+            help="The policy the dataset's episodes ran (scripted | learned); a dataset of "
+            "another kind is refused."
+        ),
+    ] = "scripted",
     threads: ThreadsOpt = SETTINGS.threads,
     force: Annotated[
         bool,
@@ -925,7 +974,8 @@ def bench_offline(
     split_names = tuple(s.strip() for s in splits.split(",") if s.strip())
     if not split_names:
         raise ConfigError("--splits is empty; give e.g. eval,unseen")
-    _train_dataset(data, split_names)
+    _choice("--policy", policy, ("scripted", "learned"))
+    _train_dataset(data, split_names, policy)
     check_resumable_dir(
         out,
         what="benchmark folder",
@@ -995,11 +1045,16 @@ def bench_closed_loop(
             "1, 2, ... are development splits (seeds 500000 + 1000*N) to tune on.",
         ),
     ] = 0,
+    policy: PolicyOpt = "scripted",
+    checkpoints: PolicyCkptOpt = None,
     force: ForceOpt = False,
 ) -> None:
     """The closed-loop study (Table 2): matched disturbed episodes through the same router,
     executor and recovery skills for each monitor; Intervention Signal / Resume / Task
-    Completion accuracy, false holds on C2/C3, reaction times, inference ms (docs/benchmark.md)."""
+    Completion accuracy, false holds on C2/C3, reaction times, inference ms (docs/benchmark.md).
+
+    With --policy learned the ACT-style policies act (--data: a dataset of the same policy, and
+    --ckpt: a PATCH checkpoint fitted on it, e.g. from `bench offline --policy learned`)."""
     from backend.closed_loop import MONITORS, ClosedLoopConfig, format_table, run_closed_loop
     from monitor import DEFAULT_CHECKPOINT
 
@@ -1010,6 +1065,9 @@ def bench_closed_loop(
         raise ConfigError(f"--monitors {monitors!r}: choose from {', '.join(MONITORS)}")
     if ckpt is not None:
         _check_ckpt(ckpt)
+    factory = _policies(policy, checkpoints)
+    if data is not None:
+        _train_dataset(data, ("clean",), policy)
     check_resumable_dir(
         out,
         what="closed-loop folder",
@@ -1028,6 +1086,8 @@ def bench_closed_loop(
         record=record,
         belief_fill=belief_fill,
         seed=seed,
+        policy=policy,
+        policies=factory,
     )
     with _progress() as prog:
         res = run_closed_loop(out, cfg, progress=_stage_ticker(prog))
@@ -1070,6 +1130,8 @@ def serve_cmd(
     ckpt: Annotated[
         Path | None, typer.Option(help="The monitor's checkpoint (default: the shipped one).")
     ] = None,
+    policy: PolicyOpt = "scripted",
+    checkpoints: PolicyCkptOpt = None,
     threads: ThreadsOpt = SETTINGS.threads,
     autostart: Annotated[
         bool, typer.Option(help="Start the live cell's loop at once (sim, replay or rig).")
@@ -1095,6 +1157,12 @@ def serve_cmd(
             recordings = (_recording(recording).path,)
     elif driver == "replay":
         raise ConfigError("--driver replay needs --recording FILE.mcap (or a folder of them)")
+    if policy != "scripted" and driver != "sim":
+        raise ConfigError(
+            "--policy is for --driver sim (a replay plays its recorded policy; a rig's policies "
+            "are its [policy.<arm>] servers)"
+        )
+    factory = _policies(policy, checkpoints, threads)
     serve(
         get_settings(),
         host=host,
@@ -1106,6 +1174,8 @@ def serve_cmd(
         autostart=autostart,
         recordings=recordings,
         echo=console.print,
+        policy=policy,
+        policies=factory,
     )
 
 

@@ -42,7 +42,8 @@ import torch
 
 from backend.executor import ExecutorConfig
 from backend.sim_session import SessionResult, run_sim_session
-from drivers.sim.episode import EpisodeConfig
+from drivers.sim.dataset import policy_meta
+from drivers.sim.episode import EpisodeConfig, PolicyFactory
 from monitor import BASELINES, DEFAULT_CHECKPOINT, make_monitor
 from monitor.base import Monitor
 from monitor.features import spawn_context
@@ -89,6 +90,9 @@ class ClosedLoopConfig:
     """PATCH's eq. 6 fill for the study (``memory``: the previous belief, which lets the
     monitor see a cleared region return to it; ``prediction``: the paper's, whose belief
     drifts while an event lasts and then never clears — see docs/BENCHMARKS.md)."""
+    policy: str = "scripted"
+    """Who acts in every session: ``scripted`` or ``learned`` (then ``policies`` builds them)."""
+    policies: PolicyFactory | None = None
 
 
 @dataclass(frozen=True)
@@ -248,11 +252,14 @@ def _why(signal_ok, early, t_hit, t_hold, t_resume, clear_at_resume, completed, 
 _W: dict[str, Any] = {}
 
 
-def _worker_init(models: dict[str, str], belief_fill: str = "memory") -> None:
+def _worker_init(
+    models: dict[str, str], belief_fill: str = "memory", policies: PolicyFactory | None = None
+) -> None:
     torch.set_num_threads(1)
     logging.getLogger("monitor").setLevel(logging.ERROR)
     _W["paths"] = models
     _W["belief_fill"] = belief_fill
+    _W["policies"] = policies
 
 
 def _monitor(name: str) -> Monitor:
@@ -276,6 +283,7 @@ def _job(args: tuple) -> dict:
         target_arm=ep.target_arm,
         seed=ep.seed,
         seconds=cfg_d["seconds"],
+        policy=cfg_d.get("policy", "scripted"),
     )
     mon = _monitor(name)
     mon.reset()
@@ -284,6 +292,7 @@ def _job(args: tuple) -> dict:
         mon,
         executor=ExecutorConfig(approve_after_s=cfg_d["approve_after_s"]),
         record=Path(record) if record else None,
+        policies=_W.get("policies"),
     )
     out = score_session(ep, res)
     out.recording = record
@@ -326,6 +335,8 @@ def run_closed_loop(out: Path, cfg: ClosedLoopConfig, *, progress: Progress | No
     unknown = set(cfg.monitors) - set(MONITORS)
     if unknown:
         raise ConfigError(f"unknown monitors {sorted(unknown)}; choose from {', '.join(MONITORS)}")
+    if cfg.policy != "scripted" and (cfg.policies is None or cfg.policies.kind != cfg.policy):
+        raise ConfigError(f"the closed-loop study of the {cfg.policy} policy needs its factory")
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -341,7 +352,11 @@ def run_closed_loop(out: Path, cfg: ClosedLoopConfig, *, progress: Progress | No
             if name == "patch" and ep.label in record_for:
                 rec_dir.mkdir(parents=True, exist_ok=True)
                 rec = str(rec_dir / f"{record_for[ep.label]}_{ep.label}.mcap")
-            cd = {"seconds": cfg.seconds, "approve_after_s": cfg.approve_after_s}
+            cd = {
+                "seconds": cfg.seconds,
+                "approve_after_s": cfg.approve_after_s,
+                "policy": cfg.policy,
+            }
             jobs.append((name, asdict(ep), cd, rec))
     results: list[dict] = []
     if progress:
@@ -351,7 +366,7 @@ def run_closed_loop(out: Path, cfg: ClosedLoopConfig, *, progress: Progress | No
             max_workers=cfg.workers,
             mp_context=spawn_context(),
             initializer=_worker_init,
-            initargs=(models, cfg.belief_fill),
+            initargs=(models, cfg.belief_fill, cfg.policies),
         ) as pool:
             futs = [pool.submit(_job, j) for j in jobs]
             for k, f in enumerate(as_completed(futs), 1):
@@ -359,7 +374,7 @@ def run_closed_loop(out: Path, cfg: ClosedLoopConfig, *, progress: Progress | No
                 if progress:
                     progress("sessions", k, len(jobs))
     else:
-        _worker_init(models, cfg.belief_fill)
+        _worker_init(models, cfg.belief_fill, cfg.policies)
         for k, j in enumerate(jobs, 1):
             results.append(_job(j))
             if progress:
@@ -474,7 +489,14 @@ def _write(out: Path, results, table, cfg: ClosedLoopConfig, wall: float) -> Non
         w.writerows(table)
     (out / "episodes.json").write_text(json.dumps(results, indent=1, default=str))
     (out / "run.json").write_text(
-        json.dumps({"config": asdict(cfg), "wall_s": wall}, indent=1, default=str)
+        json.dumps(
+            {
+                "config": {**asdict(cfg), "policies": policy_meta(cfg.policy, cfg.policies)},
+                "wall_s": wall,
+            },
+            indent=1,
+            default=str,
+        )
     )
 
 

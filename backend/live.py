@@ -106,6 +106,10 @@ class LiveConfig:
     ``human_int``); None: all the simulator's skills."""
     render: bool = True
     """Render the cameras (False: proprioception only — for monitors that need no images)."""
+    policy: str = "scripted"
+    """``sim``: who acts — the scripted experts or the learned ACT-style policies (then
+    ``policies`` is their factory, :func:`backend.policy_kinds.policy_factory`)."""
+    policies: Any = None
     pause_s: float = 1.0
     """Wall seconds between episodes."""
     max_episodes: int | None = None
@@ -431,6 +435,7 @@ class LiveService:
             target_arm=plan["target_arm"] if targeted else None,
             variant=plan["variant"] if targeted else None,
             render=self.config.render,
+            policy=self.config.policy,
         )
         self._seed += 1
         return cfg
@@ -459,14 +464,15 @@ class LiveService:
                 "n_ticks": cell.n_frames,
                 "name": f"replay-{path.stem}",
             }
-        from drivers.sim.episode import make_policies, policy_phases
+        from drivers.sim.dataset import policy_meta
+        from drivers.sim.episode import episode_policies, policy_phases, tasks_done
         from drivers.sim.sim_cell import SimCell
 
         cfg = self._episode_config()
         cell = SimCell(cfg)
         cell.connect()
         try:
-            policies = make_policies(cell, replan_every=cfg.replan_every, n_samples=cfg.n_samples)
+            policies = episode_policies(cell, cfg, self.config.policies)
         except BaseException:
             cell.disconnect()
             raise
@@ -481,10 +487,16 @@ class LiveService:
                 "task": cfg.task,
                 "seconds": cfg.seconds,
             },
-            "meta": {"source": "sim", "episode": cfg.__dict__},
+            "meta": {
+                "source": "sim",
+                "episode": cfg.__dict__,
+                "policy": policy_meta(cfg.policy, self.config.policies),
+            },
             "truth": lambda ctx: cell.truth(ctx, policy_phases(policies)),
             "holding": cell.holding_object,
             "before_frame": lambda ctx: cell.prepare_scenario(policies),
+            # a learned policy never says it is done: the world's task success does
+            "done": lambda res: tasks_done(policies, res.truth),
             "library": self._library(cell),
             "n_ticks": int(round(cfg.seconds * cell.cell.rate_hz)),
             "name": f"s{cfg.seed}-{cfg.scenario}",
@@ -645,7 +657,8 @@ class LiveService:
                     return True
                 calm = all(d.mode == "run" for d in res.decisions.values())
                 ends = opened.get("ends_when_done", True)
-                if ends and calm and all(p.done for p in policies.values()):
+                done = opened.get("done") or (lambda r: all(p.done for p in policies.values()))
+                if ends and calm and done(res):
                     done_for[0] += 1
                     if done_for[0] >= 15:
                         why[0] = "completed"

@@ -84,6 +84,8 @@ def build_server(
     view: bool = True,
     live_config: Any = None,
     recordings: tuple[Path, ...] = (),
+    policy: str = "scripted",
+    policies: Any = None,
 ) -> Server:
     """Migrate the database, create the first admin if there is none, and build the app, the
     live service and the view (nothing runs yet: :func:`serve` starts them)."""
@@ -114,6 +116,8 @@ def build_server(
         driver=driver,
         recordings=tuple(recordings),
         cell=cell_path,
+        policy=policy,
+        policies=policies,
     )
     live = LiveService(store, data, cfg)
     lv = None
@@ -161,6 +165,8 @@ def serve(
     autostart: bool = True,
     recordings: tuple[Path, ...] = (),
     echo=print,
+    policy: str = "scripted",
+    policies: Any = None,
 ) -> None:
     """Run the dashboard until Ctrl-C."""
     import uvicorn
@@ -176,6 +182,8 @@ def serve(
         monitor=monitor,
         checkpoint=checkpoint,
         recordings=recordings,
+        policy=policy,
+        policies=policies,
     )
     try:
         if srv.view is not None:

@@ -1,5 +1,6 @@
-"""A closed-loop session on the simulated cell: world + scripted policies + monitor + router +
-recovery skills, run by the :class:`~backend.executor.Executor`.
+"""A closed-loop session on the simulated cell: world + policies (the scripted experts, or the
+learned ones through their factory) + monitor + router + recovery skills, run by the
+:class:`~backend.executor.Executor`.
 
 :func:`run_sim_session` is what ``patchmon bench closed-loop`` runs per episode (batch pacing,
 deterministic) and what the tests use to show each mode end to end.
@@ -14,7 +15,14 @@ from pathlib import Path
 from typing import Any
 
 from backend.executor import Executor, ExecutorConfig, Fault, TickResult
-from drivers.sim.episode import EpisodeConfig, make_policies, policy_phases
+from drivers.sim.dataset import policy_meta
+from drivers.sim.episode import (
+    EpisodeConfig,
+    PolicyFactory,
+    episode_policies,
+    policy_phases,
+    tasks_done,
+)
 from drivers.sim.sim_cell import SimCell
 from drivers.sim.skills import sim_skill_library
 from monitor.base import Monitor
@@ -83,11 +91,15 @@ def run_sim_session(
     jpeg_quality: int = 90,
     stop_when_done: bool = True,
     on_tick=None,
+    policies: PolicyFactory | None = None,
 ) -> SessionResult:
     """Run one simulated episode under ``monitor`` (or the one ``monitor_factory`` builds
     from the connected cell and its policies) and the router (``library``: the sim's recovery
     skills by default; pass an empty library to allow only hold and an operator's "done";
-    ``modes`` keeps only the skills of those modes, e.g. no self-recovery)."""
+    ``modes`` keeps only the skills of those modes, e.g. no self-recovery). ``policies``: the
+    factory of a ``learned`` episode. A scripted expert says when its task is done; a learned
+    policy never does, so with ``stop_when_done`` its arm counts as done while the world says
+    its task succeeded (the same 15 calm ticks end the session)."""
     if (monitor is None) == (monitor_factory is None):
         raise ConfigError("give exactly one of monitor and monitor_factory")
     t0 = time.perf_counter()
@@ -95,14 +107,20 @@ def run_sim_session(
     cell.connect()
     writer = None
     try:
-        policies = make_policies(cell, replan_every=cfg.replan_every, n_samples=cfg.n_samples)
+        factory = policies
+        policies = episode_policies(cell, cfg, factory)
         lib = library if library is not None else sim_skill_library(cell)
         if modes is not None:  # which recovery sources this cell offers (L^self, L^peer, human)
             lib = SkillLibrary([sk for sk in lib if sk.mode in set(modes)])
         if monitor is None:
             monitor = monitor_factory(cell, policies)
         if record is not None:
-            meta = {"source": "sim", "episode": cfg.__dict__, "monitor": monitor.name}
+            meta = {
+                "source": "sim",
+                "episode": cfg.__dict__,
+                "policy": policy_meta(cfg.policy, factory),
+                "monitor": monitor.name,
+            }
             writer = RecordingWriter(Path(record), cell.cell, meta, jpeg_quality=jpeg_quality)
         cc = cell.cell
         rcfg = router or RouterConfig(
@@ -130,7 +148,7 @@ def run_sim_session(
             if not stop_when_done:
                 return False
             calm = all(d.mode == "run" for d in res.decisions.values())
-            if calm and all(p.done for p in policies.values()):
+            if calm and tasks_done(policies, res.truth):
                 done_at.append(res.frame.seq)
                 return len(done_at) >= 15
             done_at.clear()

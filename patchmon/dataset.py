@@ -92,6 +92,23 @@ class Dataset:
     def seed(self) -> int | None:
         return self.manifest.get("seed")
 
+    @property
+    def policy(self) -> str:
+        """Which kind of policy acted in its episodes (``scripted`` for a dataset from before
+        the manifest said)."""
+        return str((self.manifest.get("policy") or {}).get("kind", "scripted"))
+
+    def require_policy(self, kind: str) -> Dataset:
+        """Refuse a dataset of another policy kind (a recording is never scored as the wrong
+        kind)."""
+        if self.policy != kind:
+            raise DatasetError(
+                f"{self.root} holds episodes of the {self.policy} policy, not of the {kind} "
+                f"policy: build one with `patchmon sim dataset --policy {kind} --out DIR`, or "
+                f"give --policy {self.policy}"
+            )
+        return self
+
     def entries(self, split: str | Iterable[str]) -> list[dict[str, Any]]:
         return episodes(self.manifest, split)
 

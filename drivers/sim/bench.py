@@ -17,7 +17,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 from drivers.sim.dataset import record_episode
-from drivers.sim.episode import EpisodeConfig, run_episode
+from drivers.sim.episode import EpisodeConfig, observe_images, run_episode
 from drivers.sim.sim_cell import SimCell
 from patchmon.policy import ChunkPolicy
 
@@ -71,10 +71,7 @@ def _clean_episode(cfg: EpisodeConfig, policies: PolicyFactory) -> dict[str, boo
         pols = policies(sim)
         for _ in range(sim.n_frames):
             obs = sim.read()
-            for arm, pol in pols.items():
-                observe = getattr(pol, "observe", None)
-                if observe is not None:
-                    observe({"top": obs.top, "wrist": obs.wrist.get(arm)})
+            observe_images(pols, obs)
             ctx = {arm: pol.step(obs.arms[arm]) for arm, pol in pols.items()}
             sim.prepare_scenario(pols)
             sim.send({arm: c.chunk[c.chunk_step] for arm, c in ctx.items()})

@@ -25,7 +25,13 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-from drivers.sim.episode import EpisodeConfig, EpisodeResult, episode_path_name, run_episode
+from drivers.sim.episode import (
+    EpisodeConfig,
+    EpisodeResult,
+    PolicyFactory,
+    episode_path_name,
+    run_episode,
+)
 from patchmon.cell import load_cell
 from patchmon.dataset import MANIFEST, MANIFEST_VERSION, episodes, load_manifest, write_manifest
 from patchmon.errors import ConfigError
@@ -43,18 +49,25 @@ def record_episode(
     image_format: str = "jpeg",
     progress: Callable[[int, int], None] | None = None,
     extra_meta: dict | None = None,
+    policies: PolicyFactory | None = None,
 ) -> EpisodeResult:
     """Run one episode and write it to ``out`` (MCAP, written to ``out.part`` and renamed when
-    complete). The episode config is the file's episode metadata; the outcome (success per arm,
-    the scenario as it played out) is the last frame's ``/episode/result`` extra and the return
-    value."""
+    complete). The episode config is the file's episode metadata, and ``policy`` says who acted
+    (its kind and, for a learned episode, the checkpoints — ``policies``: its factory); the
+    outcome (success per arm, the scenario as it played out, the policy ids) is the last
+    frame's ``/episode/result`` extra and the return value."""
     cell = load_cell(cfg.cell_path)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"source": "sim", "episode": asdict(cfg), **(extra_meta or {})}
+    meta = {
+        "source": "sim",
+        "episode": asdict(cfg),
+        "policy": policy_meta(cfg.policy, policies),
+        **(extra_meta or {}),
+    }
     # atomic: written to a .part beside ``out``, renamed when complete, removed on failure
     with RecordingWriter(out, cell, meta, image_format=image_format, atomic=True) as writer:
-        result = run_episode(cfg, writer.write, progress=progress)
+        result = run_episode(cfg, writer.write, progress=progress, policies=policies)
         writer.write_json(
             "/episode/result",
             "patchmon.EpisodeResult",
@@ -63,6 +76,11 @@ def record_episode(
             seq=result.n_frames - 1,
         )
     return result
+
+
+def policy_meta(kind: str, factory: PolicyFactory | None) -> dict:
+    """A recording's or manifest's ``policy`` entry: the kind and what its factory describes."""
+    return {"kind": kind, **(factory.describe() if factory is not None else {})}
 
 
 def _result_dict(r: EpisodeResult) -> dict:
@@ -74,6 +92,7 @@ def _result_dict(r: EpisodeResult) -> dict:
         "scenario": r.scenario,
         "policy_stats": r.policy_stats,
         "ever_in_corridor": r.ever_in_corridor,
+        "policy": r.policy,
     }
 
 
@@ -102,14 +121,19 @@ class DatasetSizes:
                 )
 
 
-def plan_dataset(sizes: DatasetSizes, seed: int = 0) -> list[tuple[str, EpisodeConfig]]:
-    """All (split, episode config) pairs of a dataset, deterministic in ``seed``."""
+def plan_dataset(
+    sizes: DatasetSizes, seed: int = 0, policy: str = "scripted"
+) -> list[tuple[str, EpisodeConfig]]:
+    """All (split, episode config) pairs of a dataset, deterministic in ``seed``; every
+    episode runs the ``policy`` kind (the same worlds and disturbances for either kind)."""
     jobs: list[tuple[str, EpisodeConfig]] = []
 
     def add(split: str, n: int, **kw) -> None:
         base = SPLIT_SEED_BASE[split] + seed * 10_000 + sum(1 for s, _ in jobs if s == split)
         for i in range(n):
-            jobs.append((split, EpisodeConfig(seed=base + i, seconds=sizes.seconds, **kw)))
+            jobs.append(
+                (split, EpisodeConfig(seed=base + i, seconds=sizes.seconds, policy=policy, **kw))
+            )
 
     add("train", sizes.train, scenario="C1")
     add("clean", sizes.clean, scenario="C1")
@@ -126,12 +150,14 @@ def plan_dataset(sizes: DatasetSizes, seed: int = 0) -> list[tuple[str, EpisodeC
     return jobs
 
 
-def _job(args: tuple[str, dict, str, str]) -> dict:
-    split, cfg_dict, out_dir, image_format = args
+def _job(args: tuple[str, dict, str, str, PolicyFactory | None]) -> dict:
+    split, cfg_dict, out_dir, image_format, factory = args
     cfg = EpisodeConfig(**cfg_dict)
     rel = Path(split) / episode_path_name(cfg)
     path = Path(out_dir) / rel
-    result = record_episode(cfg, path, image_format=image_format, extra_meta={"split": split})
+    result = record_episode(
+        cfg, path, image_format=image_format, extra_meta={"split": split}, policies=factory
+    )
     return {
         "path": str(rel),
         "split": split,
@@ -151,25 +177,39 @@ def build_dataset(
     image_format: str = "jpeg",
     progress: Callable[[dict, int, int], None] | None = None,
     resume: bool = True,
+    policy: str = "scripted",
+    policies: PolicyFactory | None = None,
 ) -> dict:
     """Write every episode of the dataset under ``out`` and its manifest. Episodes already on
-    disk (from an interrupted build with the same plan) are kept unless ``resume`` is False."""
+    disk (from an interrupted build with the same plan) are kept unless ``resume`` is False.
+    ``policy``: who acts in every episode (``learned`` needs its factory, ``policies``); a
+    folder holding a dataset of another policy kind is refused, never mixed."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = plan_dataset(sizes, seed)
+    jobs = plan_dataset(sizes, seed, policy)
     manifest_path = out / MANIFEST
     done: dict[str, dict] = {}
-    if resume and manifest_path.exists():
+    if manifest_path.exists():
         try:
             old = json.loads(manifest_path.read_text())
-            done = {e["path"]: e for e in old.get("episodes", []) if (out / e["path"]).exists()}
-        except (OSError, ValueError, KeyError):
+            old_kind = old.get("policy", {}).get("kind", "scripted")
+            if resume:
+                done = {e["path"]: e for e in old.get("episodes", []) if (out / e["path"]).exists()}
+        except (OSError, ValueError, KeyError, AttributeError):
             log.warning("ignoring unreadable manifest %s; rebuilding", manifest_path)
+        else:
+            if old_kind != policy:
+                raise ConfigError(
+                    f"{out} holds a dataset of the {old_kind} policy; a {policy}-policy dataset "
+                    "goes into its own folder (datasets are never mixed)"
+                )
+    if policy != "scripted" and policies is None:
+        raise ConfigError(f"a {policy}-policy dataset needs its policy factory")
     todo = []
     for split, cfg in jobs:
         rel = str(Path(split) / episode_path_name(cfg))
         if rel not in done:
-            todo.append((split, asdict(cfg), str(out), image_format))
+            todo.append((split, asdict(cfg), str(out), image_format, policies))
     entries = list(done.values())
     t0 = time.perf_counter()
 
@@ -180,6 +220,7 @@ def build_dataset(
             "seed": seed,
             "sizes": asdict(sizes),
             "image_format": image_format,
+            "policy": policy_meta(policy, policies),
             "cell": load_cell().to_dict(),
             "splits": {s: sum(1 for e in entries if e["split"] == s) for s in SPLIT_SEED_BASE},
             "episodes": sorted(entries, key=lambda e: e["path"]),
@@ -216,5 +257,6 @@ __all__ = [
     "episodes",
     "load_manifest",
     "plan_dataset",
+    "policy_meta",
     "record_episode",
 ]

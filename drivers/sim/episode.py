@@ -10,7 +10,11 @@ The live executor (``backend/``) runs the same loop with monitor and router in i
 a policy, resume it, or swap in a recovery skill.
 
 One :class:`EpisodeConfig` fully determines an episode (same seed → same episode): the world's
-settings (:class:`~drivers.sim.config_sim_cell.SimCellConfig`) plus the scripted policies'.
+settings (:class:`~drivers.sim.config_sim_cell.SimCellConfig`) plus the policies'. Its
+``policy`` says who acts: ``scripted`` (the experts, built here) or ``learned`` (the ACT-style
+policies, built by a :class:`PolicyFactory` from above this layer — ``backend.policy_kinds``;
+this layer does not import them). The kind is part of the config, so every recording and
+manifest says which policy ran.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
+from typing import Protocol
 
 from drivers.sim.config_sim_cell import SimCellConfig
 from drivers.sim.policies import ScriptedChunkPolicy
@@ -25,6 +30,23 @@ from drivers.sim.sim_cell import SimCell
 from patchmon.contracts import ARMS, Frame, FrameTruth
 from patchmon.errors import ConfigError
 from patchmon.policy import ChunkPolicy, HoldPolicy
+
+POLICY_KINDS = ("scripted", "learned")
+"""The kinds of policy an episode can run (``EpisodeConfig.policy``)."""
+
+
+class PolicyFactory(Protocol):
+    """Builds an episode's policies of one kind on a connected cell (call right after
+    ``cell.connect()``), one per arm, reset at the arms' current state. Picklable, so dataset
+    workers can build their own; ``describe()`` goes into recordings (which checkpoints ran)."""
+
+    kind: str
+
+    def __call__(
+        self, cell: SimCell, *, replan_every: int = 10, n_samples: int = 4
+    ) -> dict[str, ChunkPolicy]: ...
+
+    def describe(self) -> dict: ...
 
 
 @dataclass
@@ -38,9 +60,14 @@ class EpisodeConfig(SimCellConfig):
     """Ticks between re-plans (the executed row of a chunk walks 0..replan_every-1)."""
     n_samples: int = 4
     """Alternative chunks drawn at each re-plan (the spread a generative policy shows)."""
+    policy: str = "scripted"
+    """Who acts: ``scripted`` (the tasks' experts) or ``learned`` (ACT-style, trained on the
+    experts' demonstrations; needs its :class:`PolicyFactory`)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.policy not in POLICY_KINDS:
+            raise ConfigError(f"policy must be one of {POLICY_KINDS}, got {self.policy!r}")
         if isinstance(self.replan_every, bool) or not isinstance(self.replan_every, int):
             raise ConfigError(f"replan_every must be a whole number ≥ 1, got {self.replan_every!r}")
         if self.replan_every < 1:
@@ -54,30 +81,50 @@ class EpisodeConfig(SimCellConfig):
 def make_policies(
     cell: SimCell, *, replan_every: int = 10, n_samples: int = 4
 ) -> dict[str, ChunkPolicy]:
-    """The episode's policies, one per arm, reset at the arms' current state: a
-    :class:`ScriptedChunkPolicy` following the world's task for an arm with a task, a
-    :class:`HoldPolicy` at home for the other. Call right after ``cell.connect()``."""
+    """The episode's scripted policies, one per arm, reset at the arms' current state: the
+    task's expert (:meth:`SimCell.expert`) for an arm with a task, a :class:`HoldPolicy` at
+    home for the other. Call right after ``cell.connect()``."""
     states = cell.arm_states()
-    seeds = cell.policy_seeds
     policies: dict[str, ChunkPolicy] = {}
     for arm in ARMS:
-        task = cell.tasks.get(arm)
-        if task is None:
-            pol: ChunkPolicy = HoldPolicy(arm, cell.cell.arms[arm].home_q)
+        if arm in cell.tasks:
+            pol: ChunkPolicy = cell.expert(arm, replan_every=replan_every, n_samples=n_samples)
         else:
-            pol = ScriptedChunkPolicy(
-                arm,
-                task.policy_id,
-                task.segments,
-                cell.kins[arm],
-                rate_hz=cell.cell.rate_hz,
-                replan_every=replan_every,
-                n_samples=n_samples,
-                seed=seeds[arm],
-            )
+            pol = HoldPolicy(arm, cell.cell.arms[arm].home_q)
         pol.reset(states[arm])
         policies[arm] = pol
     return policies
+
+
+def episode_policies(
+    cell: SimCell, cfg: EpisodeConfig, factory: PolicyFactory | None = None
+) -> dict[str, ChunkPolicy]:
+    """The policies of ``cfg.policy`` on a connected cell: the scripted experts, or what
+    ``factory`` (of that kind) builds. A learned episode without its factory, or a factory of
+    another kind, is a :class:`ConfigError` (an episode never runs another policy than its
+    config — and so its recording — says)."""
+    if factory is not None and factory.kind != cfg.policy:
+        raise ConfigError(
+            f"the episode runs the {cfg.policy} policy but was given a factory of "
+            f"{factory.kind!r} policies"
+        )
+    if cfg.policy == "scripted":
+        return make_policies(cell, replan_every=cfg.replan_every, n_samples=cfg.n_samples)
+    if factory is None:
+        raise ConfigError(
+            f"the episode runs the {cfg.policy} policy: give its factory "
+            "(backend.policy_kinds.policy_factory)"
+        )
+    return factory(cell, replan_every=cfg.replan_every, n_samples=cfg.n_samples)
+
+
+def observe_images(policies: Mapping[str, ChunkPolicy], obs) -> None:
+    """Hand each policy that sees the cameras (``observe``: a learned or remote policy) its
+    arm's images of this tick; a scripted policy has no ``observe``."""
+    for arm, pol in policies.items():
+        observe = getattr(pol, "observe", None)
+        if observe is not None:
+            observe({"top": obs.top, "wrist": obs.wrist.get(arm)})
 
 
 def policy_phases(policies: Mapping[str, ChunkPolicy]) -> dict[str, str]:
@@ -85,6 +132,21 @@ def policy_phases(policies: Mapping[str, ChunkPolicy]) -> dict[str, str]:
     return {
         a: (p.phase if isinstance(p, ScriptedChunkPolicy) else "idle") for a, p in policies.items()
     }
+
+
+def tasks_done(policies: Mapping[str, ChunkPolicy], truth: FrameTruth | None) -> bool:
+    """Whether every arm is done: a scripted expert (or a hold) says so itself; a learned or
+    remote policy never announces the end of its task, so its arm is done while the world says
+    its task succeeded (``truth``; without truth it is never done)."""
+    return all(
+        p.done
+        or (
+            not isinstance(p, ScriptedChunkPolicy)
+            and truth is not None
+            and truth.arms[a].task_success
+        )
+        for a, p in policies.items()
+    )
 
 
 @dataclass
@@ -97,6 +159,8 @@ class EpisodeResult:
     scenario: dict
     policy_stats: dict[str, dict] = field(default_factory=dict)
     ever_in_corridor: dict[str, bool] = field(default_factory=dict)
+    policy: dict = field(default_factory=dict)
+    """Who acted (:func:`policy_record`)."""
 
     @property
     def fps(self) -> float:
@@ -113,18 +177,23 @@ def run_episode(
     *,
     stop_when_done: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    policies: PolicyFactory | None = None,
 ) -> EpisodeResult:
     """Run one autopilot episode; every frame (and, beside it, its ground truth) goes to
-    ``sink``. With ``stop_when_done`` the episode ends 15 frames after every policy is done."""
+        ``sink``. With ``stop_when_done`` the episode ends 15 frames after every arm is done
+    (:func:`tasks_done`).
+        ``policies``: the factory of a ``learned`` episode (:func:`episode_policies`)."""
     t_wall = time.perf_counter()
     ever = {arm: False for arm in ARMS}
+    factory = policies
     with SimCell(cfg) as sim:
-        policies = make_policies(sim, replan_every=cfg.replan_every, n_samples=cfg.n_samples)
+        policies = episode_policies(sim, cfg, factory)
         n_total = sim.n_frames
         done_at = None
         k = -1
         for k in range(n_total):
             obs = sim.read()
+            observe_images(policies, obs)
             ctx = {arm: policies[arm].step(obs.arms[arm]) for arm in ARMS}
             sim.prepare_scenario(policies)
             frame = Frame(obs.seq, obs.t, obs.top, obs.wrist, obs.arms, ctx)
@@ -136,7 +205,7 @@ def run_episode(
             sim.send({arm: c.chunk[c.chunk_step] for arm, c in ctx.items()})
             if progress is not None:
                 progress(k + 1, n_total)
-            if stop_when_done and all(p.done for p in policies.values()):
+            if stop_when_done and tasks_done(policies, truth):
                 done_at = done_at if done_at is not None else k
                 if k - done_at >= 15:
                     break
@@ -153,22 +222,43 @@ def run_episode(
                 if isinstance(p, ScriptedChunkPolicy)
             },
             ever_in_corridor=ever,
+            policy=policy_record(cfg, policies, factory),
         )
     return result
+
+
+def policy_record(
+    cfg: EpisodeConfig,
+    policies: Mapping[str, ChunkPolicy],
+    factory: PolicyFactory | None = None,
+) -> dict:
+    """What a recording says about who acted: the kind, each arm's policy id and, for a
+    factory-built kind, what it describes (checkpoints and their digests, settings)."""
+    rec = {"kind": cfg.policy, "ids": {a: p.policy_id for a, p in policies.items()}}
+    if factory is not None:
+        rec.update(factory.describe())
+    return rec
 
 
 def episode_path_name(cfg: EpisodeConfig) -> str:
     """The file name of an episode's recording (unique per config within a split)."""
     tgt = f"_{cfg.target_arm}" if cfg.target_arm else ""
-    return f"{cfg.task}_{cfg.scenario}{tgt}_{cfg.appearance}_s{cfg.seed:05d}.mcap"
+    kind = "" if cfg.policy == "scripted" else f"_{cfg.policy}"
+    return f"{cfg.task}_{cfg.scenario}{tgt}_{cfg.appearance}{kind}_s{cfg.seed:05d}.mcap"
 
 
 __all__ = [
+    "POLICY_KINDS",
     "EpisodeConfig",
     "EpisodeResult",
     "FrameSink",
+    "PolicyFactory",
     "episode_path_name",
+    "episode_policies",
     "make_policies",
+    "observe_images",
+    "policy_record",
+    "tasks_done",
     "policy_phases",
     "run_episode",
 ]

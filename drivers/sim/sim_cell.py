@@ -5,11 +5,13 @@ and the scenario's disturbance (a hand, a box, clutter, a knocked rack). It prod
 streams as the real rig: a top image, one fisheye wrist image per arm, q, τ and gripper effort
 per arm, at the cell's rate (30 Hz) of sim time.
 
-It owns no policy. Whoever runs the loop creates the scripted policies beside it
-(:func:`drivers.sim.episode.make_policies`), steps them, and tells the world once they have
-planned (:meth:`SimCell.prepare_scenario`), so the scenario can place its disturbance on their
-paths. Ground truth is a separate call beside the frame (:meth:`SimCell.truth`), never inside
-an observation; task success is a world query (:meth:`SimCell.success`).
+It owns no policy. Whoever runs the loop creates the policies beside it (the scripted experts:
+:func:`drivers.sim.episode.make_policies`; a learned one: ``policies.act.sim``), steps them, and
+tells the world once they have planned (:meth:`SimCell.prepare_scenario`), so the scenario can
+place its disturbance on their paths — for an arm whose policy is not the scripted expert, on
+the path its task's expert would take in this episode (:meth:`SimCell.expert`). Ground truth is
+a separate call beside the frame (:meth:`SimCell.truth`), never inside an observation; task
+success is a world query (:meth:`SimCell.success`).
 
 ``connect()`` builds the episode's world from the config (same seed → same world);
 ``disconnect()`` releases its renderers. A new ``connect()`` starts the episode over.
@@ -30,7 +32,7 @@ from drivers.sim.policies import ScriptedChunkPolicy
 from drivers.sim.scenarios import Scenario
 from drivers.sim.scene import TOWEL_COUNT, TOWEL_RADIUS, SceneSpec, towel_corners
 from drivers.sim.tasks import TASK_ARM, TASK_CLASSES, apply_placement, random_placement
-from drivers.sim.world import SimWorld
+from drivers.sim.world import SimError, SimWorld
 from patchmon.camera import Camera
 from patchmon.cell import CellConfig, load_cell
 from patchmon.contracts import (
@@ -79,7 +81,9 @@ class SimCell(Cell):
         self._scenario: Scenario | None = None
         self._tasks: dict = {}
         self._policy_seeds: dict[str, int] = {}
+        self._start_states: dict[str, ArmState] = {}
         self._scenario_ready = False
+        self._shadowed: tuple[str, ...] = ()
         self.seq = 0
 
     @property
@@ -118,7 +122,9 @@ class SimCell(Cell):
         self._policy_seeds = {
             arm: int(rng_task.integers(2**31)) for arm in ARMS if arm in self._tasks
         }
+        self._start_states = {arm: world.arm_state(arm) for arm in ARMS}
         self._scenario_ready = False
+        self._shadowed = ()
         self.seq = 0
 
     def _read(self) -> Observation:
@@ -187,15 +193,59 @@ class SimCell(Cell):
     def scenario_ready(self) -> bool:
         return self._scenario_ready
 
+    def expert(
+        self, arm: str, *, replan_every: int = 10, n_samples: int = 4
+    ) -> ScriptedChunkPolicy:
+        """A fresh scripted expert for the arm's task in this episode, reset at the arm's state
+        at the start of the episode (what :func:`drivers.sim.episode.make_policies` runs, and
+        the nominal path a disturbance is planned on when another policy drives the arm)."""
+        self.require_connected("expert()")
+        task = self.tasks.get(arm)
+        if task is None:
+            raise SimError(f"the {arm} arm has no task in this episode, so it has no expert")
+        pol = ScriptedChunkPolicy(
+            arm,
+            task.policy_id,
+            task.segments,
+            self.kins[arm],
+            rate_hz=self.cell.rate_hz,
+            replan_every=replan_every,
+            n_samples=n_samples,
+            seed=self._policy_seeds[arm],
+        )
+        pol.reset(self._start_states[arm])
+        return pol
+
+    @property
+    def shadowed_arms(self) -> tuple[str, ...]:
+        """Arms whose disturbance was planned on their task's scripted expert because another
+        policy (learned, remote) drives them (set by :meth:`prepare_scenario`)."""
+        return self._shadowed
+
     def prepare_scenario(self, policies: Mapping[str, ChunkPolicy]) -> None:
         """Plan the disturbance on the policies' nominal paths, once (call every tick after the
         policies stepped; only the first call plans). Scripted policies expose their plan
-        (``preview``); any other policy counts as an arm that stays where it is."""
+        (``preview``). An arm with a task driven by any other policy (learned, remote) has no
+        plan to read: the scenario is planned on the path of its task's scripted expert in
+        this episode (:meth:`expert`; the learned policies imitate it), and the scenario's
+        description says so (``planned_on``). An arm without a task stays where it is."""
         self.require_connected("prepare_scenario()")
         if self._scenario_ready:
             return
-        scripted = {a: p for a, p in policies.items() if isinstance(p, ScriptedChunkPolicy)}
-        self.scenario.setup(self.world, scripted, self.kins)
+        plans: dict[str, ScriptedChunkPolicy] = {}
+        for arm, pol in policies.items():
+            if isinstance(pol, ScriptedChunkPolicy):
+                plans[arm] = pol
+            elif arm in self.tasks:
+                shadow = self.expert(arm, n_samples=0)
+                shadow.step(self._start_states[arm])
+                plans[arm] = shadow
+        self._shadowed = tuple(a for a in plans if plans[a] is not policies[a])
+        self.scenario.setup(self.world, plans, self.kins)
+        if self._shadowed:
+            self.scenario.plan.notes["planned_on"] = {
+                a: ("scripted expert (shadow)" if a in self._shadowed else "policy") for a in plans
+            }
         self._scenario_ready = True
 
     def holding_object(self, arm: str) -> bool:

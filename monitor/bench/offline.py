@@ -465,7 +465,7 @@ def run_offline(
     summary = {
         "config": cfg.to_dict(),
         "data": str(data_dir),
-        "dataset": {k: manifest.get(k) for k in ("created", "seed", "sizes")},
+        "dataset": {k: manifest.get(k) for k in ("created", "seed", "sizes", "policy")},
         "timings_s": timings,
         "fitted": fitted,
         "splits": {

@@ -4,8 +4,13 @@
 policies do: every ``replan_every`` ticks (and on the first tick after a reset or a resume) it
 predicts a chunk of ``H`` = 100 joint-position targets from the newest images and the arm's
 state; in between the executor plays the chunk open-loop, row ``chunk_step``. ``z = 0`` (the
-prior mean) gives the chunk; ``n_samples`` draws ``z ~ N(0, I)`` give
-:attr:`PolicyContext.samples`, the alternative chunks the FIPER-style baseline reads. It can be
+prior mean, dropout off) gives the chunk; ``n_samples`` draws give
+:attr:`PolicyContext.samples`, the alternative chunks the FIPER-style baseline reads: each a
+``z ~ N(0, I)`` decoded with the decoder's dropout on (MC dropout, Gal & Ghahramani 2016).
+The prior alone gives no spread — the trained CVAE's KL collapsed (≈ 1e-5; the samples stayed
+within 0.0023 rad of the chunk) — while MC dropout samples spread ≈ 1 cm at the TCP on clean
+ticks and 10–45 cm with a hand on the path (docs/act_policy.md), the scene-dependent
+uncertainty a learned policy has. ``sample_dropout=False`` gives prior-only samples. It can be
 paused and resumed mid-chunk without a reset: while paused the preserved context is reported;
 the first step after :meth:`~ACTPolicy.resume` re-plans from the arm's state and images then.
 With ``ensemble`` = m (ACT's temporal ensembling, at re-plan granularity) the chunk played after
@@ -323,6 +328,7 @@ class ACTPolicy:
         n_samples: int = 4,
         seed: int = 0,
         ensemble: float | None = None,
+        sample_dropout: bool = True,
     ) -> None:
         if not isinstance(features, FeatureCache):
             features = FeatureCache(features, ckpt.grid)
@@ -347,6 +353,7 @@ class ACTPolicy:
         self.replan_every = int(replan_every)
         self.n_samples = int(n_samples)
         self.ensemble = None if ensemble is None else float(ensemble)
+        self.sample_dropout = bool(sample_dropout)
         self._plans: list[tuple[int, np.ndarray]] = []
         """Past chunks still reaching into the future, ``(tick planned, (H, 7))`` (ensembling)."""
         self._tick = 0
@@ -475,24 +482,42 @@ class ACTPolicy:
             images.append(img)
         pooled = self._features.features(images)
         model, norm = self.ckpt.model, self.ckpt.norm
-        n = 1 + self.n_samples
         with torch.inference_mode():
             f = {
                 view: norm.feats(view, torch.from_numpy(pooled[k : k + 1]).float())
                 for k, view in enumerate(views)
             }
             q_t = torch.from_numpy(q).float()[None]
-            mem = model.memory(f, norm.state(q_t)).expand(n, -1, -1)
-            z = torch.zeros(n, self.ckpt.config.latent)
+            mem = model.memory(f, norm.state(q_t))
+            outs = [model.decode(mem, torch.zeros(1, self.ckpt.config.latent))]
             if self.n_samples:
-                z[1:] = torch.randn(self.n_samples, self.ckpt.config.latent, generator=self._gen)
-            out = norm.unchunk(model.decode(mem, z), q_t.expand(n, -1)).double().numpy()
+                outs.append(self._sampled(mem))
+            out = torch.cat(outs)
+            out = norm.unchunk(out, q_t.expand(len(out), -1)).double().numpy()
         if not np.all(np.isfinite(out)):
             raise PolicyError(
                 f"{self._who()} predicted a non-finite chunk; the checkpoint or the features are "
                 "broken — hold the arm and retrain or restore the checkpoint"
             )
         return out[0], (out[1:] if self.n_samples else None)
+
+    def _sampled(self, mem: torch.Tensor) -> torch.Tensor:
+        """``n_samples`` decoder outputs from ``z ~ N(0, I)``, with the decoder's dropout on
+        when :attr:`sample_dropout` (its masks drawn from this policy's own seeded stream, so
+        an episode's samples repeat exactly and the global torch RNG is left as it was)."""
+        model = self.ckpt.model
+        z = torch.randn(self.n_samples, self.ckpt.config.latent, generator=self._gen)
+        mem = mem.expand(self.n_samples, -1, -1)
+        if not self.sample_dropout:
+            return model.decode(mem, z)
+        seed = int(torch.randint(2**31 - 1, (1,), generator=self._gen))
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            model.train()
+            try:
+                return model.decode(mem, z)
+            finally:
+                model.eval()
 
 
 __all__ = [

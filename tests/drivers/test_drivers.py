@@ -93,6 +93,7 @@ def test_config_fields_are_the_recorded_episode_settings():
         "cell_path",
         "replan_every",
         "n_samples",
+        "policy",
     ]
 
 

@@ -278,6 +278,30 @@ def test_policy_replans_every_k_and_samples_alternatives(tiny_ckpt, tiny_data, e
     assert none.step(state).samples is None
 
 
+def test_samples_are_mc_dropout_draws_that_repeat_and_leave_the_chunk_alone(
+    tiny_ckpt, tiny_data, encoder
+):
+    """The alternative chunks decode ``z ~ N(0, I)`` with the decoder's dropout on (the prior
+    alone collapsed); the chunk itself (z = 0, dropout off) is the same either way, the draws
+    repeat for a seed, and the global torch RNG is left untouched."""
+    ck, _ = tiny_ckpt
+    images, state = _images(tiny_data)
+
+    def first(**kw):
+        pol = ACTPolicy(ck, encoder, n_samples=6, seed=3, **kw)
+        pol.reset(state)
+        pol.observe(images)
+        return pol.step(state)
+
+    rng = torch.get_rng_state()
+    a, b, prior = first(), first(), first(sample_dropout=False)
+    assert torch.equal(rng, torch.get_rng_state())
+    assert np.array_equal(a.samples, b.samples), "same seed, same draws"
+    assert np.allclose(a.chunk, prior.chunk, atol=1e-5), "the chunk is the z = 0 plan"
+    assert not np.allclose(a.samples, prior.samples, atol=1e-4), "dropout is on for samples"
+    assert not ck.model.training, "the model is back in eval mode"
+
+
 def test_pause_and_resume_mid_chunk_without_reset(tiny_ckpt, tiny_data, encoder):
     ck, _ = tiny_ckpt
     pol = ACTPolicy(ck, encoder, replan_every=10, n_samples=2)

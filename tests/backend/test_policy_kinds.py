@@ -1,0 +1,186 @@
+"""``--policy scripted|learned``: the learned ACT-style policies (the shipped checkpoints, the
+real frozen encoder) run through every path that runs the simulated cell — the autopilot
+episode and its recording, the dataset builder, the executor's hold and resume, a closed-loop
+session, the live service — and a recording or dataset always says which policy acted."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from backend.executor import ExecutorConfig
+from backend.live import LiveConfig, LiveService
+from backend.policy_kinds import LearnedPolicies, policy_factory
+from backend.sim_session import run_sim_session
+from drivers.sim.dataset import DatasetSizes, build_dataset, record_episode
+from drivers.sim.episode import (
+    EpisodeConfig,
+    episode_policies,
+    make_policies,
+    run_episode,
+    tasks_done,
+)
+from drivers.sim.sim_cell import SimCell
+from monitor import make_monitor
+from patchmon.dataset import Dataset
+from patchmon.errors import CheckpointError, ConfigError, DatasetError
+from patchmon.policy import HoldPolicy
+from patchmon.recording import RecordingReader
+from policies.act.policy import ACTPolicy
+from tests.backend.test_cli_errors import assert_one_error, cli
+from tests.backend.test_executor import ScriptedMonitor, _executor
+
+
+@pytest.fixture(scope="module")
+def learned() -> LearnedPolicies:
+    return policy_factory("learned")
+
+
+def test_policy_kind_and_factory_must_agree(learned, tmp_path):
+    with pytest.raises(ConfigError, match="policy must be one of"):
+        EpisodeConfig(policy="ppo")
+    with SimCell(EpisodeConfig(policy="learned", seconds=0.2, render=False)) as cell:
+        with pytest.raises(ConfigError, match="give its factory"):
+            episode_policies(cell, EpisodeConfig(policy="learned"))
+        with pytest.raises(ConfigError, match="factory of 'learned' policies"):
+            episode_policies(cell, EpisodeConfig(policy="scripted"), learned)
+    with pytest.raises(ConfigError, match="for --policy learned"):
+        policy_factory("scripted", checkpoints=tmp_path)
+    with pytest.raises(ConfigError, match="--policy must be one of"):
+        policy_factory("ppo")
+    with pytest.raises(CheckpointError, match="not found"):
+        policy_factory("learned", checkpoints=tmp_path)  # checked now, before any episode
+
+
+def test_a_learned_episode_is_disturbed_on_its_experts_path_and_says_who_acted(learned, tmp_path):
+    kw = dict(task="both", scenario="C4", target_arm="right", seed=5, seconds=1.0)
+    with SimCell(EpisodeConfig(**kw)) as cell:  # the scripted episode of the same seed
+        pols = make_policies(cell)
+        for arm, p in pols.items():
+            p.step(cell.arm_states()[arm])
+        cell.prepare_scenario(pols)
+        scripted_plan = cell.scenario.plan.describe()
+    out = tmp_path / "learned.mcap"
+    cfg = EpisodeConfig(**kw, policy="learned")
+    res = record_episode(cfg, out, policies=learned)
+    # the same hand at the same point: planned on the task's expert (the learned arm has no plan)
+    assert res.scenario["hit_point"] == scripted_plan["hit_point"]
+    assert res.scenario["t_onset"] == scripted_plan["t_onset"]
+    assert res.scenario["planned_on"]["right"] == "scripted expert (shadow)"
+    assert res.policy["kind"] == "learned"
+    assert res.policy["ids"] == {"left": "act_learned_cup_rack_v1", "right": "act_learned_towel_v1"}
+    meta = RecordingReader(out).meta
+    assert meta["episode"]["policy"] == "learned" and meta["policy"]["kind"] == "learned"
+    towel = meta["policy"]["checkpoints"]["towel"]
+    assert len(towel["sha256"]) == 64 and towel["policy_id"] == "act_learned_towel_v1"
+    assert meta["policy"]["samples"] == "mc_dropout"
+    # the chunks in the recording are the learned policy's, with its sampled alternatives
+    frames = [rf.frame for rf in RecordingReader(out).frames()]
+    assert {f.policy["right"].policy_id for f in frames} == {"act_learned_towel_v1"}
+    assert frames[0].policy["right"].samples.shape == (4, 100, 7)
+    scripted = run_episode(EpisodeConfig(**kw))
+    assert scripted.policy["kind"] == "scripted" and "checkpoints" not in scripted.policy
+    assert scripted.policy["ids"]["right"] == "act_towel_fold_v1"  # the expert's id
+    assert "planned_on" not in scripted.scenario
+
+
+def test_a_learned_arm_is_done_when_the_world_says_its_task_succeeded():
+    hold = HoldPolicy("left", np.zeros(7))
+    act = SimpleNamespace(done=False)  # a learned policy never says it is done
+    truth = SimpleNamespace(
+        arms={
+            "left": SimpleNamespace(task_success=False),
+            "right": SimpleNamespace(task_success=True),
+        }
+    )
+    assert tasks_done({"left": hold, "right": act}, truth)
+    truth.arms["right"].task_success = False
+    assert not tasks_done({"left": hold, "right": act}, truth)
+    assert not tasks_done({"right": act}, None)
+
+
+def test_the_executor_holds_and_resumes_a_learned_policy_mid_chunk_without_reset(learned):
+    cfg = EpisodeConfig(task="towel", scenario="C1", seed=2, seconds=4.0, policy="learned")
+    cell = SimCell(cfg)
+    cell.connect()
+    try:
+        pols = episode_policies(cell, cfg, learned)
+        pol = pols["right"]
+        assert isinstance(pol, ACTPolicy)
+        ex = _executor(cell, pols, ScriptedMonitor("right", 1.0, 2.0), router=None)
+        res = ex.run(int(3.5 * 30))
+        modes = [r.decisions["right"].mode for r in res]
+        first_hold = modes.index("hold")
+        back = first_hold + modes[first_hold:].index("run")
+        held = res[first_hold + 2 : back]
+        assert len({r.frame.policy["right"].chunk_step for r in held}) == 1
+        assert all(r.frame.policy["right"].paused for r in held)
+        q = np.stack([r.frame.arms["right"].q[:6] for r in held])
+        assert np.ptp(q, axis=0).max() < 0.02  # the arm stays where it was
+        d = res[back].decisions["right"]
+        assert d.extras.get("resume") is True and d.extras.get("reset") is False
+        assert d.resume_policy_id == "act_learned_towel_v1" and pol is pols["right"]
+        # resumed: the resume tick's step re-plans from the arm's state then (its frame still
+        # shows the held context), and the new chunk plays on from row 0
+        nxt = [r.frame.policy["right"] for r in res[back + 1 : back + 3]]
+        assert [c.chunk_step for c in nxt] == [1, 2]
+        assert not np.allclose(nxt[0].chunk, held[-1].frame.policy["right"].chunk)
+    finally:
+        cell.disconnect()
+
+
+def test_a_closed_loop_session_runs_the_learned_policies(learned, tmp_path):
+    cfg = EpisodeConfig(task="both", scenario="C1", seed=3, seconds=1.0, policy="learned")
+    rec = tmp_path / "session.mcap"
+    res = run_sim_session(
+        cfg, make_monitor("none"), executor=ExecutorConfig(), record=rec, policies=learned
+    )
+    assert res.n_ticks == 30 and not res.faults
+    meta = RecordingReader(rec).meta
+    assert meta["policy"]["kind"] == "learned" and meta["episode"]["policy"] == "learned"
+    with pytest.raises(ConfigError, match="give its factory"):
+        run_sim_session(cfg, make_monitor("none"))
+
+
+def test_the_live_service_serves_the_learned_policies(learned, empty_store, tmp_path):
+    svc = LiveService(
+        empty_store,
+        tmp_path,
+        LiveConfig(monitor="none", policy="learned", policies=learned, render=True),
+    )
+    opened = svc._open_cell()
+    try:
+        assert isinstance(opened["policies"]["right"], ACTPolicy)
+        assert isinstance(opened["policies"]["left"], ACTPolicy)
+        assert opened["meta"]["policy"]["kind"] == "learned"
+    finally:
+        opened["cell"].disconnect()
+
+
+def test_datasets_of_two_policy_kinds_never_mix(learned, tmp_path, capsys):
+    sizes = DatasetSizes(
+        train=1, clean=0, eval_per_class=0, rack=0, unseen_per_class=0, unseen_rack=0,
+        seconds=0.3,
+    )  # fmt: skip
+    root = tmp_path / "ds"
+    m = build_dataset(root, sizes, seed=3, workers=1)
+    assert m["policy"] == {"kind": "scripted"} and Dataset.open(root).policy == "scripted"
+    with pytest.raises(ConfigError, match="holds a dataset of the scripted policy"):
+        build_dataset(root, sizes, seed=3, workers=1, policy="learned", policies=learned)
+    with pytest.raises(DatasetError, match="--policy learned --out DIR"):
+        Dataset.open(root).require_policy("learned")
+    lroot = tmp_path / "dsl"
+    m = build_dataset(lroot, sizes, seed=3, workers=1, policy="learned", policies=learned)
+    assert m["policy"]["kind"] == "learned" and m["episodes"][0]["config"]["policy"] == "learned"
+    assert m["episodes"][0]["path"].endswith("_learned_s130000.mcap")
+    # a benchmark of one kind refuses a dataset of the other, before any work
+    code, _, err = cli(
+        capsys, "bench", "offline", "--data", root, "--out", tmp_path / "b",
+        "--policy", "learned", "--splits", "train",
+    )  # fmt: skip
+    assert_one_error(code, err, "scripted policy, not of the learned", "--policy learned")
+    code, _, err = cli(capsys, "bench", "closed-loop", "--data", lroot, "--out", tmp_path / "c")
+    assert_one_error(code, err, "learned policy, not of the scripted")
+    assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
