@@ -95,7 +95,9 @@ class GeometrySettings:
 class TickFeatures:
     """The features of one monitor tick. ``z_top[enc]`` (C, h, w), ``z_wrist[enc]`` (2, C, h, w);
     ``S``, ``P`` (2, h, w) per arm in ARMS order; ``q``, ``tau``, ``action`` (2, 7); ``effort``
-    (2,); ``chunk`` (2, H, 7); ``ends`` (2, N_ENDS, 3) TCP endpoints (NaN where absent)."""
+    (2,); ``chunk`` (2, H, 7); ``ends`` (2, N_ENDS, 3) TCP endpoints (NaN where absent);
+    ``policy_emb`` (2, D) the policies' own observation embeddings, or None unless both arms'
+    policies give one (:attr:`patchmon.contracts.PolicyContext.embedding`)."""
 
     seq: int
     t: float
@@ -113,6 +115,15 @@ class TickFeatures:
     chunk: np.ndarray
     ends: np.ndarray
     policy_id: list[str] = field(default_factory=lambda: ["", ""])
+    policy_emb: np.ndarray | None = None
+
+
+def _policy_embedding(f: Frame) -> np.ndarray | None:
+    """Both arms' policy embeddings ``(2, D)``, or None unless both give one of one size."""
+    embs = [getattr(f.policy.get(a), "embedding", None) for a in ARMS]
+    if any(e is None for e in embs) or len({e.shape for e in embs}) != 1:
+        return None
+    return np.stack(embs).astype(np.float32)
 
 
 class FeatureExtractor:
@@ -221,6 +232,7 @@ class FeatureExtractor:
             chunk=chunk,
             ends=ends,
             policy_id=[f.policy[a].policy_id for a in ARMS],
+            policy_emb=_policy_embedding(f),
         )
 
     def _invalid(self, f: Frame, reason: str) -> TickFeatures:
@@ -259,6 +271,8 @@ class FeatureExtractor:
 # --------------------------------------------------------------------------- episodes
 
 _EXTRA = ("S", "P", "effort", "chunk", "ends", "gt_class", "gt_present", "gt_in_corridor")
+_OPTIONAL = ("policy_emb",)
+"""Extras only an episode of a policy that gives them has (zeros on ticks without one)."""
 
 
 @dataclass
@@ -282,6 +296,9 @@ class EpisodeFeatures:
     gt_present: npt.NDArray
     gt_in_corridor: npt.NDArray
     meta: dict[str, Any] = field(default_factory=dict)
+    policy_emb: npt.NDArray | None = None
+    """(T, 2, D) the policies' own observation embeddings (zeros on invalid ticks), or None
+    for an episode whose policies give none (the scripted experts)."""
 
     @property
     def base(self):
@@ -315,6 +332,7 @@ class EpisodeFeatures:
             chunk=np.asarray(self.chunk[k], np.float32),
             ends=np.asarray(self.ends[k]),
             policy_id=[str(x) for x in b.policy_id[k]],
+            policy_emb=None if self.policy_emb is None else np.asarray(self.policy_emb[k]),
         )
 
     def truth(self, arm: str) -> list:
@@ -412,6 +430,9 @@ class FeatureStore:
             k: np.load(d / f"{k}.npy", mmap_mode="r" if k in ("S", "P", "chunk") else None)
             for k in _EXTRA
         }
+        for k in _OPTIONAL:
+            if (d / f"{k}.npy").exists():
+                arrays[k] = np.load(d / f"{k}.npy")
         ep = EpisodeFeatures(source=str(path), latents=latents, meta=meta, **arrays)
         if any(len(e.seq) != ep.n_ticks for e in latents.values()) or len(ep.S) != ep.n_ticks:
             raise FeatureError(f"cached features of {path} disagree in length; delete {self.dir}")
@@ -493,6 +514,14 @@ class FeatureStore:
             "gt_present": gt_present,
             "gt_in_corridor": gt_in,
         }
+        embs = [t.policy_emb for t in ticks]
+        have = [e for e in embs if e is not None]
+        valid_have = all(e is not None for e, t in zip(embs, ticks, strict=True) if t.valid)
+        if have and valid_have and len({e.shape for e in have}) == 1:
+            zero = np.zeros_like(have[0])
+            extra["policy_emb"] = np.stack([zero if e is None else e for e in embs]).astype(
+                np.float32
+            )
         d = self._extra_dir(path)
         self.dir.mkdir(parents=True, exist_ok=True)
         tmp = d.with_name(f"{d.name}.part{os.getpid()}")

@@ -115,6 +115,9 @@ class PolicyContext:
     ``samples`` (N, H, 7) or None: alternative chunks the policy sampled at its last
     re-plan (a generative policy's spread; FIPER's action-chunk entropy uses them).
     ``paused``: the executor is holding this arm; the chunk is preserved, not advancing.
+    ``embedding`` (D,) or None: the policy's own observation embedding at its last re-plan (a
+    learned policy's encoder output; FIPER's observation RND reads it). A scripted policy has
+    none.
     """
 
     policy_id: str
@@ -122,6 +125,7 @@ class PolicyContext:
     chunk_step: int
     samples: FloatArray | None = None
     paused: bool = False
+    embedding: FloatArray | None = None
 
     def __post_init__(self) -> None:
         chunk = np.asarray(self.chunk, dtype=np.float64)
@@ -142,6 +146,13 @@ class PolicyContext:
                     f"got {samples.shape}"
                 )
             object.__setattr__(self, "samples", samples)
+        if self.embedding is not None:
+            emb = np.asarray(self.embedding, dtype=np.float32)
+            if emb.ndim != 1 or emb.size == 0:
+                raise ContractError(
+                    f"PolicyContext.embedding must be a (D,) vector, got shape {emb.shape}"
+                )
+            object.__setattr__(self, "embedding", emb)
 
     @property
     def remaining(self) -> FloatArray:

@@ -148,7 +148,7 @@ class RecordingReader:
             raise ValueError(f"every must be ≥ 1, got {every}")
         self.error = None
         count = 0
-        carried: dict[str, tuple[int, np.ndarray | None]] = {}
+        carried: dict[str, tuple[int, np.ndarray | None, np.ndarray | None]] = {}
         try:
             with self._open() as f:
                 for i, group in enumerate(self._groups(f)):
@@ -333,7 +333,7 @@ class RecordingReader:
     def _decode(
         self,
         group: _Group,
-        carried: dict[str, tuple[int, np.ndarray | None]],
+        carried: dict[str, tuple[int, np.ndarray | None, np.ndarray | None]],
         *,
         images: bool = True,
     ) -> RecordedFrame:
@@ -456,25 +456,31 @@ def _json(group: _Group, topic: str) -> dict[str, Any]:
 
 
 def _policy(
-    msg: dict[str, Any], arm: str, seq: int, carried: dict[str, tuple[int, np.ndarray | None]]
+    msg: dict[str, Any],
+    arm: str,
+    seq: int,
+    carried: dict[str, tuple[int, np.ndarray | None, np.ndarray | None]],
 ) -> PolicyContext:
     chunk = _array_in(msg["chunk"], (None, 7), "chunk")
     samples_seq = int(msg["samples_seq"])
     if samples_seq == seq:
         raw = msg["samples"]
         samples = None if raw is None else _array_in(raw, (None, chunk.shape[0], 7), "samples")
-        carried[arm] = (seq, samples)
+        raw_emb = msg.get("embedding")  # absent in recordings of policies without one
+        emb = None if raw_emb is None else _array_in(raw_emb, (None,), "embedding")
+        carried[arm] = (seq, samples, emb)
     else:
         origin = carried.get(arm)
         if origin is None or origin[0] != samples_seq:
             raise ValueError(f"samples refer to frame {samples_seq}, which was not read")
-        samples = origin[1]
+        samples, emb = origin[1], origin[2]
     return PolicyContext(
         policy_id=str(msg["policy_id"]),
         chunk=chunk,
         chunk_step=int(msg["chunk_step"]),
         samples=samples,
         paused=bool(msg["paused"]),
+        embedding=emb,
     )
 
 

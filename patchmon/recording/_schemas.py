@@ -91,6 +91,12 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
                 "type": "integer",
                 "description": "seq of the frame whose message holds these samples",
             },
+            "embedding": {
+                "type": ["array", "null"],
+                "items": _NUMBER,
+                "description": "the policy's observation embedding at its last re-plan (stored "
+                "with the samples; absent for a policy without one)",
+            },
         },
     },
     TRUTH_SCHEMA: {

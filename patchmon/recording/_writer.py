@@ -56,6 +56,7 @@ class _SamplesState:
     seq: int
     chunk: np.ndarray
     samples: np.ndarray | None
+    embedding: np.ndarray | None = None
 
 
 class RecordingWriter:
@@ -352,6 +353,7 @@ class RecordingWriter:
             or last is None
             or not _same(last.chunk, ctx.chunk)
             or not _same(last.samples, ctx.samples)
+            or not _same(last.embedding, ctx.embedding)
         )
         body: dict[str, Any] = {
             "policy_id": ctx.policy_id,
@@ -362,8 +364,11 @@ class RecordingWriter:
         if fresh:
             body["samples"] = None if ctx.samples is None else _array_out(ctx.samples)
             body["samples_seq"] = seq
+            if ctx.embedding is not None:
+                body["embedding"] = _array_out(ctx.embedding)
             samples = None if ctx.samples is None else ctx.samples.copy()
-            return body, _SamplesState(seq, ctx.chunk.copy(), samples)
+            emb = None if ctx.embedding is None else ctx.embedding.copy()
+            return body, _SamplesState(seq, ctx.chunk.copy(), samples, emb)
         body["samples"] = None
         body["samples_seq"] = last.seq
         return body, None

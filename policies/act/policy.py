@@ -313,6 +313,30 @@ class FeatureCache:
 
 # --------------------------------------------------------------------------- the policy
 
+EMBED_TOP_GRID = 2
+"""The top view's tokens are average-pooled to this many per side for the embedding."""
+
+
+def observation_embedding(memory: torch.Tensor, cfg: ACTConfig) -> np.ndarray:
+    """The policy's own observation embedding (what FIPER's observation RND reads): its
+    observation tokens (``ACTModel.memory``, ``(n, d)``: each view's ``grid²`` image tokens,
+    then the state token) summarised as the top view's tokens average-pooled to
+    :data:`EMBED_TOP_GRID` × :data:`EMBED_TOP_GRID`, every other view's mean token and the
+    state token, concatenated: ``(EMBED_TOP_GRID² + len(views) − 1 + 1) · d`` floats (768 for
+    the shipped network)."""
+    g, d = cfg.grid, memory.shape[-1]
+    parts = []
+    for k, view in enumerate(cfg.views):
+        tok = memory[k * g * g : (k + 1) * g * g]
+        if view == "top" and g % EMBED_TOP_GRID == 0:
+            b = g // EMBED_TOP_GRID
+            grid = tok.reshape(EMBED_TOP_GRID, b, EMBED_TOP_GRID, b, d).mean(dim=(1, 3))
+            parts.append(grid.reshape(-1))
+        else:
+            parts.append(tok.mean(dim=0))
+    parts.append(memory[len(cfg.views) * g * g])
+    return torch.cat(parts).float().numpy().copy()
+
 
 class ACTPolicy:
     """A trained ACT-style policy for one arm (implements :class:`patchmon.policy.ChunkPolicy`
@@ -365,6 +389,7 @@ class ACTPolicy:
         self._ctx: PolicyContext | None = None
         self._since_replan = self.replan_every
         self.replans = 0
+        self._emb: np.ndarray | None = None
 
     def _who(self) -> str:
         return f"ACT policy {self.policy_id!r} ({self.arm} arm)"
@@ -432,7 +457,7 @@ class ACTPolicy:
             chunk, samples = self.plan(state)
             if self.ensemble is not None:
                 chunk = self._ensembled(chunk)
-            self._ctx = PolicyContext(self.policy_id, chunk, 0, samples)
+            self._ctx = PolicyContext(self.policy_id, chunk, 0, samples, embedding=self._emb)
             self._since_replan = 1
             self.replans += 1
             self._tick += 1
@@ -489,6 +514,7 @@ class ACTPolicy:
             }
             q_t = torch.from_numpy(q).float()[None]
             mem = model.memory(f, norm.state(q_t))
+            self._emb = observation_embedding(mem[0], self.ckpt.config)
             outs = [model.decode(mem, torch.zeros(1, self.ckpt.config.latent))]
             if self.n_samples:
                 outs.append(self._sampled(mem))
@@ -527,6 +553,7 @@ __all__ = [
     "FeatureCache",
     "Normalizer",
     "check_encoder",
+    "observation_embedding",
     "load_checkpoint",
     "save_checkpoint",
     "weights_digest",

@@ -5,6 +5,7 @@ session, the live service — and a recording or dataset always says which polic
 
 from __future__ import annotations
 
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -80,10 +81,35 @@ def test_a_learned_episode_is_disturbed_on_its_experts_path_and_says_who_acted(l
     frames = [rf.frame for rf in RecordingReader(out).frames()]
     assert {f.policy["right"].policy_id for f in frames} == {"act_learned_towel_v1"}
     assert frames[0].policy["right"].samples.shape == (4, 100, 7)
+    # and its own observation embedding, kept from one re-plan to the next
+    embs = [f.policy["right"].embedding for f in frames]
+    assert embs[0].shape == (768,) and np.array_equal(embs[3], embs[0])
+    assert not np.array_equal(embs[12], embs[0])  # re-planned at tick 10 from a new view
     scripted = run_episode(EpisodeConfig(**kw))
     assert scripted.policy["kind"] == "scripted" and "checkpoints" not in scripted.policy
     assert scripted.policy["ids"]["right"] == "act_towel_fold_v1"  # the expert's id
     assert "planned_on" not in scripted.scenario
+
+
+def test_fiper_reads_the_learned_policys_own_embedding(learned, tmp_path):
+    """FIPER-style's observation RND runs on the policy's embedding where the policy gives one
+    (its features carry ``policy_emb``), on the shared embedding for the scripted experts."""
+    from monitor.baselines import FIPERStyle
+
+    sizes = DatasetSizes(
+        train=1, clean=1, eval_per_class=0, rack=0, unseen_per_class=0, unseen_rack=0,
+        seconds=0.7,
+    )  # fmt: skip
+    for kind, fac, source, c_in in (
+        ("learned", learned, "policy", 768),
+        ("scripted", None, "encoder", 2560),
+    ):
+        root = tmp_path / kind
+        build_dataset(root, sizes, seed=4, workers=1, policy=kind, policies=fac)
+        mon = FIPERStyle(window=3)
+        mon.cfg = replace(mon.cfg, epochs=1)
+        info = mon.fit(Dataset.open(root))
+        assert info["obs_source"] == source and mon.c_in == c_in, (kind, info)
 
 
 def test_a_learned_arm_is_done_when_the_world_says_its_task_succeeded():

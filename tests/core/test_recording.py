@@ -61,11 +61,13 @@ def _make_frames(
     frames, truths = [], []
     chunks: dict[str, np.ndarray] = {}
     samples: dict[str, np.ndarray | None] = {}
+    embedding: dict[str, np.ndarray | None] = {"right": None}
     for seq in range(n):
         step = seq % CHUNK_EVERY
         if step == 0:
             for arm in ("left", "right"):
                 chunks[arm] = rng.normal(size=(100, 7))
+            embedding["left"] = rng.normal(size=16).astype(np.float32)  # a learned policy's
             samples["left"] = rng.normal(size=(3, 100, 7))
             samples["right"] = None
         if seq == CHUNK_EVERY + 3:  # the policy re-sampled in the middle of a chunk
@@ -83,6 +85,7 @@ def _make_frames(
                 chunk_step=step,
                 samples=samples[arm],
                 paused=arm == "right" and seq % 5 == 0,
+                embedding=embedding[arm],
             )
             for arm in ("left", "right")
         }
@@ -188,6 +191,10 @@ def _assert_same(
             assert r.samples is None
         else:
             np.testing.assert_array_equal(r.samples, ctx.samples)
+        if ctx.embedding is None:  # carried from the re-plan that stored it, like the samples
+            assert r.embedding is None
+        else:
+            np.testing.assert_array_equal(r.embedding, ctx.embedding)
     assert got.truth == truth
     if extras is not None:
         assert got.extras.keys() == extras.keys()
