@@ -1,6 +1,6 @@
 """``patchmon policy ...``: remote policies from the shell.
 
-    patchmon policy serve [--host 127.0.0.1] [--port 8080] [--latency S]
+    patchmon policy serve [--host 127.0.0.1] [--port 8080] [--latency S] [--policy learned]
 
 ``serve`` answers LeRobot's async-inference protocol (``transport.AsyncInference`` over gRPC)
 with the simulated cell's scripted policies, so a :class:`~policies.lerobot.RemotePolicy` (or
@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -48,15 +49,26 @@ def serve_cmd(
         typer.Option("--latency", help="Answer each chunk no sooner than this (s; a stand-in "
                      "for inference time)."),
     ] = 0.0,
+    policy: Annotated[
+        str, typer.Option("--policy", help="scripted | learned (serves both kinds; a client "
+                          "asks for one with &policy= in its URI).")
+    ] = "scripted",
+    checkpoints: Annotated[
+        Path | None, typer.Option("--checkpoints", help="--policy learned: folder of "
+                                  "act_<task>.pt (default: the shipped ones).")
+    ] = None,
 ) -> None:  # fmt: skip
-    """Serve the simulated cell's scripted policies over LeRobot's async-inference protocol."""
+    """Serve the simulated cell's policies (scripted, and with --policy learned the ACT-style
+    ones too) over LeRobot's async-inference protocol."""
     if not 0 <= port <= 65535:
         raise ConfigError(f"--port must be 0…65535, got {port}")
     if not latency >= 0:
         raise ConfigError(f"--latency must be ≥ 0 s, got {latency}")
+    from backend.policy_kinds import policy_factory
     from policies.lerobot.sim_server import serve  # the simulator loads only for this command
 
-    server, bound, servicer = serve(host, port, latency_s=latency)
+    factory = policy_factory(policy, checkpoints=checkpoints)
+    server, bound, servicer = serve(host, port, latency_s=latency, policies=factory)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -1,5 +1,5 @@
 """``patchmon policy serve``: LeRobot's ``AsyncInference`` service answered by the simulated
-cell's scripted policies, over real gRPC.
+cell's policies — the scripted experts, or the learned ACT-style ones — over real gRPC.
 
 A client (patchmon's :class:`~policies.lerobot.RemotePolicy`, or anything speaking LeRobot's
 protocol the same way) sends ``Ready``, then a ``RemotePolicyConfig`` whose ``policy_type`` is
@@ -7,6 +7,7 @@ protocol the same way) sends ``Ready``, then a ``RemotePolicyConfig`` whose ``po
 
     patchmon-sim:<scenario>?seed=<N>&arm=<left|right>[&task=both][&replan_every=10]
                            [&appearance=train][&target_arm=left][&variant=hand]
+                           [&policy=scripted|learned]
 
 The server builds that episode's world (:class:`~drivers.sim.sim_cell.SimCell`, rendering off;
 the same seed gives the same object poses) and the arm's scripted policy
@@ -15,6 +16,11 @@ history since its reset (``patchmon.events``: every step's q, pauses and resumes
 the server replays the events it has not seen into the scripted policy, so that policy is
 stepped exactly as a local one would have been, and answers with the remaining rows of its
 active chunk as LeRobot ``TimedAction`` s (torch tensors, as LeRobot's server sends).
+
+``policy=learned`` serves the arm's learned ACT-style policy instead (a server started with the
+learned policies' factory: ``patchmon policy serve --policy learned``): it plans from the
+images the observation carries (cameras named ``top`` and ``wrist``, RemotePolicyOptions'
+default) and the replayed joint states, exactly as the same policy run locally.
 
 What this server does not do: its world is not stepped — object poses are those the episode
 starts with (the scripted policy is privileged: its targets come from the world), so a cup the
@@ -37,7 +43,7 @@ import grpc
 import numpy as np
 import torch
 
-from drivers.sim.episode import EpisodeConfig, make_policies
+from drivers.sim.episode import EpisodeConfig, PolicyFactory, episode_policies
 from drivers.sim.sim_cell import SimCell
 from patchmon.contracts import ARMS, JOINT_DIM, ArmState
 from patchmon.errors import ConfigError, PatchmonError
@@ -81,7 +87,16 @@ class SimPolicySpec:
                 f"'{SIM_URI_SCHEME}:C1?seed=2&arm=left')"
             )
         q = {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
-        known = {"seed", "arm", "task", "replan_every", "appearance", "target_arm", "variant"}
+        known = {
+            "seed",
+            "arm",
+            "task",
+            "replan_every",
+            "appearance",
+            "target_arm",
+            "variant",
+            "policy",
+        }
         unknown = sorted(set(q) - known)
         if unknown:
             raise ConfigError(f"{uri!r}: unknown option {unknown[0]!r}; known: {sorted(known)}")
@@ -103,6 +118,7 @@ class SimPolicySpec:
             render=False,
             replan_every=replan,
             n_samples=0,
+            policy=q.get("policy", "scripted"),
         )
         return cls(episode, arm)
 
@@ -137,6 +153,19 @@ def _arm_state(q: object) -> ArmState:
     return ArmState(v, np.zeros(JOINT_DIM), 0.0)
 
 
+def _image(value: object, role: str) -> np.ndarray | None:
+    """An observation's image (H, W, 3) uint8, or None where the client sent none."""
+    if value is None:
+        return None
+    img = np.asarray(value)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise RemotePolicyError(
+            f"the observation's {role!r} image is not an (H, W, 3) uint8 array "
+            f"(shape {img.shape}, {img.dtype})"
+        )
+    return img
+
+
 class SimPolicyServicer(pb_grpc.AsyncInferenceServicer):
     """The ``AsyncInference`` service over scripted policies (see the module docstring).
 
@@ -146,7 +175,15 @@ class SimPolicyServicer(pb_grpc.AsyncInferenceServicer):
     ``obs_queue_timeout``).
     """
 
-    def __init__(self, *, latency_s: float = 0.0, obs_queue_timeout_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        *,
+        latency_s: float = 0.0,
+        obs_queue_timeout_s: float = 1.0,
+        policies: PolicyFactory | None = None,
+    ) -> None:
+        self.policies = policies
+        """The learned policies' factory (None: this server serves the scripted ones only)."""
         self.latency_s = float(latency_s)
         self.obs_queue_timeout_s = float(obs_queue_timeout_s)
         self._sessions: OrderedDict[str, _Session | None] = OrderedDict()
@@ -201,13 +238,22 @@ class SimPolicyServicer(pb_grpc.AsyncInferenceServicer):
                 )
             spec = SimPolicySpec.parse(str(cfg.pretrained_name_or_path))
             horizon = int(cfg.actions_per_chunk or 0) or 10**9
+            kind = spec.episode.policy
+            if kind != "scripted" and (self.policies is None or self.policies.kind != kind):
+                raise ConfigError(
+                    f"this server does not serve the {kind} policies: start it with "
+                    f"`patchmon policy serve --policy {kind}`"
+                )
         except PatchmonError as exc:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
         cell = SimCell(spec.episode)
         cell.connect()
-        pols = make_policies(
-            cell, replan_every=spec.episode.replan_every, n_samples=spec.episode.n_samples
-        )
+        try:
+            factory = self.policies if spec.episode.policy != "scripted" else None
+            pols = episode_policies(cell, spec.episode, factory)
+        except PatchmonError as exc:
+            cell.disconnect()
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
         session = _Session(spec, cell, pols[spec.arm], horizon)
         with self._lock:
             self._drop(peer)
@@ -255,6 +301,10 @@ class SimPolicyServicer(pb_grpc.AsyncInferenceServicer):
                 f"{SIM_POLICY_TYPE!r})"
             )
         pol = s.policy
+        observe = getattr(pol, "observe", None)
+        if observe is not None:  # a learned policy plans from the images sent with this step
+            raw = obs.observation
+            observe({role: _image(raw.get(role), role) for role in ("top", "wrist")})
         ctx = None
         for ev in events:
             if not (isinstance(ev, tuple | list) and len(ev) == 3):
@@ -289,10 +339,12 @@ def serve(
     *,
     latency_s: float = 0.0,
     max_workers: int = 4,
+    policies: PolicyFactory | None = None,
 ) -> tuple[grpc.Server, int, SimPolicyServicer]:
     """Start the server (not blocking); returns (server, the bound port, the servicer).
-    ``port`` 0 picks a free port. Stop with ``server.stop(grace)`` and ``servicer.close()``."""
-    servicer = SimPolicyServicer(latency_s=latency_s)
+    ``port`` 0 picks a free port. Stop with ``server.stop(grace)`` and ``servicer.close()``.
+    ``policies``: the learned policies' factory, to serve ``policy=learned`` too."""
+    servicer = SimPolicyServicer(latency_s=latency_s, policies=policies)
     opts = [
         ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
         ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
@@ -315,6 +367,8 @@ def sim_policy_uri(cfg: EpisodeConfig, arm: str) -> str:
         q += f"&target_arm={cfg.target_arm}"
     if cfg.variant:
         q += f"&variant={cfg.variant}"
+    if cfg.policy != "scripted":
+        q += f"&policy={cfg.policy}"
     return f"{SIM_URI_SCHEME}:{cfg.scenario}?{q}"
 
 

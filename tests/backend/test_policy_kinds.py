@@ -26,7 +26,7 @@ from drivers.sim.episode import (
 from drivers.sim.sim_cell import SimCell
 from monitor import make_monitor
 from patchmon.dataset import Dataset
-from patchmon.errors import CheckpointError, ConfigError, DatasetError
+from patchmon.errors import CheckpointError, ConfigError, DatasetError, PatchmonError
 from patchmon.policy import HoldPolicy
 from patchmon.recording import RecordingReader
 from policies.act.policy import ACTPolicy
@@ -210,3 +210,67 @@ def test_datasets_of_two_policy_kinds_never_mix(learned, tmp_path, capsys):
     code, _, err = cli(capsys, "bench", "closed-loop", "--data", lroot, "--out", tmp_path / "c")
     assert_one_error(code, err, "learned policy, not of the scripted")
     assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+
+
+def test_the_policy_server_serves_the_learned_policies_like_local_ones(learned):
+    """``patchmon policy serve --policy learned``: a RemotePolicy client sending its images gets
+    the same chunks as the same learned policy run locally (same joint trajectory)."""
+    from backend.executor import Executor
+    from policies.lerobot import RemotePolicy, RemotePolicyOptions
+    from policies.lerobot.client import SIM_POLICY_TYPE
+    from policies.lerobot.sim_server import serve, sim_policy_uri
+    from tests.policies.test_remote_policy import _Clear
+
+    cfg = EpisodeConfig(task="both", scenario="C1", seed=2, seconds=2.0, policy="learned")
+    server, port, servicer = serve("127.0.0.1", 0, policies=learned)
+    try:
+        runs = []
+        for remote in (False, True):
+            cell = SimCell(cfg)
+            cell.connect()
+            try:
+                pols = episode_policies(cell, cfg, learned)
+                if remote:
+                    for arm in ("left", "right"):
+                        opts = RemotePolicyOptions(
+                            policy_type=SIM_POLICY_TYPE,
+                            pretrained_name_or_path=sim_policy_uri(cfg, arm),
+                            timeout_s=20.0,
+                            policy_id=pols[arm].policy_id,
+                        )
+                        pols[arm] = RemotePolicy(arm, f"127.0.0.1:{port}", opts)
+                        pols[arm].reset(cell.arm_states()[arm])
+                ex = Executor(cell, pols, _Clear(cell.cell))
+                runs.append(ex.run(25))
+                assert not ex.faults, ex.faults
+            finally:
+                cell.disconnect()
+        local, served = (np.stack([[r.frame.arms[a].q for a in ("left", "right")] for r in rs])
+                         for rs in runs)  # fmt: skip
+        assert np.abs(local[-1] - local[0]).max() > 0.05  # the arms moved
+        assert np.abs(served - local).max() < 1e-5
+        # a server without the learned factory refuses a learned client with the fix
+        plain, port2, plain_servicer = serve("127.0.0.1", 0)
+        try:
+            cell = SimCell(cfg)
+            cell.connect()
+            try:
+                opts = RemotePolicyOptions(
+                    policy_type=SIM_POLICY_TYPE,
+                    pretrained_name_or_path=sim_policy_uri(cfg, "left"),
+                    timeout_s=5.0,
+                )
+                pol = RemotePolicy("left", f"127.0.0.1:{port2}", opts)
+                pol.reset(cell.arm_states()["left"])
+                obs = cell.read()
+                pol.observe({"top": obs.top, "wrist": obs.wrist["left"]})
+                with pytest.raises(PatchmonError, match="--policy learned"):
+                    pol.step(obs.arms["left"])
+            finally:
+                cell.disconnect()
+        finally:
+            plain.stop(0)
+            plain_servicer.close()
+    finally:
+        server.stop(0)
+        servicer.close()
