@@ -50,8 +50,10 @@ from patchmon.settings import DEFAULTS
 log = logging.getLogger(__name__)
 
 FEATURE_FORMAT = 1
-N_ENDS = 5
-"""Chunk endpoints kept per tick and arm: the active chunk's and up to four sampled chunks'."""
+N_ENDS = 33
+"""Chunk endpoints kept per tick and arm (NaN where fewer): the active chunk's, then the
+policy's ``sample_ends`` where it gives them (the learned policy: 16 MC-dropout draws), else
+its ``samples``' last rows (the scripted policy: 4), up to 32."""
 BENCH_ENCODERS: tuple[str, ...] = ("effnet", "effnet-shallow")
 
 
@@ -207,7 +209,10 @@ class FeatureExtractor:
                 arm, st, pol, stride=gs.corridor_stride, blend_steps=gs.blend_steps
             )
             rows = [pol.chunk[-1]]
-            if pol.samples is not None:
+            ends_of = getattr(pol, "sample_ends", None)
+            if ends_of is not None:
+                rows += list(ends_of[: N_ENDS - 1])
+            elif pol.samples is not None:
                 rows += [s[-1] for s in pol.samples[: N_ENDS - 1]]
             rows_arr = np.asarray(rows, np.float64)
             if np.all(np.isfinite(rows_arr)):

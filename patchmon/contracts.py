@@ -117,7 +117,9 @@ class PolicyContext:
     ``paused``: the executor is holding this arm; the chunk is preserved, not advancing.
     ``embedding`` (D,) or None: the policy's own observation embedding at its last re-plan (a
     learned policy's encoder output; FIPER's observation RND reads it). A scripted policy has
-    none.
+    none. ``sample_ends`` (M, 7) or None: the last row of each of M chunks sampled at the last
+    re-plan — more draws than ``samples`` keeps whole, for FIPER's action-chunk entropy, which
+    reads only the endpoints (a scripted policy has none: its ``samples`` are used).
     """
 
     policy_id: str
@@ -126,6 +128,7 @@ class PolicyContext:
     samples: FloatArray | None = None
     paused: bool = False
     embedding: FloatArray | None = None
+    sample_ends: FloatArray | None = None
 
     def __post_init__(self) -> None:
         chunk = np.asarray(self.chunk, dtype=np.float64)
@@ -153,6 +156,13 @@ class PolicyContext:
                     f"PolicyContext.embedding must be a (D,) vector, got shape {emb.shape}"
                 )
             object.__setattr__(self, "embedding", emb)
+        if self.sample_ends is not None:
+            ends = np.asarray(self.sample_ends, dtype=np.float64)
+            if ends.ndim != 2 or ends.shape[1] != JOINT_DIM:
+                raise ContractError(
+                    f"PolicyContext.sample_ends must be (M, {JOINT_DIM}), got {ends.shape}"
+                )
+            object.__setattr__(self, "sample_ends", ends)
 
     @property
     def remaining(self) -> FloatArray:

@@ -148,7 +148,7 @@ class RecordingReader:
             raise ValueError(f"every must be ≥ 1, got {every}")
         self.error = None
         count = 0
-        carried: dict[str, tuple[int, np.ndarray | None, np.ndarray | None]] = {}
+        carried: dict[str, tuple] = {}
         try:
             with self._open() as f:
                 for i, group in enumerate(self._groups(f)):
@@ -333,7 +333,7 @@ class RecordingReader:
     def _decode(
         self,
         group: _Group,
-        carried: dict[str, tuple[int, np.ndarray | None, np.ndarray | None]],
+        carried: dict[str, tuple],
         *,
         images: bool = True,
     ) -> RecordedFrame:
@@ -459,7 +459,7 @@ def _policy(
     msg: dict[str, Any],
     arm: str,
     seq: int,
-    carried: dict[str, tuple[int, np.ndarray | None, np.ndarray | None]],
+    carried: dict[str, tuple],
 ) -> PolicyContext:
     chunk = _array_in(msg["chunk"], (None, 7), "chunk")
     samples_seq = int(msg["samples_seq"])
@@ -468,12 +468,14 @@ def _policy(
         samples = None if raw is None else _array_in(raw, (None, chunk.shape[0], 7), "samples")
         raw_emb = msg.get("embedding")  # absent in recordings of policies without one
         emb = None if raw_emb is None else _array_in(raw_emb, (None,), "embedding")
-        carried[arm] = (seq, samples, emb)
+        raw_ends = msg.get("sample_ends")  # likewise
+        ends = None if raw_ends is None else _array_in(raw_ends, (None, 7), "sample_ends")
+        carried[arm] = (seq, samples, emb, ends)
     else:
         origin = carried.get(arm)
         if origin is None or origin[0] != samples_seq:
             raise ValueError(f"samples refer to frame {samples_seq}, which was not read")
-        samples, emb = origin[1], origin[2]
+        samples, emb, ends = origin[1], origin[2], origin[3]
     return PolicyContext(
         policy_id=str(msg["policy_id"]),
         chunk=chunk,
@@ -481,6 +483,7 @@ def _policy(
         samples=samples,
         paused=bool(msg["paused"]),
         embedding=emb,
+        sample_ends=ends,
     )
 
 

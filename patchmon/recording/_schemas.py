@@ -97,6 +97,12 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
                 "description": "the policy's observation embedding at its last re-plan (stored "
                 "with the samples; absent for a policy without one)",
             },
+            "sample_ends": {
+                "type": ["array", "null"],
+                "items": _ARRAY7,
+                "description": "the last row of every chunk sampled at the last re-plan (for "
+                "the action-chunk entropy; stored with the samples; absent where not given)",
+            },
         },
     },
     TRUTH_SCHEMA: {

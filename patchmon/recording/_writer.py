@@ -57,6 +57,7 @@ class _SamplesState:
     chunk: np.ndarray
     samples: np.ndarray | None
     embedding: np.ndarray | None = None
+    sample_ends: np.ndarray | None = None
 
 
 class RecordingWriter:
@@ -354,6 +355,7 @@ class RecordingWriter:
             or not _same(last.chunk, ctx.chunk)
             or not _same(last.samples, ctx.samples)
             or not _same(last.embedding, ctx.embedding)
+            or not _same(last.sample_ends, ctx.sample_ends)
         )
         body: dict[str, Any] = {
             "policy_id": ctx.policy_id,
@@ -366,9 +368,12 @@ class RecordingWriter:
             body["samples_seq"] = seq
             if ctx.embedding is not None:
                 body["embedding"] = _array_out(ctx.embedding)
+            if ctx.sample_ends is not None:
+                body["sample_ends"] = _array_out(ctx.sample_ends)
             samples = None if ctx.samples is None else ctx.samples.copy()
             emb = None if ctx.embedding is None else ctx.embedding.copy()
-            return body, _SamplesState(seq, ctx.chunk.copy(), samples, emb)
+            ends = None if ctx.sample_ends is None else ctx.sample_ends.copy()
+            return body, _SamplesState(seq, ctx.chunk.copy(), samples, emb, ends)
         body["samples"] = None
         body["samples_seq"] = last.seq
         return body, None

@@ -313,6 +313,11 @@ class FeatureCache:
 
 # --------------------------------------------------------------------------- the policy
 
+ACE_DRAWS = 16
+"""MC-dropout chunks drawn per re-plan for the action-chunk entropy: their last rows are
+:attr:`PolicyContext.sample_ends` (the first ``n_samples`` of them are also kept whole as
+``samples``). FIPER draws 256; 16 cost 24 ms per re-plan and arm on one core of this CPU
+(64: 114 ms, 256: 521 ms)."""
 EMBED_TOP_GRID = 2
 """The top view's tokens are average-pooled to this many per side for the embedding."""
 
@@ -353,6 +358,7 @@ class ACTPolicy:
         seed: int = 0,
         ensemble: float | None = None,
         sample_dropout: bool = True,
+        ace_draws: int = ACE_DRAWS,
     ) -> None:
         if not isinstance(features, FeatureCache):
             features = FeatureCache(features, ckpt.grid)
@@ -368,6 +374,8 @@ class ACTPolicy:
             )
         if n_samples < 0:
             raise PolicyError(f"n_samples must be ≥ 0, got {n_samples}")
+        if ace_draws < 0:
+            raise PolicyError(f"ace_draws must be ≥ 0, got {ace_draws}")
         if ensemble is not None and not (np.isfinite(ensemble) and ensemble >= 0):
             raise PolicyError(f"ensemble must be a weight decay ≥ 0 (ACT: 0.01), got {ensemble}")
         ckpt.model.eval()  # no dropout at run time
@@ -378,6 +386,8 @@ class ACTPolicy:
         self.n_samples = int(n_samples)
         self.ensemble = None if ensemble is None else float(ensemble)
         self.sample_dropout = bool(sample_dropout)
+        self.ace_draws = int(ace_draws)
+        self._ends: np.ndarray | None = None
         self._plans: list[tuple[int, np.ndarray]] = []
         """Past chunks still reaching into the future, ``(tick planned, (H, 7))`` (ensembling)."""
         self._tick = 0
@@ -457,7 +467,9 @@ class ACTPolicy:
             chunk, samples = self.plan(state)
             if self.ensemble is not None:
                 chunk = self._ensembled(chunk)
-            self._ctx = PolicyContext(self.policy_id, chunk, 0, samples, embedding=self._emb)
+            self._ctx = PolicyContext(
+                self.policy_id, chunk, 0, samples, embedding=self._emb, sample_ends=self._ends
+            )
             self._since_replan = 1
             self.replans += 1
             self._tick += 1
@@ -487,7 +499,9 @@ class ACTPolicy:
 
     def plan(self, state: ArmState) -> tuple[np.ndarray, np.ndarray | None]:
         """The chunk (``z = 0``) ``(H, 7)`` and ``n_samples`` alternative chunks
-        ``(N, H, 7)`` (None for 0) from the arm's state and the newest images."""
+        ``(N, H, 7)`` (None for 0) from the arm's state and the newest images; it also keeps
+        the observation embedding and the last rows of ``max(n_samples, ace_draws)`` sampled
+        chunks (none without samples) for the next context."""
         q = np.asarray(state.q, dtype=np.float64)
         if not np.all(np.isfinite(q)):
             raise PolicyError(
@@ -516,10 +530,13 @@ class ACTPolicy:
             mem = model.memory(f, norm.state(q_t))
             self._emb = observation_embedding(mem[0], self.ckpt.config)
             outs = [model.decode(mem, torch.zeros(1, self.ckpt.config.latent))]
-            if self.n_samples:
-                outs.append(self._sampled(mem))
+            draws = max(self.n_samples, self.ace_draws) if self.n_samples else 0
+            if draws:
+                outs.append(self._sampled(mem, draws))
             out = torch.cat(outs)
             out = norm.unchunk(out, q_t.expand(len(out), -1)).double().numpy()
+        self._ends = out[1:, -1].copy() if draws else None
+        out = out[: 1 + self.n_samples]
         if not np.all(np.isfinite(out)):
             raise PolicyError(
                 f"{self._who()} predicted a non-finite chunk; the checkpoint or the features are "
@@ -527,13 +544,13 @@ class ACTPolicy:
             )
         return out[0], (out[1:] if self.n_samples else None)
 
-    def _sampled(self, mem: torch.Tensor) -> torch.Tensor:
-        """``n_samples`` decoder outputs from ``z ~ N(0, I)``, with the decoder's dropout on
-        when :attr:`sample_dropout` (its masks drawn from this policy's own seeded stream, so
-        an episode's samples repeat exactly and the global torch RNG is left as it was)."""
+    def _sampled(self, mem: torch.Tensor, n: int) -> torch.Tensor:
+        """``n`` decoder outputs from ``z ~ N(0, I)``, with the decoder's dropout on when
+        :attr:`sample_dropout` (its masks drawn from this policy's own seeded stream, so an
+        episode's samples repeat exactly and the global torch RNG is left as it was)."""
         model = self.ckpt.model
-        z = torch.randn(self.n_samples, self.ckpt.config.latent, generator=self._gen)
-        mem = mem.expand(self.n_samples, -1, -1)
+        z = torch.randn(n, self.ckpt.config.latent, generator=self._gen)
+        mem = mem.expand(n, -1, -1)
         if not self.sample_dropout:
             return model.decode(mem, z)
         seed = int(torch.randint(2**31 - 1, (1,), generator=self._gen))
@@ -547,6 +564,7 @@ class ACTPolicy:
 
 
 __all__ = [
+    "ACE_DRAWS",
     "FORMAT",
     "ACTCheckpoint",
     "ACTPolicy",

@@ -62,12 +62,14 @@ def _make_frames(
     chunks: dict[str, np.ndarray] = {}
     samples: dict[str, np.ndarray | None] = {}
     embedding: dict[str, np.ndarray | None] = {"right": None}
+    ends: dict[str, np.ndarray | None] = {"right": None}
     for seq in range(n):
         step = seq % CHUNK_EVERY
         if step == 0:
             for arm in ("left", "right"):
                 chunks[arm] = rng.normal(size=(100, 7))
             embedding["left"] = rng.normal(size=16).astype(np.float32)  # a learned policy's
+            ends["left"] = rng.normal(size=(6, 7))
             samples["left"] = rng.normal(size=(3, 100, 7))
             samples["right"] = None
         if seq == CHUNK_EVERY + 3:  # the policy re-sampled in the middle of a chunk
@@ -86,6 +88,7 @@ def _make_frames(
                 samples=samples[arm],
                 paused=arm == "right" and seq % 5 == 0,
                 embedding=embedding[arm],
+                sample_ends=ends[arm],
             )
             for arm in ("left", "right")
         }
@@ -195,6 +198,10 @@ def _assert_same(
             assert r.embedding is None
         else:
             np.testing.assert_array_equal(r.embedding, ctx.embedding)
+        if ctx.sample_ends is None:
+            assert r.sample_ends is None
+        else:
+            np.testing.assert_array_equal(r.sample_ends, ctx.sample_ends)
     assert got.truth == truth
     if extras is not None:
         assert got.extras.keys() == extras.keys()

@@ -168,7 +168,7 @@ def test_clean_threshold_and_window_sum():
 
 def test_ace_counts_distinct_cells_in_bits():
     ep = _episode(1)
-    ends = np.zeros((T, 2, N_ENDS, 3), np.float32)
+    ends = np.zeros((T, 2, 5, 3), np.float32)  # the chunk and four samples
     ends[0, 0] = [[0.001, 0, 0]] * 5  # one cell → entropy 0
     ends[0, 1] = [[0.05 * k, 0, 0] for k in range(5)]  # five cells → log2 5
     ends[1, 0, 2:] = np.nan  # two valid points in two cells → 1 bit

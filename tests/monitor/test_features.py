@@ -68,7 +68,8 @@ def test_store_round_trip_and_latent_cache_hits(cell, recording, encoders, tmp_p
         blend_steps=5,
     )
     np.testing.assert_allclose(np.asarray(ep.P[3, 0], np.float32), P, atol=1e-3)
-    assert np.isfinite(ep.ends[3]).all()  # the chunk and its four samples have endpoints
+    assert np.isfinite(ep.ends[3][:, :5]).all()  # the chunk and its four samples have endpoints
+    assert np.isnan(ep.ends[3][:, 5:]).all()  # and no more (the scripted policy samples 4)
     truth = ep.truth("left")
     assert all(t.event_class == "C2" for t in truth)
     # a second store on the same folder loads without encoding anything
