@@ -7,7 +7,8 @@ beside PATCH's corridor evidence ρ (against ρ_on).
 
 DATA is a learned-policy dataset (`patchmon sim dataset --policy learned`), FIPER.pt a
 FIPER-style monitor fitted on it (`bench closed-loop --policy learned` keeps it in
-OUT/models/fiper.pt) and PATCH.pt the PATCH checkpoint fitted on it (`bench offline --policy
+OUT/models/fiper.pt; without --fiper it is fitted here on DATA's D_train / D_clean) and
+PATCH.pt the PATCH checkpoint fitted on it (`bench offline --policy
 learned` keeps it in OUT/models/patch_effnet.pt). Default episode: the first eval C4 episode of
 the towel arm with a hand.
 """
@@ -44,7 +45,7 @@ def pick_episode(ds: Dataset, arm: str) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True)
-    ap.add_argument("--fiper", type=Path, required=True)
+    ap.add_argument("--fiper", type=Path, default=None)
     ap.add_argument("--patch", type=Path, required=True)
     ap.add_argument("--episode", default=None, help="path inside DATA (default: see above)")
     ap.add_argument("--arm", default="right")
@@ -57,7 +58,14 @@ def main() -> None:
     k_arm = ARMS.index(a.arm)
 
     # FIPER-style's ACE leg, from the same cached features the benchmark scores
-    fiper = load_monitor(a.fiper)
+    if a.fiper is None:
+        from monitor.baselines import FIPERStyle
+
+        fiper = FIPERStyle()
+        fiper.fit(ds, workers=2)
+        fiper.freeze()
+    else:
+        fiper = load_monitor(a.fiper)
     store = FeatureStore(ds.root / ".bench_cache", ds.cell, tuple(fiper.encoders), stride=2)
     store.ensure([path], workers=1)
     ep = store.load(path)
@@ -96,6 +104,9 @@ def main() -> None:
             ax.plot(uv[:, 0], uv[:, 1], "-", color="tab:orange", lw=1.0, alpha=0.8)
         uv, _ = geo.top.project(kin.tcp_path(ctx.chunk[::4]))
         ax.plot(uv[:, 0], uv[:, 1], "-", color="cyan", lw=2.0)
+        h, w = f.top.shape[:2]
+        ax.set_xlim(0, w)
+        ax.set_ylim(h, 0)  # samples that leave the view are cut at its edge
         ax.set_title(f"t = {f.t:.1f} s", fontsize=10)
         ax.set_axis_off()
     ax = fig.add_subplot(gs[1, :2])
