@@ -780,6 +780,10 @@ class FIPERStyle(Baseline):
         """``(T, 2, D)``: what the observation RND reads (:attr:`obs_source`)."""
         x = _inputs(ep, self.encoder)
         if self.obs_source == "policy":
+            if x.policy_emb is None and isinstance(ep, TickFeatures):
+                # a live tick where no arm's actor is the learned policy (a recovery skill
+                # drives it): nothing to read — NaN, which the window sums count as 0
+                return np.full((1, len(ARMS), self.c_in), np.nan, np.float32)
             if x.policy_emb is None:
                 raise BaselineError(
                     "this FIPER-style monitor was fitted on the policy's own observation "

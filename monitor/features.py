@@ -121,11 +121,14 @@ class TickFeatures:
 
 
 def _policy_embedding(f: Frame) -> np.ndarray | None:
-    """Both arms' policy embeddings ``(2, D)``, or None unless both give one of one size."""
+    """Both arms' policy embeddings ``(2, D)`` — NaN for an arm whose actor gives none this
+    tick (a recovery skill drives it) — or None where no arm gives one (or sizes differ)."""
     embs = [getattr(f.policy.get(a), "embedding", None) for a in ARMS]
-    if any(e is None for e in embs) or len({e.shape for e in embs}) != 1:
+    have = [e for e in embs if e is not None]
+    if not have or len({e.shape for e in have}) != 1:
         return None
-    return np.stack(embs).astype(np.float32)
+    nan = np.full(have[0].shape, np.nan, np.float32)
+    return np.stack([nan if e is None else e for e in embs]).astype(np.float32)
 
 
 class FeatureExtractor:

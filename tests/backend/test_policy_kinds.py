@@ -116,6 +116,14 @@ def test_fiper_reads_the_learned_policys_own_embedding(learned, tmp_path):
         assert info["obs_source"] == source and mon.c_in == c_in, (kind, info)
         # ACE reads the chunk and the learned policy's 16 draws, the scripted policy's 4
         assert info["ace_chunks_per_tick"] == (17 if kind == "learned" else 5), info
+        if kind == "learned":  # live ticks where a recovery skill (no embedding) drives an arm
+            mon.freeze()
+            frame = next(iter(RecordingReader(next(iter(Dataset.open(root).paths("clean"))))
+                              .frames())).frame  # fmt: skip
+            skill = {a: replace(c, embedding=None) for a, c in frame.policy.items()}
+            for policy in ({**frame.policy, "right": skill["right"]}, skill):
+                sig = mon.step(replace(frame, policy=policy))
+                assert not any(s.failsafe for s in sig.values()), sig
 
 
 def test_a_learned_arm_is_done_when_the_world_says_its_task_succeeded():
