@@ -23,6 +23,8 @@ from patchmon.policy import ChunkPolicy
 
 _LOADED: dict[tuple, tuple[Any, dict]] = {}
 """Per process: (folder, tasks) → (encoder, checkpoints)."""
+_ENCODERS: dict[str, Any] = {}
+"""Per process: encoder kind → the frozen encoder (one per process, whichever tasks load)."""
 
 
 def _sha256(path: Path) -> str:
@@ -68,7 +70,10 @@ class LearnedPolicies:
         key = (self.folder, tasks)
         if key not in _LOADED:
             cks = load_task_checkpoints(tasks=tasks, folder=self.folder)
-            _LOADED[key] = (make_encoder(cks[next(iter(cks))].encoder.get("kind", "effnet")), cks)
+            kind = cks[next(iter(cks))].encoder.get("kind", "effnet")
+            if kind not in _ENCODERS:
+                _ENCODERS[kind] = make_encoder(kind)
+            _LOADED[key] = (_ENCODERS[kind], cks)
         return _LOADED[key]
 
     def __call__(
