@@ -21,8 +21,10 @@ from drivers.sim.episode import EpisodeConfig, observe_images, run_episode
 from drivers.sim.sim_cell import SimCell
 from patchmon.policy import ChunkPolicy
 
-PolicyFactory = Callable[[SimCell], Mapping[str, ChunkPolicy]]
-"""Builds an episode's policies beside a connected cell, reset at its arms' states."""
+PolicyBuilder = Callable[[SimCell], Mapping[str, ChunkPolicy]]
+"""Builds an episode's policies beside a connected cell, reset at its arms' states (a plain
+callable; :class:`drivers.sim.episode.PolicyFactory` is the picklable, kind-tagged one that
+recordings and datasets use)."""
 
 
 @dataclass
@@ -41,7 +43,7 @@ def policy_success(
     seed0: int = 0,
     seconds: float = 13.0,
     progress: Callable[[int, int], None] | None = None,
-    policies: PolicyFactory | None = None,
+    policies: PolicyBuilder | None = None,
     task: str = "both",
 ) -> SuccessReport:
     """Clean (C1) success per arm with a task over episodes ``seed0 … seed0 + n - 1``;
@@ -65,7 +67,7 @@ def policy_success(
     return SuccessReport(n, succ, fails, time.perf_counter() - t0)
 
 
-def _clean_episode(cfg: EpisodeConfig, policies: PolicyFactory) -> dict[str, bool]:
+def _clean_episode(cfg: EpisodeConfig, policies: PolicyBuilder) -> dict[str, bool]:
     """One rendered episode with the factory's policies; success per arm at its end."""
     with SimCell(cfg) as sim:
         pols = policies(sim)
