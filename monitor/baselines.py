@@ -79,8 +79,8 @@ rollout with probability ≤ α."""
 FIPER_SAMPLES = 256
 """Chunks FIPER samples per observation for ACE (its released task configs: batch 256).
 ACE here runs on what the recording holds: the scripted cell's 4 samples
-(``EpisodeConfig.n_samples``), the learned policy's 16 MC-dropout endpoints
-(``PolicyContext.sample_ends``), at most ``monitor.features.N_ENDS`` − 1 = 32."""
+(``EpisodeConfig.n_samples``), the learned policy's 256 MC-dropout endpoints
+(``PolicyContext.sample_ends``), at most ``monitor.features.N_ENDS`` − 1 = 256."""
 ACE_CELL_FACTOR = 0.03
 """FIPER's ACE cell: this fraction of each axis's range of the calibration endpoints."""
 ACE_QUANTUM = 1e-6

@@ -49,16 +49,24 @@ from patchmon.settings import DEFAULTS
 
 log = logging.getLogger(__name__)
 
-FEATURE_FORMAT = 1
-N_ENDS = 33
+FEATURE_FORMAT = 2
+"""2: ``ends`` holds 257 endpoints per tick and arm (1: 33)."""
+N_ENDS = 257
 """Chunk endpoints kept per tick and arm (NaN where fewer): the active chunk's, then the
-policy's ``sample_ends`` where it gives them (the learned policy: 16 MC-dropout draws), else
-its ``samples``' last rows (the scripted policy: 4), up to 32."""
+policy's ``sample_ends`` where it gives them (the learned policy: 256 MC-dropout draws,
+FIPER's count), else its ``samples``' last rows (the scripted policy: 4), up to 256."""
 BENCH_ENCODERS: tuple[str, ...] = ("effnet", "effnet-shallow")
 
 
 class FeatureError(PatchmonError, RuntimeError):
     pass
+
+
+def _trim_ends(ends: np.ndarray) -> np.ndarray:
+    """``ends`` (T, 2, N_ENDS, 3) cut to the most endpoints any tick holds (rows fill from 0,
+    so nothing is lost): a scripted episode keeps 5 of the 257 slots."""
+    used = int(np.isfinite(ends).all(axis=-1).sum(axis=-1).max(initial=0))
+    return ends[:, :, : max(used, 1)]
 
 
 @dataclass(frozen=True)
@@ -517,7 +525,7 @@ class FeatureStore:
             "P": np.stack([t.P for t in ticks]).astype(np.float16),
             "effort": np.stack([t.effort for t in ticks]).astype(np.float32),
             "chunk": chunk,
-            "ends": np.stack([t.ends for t in ticks]).astype(np.float32),
+            "ends": _trim_ends(np.stack([t.ends for t in ticks]).astype(np.float32)),
             "gt_class": gt_class,
             "gt_present": gt_present,
             "gt_in_corridor": gt_in,

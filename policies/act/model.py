@@ -26,10 +26,13 @@ samples ``z ~ N(0, I)`` give alternative chunks.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from patchmon.contracts import CHUNK_HORIZON, JOINT_DIM
@@ -187,6 +190,69 @@ class ACTModel(nn.Module):
         out = self.decoder(self.query.expand(b, -1, -1), enc)
         return self.head(out).reshape(b, self.cfg.horizon, self.cfg.action_dim)
 
+    def sample(
+        self, memory: torch.Tensor, z: torch.Tensor, masks: DropoutMasks | None
+    ) -> torch.Tensor:
+        """:meth:`decode` of ``N`` latents ``z`` (N, latent) on one observation ``memory``
+        (1, n, d), with the decoder's dropout drawn from ``masks`` (None: dropout off) — MC
+        dropout, the policy's sampled chunks. ``(N, horizon, action_dim)``.
+
+        The same function as ``decode(memory.expand(N, -1, -1), z)`` (in train mode with
+        ``masks``: the same dropout sites and rate), computed for many draws at once: the
+        cross-attention keys and values of the observation tokens, identical in every draw,
+        are projected once (only the ``z`` token's differ), and the masks come from a numpy
+        stream instead of ``torch.nn.functional.dropout``. 256 draws on one core of this CPU:
+        149 ms instead of 460 (docs/act_policy.md)."""
+        cfg = self.cfg
+        if memory.shape[0] != 1:
+            raise ValueError(f"sample() takes one observation (1, n, d), got {tuple(memory.shape)}")
+        if self.obs_encoder is not None:  # the z token mixes into every token: no sharing
+            if masks is not None:
+                raise ValueError(
+                    "sample() with dropout masks needs enc_layers = 0 (an observation encoder "
+                    "mixes z into every token); decode in train mode instead"
+                )
+            return self.decode(memory.expand(len(z), -1, -1), z)
+        n, d, h = z.shape[0], cfg.d_model, cfg.heads
+        dh = d // h
+        scale = 1.0 / math.sqrt(dh)
+
+        def drop(t: torch.Tensor) -> torch.Tensor:
+            return t if masks is None else masks.apply(t)
+
+        ztok = self.z_proj(z) + self.extra_pos[1]  # (N, d)
+        mem = memory[0]  # (M, d), shared by every draw
+        x = self.query.expand(n, -1, -1)
+        q_len = x.shape[1]
+        for layer in self.decoder.layers:  # norm_first, as built in __init__
+            sa = layer.self_attn
+            y = layer.norm1(x)
+            qkv = F.linear(y, sa.in_proj_weight, sa.in_proj_bias)
+            qkv = qkv.view(n, q_len, 3, h, dh).permute(2, 0, 3, 1, 4)  # (3, N, h, Q, dh)
+            att = torch.softmax(qkv[0] @ qkv[1].transpose(-1, -2) * scale, dim=-1)
+            o = (drop(att) @ qkv[2]).transpose(1, 2).reshape(n, q_len, d)
+            x = x + drop(sa.out_proj(o))
+
+            ca = layer.multihead_attn
+            wq, wk, wv = ca.in_proj_weight.chunk(3)
+            bq, bk, bv = ca.in_proj_bias.chunk(3)
+            q = F.linear(layer.norm2(x), wq, bq).view(n, q_len, h, dh).transpose(1, 2)
+            k_mem = F.linear(mem, wk, bk).view(-1, h, dh).permute(1, 2, 0)  # (h, dh, M)
+            v_mem = F.linear(mem, wv, bv).view(-1, h, dh).transpose(0, 1)  # (h, M, dh)
+            k_z = F.linear(ztok, wk, bk).view(n, h, 1, dh)
+            v_z = F.linear(ztok, wv, bv).view(n, h, 1, dh)
+            s_mem = q.transpose(0, 1).reshape(h, n * q_len, dh) @ k_mem  # (h, N·Q, M)
+            s_mem = s_mem.view(h, n, q_len, -1).transpose(0, 1)  # (N, h, Q, M)
+            s_z = (q * k_z).sum(-1, keepdim=True)  # (N, h, Q, 1)
+            att = drop(torch.softmax(torch.cat([s_mem, s_z], dim=-1) * scale, dim=-1))
+            a_mem = att[..., :-1].transpose(0, 1).reshape(h, n * q_len, -1)
+            o = (a_mem @ v_mem).view(h, n, q_len, dh).transpose(0, 1) + att[..., -1:] * v_z
+            x = x + drop(ca.out_proj(o.transpose(1, 2).reshape(n, q_len, d)))
+
+            y = layer.norm3(x)
+            x = x + drop(layer.linear2(drop(layer.activation(layer.linear1(y)))))
+        return self.head(x).reshape(n, cfg.horizon, cfg.action_dim)
+
     def forward(
         self,
         feats: dict[str, torch.Tensor],
@@ -204,6 +270,29 @@ class ACTModel(nn.Module):
         return self.decode(mem, z), mu, logvar
 
 
+class DropoutMasks:
+    """Dropout at rate ``p`` with masks from a seeded numpy stream (PCG64): each element is
+    kept when a 16-bit word of the stream is ≥ round(p · 2¹⁶) and scaled by 1 / (1 − p), so the
+    rate is ``p`` to 1e-5 (0.1 → 0.100006). Five times cheaper here than
+    ``torch.nn.functional.dropout``, and it leaves torch's global RNG as it was."""
+
+    def __init__(self, p: float, seed: int) -> None:
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout rate must be in [0, 1), got {p!r}")
+        self.p = float(p)
+        self._threshold = int(round(self.p * 65536))
+        self._scale = 1.0 / (1.0 - self.p)
+        self._bits = np.random.default_rng(int(seed)).bit_generator
+
+    def apply(self, t: torch.Tensor) -> torch.Tensor:
+        if not self._threshold:
+            return t
+        n = t.numel()
+        words = self._bits.random_raw(-(-n // 4)).view(np.uint16)[:n]
+        keep = torch.from_numpy(words >= self._threshold).view(t.shape)
+        return t * keep * self._scale
+
+
 def cvae_loss(
     pred: torch.Tensor,
     target: torch.Tensor,
@@ -218,4 +307,4 @@ def cvae_loss(
     return l1 + beta * kl, {"l1": l1.item(), "kl": kl.item()}
 
 
-__all__ = ["VIEWS", "ACTConfig", "ACTModel", "cvae_loss"]
+__all__ = ["VIEWS", "ACTConfig", "ACTModel", "DropoutMasks", "cvae_loss"]

@@ -47,7 +47,7 @@ from patchmon.errors import CheckpointError
 from patchmon.outputs import atomic_output
 from patchmon.policy import PolicyError
 from policies.act.demos import FeatureEncoder, pool_features
-from policies.act.model import ACTConfig, ACTModel
+from policies.act.model import ACTConfig, ACTModel, DropoutMasks
 
 log = logging.getLogger(__name__)
 
@@ -313,11 +313,12 @@ class FeatureCache:
 
 # --------------------------------------------------------------------------- the policy
 
-ACE_DRAWS = 16
-"""MC-dropout chunks drawn per re-plan for the action-chunk entropy: their last rows are
+ACE_DRAWS = 256
+"""MC-dropout chunks drawn per re-plan for the action-chunk entropy, FIPER's own count (its
+released task configs sample a batch of 256): their last rows are
 :attr:`PolicyContext.sample_ends` (the first ``n_samples`` of them are also kept whole as
-``samples``). FIPER draws 256; 16 cost 24 ms per re-plan and arm on one core of this CPU
-(64: 114 ms, 256: 521 ms)."""
+``samples``). 256 draws cost ≈ 150 ms per re-plan and arm on one core of this CPU with
+:meth:`ACTModel.sample` (460 ms as 256 train-mode decodes; 16 draws: 9 ms)."""
 EMBED_TOP_GRID = 2
 """The top view's tokens are average-pooled to this many per side for the embedding."""
 
@@ -546,22 +547,24 @@ class ACTPolicy:
 
     def _sampled(self, mem: torch.Tensor, n: int) -> torch.Tensor:
         """``n`` decoder outputs from ``z ~ N(0, I)``, with the decoder's dropout on when
-        :attr:`sample_dropout` (its masks drawn from this policy's own seeded stream, so an
-        episode's samples repeat exactly and the global torch RNG is left as it was)."""
+        :attr:`sample_dropout` (its masks drawn from a stream seeded by this policy's own
+        generator, so an episode's samples repeat exactly and the global torch RNG is left as
+        it was); :meth:`ACTModel.sample` shares the observation tokens across the draws."""
         model = self.ckpt.model
         z = torch.randn(n, self.ckpt.config.latent, generator=self._gen)
-        mem = mem.expand(n, -1, -1)
         if not self.sample_dropout:
-            return model.decode(mem, z)
+            return model.sample(mem, z, None)
         seed = int(torch.randint(2**31 - 1, (1,), generator=self._gen))
+        if model.obs_encoder is None:
+            return model.sample(mem, z, DropoutMasks(self.ckpt.config.dropout, seed))
+        # an observation encoder mixes z into every token: n full decodes, torch's dropout
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             model.train()
             try:
-                return model.decode(mem, z)
+                return model.decode(mem.expand(n, -1, -1), z)
             finally:
                 model.eval()
-
 
 __all__ = [
     "ACE_DRAWS",

@@ -12,7 +12,7 @@ from patchmon.contracts import CHUNK_HORIZON, ArmState
 from patchmon.errors import CheckpointError, ConfigError, DatasetError
 from patchmon.policy import ChunkPolicy, PolicyError
 from policies.act.demos import CACHE_DIR, Demo, load_demos, pool_features
-from policies.act.model import ACTConfig, ACTModel, cvae_loss
+from policies.act.model import ACTConfig, ACTModel, DropoutMasks, cvae_loss
 from policies.act.policy import ACTPolicy, FeatureCache, load_checkpoint, save_checkpoint
 from policies.act.train import Samples, TrainConfig, evaluate, train_policy, train_state_path
 from tests.policies.act.conftest import EVERY, TINY
@@ -54,6 +54,37 @@ def test_network_shapes_training_and_run_time():
     mem = model.memory({v: f[:1] for v, f in feats.items()}, state[:1]).expand(5, -1, -1)
     z = torch.randn(5, TINY.latent)
     assert model.decode(mem, z).shape == (5, CHUNK_HORIZON, 7)
+
+
+def test_batched_draws_are_the_decoder_with_shared_observation_tokens():
+    """``sample`` is ``decode`` of many latents on one observation: exactly so with dropout
+    off, and with MC dropout the same distribution as torch's train-mode decoder (mean and
+    spread of 2048 draws per output), at the dropout rate asked for."""
+    torch.manual_seed(0)
+    model = ACTModel(ACTConfig(grid=2, d_model=32, heads=4, ff=64, dec_layers=2)).eval()
+    feats = {v: torch.randn(1, 112, 2, 2) for v in model.cfg.views}
+    mem = model.memory(feats, torch.randn(1, 7))
+    z = torch.randn(2048, model.cfg.latent)
+    with torch.inference_mode():
+        exact = model.decode(mem.expand(len(z), -1, -1), z)
+        assert torch.allclose(model.sample(mem, z, None), exact, atol=1e-5)
+        model.train()
+        ref = model.decode(mem.expand(len(z), -1, -1), z)
+        model.eval()
+        ours = model.sample(mem, z, DropoutMasks(model.cfg.dropout, seed=5))
+    assert not torch.allclose(ours, exact, atol=1e-3), "dropout is on"
+    se = ref.std(0) / np.sqrt(len(z))
+    assert ((ours.mean(0) - ref.mean(0)).abs() < 5 * se + 1e-4).float().mean() > 0.99
+    ratio = (ours.std(0) / ref.std(0)).median().item()
+    assert 0.95 < ratio < 1.05, ratio
+    # the masks: rate p, kept elements scaled by 1 / (1 − p), repeatable per seed
+    out = DropoutMasks(0.1, seed=1).apply(torch.ones(200_000))
+    assert abs((out == 0).float().mean().item() - 0.1) < 0.003
+    assert torch.allclose(out[out != 0], torch.tensor(1 / 0.9))
+    assert torch.equal(out, DropoutMasks(0.1, seed=1).apply(torch.ones(200_000)))
+    assert torch.equal(DropoutMasks(0.0, seed=1).apply(torch.ones(3)), torch.ones(3))
+    with pytest.raises(ValueError, match="one observation"):
+        model.sample(mem.expand(2, -1, -1), z[:2], None)
 
 
 def test_network_config_is_checked():
