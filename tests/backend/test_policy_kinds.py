@@ -29,7 +29,7 @@ from patchmon.dataset import Dataset
 from patchmon.errors import CheckpointError, ConfigError, DatasetError, PatchmonError
 from patchmon.policy import HoldPolicy
 from patchmon.recording import RecordingReader
-from policies.act.policy import ACTPolicy
+from policies.act.policy import ACE_DRAWS, ACTPolicy
 from tests.backend.test_cli_errors import assert_one_error, cli
 from tests.backend.test_executor import ScriptedMonitor, _executor
 
@@ -81,9 +81,10 @@ def test_a_learned_episode_is_disturbed_on_its_experts_path_and_says_who_acted(l
     frames = [rf.frame for rf in RecordingReader(out).frames()]
     assert {f.policy["right"].policy_id for f in frames} == {"act_learned_towel_v1"}
     assert frames[0].policy["right"].samples.shape == (4, 100, 7)
-    # 16 MC-dropout draws' endpoints for the action-chunk entropy, the 4 kept samples among them
+    # 256 MC-dropout draws' endpoints (FIPER's count) for the action-chunk entropy, the 4 kept
+    # samples among them
     ends = frames[0].policy["right"].sample_ends
-    assert ends.shape == (16, 7)
+    assert ends.shape == (ACE_DRAWS, 7) == (256, 7)
     assert np.allclose(ends[:4], frames[0].policy["right"].samples[:, -1])
     # and its own observation embedding, kept from one re-plan to the next
     embs = [f.policy["right"].embedding for f in frames]
@@ -114,8 +115,8 @@ def test_fiper_reads_the_learned_policys_own_embedding(learned, tmp_path):
         mon.cfg = replace(mon.cfg, epochs=1)
         info = mon.fit(Dataset.open(root))
         assert info["obs_source"] == source and mon.c_in == c_in, (kind, info)
-        # ACE reads the chunk and the learned policy's 16 draws, the scripted policy's 4
-        assert info["ace_chunks_per_tick"] == (17 if kind == "learned" else 5), info
+        # ACE reads the chunk and the learned policy's 256 draws, the scripted policy's 4
+        assert info["ace_chunks_per_tick"] == (1 + ACE_DRAWS if kind == "learned" else 5), info
         if kind == "learned":  # live ticks where a recovery skill (no embedding) drives an arm
             mon.freeze()
             frame = next(iter(RecordingReader(next(iter(Dataset.open(root).paths("clean"))))
