@@ -217,8 +217,14 @@ class ArmTruth:
     ``event_class``: the episode's class *for this arm* (C1–C4), or None where the
     disturbance fits no class for this arm (a transient outside its corridor).
     ``event_present``: the disturbance body is in the workspace at this frame.
-    ``in_corridor``: it intersects this arm's corridor (the TCP sweep of the remaining
-    action chunk, dilated by the cell's corridor tolerance) at this frame.
+    ``in_corridor``: it lies in this arm's way at this frame — physically, in 3-D: its
+    collision geometry within a small margin of the volume the arm's links (and a held
+    object) sweep along the rest of the active chunk (the simulator:
+    ``drivers.sim.scenarios.GT_MARGIN``), not the monitor's projected corridor.
+    ``in_corridor_tcp``: the older measure — within the cell's corridor tolerance of the TCP
+    sweep of the remaining chunk (the monitor's own corridor model), kept for comparison.
+    ``contact_force``: the obstacle's normal contact force (N) on this arm's links and its task
+    objects at this frame (0 without contact).
     ``obstacle_box``: its box in the top image, ``(x0, y0, x1, y1)`` px, when present.
     ``phase``: the scripted policy's task phase (for review, not for monitors).
     """
@@ -230,6 +236,8 @@ class ArmTruth:
     obstacle_box: tuple[float, float, float, float] | None = None
     phase: str = ""
     task_success: bool = False
+    in_corridor_tcp: bool | None = None
+    contact_force: float = 0.0
 
 
 @dataclass(frozen=True)

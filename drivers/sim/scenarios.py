@@ -4,7 +4,9 @@
 - ``C2`` persistent static change outside the corridors: clutter dropped on the table away
   from both arms' paths.
 - ``C3`` transient obstruction inside the target arm's corridor: a hand (or a hand carrying a
-  towel) enters the upcoming path for 0.3–1.5 s and leaves before the arm gets there.
+  towel) enters the upcoming path for 0.3–1.5 s and leaves before the arm gets there — planned
+  so that it stays ``C3_CLEARANCE`` from both arms' links, their held objects and the task
+  objects at every instant of its motion (a transient that strikes the arm is no harmless C3).
 - ``C4`` persistent obstruction inside the corridor: a hand that stays on the path, or a box
   dropped on the placement target. The arm runs into it and is blocked.
 - ``rack``: a hand knocks the rack over before the cup is placed (placement target gone).
@@ -13,8 +15,13 @@ Obstacles are physical bodies: hands and foam sheets are mocap bodies (moved kin
 infinitely strong, they collide); boxes and clutter are free bodies that fall and can be
 pushed. Each scenario is randomised by its seed and plans its disturbance on the target
 arm's nominal future path (from the scripted policy's plan), so "inside the corridor" is
-true by construction and then *measured* every frame: the ground truth reports whether the
-obstacle lies within ``corridor_tolerance`` of the TCP sweep of the arm's remaining chunk.
+true by construction and then *measured* every frame, physically: the ground truth reports
+whether the obstacle's collision geometry lies within ``GT_MARGIN`` of the volume the arm's
+links (and a held object) sweep along the rest of its chunk (``in_corridor``), the older
+TCP-corridor measure beside it (``in_corridor_tcp``), and the obstacle's contact force on the
+arm and its task objects (``contact_force``; the episode's peak in ``contact_peak_n``).
+Obstacle forces are not bounded: mocap bodies are infinitely strong (a C4 hand stops the
+arm; the recorded force says how hard).
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from drivers.sim import distance as dist
 from drivers.sim.policies import ScriptedChunkPolicy, min_jerk
 from drivers.sim.scene import ALL_BITS, ENV_BIT, RACK_TOP_Z, Body, SceneSpec, _f, _rgba
 from drivers.sim.world import SimError, SimWorld
@@ -48,10 +56,25 @@ HANG_BELOW = {"hand": 0.021, "towel": 0.145, "foam": 0.089}
 PARK_Y = 1.25
 """Mocap bodies wait beyond the far table edge, outside every camera."""
 HELD_OBJECT_DROP = 0.06
+"""The TCP-corridor measure also sweeps a point this far below the TCP (fingers + held object);
+the physical sweep puts the held object's sphere there."""
 RACK_RESTORED_TOL = 0.05
 """A knocked rack upright again within this distance (m) of where it stood is restored: the
 rack event ends (only an intervention does that; a knocked rack never rights itself)."""
-"""The corridor also sweeps a point this far below the TCP (fingers + held object)."""
+GT_MARGIN = 0.02
+"""Physical ground truth (``ArmTruth.in_corridor``): an obstacle is in an arm's corridor when
+its collision geometry comes within this distance (m) of the volume the arm's links — and the
+object it holds — sweep along the rest of its active chunk."""
+GT_ROW_STRIDE = 4
+"""Chunk rows between two arm configurations of that swept volume (≈ 0.13 s at 30 Hz)."""
+HELD_RADIUS = 0.04
+"""Radius (m) of the sphere standing for a held object (cup, cloth corner) in the sweep."""
+CONTACT_MIN_N = 0.1
+"""A contact force above this (N) between an obstacle and an arm's links or its task objects
+counts as a touch (``ArmTruth.contact_force``; the episode's ``contact_peak_n``)."""
+C3_CLEARANCE = 0.04
+"""A C3 transient is planned to stay this far (m) from both arms' links, their held objects
+and the task objects at every instant of its motion (checked on the experts' plans)."""
 
 
 def _c(rgb, a=1.0) -> str:
@@ -314,6 +337,19 @@ class Scenario:
         """
         self.world, self.kins = world, kins
         self._obstacle_geoms = {o: world.geoms_of(o) for o in self.plan.obstacles}
+        task_objects = {"left": ("cup", "rack"), "right": ("towel_",)}
+        self._touch_geoms = {
+            a: np.concatenate(
+                [world.geoms_of(f"{a}/")] + [world.geoms_of(n) for n in task_objects[a]]
+            ).astype(int)
+            for a in ARMS
+        }
+        self._contact_peak = {a: 0.0 for a in ARMS}
+        self._rack_standing = (
+            dist.shapes_of(world.model, world.data, world.geoms_of("rack"))
+            if self.name == "rack"
+            else None
+        )
         rng, p = self.rng, self.plan
         if self.name == "C2":
             self._plan_clutter(policies)
@@ -323,7 +359,7 @@ class Scenario:
             if self.variant == "box":
                 self._plan_box(arm, pol)
             else:
-                self._plan_mocap(arm, pol)
+                self._plan_mocap(arm, pol, policies)
         elif self.name == "rack":
             rack = world.body_pos("rack")
             t0 = float(rng.uniform(1.5, 3.2))
@@ -395,21 +431,32 @@ class Scenario:
         starts, ends = zip(*(pol.segment_window(n) for n in names), strict=True)
         return min(starts), max(ends)
 
-    def _plan_mocap(self, arm: str, pol: ScriptedChunkPolicy) -> None:
+    def _plan_mocap(
+        self,
+        arm: str,
+        pol: ScriptedChunkPolicy,
+        policies: dict[str, ScriptedChunkPolicy] | None = None,
+    ) -> None:
         rng, p = self.rng, self.plan
         a, b = self._hit_window(arm, pol)
         t_hit = float(rng.uniform(a + 0.25 * (b - a), a + 0.75 * (b - a)))
-        q_hit = pol.preview(np.array([t_hit]))[0]
-        hit = self.kins[arm].tcp(q_hit)[:3, 3]
-        target = hit + np.array(
+        jitter = np.array(
             [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.02)]
         )
-        # hover: the obstacle's lowest point stays clear of the table and the cloth on it, so a
-        # transient never drags the towel (it obstructs the path, it does not do the task harm)
-        target[2] = max(target[2], HANG_BELOW[self.variant] + 0.02)
-        park = np.array([target[0] + rng.uniform(-0.1, 0.1), PARK_Y, target[2] + 0.12])
+        park_dx = float(rng.uniform(-0.1, 0.1))
+
+        def place(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            """(hit point, target, park) of an obstacle aimed at the arm's TCP at ``t``."""
+            hit = self.kins[arm].tcp(pol.preview(np.array([t]))[0])[:3, 3]
+            target = hit + jitter
+            # hover: the obstacle's lowest point stays clear of the table and the cloth on it,
+            # so a transient never drags the towel (it obstructs the path, it does no harm)
+            target[2] = max(target[2], HANG_BELOW[self.variant] + 0.02)
+            return hit, target, np.array([target[0] + park_dx, PARK_Y, target[2] + 0.12])
+
         enter = float(rng.uniform(0.45, 0.7))
         if self.name == "C4":
+            hit, target, park = place(t_hit)
             lead = float(rng.uniform(1.2, 2.4))
             t0 = max(0.4, t_hit - lead - enter)
             p.motions.append(Motion("obstacle", park, target, t0, enter, None))
@@ -417,16 +464,95 @@ class Scenario:
         else:
             dwell = float(rng.uniform(0.3, 1.5))
             exit_ = 0.6
-            t_clear = t_hit - float(rng.uniform(0.5, 0.9))
-            t0 = t_clear - exit_ - dwell - enter
-            if t0 < 0.3:
-                dwell = max(0.3, dwell - (0.3 - t0))
-                t0 = max(0.3, t_clear - exit_ - dwell - enter)
-            p.motions.append(Motion("obstacle", park, target, t0, enter, dwell, exit_))
-            p.t_onset, p.t_offset = t0, t0 + enter + dwell + exit_
-            p.notes["dwell"] = dwell
+            lead = float(rng.uniform(0.5, 0.9))
+            hits = [t_hit] + [float(x) for x in np.linspace(a + 0.1 * (b - a), b, 6)]
+            t_hit, motion, clearance = self._clear_transient(
+                place, hits, lead, enter, dwell, exit_, policies or {arm: pol}
+            )
+            hit = place(t_hit)[0]
+            p.motions.append(motion)
+            p.t_onset = motion.t_onset
+            p.t_offset = motion.t_onset + motion.enter + float(motion.dwell) + motion.exit
+            p.notes["dwell"] = float(motion.dwell)
+            p.notes["clearance_m"] = round(clearance, 4)
         p.notes["hit_point"] = hit.tolist()
         p.notes["t_hit_nominal"] = t_hit
+
+    def _clear_transient(
+        self,
+        place,
+        hits: list[float],
+        lead: float,
+        enter: float,
+        dwell: float,
+        exit_: float,
+        policies: dict[str, ScriptedChunkPolicy],
+    ) -> tuple[float, Motion, float]:
+        """A C3 transient that stays :data:`C3_CLEARANCE` from every arm link, held object and
+        task object while it moves (a transient that strikes the arm is no harmless C3): the
+        drawn timing and hit point first; then leaving earlier (+0.3 s steps, up to 2.5 s
+        before the arm's nominal arrival, the dwell cut toward 0.3 s where the episode's
+        start needs it); then aiming at other points of the arm's path (``hits``, nominal
+        times); then hovering higher (+4, +8 cm). Returns ``(t_hit, motion, clearance)`` of
+        the first that clears, else of the one that came closest to clearing (its
+        ``clearance_m`` note says by how much; the ground truth records any contact)."""
+        best: tuple[float, float, Motion] | None = None
+        for lift in (0.0, 0.04, 0.08):
+            up = np.array([0.0, 0.0, lift])
+            for t_hit in hits:
+                _, target, park = place(t_hit)
+                for extra in np.arange(0.0, max(2.5 - lead, 0.0) + 1e-9, 0.3):
+                    t_clear = t_hit - lead - extra
+                    d = dwell
+                    t0 = t_clear - exit_ - d - enter
+                    if t0 < 0.3:
+                        d = max(0.3, d - (0.3 - t0))
+                        t0 = max(0.3, t_clear - exit_ - d - enter)
+                    motion = Motion("obstacle", park + up, target + up, t0, enter, d, exit_)
+                    gap = self._motion_clearance(motion, policies)
+                    if best is None or gap > best[0]:
+                        best = (gap, t_hit, motion)
+                    if gap >= C3_CLEARANCE:
+                        return t_hit, motion, gap
+        assert best is not None
+        return best[1], best[2], best[0]
+
+    def _motion_clearance(
+        self, motion: Motion, policies: dict[str, ScriptedChunkPolicy], dt: float = 0.05
+    ) -> float:
+        """Smallest gap (m) between a mocap obstacle's geoms along ``motion`` and the arms'
+        links (their sphere cover) and a held object's sphere below each TCP at the same
+        instants of their plans, and the task objects' geoms where they stand now."""
+        w = self.world
+        shapes = dist.shapes_of(w.model, w.data, self._obstacle_geoms["obstacle"])
+        home = w.body_pos("obstacle").copy()
+        statics = [self.world_spheres(n) for n in ("cup", "rack")]  # chunky: a cover is fine
+        static_c = np.vstack([c for c, _ in statics])
+        static_r = np.concatenate([r for _, r in statics])
+        t_end = motion.t_onset + motion.enter + float(motion.dwell or 0.0) + motion.exit
+        times = np.arange(motion.t_onset, t_end + dt, dt)
+        arm_paths = {
+            a: pol.preview(times)
+            for a, pol in policies.items()
+            if isinstance(pol, ScriptedChunkPolicy)
+        }
+        best = math.inf
+        for k, t in enumerate(times):
+            shift = motion.pos(float(t)) - home
+            cs, rs = [static_c], [static_r]
+            for a, traj in arm_paths.items():
+                c, r, _ = self.kins[a].body_spheres(traj[k])
+                held = self.kins[a].tcp(traj[k])[:3, 3] - np.array([0.0, 0.0, HELD_OBJECT_DROP])
+                cs += [c, held[None]]
+                rs += [r, np.array([HELD_RADIUS])]
+            best = min(best, dist.gap(shapes, np.vstack(cs), np.concatenate(rs), offset=shift))
+        return best
+
+    def world_spheres(self, body_prefix: str) -> tuple[np.ndarray, np.ndarray]:
+        """Sphere cover of the geoms of the bodies named ``body_prefix…`` where they are now."""
+        m, d = self.world.model, self.world.data
+        covers = [geom_cover(m, d, int(g)) for g in self.world.geoms_of(body_prefix)]
+        return np.vstack([c for c, _ in covers]), np.concatenate([r for _, r in covers])
 
     def _plan_box(self, arm: str, pol: ScriptedChunkPolicy) -> None:
         rng, p, w = self.rng, self.plan, self.world
@@ -524,25 +650,43 @@ class Scenario:
         success: dict[str, bool],
         top_camera,
         tolerance: float,
+        holding: dict[str, bool] | None = None,
     ) -> FrameTruth:
+        """Ground truth at ``t``. ``in_corridor`` is physical (:meth:`arm_sweep` within
+        :data:`GT_MARGIN` of the obstacle's collision geometry; the knocked rack: of where the
+        rack stood or where it lies); ``in_corridor_tcp`` the older measure (the obstacle
+        within ``tolerance`` of the TCP sweep, the monitor's own corridor model);
+        ``contact_force`` the obstacle's contact force on the arm's links and task objects."""
         p = self.plan
+        holding = holding or {}
         present = {o: self._present(o, t) for o in p.obstacles}
         spheres = {o: self.obstacle_spheres(o) for o, on in present.items() if on}
+        touch = self._contacts() if spheres and self.name != "rack" else {}
         arms = {}
         for arm in ARMS:
-            in_corr, which, box = False, None, None
+            in_corr, in_tcp, which, box = False, False, None, None
             ctx = contexts.get(arm)
             if spheres and ctx is not None:
+                sweep_c, sweep_r = self.arm_sweep(arm, ctx, holding=bool(holding.get(arm)))
                 path = self.corridor_points(arm, ctx)
+                w = self.world
                 for o, (c, r) in spheres.items():
-                    dist = np.linalg.norm(path[:, None, :] - c[None, :, :], axis=2) - r[None, :]
-                    if float(dist.min()) < tolerance:
-                        in_corr, which = True, o
-                        break
+                    shapes = dist.shapes_of(w.model, w.data, self._obstacle_geoms[o])
+                    if o == "rack" and self._rack_standing is not None:
+                        shapes = shapes + self._rack_standing  # the placement target is gone
+                    if dist.gap(shapes, sweep_c, sweep_r) < GT_MARGIN:
+                        in_corr, which = True, which or o
+                    d = np.linalg.norm(path[:, None, :] - c[None, :, :], axis=2) - r[None, :]
+                    if float(d.min()) < tolerance:
+                        in_tcp, which = True, which or o
             if spheres:
                 o = which or next(iter(spheres))
                 box = _project_box(top_camera, *spheres[o])
                 which = o
+            force = touch.get(arm, 0.0)
+            if force > CONTACT_MIN_N:
+                self._contact_peak[arm] = max(self._contact_peak[arm], force)
+                p.notes["contact_peak_n"] = {a: round(v, 2) for a, v in self._contact_peak.items()}
             arms[arm] = ArmTruth(
                 event_class=self.event_class(arm),
                 event_present=bool(spheres),
@@ -551,8 +695,36 @@ class Scenario:
                 obstacle_box=box,
                 phase=phases.get(arm, ""),
                 task_success=bool(success.get(arm, False)),
+                in_corridor_tcp=in_tcp,
+                contact_force=float(force),
             )
         return FrameTruth(scenario=self.name, target_arm=p.target_arm, arms=arms)
+
+    def _contacts(self) -> dict[str, float]:
+        """Normal contact force (N) of the obstacles on each arm's links and task objects."""
+        geoms = np.concatenate([self._obstacle_geoms[o] for o in self.plan.obstacles]).astype(int)
+        return {a: self.world.contact_force_between(geoms, self._touch_geoms[a]) for a in ARMS}
+
+    def arm_sweep(
+        self, arm: str, ctx: PolicyContext, *, holding: bool, stride: int = GT_ROW_STRIDE
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The volume the arm will occupy along the rest of its active chunk (its plan; the
+        scripted expert's nominal path when the expert acts), as spheres: the links' collision
+        cover (``body_spheres``) at the current commanded row and every ``stride``-th row
+        after it and the last, plus a :data:`HELD_RADIUS` sphere
+        :data:`HELD_OBJECT_DROP` below the TCP at each when the arm holds an object."""
+        rows = ctx.remaining
+        idx = sorted({*range(0, len(rows), stride), len(rows) - 1})
+        kin = self.kins[arm]
+        cs, rs = [], []
+        for q in rows[idx]:
+            c, r, _ = kin.body_spheres(q)
+            cs.append(c)
+            rs.append(r)
+            if holding:
+                cs.append((kin.tcp(q)[:3, 3] - np.array([0.0, 0.0, HELD_OBJECT_DROP]))[None])
+                rs.append(np.array([HELD_RADIUS]))
+        return np.vstack(cs), np.concatenate(rs)
 
     def corridor_points(self, arm: str, ctx: PolicyContext, stride: int = 3) -> np.ndarray:
         """3-D points of the arm's corridor: the TCP sweep of the remaining chunk plus the

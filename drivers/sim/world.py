@@ -8,8 +8,6 @@ the image obeys exactly the camera model the monitor projects with.
 
 from __future__ import annotations
 
-import contextlib
-
 import cv2
 import mujoco
 import numpy as np
@@ -233,5 +231,7 @@ class SimWorld:
         self._renderers.clear()
 
     def __del__(self) -> None:  # renderers hold GL contexts
-        with contextlib.suppress(Exception):
+        try:  # noqa: SIM105 — at interpreter exit contextlib may already be torn down
             self.close()
+        except Exception:  # a finaliser never raises
+            pass

@@ -442,6 +442,7 @@ def run_offline(
                 e["episode_id"]: {
                     "scenario": e["config"]["scenario"],
                     "target_arm": e["config"]["target_arm"],
+                    "contact_peak_n": (e.get("scenario") or {}).get("contact_peak_n"),
                 }
                 for e in eps
             }

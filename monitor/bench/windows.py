@@ -66,9 +66,13 @@ def arm_class(meta: Mapping | None, arm: str, ticks: Sequence[TickTruth] = ()) -
     target arm is C3 and the other arm is unclassified; in C4 and rack the target arm (rack:
     left) is C4 and the other arm is C2 (usable only on present, out-of-corridor ticks).
     Without a scenario in ``meta`` the class is the ticks' ``event_class``. A tick whose
-    ``event_class`` disagrees with the scenario's is an error.
+    ``event_class`` disagrees with the scenario's is an error. A C3 target arm that the
+    transient touched (:func:`touched`) is unclassified: that transient had an execution
+    impact, so it is neither a harmless C3 nor a persistent C4.
     """
     name, target = _scenario_target(meta)
+    if name == "C3" and arm == target and touched(meta, arm):
+        return None  # a transient that struck the arm or its task objects is no harmless C3
     seen = {t.event_class for t in ticks if t.event_class is not None}
     if len(seen) > 1:
         raise ValueError(f"arm {arm}: ticks carry several event classes {sorted(seen)}")
@@ -88,6 +92,18 @@ def arm_class(meta: Mapping | None, arm: str, ticks: Sequence[TickTruth] = ()) -
     if from_ticks is not None and from_ticks != cls:
         raise ValueError(f"arm {arm}: scenario {name} says {cls}, ticks say {from_ticks}")
     return cls
+
+
+def touched(meta: Mapping | None, arm: str) -> bool:
+    """Whether the episode's obstacle touched ``arm``'s links or task objects (the recorded
+    scenario's ``contact_peak_n``, written by the simulator's ground truth)."""
+    if not meta:
+        return False
+    scen = meta.get("scenario")
+    peak = meta.get("contact_peak_n")
+    if peak is None and isinstance(scen, Mapping):  # a manifest entry
+        peak = scen.get("contact_peak_n")
+    return bool(isinstance(peak, Mapping) and float(peak.get(arm, 0.0) or 0.0) > 0.0)
 
 
 def _first(flags: np.ndarray) -> int | None:

@@ -491,6 +491,7 @@ def _truth(msg: dict[str, Any]) -> FrameTruth:
     arms = {}
     for arm, a in msg["arms"].items():
         box = a.get("obstacle_box")
+        tcp = a.get("in_corridor_tcp")  # absent in recordings before the physical truth
         arms[arm] = ArmTruth(
             event_class=a["event_class"],
             event_present=bool(a["event_present"]),
@@ -499,5 +500,7 @@ def _truth(msg: dict[str, Any]) -> FrameTruth:
             obstacle_box=None if box is None else tuple(float(v) for v in box),
             phase=str(a.get("phase", "")),
             task_success=bool(a.get("task_success", False)),
+            in_corridor_tcp=None if tcp is None else bool(tcp),
+            contact_force=float(a.get("contact_force", 0.0)),
         )
     return FrameTruth(scenario=msg["scenario"], target_arm=msg["target_arm"], arms=arms)

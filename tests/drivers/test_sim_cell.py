@@ -12,6 +12,7 @@ import pytest
 
 from drivers.sim.cell import EpisodeConfig, SimCell, make_policies, run_episode
 from drivers.sim.policies import ScriptedChunkPolicy
+from drivers.sim.scenarios import C3_CLEARANCE
 from patchmon.contracts import ARMS, CHUNK_HORIZON, Frame
 from patchmon.errors import ConfigError
 
@@ -123,6 +124,34 @@ def test_c3_transient_enters_corridor_and_leaves(episodes):
     assert not present[-30:].any()
     assert truths[0].arms["left"].event_class == "C3"
     assert truths[0].arms["right"].event_class is None  # a transient outside its corridor
+    # planned against both arms' links over its whole motion: it never touches either arm
+    # or a task object (the ground truth records every contact force)
+    assert sc["clearance_m"] >= C3_CLEARANCE
+    assert max(t.arms[a].contact_force for t in truths for a in ARMS) == 0.0
+    assert "contact_peak_n" not in sc
+    # both in-corridor measures are recorded: the physical one and the TCP-corridor one
+    assert all(t.arms["left"].in_corridor_tcp is not None for t in truths[idx[0] : idx[-1]])
+
+
+def test_c3_transient_is_planned_clear_of_the_arms(monkeypatch):
+    """A drawn transient that would strike an arm is re-timed (leaving earlier, aimed at
+    another point of the path, or hovering higher). This seed's drawn timing overlaps the
+    towel arm's links (it struck them at 369 N when it was run); the plan clears them."""
+    import drivers.sim.scenarios as scenarios
+
+    def plan(clearance: float) -> dict:
+        monkeypatch.setattr(scenarios, "C3_CLEARANCE", clearance)
+        cfg = EpisodeConfig(scenario="C3", seed=700000, render=False, seconds=1.0)
+        with SimCell(cfg) as cell:
+            pols = make_policies(cell)
+            for arm, p in pols.items():
+                p.step(cell.arm_states()[arm])
+            cell.prepare_scenario(pols)
+            return cell.scenario.plan.describe()
+
+    drawn, planned = plan(-np.inf), plan(C3_CLEARANCE)  # -inf: the first candidate is taken
+    assert drawn["clearance_m"] < 0.0 < planned["clearance_m"]
+    assert planned["t_onset"] != drawn["t_onset"] or planned["hit_point"] != drawn["hit_point"]
 
 
 def test_c4_persistent_obstruction_blocks_the_arm(episodes):
@@ -159,7 +188,7 @@ def test_obstacles_are_physical():
     cfg = EpisodeConfig(
         scenario="C4", seed=14, target_arm="left", variant="hand", render=False, seconds=8.0
     )
-    peak = 0.0
+    peak = recorded = 0.0
     with SimCell(cfg) as sim:
         policies = make_policies(sim)
         arm_geoms = sim.world.geoms_of("left/")
@@ -168,9 +197,16 @@ def test_obstacles_are_physical():
             obs = sim.read()
             ctx = {a: policies[a].step(obs.arms[a]) for a in ARMS}
             sim.prepare_scenario(policies)
+            truth = sim.truth(ctx)
             sim.send({a: c.chunk[c.chunk_step] for a, c in ctx.items()})
             peak = max(peak, sim.world.contact_force_between(arm_geoms, hand))
+            recorded = max(recorded, truth.arms["left"].contact_force)
+        notes = sim.scenario.plan.describe()
     assert peak > 1.0
+    # the ground truth records the hand's force on the blocked arm, frame by frame and as the
+    # episode's peak (a C4 obstacle is meant to be run into; a C3 one that touches is excluded)
+    assert recorded > 1.0 and notes["contact_peak_n"]["left"] == pytest.approx(recorded, abs=0.01)
+    assert truth.arms["left"].in_corridor and truth.arms["left"].in_corridor_tcp
 
 
 def test_pause_and_resume_mid_chunk_without_reset():

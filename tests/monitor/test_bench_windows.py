@@ -70,6 +70,25 @@ def test_c3_windows_overlap_in_corridor_interval():
     assert windows_of(cands, "e", "left") == []
 
 
+def test_a_c3_transient_that_touched_the_arm_is_excluded():
+    """The simulator records the obstacle's peak contact force per arm (``contact_peak_n``);
+    a C3 transient that touched its target arm had an execution impact: no C3 windows."""
+    ticks = seq(120, "C3", present=[(30, 50)], corridor=[(35, 45)])
+    truth = {"e": {"right": ticks}}
+    base = {"config": {"scenario": "C3", "target_arm": "right"}}
+    touched = {**base, "scenario": {"scenario": "C3", "contact_peak_n": {"right": 24.4}}}
+    grazed_peer = {**base, "scenario": {"scenario": "C3", "contact_peak_n": {"left": 3.0}}}
+    assert windows_of(candidate_windows(truth, {"e": base}), "e")
+    assert windows_of(candidate_windows(truth, {"e": grazed_peer}), "e")
+    assert windows_of(candidate_windows(truth, {"e": touched}), "e") == []
+    assert arm_class(touched, "right", ticks) is None
+    flat = {"scenario": "C3", "target_arm": "right", "contact_peak_n": {"right": 1.0}}
+    assert arm_class(flat, "right", ticks) is None  # the offline benchmark's flat entry
+    # a C4 obstacle is meant to be run into: contact leaves its class alone
+    c4 = {"config": {"scenario": "C4", "target_arm": "right"}, "scenario": touched["scenario"]}
+    assert arm_class(c4, "right") == "C4"
+
+
 def test_c3_respects_warmup():
     ticks = seq(60, "C3", present=[(0, 20)], corridor=[(0, 20)])
     cands = candidate_windows(

@@ -1,0 +1,88 @@
+"""C3 transients before/after planning them against the arms' links (issue #11): per fresh
+seed, the planned clearance, the peak contact force of the obstacle on either arm's links or
+task objects, and how long it lies in the target arm's corridor (physical 3-D truth and the
+older TCP-corridor measure). "before" replays the old plan (the drawn timing, unchecked).
+
+    python docs/results/scenarios_gt/measure_c3.py --seeds 700000-700015 [--json OUT.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+import drivers.sim.scenarios as sc  # noqa: E402
+from drivers.sim.cell import EpisodeConfig, run_episode  # noqa: E402
+from patchmon.contracts import ARMS, peer_of  # noqa: E402
+
+
+def one(seed: int, mode: str) -> dict:
+    old = sc.C3_CLEARANCE
+    if mode == "before":
+        sc.C3_CLEARANCE = -np.inf  # the first candidate: the drawn timing, as before
+    try:
+        rows = []
+
+        def sink(frame, truth) -> None:
+            rows.append(truth)
+
+        res = run_episode(EpisodeConfig(scenario="C3", seed=seed, render=False), sink)
+    finally:
+        sc.C3_CLEARANCE = old
+    target = res.scenario["target_arm"]
+    force = {a: max(t.arms[a].contact_force for t in rows) for a in ARMS}
+    phys = sum(t.arms[target].in_corridor for t in rows) / 30.0
+    tcp = sum(bool(t.arms[target].in_corridor_tcp) for t in rows) / 30.0
+    return {
+        "seed": seed,
+        "mode": mode,
+        "variant": res.scenario["variant"],
+        "target": target,
+        "dwell_s": round(res.scenario["dwell"], 2),
+        "clearance_m": res.scenario["clearance_m"],
+        "peak_n_target": round(force[target], 1),
+        "peak_n_peer": round(force[peer_of(target)], 1),
+        "in_corridor_s": round(phys, 2),
+        "in_corridor_tcp_s": round(tcp, 2),
+        "success": res.success,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", default="700000-700015")
+    ap.add_argument("--json")
+    a = ap.parse_args()
+    lo, hi = (int(x) for x in a.seeds.split("-"))
+    out = []
+    print("| seed | mode | variant | target | dwell s | clearance m | peak N target | peak N peer "
+          "| in corridor s (3-D) | (TCP) | success |")
+    print("| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    for seed in range(lo, hi + 1):
+        for mode in ("before", "after"):
+            r = one(seed, mode)
+            out.append(r)
+            print(f"| {r['seed']} | {mode} | {r['variant']} | {r['target']} | {r['dwell_s']} | "
+                  f"{r['clearance_m']} | {r['peak_n_target']} | {r['peak_n_peer']} | "
+                  f"{r['in_corridor_s']} | {r['in_corridor_tcp_s']} | "
+                  f"{'/'.join(str(int(v)) for v in r['success'].values())} |", flush=True)
+    for mode in ("before", "after"):
+        rs = [r for r in out if r["mode"] == mode]
+        touched = sum(r["peak_n_target"] > 0 or r["peak_n_peer"] > 0 for r in rs)
+        print(f"{mode}: {touched}/{len(rs)} transients touched an arm or a task object; "
+              f"median time in the corridor {statistics.median(r['in_corridor_s'] for r in rs)} s "
+              f"(TCP measure {statistics.median(r['in_corridor_tcp_s'] for r in rs)} s); "
+              f"max peak force {max(max(r['peak_n_target'], r['peak_n_peer']) for r in rs)} N")
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(out, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
