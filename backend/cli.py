@@ -420,6 +420,10 @@ def sim_dataset(
     image_format: Annotated[str, typer.Option(help="jpeg | png")] = "jpeg",
     policy: PolicyOpt = "scripted",
     checkpoints: PolicyCkptOpt = None,
+    threads: Annotated[
+        int,
+        typer.Option(min=1, help="--policy learned: torch threads per episode process."),
+    ] = 1,
     fresh: Annotated[bool, typer.Option(help="Rebuild episodes already on disk.")] = False,
     force: Annotated[
         bool, typer.Option("--force", help="Write into an existing folder that is not a dataset.")
@@ -440,7 +444,7 @@ def sim_dataset(
     _image_format(image_format)
     check_resumable_dir(out, what="dataset folder", marker=MANIFEST, allowed=SPLITS, force=force)
     sizes = DatasetSizes(train, clean, eval_per_class, rack, unseen_per_class, unseen_rack, seconds)
-    factory = _policies(policy, checkpoints)
+    factory = _policies(policy, checkpoints, threads)
     total = len(plan_dataset(sizes, seed, policy))
     if total == 0:
         raise ConfigError("nothing to build: every episode count is 0")
@@ -1047,6 +1051,9 @@ def bench_closed_loop(
     ] = 0,
     policy: PolicyOpt = "scripted",
     checkpoints: PolicyCkptOpt = None,
+    threads: Annotated[
+        int, typer.Option(min=1, help="Torch threads per session process (1 with 2 workers).")
+    ] = 1,
     force: ForceOpt = False,
 ) -> None:
     """The closed-loop study (Table 2): matched disturbed episodes through the same router,
@@ -1065,7 +1072,7 @@ def bench_closed_loop(
         raise ConfigError(f"--monitors {monitors!r}: choose from {', '.join(MONITORS)}")
     if ckpt is not None:
         _check_ckpt(ckpt)
-    factory = _policies(policy, checkpoints)
+    factory = _policies(policy, checkpoints, threads)
     if data is not None:
         _train_dataset(data, ("clean",), policy)
     check_resumable_dir(
@@ -1088,6 +1095,7 @@ def bench_closed_loop(
         seed=seed,
         policy=policy,
         policies=factory,
+        threads=threads,
     )
     with _progress() as prog:
         res = run_closed_loop(out, cfg, progress=_stage_ticker(prog))

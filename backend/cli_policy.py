@@ -26,6 +26,7 @@ from typing import Annotated
 import typer
 
 from patchmon.errors import ConfigError
+from patchmon.settings import default_threads
 
 policy_app = typer.Typer(
     no_args_is_help=True, help="Remote policies (LeRobot async inference over gRPC)."
@@ -57,6 +58,10 @@ def serve_cmd(
         Path | None, typer.Option("--checkpoints", help="--policy learned: folder of "
                                   "act_<task>.pt (default: the shipped ones).")
     ] = None,
+    threads: Annotated[
+        int, typer.Option("--threads", min=0, help="--policy learned: torch threads "
+                          "(0: PATCHMON_THREADS).")
+    ] = 0,
 ) -> None:  # fmt: skip
     """Serve the simulated cell's policies (scripted, and with --policy learned the ACT-style
     ones too) over LeRobot's async-inference protocol."""
@@ -67,7 +72,8 @@ def serve_cmd(
     from backend.policy_kinds import policy_factory
     from policies.lerobot.sim_server import serve  # the simulator loads only for this command
 
-    factory = policy_factory(policy, checkpoints=checkpoints)
+    threads = threads or default_threads()
+    factory = policy_factory(policy, checkpoints=checkpoints, threads=threads)
     server, bound, servicer = serve(host, port, latency_s=latency, policies=factory)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -29,7 +29,7 @@ from rich.table import Table
 
 from patchmon.errors import ConfigError
 from patchmon.outputs import check_output
-from patchmon.settings import DEFAULTS, get_settings
+from patchmon.settings import default_threads
 
 log = logging.getLogger(__name__)
 console = Console()
@@ -38,10 +38,7 @@ TASKS = ("towel", "cup_rack")
 
 
 def _default_threads() -> int:
-    try:
-        return get_settings().threads
-    except ConfigError:  # the CLI's entry point reports a bad setting
-        return DEFAULTS.threads
+    return default_threads()
 
 
 def _progress() -> Progress:

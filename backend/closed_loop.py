@@ -93,6 +93,8 @@ class ClosedLoopConfig:
     policy: str = "scripted"
     """Who acts in every session: ``scripted`` or ``learned`` (then ``policies`` builds them)."""
     policies: PolicyFactory | None = None
+    threads: int = 1
+    """Torch threads of each session process (and of the fits before them)."""
 
 
 @dataclass(frozen=True)
@@ -253,9 +255,12 @@ _W: dict[str, Any] = {}
 
 
 def _worker_init(
-    models: dict[str, str], belief_fill: str = "memory", policies: PolicyFactory | None = None
+    models: dict[str, str],
+    belief_fill: str = "memory",
+    policies: PolicyFactory | None = None,
+    threads: int = 1,
 ) -> None:
-    torch.set_num_threads(1)
+    torch.set_num_threads(max(1, int(threads)))
     logging.getLogger("monitor").setLevel(logging.ERROR)
     _W["paths"] = models
     _W["belief_fill"] = belief_fill
@@ -340,6 +345,7 @@ def run_closed_loop(out: Path, cfg: ClosedLoopConfig, *, progress: Progress | No
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, int(cfg.threads)))
     models = fit_baselines(cfg.monitors, cfg.data, out / "models", progress)
     models["patch"] = str(cfg.checkpoint)
     episodes = plan_episodes(cfg.episodes, cfg.seed)
@@ -366,7 +372,7 @@ def run_closed_loop(out: Path, cfg: ClosedLoopConfig, *, progress: Progress | No
             max_workers=cfg.workers,
             mp_context=spawn_context(),
             initializer=_worker_init,
-            initargs=(models, cfg.belief_fill, cfg.policies),
+            initargs=(models, cfg.belief_fill, cfg.policies, cfg.threads),
         ) as pool:
             futs = [pool.submit(_job, j) for j in jobs]
             for k, f in enumerate(as_completed(futs), 1):
@@ -374,7 +380,7 @@ def run_closed_loop(out: Path, cfg: ClosedLoopConfig, *, progress: Progress | No
                 if progress:
                     progress("sessions", k, len(jobs))
     else:
-        _worker_init(models, cfg.belief_fill, cfg.policies)
+        _worker_init(models, cfg.belief_fill, cfg.policies, cfg.threads)
         for k, j in enumerate(jobs, 1):
             results.append(_job(j))
             if progress:

@@ -143,4 +143,14 @@ DEFAULTS = Settings.model_construct()._default_database_url()
 """The built-in defaults (no environment): dataclass defaults that must not drift (the derived
 ``database_url`` filled in as validation would)."""
 
-__all__ = ["DEFAULTS", "Settings", "get_settings", "load_settings"]
+
+def default_threads() -> int:
+    """``PATCHMON_THREADS`` (the built-in default where the environment holds a bad setting:
+    the CLI's entry point reports that one)."""
+    try:
+        return get_settings().threads
+    except ConfigError:
+        return DEFAULTS.threads
+
+
+__all__ = ["DEFAULTS", "Settings", "default_threads", "get_settings", "load_settings"]

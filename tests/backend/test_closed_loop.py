@@ -131,3 +131,31 @@ def test_cli_seed_selects_the_split(monkeypatch, tmp_path, capsys):
         except SystemExit as exc:
             assert not exc.code, capsys.readouterr()
         assert seen.pop("seed") == want
+
+
+def test_cli_threads_reach_every_session_process(monkeypatch, tmp_path, capsys):
+    """``--threads`` is the torch thread count of each session process (1 by default: two
+    workers share two cores), set by the worker initialiser."""
+    import torch
+
+    import backend.closed_loop as cl
+    from backend.cli import main
+
+    seen = {}
+    monkeypatch.setattr(cl, "run_closed_loop", lambda out, cfg, progress=None: seen.update(
+        threads=cfg.threads) or {"table": [], "results": [], "wall_s": 0.0})  # fmt: skip
+    monkeypatch.setattr(cl, "format_table", lambda rows: "")
+    for args, want in (([], 1), (["--threads", "2"], 2)):
+        try:
+            main(["bench", "closed-loop", "--out", str(tmp_path / f"t{want}"), *args])
+        except SystemExit as exc:
+            assert not exc.code, capsys.readouterr()
+        assert seen.pop("threads") == want
+    before = torch.get_num_threads()
+    try:
+        cl._worker_init({}, threads=2)
+        assert torch.get_num_threads() == 2
+        cl._worker_init({}, threads=1)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
