@@ -53,11 +53,15 @@ def main() -> None:
             sp = {(w.episode_id, w.arm, w.start_tick) for w in cp[key]}
             st = {(w.episode_id, w.arm, w.start_tick) for w in ct[key]}
             changed += len(sp ^ st)
-            print(f"| {split} | {key[0]} | {key[1]} | {len(st)} | {len(sp)} | {len(st - sp)} | "
-                  f"{len(sp - st)} |")
+            print(
+                f"| {split} | {key[0]} | {key[1]} | {len(st)} | {len(sp)} | {len(st - sp)} | "
+                f"{len(sp - st)} |"
+            )
         total = sum(len(v) for v in ct.values())
-        print(f"{split}: {changed} window starts differ between the two measures "
-              f"({total} candidates under the TCP measure)")
+        print(
+            f"{split}: {changed} window starts differ between the two measures "
+            f"({total} candidates under the TCP measure)"
+        )
 
 
 if __name__ == "__main__":

@@ -61,24 +61,31 @@ def main() -> None:
     a = ap.parse_args()
     lo, hi = (int(x) for x in a.seeds.split("-"))
     out = []
-    print("| seed | mode | variant | target | dwell s | clearance m | peak N target | peak N peer "
-          "| in corridor s (3-D) | (TCP) | success |")
+    print(
+        "| seed | mode | variant | target | dwell s | clearance m | peak N target | peak N peer "
+        "| in corridor s (3-D) | (TCP) | success |"
+    )
     print("| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for seed in range(lo, hi + 1):
         for mode in ("before", "after"):
             r = one(seed, mode)
             out.append(r)
-            print(f"| {r['seed']} | {mode} | {r['variant']} | {r['target']} | {r['dwell_s']} | "
-                  f"{r['clearance_m']} | {r['peak_n_target']} | {r['peak_n_peer']} | "
-                  f"{r['in_corridor_s']} | {r['in_corridor_tcp_s']} | "
-                  f"{'/'.join(str(int(v)) for v in r['success'].values())} |", flush=True)
+            print(
+                f"| {r['seed']} | {mode} | {r['variant']} | {r['target']} | {r['dwell_s']} | "
+                f"{r['clearance_m']} | {r['peak_n_target']} | {r['peak_n_peer']} | "
+                f"{r['in_corridor_s']} | {r['in_corridor_tcp_s']} | "
+                f"{'/'.join(str(int(v)) for v in r['success'].values())} |",
+                flush=True,
+            )
     for mode in ("before", "after"):
         rs = [r for r in out if r["mode"] == mode]
         touched = sum(r["peak_n_target"] > 0 or r["peak_n_peer"] > 0 for r in rs)
-        print(f"{mode}: {touched}/{len(rs)} transients touched an arm or a task object; "
-              f"median time in the corridor {statistics.median(r['in_corridor_s'] for r in rs)} s "
-              f"(TCP measure {statistics.median(r['in_corridor_tcp_s'] for r in rs)} s); "
-              f"max peak force {max(max(r['peak_n_target'], r['peak_n_peer']) for r in rs)} N")
+        print(
+            f"{mode}: {touched}/{len(rs)} transients touched an arm or a task object; "
+            f"median time in the corridor {statistics.median(r['in_corridor_s'] for r in rs)} s "
+            f"(TCP measure {statistics.median(r['in_corridor_tcp_s'] for r in rs)} s); "
+            f"max peak force {max(max(r['peak_n_target'], r['peak_n_peer']) for r in rs)} N"
+        )
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(out, fh, indent=1)
