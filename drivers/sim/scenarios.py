@@ -27,6 +27,7 @@ arm; the recorded force says how hard).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import mujoco
@@ -650,15 +651,16 @@ class Scenario:
         success: dict[str, bool],
         top_camera,
         tolerance: float,
-        holding: dict[str, bool] | None = None,
+        holding: Callable[[str], bool] | None = None,
     ) -> FrameTruth:
         """Ground truth at ``t``. ``in_corridor`` is physical (:meth:`arm_sweep` within
         :data:`GT_MARGIN` of the obstacle's collision geometry; the knocked rack: of where the
         rack stood or where it lies); ``in_corridor_tcp`` the older measure (the obstacle
         within ``tolerance`` of the TCP sweep, the monitor's own corridor model);
-        ``contact_force`` the obstacle's contact force on the arm's links and task objects."""
+        ``contact_force`` the obstacle's contact force on the arm's links and task objects.
+        ``holding(arm)``: whether the arm holds an object now (asked only while an obstacle is
+        present)."""
         p = self.plan
-        holding = holding or {}
         present = {o: self._present(o, t) for o in p.obstacles}
         spheres = {o: self.obstacle_spheres(o) for o, on in present.items() if on}
         touch = self._contacts() if spheres and self.name != "rack" else {}
@@ -667,7 +669,8 @@ class Scenario:
             in_corr, in_tcp, which, box = False, False, None, None
             ctx = contexts.get(arm)
             if spheres and ctx is not None:
-                sweep_c, sweep_r = self.arm_sweep(arm, ctx, holding=bool(holding.get(arm)))
+                held = bool(holding(arm)) if holding is not None else False
+                sweep_c, sweep_r = self.arm_sweep(arm, ctx, holding=held)
                 path = self.corridor_points(arm, ctx)
                 w = self.world
                 for o, (c, r) in spheres.items():

@@ -380,7 +380,7 @@ class SimCell(Cell):
             self.success(),
             self.top_camera,
             self.cell.corridor_tolerance,
-            holding={arm: self.holding_object(arm) for arm in ARMS},
+            holding=self.holding_object,
         )
 
 
