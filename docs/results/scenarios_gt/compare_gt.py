@@ -49,6 +49,7 @@ def main() -> None:
             phys[eid], tcp[eid] = ticks(ds.root / e["path"])
         cp, ct = candidate_windows(phys, entries), candidate_windows(tcp, entries)
         changed = 0
+        by_variant: dict[tuple, list[int]] = {}
         for key in sorted(cp):
             sp = {(w.episode_id, w.arm, w.start_tick) for w in cp[key]}
             st = {(w.episode_id, w.arm, w.start_tick) for w in ct[key]}
@@ -57,6 +58,12 @@ def main() -> None:
                 f"| {split} | {key[0]} | {key[1]} | {len(st)} | {len(sp)} | {len(st - sp)} | "
                 f"{len(sp - st)} |"
             )
+            for col, diff in ((0, st - sp), (1, sp - st)):
+                for eid, _, _ in diff:
+                    var = entries[eid]["scenario"].get("variant") or "none"
+                    by_variant.setdefault((*key, var), [0, 0])[col] += 1
+        for (task, cls, var), (only_tcp, only_3d) in sorted(by_variant.items()):
+            print(f"  {split} {task} {cls} {var}: only TCP {only_tcp}, only 3-D {only_3d}")
         total = sum(len(v) for v in ct.values())
         print(
             f"{split}: {changed} window starts differ between the two measures "
