@@ -73,7 +73,10 @@ class _StandIn(Monitor):
 
 class TruthMonitor(_StandIn):
     """Ground truth as the monitor (test stand-in, see the module docstring): y while the
-    obstacle is present inside the arm's corridor, its image box as the region."""
+    obstacle is present inside the arm's TCP corridor (``in_corridor_tcp``: within the cell's
+    corridor tolerance of the chunk's TCP sweep — a monitor sees the corridor, not the arm's
+    physical sweep, so it triggers as early as a corridor monitor can), its image box as the
+    region."""
 
     name = "truth"
 
@@ -87,7 +90,7 @@ class TruthMonitor(_StandIn):
             arm: self._signal(
                 frame,
                 arm,
-                bool(truth.arms[arm].event_present and truth.arms[arm].in_corridor),
+                bool(truth.arms[arm].event_present and truth.arms[arm].in_corridor_tcp),
                 truth.arms[arm].obstacle_box,
             )
             for arm in ARMS
