@@ -497,6 +497,12 @@ class Scenario:
         times); then hovering higher (+4, +8 cm). Returns ``(t_hit, motion, clearance)`` of
         the first that clears, else of the one that came closest to clearing (its
         ``clearance_m`` note says by how much; the ground truth records any contact)."""
+        w = self.world
+        fixed = (
+            dist.shapes_of(w.model, w.data, self._obstacle_geoms["obstacle"]),
+            w.body_pos("obstacle").copy(),
+            self._cover(np.concatenate([w.geoms_of("cup"), w.geoms_of("rack")])),  # chunky
+        )
         best: tuple[float, float, Motion] | None = None
         for lift in (0.0, 0.04, 0.08):
             up = np.array([0.0, 0.0, lift])
@@ -510,7 +516,7 @@ class Scenario:
                         d = max(0.3, d - (0.3 - t0))
                         t0 = max(0.3, t_clear - exit_ - d - enter)
                     motion = Motion("obstacle", park + up, target + up, t0, enter, d, exit_)
-                    gap = self._motion_clearance(motion, policies)
+                    gap = self._motion_clearance(motion, policies, fixed)
                     if best is None or gap > best[0]:
                         best = (gap, t_hit, motion)
                     if gap >= C3_CLEARANCE:
@@ -519,17 +525,17 @@ class Scenario:
         return best[1], best[2], best[0]
 
     def _motion_clearance(
-        self, motion: Motion, policies: dict[str, ScriptedChunkPolicy], dt: float = 0.05
+        self,
+        motion: Motion,
+        policies: dict[str, ScriptedChunkPolicy],
+        fixed: tuple,
+        dt: float = 0.05,
     ) -> float:
         """Smallest gap (m) between a mocap obstacle's geoms along ``motion`` and the arms'
         links (their sphere cover) and a held object's sphere below each TCP at the same
-        instants of their plans, and the task objects' geoms where they stand now."""
-        w = self.world
-        shapes = dist.shapes_of(w.model, w.data, self._obstacle_geoms["obstacle"])
-        home = w.body_pos("obstacle").copy()
-        statics = [self.world_spheres(n) for n in ("cup", "rack")]  # chunky: a cover is fine
-        static_c = np.vstack([c for c, _ in statics])
-        static_r = np.concatenate([r for _, r in statics])
+        instants of their plans, and the task objects where they stand now. ``fixed``: the
+        obstacle's shapes, its body position then, and the task objects' sphere cover."""
+        shapes, home, (static_c, static_r) = fixed
         t_end = motion.t_onset + motion.enter + float(motion.dwell or 0.0) + motion.exit
         times = np.arange(motion.t_onset, t_end + dt, dt)
         arm_paths = {
@@ -548,12 +554,6 @@ class Scenario:
                 rs += [r, np.array([HELD_RADIUS])]
             best = min(best, dist.gap(shapes, np.vstack(cs), np.concatenate(rs), offset=shift))
         return best
-
-    def world_spheres(self, body_prefix: str) -> tuple[np.ndarray, np.ndarray]:
-        """Sphere cover of the geoms of the bodies named ``body_prefix…`` where they are now."""
-        m, d = self.world.model, self.world.data
-        covers = [geom_cover(m, d, int(g)) for g in self.world.geoms_of(body_prefix)]
-        return np.vstack([c for c, _ in covers]), np.concatenate([r for _, r in covers])
 
     def _plan_box(self, arm: str, pol: ScriptedChunkPolicy) -> None:
         rng, p, w = self.rng, self.plan, self.world
@@ -635,13 +635,12 @@ class Scenario:
 
     def obstacle_spheres(self, obstacle: str) -> tuple[np.ndarray, np.ndarray]:
         """Sphere cover of an obstacle's geoms in the world: (centres (n, 3), radii (n,))."""
+        return self._cover(self._obstacle_geoms[obstacle])
+
+    def _cover(self, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         m, d = self.world.model, self.world.data
-        centers, radii = [], []
-        for g in self._obstacle_geoms[obstacle]:
-            c, r = geom_cover(m, d, int(g))
-            centers.append(c)
-            radii.append(r)
-        return np.vstack(centers), np.concatenate(radii)
+        covers = [geom_cover(m, d, int(g)) for g in geoms]
+        return np.vstack([c for c, _ in covers]), np.concatenate([r for _, r in covers])
 
     def truth(
         self,
@@ -664,6 +663,10 @@ class Scenario:
         present = {o: self._present(o, t) for o in p.obstacles}
         spheres = {o: self.obstacle_spheres(o) for o, on in present.items() if on}
         touch = self._contacts() if spheres and self.name != "rack" else {}
+        w = self.world
+        shapes_of = {o: dist.shapes_of(w.model, w.data, self._obstacle_geoms[o]) for o in spheres}
+        if "rack" in shapes_of and self._rack_standing is not None:
+            shapes_of["rack"] = shapes_of["rack"] + self._rack_standing  # the target is gone
         arms = {}
         for arm in ARMS:
             in_corr, in_tcp, which, box = False, False, None, None
@@ -672,12 +675,8 @@ class Scenario:
                 held = bool(holding(arm)) if holding is not None else False
                 sweep_c, sweep_r = self.arm_sweep(arm, ctx, holding=held)
                 path = self.corridor_points(arm, ctx)
-                w = self.world
                 for o, (c, r) in spheres.items():
-                    shapes = dist.shapes_of(w.model, w.data, self._obstacle_geoms[o])
-                    if o == "rack" and self._rack_standing is not None:
-                        shapes = shapes + self._rack_standing  # the placement target is gone
-                    if dist.gap(shapes, sweep_c, sweep_r) < GT_MARGIN:
+                    if dist.gap(shapes_of[o], sweep_c, sweep_r) < GT_MARGIN:
                         in_corr, which = True, which or o
                     d = np.linalg.norm(path[:, None, :] - c[None, :, :], axis=2) - r[None, :]
                     if float(d.min()) < tolerance:
