@@ -222,7 +222,11 @@ class LatentDynamics(nn.Module):
         zw_hist: torch.Tensor,
         states: torch.Tensor,
         actions: torch.Tensor,
+        *,
+        threads: int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(μ, log σ)``; ``threads``: intra-op threads of the ONNX Runtime call (default
+        torch's count; the torch path runs on torch's own setting)."""
         self._check_inputs(b_hist, zw_hist, states, actions)
         if (
             self.runtime != "torch"
@@ -231,7 +235,7 @@ class LatentDynamics(nn.Module):
             and torch.is_inference_mode_enabled()
             and (key := self._weights_key()) is not None
         ):
-            mu, log_sigma = self._onnx(key).run(b_hist, zw_hist, states, actions)
+            mu, log_sigma = self._onnx(key).run(b_hist, zw_hist, states, actions, threads=threads)
             return torch.from_numpy(mu), torch.from_numpy(log_sigma)
         return self._forward(b_hist, zw_hist, states, actions)
 

@@ -235,8 +235,11 @@ class DenseEncoder(ABC):
     def _features(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, 3, S, S)`` normalised images → ``(B, raw_channels, grid, grid)``."""
 
-    def _raw(self, x: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
-        """:meth:`_features` on an array (the runtime's entry point; torch by default)."""
+    def _raw(
+        self, x: npt.NDArray[np.float32], threads: int | None = None
+    ) -> npt.NDArray[np.float32]:
+        """:meth:`_features` on an array (the runtime's entry point; torch by default, which
+        runs on torch's own thread setting: ``threads`` applies to ONNX Runtime only)."""
         return self._features(torch.from_numpy(x)).numpy()
 
     @property
@@ -265,14 +268,16 @@ class DenseEncoder(ABC):
         """The backbone's features before projection, ``(B, raw_channels, 16, 16)``."""
         return self._run(images, project=False)
 
-    def encode(self, images: ImageBatch) -> Latents:
+    def encode(self, images: ImageBatch, *, threads: int | None = None) -> Latents:
         """``(B, H, W, 3)`` uint8 RGB, or a list of such images of any sizes →
-        ``(B, 128, 16, 16)`` float32 latents ``z`` (each patch: mean 0, std 1 over channels)."""
-        return self._run(images, project=True)
+        ``(B, 128, 16, 16)`` float32 latents ``z`` (each patch: mean 0, std 1 over channels).
+        ``threads``: intra-op threads of an ONNX Runtime backbone for this call (default:
+        torch's count); a torch backbone ignores it."""
+        return self._run(images, project=True, threads=threads)
 
     __call__ = encode
 
-    def _batch(self) -> int:
+    def _batch(self, threads: int | None = None) -> int:
         """Images per backbone call."""
         return self.batch_size
 
@@ -282,14 +287,14 @@ class DenseEncoder(ABC):
             z = torch.einsum("oc,bchw->bohw", self.projection, torch.from_numpy(f))
             return np.ascontiguousarray(channel_normalize(z).numpy())
 
-    def _run(self, images: ImageBatch, *, project: bool) -> Latents:
+    def _run(self, images: ImageBatch, *, project: bool, threads: int | None = None) -> Latents:
         imgs = _as_image_list(images)
         c = self.channels if project else self.raw_channels
         out = np.empty((len(imgs), c, self.grid, self.grid), dtype=np.float32)
-        bs = self._batch()
+        bs = self._batch(threads)
         with torch.inference_mode():
             for i in range(0, len(imgs), bs):
-                f = self._raw(preprocess_array(imgs[i : i + bs], self.input_size))
+                f = self._raw(preprocess_array(imgs[i : i + bs], self.input_size), threads)
                 if f.shape[1:] != (self.raw_channels, self.grid, self.grid):
                     raise EncoderError(
                         f"{self.name} produced features {tuple(f.shape[1:])}, expected "
@@ -501,10 +506,11 @@ class EfficientNetLite0Encoder(DenseEncoder):
     def weights_id(self) -> str:
         return f"sha256:{self._sha256}"
 
-    def _batch(self) -> int:
+    def _batch(self, threads: int | None = None) -> int:
         if self._runtime == "torch":
             return self.batch_size
-        return self.ORT_BATCH.get(torch.get_num_threads(), 3)
+        n = threads if threads is not None else torch.get_num_threads()
+        return self.ORT_BATCH.get(n, 3)
 
     def ort_backbone(self, variants: Sequence[str] | None = None) -> OrtModule:
         """The ONNX Runtime backbone giving the raw features at ``variants`` (default this
@@ -522,15 +528,18 @@ class EfficientNetLite0Encoder(DenseEncoder):
             mod = _ORT_BACKBONES.setdefault(key, mod)
         return mod
 
-    def _raw(self, x: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
-        return self.cuts(x, [self.variant])[self.variant]
+    def _raw(
+        self, x: npt.NDArray[np.float32], threads: int | None = None
+    ) -> npt.NDArray[np.float32]:
+        return self.cuts(x, [self.variant], threads=threads)[self.variant]
 
     def cuts(
-        self, x: npt.NDArray[np.float32], variants: Sequence[str]
+        self, x: npt.NDArray[np.float32], variants: Sequence[str], *, threads: int | None = None
     ) -> dict[str, npt.NDArray[np.float32]]:
-        """:meth:`cut_features` on a preprocessed array, run by this encoder's runtime."""
+        """:meth:`cut_features` on a preprocessed array, run by this encoder's runtime
+        (``threads``: the ONNX Runtime session's intra-op threads; default torch's count)."""
         if self._runtime == "onnx":
-            outs = self.ort_backbone(variants).run(x)
+            outs = self.ort_backbone(variants).run(x, threads=threads)
             return dict(zip(variants, outs, strict=True))
         with torch.inference_mode():
             feats = self.cut_features(torch.from_numpy(x), variants)

@@ -44,6 +44,9 @@ ORT_VERSION_PIN = "onnxruntime==1.32.0"
 ONNX_VERSION_PIN = "onnx==1.23.2"
 
 
+_EXPORT_LOCK = threading.Lock()
+
+
 class OnnxRuntimeError(PatchmonError, RuntimeError):
     """ONNX Runtime (or the ``onnx`` package its exporter needs) is missing, or a runtime name is
     unknown."""
@@ -89,7 +92,9 @@ def export_onnx(
     """The ONNX bytes of ``module`` traced on ``example`` (batch axis 0 left dynamic)."""
     buf = io.BytesIO()
     axes = {n: {0: "batch"} for n in (*input_names, *output_names)}
-    with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
+    # the exporter keeps process-global state: one export at a time (two lanes of a tick
+    # export their arms' F_θ on first use)
+    with _EXPORT_LOCK, warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
         # the exporter's deprecation and constant-folding notes are not the user's concern
         warnings.simplefilter("ignore")
         torch.onnx.export(
@@ -171,14 +176,17 @@ class OrtModule:
                 )
             return self._sessions[n]
 
-    def run(self, *inputs: npt.NDArray[np.float32]) -> list[npt.NDArray[np.float32]]:
+    def run(
+        self, *inputs: npt.NDArray[np.float32], threads: int | None = None
+    ) -> list[npt.NDArray[np.float32]]:
         """Outputs (in ``output_names`` order) for float32 ``inputs`` (in ``input_names``
-        order)."""
+        order), on the session of ``threads`` intra-op threads (default: torch's count). The
+        call releases the GIL: two Python threads can run two one-thread sessions at once."""
         feeds = {
             n: np.ascontiguousarray(x, dtype=np.float32)
             for n, x in zip(self.input_names, inputs, strict=True)
         }
-        return self.session().run(None, feeds)
+        return self.session(threads).run(None, feeds)
 
 
 __all__ = [

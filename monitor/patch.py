@@ -29,8 +29,11 @@ calibration; :meth:`freeze` makes them immutable before an evaluation is scored.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections import defaultdict, deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -77,6 +80,27 @@ from patchmon.settings import DEFAULTS
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "patchmon.patch/1"
+
+_LANE: ThreadPoolExecutor | None = None
+_LANE_LOCK = threading.Lock()
+
+
+def _beside(on_lane: Callable[[], Any], here: Callable[[], Any]) -> tuple[Any, Any]:
+    """Run ``on_lane`` on the process's one lane worker thread while ``here`` runs on this one;
+    both results. The lane is always waited for — also when ``here`` raises — so no call
+    outlives the tick that made it (the next tick's state is never read half-written). Calls
+    from several monitors queue on the one lane (still correct, only slower)."""
+    global _LANE
+    if _LANE is None:
+        with _LANE_LOCK:
+            if _LANE is None:
+                _LANE = ThreadPoolExecutor(1, thread_name_prefix="patch-lane")
+    fut = _LANE.submit(on_lane)
+    try:
+        mine = here()
+    finally:
+        theirs = fut.result()
+    return theirs, mine
 
 
 @dataclass(frozen=True)
@@ -236,6 +260,8 @@ class PatchMonitor(Monitor):
         any_model = next(iter(models.values()))
         self.dyn_config = any_model.config
         self.extra: dict[str, Any] = {}
+        self.max_lanes = 2
+        """At most this many lanes a tick (:meth:`lanes`); how it runs, not what it decides."""
         self.reset()
 
     @property
@@ -350,18 +376,24 @@ class PatchMonitor(Monitor):
         S_arm = self._withhold_stalled(S_arm, {arm: tf.tau[i] for i, arm in enumerate(ARMS)})
         P_arm = {arm: np.asarray(tf.P[i], np.float32) for i, arm in enumerate(ARMS)}
         S = self._combined_S(S_arm)
+        preds = self._predict_arms(
+            {
+                arm: (z_top, z_wrist[arm], np.asarray(tf.action[i], np.float32))
+                for i, arm in enumerate(ARMS)
+            },
+            self.lanes(),
+        )
         out = {}
         for i, arm in enumerate(ARMS):
             out[arm] = self._arm_step(
                 arm,
                 z_top,
-                z_wrist[arm],
                 S,
                 P_arm[arm] if self.config.use_corridor else None,
                 q=np.asarray(tf.q[i]),
                 tau=np.asarray(tf.tau[i]),
-                action=np.asarray(tf.action[i], np.float32),
                 policy_id=tf.policy_id[i],
+                pred=preds[arm],
             )
         return out
 
@@ -421,8 +453,29 @@ class PatchMonitor(Monitor):
             return zero
         return combined_self_motion(S_arm.get("left", zero), S_arm.get("right", zero))
 
+    def lanes(self) -> int:
+        """How many concurrent one-thread lanes a tick runs on: 2 when this process may use two
+        threads (``torch.get_num_threads()``, the ``--threads`` / ``PATCHMON_THREADS``
+        setting) and both the encoder and F_θ run on ONNX Runtime, else 1 (everything in turn,
+        on the thread setting). ``max_lanes`` = 1 turns the lanes off (the sequential path,
+        timed beside the lanes by ``patchmon bench speed``). See :meth:`_step`."""
+        if torch.get_num_threads() < 2 or self.max_lanes < 2:
+            return 1
+        runtimes = {getattr(self.encoder, "runtime", "torch")}
+        if self.config.use_dynamics:
+            runtimes |= {getattr(m, "runtime", "torch") for m in self.models.values()}
+        return 2 if runtimes == {"onnx"} else 1
+
     def _step(self, frame: Frame) -> dict[str, InterventionSignal]:
-        cfg = self.config
+        """One tick. With :meth:`lanes` = 2 the work runs on two lanes, each an ONNX Runtime
+        session of one thread (ORT releases the GIL): the top and one wrist image are encoded
+        on a worker thread while this thread encodes the other wrist image and draws both
+        arms' S_t and P_t; then the two arms' F_θ run one per lane. On this CPU one thread per
+        image is as fast as two threads on the batch (21 ms for three images either way), so
+        the second core is better spent beside the encoder than inside it. Same numbers as
+        the sequential path (the lanes change which call runs where, not what is computed);
+        stage timings are then wall time of the phases, with the geometry's own time kept as
+        ``geometry_beside``."""
         if frame.top is None:
             return {
                 arm: self._failsafe(frame, arm, "camera 'top' returned no frame; holding both arms")
@@ -431,9 +484,30 @@ class PatchMonitor(Monitor):
         problems = {arm: self._check_arm(frame, arm) for arm in ARMS}
         ok_arms = [arm for arm in ARMS if problems[arm] is None]
         images = [frame.top] + [frame.wrist[arm] for arm in ok_arms]
+        lanes = self.lanes()
         t0 = time.perf_counter()
-        z = self.encoder.encode(images)
-        self.timings["encode"] += time.perf_counter() - t0
+        if lanes > 1:
+            k = (len(images) + 1) // 2
+
+            def rest() -> tuple[np.ndarray, tuple]:
+                z_rest = self.encoder.encode(images[k:], threads=1) if images[k:] else None
+                t1 = time.perf_counter()
+                maps = self._maps(frame, ok_arms)
+                self.timings["geometry_beside"] += time.perf_counter() - t1
+                return z_rest, maps
+
+            z_first, (z_rest, (S, P_arm)) = _beside(
+                lambda: self.encoder.encode(images[:k], threads=1), rest
+            )
+            z = z_first if z_rest is None else np.concatenate([z_first, z_rest])
+            self.timings["encode"] += time.perf_counter() - t0
+            self.timings["geometry"] += 0.0  # drawn beside the encoder: no time of its own
+        else:
+            z = self.encoder.encode(images)
+            t1 = time.perf_counter()
+            self.timings["encode"] += t1 - t0
+            S, P_arm = self._maps(frame, ok_arms)
+            self.timings["geometry"] += time.perf_counter() - t1
         z_top = z[0].astype(np.float32)
         z_wrist = {arm: z[1 + k].astype(np.float32) for k, arm in enumerate(ok_arms)}
 
@@ -449,9 +523,40 @@ class PatchMonitor(Monitor):
                 q_now.append(np.zeros(7))
         self._push(self._states, np.concatenate(q_now).astype(np.float32))
 
-        # self-motion support of both arms (the peer's motion is self-motion too)
+        actions = {
+            arm: frame.policy[arm].chunk[frame.policy[arm].chunk_step].astype(np.float32)
+            for arm in ok_arms
+        }
+        preds = self._predict_arms(
+            {arm: (z_top, z_wrist[arm], actions[arm]) for arm in ok_arms}, lanes
+        )
+        out: dict[str, InterventionSignal] = {}
+        for arm in ARMS:
+            if problems[arm] is not None:
+                out[arm] = self._failsafe(frame, arm, problems[arm])
+                self._arm[arm].latch.reset()
+                continue
+            st, pol = frame.arms[arm], frame.policy[arm]
+            out[arm] = self._arm_step(
+                arm,
+                z_top,
+                S,
+                P_arm.get(arm),
+                q=st.q,
+                tau=st.tau,
+                policy_id=pol.policy_id,
+                paused=bool(pol.paused),
+                pred=preds[arm],
+            )
+        return out
+
+    def _maps(
+        self, frame: Frame, ok_arms: list[str]
+    ) -> tuple[np.ndarray, dict[str, np.ndarray | None]]:
+        """Both arms' combined self-motion support S_t (eq. 4; the peer's motion is self-motion
+        too) and each arm's corridor P_t (eq. 5; None: the no-corridor ablation)."""
+        cfg = self.config
         S_arm = {}
-        t0 = time.perf_counter()
         if cfg.use_self_motion:
             for arm in ok_arms:
                 st, pol = frame.arms[arm], frame.policy[arm]
@@ -466,35 +571,48 @@ class PatchMonitor(Monitor):
                     blend_steps=cfg.blend_steps,
                 )
         S_arm = self._withhold_stalled(S_arm, {arm: frame.arms[arm].tau for arm in S_arm})
-        S = self._combined_S(S_arm)
-        self.timings["geometry"] += time.perf_counter() - t0
-
-        out: dict[str, InterventionSignal] = {}
-        for arm in ARMS:
-            if problems[arm] is not None:
-                out[arm] = self._failsafe(frame, arm, problems[arm])
-                self._arm[arm].latch.reset()
-                continue
+        P_arm: dict[str, np.ndarray | None] = {}
+        for arm in ok_arms:
             st, pol = frame.arms[arm], frame.policy[arm]
-            P = None
-            if cfg.use_corridor:
-                t0 = time.perf_counter()
-                P = self.geometry.corridor(
+            P_arm[arm] = (
+                self.geometry.corridor(
                     arm, st, pol, stride=cfg.corridor_stride, blend_steps=cfg.blend_steps
                 )
-                self.timings["geometry"] += time.perf_counter() - t0
-            out[arm] = self._arm_step(
-                arm,
-                z_top,
-                z_wrist[arm],
-                S,
-                P,
-                q=st.q,
-                tau=st.tau,
-                action=pol.chunk[pol.chunk_step].astype(np.float32),
-                policy_id=pol.policy_id,
-                paused=bool(pol.paused),
+                if cfg.use_corridor
+                else None
             )
+        return self._combined_S(S_arm), P_arm
+
+    def _predict_arms(
+        self, inputs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], lanes: int = 1
+    ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Push each arm's tick (top latent, wrist latent, action) into its histories and
+        predict ``(μ_t, log σ_t)`` (eq. 2) — on two lanes at once when ``lanes`` > 1 and two
+        arms are predicted. Without dynamics (the persistence ablation) the prediction is the
+        last belief with unit scale."""
+        for arm, (z_top, z_wrist, action) in inputs.items():
+            st = self._arm[arm]
+            if not st.b_hist:
+                self._push(st.b_hist, z_top)
+            self._push(st.zw_hist, z_wrist)
+            self._push(st.actions, action)
+        t0 = time.perf_counter()
+        if not self.config.use_dynamics:
+            out = {}
+            for arm in inputs:
+                mu = self._arm[arm].b_hist[-1]
+                out[arm] = (mu, np.zeros_like(mu))
+            return out
+        arms = list(inputs)
+        if lanes > 1 and len(arms) == 2:
+            first, second = _beside(
+                lambda: self._predict(arms[0], self._arm[arms[0]], threads=1),
+                lambda: self._predict(arms[1], self._arm[arms[1]], threads=1),
+            )
+            out = {arms[0]: first, arms[1]: second}
+        else:
+            out = {arm: self._predict(arm, self._arm[arm]) for arm in arms}
+        self.timings["dynamics"] += time.perf_counter() - t0
         return out
 
     @staticmethod
@@ -506,48 +624,39 @@ class PatchMonitor(Monitor):
         else:
             hist.append(value)
 
-    def _predict(self, arm: str, st: _ArmState) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(
+        self, arm: str, st: _ArmState, threads: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         model = self.models[arm]
-        with torch.inference_mode():
+        with torch.inference_mode():  # per thread: a lane enters it too
             b = torch.from_numpy(np.stack(st.b_hist))[None]
             zw = torch.from_numpy(np.stack(st.zw_hist))[None]
             s = torch.from_numpy(np.stack(self._states))[None]
             a = torch.from_numpy(np.stack(st.actions))[None]
-            mu, log_sigma = model(b, zw, s, a)
+            mu, log_sigma = model(b, zw, s, a, threads=threads)
         return mu[0].numpy(), log_sigma[0].numpy()
 
     def _arm_step(
         self,
         arm: str,
         z_top: np.ndarray,
-        z_wrist: np.ndarray,
         S: np.ndarray,
         P: np.ndarray | None,
         *,
         q: np.ndarray,
         tau: np.ndarray,
-        action: np.ndarray,
         policy_id: str,
+        pred: tuple[np.ndarray, np.ndarray],
         paused: bool = False,
     ) -> InterventionSignal:
-        """Eqs. 2–4 and 6–9 for one arm; ``P`` is its corridor (None: the whole ROI, the
+        """Eqs. 3–4 and 6–9 for one arm, from its prediction ``pred`` = ``(μ_t, log σ_t)``
+        (:meth:`_predict_arms`, eq. 2); ``P`` is its corridor (None: the whole ROI, the
         no-corridor ablation). ``paused``: the arm's policy is held (re-settling applies)."""
         cfg = self.config
         st = self._arm[arm]
-        if not st.b_hist:
-            self._push(st.b_hist, z_top)
-        self._push(st.zw_hist, z_wrist)
-        self._push(st.actions, action)
-
         cal = self.calibration[arm]
-        t0 = time.perf_counter()
-        if cfg.use_dynamics:
-            mu, log_sigma = self._predict(arm, st)
-        else:  # persistence model: the last belief, with a unit-free global scale from calibration
-            mu = st.b_hist[-1]
-            log_sigma = np.zeros_like(mu)
+        mu, log_sigma = pred
         t1 = time.perf_counter()
-        self.timings["dynamics"] += t1 - t0
         e = innovation(z_top, mu, log_sigma)
         psi_map = psi(e, cal.eta, cal.s_eta)
         S_use = S if cfg.use_self_motion else np.zeros_like(S)

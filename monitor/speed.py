@@ -12,6 +12,8 @@ machine hits every row alike:
   stride, its encoder on the configured runtime (ONNX Runtime unless
   ``PATCHMON_ENCODER_RUNTIME=torch``);
 - ``patch-stride1``: the same monitor fed every camera frame (the ≥ 30 Hz target of issue 11);
+- ``patch-stride1-1lane``: the same on one lane (encoder, geometry and both arms' F_θ in turn,
+  each on all the threads), what :meth:`~monitor.patch.PatchMonitor.lanes` buys;
 - ``patch-torch``: the same monitor on PyTorch, encoder and F_θ (what the runtime buys);
 - ``patch-paper`` / ``patch-light``: untrained paper-sized and light F_θ (same cost as trained);
 - ``fiper``: FIPER-style (a fitted checkpoint, or one fitted on the bench frames themselves);
@@ -45,6 +47,8 @@ from patchmon.errors import ConfigError
 from patchmon.recording import RecordingError, RecordingReader
 
 STAGES = ("encode", "dynamics", "geometry", "evidence")
+BESIDE = "geometry_beside"
+"""PATCH's corridor + S time on its second lane, inside ``encode`` (not added to the total)."""
 WARMUP = 5
 """Ticks each monitor runs before it is timed (first-call allocations, the ORT export)."""
 
@@ -153,6 +157,7 @@ class _Row:
             "stride": self.stride,
             "camera_hz": round(self.stride * 1e3 / ms, 2),
             "encoder_runtime": self.runtime,
+            "lanes": self.monitor.lanes() if isinstance(self.monitor, PatchMonitor) else 1,
             "stages": stages,
             "round_ms": [round(x, 2) for x in self.round_ms],
         }
@@ -190,8 +195,9 @@ def _time_rounds(rows: Sequence[_Row], n: int, rounds: int) -> None:
             row.seconds += dt
             row.ticks += hi - lo
             row.round_ms.append(1e3 * dt / (hi - lo))
-            for k in STAGES if timings is not None else ():
-                row.stages[k] = row.stages.get(k, 0.0) + timings.get(k, 0.0)
+            for k in (*STAGES, BESIDE) if timings is not None else ():
+                if k in timings or k in STAGES:
+                    row.stages[k] = row.stages.get(k, 0.0) + timings.get(k, 0.0)
 
 
 def speed_results(
@@ -220,6 +226,8 @@ def speed_results(
         )
     at_stride = list(recorded[::stride])
     every = list(recorded)
+    one_lane = PatchMonitor.from_checkpoint(path)  # the sequential path, everything in turn
+    one_lane.max_lanes = 1
     torch_mon = PatchMonitor.from_checkpoint(path)  # the PyTorch path: encoder and F_θ
     if isinstance(torch_mon.encoder, EfficientNetLite0Encoder):
         torch_mon.encoder.runtime = "torch"
@@ -234,6 +242,7 @@ def speed_results(
         ("patch", f"PATCH {path.name} (stride {stride})", default, at_stride, stride),
         ("patch-stride1", f"PATCH {path.name} (stride 1)", PatchMonitor.from_checkpoint(path),
          every, 1),
+        ("patch-stride1-1lane", f"PATCH {path.name} (stride 1, one lane)", one_lane, every, 1),
         ("patch-torch", f"PATCH {path.name}, PyTorch", torch_mon, at_stride, stride),
         ("patch-paper", "paper dynamics (256 wide, 4 res)",
          untrained_patch(cell, DynamicsConfig.paper()), at_stride, stride),
@@ -306,21 +315,24 @@ def speed_table(res: dict[str, Any]) -> list[str]:
             f"{res['load_avg_before']} → {res['load_avg_after']}; median ms per call"
         )
         return [head, *(f"{k:<36}{v:>10.2f}" for k, v in res["components"].items())]
-    cols = (*STAGES, "total", "Hz", "cam Hz")
+    cols = ("lanes", *STAGES, "beside", "total", "Hz", "cam Hz")
+    wide = max(40, *(len(m["title"]) + 2 for m in res["monitors"]))
     lines = [
         f"machine: {res['machine']}, torch / ONNX Runtime threads {res['threads']}, "
         f"load average {res['load_avg_before']} → {res['load_avg_after']}",
-        f"{'model':<40}{'runtime':>8}" + "".join(f"{c:>10}" for c in cols),
+        f"{'model':<{wide}}{'runtime':>8}" + "".join(f"{c:>10}" for c in cols),
     ]
     for m in res["monitors"]:
         st = m["stages"]
-        cells = [f"{st[s]:>10.1f}" if s in st else f"{'-':>10}" for s in STAGES]
+        cells = [f"{m.get('lanes', 1):>10}"]
+        cells += [f"{st[s]:>10.1f}" if s in st else f"{'-':>10}" for s in (*STAGES, BESIDE)]
         cells += [f"{m['ms_per_tick']:>10.1f}", f"{m['hz']:>10.1f}", f"{m['camera_hz']:>10.1f}"]
-        lines.append(f"{m['title']:<40}{m['encoder_runtime']:>8}" + "".join(cells))
+        lines.append(f"{m['title']:<{wide}}{m['encoder_runtime']:>8}" + "".join(cells))
     lines.append(
         f"PATCH / FIPER-style time ratio {res['patch_over_fiper']:.2f} (paper 4.6). ms per "
         "monitor tick, both arms (top + 2 wrist images); cam Hz = camera frames per second at "
-        f"the row's stride; {res['frames']} ticks in {res['rounds']} interleaved rounds"
+        f"the row's stride; {res['frames']} ticks in {res['rounds']} interleaved rounds; with 2 "
+        "lanes corridor + S are drawn beside the encoder ('beside', inside 'encode')"
     )
     return lines
 

@@ -58,7 +58,72 @@ def test_signals_for_both_arms_with_maps_and_audit(cell, encoder, frames):
         assert s.region.dtype == bool
     # the self-motion support covers both arms' bodies (shared top view)
     assert sigs["left"].S.sum() == pytest.approx(sigs["right"].S.sum())
-    assert set(mon.timings) == {"encode", "dynamics", "geometry", "evidence"}
+    stages = {"encode", "dynamics", "geometry", "evidence"}
+    assert set(mon.timings) == (stages | {"geometry_beside"} if mon.lanes() == 2 else stages)
+
+
+def test_two_lanes_decide_as_one_lane(cell, encoder, frames):
+    """With two threads the tick runs on two lanes (encoder halves, geometry beside it, the two
+    arms' F_θ side by side — one-thread ONNX Runtime sessions on a worker thread and this
+    one); with one lane everything runs in turn. Same inputs, same numbers: every map and
+    score of both arms agrees to float tolerance on every tick (the encoder's batch of three
+    becomes calls of one image, which only reorders float sums)."""
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        two, one = _monitor(cell, encoder), _monitor(cell, encoder)
+        one.max_lanes = 1
+        assert two.lanes() == 2 and one.lanes() == 1
+        for f in frames[:8]:
+            a, b = two.step(f), one.step(f)
+            for arm in ARMS:
+                assert not a[arm].failsafe and not b[arm].failsafe
+                for m in ("e", "X", "S", "P", "R_bar"):
+                    np.testing.assert_allclose(
+                        getattr(a[arm], m), getattr(b[arm], m), rtol=1e-4, atol=1e-4
+                    )
+                assert a[arm].rho == pytest.approx(b[arm].rho, abs=1e-5)
+                assert a[arm].y == b[arm].y
+        assert two.timings["geometry_beside"] > 0 and "geometry_beside" not in one.timings
+        torch.set_num_threads(1)
+        assert two.lanes() == 1  # one thread: one lane, whatever max_lanes says
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_a_lane_error_fails_safe_and_leaves_no_call_running(cell, encoder, frames):
+    """An exception on the worker lane reaches the tick (both arms hold, the reason says why)
+    and the next tick runs normally: the lane was waited for, nothing is left half-done."""
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        mon = _monitor(cell, encoder)
+        real = mon.encoder.encode
+        calls = []
+
+        def flaky(images, **kw):
+            calls.append(len(images))
+            if len(calls) == 1:  # whichever half of the images runs first
+                raise RuntimeError("lane exploded")
+            return real(images, **kw)
+
+        mon.encoder = _Wrapped(encoder, flaky)
+        sigs = mon.step(frames[0])
+        assert all(s.failsafe and "lane exploded" in s.reason for s in sigs.values())
+        sigs = mon.step(frames[1])
+        assert not any(s.failsafe for s in sigs.values())
+    finally:
+        torch.set_num_threads(before)
+
+
+class _Wrapped:
+    """``encoder`` with its ``encode`` replaced (runtime and spec as the real one)."""
+
+    def __init__(self, encoder, encode):
+        self._enc, self.encode = encoder, encode
+
+    def __getattr__(self, name):
+        return getattr(self._enc, name)
 
 
 def _with_arm(f: Frame, arm: str, **kw) -> Frame:
@@ -307,11 +372,20 @@ def _held_event(mon, *, after, paused=True, n_before=4, n_event=12, n_after=30):
     frames = [(bg, False)] * n_before + [(obstacle, False)] * n_event
     frames += [(after(bg), paused)] * n_after
     for z, held in frames:
-        s = mon._arm_step(
-            "right", z, zw, S, P, q=q, tau=np.zeros(7), action=a, policy_id="p", paused=held
-        )
+        s = _arm_tick(mon, z, zw, S, P, q=q, action=a, paused=held)
         ys.append(s.y)
     return ys
+
+
+def _arm_tick(mon, z, zw, S, P, *, q=None, action=None, paused=False):
+    """One tick of the right arm from its latents and maps: eq. 2 (``_predict_arms``) then
+    eqs. 3–9 (``_arm_step``), as ``step`` runs them."""
+    q = np.zeros(7) if q is None else q
+    action = np.zeros(7, np.float32) if action is None else action
+    pred = mon._predict_arms({"right": (z, zw, action)})["right"]
+    return mon._arm_step(
+        "right", z, S, P, q=q, tau=np.zeros(7), policy_id="p", pred=pred, paused=paused
+    )
 
 
 def _persistence_monitor(cell, encoder, **cfg):
@@ -441,10 +515,7 @@ def _drive(mon, ticks, P):
     """y of the right arm over ``ticks`` of (z, S, paused) through ``_arm_step``."""
     out = []
     for z, S, held in ticks:
-        s = mon._arm_step(
-            "right", z, np.zeros_like(z), S, P, q=np.zeros(7),
-            tau=np.zeros(7), action=np.zeros(7, np.float32), policy_id="p", paused=held,
-        )  # fmt: skip
+        s = _arm_tick(mon, z, np.zeros_like(z), S, P, paused=held)
         out.append(s.y)
     return out
 

@@ -47,17 +47,19 @@ def main() -> None:
     grab = {}
     orig_encode = mon.encoder.encode
 
-    def enc(images):
-        z = orig_encode(images)
+    mon.lanes = lambda: 1  # one encoder call a tick, so z[0] is always the top view
+
+    def enc(images, **kw):
+        z = orig_encode(images, **kw)
         grab["z"] = np.asarray(z[0], np.float32)
         return z
 
     mon.encoder.encode = enc
     orig_predict = mon._predict
 
-    def pred(a, st):
+    def pred(a, st, threads=None):
         grab[f"b_prev_{a}"] = np.asarray(st.b_hist[-1]).copy()
-        mu, ls = orig_predict(a, st)
+        mu, ls = orig_predict(a, st, threads)
         grab[f"mu_{a}"], grab[f"ls_{a}"] = mu, ls
         return mu, ls
 
