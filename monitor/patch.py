@@ -119,8 +119,9 @@ class PatchConfig:
     percentile: float = 99.5
     latch: LatchConfig = field(
         default_factory=lambda: LatchConfig(
-            # at 15 Hz: rise after 1.6 s of sustained corridor evidence (C3 transients dwell
-            # at most 1.5 s by the event definition), release after 1 s of quiet
+            # at 15 Hz: rise after 1.6 s of sustained corridor evidence (C3 transients lie in
+            # the corridor at most 1.5 s by the event definition, entering and leaving
+            # included: drivers.sim.scenarios.C3_MAX_IN_CORRIDOR), release after 1 s of quiet
             rho_on=0.2,
             rho_off=0.08,
             n_on=24,

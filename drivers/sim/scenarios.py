@@ -4,7 +4,8 @@
 - ``C2`` persistent static change outside the corridors: clutter dropped on the table away
   from both arms' paths.
 - ``C3`` transient obstruction inside the target arm's corridor: a hand (or a hand carrying a
-  towel) enters the upcoming path for 0.3–1.5 s and leaves before the arm gets there — planned
+  towel) enters the upcoming path and leaves before the arm gets there, inside the corridor at
+  most ``C3_MAX_IN_CORRIDOR`` = 1.5 s, entering and leaving included (a 0.3–1.0 s dwell) — planned
   so that it stays ``C3_CLEARANCE`` from both arms' links, their held objects and the task
   objects at every instant of its motion (a transient that strikes the arm is no harmless C3).
 - ``C4`` persistent obstruction inside the corridor: a hand that stays on the path, or a box
@@ -19,7 +20,8 @@ true by construction and then *measured* every frame, physically: the ground tru
 whether the obstacle's collision geometry lies within ``GT_MARGIN`` of the volume the arm's
 links (and a held object) sweep along the rest of its chunk (``in_corridor``), the older
 TCP-corridor measure beside it (``in_corridor_tcp``), and the obstacle's contact force on the
-arm and its task objects (``contact_force``; the episode's peak in ``contact_peak_n``).
+arm and its task objects (``contact_force``; the episode's peak in ``contact_peak_n``), and
+how many frames the obstacle spent in each arm's corridor (``in_corridor_frames``).
 Obstacle forces are not bounded: mocap bodies are infinitely strong (a C4 hand stops the
 arm; the recorded force says how hard).
 """
@@ -76,6 +78,14 @@ counts as a touch (``ArmTruth.contact_force``; the episode's ``contact_peak_n``)
 C3_CLEARANCE = 0.04
 """A C3 transient is planned to stay this far (m) from both arms' links, their held objects
 and the task objects at every instant of its motion (checked on the experts' plans)."""
+C3_MAX_IN_CORRIDOR = 1.5
+"""A C3 transient lies in the target arm's corridor at most this long (s), entering and
+leaving included: the event definition the latch's n_on (1.6 s) is set above."""
+C3_PASSAGE = 0.5
+"""Time (s) a transient spends inside the corridor while entering and leaving, so the dwell
+is drawn up to ``C3_MAX_IN_CORRIDOR − C3_PASSAGE``. Measured: in-corridor time − dwell was
+0.34–0.45 s on seeds 700000–700015 (docs/results/scenarios_gt/c3_before_after.md); until then the
+dwell was drawn up to 1.5 s and a transient spent up to 1.9 s inside, longer than n_on."""
 
 
 def _c(rgb, a=1.0) -> str:
@@ -346,6 +356,7 @@ class Scenario:
             for a in ARMS
         }
         self._contact_peak = {a: 0.0 for a in ARMS}
+        self._in_corridor_frames = {a: 0 for a in ARMS}
         self._rack_standing = (
             dist.shapes_of(world.model, world.data, world.geoms_of("rack"))
             if self.name == "rack"
@@ -463,7 +474,8 @@ class Scenario:
             p.motions.append(Motion("obstacle", park, target, t0, enter, None))
             p.t_onset = t0
         else:
-            dwell = float(rng.uniform(0.3, 1.5))
+            # the same draw as the old U(0.3, 1.5), scaled: other draws of the seed unchanged
+            dwell = float(rng.uniform(0.3, C3_MAX_IN_CORRIDOR - C3_PASSAGE))
             exit_ = 0.6
             lead = float(rng.uniform(0.5, 0.9))
             hits = [t_hit] + [float(x) for x in np.linspace(a + 0.1 * (b - a), b, 6)]
@@ -685,6 +697,9 @@ class Scenario:
                 o = which or next(iter(spheres))
                 box = _project_box(top_camera, *spheres[o])
                 which = o
+            if in_corr:
+                self._in_corridor_frames[arm] += 1
+                p.notes["in_corridor_frames"] = dict(self._in_corridor_frames)
             force = touch.get(arm, 0.0)
             if force > CONTACT_MIN_N:
                 self._contact_peak[arm] = max(self._contact_peak[arm], force)

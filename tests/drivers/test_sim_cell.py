@@ -12,7 +12,7 @@ import pytest
 
 from drivers.sim.cell import EpisodeConfig, SimCell, make_policies, run_episode
 from drivers.sim.policies import ScriptedChunkPolicy
-from drivers.sim.scenarios import C3_CLEARANCE
+from drivers.sim.scenarios import C3_CLEARANCE, C3_MAX_IN_CORRIDOR
 from patchmon.contracts import ARMS, CHUNK_HORIZON, Frame
 from patchmon.errors import ConfigError
 
@@ -118,9 +118,14 @@ def test_c3_transient_enters_corridor_and_leaves(episodes):
     idx = np.flatnonzero(present)
     assert len(idx) > 0
     dur = (idx[-1] - idx[0] + 1) / 30.0
-    assert 0.3 + 0.4 <= dur <= 1.5 + 1.5  # dwell 0.3–1.5 s plus entering and leaving
+    assert 0.3 + 0.4 <= dur <= 1.0 + 1.5  # dwell 0.3–1.0 s plus entering and leaving
     assert abs(idx[0] / 30 - sc["t_onset"]) < 0.1 and abs((idx[-1] + 1) / 30 - sc["t_offset"]) < 0.1
     assert _in_corridor(truths, "left")[idx].any(), "a C3 obstacle must enter the target corridor"
+    # inside the corridor at most C3_MAX_IN_CORRIDOR, entering and leaving included (the
+    # event definition n_on is set above); the notes count the frames the truth measured
+    inside = int(_in_corridor(truths, "left").sum())
+    assert 0 < inside <= C3_MAX_IN_CORRIDOR * 30
+    assert sc["in_corridor_frames"]["left"] == inside
     assert not present[-30:].any()
     assert truths[0].arms["left"].event_class == "C3"
     assert truths[0].arms["right"].event_class is None  # a transient outside its corridor

@@ -1,9 +1,12 @@
 """C3 transients before/after planning them against the arms' links (issue #11): per fresh
 seed, the planned clearance, the peak contact force of the obstacle on either arm's links or
 task objects, and how long it lies in the target arm's corridor (physical 3-D truth and the
-older TCP-corridor measure). "before" replays the old plan (the drawn timing, unchecked).
+older TCP-corridor measure). Modes: "before" replays the old plan (the drawn timing,
+unchecked); "after" is the current planner; "dwell15" the current planner with the dwell drawn
+up to 1.5 s as before ``C3_MAX_IN_CORRIDOR`` (same seeds, same draws, scaled).
 
     python docs/results/scenarios_gt/measure_c3.py --seeds 700000-700015 [--json OUT.json]
+    python docs/results/scenarios_gt/measure_c3.py --seeds 710000-710015 --modes dwell15,after
 """
 
 from __future__ import annotations
@@ -23,9 +26,11 @@ from patchmon.contracts import ARMS, peer_of  # noqa: E402
 
 
 def one(seed: int, mode: str) -> dict:
-    old = sc.C3_CLEARANCE
+    old, old_passage = sc.C3_CLEARANCE, sc.C3_PASSAGE
     if mode == "before":
         sc.C3_CLEARANCE = -np.inf  # the first candidate: the drawn timing, as before
+    if mode in ("before", "dwell15"):
+        sc.C3_PASSAGE = 0.0  # the dwell drawn up to 1.5 s
     try:
         rows = []
 
@@ -34,7 +39,7 @@ def one(seed: int, mode: str) -> dict:
 
         res = run_episode(EpisodeConfig(scenario="C3", seed=seed, render=False), sink)
     finally:
-        sc.C3_CLEARANCE = old
+        sc.C3_CLEARANCE, sc.C3_PASSAGE = old, old_passage
     target = res.scenario["target_arm"]
     force = {a: max(t.arms[a].contact_force for t in rows) for a in ARMS}
     phys = sum(t.arms[target].in_corridor for t in rows) / 30.0
@@ -58,6 +63,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", default="700000-700015")
     ap.add_argument("--json")
+    ap.add_argument("--modes", default="before,after")
     a = ap.parse_args()
     lo, hi = (int(x) for x in a.seeds.split("-"))
     out = []
@@ -67,7 +73,7 @@ def main() -> None:
     )
     print("| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for seed in range(lo, hi + 1):
-        for mode in ("before", "after"):
+        for mode in a.modes.split(","):
             r = one(seed, mode)
             out.append(r)
             print(
@@ -77,14 +83,17 @@ def main() -> None:
                 f"{'/'.join(str(int(v)) for v in r['success'].values())} |",
                 flush=True,
             )
-    for mode in ("before", "after"):
+    for mode in a.modes.split(","):
         rs = [r for r in out if r["mode"] == mode]
+        longer = sum(r["in_corridor_s"] > sc.C3_MAX_IN_CORRIDOR for r in rs)
         touched = sum(r["peak_n_target"] > 0 or r["peak_n_peer"] > 0 for r in rs)
         print(
             f"{mode}: {touched}/{len(rs)} transients touched an arm or a task object; "
             f"median time in the corridor {statistics.median(r['in_corridor_s'] for r in rs)} s "
             f"(TCP measure {statistics.median(r['in_corridor_tcp_s'] for r in rs)} s); "
-            f"max peak force {max(max(r['peak_n_target'], r['peak_n_peer']) for r in rs)} N"
+            f"max peak force {max(max(r['peak_n_target'], r['peak_n_peer']) for r in rs)} N; "
+            f"max time in the corridor {max(r['in_corridor_s'] for r in rs)} s, "
+            f"{longer}/{len(rs)} longer than {sc.C3_MAX_IN_CORRIDOR} s"
         )
     if a.json:
         with open(a.json, "w") as fh:
