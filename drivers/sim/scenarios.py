@@ -23,7 +23,11 @@ TCP-corridor measure beside it (``in_corridor_tcp``), and the obstacle's contact
 arm and its task objects (``contact_force``; the episode's peak in ``contact_peak_n``), and
 how many frames the obstacle spent in each arm's corridor (``in_corridor_frames``).
 Obstacle forces are not bounded: mocap bodies are infinitely strong (a C4 hand stops the
-arm; the recorded force says how hard).
+arm; the recorded force says how hard). What keeps the forces physical is that no mocap body
+is planned to move *into* an arm: a C3 transient's whole motion and a C4 obstacle's way in are
+checked against both arms' links, held objects and the task objects (``C3_CLEARANCE``), so
+the contact left is an arm pushing into an obstacle at rest — as hard as its own actuators'
+force ranges allow (docs/results/scenarios_gt/contact_phases.md).
 """
 
 from __future__ import annotations
@@ -470,9 +474,12 @@ class Scenario:
         if self.name == "C4":
             hit, target, park = place(t_hit)
             lead = float(rng.uniform(1.2, 2.4))
-            t0 = max(0.4, t_hit - lead - enter)
-            p.motions.append(Motion("obstacle", park, target, t0, enter, None))
-            p.t_onset = t0
+            motion, clearance = self._clear_entry(
+                park, target, t_hit - lead - enter, enter, policies or {arm: pol}
+            )
+            p.motions.append(motion)
+            p.t_onset = motion.t_onset
+            p.notes["entry_clearance_m"] = round(clearance, 4)
         else:
             # the same draw as the old U(0.3, 1.5), scaled: other draws of the seed unchanged
             dwell = float(rng.uniform(0.3, C3_MAX_IN_CORRIDOR - C3_PASSAGE))
@@ -536,19 +543,59 @@ class Scenario:
         assert best is not None
         return best[1], best[2], best[0]
 
+    def _clear_entry(
+        self,
+        park: np.ndarray,
+        target: np.ndarray,
+        t0: float,
+        enter: float,
+        policies: dict[str, ScriptedChunkPolicy],
+    ) -> tuple[Motion, float]:
+        """A C4 obstacle's way in that stays :data:`C3_CLEARANCE` from every arm link, held
+        object and task object while it moves (it comes to rest on the path, where the arm
+        then runs into it — pushing, as hard as the arm's own actuators can; an obstacle moving
+        *into* an arm would push with the mocap body's unbounded force): the drawn onset
+        first, then earlier (−0.3 s steps, up to 1.5 s, not before 0.4 s), then from a higher
+        parking spot (+10, +20 cm: a steeper way down). Returns ``(motion, clearance)`` of the
+        first that clears, else of the one that came closest."""
+        w = self.world
+        fixed = (
+            dist.shapes_of(w.model, w.data, self._obstacle_geoms["obstacle"]),
+            w.body_pos("obstacle").copy(),
+            self._cover(np.concatenate([w.geoms_of("cup"), w.geoms_of("rack")])),
+        )
+        best: tuple[float, Motion] | None = None
+        for lift in (0.0, 0.1, 0.2):
+            for extra in np.arange(0.0, 1.5 + 1e-9, 0.3):
+                start = max(0.4, t0 - extra)
+                up = park + np.array([0.0, 0.0, lift])
+                motion = Motion("obstacle", up, target, start, enter, None)
+                gap = self._motion_clearance(motion, policies, fixed, until=start + enter)
+                if best is None or gap > best[0]:
+                    best = (gap, motion)
+                if gap >= C3_CLEARANCE:
+                    return motion, gap
+                if start <= 0.4:
+                    break  # no earlier onset left
+        assert best is not None
+        return best[1], best[0]
+
     def _motion_clearance(
         self,
         motion: Motion,
         policies: dict[str, ScriptedChunkPolicy],
         fixed: tuple,
         dt: float = 0.05,
+        until: float | None = None,
     ) -> float:
         """Smallest gap (m) between a mocap obstacle's geoms along ``motion`` and the arms'
         links (their sphere cover) and a held object's sphere below each TCP at the same
-        instants of their plans, and the task objects where they stand now. ``fixed``: the
-        obstacle's shapes, its body position then, and the task objects' sphere cover."""
+        instants of their plans, and the task objects where they stand now, up to ``until``
+        (default: the motion's end). ``fixed``: the obstacle's shapes, its body position then,
+        and the task objects' sphere cover."""
         shapes, home, (static_c, static_r) = fixed
         t_end = motion.t_onset + motion.enter + float(motion.dwell or 0.0) + motion.exit
+        t_end = t_end if until is None else until
         times = np.arange(motion.t_onset, t_end + dt, dt)
         arm_paths = {
             a: pol.preview(times)

@@ -174,6 +174,29 @@ def test_c4_persistent_obstruction_blocks_the_arm(episodes):
     assert box is not None and box[2] > box[0] and box[3] > box[1]
 
 
+def test_c4_obstacle_enters_clear_of_the_arms(monkeypatch):
+    """A C4 hand comes to rest on the path (where the arm then runs into it), but its way in
+    is planned clear of both arms: this seed's drawn onset drove the mocap hand into the cup
+    arm at 6156 N while it entered; the plan enters 0.6 s earlier, and what remains is the
+    arm pushing into a hand at rest."""
+    import drivers.sim.scenarios as scenarios
+
+    def plan(clearance: float) -> dict:
+        monkeypatch.setattr(scenarios, "C3_CLEARANCE", clearance)
+        cfg = EpisodeConfig(scenario="C4", seed=720005, render=False, seconds=1.0)
+        with SimCell(cfg) as cell:
+            pols = make_policies(cell)
+            for arm, p in pols.items():
+                p.step(cell.arm_states()[arm])
+            cell.prepare_scenario(pols)
+            return cell.scenario.plan.describe()
+
+    drawn, planned = plan(-np.inf), plan(C3_CLEARANCE)  # -inf: the first candidate is taken
+    assert drawn["entry_clearance_m"] < planned["entry_clearance_m"]
+    assert planned["t_onset"] < drawn["t_onset"]
+    assert planned["variant"] == "hand" and planned["target_arm"] == "left"
+
+
 def test_c4_box_on_the_fold_target(episodes):
     result, _, truths = episodes["C4box"]
     assert _present(truths, "right")[-1]
