@@ -29,6 +29,7 @@ calibration; :meth:`freeze` makes them immutable before an evaluation is scored.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import defaultdict, deque
@@ -81,7 +82,8 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "patchmon.patch/1"
 
-_LANE: ThreadPoolExecutor | None = None
+_LANE: tuple[int, ThreadPoolExecutor] | None = None
+"""(pid, the lane worker) of this process."""
 _LANE_LOCK = threading.Lock()
 
 
@@ -91,11 +93,11 @@ def _beside(on_lane: Callable[[], Any], here: Callable[[], Any]) -> tuple[Any, A
     outlives the tick that made it (the next tick's state is never read half-written). Calls
     from several monitors queue on the one lane (still correct, only slower)."""
     global _LANE
-    if _LANE is None:
+    if _LANE is None or _LANE[0] != os.getpid():  # a forked child has no worker thread
         with _LANE_LOCK:
-            if _LANE is None:
-                _LANE = ThreadPoolExecutor(1, thread_name_prefix="patch-lane")
-    fut = _LANE.submit(on_lane)
+            if _LANE is None or _LANE[0] != os.getpid():
+                _LANE = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="patch-lane"))
+    fut = _LANE[1].submit(on_lane)
     try:
         mine = here()
     finally:

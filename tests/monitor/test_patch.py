@@ -561,3 +561,28 @@ def test_what_the_robot_covers_while_a_rise_is_counted_is_not_learned(cell, enco
 
     assert not any(ys()[:13]) and any(ys()[13:])  # rises once the arm has moved off
     assert not any(ys(occlusion_keeps=False))
+
+
+def _lane_in_child(q):
+    from monitor.patch import _beside
+
+    q.put(_beside(lambda: "lane", lambda: "here"))
+
+
+def test_the_lane_survives_a_fork():
+    """A process forked after the lane's worker thread started has no such thread: the lane is
+    rebuilt in the child (else the child's first two-lane tick would wait forever)."""
+    import multiprocessing
+
+    from monitor.patch import _beside
+
+    assert _beside(lambda: 1, lambda: 2) == (1, 2)  # the parent's lane is running
+    ctx = multiprocessing.get_context("fork")
+    q = ctx.Queue()
+    child = ctx.Process(target=_lane_in_child, args=(q,))
+    child.start()
+    child.join(timeout=20)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive and q.get(timeout=1) == ("lane", "here")
