@@ -81,6 +81,45 @@ def format_table(
     return "\n".join(lines) + "\n"
 
 
+def variant_rates(
+    pred: Sequence[bool] | np.ndarray, keys: Sequence[tuple[str, str, str]]
+) -> dict[tuple[str, str, str], tuple[float, int]]:
+    """Trigger rate and window count per ``(class, task, variant)`` key of one seed's windows
+    (``pred[i]`` the decision on the window whose key is ``keys[i]``): TPR for C4 keys, FPR
+    for the continue classes."""
+    groups: dict[tuple[str, str, str], list[bool]] = {}
+    for p, k in zip(pred, keys, strict=True):
+        groups.setdefault(k, []).append(bool(p))
+    return {k: (float(np.mean(v)), len(v)) for k, v in groups.items()}
+
+
+def format_variant_table(
+    per_seed: Mapping[str, Sequence[Mapping[tuple[str, str, str], tuple[float, int]]]],
+    titles: Mapping[str, str],
+    digits: int = 2,
+) -> str:
+    """Markdown: one row per (class, task, obstacle variant), one column per method (its
+    trigger rate, mean ± std over seeds; a seed without such windows does not count), so a
+    subset that fails cannot hide inside a class mean. ``per_seed[method]`` is that method's
+    :func:`variant_rates` for every seed (the same windows for every method)."""
+    keys = sorted({k for seeds in per_seed.values() for d in seeds for k in d})
+    methods = [m for m in titles if m in per_seed]
+    head = ["class", "task", "variant", "windows/seed", *(titles[m] for m in methods)]
+    lines = [
+        "| " + " | ".join(head) + " |",
+        "|" + "|".join([" --- "] * 3 + [" ---: "] * (len(head) - 3)) + "|",
+    ]
+    for k in keys:
+        any_m = per_seed[methods[0]]
+        n = np.mean([d[k][1] for d in any_m if k in d])
+        cells = [*k, f"{n:.0f}"]
+        for m in methods:
+            r = [d[k][0] for d in per_seed[m] if k in d]
+            cells.append(_cell((float(np.mean(r)), float(np.std(r))), digits))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def write_csv(
     rows: Sequence[tuple[str, bool, Mapping[str, tuple[float, float]]]], out: Path | str
 ) -> None:

@@ -21,10 +21,11 @@ One run, from a dataset built by ``patchmon sim dataset``:
    summarised as mean ± std (:mod:`monitor.bench.metrics`).
 
 Outputs: ``OUT/table1.md`` / ``table1.csv`` (split ``eval``), ``OUT/table1_unseen.md`` /
-``.csv``, ``OUT/windows/<split>_<method>.csv`` (one row per seed and window, with the source
-episode id), ``OUT/evidence_trace_C2_C4.png`` (one rollout where the disturbance is first
-outside the corridor and then inside it) and ``OUT/run.json`` (timings, candidates, flags,
-fitted operating points).
+``.csv``, ``OUT/table1[_unseen]_variants.md`` (trigger rate per class, task and obstacle
+variant, every method), ``OUT/windows/<split>_<method>.csv`` (one row per seed and window,
+with the source episode id), ``OUT/evidence_trace_C2_C4.png`` (one rollout where the
+disturbance is first outside the corridor and then inside it) and ``OUT/run.json`` (timings,
+candidates, flags, fitted operating points).
 """
 
 from __future__ import annotations
@@ -46,7 +47,15 @@ import torch
 
 from monitor.base import Monitor
 from monitor.baselines import BASELINES, RNDConfig
-from monitor.bench.metrics import FrozenThresholds, class_rates, format_table, summarize, write_csv
+from monitor.bench.metrics import (
+    FrozenThresholds,
+    class_rates,
+    format_table,
+    format_variant_table,
+    summarize,
+    variant_rates,
+    write_csv,
+)
 from monitor.bench.windows import SEEDS, candidate_windows, decisions, sample_balanced
 from monitor.dynamics import DynamicsConfig
 from monitor.equations import LOG_2PI_HALF, calibrate
@@ -443,6 +452,7 @@ def run_offline(
                     "scenario": e["config"]["scenario"],
                     "target_arm": e["config"]["target_arm"],
                     "contact_peak_n": (e.get("scenario") or {}).get("contact_peak_n"),
+                    "variant": (e.get("scenario") or {}).get("variant") or "none",
                 }
                 for e in eps
             }
@@ -533,6 +543,7 @@ def _tables(split, truth, meta, ys, scores, cfg: OfflineConfig, out_dir: Path) -
     wdir = out_dir / "windows"
     wdir.mkdir(parents=True, exist_ok=True)
     per_seed: dict[str, list] = {k: [] for k in ys}
+    per_variant: dict[str, list] = {k: [] for k in ys}
     reports = {}
     files = {k: (wdir / f"{split}_{k}.csv").open("w", newline="") for k in ys}
     try:
@@ -555,9 +566,11 @@ def _tables(split, truth, meta, ys, scores, cfg: OfflineConfig, out_dir: Path) -
             wins, report = sample_balanced(cands, cfg.n_per_subset, seed)
             reports[seed] = report
             cls = [x.cls for x in wins]
+            vkeys = [(x.cls, x.task, meta[x.episode_id].get("variant", "none")) for x in wins]
             for k in ys:
                 pred = decisions(wins, ys[k])
                 per_seed[k].append(class_rates(pred, cls))
+                per_variant[k].append(variant_rates(pred, vkeys))
                 for x, p in zip(wins, pred, strict=True):
                     sc = scores[k][(x.episode_id, x.arm)][x.start_tick : x.stop_tick]
                     mx = float(np.nanmax(sc)) if np.isfinite(sc).any() else math.nan
@@ -589,6 +602,9 @@ def _tables(split, truth, meta, ys, scores, cfg: OfflineConfig, out_dir: Path) -
         table += "\n**Component ablations**\n\n" + format_table(abl)
     name = _table_name(split)
     (out_dir / f"{name}.md").write_text(table)
+    titles = {k: METHODS[k][0] for k in (*MAIN_BLOCK, *ABLATION_BLOCK) if k in per_variant}
+    variants = format_variant_table(per_variant, titles)
+    (out_dir / f"{name}_variants.md").write_text(variants)
     write_csv(rows([k for k in METHODS if k in summaries]), out_dir / f"{name}.csv")
     first = reports[cfg.seeds[0]]
     return {

@@ -95,3 +95,19 @@ def test_frozen_thresholds_dict_and_attrs():
         g.check(m)
     with pytest.raises(ValueError):
         FrozenThresholds.capture(m)
+
+
+def test_variant_rates_and_table():
+    """Per (class, task, variant) trigger rates, mean ± std over seeds, one column per method;
+    a seed without windows of a key does not count toward it."""
+    from monitor.bench.metrics import format_variant_table, variant_rates
+
+    hand, box = ("C4", "towel", "hand"), ("C4", "towel", "box")
+    s0 = variant_rates([True, False, True, True], [hand, hand, box, box])
+    s1 = variant_rates([True, True], [hand, hand])
+    assert s0 == {hand: (0.5, 2), box: (1.0, 2)} and s1 == {hand: (1.0, 2)}
+    table = format_variant_table({"patch": [s0, s1]}, {"patch": "PATCH (full)"})
+    lines = table.splitlines()
+    assert lines[0] == "| class | task | variant | windows/seed | PATCH (full) |"
+    assert "| C4 | towel | hand | 2 | 0.75 ± 0.25 |" in lines
+    assert "| C4 | towel | box | 2 | 1.00 ± 0.00 |" in lines  # seed 1 had no box windows

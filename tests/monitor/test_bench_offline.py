@@ -90,6 +90,19 @@ def test_offline_benchmark_all_rows(dataset, tmp_path):
         ids = [(r["seed"], r["episode_id"], r["arm"], r["start_tick"]) for r in w]
         assert seen is None or ids == seen
         seen = ids
+    # the per-variant table: every method's trigger rate per (class, task, variant), the
+    # rates those windows give (PATCH's column checked against its window file)
+    variants = (out / "table1_variants.md").read_text()
+    assert all(f" {name} " in variants.splitlines()[0] for name, _ in METHODS.values())
+    w = list(csv.DictReader((out / "windows" / "eval_patch.csv").open()))
+    for task in ("towel", "cup_rack"):
+        rates = [
+            np.mean([int(r["trigger"]) for r in w if r["task"] == task and r["seed"] == sd])
+            for sd in ("0", "1")
+        ]
+        row = next(x for x in variants.splitlines() if x.startswith(f"| C1 | {task} | none |"))
+        col = variants.splitlines()[0].split(" | ").index("PATCH (full)")
+        assert row.split(" | ")[col] == f"{np.mean(rates):.2f} ± {np.std(rates):.2f}"
     run = json.loads((out / "run.json").read_text())
     assert run["fitted"]["pca-kmeans"]["threshold"] > 0
     assert set(run["fitted"]["patch"]["calibration"]) == {"left", "right"}
