@@ -25,7 +25,8 @@ how many frames the obstacle spent in each arm's corridor (``in_corridor_frames`
 Obstacle forces are not bounded: mocap bodies are infinitely strong (a C4 hand stops the
 arm; the recorded force says how hard). What keeps the forces physical is that no mocap body
 is planned to move *into* an arm: a C3 transient's whole motion and a C4 obstacle's way in are
-checked against both arms' links, held objects and the task objects (``C3_CLEARANCE``), so
+checked against both arms' links, held objects and the task objects (``C3_CLEARANCE``,
+``C4_ENTRY_CLEARANCE``), so
 the contact left is an arm pushing into an obstacle at rest — as hard as its own actuators'
 force ranges allow (docs/results/scenarios_gt/contact_phases.md).
 """
@@ -82,6 +83,12 @@ counts as a touch (``ArmTruth.contact_force``; the episode's ``contact_peak_n``)
 C3_CLEARANCE = 0.04
 """A C3 transient is planned to stay this far (m) from both arms' links, their held objects
 and the task objects at every instant of its motion (checked on the experts' plans)."""
+C4_ENTRY_CLEARANCE = 0.0
+"""A C4 obstacle's way in is planned so that its geometry and the sphere cover of both arms'
+links, held objects and the task objects do not overlap at any 50 ms check while it moves.
+Not ``C3_CLEARANCE``: the obstacle comes to rest on the arm's path, so the arm may well be near
+it; only moving *into* it is ruled out, and a margin re-times entries that never touched (a
+4 cm margin moved 2 of 3 towel-hand onsets 0.9–1.2 s earlier, lengthening C4's lead)."""
 C3_MAX_IN_CORRIDOR = 1.5
 """A C3 transient lies in the target arm's corridor at most this long (s), entering and
 leaving included: the event definition the latch's n_on (1.6 s) is set above."""
@@ -551,8 +558,8 @@ class Scenario:
         enter: float,
         policies: dict[str, ScriptedChunkPolicy],
     ) -> tuple[Motion, float]:
-        """A C4 obstacle's way in that stays :data:`C3_CLEARANCE` from every arm link, held
-        object and task object while it moves (it comes to rest on the path, where the arm
+        """A C4 obstacle's way in that stays :data:`C4_ENTRY_CLEARANCE` from every arm link,
+        held object and task object while it moves (it comes to rest on the path, where the arm
         then runs into it — pushing, as hard as the arm's own actuators can; an obstacle moving
         *into* an arm would push with the mocap body's unbounded force): the drawn onset
         first, then earlier (−0.3 s steps, up to 1.5 s, not before 0.4 s), then from a higher
@@ -573,7 +580,7 @@ class Scenario:
                 gap = self._motion_clearance(motion, policies, fixed, until=start + enter)
                 if best is None or gap > best[0]:
                     best = (gap, motion)
-                if gap >= C3_CLEARANCE:
+                if gap >= C4_ENTRY_CLEARANCE:
                     return motion, gap
                 if start <= 0.4:
                     break  # no earlier onset left

@@ -12,7 +12,7 @@ import pytest
 
 from drivers.sim.cell import EpisodeConfig, SimCell, make_policies, run_episode
 from drivers.sim.policies import ScriptedChunkPolicy
-from drivers.sim.scenarios import C3_CLEARANCE, C3_MAX_IN_CORRIDOR
+from drivers.sim.scenarios import C3_CLEARANCE, C3_MAX_IN_CORRIDOR, C4_ENTRY_CLEARANCE
 from patchmon.contracts import ARMS, CHUNK_HORIZON, Frame
 from patchmon.errors import ConfigError
 
@@ -177,12 +177,12 @@ def test_c4_persistent_obstruction_blocks_the_arm(episodes):
 def test_c4_obstacle_enters_clear_of_the_arms(monkeypatch):
     """A C4 hand comes to rest on the path (where the arm then runs into it), but its way in
     is planned clear of both arms: this seed's drawn onset drove the mocap hand into the cup
-    arm at 6156 N while it entered; the plan enters 0.6 s earlier, and what remains is the
-    arm pushing into a hand at rest."""
+    arm at 6156 N while it entered; the plan enters 0.6 s earlier (the best it finds still
+    grazes the arm's sphere cover by 1.2 cm: 39 N while entering)."""
     import drivers.sim.scenarios as scenarios
 
     def plan(clearance: float) -> dict:
-        monkeypatch.setattr(scenarios, "C3_CLEARANCE", clearance)
+        monkeypatch.setattr(scenarios, "C4_ENTRY_CLEARANCE", clearance)
         cfg = EpisodeConfig(scenario="C4", seed=720005, render=False, seconds=1.0)
         with SimCell(cfg) as cell:
             pols = make_policies(cell)
@@ -191,8 +191,9 @@ def test_c4_obstacle_enters_clear_of_the_arms(monkeypatch):
             cell.prepare_scenario(pols)
             return cell.scenario.plan.describe()
 
-    drawn, planned = plan(-np.inf), plan(C3_CLEARANCE)  # -inf: the first candidate is taken
+    drawn, planned = plan(-np.inf), plan(C4_ENTRY_CLEARANCE)  # -inf: the first is taken
     assert drawn["entry_clearance_m"] < planned["entry_clearance_m"]
+    assert drawn["entry_clearance_m"] < C4_ENTRY_CLEARANCE
     assert planned["t_onset"] < drawn["t_onset"]
     assert planned["variant"] == "hand" and planned["target_arm"] == "left"
 
