@@ -138,21 +138,28 @@ def test_c3_transient_enters_corridor_and_leaves(episodes):
     assert all(t.arms["left"].in_corridor_tcp is not None for t in truths[idx[0] : idx[-1]])
 
 
+def _planned(monkeypatch, setting: str, value: float, scenario: str, seed: int) -> dict:
+    """The scenario plan (its notes) of ``scenario``/``seed`` with the planner constant
+    ``setting`` of drivers.sim.scenarios set to ``value`` (no episode is run)."""
+    import drivers.sim.scenarios as scenarios
+
+    monkeypatch.setattr(scenarios, setting, value)
+    cfg = EpisodeConfig(scenario=scenario, seed=seed, render=False, seconds=1.0)
+    with SimCell(cfg) as cell:
+        pols = make_policies(cell)
+        for arm, p in pols.items():
+            p.step(cell.arm_states()[arm])
+        cell.prepare_scenario(pols)
+        return cell.scenario.plan.describe()
+
+
 def test_c3_transient_is_planned_clear_of_the_arms(monkeypatch):
     """A drawn transient that would strike an arm is re-timed (leaving earlier, aimed at
     another point of the path, or hovering higher). This seed's drawn timing overlaps the
     towel arm's links (it struck them at 369 N when it was run); the plan clears them."""
-    import drivers.sim.scenarios as scenarios
 
     def plan(clearance: float) -> dict:
-        monkeypatch.setattr(scenarios, "C3_CLEARANCE", clearance)
-        cfg = EpisodeConfig(scenario="C3", seed=700000, render=False, seconds=1.0)
-        with SimCell(cfg) as cell:
-            pols = make_policies(cell)
-            for arm, p in pols.items():
-                p.step(cell.arm_states()[arm])
-            cell.prepare_scenario(pols)
-            return cell.scenario.plan.describe()
+        return _planned(monkeypatch, "C3_CLEARANCE", clearance, "C3", 700000)
 
     drawn, planned = plan(-np.inf), plan(C3_CLEARANCE)  # -inf: the first candidate is taken
     assert drawn["clearance_m"] < 0.0 < planned["clearance_m"]
@@ -179,17 +186,9 @@ def test_c4_obstacle_enters_clear_of_the_arms(monkeypatch):
     is planned clear of both arms: this seed's drawn onset drove the mocap hand into the cup
     arm at 6156 N while it entered; the plan enters 0.6 s earlier (the best it finds still
     grazes the arm's sphere cover by 1.2 cm: 39 N while entering)."""
-    import drivers.sim.scenarios as scenarios
 
     def plan(clearance: float) -> dict:
-        monkeypatch.setattr(scenarios, "C4_ENTRY_CLEARANCE", clearance)
-        cfg = EpisodeConfig(scenario="C4", seed=720005, render=False, seconds=1.0)
-        with SimCell(cfg) as cell:
-            pols = make_policies(cell)
-            for arm, p in pols.items():
-                p.step(cell.arm_states()[arm])
-            cell.prepare_scenario(pols)
-            return cell.scenario.plan.describe()
+        return _planned(monkeypatch, "C4_ENTRY_CLEARANCE", clearance, "C4", 720005)
 
     drawn, planned = plan(-np.inf), plan(C4_ENTRY_CLEARANCE)  # -inf: the first is taken
     assert drawn["entry_clearance_m"] < planned["entry_clearance_m"]
