@@ -523,12 +523,7 @@ class Scenario:
         times); then hovering higher (+4, +8 cm). Returns ``(t_hit, motion, clearance)`` of
         the first that clears, else of the one that came closest to clearing (its
         ``clearance_m`` note says by how much; the ground truth records any contact)."""
-        w = self.world
-        fixed = (
-            dist.shapes_of(w.model, w.data, self._obstacle_geoms["obstacle"]),
-            w.body_pos("obstacle").copy(),
-            self._cover(np.concatenate([w.geoms_of("cup"), w.geoms_of("rack")])),  # chunky
-        )
+        fixed = self._clearance_fixed()
         best: tuple[float, float, Motion] | None = None
         for lift in (0.0, 0.04, 0.08):
             up = np.array([0.0, 0.0, lift])
@@ -565,17 +560,12 @@ class Scenario:
         first, then earlier (−0.3 s steps, up to 1.5 s, not before 0.4 s), then from a higher
         parking spot (+10, +20 cm: a steeper way down). Returns ``(motion, clearance)`` of the
         first that clears, else of the one that came closest."""
-        w = self.world
-        fixed = (
-            dist.shapes_of(w.model, w.data, self._obstacle_geoms["obstacle"]),
-            w.body_pos("obstacle").copy(),
-            self._cover(np.concatenate([w.geoms_of("cup"), w.geoms_of("rack")])),
-        )
+        fixed = self._clearance_fixed()
         best: tuple[float, Motion] | None = None
         for lift in (0.0, 0.1, 0.2):
+            up = park + np.array([0.0, 0.0, lift])
             for extra in np.arange(0.0, 1.5 + 1e-9, 0.3):
                 start = max(0.4, t0 - extra)
-                up = park + np.array([0.0, 0.0, lift])
                 motion = Motion("obstacle", up, target, start, enter, None)
                 gap = self._motion_clearance(motion, policies, fixed, until=start + enter)
                 if best is None or gap > best[0]:
@@ -586,6 +576,17 @@ class Scenario:
                     break  # no earlier onset left
         assert best is not None
         return best[1], best[0]
+
+    def _clearance_fixed(self) -> tuple:
+        """What a mocap obstacle's planned motion is checked against that does not move with the
+        arms: the obstacle's shapes, its body position now, and the cup's and rack's sphere
+        cover (chunky) — the ``fixed`` of :meth:`_motion_clearance`."""
+        w = self.world
+        return (
+            dist.shapes_of(w.model, w.data, self._obstacle_geoms["obstacle"]),
+            w.body_pos("obstacle").copy(),
+            self._cover(np.concatenate([w.geoms_of("cup"), w.geoms_of("rack")])),
+        )
 
     def _motion_clearance(
         self,
@@ -601,8 +602,9 @@ class Scenario:
         (default: the motion's end). ``fixed``: the obstacle's shapes, its body position then,
         and the task objects' sphere cover."""
         shapes, home, (static_c, static_r) = fixed
-        t_end = motion.t_onset + motion.enter + float(motion.dwell or 0.0) + motion.exit
-        t_end = t_end if until is None else until
+        t_end = until
+        if t_end is None:
+            t_end = motion.t_onset + motion.enter + float(motion.dwell or 0.0) + motion.exit
         times = np.arange(motion.t_onset, t_end + dt, dt)
         arm_paths = {
             a: pol.preview(times)
