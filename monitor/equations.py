@@ -311,6 +311,15 @@ class LatchConfig:
     occluded_counts: bool = True
     """Rule 7 while a rise is counted: an occluded frame counts toward ``n_on`` (else it only
     holds the count)."""
+    release_region: bool = False
+    """Release needs the latched region to clear too: a release frame also has the mean
+    external evidence X over K_rise (``region_x``, wherever the corridor now is) below
+    ``rho_off``. Without it an arm pushing past the change it triggered on moves its
+    corridor off the change and releases with the change still there."""
+    rise_hold: bool = False
+    """Rule 9, hysteresis on the rise side: while a rise is counted, a frame whose ρ_t has
+    fallen below ``rho_on`` but not below ``rho_off``, with the region still there, neither
+    counts nor resets ``count_on`` (``gated = "rise-hold"``)."""
 
     def __post_init__(self) -> None:
         if not self.rho_off < self.rho_on:
@@ -413,6 +422,18 @@ class Latch:
        24 before the arm's body covered the hand and ρ fell below ρ_on, with the effort
        measure at 40 N·m against a 12 N·m gate.
 
+    9. *Rise hysteresis* (``rise_hold``; y down, a rise being counted): a frame whose ρ_t is
+       below ``rho_on`` but not below ``rho_off``, with at least ``min_region_patches`` in
+       the region, neither counts nor resets ``count_on`` (``gated = "rise-hold"``) — the
+       hysteresis of eq. 8 on the rising side as well as the releasing one. A change the arm
+       approaches dims for a frame or two as its body starts to cover it; that dip is not the
+       change going away.
+    10. *Release on the region* (``release_region``; y up): a quiet corridor frame is a release
+       frame only if the latched region's own external evidence (``region_x``, the mean of X
+       over K_rise) is below ``rho_off`` as well (else ``gated = "region"``) — the router
+       releases once K_t has cleared for the release window (§ Router), not when the corridor of the
+       chunk now running has moved off it.
+
     ``q`` is taken for fidelity with eq. 8 and validated, but the default gating uses only τ
     (the effort measure); ``count_on`` is 0 while y is up.
     """
@@ -440,6 +461,7 @@ class Latch:
         tau_ref: npt.ArrayLike | None = None,
         occluded: bool = False,
         covered: bool = False,
+        region_x: float | None = None,
     ) -> LatchState:
         """Advance one frame. ``R_bar`` (h, w), ``rho`` the score of eq. 7, ``q`` (7,),
         ``tau`` (7,), ``tau_ref`` optional expected efforts (7,) or (6,); ``occluded``: the
@@ -476,6 +498,13 @@ class Latch:
                 gated = "occluded"
             elif covered and self.count_on > 0 and high and self.high_run > cfg.transient_frames:
                 gated = "contact-hold"
+            elif (
+                cfg.rise_hold
+                and self.count_on > 0
+                and rho >= cfg.rho_off
+                and int(region_now.sum()) >= cfg.min_region_patches
+            ):
+                gated = "rise-hold"
             else:
                 self.count_on = 0
             if self.count_on >= cfg.n_on:
@@ -486,6 +515,13 @@ class Latch:
         else:
             if occluded:
                 gated = "occluded"
+                self.count_off = 0
+            elif rho < cfg.rho_off and (
+                cfg.release_region
+                and region_x is not None
+                and not region_x < cfg.rho_off  # NaN: not clear
+            ):
+                gated = "region"
                 self.count_off = 0
             elif rho < cfg.rho_off:
                 if high:

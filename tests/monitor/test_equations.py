@@ -4,6 +4,7 @@ hand, and the latch Latch_int (eq. 8) frame by frame."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -499,3 +500,43 @@ def test_settled_core_follows_its_largest_change():
     moving = np.array([[True, False, True]])
     out = settled_patches(gone, ev, 0.375, core=core, at_rest=moving)
     assert out.tolist() == [[True, False, False]]
+
+
+def test_latch_rise_hold_keeps_a_count_through_a_dip_between_the_thresholds():
+    """Rule 9 (``rise_hold``): a rise being counted survives a frame whose ρ dips between
+    ρ_off and ρ_on with the region still there (it neither counts nor resets); a dip below
+    ρ_off, or an empty region, still resets. Off, the same dip resets (rule 4)."""
+    cfg = replace(CFG, rise_hold=True)
+    latch = Latch(cfg)
+    _run(latch, _active(2))
+    dip = latch.update(HOT, 0.3, Q, TAU_LOW)
+    assert dip.gated == "rise-hold" and dip.count_on == 2 and not dip.y
+    assert _run(latch, _active(1))[0].y
+    for frame in [(HOT, 0.1, TAU_LOW), (COLD, 0.3, TAU_LOW)]:  # below ρ_off / no region
+        latch = Latch(cfg)
+        _run(latch, _active(2))
+        assert _run(latch, [frame])[0].count_on == 0
+    latch = Latch(cfg)  # nothing counted: a frame between the thresholds starts nothing
+    assert _run(latch, [(HOT, 0.3, TAU_LOW)] * 5)[-1].count_on == 0
+    latch = Latch(CFG)
+    _run(latch, _active(2))
+    assert latch.update(HOT, 0.3, Q, TAU_LOW).count_on == 0
+
+
+def test_latch_release_region_waits_for_the_latched_region_to_clear():
+    """``release_region``: with y up, quiet corridor frames (ρ < ρ_off) are release frames only
+    once the latched region's own evidence (``region_x``) is below ρ_off too — an arm whose
+    corridor moved off the change it triggered on does not release; NaN is not clear."""
+    cfg = replace(CFG, release_region=True)
+    latch = Latch(cfg)
+    assert _run(latch, _active(3))[-1].y
+    for _ in range(8):
+        s = latch.update(COLD, 0.0, Q, TAU_LOW, region_x=0.6)
+        assert s.y and s.gated == "region" and s.count_off == 0
+    assert latch.update(COLD, 0.0, Q, TAU_LOW, region_x=float("nan")).gated == "region"
+    out = [latch.update(COLD, 0.0, Q, TAU_LOW, region_x=0.05) for _ in range(cfg.n_off)]
+    assert all(s.y for s in out[:-1]) and not out[-1].y
+    latch = Latch(CFG)  # off: the corridor alone decides
+    _run(latch, _active(3))
+    out = [latch.update(COLD, 0.0, Q, TAU_LOW, region_x=0.6) for _ in range(CFG.n_off)]
+    assert not out[-1].y

@@ -586,3 +586,67 @@ def test_the_lane_survives_a_fork():
     if alive:
         child.kill()
     assert not alive and q.get(timeout=1) == ("lane", "here")
+
+
+def test_what_the_arm_partly_covers_while_a_rise_is_counted_is_not_learned(cell, encoder):
+    """``counting_keeps`` with rule 9 (``rise_hold``): a change is being counted when the arm
+    covers half of it (S = 0.9 on two of its four patches: not occluded, mean S 0.45). ρ dips
+    between ρ_off and ρ_on, the count is held, and eq. 6 does not write the covered half
+    under S — when the arm moves off, the whole change is evidence again and y rises. With
+    the covered half written into the belief (``counting_keeps=False``) it has become
+    "normal": what is left is too little for ρ_on and y never rises."""
+    bg, block, P, _ = _block_scene(3)
+    half = np.zeros_like(P)
+    half[6:8, 6] = 0.9
+    free = np.zeros_like(P)
+    ticks = [(bg, free, False)] * 4 + [(block, free, False)] * 2
+    ticks += [(block, half, False)] * 6 + [(block, free, False)] * 8
+
+    def ys(**cfg):
+        mon = _persistence_monitor(cell, encoder, **cfg)  # n_on = 4
+        mon = mon.with_config(latch=replace(mon.config.latch, rise_hold=True))
+        return _drive(mon, ticks, P)
+
+    assert not any(ys(counting_keeps=True)[:12]) and any(ys(counting_keeps=True)[12:])
+    assert not any(ys(counting_keeps=False))
+
+
+def test_a_latched_change_the_arm_keeps_covering_is_not_learned(cell, encoder):
+    """``latched_keeps``: y is up on a change; the arm then covers it at S = 0.45 (not
+    occluded) for a while. With α = max(1 − ψ, S) the belief learns 45 % of the change per
+    frame, the change becomes "normal" and y releases with it still there; with the latched
+    region not written under S, y stays up to the end."""
+    bg, block, P, _ = _block_scene(4)
+    part = np.zeros_like(P)
+    part[6:8, 6:8] = 0.45
+    free = np.zeros_like(P)
+    ticks = [(bg, free, False)] * 4 + [(block, free, False)] * 6
+    ticks += [(block, part, False)] * 14 + [(block, free, False)] * 6
+
+    def ys(**cfg):
+        return _drive(_persistence_monitor(cell, encoder, **cfg), ticks, P)
+
+    kept = ys(latched_keeps=True)
+    assert not any(kept[:7]) and all(kept[10:])
+    learned = ys(latched_keeps=False)
+    assert any(learned[:10]) and not learned[-1]
+
+
+def test_a_corridor_that_moves_off_a_latched_change_does_not_release_it(cell, encoder):
+    """``release_region``: y is up on a change in the corridor; the arm's corridor then moves
+    elsewhere (it pushes past) while the change stays in view. ρ over the new corridor is
+    zero, but the latched region still shows the change: no release. Without the rule y
+    releases after n_off frames."""
+    bg, block, P, _ = _block_scene(5)
+    away = np.zeros_like(P)
+    away[11:15, 11:15] = 1.0
+    S, zw = np.zeros_like(P), np.zeros_like(block)
+
+    def ys(release_region):
+        mon = _persistence_monitor(cell, encoder)
+        mon = mon.with_config(latch=replace(mon.config.latch, release_region=release_region))
+        out = [_arm_tick(mon, z, zw, S, P).y for z in [bg] * 4 + [block] * 6]
+        return out + [_arm_tick(mon, block, zw, S, away).y for _ in range(12)]
+
+    assert any(ys(True)[:10]) and all(ys(True)[10:])
+    assert not ys(False)[-1]

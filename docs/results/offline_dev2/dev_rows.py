@@ -1,0 +1,60 @@
+"""Development rows for issue #11: Table 1 on a development dataset (its own dataset seed),
+PATCH (full) beside candidate monitor changes, each a PatchConfig change on the same fitted
+models. Never run on the eval dataset.
+
+    python docs/results/offline_dev2/dev_rows.py --data DEV_DATA --out OUT [--rows a,b]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from monitor.bench import offline as off
+
+ROWS: dict[str, dict] = {
+    "dev-risehold": {"latch": {"rise_hold": True}},
+    "dev-keep": {"counting_keeps": True},
+    "dev-both": {"latch": {"rise_hold": True}, "counting_keeps": True},
+    "dev-freeze": {"counting_freeze": True},
+    "dev-hold-freeze": {"latch": {"rise_hold": True}, "counting_freeze": True},
+    "dev-latched": {"latched_keeps": True},
+    "dev-hold-latched": {"latch": {"rise_hold": True}, "latched_keeps": True},
+    "dev-hlr": {"latch": {"rise_hold": True, "release_region": True}, "latched_keeps": True},
+    "dev-lr": {"latch": {"release_region": True}, "latched_keeps": True},
+}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", required=True, type=Path)
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--rows", default=",".join(ROWS))
+    ap.add_argument("--splits", default="eval,unseen")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--no-patch", action="store_true", help="score only the rows")
+    a = ap.parse_args()
+    keys = [k for k in a.rows.split(",") if k]
+    for k in keys:
+        off.METHODS[k] = (k, False)
+        off.PATCH_ROWS[k] = ("effnet", ROWS[k], "model")
+    cfg = off.OfflineConfig(
+        splits=tuple(a.splits.split(",")),
+        methods=tuple(keys) if a.no_patch else ("patch", *keys),
+        workers=a.workers,
+        trace=False,
+    )
+
+    def progress(what: str, i: int, n: int) -> None:
+        if i == n or i % 10 == 0:
+            print(f"  {what} {i}/{n}", file=sys.stderr, flush=True)
+
+    summary = off.run_offline(a.data, a.out, cfg, progress=progress)
+    print(json.dumps(summary.get("tables", summary), indent=1, default=str)[:6000])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
