@@ -311,12 +311,12 @@ class LatchConfig:
     occluded_counts: bool = True
     """Rule 7 while a rise is counted: an occluded frame counts toward ``n_on`` (else it only
     holds the count)."""
-    release_region: bool = False
+    release_region: bool = True
     """Release needs the latched region to clear too: a release frame also has the mean
     external evidence X over K_rise (``region_x``, wherever the corridor now is) below
     ``rho_off``. Without it an arm pushing past the change it triggered on moves its
     corridor off the change and releases with the change still there."""
-    rise_hold: bool = False
+    rise_hold: bool = True
     """Rule 9, hysteresis on the rise side: while a rise is counted, a frame whose ρ_t has
     fallen below ``rho_on`` but not below ``rho_off``, with the region still there, neither
     counts nor resets ``count_on`` (``gated = "rise-hold"``)."""

@@ -183,16 +183,7 @@ class PatchConfig:
     replace the change in the belief either. Otherwise an arm that passes over a knocked
     rack on its way writes it into the belief under S, and when the arm moves off the rack is
     "normal" and the held count resets (development split 3: rack 503008, count 23 of 24)."""
-    counting_keeps: bool = False
-    """Rule 7's belief side for every frame of a counted rise, not only occluded ones: while
-    a rise is being counted, eq. 6 does not write the evidence region (where R̄ has been
-    localised during the count) under S_t (α = 1 − ψ there)."""
-    counting_freeze: bool = False
-    """Eq. 6 while a rise is counted: the evidence region is not written from the observation
-    at all (α = 0 there, b = the fill), however far ψ is from saturation. The paper's soft α
-    = max(1 − ψ, S) writes 1 − ψ of every observation into the belief: an obstacle at ψ ≈ 0.8
-    is 95 % learned after 13 frames, before the rise count completes."""
-    latched_keeps: bool = False
+    latched_keeps: bool = True
     """Rule 7's belief side while y is up: the region latched at the rise is not written
     under S_t (α = 1 − ψ there; the re-settling rule still accepts it). An arm that goes on
     pushing into the change it triggered on covers it with its body; α = S writes what it
@@ -691,23 +682,13 @@ class PatchMonitor(Monitor):
         if cfg.use_belief:
             fill = mu if cfg.belief_fill == "prediction" else st.b_hist[-1]
             S_write = S_use
-            keep = occluded and cfg.occlusion_keeps or cfg.counting_keeps and cfg.use_latch
-            if keep and ref is not None and not st.latch.y and st.latch.count_on > 0:
+            if occluded and not st.latch.y and st.latch.count_on > 0 and cfg.occlusion_keeps:
                 # nor is what the robot shows there learned while the rise is counted: the
                 # region comes back as evidence when the robot moves off it
                 S_write = np.where(ref, 0.0, S_use)
             if cfg.latched_keeps and cfg.use_latch and st.latch.y and ref is not None:
                 S_write = np.where(ref, 0.0, S_write)
-            psi_write = psi_map
-            if (
-                cfg.counting_freeze
-                and cfg.use_latch
-                and ref is not None
-                and not st.latch.y
-                and st.latch.count_on > 0
-            ):
-                psi_write, S_write = np.where(ref, 1.0, psi_map), np.where(ref, 0.0, S_write)
-            b, _alpha = belief_update(z_top, fill, psi_write, S_write, settled)
+            b, _alpha = belief_update(z_top, fill, psi_map, S_write, settled)
         else:
             b = z_top
         st.b_hist.append(np.asarray(b, dtype=np.float32))

@@ -84,21 +84,40 @@ METHODS: dict[str, tuple[str, bool]] = {
     "ld-shallow": ("EffNet-shallow-Latent Dynamics + Corridor", False),
     "ld": ("EffNet-Latent Dynamics + Corridor", False),
     "patch-memory": ("PATCH (belief memory fill)", False),
+    "patch-no-region": ("PATCH without rules 9-10 and the kept latched region", False),
 }
 MAIN_BLOCK = ("pca-kmeans", "rnd-a", "fiper", "li", "patch")
-ABLATION_BLOCK = ("li", "li-corridor", "ld-shallow", "ld", "patch", "patch-memory")
+ABLATION_BLOCK = (
+    "li",
+    "li-corridor",
+    "ld-shallow",
+    "ld",
+    "patch",
+    "patch-memory",
+    "patch-no-region",
+)
 
 # the PATCH-family rows: (encoder, PatchConfig changes, calibration source)
 # no self-motion filtering, no temporal accumulation (EMA, latch): a tick alarms when ρ_t ≥ ρ_on.
 # The belief memory (eq. 6) stays: it is what the predictor is conditioned on (eq. 2).
 _NO_PERSIST = {"use_self_motion": False, "use_latch": False, "lam": 0.0}
+# the full monitor's latch and belief rules named in every row, so that a checkpoint fitted
+# before they existed (its stored config says off) is scored as today's PATCH
+_REGION_RULES = {"latch": {"rise_hold": True, "release_region": True}, "latched_keeps": True}
 PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
     "li": ("effnet", {"use_dynamics": False, "use_corridor": False, **_NO_PERSIST}, "persist"),
     "li-corridor": ("effnet", {"use_dynamics": False, **_NO_PERSIST}, "persist"),
     "ld-shallow": ("effnet-shallow", dict(_NO_PERSIST), "model"),
     "ld": ("effnet", dict(_NO_PERSIST), "model"),
-    "patch": ("effnet", {}, "model"),
-    "patch-memory": ("effnet", {"belief_fill": "memory"}, "model"),
+    "patch": ("effnet", dict(_REGION_RULES), "model"),
+    "patch-memory": ("effnet", {**_REGION_RULES, "belief_fill": "memory"}, "model"),
+    # PATCH as it was before (issue #11): the rise count reset by any dip below ρ_on, release
+    # on the corridor alone, the latched region learned under S
+    "patch-no-region": (
+        "effnet",
+        {"latch": {"rise_hold": False, "release_region": False}, "latched_keeps": False},
+        "model",
+    ),
 }
 
 

@@ -518,7 +518,7 @@ def test_latch_rise_hold_keeps_a_count_through_a_dip_between_the_thresholds():
         assert _run(latch, [frame])[0].count_on == 0
     latch = Latch(cfg)  # nothing counted: a frame between the thresholds starts nothing
     assert _run(latch, [(HOT, 0.3, TAU_LOW)] * 5)[-1].count_on == 0
-    latch = Latch(CFG)
+    latch = Latch(replace(CFG, rise_hold=False))
     _run(latch, _active(2))
     assert latch.update(HOT, 0.3, Q, TAU_LOW).count_on == 0
 
@@ -536,7 +536,7 @@ def test_latch_release_region_waits_for_the_latched_region_to_clear():
     assert latch.update(COLD, 0.0, Q, TAU_LOW, region_x=float("nan")).gated == "region"
     out = [latch.update(COLD, 0.0, Q, TAU_LOW, region_x=0.05) for _ in range(cfg.n_off)]
     assert all(s.y for s in out[:-1]) and not out[-1].y
-    latch = Latch(CFG)  # off: the corridor alone decides
+    latch = Latch(replace(CFG, release_region=False))  # off: the corridor alone decides
     _run(latch, _active(3))
     out = [latch.update(COLD, 0.0, Q, TAU_LOW, region_x=0.6) for _ in range(CFG.n_off)]
     assert not out[-1].y

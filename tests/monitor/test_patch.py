@@ -588,29 +588,6 @@ def test_the_lane_survives_a_fork():
     assert not alive and q.get(timeout=1) == ("lane", "here")
 
 
-def test_what_the_arm_partly_covers_while_a_rise_is_counted_is_not_learned(cell, encoder):
-    """``counting_keeps`` with rule 9 (``rise_hold``): a change is being counted when the arm
-    covers half of it (S = 0.9 on two of its four patches: not occluded, mean S 0.45). ρ dips
-    between ρ_off and ρ_on, the count is held, and eq. 6 does not write the covered half
-    under S — when the arm moves off, the whole change is evidence again and y rises. With
-    the covered half written into the belief (``counting_keeps=False``) it has become
-    "normal": what is left is too little for ρ_on and y never rises."""
-    bg, block, P, _ = _block_scene(3)
-    half = np.zeros_like(P)
-    half[6:8, 6] = 0.9
-    free = np.zeros_like(P)
-    ticks = [(bg, free, False)] * 4 + [(block, free, False)] * 2
-    ticks += [(block, half, False)] * 6 + [(block, free, False)] * 8
-
-    def ys(**cfg):
-        mon = _persistence_monitor(cell, encoder, **cfg)  # n_on = 4
-        mon = mon.with_config(latch=replace(mon.config.latch, rise_hold=True))
-        return _drive(mon, ticks, P)
-
-    assert not any(ys(counting_keeps=True)[:12]) and any(ys(counting_keeps=True)[12:])
-    assert not any(ys(counting_keeps=False))
-
-
 def test_a_latched_change_the_arm_keeps_covering_is_not_learned(cell, encoder):
     """``latched_keeps``: y is up on a change; the arm then covers it at S = 0.45 (not
     occluded) for a while. With α = max(1 − ψ, S) the belief learns 45 % of the change per

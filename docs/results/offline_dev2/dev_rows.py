@@ -15,15 +15,17 @@ from pathlib import Path
 from monitor.bench import offline as off
 
 ROWS: dict[str, dict] = {
-    "dev-risehold": {"latch": {"rise_hold": True}},
-    "dev-keep": {"counting_keeps": True},
-    "dev-both": {"latch": {"rise_hold": True}, "counting_keeps": True},
-    "dev-freeze": {"counting_freeze": True},
-    "dev-hold-freeze": {"latch": {"rise_hold": True}, "counting_freeze": True},
-    "dev-latched": {"latched_keeps": True},
-    "dev-hold-latched": {"latch": {"rise_hold": True}, "latched_keeps": True},
+    # what was scored on 2026-12-20 (docs/results/offline_dev2/README.md); the rules are now
+    # PATCH's defaults, so each row names every switch
+    "dev-none": {"latch": {"rise_hold": False, "release_region": False}, "latched_keeps": False},
+    "dev-risehold": {"latch": {"rise_hold": True, "release_region": False}, "latched_keeps": False},
+    "dev-latched": {"latch": {"rise_hold": False, "release_region": False}, "latched_keeps": True},
+    "dev-hold-latched": {
+        "latch": {"rise_hold": True, "release_region": False},
+        "latched_keeps": True,
+    },
     "dev-hlr": {"latch": {"rise_hold": True, "release_region": True}, "latched_keeps": True},
-    "dev-lr": {"latch": {"release_region": True}, "latched_keeps": True},
+    "dev-lr": {"latch": {"rise_hold": False, "release_region": True}, "latched_keeps": True},
 }
 
 
