@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -627,3 +628,18 @@ def test_a_corridor_that_moves_off_a_latched_change_does_not_release_it(cell, en
 
     assert any(ys(True)[:10]) and all(ys(True)[10:])
     assert not ys(False)[-1]
+
+
+def test_a_partial_latch_change_keeps_the_rest_of_the_checkpoints_latch():
+    """Ablation rows change one latch switch by name (``latch={...}``); every other latch
+    setting stays the checkpoint's, and the full monitor's rules are on by default."""
+    from monitor.bench.offline import PATCH_ROWS
+
+    ckpt = Path(__file__).resolve().parents[2] / "monitor/checkpoints/patch_sim_default.pt"
+    full = PatchMonitor.from_checkpoint(ckpt)
+    assert full.config.latch.rise_hold and full.config.latch.release_region
+    assert full.config.latched_keeps
+    before = PatchMonitor.from_checkpoint(ckpt, **PATCH_ROWS["patch-no-region"][1])
+    assert not before.config.latch.rise_hold and not before.config.latch.release_region
+    assert not before.config.latched_keeps
+    assert replace(before.config.latch, rise_hold=True, release_region=True) == full.config.latch
