@@ -312,7 +312,7 @@ class LatchConfig:
     """Rule 7 while a rise is counted: an occluded frame counts toward ``n_on`` (else it only
     holds the count)."""
     release_region: bool = True
-    """Release needs the latched region to clear too: a release frame also has the mean
+    """Rule 10: release needs the latched region to clear too: a release frame also has the mean
     external evidence X over K_rise (``region_x``, wherever the corridor now is) below
     ``rho_off``. Without it an arm pushing past the change it triggered on moves its
     corridor off the change and releases with the change still there."""
@@ -343,7 +343,9 @@ class LatchState:
     transient was not counted), ``"contact"`` (a release frame during high-effort contact
     was not counted), ``"occluded"`` / ``"occluded-contact"`` / ``"occluded-count"`` (rule 7)
     or ``"contact-hold"`` (rule 8: a rise count held through a non-active frame of sustained
-    contact).
+    contact), ``"rise-hold"`` (rule 9: held between ρ_off and ρ_on) or ``"region"`` (rule 10:
+    a quiet corridor frame that is no release frame while the latched region still shows the
+    change).
     """
 
     y: bool
@@ -467,7 +469,8 @@ class Latch:
         ``tau`` (7,), ``tau_ref`` optional expected efforts (7,) or (6,); ``occluded``: the
         evidence region is hidden by the robot itself this frame (rule 7); ``covered``: the frame
         would be active without the self-motion discount — ρ of ψ rather than of X = ψ(1 − S)
-        reaches ``rho_on`` (rule 8)."""
+        reaches ``rho_on`` (rule 8); ``region_x``: the mean external evidence X over the
+        latched region K_rise this frame (rule 10; None: not given, the corridor decides)."""
         cfg = self.config
         R_bar = _map("R_bar", R_bar)
         q = np.asarray(q, dtype=np.float64)
