@@ -681,13 +681,18 @@ class PatchMonitor(Monitor):
         )
         if cfg.use_belief:
             fill = mu if cfg.belief_fill == "prediction" else st.b_hist[-1]
-            S_write = S_use
-            if occluded and not st.latch.y and st.latch.count_on > 0 and cfg.occlusion_keeps:
-                # nor is what the robot shows there learned while the rise is counted: the
-                # region comes back as evidence when the robot moves off it
-                S_write = np.where(ref, 0.0, S_use)
-            if cfg.latched_keeps and cfg.use_latch and st.latch.y and ref is not None:
-                S_write = np.where(ref, 0.0, S_write)
+            # what the robot shows over the evidence region is not learned under S while a
+            # rise hidden by it is counted (rule 7), nor while the latch is up on it: the
+            # region comes back as evidence when the robot moves off it
+            keep = (
+                cfg.use_latch
+                and ref is not None
+                and (
+                    (occluded and not st.latch.y and st.latch.count_on > 0 and cfg.occlusion_keeps)
+                    or (st.latch.y and cfg.latched_keeps)
+                )
+            )
+            S_write = np.where(ref, 0.0, S_use) if keep else S_use
             b, _alpha = belief_update(z_top, fill, psi_map, S_write, settled)
         else:
             b = z_top

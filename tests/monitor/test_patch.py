@@ -521,6 +521,19 @@ def _drive(mon, ticks, P):
     return out
 
 
+def _covered_block(seed, where, s, *, counts):
+    """Ticks (z, S, paused) of :func:`_block_scene`: ``counts`` = (background, the change
+    uncovered, the change with S = ``s`` on ``where``, the change uncovered again); and P."""
+    bg, block, P, _ = _block_scene(seed)
+    cover = np.zeros_like(P)
+    cover[where] = s
+    free = np.zeros_like(P)
+    n_bg, n_on, n_cover, n_after = counts
+    ticks = [(bg, free, False)] * n_bg + [(block, free, False)] * n_on
+    ticks += [(block, cover, False)] * n_cover + [(block, free, False)] * n_after
+    return ticks, P
+
+
 def test_a_held_arm_explains_change_with_its_body_only(cell, encoder, frames):
     """A held (paused) arm follows no chunk, so its S_t is its body at q — not the sweep of
     the chunk it would resume (which stays its corridor P). With the sweep, a held arm writes
@@ -547,12 +560,7 @@ def test_what_the_robot_covers_while_a_rise_is_counted_is_not_learned(cell, enco
     change is still there when the arm moves off, so the count goes on and y rises. With the
     region written into the belief under S (``occlusion_keeps=False``) the change has become
     "normal" by the time the arm moves off and the held count resets."""
-    bg, rack, P, _ = _block_scene(2)
-    covered = np.zeros_like(P)
-    covered[5:9, 5:9] = 1.0
-    free = np.zeros_like(P)
-    ticks = [(bg, free, False)] * 4 + [(rack, free, False)] * 3
-    ticks += [(rack, covered, False)] * 6 + [(rack, free, False)] * 8
+    ticks, P = _covered_block(2, (slice(5, 9), slice(5, 9)), 1.0, counts=(4, 3, 6, 8))
 
     def ys(**cfg):
         mon = _persistence_monitor(cell, encoder, **cfg)  # n_on = 4
@@ -594,12 +602,7 @@ def test_a_latched_change_the_arm_keeps_covering_is_not_learned(cell, encoder):
     occluded) for a while. With α = max(1 − ψ, S) the belief learns 45 % of the change per
     frame, the change becomes "normal" and y releases with it still there; with the latched
     region not written under S, y stays up to the end."""
-    bg, block, P, _ = _block_scene(4)
-    part = np.zeros_like(P)
-    part[6:8, 6:8] = 0.45
-    free = np.zeros_like(P)
-    ticks = [(bg, free, False)] * 4 + [(block, free, False)] * 6
-    ticks += [(block, part, False)] * 14 + [(block, free, False)] * 6
+    ticks, P = _covered_block(4, (slice(6, 8), slice(6, 8)), 0.45, counts=(4, 6, 14, 6))
 
     def ys(**cfg):
         return _drive(_persistence_monitor(cell, encoder, **cfg), ticks, P)

@@ -17,7 +17,7 @@ from monitor.bench import offline as off
 ROWS: dict[str, dict] = {
     # what was scored on 2026-12-20 (docs/results/offline_dev2/README.md); the rules are now
     # PATCH's defaults, so each row names every switch
-    "dev-none": {"latch": {"rise_hold": False, "release_region": False}, "latched_keeps": False},
+    "dev-none": off.PATCH_ROWS["patch-no-region"][1],
     "dev-risehold": {"latch": {"rise_hold": True, "release_region": False}, "latched_keeps": False},
     "dev-latched": {"latch": {"rise_hold": False, "release_region": False}, "latched_keeps": True},
     "dev-hold-latched": {
