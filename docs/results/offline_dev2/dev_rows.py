@@ -26,6 +26,8 @@ ROWS: dict[str, dict] = {
     },
     "dev-hlr": {"latch": {"rise_hold": True, "release_region": True}, "latched_keeps": True},
     "dev-lr": {"latch": {"rise_hold": False, "release_region": True}, "latched_keeps": True},
+    # 2026-12-20, round 3: re-settling while a rise is counted (the C3 transients' linger)
+    "dev-rising": {"settle_rising": True},
 }
 
 
