@@ -196,6 +196,37 @@ def settled_patches(
     return settled | receded
 
 
+def event_departed(
+    change_now: npt.ArrayLike,
+    change_event: npt.ArrayLike,
+    kappa: float,
+    core: npt.ArrayLike,
+) -> BoolArray:
+    """Where an event whose rise is being counted has gone (the rise side of eq. 6).
+
+    The event has departed when what is left of it in *every* patch of ``core`` (the region
+    where it has been localised while counted) is at most the fraction ``kappa`` of the
+    core's largest change: ``max_core change_now ≤ κ · max_core change_event``. Then every
+    patch it changed where that holds (``change_event > 0`` and ``change_now ≤ κ · max``) is
+    returned; otherwise none. A whole-event test, unlike the per-patch ratio of
+    :func:`settled_patches`: an obstacle that stays but looks smaller at rest than while it
+    came in (closer to the camera) recedes in the patches it only passed through, while
+    its strongest patch stays changed, so nothing of it departs.
+    """
+    now, ev = _map("change_now", change_now), _map("change_event", change_event)
+    core = np.asarray(core, dtype=bool)
+    _same_shape(change_now=now, change_event=ev, core=core)
+    if not 0.0 <= kappa < 1.0:
+        raise ValueError(f"kappa must lie in [0, 1), got {kappa}")
+    none = np.zeros(now.shape, bool)
+    if not core.any():
+        return none
+    peak = float(ev[core].max())
+    if peak <= 0.0 or float(now[core].max()) > kappa * peak:
+        return none
+    return (ev > 0.0) & (now <= kappa * peak)
+
+
 # --------------------------------------------------------------------------- eq. 7
 
 

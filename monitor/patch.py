@@ -63,6 +63,7 @@ from monitor.equations import (
     corridor_evidence,
     effort_measure,
     ema,
+    event_departed,
     external_evidence,
     innovation,
     latent_change,
@@ -162,13 +163,17 @@ class PatchConfig:
     changes after removal 0.03–0.07 of the event's change; 0.46–0.79 while an obstacle
     stays."""
     settle_rising: bool = False
-    """Re-settling while a rise is counted (the rise side of eq. 6): a patch whose change
-    from the pre-event belief has receded to at most ``settle_kappa`` of the largest change
-    the counted event made there is accepted into the belief (α = 1), whether or not the
-    robot moves. Without it a transient that has left keeps ψ up where it was: eq. 6 froze
-    those patches while it was there (α = 1 − ψ ≈ 0), so the change the moving arm makes
-    meanwhile in their receptive field (not under S) accumulates against the stale belief and
-    ψ stays high until α thaws it (≈ 0.6 s; development C3 s420008)."""
+    """Re-settling while a rise is counted (the rise side of eq. 6): once the counted event
+    has gone from every patch where it was localised (each one's change from the pre-event
+    belief at most ``settle_kappa`` of the event's largest change,
+    :func:`~monitor.equations.event_departed`), what it changed is accepted into the belief
+    (α = 1), whether or not the robot moves. Without it a transient that has left keeps ψ
+    up where it was: eq. 6 froze those patches while it was there (α = 1 − ψ ≈ 0), so the
+    change the moving arm makes meanwhile in their receptive field (not under S) accumulates
+    against the stale belief and ψ stays high until α thaws it (≈ 0.6 s; development C3
+    s420008). A per-patch test (:func:`~monitor.equations.settled_patches`) is not enough:
+    an obstacle that comes in from above recedes in the patches it only passed through
+    (development C4 s420014 was lost that way)."""
     settle_rest: float = 0.02
     """At rest, for re-settling by the core's largest change: a patch changed by at most this
     fraction of that change over the last ``settle_rest_ticks`` monitor frames."""
@@ -785,9 +790,9 @@ class PatchMonitor(Monitor):
         change = latent_change(z_top, st.bg)
         if not latch.y:
             st.change_event = np.maximum(st.change_event, change)
-            if cfg.settle_rising and latch.count_on > 0:
-                # the rise side: a patch the counted event has left is context again
-                return settled_patches(change, st.change_event, cfg.settle_kappa)
+            if cfg.settle_rising and latch.count_on > 0 and st.region_mem is not None:
+                # the rise side: once the counted event has gone, what it left is context
+                return event_departed(change, st.change_event, cfg.settle_kappa, st.region_mem)
             return None
         if not paused:
             return None

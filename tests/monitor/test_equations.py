@@ -19,6 +19,7 @@ from monitor.equations import (
     corridor_evidence,
     effort_measure,
     ema,
+    event_departed,
     external_evidence,
     innovation,
     latent_change,
@@ -126,6 +127,25 @@ def test_latent_change_and_settled_patches_by_hand():
         settled_patches(d, ev, 1.0)
     with pytest.raises(ValueError):
         latent_change(z, ref[:1])
+
+
+def test_event_departed_is_a_whole_event_test():
+    """The counted event has gone only when its strongest patch is down to κ of the event's
+    largest change; then every patch it changed where that holds is returned, else none —
+    unlike the per-patch ratio, which lets a staying obstacle's passed-through patches go."""
+    core = np.array([[True, True, False, False]])
+    ev = np.array([[4.0, 1.0, 0.5, 0.0]])
+    gone = np.array([[0.6, 0.9, 0.2, 0.1]])  # max over the core 0.9 ≤ 0.375·4
+    assert event_departed(gone, ev, 0.375, core).tolist() == [[True, True, True, False]]
+    stays = np.array([[2.0, 0.1, 0.2, 0.1]])  # the strong patch still changed
+    assert not event_departed(stays, ev, 0.375, core).any()
+    assert settled_patches(stays, ev, 0.375)[0, 1]  # the per-patch ratio would let one go
+    assert not event_departed(gone, ev, 0.375, np.zeros_like(core)).any()
+    assert not event_departed(gone, np.zeros_like(ev), 0.375, core).any()
+    with pytest.raises(ValueError):
+        event_departed(gone, ev, 1.0, core)
+    with pytest.raises(ValueError):
+        event_departed(gone, ev, 0.375, core[:, :3])
 
 
 def test_settled_periphery_follows_the_core():

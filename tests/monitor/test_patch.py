@@ -443,6 +443,35 @@ def test_resettling_applies_only_while_the_arm_is_held(cell, encoder):
     assert all(ys[ys.index(True) :])
 
 
+def test_a_transient_that_left_while_its_rise_was_counted_does_not_latch(cell, encoder):
+    """Issue #11, the C3 transients: the change is gone after two ticks (the count is at 2 of
+    n_on = 4) but the region comes back 16% off its pre-event view (the moving arm's change in
+    the receptive field, say), which still saturates ψ against the frozen belief. Re-settling
+    while the rise is counted accepts it and the count ends; without it the stale belief
+    keeps the region evidence, the count runs on and the latch rises on nothing."""
+    on = _persistence_monitor(cell, encoder, settle_rising=True)
+    assert not any(_held_event(on, after=_residual, paused=False, n_event=2))
+    off = _persistence_monitor(cell, encoder, settle_rising=False)
+    ys = _held_event(off, after=_residual, paused=False, n_event=2)
+    assert ys[-1] and all(ys[ys.index(True) :])
+
+
+def test_resettling_during_the_rise_keeps_an_obstacle_that_stays(cell, encoder):
+    """The same short change that stays (its full change left): the count runs on and the
+    latch rises and stays up with re-settling on during the rise."""
+
+    def stays(bg):
+        z = bg.copy()
+        z[:, 6:8, 6:8] += 2.0
+        return z
+
+    ys = _held_event(
+        _persistence_monitor(cell, encoder, settle_rising=True), after=stays, paused=False,
+        n_event=2,
+    )  # fmt: skip
+    assert ys.index(True) <= 4 + 4 and all(ys[ys.index(True) :])
+
+
 def _stalled_hand(mon, *, tau_contact: float, n_before=4, n_free=6, n_stall=40):
     """Through ``step_features``: background → a strong change on a 2×2 block of the right
     arm's corridor for ``n_free`` ticks while the arm is still away (S = 0 there) → the arm
