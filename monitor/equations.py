@@ -374,9 +374,10 @@ class LatchState:
     transient was not counted), ``"contact"`` (a release frame during high-effort contact
     was not counted), ``"occluded"`` / ``"occluded-contact"`` / ``"occluded-count"`` (rule 7)
     or ``"contact-hold"`` (rule 8: a rise count held through a non-active frame of sustained
-    contact), ``"rise-hold"`` (rule 9: held between ρ_off and ρ_on) or ``"region"`` (rule 10:
+    contact), ``"rise-hold"`` (rule 9: held between ρ_off and ρ_on), ``"region"`` (rule 10:
     a quiet corridor frame that is no release frame while the latched region still shows the
-    change).
+    change) or ``"uncertain"`` (rule 11: held while the prediction's σ over the region has
+    grown).
     """
 
     y: bool
@@ -466,6 +467,11 @@ class Latch:
        over K_rise) is below ``rho_off`` as well (else ``gated = "region"``) — the router
        releases once K_t has cleared for the release window (§ Router), not when the corridor of the
        chunk now running has moved off it.
+    11. *Uncertain prediction* (``uncertain=True``: F_θ's own σ over the evidence region has
+       grown, so eq. 3 discounts whatever is there): while a rise is counted, a non-active
+       uncertain frame neither counts nor resets ``count_on``; while y is up it is not a
+       release frame (``gated = "uncertain"``). A prediction that cannot tell is, like a hidden
+       region, no evidence of clearance.
 
     ``q`` is taken for fidelity with eq. 8 and validated, but the default gating uses only τ
     (the effort measure); ``count_on`` is 0 while y is up.
@@ -495,13 +501,16 @@ class Latch:
         occluded: bool = False,
         covered: bool = False,
         region_x: float | None = None,
+        uncertain: bool = False,
     ) -> LatchState:
         """Advance one frame. ``R_bar`` (h, w), ``rho`` the score of eq. 7, ``q`` (7,),
         ``tau`` (7,), ``tau_ref`` optional expected efforts (7,) or (6,); ``occluded``: the
         evidence region is hidden by the robot itself this frame (rule 7); ``covered``: the frame
         would be active without the self-motion discount — ρ of ψ rather than of X = ψ(1 − S)
         reaches ``rho_on`` (rule 8); ``region_x``: the mean external evidence X over the
-        latched region K_rise this frame (rule 10; None: not given, the corridor decides)."""
+        latched region K_rise this frame (rule 10; None: not given, the corridor decides);
+        ``uncertain``: the prediction cannot tell over the evidence region this frame — its σ
+        has grown there (rule 11)."""
         cfg = self.config
         R_bar = _map("R_bar", R_bar)
         q = np.asarray(q, dtype=np.float64)
@@ -530,6 +539,8 @@ class Latch:
                 self.count_on += 1
             elif occluded:
                 gated = "occluded"
+            elif uncertain and self.count_on > 0:
+                gated = "uncertain"
             elif covered and self.count_on > 0 and high and self.high_run > cfg.transient_frames:
                 gated = "contact-hold"
             elif (
@@ -547,8 +558,8 @@ class Latch:
                 self.count_off = 0
                 self.region_rise = region_now.copy()
         else:
-            if occluded:
-                gated = "occluded"
+            if occluded or uncertain:
+                gated = "occluded" if occluded else "uncertain"
                 self.count_off = 0
             elif rho < cfg.rho_off and (
                 cfg.release_region

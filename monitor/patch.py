@@ -174,6 +174,15 @@ class PatchConfig:
     s420008). A per-patch test (:func:`~monitor.equations.settled_patches`) is not enough:
     an obstacle that comes in from above recedes in the patches it only passed through
     (development C4 s420014 was lost that way)."""
+    sigma_hides: float = 0.0
+    """Rule 11 (0 turns it off): while a rise is counted or y is up, the evidence region is
+    *uncertain* when F_θ's predicted σ over it (mean over channels and patches) has grown to
+    at least this multiple of its lowest value since the count began. Eq. 3 then discounts
+    whatever is there — ψ falls with the obstacle still in view — so the latch holds
+    (:class:`~monitor.equations.Latch`, rule 11) and eq. 6 does not write the region
+    (α = 0 there): otherwise α = 1 − ψ takes the obstacle into the belief within a few
+    ticks and the evidence is gone when σ comes back down (development C4 s420012: σ over a
+    foam sheet beside the closing gripper 0.09 → 0.26 for 5 ticks, the belief absorbed it)."""
     settle_rest: float = 0.02
     """At rest, for re-settling by the core's largest change: a patch changed by at most this
     fraction of that change over the last ``settle_rest_ticks`` monitor frames."""
@@ -240,6 +249,8 @@ class _ArmState:
     """(h, w): the largest latent change from ``bg`` per patch while the event was localised."""
     recent: deque | None = None
     """The last ``settle_rest_ticks + 1`` observations (is the held scene at rest?)."""
+    sigma_low: float | None = None
+    """The lowest mean σ over the evidence region since the count began (rule 11)."""
 
 
 @dataclass
@@ -692,6 +703,7 @@ class PatchMonitor(Monitor):
             and ref.any()
             and float(np.mean(S_use[ref])) >= cfg.occlusion_s
         )
+        uncertain = self._uncertain(st, ref, log_sigma)
         if cfg.use_belief:
             fill = mu if cfg.belief_fill == "prediction" else st.b_hist[-1]
             # what the robot shows over the evidence region is not learned under S while a
@@ -705,8 +717,10 @@ class PatchMonitor(Monitor):
                     or (st.latch.y and cfg.latched_keeps)
                 )
             )
-            S_write = np.where(ref, 0.0, S_use) if keep else S_use
-            b, _alpha = belief_update(z_top, fill, psi_map, S_write, settled)
+            S_write = np.where(ref, 0.0, S_use) if keep or uncertain else S_use
+            # rule 11: what an uncertain prediction discounts is not learned either (α = 0)
+            psi_write = np.where(ref, 1.0, psi_map) if uncertain else psi_map
+            b, _alpha = belief_update(z_top, fill, psi_write, S_write, settled)
         else:
             b = z_top
         st.b_hist.append(np.asarray(b, dtype=np.float32))
@@ -724,7 +738,14 @@ class PatchMonitor(Monitor):
                 float(np.mean(X[rise])) if st.latch.y and rise is not None and rise.any() else None
             )
             ls = st.latch.update(
-                st.R_bar, rho, q, tau, occluded=occluded, covered=covered, region_x=region_x
+                st.R_bar,
+                rho,
+                q,
+                tau,
+                occluded=occluded,
+                covered=covered,
+                region_x=region_x,
+                uncertain=uncertain,
             )
             y, region = ls.y, ls.region
             latch = LatchStatus(
@@ -767,6 +788,22 @@ class PatchMonitor(Monitor):
             latch=latch,
             threshold=cfg.latch.rho_on,
         )
+
+    def _uncertain(self, st: _ArmState, ref: np.ndarray | None, log_sigma: np.ndarray) -> bool:
+        """Rule 11 (``PatchConfig.sigma_hides``): has F_θ's σ over the evidence region ``ref``
+        grown to ``sigma_hides`` × its lowest value since the count began?"""
+        cfg = self.config
+        counting = st.latch.count_on > 0 or st.latch.y
+        if not (cfg.use_latch and cfg.sigma_hides > 0 and counting and ref is not None):
+            st.sigma_low = None
+            return False
+        if not ref.any():
+            return False
+        sigma = float(np.exp(np.asarray(log_sigma, np.float64)).mean(axis=0)[ref].mean())
+        if not np.isfinite(sigma):
+            return True  # a prediction that is no number cannot tell either
+        st.sigma_low = sigma if st.sigma_low is None else min(st.sigma_low, sigma)
+        return sigma >= cfg.sigma_hides * st.sigma_low
 
     def _settled(self, st: _ArmState, z_top: np.ndarray, paused: bool) -> np.ndarray | None:
         """Track the event's change from the pre-event belief and return the patches that have

@@ -28,6 +28,9 @@ ROWS: dict[str, dict] = {
     "dev-lr": {"latch": {"rise_hold": False, "release_region": True}, "latched_keeps": True},
     # 2026-12-20, round 3: re-settling while a rise is counted (the C3 transients' linger)
     "dev-rising": {"settle_rising": True},
+    # rule 11: an uncertain prediction (F_θ's σ over the region grown 1.5×) holds the count
+    "dev-sigma": {"sigma_hides": 1.5},
+    "dev-rising-sigma": {"settle_rising": True, "sigma_hides": 1.5},
 }
 
 
