@@ -560,3 +560,23 @@ def test_latch_release_region_waits_for_the_latched_region_to_clear():
     _run(latch, _active(3))
     out = [latch.update(COLD, 0.0, Q, TAU_LOW, region_x=0.6) for _ in range(CFG.n_off)]
     assert not out[-1].y
+
+
+def test_rule_11_an_uncertain_frame_holds_the_count_and_is_no_release_frame():
+    cfg = LatchConfig(rho_on=0.2, rho_off=0.08, n_on=3, n_off=2, patch_on=0.25)
+    R = np.zeros((4, 4))
+    R[1, 1] = 1.0
+    q, tau = np.zeros(7), np.zeros(7)
+    latch = Latch(cfg)
+    latch.update(R, 0.5, q, tau)
+    st = latch.update(R * 0, 0.0, q, tau, uncertain=True)  # discounted: held, not reset
+    assert (st.count_on, st.gated, st.y) == (1, "uncertain", False)
+    st = latch.update(R * 0, 0.0, q, tau)  # a quiet frame that can tell resets
+    assert st.count_on == 0
+    for _ in range(3):
+        st = latch.update(R, 0.5, q, tau)
+    assert st.y
+    st = latch.update(R * 0, 0.0, q, tau, uncertain=True)
+    assert st.y and st.gated == "uncertain" and st.count_off == 0
+    latch.update(R * 0, 0.0, q, tau)
+    assert not latch.update(R * 0, 0.0, q, tau).y

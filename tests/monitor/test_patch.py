@@ -472,6 +472,46 @@ def test_resettling_during_the_rise_keeps_an_obstacle_that_stays(cell, encoder):
     assert ys.index(True) <= 4 + 4 and all(ys[ys.index(True) :])
 
 
+def _uncertain_obstacle(mon, *, n_spike=3):
+    """Background → a change on a 2×2 block of the right arm's corridor, predicted with σ = 0.1
+    for two ticks, then with σ = 0.4 over the whole map for ``n_spike`` ticks (eq. 3 then
+    discounts the change: e ≈ 0.3 against e ≈ 3.1, η = 1.0), then σ = 0.1 again with the change
+    still there. μ = b_{t−1} (persistence). Returns y per tick."""
+    rng = np.random.default_rng(2)
+    C, h, w = 128, 16, 16
+    bg = rng.normal(size=(C, h, w)).astype(np.float32)
+    obstacle = bg.copy()
+    obstacle[:, 6:8, 6:8] += 0.3
+    P = np.zeros((h, w), np.float32)
+    P[5:9, 5:9] = 1.0
+    S = np.zeros((h, w), np.float32)
+    zw = np.zeros((C, h, w), np.float32)
+    ticks = [(bg, 0.1)] * 4 + [(obstacle, 0.1)] * 2 + [(obstacle, 0.4)] * n_spike
+    ticks += [(obstacle, 0.1)] * 12
+    ys = []
+    for z, sigma in ticks:
+        mu, _ = mon._predict_arms({"right": (z, zw, np.zeros(7, np.float32))})["right"]
+        log_sigma = np.full(z.shape, np.log(sigma), np.float32)
+        s = mon._arm_step(
+            "right", z, S, P, q=np.zeros(7), tau=np.zeros(7), policy_id="p", pred=(mu, log_sigma)
+        )
+        ys.append(s.y)
+    return ys
+
+
+def test_a_change_an_uncertain_prediction_discounts_is_not_learned(cell, encoder):
+    """Rule 11 (issue #11, development C4 s420012): F_θ's σ over an obstacle grows for three
+    ticks (beside a closing gripper) and ψ falls with the obstacle still there. With
+    ``sigma_hides`` the count is held and the region not written into the belief, so when σ
+    comes back the change is evidence again and the latch rises; without it α = 1 − ψ takes
+    the obstacle into the belief and it never does."""
+    on = _persistence_monitor(cell, encoder, sigma_hides=1.5)
+    ys = _uncertain_obstacle(on)
+    assert not any(ys[:9]) and ys[-1] and all(ys[ys.index(True) :])
+    off = _persistence_monitor(cell, encoder, sigma_hides=0.0)
+    assert not any(_uncertain_obstacle(off))
+
+
 def _stalled_hand(mon, *, tau_contact: float, n_before=4, n_free=6, n_stall=40):
     """Through ``step_features``: background → a strong change on a 2×2 block of the right
     arm's corridor for ``n_free`` ticks while the arm is still away (S = 0 there) → the arm
