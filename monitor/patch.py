@@ -162,7 +162,7 @@ class PatchConfig:
     clears. Measured on the development split (docs/results/closed_loop/dev/): residual
     changes after removal 0.03–0.07 of the event's change; 0.46–0.79 while an obstacle
     stays."""
-    settle_rising: bool = False
+    settle_rising: bool = True
     """Re-settling while a rise is counted (the rise side of eq. 6): once the counted event
     has gone from every patch where it was localised (each one's change from the pre-event
     belief at most ``settle_kappa`` of the event's largest change,

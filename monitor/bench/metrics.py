@@ -109,7 +109,7 @@ def format_variant_table(
         "| " + " | ".join(head) + " |",
         "|" + "|".join([" --- "] * 3 + [" ---: "] * (len(head) - 3)) + "|",
     ]
-    for k in keys:
+    for k in keys if methods else ():
         any_m = per_seed[methods[0]]
         n = np.mean([d[k][1] for d in any_m if k in d])
         cells = [*k, f"{n:.0f}"]

@@ -621,7 +621,8 @@ def _tables(split, truth, meta, ys, scores, cfg: OfflineConfig, out_dir: Path) -
         table += "\n**Component ablations**\n\n" + format_table(abl)
     name = _table_name(split)
     (out_dir / f"{name}.md").write_text(table)
-    titles = {k: METHODS[k][0] for k in (*MAIN_BLOCK, *ABLATION_BLOCK) if k in per_variant}
+    order = (*MAIN_BLOCK, *ABLATION_BLOCK, *per_variant)  # rows outside both blocks last
+    titles = {k: METHODS[k][0] for k in dict.fromkeys(order) if k in per_variant}
     variants = format_variant_table(per_variant, titles)
     (out_dir / f"{name}_variants.md").write_text(variants)
     write_csv(rows([k for k in METHODS if k in summaries]), out_dir / f"{name}.csv")

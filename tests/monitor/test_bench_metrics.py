@@ -111,3 +111,5 @@ def test_variant_rates_and_table():
     assert lines[0] == "| class | task | variant | windows/seed | PATCH (full) |"
     assert "| C4 | towel | hand | 2 | 0.75 ± 0.25 |" in lines
     assert "| C4 | towel | box | 2 | 1.00 ± 0.00 |" in lines  # seed 1 had no box windows
+    # no titled method (a run of rows outside the tables' blocks): the header only, no crash
+    assert format_variant_table({"patch": [s0]}, {}).count("\n") == 2
