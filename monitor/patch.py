@@ -174,7 +174,7 @@ class PatchConfig:
     s420008). A per-patch test (:func:`~monitor.equations.settled_patches`) is not enough:
     an obstacle that comes in from above recedes in the patches it only passed through
     (development C4 s420014 was lost that way)."""
-    sigma_hides: float = 0.0
+    sigma_hides: float = 1.5
     """Rule 11 (0 turns it off): while a rise is counted or y is up, the evidence region is
     *uncertain* when F_θ's predicted σ over it (mean over channels and patches) has grown to
     at least this multiple of its lowest value since the count began. Eq. 3 then discounts

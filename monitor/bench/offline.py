@@ -84,7 +84,7 @@ METHODS: dict[str, tuple[str, bool]] = {
     "ld-shallow": ("EffNet-shallow-Latent Dynamics + Corridor", False),
     "ld": ("EffNet-Latent Dynamics + Corridor", False),
     "patch-memory": ("PATCH (belief memory fill)", False),
-    "patch-no-region": ("PATCH without rules 9-10 and the kept latched region", False),
+    "patch-no-region": ("PATCH without issue #11's rules", False),
 }
 MAIN_BLOCK = ("pca-kmeans", "rnd-a", "fiper", "li", "patch")
 ABLATION_BLOCK = (
@@ -103,7 +103,12 @@ ABLATION_BLOCK = (
 _NO_PERSIST = {"use_self_motion": False, "use_latch": False, "lam": 0.0}
 # the full monitor's latch and belief rules named in every row, so that a checkpoint fitted
 # before they existed (its stored config says off) is scored as today's PATCH
-_REGION_RULES = {"latch": {"rise_hold": True, "release_region": True}, "latched_keeps": True}
+_REGION_RULES = {
+    "latch": {"rise_hold": True, "release_region": True},
+    "latched_keeps": True,
+    "settle_rising": True,
+    "sigma_hides": 1.5,
+}
 PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
     "li": ("effnet", {"use_dynamics": False, "use_corridor": False, **_NO_PERSIST}, "persist"),
     "li-corridor": ("effnet", {"use_dynamics": False, **_NO_PERSIST}, "persist"),
@@ -112,10 +117,16 @@ PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
     "patch": ("effnet", dict(_REGION_RULES), "model"),
     "patch-memory": ("effnet", {**_REGION_RULES, "belief_fill": "memory"}, "model"),
     # PATCH as it was before (issue #11): the rise count reset by any dip below ρ_on, release
-    # on the corridor alone, the latched region learned under S
+    # on the corridor alone, the latched region learned under S, no re-settling while a rise
+    # is counted, σ growth not seen as uncertainty
     "patch-no-region": (
         "effnet",
-        {"latch": {"rise_hold": False, "release_region": False}, "latched_keeps": False},
+        {
+            "latch": {"rise_hold": False, "release_region": False},
+            "latched_keeps": False,
+            "settle_rising": False,
+            "sigma_hides": 0.0,
+        },
         "model",
     ),
 }
