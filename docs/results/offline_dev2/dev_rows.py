@@ -14,23 +14,41 @@ from pathlib import Path
 
 from monitor.bench import offline as off
 
+# round 3's switches, off in the rows of rounds 1 and 2 (scored before they existed)
+_R3_OFF = {"settle_rising": False, "sigma_hides": 0.0}
 ROWS: dict[str, dict] = {
     # what was scored on 2026-12-20 (docs/results/offline_dev2/README.md); the rules are now
     # PATCH's defaults, so each row names every switch
     "dev-none": off.PATCH_ROWS["patch-no-region"][1],
-    "dev-risehold": {"latch": {"rise_hold": True, "release_region": False}, "latched_keeps": False},
-    "dev-latched": {"latch": {"rise_hold": False, "release_region": False}, "latched_keeps": True},
+    "dev-risehold": {
+        "latch": {"rise_hold": True, "release_region": False},
+        "latched_keeps": False,
+        **_R3_OFF,
+    },
+    "dev-latched": {
+        "latch": {"rise_hold": False, "release_region": False},
+        "latched_keeps": True,
+        **_R3_OFF,
+    },
     "dev-hold-latched": {
         "latch": {"rise_hold": True, "release_region": False},
         "latched_keeps": True,
+        **_R3_OFF,
     },
-    "dev-hlr": {"latch": {"rise_hold": True, "release_region": True}, "latched_keeps": True},
-    "dev-lr": {"latch": {"rise_hold": False, "release_region": True}, "latched_keeps": True},
-    # 2026-12-20, round 3: re-settling while a rise is counted (the C3 transients' linger)
-    "dev-rising": {"settle_rising": True},
-    # rule 11: an uncertain prediction (F_θ's σ over the region grown 1.5×) holds the count
-    "dev-sigma": {"sigma_hides": 1.5},
-    "dev-rising-sigma": {"settle_rising": True, "sigma_hides": 1.5},
+    "dev-hlr": {
+        "latch": {"rise_hold": True, "release_region": True},
+        "latched_keeps": True,
+        **_R3_OFF,
+    },
+    "dev-lr": {
+        "latch": {"rise_hold": False, "release_region": True},
+        "latched_keeps": True,
+        **_R3_OFF,
+    },
+    # round 3, on dev-hlr: re-settling while a rise is counted (the C3 transients' linger),
+    # then rule 11 (F_θ's σ grown 1.5× over the region holds the count); both adopted
+    "dev-rising": {**off.PATCH_ROWS["patch"][1], "sigma_hides": 0.0},
+    "dev-rising-sigma": dict(off.PATCH_ROWS["patch"][1]),
 }
 
 
