@@ -376,8 +376,8 @@ class LatchState:
     or ``"contact-hold"`` (rule 8: a rise count held through a non-active frame of sustained
     contact), ``"rise-hold"`` (rule 9: held between ρ_off and ρ_on), ``"region"`` (rule 10:
     a quiet corridor frame that is no release frame while the latched region still shows the
-    change) or ``"uncertain"`` (rule 11: held while the prediction's σ over the region has
-    grown).
+    change) or ``"uncertain"`` (rule 11: a rise count held while the prediction's σ over the
+    region has grown).
     """
 
     y: bool
@@ -469,9 +469,11 @@ class Latch:
        chunk now running has moved off it.
     11. *Uncertain prediction* (``uncertain=True``: F_θ's own σ over the evidence region has
        grown, so eq. 3 discounts whatever is there): while a rise is counted, a non-active
-       uncertain frame neither counts nor resets ``count_on``; while y is up it is not a
-       release frame (``gated = "uncertain"``). A prediction that cannot tell is, like a hidden
-       region, no evidence of clearance.
+       uncertain frame neither counts nor resets ``count_on`` (``gated = "uncertain"``). The
+       rise side only: held on the release side as well (no release frame while σ stood above
+       1.5× its lowest since the count began), 7 of Table 2's 20 held arms never resumed —
+       σ over a region a hand has reached into and left does not come back down to the low
+       of the count.
 
     ``q`` is taken for fidelity with eq. 8 and validated, but the default gating uses only τ
     (the effort measure); ``count_on`` is 0 while y is up.
@@ -558,8 +560,8 @@ class Latch:
                 self.count_off = 0
                 self.region_rise = region_now.copy()
         else:
-            if occluded or uncertain:
-                gated = "occluded" if occluded else "uncertain"
+            if occluded:
+                gated = "occluded"
                 self.count_off = 0
             elif rho < cfg.rho_off and (
                 cfg.release_region

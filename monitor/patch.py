@@ -175,7 +175,7 @@ class PatchConfig:
     an obstacle that comes in from above recedes in the patches it only passed through
     (development C4 s420014 was lost that way)."""
     sigma_hides: float = 1.5
-    """Rule 11 (0 turns it off): while a rise is counted or y is up, the evidence region is
+    """Rule 11 (0 turns it off): while a rise is counted (y down), the evidence region is
     *uncertain* when F_θ's predicted σ over it (mean over channels and patches) has grown to
     at least this multiple of its lowest value since the count began. Eq. 3 then discounts
     whatever is there — ψ falls with the obstacle still in view — so the latch holds
@@ -793,7 +793,7 @@ class PatchMonitor(Monitor):
         """Rule 11 (``PatchConfig.sigma_hides``): has F_θ's σ over the evidence region ``ref``
         grown to ``sigma_hides`` × its lowest value since the count began?"""
         cfg = self.config
-        counting = st.latch.count_on > 0 or st.latch.y
+        counting = st.latch.count_on > 0 and not st.latch.y  # the rise side only
         if not (cfg.use_latch and cfg.sigma_hides > 0 and counting and ref is not None):
             st.sigma_low = None
             return False

@@ -562,7 +562,7 @@ def test_latch_release_region_waits_for_the_latched_region_to_clear():
     assert not out[-1].y
 
 
-def test_rule_11_an_uncertain_frame_holds_the_count_and_is_no_release_frame():
+def test_rule_11_an_uncertain_frame_holds_the_count_on_the_rise_side_only():
     cfg = LatchConfig(rho_on=0.2, rho_off=0.08, n_on=3, n_off=2, patch_on=0.25)
     R = np.zeros((4, 4))
     R[1, 1] = 1.0
@@ -576,7 +576,6 @@ def test_rule_11_an_uncertain_frame_holds_the_count_and_is_no_release_frame():
     for _ in range(3):
         st = latch.update(R, 0.5, q, tau)
     assert st.y
-    st = latch.update(R * 0, 0.0, q, tau, uncertain=True)
-    assert st.y and st.gated == "uncertain" and st.count_off == 0
-    latch.update(R * 0, 0.0, q, tau)
+    st = latch.update(R * 0, 0.0, q, tau, uncertain=True)  # a release frame as any other
+    assert st.y and st.gated == "" and st.count_off == 1
     assert not latch.update(R * 0, 0.0, q, tau).y
