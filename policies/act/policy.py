@@ -566,6 +566,7 @@ class ACTPolicy:
             finally:
                 model.eval()
 
+
 __all__ = [
     "ACE_DRAWS",
     "FORMAT",
