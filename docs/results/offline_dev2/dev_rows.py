@@ -14,37 +14,25 @@ from pathlib import Path
 
 from monitor.bench import offline as off
 
-# round 3's switches, off in the rows of rounds 1 and 2 (scored before they existed)
-_R3_OFF = {"settle_rising": False, "sigma_hides": 0.0}
+def _r12(rise_hold: bool, release_region: bool, latched_keeps: bool) -> dict:
+    """A row of rounds 1–2: their three switches, round 3's off (scored before it existed)."""
+    return {
+        "latch": {"rise_hold": rise_hold, "release_region": release_region},
+        "latched_keeps": latched_keeps,
+        "settle_rising": False,
+        "sigma_hides": 0.0,
+    }
+
+
 ROWS: dict[str, dict] = {
     # what was scored on 2026-12-20 (docs/results/offline_dev2/README.md); the rules are now
     # PATCH's defaults, so each row names every switch
     "dev-none": off.PATCH_ROWS["patch-no-region"][1],
-    "dev-risehold": {
-        "latch": {"rise_hold": True, "release_region": False},
-        "latched_keeps": False,
-        **_R3_OFF,
-    },
-    "dev-latched": {
-        "latch": {"rise_hold": False, "release_region": False},
-        "latched_keeps": True,
-        **_R3_OFF,
-    },
-    "dev-hold-latched": {
-        "latch": {"rise_hold": True, "release_region": False},
-        "latched_keeps": True,
-        **_R3_OFF,
-    },
-    "dev-hlr": {
-        "latch": {"rise_hold": True, "release_region": True},
-        "latched_keeps": True,
-        **_R3_OFF,
-    },
-    "dev-lr": {
-        "latch": {"rise_hold": False, "release_region": True},
-        "latched_keeps": True,
-        **_R3_OFF,
-    },
+    "dev-risehold": _r12(True, False, False),
+    "dev-latched": _r12(False, False, True),
+    "dev-hold-latched": _r12(True, False, True),
+    "dev-hlr": _r12(True, True, True),
+    "dev-lr": _r12(False, True, True),
     # round 3, on dev-hlr: re-settling while a rise is counted (the C3 transients' linger),
     # then rule 11 (F_θ's σ grown 1.5× over the region holds the count); both adopted
     "dev-rising": {**off.PATCH_ROWS["patch"][1], "sigma_hides": 0.0},
