@@ -14,6 +14,7 @@ from pathlib import Path
 
 from monitor.bench import offline as off
 
+
 def _r12(rise_hold: bool, release_region: bool, latched_keeps: bool) -> dict:
     """A row of rounds 1–2: their three switches, round 3's off (scored before it existed)."""
     return {
