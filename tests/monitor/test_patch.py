@@ -477,15 +477,8 @@ def _uncertain_obstacle(mon, *, n_spike=3):
     for two ticks, then with σ = 0.4 over the whole map for ``n_spike`` ticks (eq. 3 then
     discounts the change: e ≈ 0.3 against e ≈ 3.1, η = 1.0), then σ = 0.1 again with the change
     still there. μ = b_{t−1} (persistence). Returns y per tick."""
-    rng = np.random.default_rng(2)
-    C, h, w = 128, 16, 16
-    bg = rng.normal(size=(C, h, w)).astype(np.float32)
-    obstacle = bg.copy()
-    obstacle[:, 6:8, 6:8] += 0.3
-    P = np.zeros((h, w), np.float32)
-    P[5:9, 5:9] = 1.0
-    S = np.zeros((h, w), np.float32)
-    zw = np.zeros((C, h, w), np.float32)
+    bg, obstacle, P, zw = _block_scene(2, change=0.3)
+    S = np.zeros_like(P)
     ticks = [(bg, 0.1)] * 4 + [(obstacle, 0.1)] * 2 + [(obstacle, 0.4)] * n_spike
     ticks += [(obstacle, 0.1)] * 12
     ys = []
@@ -568,14 +561,15 @@ def test_a_stalled_arm_does_not_explain_away_what_it_is_stuck_against(cell, enco
     assert not any(run(40.0, stall_gate=False))  # the old behaviour: explained away
 
 
-def _block_scene(seed):
-    """A random background latent, the same with a strong change on a 2×2 block (latent change
-    4.0 per patch), a 4×4 corridor around the block, and zero wrist latents."""
+def _block_scene(seed, change=2.0):
+    """A random background latent, the same with ``change`` added on a 2×2 block (by default
+    a strong change: latent change 4.0 per patch), a 4×4 corridor around the block, and zero
+    wrist latents."""
     rng = np.random.default_rng(seed)
     C, h, w = 128, 16, 16
     bg = rng.normal(size=(C, h, w)).astype(np.float32)
     block = bg.copy()
-    block[:, 6:8, 6:8] += 2.0
+    block[:, 6:8, 6:8] += change
     P = np.zeros((h, w), np.float32)
     P[5:9, 5:9] = 1.0
     return bg, block, P, np.zeros((C, h, w), np.float32)
