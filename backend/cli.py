@@ -272,7 +272,7 @@ def sim_record(
     seed: Annotated[
         int, typer.Option(help="Randomises objects, appearance and the disturbance.")
     ] = 0,
-    appearance: Annotated[str, typer.Option(help="train | unseen")] = "train",
+    appearance: Annotated[str, typer.Option(help="train | unseen | drift")] = "train",
     target_arm: Annotated[
         str | None, typer.Option(help="C3/C4: left | right (default: by seed).")
     ] = None,
@@ -413,6 +413,14 @@ def sim_dataset(
     ] = 3,
     unseen_rack: Annotated[int, typer.Option(min=0, help="Unseen-appearance rack episodes.")] = 2,
     seconds: Annotated[float, typer.Option(help="Episode length (sim seconds).")] = 13.0,
+    stress: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="Stress-split episodes per case (drifted top camera, near misses, new "
+            "obstacle shapes and colours); 0: none.",
+        ),
+    ] = 0,
     seed: Annotated[int, typer.Option(help="Dataset seed (offsets every episode seed).")] = 0,
     workers: Annotated[
         int, typer.Option(min=1, help="Parallel episode processes (PATCHMON_WORKERS).")
@@ -443,7 +451,9 @@ def sim_dataset(
     _seconds("--seconds", seconds)
     _image_format(image_format)
     check_resumable_dir(out, what="dataset folder", marker=MANIFEST, allowed=SPLITS, force=force)
-    sizes = DatasetSizes(train, clean, eval_per_class, rack, unseen_per_class, unseen_rack, seconds)
+    sizes = DatasetSizes(
+        train, clean, eval_per_class, rack, unseen_per_class, unseen_rack, seconds, stress
+    )
     factory = _policies(policy, checkpoints, threads)
     total = len(plan_dataset(sizes, seed, policy))
     if total == 0:

@@ -8,8 +8,9 @@ A dataset is a folder of MCAP recordings with a ``manifest.json``::
 
 The splits patchmon knows (:data:`SPLITS`): ``train`` (D_train, normal rollouts that fit every
 model; no labels used), ``clean`` (D_clean, more normal rollouts for baselines' operating
-points), ``eval`` and ``unseen`` (labelled evaluation episodes), and ``dev`` (a development
-split to tune on). Other split names are allowed. The simulated cell's builder is
+points), ``eval`` and ``unseen`` (labelled evaluation episodes), ``stress`` (labelled episodes of
+cases no other split shows: a drifted camera, near misses, new obstacles), and ``dev`` (a
+development split to tune on). Other split names are allowed. The simulated cell's builder is
 ``drivers.sim.dataset.build_dataset``; anything that writes this manifest over MCAP files from
 :mod:`patchmon.recording` makes a dataset the monitor can be trained and scored on, with no
 simulator installed.
@@ -29,7 +30,7 @@ from patchmon.outputs import atomic_output
 
 MANIFEST = "manifest.json"
 MANIFEST_VERSION = 1
-SPLITS: tuple[str, ...] = ("train", "clean", "eval", "unseen")
+SPLITS: tuple[str, ...] = ("train", "clean", "eval", "unseen", "stress")
 
 
 def load_manifest(root: Path | str) -> dict[str, Any]:

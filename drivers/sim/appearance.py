@@ -4,6 +4,10 @@ The "unseen" split changes what the cameras see and nothing the physics does: a 
 table mat (colour family and texture), different lighting (oblique, warm), different clutter
 shapes and a different obstacle type (a foam-paper sheet). None of it ever appears in
 training data: training draws only from :func:`train_appearance`.
+
+"drift" (the stress split) is the training look seen by a top camera that has moved since it
+was calibrated (:data:`DRIFT_M`, :data:`DRIFT_RAD`): the monitor is still told the calibrated
+pose, so its corridor and self-motion maps are drawn a few pixels off what the image shows.
 """
 
 from __future__ import annotations
@@ -13,7 +17,11 @@ import numpy as np
 from drivers.sim.scene import Appearance
 from patchmon.errors import ConfigError
 
-APPEARANCES = ("train", "unseen")
+APPEARANCES = ("train", "unseen", "drift")
+DRIFT_M = (0.01, 0.025)
+"""Top-camera drift of the "drift" look: a translation of this length range (m), any direction."""
+DRIFT_RAD = (0.0087, 0.026)
+"""... and a rotation of this angle range (rad, 0.5–1.5°) about a random axis."""
 
 
 def _jitter(rng: np.random.Generator, rgb, amount: float) -> tuple[float, float, float]:
@@ -67,9 +75,31 @@ def unseen_appearance(rng: np.random.Generator) -> Appearance:
     )
 
 
+def _unit(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / max(float(np.linalg.norm(v)), 1e-9)
+
+
+def drift_appearance(rng: np.random.Generator) -> Appearance:
+    """The training look (the same draws), seen by a top camera moved 1–2.5 cm and turned
+    0.5–1.5° since its calibration."""
+    ap = train_appearance(rng)
+    # drawn from a side stream, so the scene's later draws (its placement) stay those of the
+    # training look: the same world, seen from the drifted camera
+    peek = np.random.Generator(type(rng.bit_generator)())
+    peek.bit_generator.state = rng.bit_generator.state
+    side = np.random.default_rng([int(peek.integers(2**62)), 0xD21F7])
+    t = _unit(side) * side.uniform(*DRIFT_M)
+    r = _unit(side) * side.uniform(*DRIFT_RAD)
+    ap.top_drift = tuple(float(v) for v in (*t, *r))
+    return ap
+
+
 def make_appearance(kind: str, rng: np.random.Generator) -> Appearance:
     if kind == "train":
         return train_appearance(rng)
+    if kind == "drift":
+        return drift_appearance(rng)
     if kind == "unseen":
         return unseen_appearance(rng)
     raise ConfigError(f"appearance must be one of {APPEARANCES}, got {kind!r}")

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from drivers.base import DriverConfig
 from drivers.sim.appearance import APPEARANCES
-from drivers.sim.scenarios import SCENARIOS, VARIANTS
+from drivers.sim.scenarios import SCENARIOS, STRESS_VARIANTS, VARIANTS
 from drivers.sim.tasks import TASK_ARM
 from patchmon.cell import DEFAULT_CELL, load_cell
 from patchmon.contracts import ARMS
@@ -30,7 +30,7 @@ def scenario_variants(scenario: str) -> tuple[str, ...]:
     for (name, _), options in VARIANTS.items():
         if name == scenario:
             out += [v for v in options if v not in out]
-    return tuple(out)
+    return tuple(out + [v for v in STRESS_VARIANTS.get(scenario, ()) if v not in out])
 
 
 @dataclass
@@ -49,7 +49,8 @@ class SimCellConfig(DriverConfig):
     target_arm: str | None = None
     """C3/C4: the arm whose corridor is obstructed (default: drawn from the seed)."""
     variant: str | None = None
-    """Obstacle variant (C3: hand, towel, foam; C4: hand, box, foam); default by seed."""
+    """Obstacle variant (C2: clutter, clutter_unseen, near; C3: hand, towel, foam; C4: hand,
+    box, foam, object); default by seed (``near`` and ``object`` only by name)."""
     render: bool = True
     """Render the cameras (False: observations carry no images, only proprioception)."""
     cell_path: str = str(DEFAULT_CELL)
@@ -73,7 +74,7 @@ class SimCellConfig(DriverConfig):
                     f"(task {self.task!r} runs the {' and '.join(active)} arm); "
                     f"choose target_arm from {active}"
                 )
-        if self.scenario in TARGETED_SCENARIOS and self.variant is not None:
+        if self.scenario in (*TARGETED_SCENARIOS, "C2") and self.variant is not None:
             allowed = scenario_variants(self.scenario)
             if self.variant not in allowed:
                 raise ConfigError(

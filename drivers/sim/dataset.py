@@ -11,6 +11,10 @@ monitor and the benchmark need, each episode a file, with a ``manifest.json``:
   appearance.
 - ``unseen`` — the same classes under the unseen appearance (new mat, lighting, clutter shapes,
   foam-paper obstacle), never used for fitting.
+- ``stress`` — only when asked for (``DatasetSizes.stress_per_class``): the cases a deployment
+  meets that no other split shows — C1–C4 seen by a top camera that drifted off its
+  calibration (appearance ``drift``), near misses (C2 clutter close beside an arm's path,
+  variant ``near``) and C4 obstacles of new shapes and colours (variant ``object``).
 
 Seeds are disjoint per split, so no episode appears twice.
 """
@@ -39,7 +43,13 @@ from patchmon.recording import RecordingWriter
 
 log = logging.getLogger(__name__)
 
-SPLIT_SEED_BASE = {"train": 100_000, "clean": 200_000, "eval": 300_000, "unseen": 400_000}
+SPLIT_SEED_BASE = {
+    "train": 100_000,
+    "clean": 200_000,
+    "eval": 300_000,
+    "unseen": 400_000,
+    "stress": 600_000,
+}
 
 
 def record_episode(
@@ -106,6 +116,9 @@ class DatasetSizes:
     unseen_per_class: int = 3
     unseen_rack: int = 2
     seconds: float = 13.0
+    stress_per_class: int = 0
+    """Stress-split episodes per case (0: no stress split): C1, C2 and C3/C4 per target arm
+    under a drifted top camera, twice as many C2 near misses, C4 ``object`` per target arm."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -147,6 +160,16 @@ def plan_dataset(
             for arm in ("left", "right"):
                 add(split, per, scenario=cls, target_arm=arm, appearance=app)
         add(split, rack, scenario="rack", appearance=app)
+    n = sizes.stress_per_class
+    if n:
+        add("stress", n, scenario="C1", appearance="drift")
+        add("stress", n, scenario="C2", appearance="drift")
+        add("stress", 2 * n, scenario="C2", variant="near")
+        for cls in ("C3", "C4"):
+            for arm in ("left", "right"):
+                add("stress", n, scenario=cls, target_arm=arm, appearance="drift")
+        for arm in ("left", "right"):
+            add("stress", n, scenario="C4", target_arm=arm, variant="object")
     return jobs
 
 

@@ -59,6 +59,17 @@ VARIANTS = {
     ("rack", "train"): ("knock",),
     ("rack", "unseen"): ("knock",),
 }
+STRESS_VARIANTS = {"C2": ("near",), "C4": ("object",)}
+"""Variants only the stress split asks for by name (never drawn by default): ``near``, C2
+clutter dropped close beside an arm's nominal path (:data:`NEAR_PATH_M`) — a near miss; and
+``object``, a C4 obstacle of a shape and colour no other split shows (:data:`OBJECT_RGB`)."""
+NEAR_PATH_M = (0.07, 0.12)
+"""A near miss's distance (m) from the nearest point of an arm's nominal TCP path; at least
+:data:`NEAR_BODY_M` from its links' sphere centres."""
+NEAR_BODY_M = 0.07
+OBJECT_SHAPES = ("cylinder", "capsule", "ellipsoid")
+OBJECT_RGB = ((0.85, 0.12, 0.10), (0.92, 0.80, 0.10), (0.70, 0.15, 0.70), (0.08, 0.08, 0.09))
+"""Saturated red, yellow, magenta and near-black: no task object, mat or obstacle is."""
 HANG_BELOW = {"hand": 0.021, "towel": 0.145, "foam": 0.089}
 """How far each mocap obstacle reaches below its body origin (m)."""
 PARK_Y = 1.25
@@ -290,7 +301,8 @@ class Scenario:
                 )
         else:
             target_arm = None
-        options = VARIANTS.get((name, appearance), ("none",))
+        look = "unseen" if appearance == "unseen" else "train"  # drift: the training look
+        options = VARIANTS.get((name, look), ("none",))
         self.variant = variant or options[int(rng.integers(len(options)))]
         self.plan = ScenarioPlan(name, self.variant, target_arm)
         self.active_arms = active_arms
@@ -308,7 +320,10 @@ class Scenario:
         park = (0.0, PARK_Y, 0.3)
         if self.name == "C2":
             shapes = CLUTTER_UNSEEN if self.appearance == "unseen" else CLUTTER_TRAIN
-            for k in range(int(rng.integers(1, 4))):
+            n_items = int(rng.integers(1, 4))
+            if self.variant == "near":
+                n_items = min(n_items, 2)
+            for k in range(n_items):
                 shape = shapes[int(rng.integers(len(shapes)))]
                 rgb = tuple(rng.uniform(0.1, 0.95, 3))
                 xml, half_h = clutter_xml(shape, float(rng.uniform(0.022, 0.04)), rgb)
@@ -327,6 +342,14 @@ class Scenario:
                 spec.bodies.append(Body("obstacle", towel_carry_xml(skin, cloth), park, mocap=True))
             elif v == "foam":
                 spec.bodies.append(Body("obstacle", foam_xml(), park, mocap=True))
+            elif v == "object":
+                shape = OBJECT_SHAPES[int(rng.integers(len(OBJECT_SHAPES)))]
+                rgb = OBJECT_RGB[int(rng.integers(len(OBJECT_RGB)))]
+                xml, half_h = clutter_xml(shape, float(rng.uniform(0.03, 0.038)), rgb)
+                xml = xml.replace('mass="0.08"', 'mass="0.25" friction="0.9 0.01 0.001"')
+                spec.bodies.append(Body("obstacle", xml, (3.0, 3.5, -0.75 + half_h + 0.002)))
+                p.notes["box_half"] = [0.0, 0.0, half_h]
+                p.notes["object"] = {"shape": shape, "rgb": list(rgb)}
             elif v == "box":
                 half = tuple(rng.uniform(0.025, 0.035, 3))
                 rgb = (0.62 + rng.uniform(-0.05, 0.05), 0.46, 0.30)
@@ -337,7 +360,7 @@ class Scenario:
             else:
                 raise ConfigError(
                     f"unknown {self.name} variant {v!r}; known: hand, towel, foam (C3), "
-                    "hand, box, foam (C4)"
+                    "hand, box, foam, object (C4)"
                 )
             p.obstacles.append("obstacle")
         elif self.name == "rack":
@@ -379,7 +402,7 @@ class Scenario:
         elif self.name in ("C3", "C4"):
             arm = p.target_arm
             pol = policies[arm]
-            if self.variant == "box":
+            if self.variant in ("box", "object"):
                 self._plan_box(arm, pol)
             else:
                 self._plan_mocap(arm, pol, policies)
@@ -429,12 +452,19 @@ class Scenario:
         keep_out = [w.body_pos("cup")[:2], w.body_pos("rack")[:2]] + list(w.towel_vertices()[:, :2])
         keep = np.array(keep_out)
         placed = []
+        near = self.variant == "near"
         for item in p.notes.get("clutter", []):
-            for _ in range(400):
+            for _ in range(2000 if near else 400):
                 xy = np.array([rng.uniform(-0.62, 0.62), rng.uniform(0.02, 0.72)])
+                d_path = np.min(np.linalg.norm(path - xy, axis=1))
+                d_body = np.min(np.linalg.norm(body - xy, axis=1))
+                beside = (
+                    NEAR_PATH_M[0] <= d_path <= NEAR_PATH_M[1] and d_body > NEAR_BODY_M
+                    if near
+                    else d_path > 0.16 and d_body > 0.13
+                )
                 if (
-                    np.min(np.linalg.norm(path - xy, axis=1)) > 0.16
-                    and np.min(np.linalg.norm(body - xy, axis=1)) > 0.13
+                    beside
                     and np.min(np.linalg.norm(keep - xy, axis=1)) > 0.09
                     and all(np.linalg.norm(xy - q) > 0.1 for q in placed)
                 ):

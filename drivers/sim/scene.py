@@ -97,6 +97,11 @@ class Appearance:
     rack_rgb: tuple[float, float, float] = (0.55, 0.38, 0.22)
     towel_rgb: tuple[float, float, float] = (0.20, 0.45, 0.80)
     unseen: bool = False
+    top_drift: tuple[float, float, float, float, float, float] = (0.0,) * 6
+    """Where the top camera really is, against its calibration: ``(dx, dy, dz)`` m in the world
+    frame and ``(rx, ry, rz)`` rad, a rotation about the world axes through the camera centre.
+    The simulator renders from the drifted pose; the cell (what the monitor is told) keeps the
+    calibrated one — a camera knocked or re-mounted since it was calibrated."""
 
 
 @dataclass
@@ -310,6 +315,28 @@ def arm_xml(
 # --------------------------------------------------------------------------- cameras
 
 
+def drifted(T_world_cam: np.ndarray, drift) -> np.ndarray:
+    """``T_world_cam`` moved by ``drift`` = ``(dx, dy, dz, rx, ry, rz)``: translated in the
+    world frame and rotated about the world axes through the camera centre (rotation vector)."""
+    d = np.asarray(drift, dtype=float)
+    if d.shape != (6,) or not np.all(np.isfinite(d)):
+        raise ValueError(f"camera drift must be 6 finite numbers, got {drift!r}")
+    T = np.array(T_world_cam, dtype=float)
+    if not d.any():
+        return T
+    rv = d[3:]
+    angle = float(np.linalg.norm(rv))
+    R = np.eye(3)
+    if angle > 0:
+        k = rv / angle
+        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        R = np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+    out = T.copy()
+    out[:3, :3] = R @ T[:3, :3]
+    out[:3, 3] = T[:3, 3] + d[:3]
+    return out
+
+
 def mj_camera_quat(T_world_cam_cv: np.ndarray) -> np.ndarray:
     """MuJoCo cameras look along -z with +y up; OpenCV's look along +z with +y down."""
     return _quat(T_world_cam_cv[:3, :3] @ np.diag([1.0, -1.0, -1.0]))
@@ -413,9 +440,10 @@ def build_mjcf(spec: SceneSpec) -> str:
             f"cell {cell.name!r}: the simulator renders the top camera as an ideal centred pinhole "
             "(fx == fy, principal point at the image centre, no distortion); give it with fovy_deg"
         )
+    T_top = drifted(top.T_parent_cam, ap.top_drift)
     cams = [
-        f'<camera name="top" pos="{_f(top.T_parent_cam[:3, 3])}" '
-        f'quat="{_f(mj_camera_quat(top.T_parent_cam))}" fovy="{top.intrinsics.fovy_deg:.8g}"/>'
+        f'<camera name="top" pos="{_f(T_top[:3, 3])}" '
+        f'quat="{_f(mj_camera_quat(T_top))}" fovy="{top.intrinsics.fovy_deg:.8g}"/>'
     ]
     render_sizes = [(top.intrinsics.width, top.intrinsics.height)]
     wrist_cams = {}
