@@ -245,7 +245,11 @@ def build_dataset(
             "image_format": image_format,
             "policy": policy_meta(policy, policies),
             "cell": load_cell().to_dict(),
-            "splits": {s: sum(1 for e in entries if e["split"] == s) for s in SPLIT_SEED_BASE},
+            "splits": {
+                s: n
+                for s in SPLIT_SEED_BASE
+                if (n := sum(1 for e in entries if e["split"] == s)) or s != "stress"
+            },
             "episodes": sorted(entries, key=lambda e: e["path"]),
             "build_seconds": time.perf_counter() - t0,
         }

@@ -471,6 +471,8 @@ class Scenario:
                     break
             else:
                 raise SimError("could not place C2 clutter outside the corridors; change the seed")
+            if near:
+                item["path_m"] = round(float(d_path), 4)
             placed.append(xy)
             t0 = float(rng.uniform(0.8, 5.0))
             yaw = rng.uniform(0, 2 * math.pi)

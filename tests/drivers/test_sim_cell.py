@@ -295,6 +295,75 @@ def test_unseen_split_uses_the_foam_obstacle():
     assert shapes <= {"capsule", "ellipsoid", "ell"}
 
 
+def test_camera_drift_moves_the_rendered_camera_by_the_drift_only():
+    from drivers.sim.scene import drifted
+
+    T = np.eye(4)
+    T[:3, 3] = (0.1, 0.3, 1.1)
+    assert np.array_equal(drifted(T, (0.0,) * 6), T)
+    d = (0.01, -0.02, 0.005, 0.01, 0.0, -0.02)
+    D = drifted(T, d)
+    assert np.allclose(D[:3, 3], T[:3, 3] + d[:3])
+    R = D[:3, :3]
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-12)
+    angle = np.degrees(np.arccos((np.trace(R) - 1) / 2))
+    assert angle == pytest.approx(np.degrees(np.hypot(0.01, 0.02)), rel=1e-6)
+    with pytest.raises(ValueError, match="6 finite numbers"):
+        drifted(T, (0.0, float("nan"), 0, 0, 0, 0))
+
+
+def test_drift_look_is_the_training_world_seen_from_a_moved_camera():
+    """Same seed: the same world and look, only the top camera the simulator renders has moved
+    (1–2.5 cm, 0.5–1.5°); the cell (what the monitor is told) keeps the calibrated pose."""
+    from drivers.sim.appearance import DRIFT_M, DRIFT_RAD
+
+    base = dict(scenario="C1", seed=21, render=False, seconds=0.2)
+    drift = EpisodeConfig(**base, appearance="drift")
+    with SimCell(EpisodeConfig(**base)) as a, SimCell(drift) as b:
+        for body in ("cup", "rack"):
+            assert np.array_equal(a.world.body_pos(body), b.world.body_pos(body))
+        ma, mb = a.world.model, b.world.model
+        ca, cb = (m.camera("top") for m in (ma, mb))
+        shift = float(np.linalg.norm(mb.cam_pos[cb.id] - ma.cam_pos[ca.id]))
+        assert DRIFT_M[0] - 1e-9 <= shift <= DRIFT_M[1] + 1e-9
+        qa, qb = ma.cam_quat[ca.id], mb.cam_quat[cb.id]
+        turn = 2 * np.arccos(min(1.0, abs(float(np.dot(qa, qb)))))
+        assert DRIFT_RAD[0] - 1e-6 <= turn <= DRIFT_RAD[1] + 1e-6
+        assert np.array_equal(a.cell.top.T_parent_cam, b.cell.top.T_parent_cam)
+        assert a.world.spec.appearance.mat_rgb1 == b.world.spec.appearance.mat_rgb1
+
+
+def test_near_miss_clutter_lies_close_beside_a_path_and_never_in_it():
+    from drivers.sim.scenarios import NEAR_PATH_M
+
+    result, _, truths = _run(EpisodeConfig(scenario="C2", variant="near", seed=22, render=False))
+    items = result.scenario["clutter"]
+    assert 1 <= len(items) <= 2
+    for item in items:
+        assert NEAR_PATH_M[0] <= item["path_m"] <= NEAR_PATH_M[1]
+    for arm in ARMS:
+        assert _present(truths, arm).any()
+        assert not _in_corridor(truths, arm).any()
+        assert {t.arms[arm].event_class for t in truths} == {"C2"}
+
+
+def test_object_variant_is_a_new_shape_and_colour_that_blocks_the_task():
+    from drivers.sim.scenarios import OBJECT_RGB, OBJECT_SHAPES
+
+    result, _, truths = _run(
+        EpisodeConfig(scenario="C4", variant="object", target_arm="right", seed=23, render=False)
+    )
+    obj = result.scenario["object"]
+    assert obj["shape"] in OBJECT_SHAPES and tuple(obj["rgb"]) in OBJECT_RGB
+    assert _present(truths, "right")[-1]
+    assert _in_corridor(truths, "right").any()
+    assert result.success["right"] is False
+    # never drawn by default: only the stress split asks for it by name
+    from drivers.sim.scenarios import VARIANTS
+
+    assert all("object" not in v and "near" not in v for v in VARIANTS.values())
+
+
 @pytest.mark.parametrize(
     ("settings", "message"),
     [
@@ -304,6 +373,7 @@ def test_unseen_split_uses_the_foam_obstacle():
         ({"task": "laundry"}, "task must be one of"),
         ({"appearance": "night"}, "appearance must be one of"),
         ({"scenario": "C3", "variant": "box"}, r"variant must be one of \('hand', 'towel'"),
+        ({"scenario": "C2", "variant": "hand"}, r"variant must be one of \('clutter'"),
         ({"target_arm": "middle"}, "target_arm must be one of"),
         ({"seconds": 0}, "seconds must be a positive"),
         ({"seconds": -2.0}, "seconds must be a positive"),

@@ -91,6 +91,31 @@ def test_dataset_builder_writes_all_splits_with_a_manifest(tmp_path):
     assert not list(tmp_path.rglob("*.part"))
 
 
+def test_the_stress_split_is_planned_only_when_asked_for():
+    assert not any(split == "stress" for split, _ in plan_dataset(DatasetSizes()))
+    plan = plan_dataset(DatasetSizes(stress_per_class=1), seed=3)
+    stress = [c for split, c in plan if split == "stress"]
+    cases = sorted((c.scenario, c.target_arm or "", c.appearance, c.variant or "") for c in stress)
+    assert cases == sorted(
+        [
+            ("C1", "", "drift", ""),
+            ("C2", "", "drift", ""),
+            ("C2", "", "train", "near"),
+            ("C2", "", "train", "near"),
+            ("C3", "left", "drift", ""),
+            ("C3", "right", "drift", ""),
+            ("C4", "left", "drift", ""),
+            ("C4", "right", "drift", ""),
+            ("C4", "left", "train", "object"),
+            ("C4", "right", "train", "object"),
+        ]
+    )
+    seeds = [c.seed for _, c in plan]
+    assert len(seeds) == len(set(seeds)), "the stress split must not share an episode"
+    # the other splits are the same plan with or without it
+    assert [x for x in plan if x[0] != "stress"] == plan_dataset(DatasetSizes(), seed=3)
+
+
 def test_missing_manifest_says_how_to_build_one(tmp_path):
     with pytest.raises(DatasetError, match="patchmon sim dataset"):
         load_manifest(tmp_path)
