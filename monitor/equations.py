@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
+from scipy import ndimage
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -91,6 +92,36 @@ def external_evidence(psi_map: npt.ArrayLike, S: npt.ArrayLike) -> FloatArray:
     psi_map, S = _map("psi", psi_map), _map("S", S)
     _same_shape(psi=psi_map, S=S)
     return psi_map * (1.0 - S)
+
+
+def localise_evidence(
+    X: npt.ArrayLike,
+    e: npt.ArrayLike,
+    S: npt.ArrayLike,
+    kappa: float,
+    *,
+    on: float = 0.5,
+) -> FloatArray:
+    """X_t kept on the core of each evidence blob (``PatchConfig.localise_kappa``).
+
+    A blob is a 4-connected set of patches with ``X ≥ on``; its core is where the external
+    part of the innovation, ``max(e, 0)·(1 − S)``, is at least ``kappa`` × its largest value
+    in that blob. X is set to 0 on the rest of the blob (patches below ``on`` keep theirs).
+    ψ saturates wherever a change reaches a patch's latent at all, and a stride-16 token
+    responds to a neighbourhood: an object a few centimetres beside the path lights X up over
+    several patches of the corridor around it while e still peaks where it is. ``kappa`` ≤ 0
+    returns X unchanged."""
+    X, e, S = _map("X", X), _map("e", e), _map("S", S)
+    _same_shape(X=X, e=e, S=S)
+    strong = X >= on
+    if kappa <= 0 or not strong.any():
+        return X
+    weight = np.maximum(e, 0.0) * (1.0 - S)
+    labels, n = ndimage.label(strong)
+    peak = np.asarray(ndimage.maximum(weight, labels, index=np.arange(1, n + 1)), np.float64)
+    floor = np.zeros_like(weight)
+    floor[strong] = kappa * peak[labels[strong] - 1]
+    return np.where(strong & (weight < floor), 0.0, X)
 
 
 # --------------------------------------------------------------------------- eq. 6

@@ -23,6 +23,7 @@ from monitor.equations import (
     external_evidence,
     innovation,
     latent_change,
+    localise_evidence,
     psi,
     settled_patches,
 )
@@ -127,6 +128,31 @@ def test_latent_change_and_settled_patches_by_hand():
         settled_patches(d, ev, 1.0)
     with pytest.raises(ValueError):
         latent_change(z, ref[:1])
+
+
+def test_localised_evidence_keeps_each_blob_on_its_core():
+    """X saturates over a neighbourhood; localisation keeps it where the external innovation
+    peaks in each 4-connected blob (≥ κ of that blob's largest), so a second, weaker blob
+    elsewhere keeps its own core, and what S explains does not make a core."""
+    X = np.zeros((4, 6))
+    X[0:2, 0:3] = 1.0  # blob A: an object at (0, 0) lighting its neighbours
+    X[3, 4:6] = 1.0  # blob B, separate and weaker
+    X[2, 5] = 0.3  # below `on`: kept as it is
+    e = np.full((4, 6), -1.5)
+    e[0:2, 0:3] = [[40.0, 20.0, 5.0], [12.0, 3.0, 2.0]]
+    e[3, 4:6] = [4.0, 1.0]
+    S = np.zeros((4, 6))
+    out = localise_evidence(X, e, S, 0.375)
+    assert out[0:2, 0:3].tolist() == [[1.0, 1.0, 0.0], [0.0, 0.0, 0.0]]
+    assert out[3, 4:6].tolist() == [1.0, 0.0]  # its own peak 4: 1 < 0.375·4
+    assert out[2, 5] == 0.3
+    # the robot's own motion over the strongest patch: that patch is not the core
+    S[0, 0] = 1.0
+    moved = localise_evidence(X * (1 - S), e, S, 0.375)
+    assert moved[0, 0] == 0.0 and moved[0, 1] == 1.0 and moved[1, 0] == 1.0
+    assert np.array_equal(localise_evidence(X, e, S, 0.0), X)  # off
+    with pytest.raises(ValueError, match="share one"):
+        localise_evidence(X, e[:, :5], S, 0.375)
 
 
 def test_event_departed_is_a_whole_event_test():
