@@ -102,26 +102,25 @@ def localise_evidence(
     *,
     on: float = 0.5,
 ) -> FloatArray:
-    """X_t kept on the core of each evidence blob (``PatchConfig.localise_kappa``).
+    """X_t kept where the change is, not where its neighbour's token spread it
+    (``PatchConfig.localise_kappa``).
 
-    A blob is a 4-connected set of patches with ``X ≥ on``; its core is where the external
-    part of the innovation, ``max(e, 0)·(1 − S)``, is at least ``kappa`` × its largest value
-    in that blob. X is set to 0 on the rest of the blob (patches below ``on`` keep theirs).
-    ψ saturates wherever a change reaches a patch's latent at all, and a stride-16 token
-    responds to a neighbourhood: an object a few centimetres beside the path lights X up over
-    several patches of the corridor around it while e still peaks where it is. ``kappa`` ≤ 0
+    With ``w = max(e, 0)·(1 − S)`` (the external part of the innovation), a patch with
+    ``X ≥ on`` keeps its X only if ``w`` is at least ``kappa`` × the largest ``w`` among it and
+    its 8 neighbours; elsewhere X is set to 0 (patches below ``on`` keep theirs). ψ saturates
+    wherever a change reaches a patch's latent at all, and a stride-16 token responds to a
+    neighbourhood, so an object beside the path lights X up on the corridor patches next to
+    it while e falls off steeply from the object's own patches; an object that covers many
+    patches has comparable e on neighbouring patches and keeps them all. ``kappa`` ≤ 0
     returns X unchanged."""
     X, e, S = _map("X", X), _map("e", e), _map("S", S)
     _same_shape(X=X, e=e, S=S)
     strong = X >= on
     if kappa <= 0 or not strong.any():
         return X
-    weight = np.maximum(e, 0.0) * (1.0 - S)
-    labels, n = ndimage.label(strong)
-    peak = np.asarray(ndimage.maximum(weight, labels, index=np.arange(1, n + 1)), np.float64)
-    floor = np.zeros_like(weight)
-    floor[strong] = kappa * peak[labels[strong] - 1]
-    return np.where(strong & (weight < floor), 0.0, X)
+    w = np.maximum(e, 0.0) * (1.0 - S)
+    near_max = ndimage.maximum_filter(w, size=3, mode="constant", cval=0.0)
+    return np.where(strong & (w < kappa * near_max), 0.0, X)
 
 
 # --------------------------------------------------------------------------- eq. 6

@@ -186,12 +186,12 @@ class PatchConfig:
     foam sheet beside the closing gripper 0.09 → 0.26 for 5 ticks, the belief absorbed it)."""
     localise_kappa: float = 0.0
     """Evidence localisation (0 turns it off): the corridor evidence (eq. 7) and every rule
-    that reads X see X only on the core of each evidence blob — the patches where the
-    external innovation ``max(e, 0)·(1 − S)`` is at least this fraction of the blob's largest
+    that reads X see X only on patches whose external innovation ``max(e, 0)·(1 − S)`` is at
+    least this fraction of the largest among them and their 8 neighbours
     (:func:`~monitor.equations.localise_evidence`). ψ saturates over the whole neighbourhood
     a stride-16 token responds to (a 3 cm box lit X = 1 over 5 × 6 patches, 40 cm across),
-    so an object beside the path filled the corridor next to it; e still peaks where the
-    object is. The belief (eq. 6) is written from ψ as before."""
+    so an object beside the path filled the corridor next to it; e still falls off steeply
+    from the object's own patches. The belief (eq. 6) is written from ψ as before."""
     settle_rest: float = 0.02
     """At rest, for re-settling by the core's largest change: a patch changed by at most this
     fraction of that change over the last ``settle_rest_ticks`` monitor frames."""

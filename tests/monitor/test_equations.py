@@ -130,23 +130,24 @@ def test_latent_change_and_settled_patches_by_hand():
         latent_change(z, ref[:1])
 
 
-def test_localised_evidence_keeps_each_blob_on_its_core():
-    """X saturates over a neighbourhood; localisation keeps it where the external innovation
-    peaks in each 4-connected blob (≥ κ of that blob's largest), so a second, weaker blob
-    elsewhere keeps its own core, and what S explains does not make a core."""
-    X = np.zeros((4, 6))
-    X[0:2, 0:3] = 1.0  # blob A: an object at (0, 0) lighting its neighbours
-    X[3, 4:6] = 1.0  # blob B, separate and weaker
-    X[2, 5] = 0.3  # below `on`: kept as it is
-    e = np.full((4, 6), -1.5)
+def test_localised_evidence_drops_the_spread_beside_a_stronger_patch():
+    """X saturates over a neighbourhood; localisation keeps a patch only where its external
+    innovation is at least κ of the largest among it and its 8 neighbours: the spread next
+    to a strong patch goes, a large object's even innovation stays, and what S explains is
+    no neighbour's yardstick."""
+    X = np.zeros((4, 7))
+    X[0:2, 0:3] = 1.0  # a small object at (0, 0) lighting its neighbours
+    X[0:2, 4:7] = 1.0  # a large object: comparable innovation on all six patches
+    X[3, 0] = 0.3  # below `on`: kept as it is
+    e = np.full((4, 7), -1.5)
     e[0:2, 0:3] = [[40.0, 20.0, 5.0], [12.0, 3.0, 2.0]]
-    e[3, 4:6] = [4.0, 1.0]
-    S = np.zeros((4, 6))
+    e[0:2, 4:7] = [[30.0, 24.0, 33.0], [21.0, 28.0, 19.0]]
+    S = np.zeros((4, 7))
     out = localise_evidence(X, e, S, 0.375)
     assert out[0:2, 0:3].tolist() == [[1.0, 1.0, 0.0], [0.0, 0.0, 0.0]]
-    assert out[3, 4:6].tolist() == [1.0, 0.0]  # its own peak 4: 1 < 0.375·4
-    assert out[2, 5] == 0.3
-    # the robot's own motion over the strongest patch: that patch is not the core
+    assert (out[0:2, 4:7] == 1.0).all()
+    assert out[3, 0] == 0.3
+    # the robot's own motion over the strongest patch: it no longer sets the yardstick
     S[0, 0] = 1.0
     moved = localise_evidence(X * (1 - S), e, S, 0.375)
     assert moved[0, 0] == 0.0 and moved[0, 1] == 1.0 and moved[1, 0] == 1.0
