@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-from scipy import ndimage
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -92,35 +91,6 @@ def external_evidence(psi_map: npt.ArrayLike, S: npt.ArrayLike) -> FloatArray:
     psi_map, S = _map("psi", psi_map), _map("S", S)
     _same_shape(psi=psi_map, S=S)
     return psi_map * (1.0 - S)
-
-
-def localise_evidence(
-    X: npt.ArrayLike,
-    e: npt.ArrayLike,
-    S: npt.ArrayLike,
-    kappa: float,
-    *,
-    on: float = 0.5,
-) -> FloatArray:
-    """X_t kept where the change is, not where its neighbour's token spread it
-    (``PatchConfig.localise_kappa``).
-
-    With ``w = max(e, 0)·(1 − S)`` (the external part of the innovation), a patch with
-    ``X ≥ on`` keeps its X only if ``w`` is at least ``kappa`` × the largest ``w`` among it and
-    its 8 neighbours; elsewhere X is set to 0 (patches below ``on`` keep theirs). ψ saturates
-    wherever a change reaches a patch's latent at all, and a stride-16 token responds to a
-    neighbourhood, so an object beside the path lights X up on the corridor patches next to
-    it while e falls off steeply from the object's own patches; an object that covers many
-    patches has comparable e on neighbouring patches and keeps them all. ``kappa`` ≤ 0
-    returns X unchanged."""
-    X, e, S = _map("X", X), _map("e", e), _map("S", S)
-    _same_shape(X=X, e=e, S=S)
-    strong = X >= on
-    if kappa <= 0 or not strong.any():
-        return X
-    w = np.maximum(e, 0.0) * (1.0 - S)
-    near_max = ndimage.maximum_filter(w, size=3, mode="constant", cval=0.0)
-    return np.where(strong & (w < kappa * near_max), 0.0, X)
 
 
 # --------------------------------------------------------------------------- eq. 6

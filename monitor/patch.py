@@ -67,7 +67,6 @@ from monitor.equations import (
     external_evidence,
     innovation,
     latent_change,
-    localise_evidence,
     psi,
     settled_patches,
 )
@@ -184,14 +183,6 @@ class PatchConfig:
     (α = 0 there): otherwise α = 1 − ψ takes the obstacle into the belief within a few
     ticks and the evidence is gone when σ comes back down (development C4 s420012: σ over a
     foam sheet beside the closing gripper 0.09 → 0.26 for 5 ticks, the belief absorbed it)."""
-    localise_kappa: float = 0.0
-    """Evidence localisation (0 turns it off): the corridor evidence (eq. 7) and every rule
-    that reads X see X only on patches whose external innovation ``max(e, 0)·(1 − S)`` is at
-    least this fraction of the largest among them and their 8 neighbours
-    (:func:`~monitor.equations.localise_evidence`). ψ saturates over the whole neighbourhood
-    a stride-16 token responds to (a 3 cm box lit X = 1 over 5 × 6 patches, 40 cm across),
-    so an object beside the path filled the corridor next to it; e still falls off steeply
-    from the object's own patches. The belief (eq. 6) is written from ψ as before."""
     settle_rest: float = 0.02
     """At rest, for re-settling by the core's largest change: a patch changed by at most this
     fraction of that change over the last ``settle_rest_ticks`` monitor frames."""
@@ -703,10 +694,6 @@ class PatchMonitor(Monitor):
         psi_map = psi(e, cal.eta, cal.s_eta)
         S_use = S if cfg.use_self_motion else np.zeros_like(S)
         X = external_evidence(psi_map, S_use)
-        psi_seen = psi_map
-        if cfg.localise_kappa > 0:
-            X = localise_evidence(X, e, S_use, cfg.localise_kappa)
-            psi_seen = localise_evidence(psi_map, e, np.zeros_like(S_use), cfg.localise_kappa)
         settled = self._settled(st, z_top, paused)
         # the evidence region hidden under the robot itself cannot be seen to clear (rule 7)
         ref = st.latch.region_rise if st.latch.y else st.region_mem
@@ -745,7 +732,7 @@ class PatchMonitor(Monitor):
         st.R_bar = ema(st.R_bar, R, cfg.lam)
         if cfg.use_latch:
             # rule 8: would the frame be active without the self-motion discount?
-            covered = corridor_evidence(psi_seen, P)[1] >= cfg.latch.rho_on
+            covered = corridor_evidence(psi_map, P)[1] >= cfg.latch.rho_on
             rise = st.latch.region_rise
             region_x = (
                 float(np.mean(X[rise])) if st.latch.y and rise is not None and rise.any() else None

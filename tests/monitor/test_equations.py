@@ -23,7 +23,6 @@ from monitor.equations import (
     external_evidence,
     innovation,
     latent_change,
-    localise_evidence,
     psi,
     settled_patches,
 )
@@ -128,32 +127,6 @@ def test_latent_change_and_settled_patches_by_hand():
         settled_patches(d, ev, 1.0)
     with pytest.raises(ValueError):
         latent_change(z, ref[:1])
-
-
-def test_localised_evidence_drops_the_spread_beside_a_stronger_patch():
-    """X saturates over a neighbourhood; localisation keeps a patch only where its external
-    innovation is at least κ of the largest among it and its 8 neighbours: the spread next
-    to a strong patch goes, a large object's even innovation stays, and what S explains is
-    no neighbour's yardstick."""
-    X = np.zeros((4, 7))
-    X[0:2, 0:3] = 1.0  # a small object at (0, 0) lighting its neighbours
-    X[0:2, 4:7] = 1.0  # a large object: comparable innovation on all six patches
-    X[3, 0] = 0.3  # below `on`: kept as it is
-    e = np.full((4, 7), -1.5)
-    e[0:2, 0:3] = [[40.0, 20.0, 5.0], [12.0, 3.0, 2.0]]
-    e[0:2, 4:7] = [[30.0, 24.0, 33.0], [21.0, 28.0, 19.0]]
-    S = np.zeros((4, 7))
-    out = localise_evidence(X, e, S, 0.375)
-    assert out[0:2, 0:3].tolist() == [[1.0, 1.0, 0.0], [0.0, 0.0, 0.0]]
-    assert (out[0:2, 4:7] == 1.0).all()
-    assert out[3, 0] == 0.3
-    # the robot's own motion over the strongest patch: it no longer sets the yardstick
-    S[0, 0] = 1.0
-    moved = localise_evidence(X * (1 - S), e, S, 0.375)
-    assert moved[0, 0] == 0.0 and moved[0, 1] == 1.0 and moved[1, 0] == 1.0
-    assert np.array_equal(localise_evidence(X, e, S, 0.0), X)  # off
-    with pytest.raises(ValueError, match="share one"):
-        localise_evidence(X, e[:, :5], S, 0.375)
 
 
 def test_event_departed_is_a_whole_event_test():

@@ -505,37 +505,6 @@ def test_a_change_an_uncertain_prediction_discounts_is_not_learned(cell, encoder
     assert not any(_uncertain_obstacle(off))
 
 
-def _spread_object(beside: bool):
-    """A strong change on a 2×2 block — beside the 4×4 corridor (columns 9–10) or on it
-    (columns 6–7) — whose token spread lights the two columns next to it inward (latent
-    change 0.49: ψ saturated, e ≈ 1.2 against the block's 5.4): ticks of background then the
-    change, and P."""
-    bg, _, P, _ = _block_scene(5)
-    z = bg.copy()
-    cols = slice(9, 11) if beside else slice(6, 8)
-    spread = slice(7, 9) if beside else slice(8, 10)
-    z[:, 6:8, cols] += 3.0
-    z[:, 6:8, spread] += 0.7
-    free = np.zeros_like(P)
-    return [(bg, free, False)] * 4 + [(z, free, False)] * 12, P
-
-
-def test_evidence_localised_to_its_core_leaves_a_near_miss_and_keeps_an_obstacle(
-    cell, encoder
-):
-    """Localisation (``localise_kappa``): an object beside the corridor whose token spread
-    saturates ψ on the corridor patches next to it latches without it (ρ 0.25 from the spread
-    alone) and not with it (the spread is below κ of the blob's peak); one on the corridor
-    latches either way."""
-    for kappa, near_latches in ((0.0, True), (0.375, False)):
-        mon = _persistence_monitor(cell, encoder, localise_kappa=kappa)
-        ticks, P = _spread_object(beside=True)
-        assert any(_drive(mon, ticks, P)) is near_latches
-        mon = _persistence_monitor(cell, encoder, localise_kappa=kappa)
-        ticks, P = _spread_object(beside=False)
-        assert _drive(mon, ticks, P)[-1]
-
-
 def _stalled_hand(mon, *, tau_contact: float, n_before=4, n_free=6, n_stall=40):
     """Through ``step_features``: background → a strong change on a 2×2 block of the right
     arm's corridor for ``n_free`` ticks while the arm is still away (S = 0 there) → the arm

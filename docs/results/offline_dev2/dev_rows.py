@@ -37,12 +37,7 @@ ROWS: dict[str, dict] = {
     # round 3, on dev-hlr: re-settling while a rise is counted (the C3 transients' linger),
     # then rule 11 (F_θ's σ grown 1.5× over the region holds the count); both adopted
     "dev-rising": {**off.PATCH_ROWS["patch"][1], "sigma_hides": 0.0},
-    "dev-rising-sigma": {**off.PATCH_ROWS["patch"][1], "localise_kappa": 0.0},
-    # round 5 (the near misses of the stress split): X kept on each patch whose external
-    # innovation is ≥ κ of its 3×3 neighbourhood's largest (a first version, κ of each blob's
-    # peak, is at 159d88c: it lost the towel hand and foam C4s and was replaced)
-    "dev-localise": {**off.PATCH_ROWS["patch"][1], "localise_kappa": 0.375},
-    "dev-localise-25": {**off.PATCH_ROWS["patch"][1], "localise_kappa": 0.25},
+    "dev-rising-sigma": dict(off.PATCH_ROWS["patch"][1]),
 }
 
 
