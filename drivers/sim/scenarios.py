@@ -348,7 +348,7 @@ class Scenario:
                 xml, half_h = clutter_xml(shape, float(rng.uniform(0.03, 0.038)), rgb)
                 xml = xml.replace('mass="0.08"', 'mass="0.25" friction="0.9 0.01 0.001"')
                 spec.bodies.append(Body("obstacle", xml, (3.0, 3.5, -0.75 + half_h + 0.002)))
-                p.notes["box_half"] = [0.0, 0.0, half_h]
+                p.notes["rest_half_height"] = half_h
                 p.notes["object"] = {"shape": shape, "rgb": list(rgb)}
             elif v == "box":
                 half = tuple(rng.uniform(0.025, 0.035, 3))
@@ -357,6 +357,7 @@ class Scenario:
                     Body("obstacle", box_xml(half, rgb), (3.0, 3.5, -0.75 + half[2] + 0.002))
                 )
                 p.notes["box_half"] = list(half)
+                p.notes["rest_half_height"] = half[2]
             else:
                 raise ConfigError(
                     f"unknown {self.name} variant {v!r}; known: hand, towel, foam (C3), "
@@ -656,17 +657,19 @@ class Scenario:
         return best
 
     def _plan_box(self, arm: str, pol: ScriptedChunkPolicy) -> None:
+        """Drop a free obstacle (box or object) on the arm's place target; it falls from
+        ``rest_half_height`` + a few cm."""
         rng, p, w = self.rng, self.plan, self.world
-        half = p.notes["box_half"]
+        half_h = p.notes["rest_half_height"]
         if arm == "left":
             top = w.body_pos("rack") + np.array([0, 0, RACK_TOP_Z])
             xy = top[:2] + rng.uniform(-0.012, 0.012, 2)
-            z = top[2] + half[2] + 0.04
+            z = top[2] + half_h + 0.04
         else:
             task_target = pol.preview(np.array([pol.segment_window("lay")[1]]))[0]
             lay = self.kins[arm].tcp(task_target)[:3, 3]
             xy = lay[:2] + rng.uniform(-0.015, 0.015, 2)
-            z = half[2] + 0.05
+            z = half_h + 0.05
         t0 = float(rng.uniform(1.0, 3.0))
         yaw = rng.uniform(0, 2 * math.pi)
         quat = np.array([math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)])
