@@ -351,15 +351,6 @@ class LatchConfig:
     """Rule 9, hysteresis on the rise side: while a rise is counted, a frame whose ρ_t has
     fallen below ``rho_on`` but not below ``rho_off``, with the region still there, neither
     counts nor resets ``count_on`` (``gated = "rise-hold"``)."""
-    rise_localised: bool = True
-    """Rule 6 on a rise that completes on a frame that is not itself active (an occluded,
-    contact or uncertain frame that counted or held the rise): K_rise is where the evidence
-    was localised over the count (the union of the region over its frames) together with the
-    region now. Without it K_rise is the region of a frame on which the robot hides the
-    change, often empty, and what the latched region keeps (rules 7, 10) protects nothing: the
-    belief learns the obstacle under S within two ticks and the latch releases with it there
-    (seed 5 unseen, a foam sheet the cup arm stalls on: K_rise empty at the rise, ψ over the
-    count's six patches 1.00 → 0.00 two ticks later, released 1 s after)."""
 
     def __post_init__(self) -> None:
         if not self.rho_off < self.rho_on:
@@ -433,12 +424,9 @@ class Latch:
        (``gated = "contact"``) both do, so the release window is ``n_off`` consecutive
        quiet, low-effort frames. y clears on the ``n_off``-th.
     6. *Region policy*: while y is down, ``K_t = region_now``. On the rising frame the region
-       is frozen as ``K_rise`` (``rise_localised``: on a rising frame that is not itself
-       active, together with the union of the region over the count's frames — where the
-       change was localised before the robot hid it); while y stays up
-       ``K_t = K_rise ∪ region_now`` (a stable target that always contains where the event
-       was first localised, plus wherever the evidence is now). When y clears,
-       ``K_t = region_now`` again.
+       is frozen as ``K_rise``; while y stays up ``K_t = K_rise ∪ region_now`` (a stable
+       target that always contains where the event was first localised, plus wherever the
+       evidence is now). When y clears, ``K_t = region_now`` again.
 
     7. *Occlusion* (``occluded=True``: the robot's own body covers the evidence region, so
        the monitor cannot see whether the change is still there): while y is down, a
@@ -503,8 +491,6 @@ class Latch:
         self.count_off = 0
         self.high_run = 0
         self.region_rise: BoolArray | None = None
-        self.region_count: BoolArray | None = None
-        """The union of the region over the frames of the rise being counted (rule 6)."""
 
     def update(
         self,
@@ -568,21 +554,11 @@ class Latch:
                 gated = "rise-hold"
             else:
                 self.count_on = 0
-            if self.count_on == 0:
-                self.region_count = None
-            elif self.region_count is None or self.region_count.shape != region_now.shape:
-                self.region_count = region_now.copy()
-            else:
-                self.region_count = self.region_count | region_now
             if self.count_on >= cfg.n_on:
                 self.y = True
                 self.count_on = 0
                 self.count_off = 0
-                rise = region_now.copy()
-                if cfg.rise_localised and not active and self.region_count is not None:
-                    rise |= self.region_count
-                self.region_rise = rise
-                self.region_count = None
+                self.region_rise = region_now.copy()
         else:
             if occluded:
                 gated = "occluded"
@@ -607,7 +583,6 @@ class Latch:
                 self.count_off = 0
                 self.count_on = 0
                 self.region_rise = None
-                self.region_count = None
 
         if self.y and self.region_rise is not None:
             if self.region_rise.shape != region_now.shape:

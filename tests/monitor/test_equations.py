@@ -504,49 +504,6 @@ def test_latch_counts_occluded_frames_of_a_rise_being_counted():
     assert not s.y and s.count_on == 0
 
 
-def test_a_rise_completed_while_hidden_latches_where_the_count_localised_it():
-    """Rule 6 with ``rise_localised`` (the default): a rise that completes on a frame where
-    the robot hides the change freezes K_rise as the count's region (the union over its
-    frames), not the empty region of the rising frame; a rise on an active frame freezes
-    that frame's region, as before. Without the switch the hidden rise latches nothing."""
-    from monitor.equations import Latch, LatchConfig
-
-    cfg = LatchConfig(rho_on=0.3, rho_off=0.1, n_on=4, n_off=2, patch_on=0.5)
-    q, tau = np.zeros(7), np.zeros(7)
-    a, b, cold = np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((4, 4))
-    a[1, 1] = b[1, 2] = 0.9
-    latch = Latch(cfg)
-    latch.update(a, 0.5, q, tau)
-    latch.update(b, 0.5, q, tau)  # the evidence moved a patch: both are where it was
-    latch.update(cold, 0.0, q, tau, occluded=True)
-    s = latch.update(cold, 0.0, q, tau, occluded=True)
-    assert s.y and s.gated == "occluded-count"
-    assert s.region.tolist() == ((a > 0) | (b > 0)).tolist()
-    assert latch.region_rise.sum() == 2
-    # the count's region is dropped once the count resets: a later hidden rise has only its own
-    latch.reset()
-    latch.update(a, 0.5, q, tau)
-    latch.update(cold, 0.0, q, tau)  # a visible gap: the count and its region reset
-    assert latch.region_count is None
-    latch.update(b, 0.5, q, tau)
-    for _ in range(3):
-        s = latch.update(cold, 0.0, q, tau, occluded=True)
-    assert s.y and s.region.tolist() == (b > 0).tolist()
-    # an active rising frame keeps that frame's region
-    latch.reset()
-    for m in (a, a, a, b):
-        s = latch.update(m, 0.5, q, tau)
-    assert s.y and s.region.tolist() == (b > 0).tolist()
-    # without the switch the hidden rise latches the empty region of the rising frame
-    old = Latch(LatchConfig(rho_on=0.3, rho_off=0.1, n_on=4, n_off=2, patch_on=0.5,
-                            rise_localised=False))  # fmt: skip
-    old.update(a, 0.5, q, tau)
-    old.update(b, 0.5, q, tau)
-    old.update(cold, 0.0, q, tau, occluded=True)
-    s = old.update(cold, 0.0, q, tau, occluded=True)
-    assert s.y and not s.region.any()
-
-
 def test_settled_core_follows_its_largest_change():
     """A weak core patch whose own ratio stays high (the towel the arm carried lies elsewhere
     once the box on it is gone: 0.25 of an event change of 0.3) settles with the rest once

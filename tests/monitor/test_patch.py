@@ -704,13 +704,10 @@ def test_a_partial_latch_change_keeps_the_rest_of_the_checkpoints_latch():
     ckpt = Path(__file__).resolve().parents[2] / "monitor/checkpoints/patch_sim_default.pt"
     full = PatchMonitor.from_checkpoint(ckpt)
     assert full.config.latch.rise_hold and full.config.latch.release_region
-    assert full.config.latch.rise_localised
     assert full.config.latched_keeps and full.config.settle_rising
     assert full.config.sigma_hides == 1.5
     before = PatchMonitor.from_checkpoint(ckpt, **PATCH_ROWS["patch-no-region"][1])
     assert not before.config.latch.rise_hold and not before.config.latch.release_region
     assert not before.config.latched_keeps and not before.config.settle_rising
     assert before.config.sigma_hides == 0.0
-    assert not before.config.latch.rise_localised
-    latch = replace(before.config.latch, rise_hold=True, release_region=True, rise_localised=True)
-    assert latch == full.config.latch
+    assert replace(before.config.latch, rise_hold=True, release_region=True) == full.config.latch

@@ -38,12 +38,6 @@ ROWS: dict[str, dict] = {
     # then rule 11 (F_θ's σ grown 1.5× over the region holds the count); both adopted
     "dev-rising": {**off.PATCH_ROWS["patch"][1], "sigma_hides": 0.0},
     "dev-rising-sigma": dict(off.PATCH_ROWS["patch"][1]),
-    # round 6: K_rise on a rise completed while hidden (rule 6's rise_localised, adopted);
-    # this row is PATCH before it
-    "dev-rise-now": {
-        **off.PATCH_ROWS["patch"][1],
-        "latch": {**off.PATCH_ROWS["patch"][1]["latch"], "rise_localised": False},
-    },
 }
 
 
