@@ -2,7 +2,9 @@
 
 :func:`train_patch` uses the ``train`` split only and no labels: F_θ is fitted per arm
 (:func:`monitor.training.train_dynamics`, resumable, latents cached), η is the p99.5 of the
-training residuals and s_η the validation residual scale (:func:`monitor.equations.calibrate`).
+training residuals and s_η the validation residual scale (:func:`monitor.equations.calibrate`);
+the largest effort either arm shows on D_train is kept too (the monitor's stall gate is set
+from it).
 It returns the fitted parts; :func:`monitor.patch.fit_patch` (what ``patchmon train`` runs)
 and :meth:`monitor.patch.PatchMonitor.fit` put them into a monitor and its checkpoint. This
 module knows nothing of the monitor class, so the two never import each other.
@@ -11,6 +13,7 @@ module knows nothing of the monitor class, so the two never import each other.
 from __future__ import annotations
 
 import logging
+import math
 import shutil
 import tempfile
 import time
@@ -46,6 +49,8 @@ class FitResult:
     stride: int
     summary: dict[str, Any]
     work_dir: Path
+    effort_max: float = float("nan")
+    """The largest effort measure of either arm on D_train (N·m; NaN: none seen)."""
 
     def cleanup(self) -> None:
         """Remove the per-arm training checkpoints (after the monitor is saved)."""
@@ -113,6 +118,7 @@ def train_patch(
             "s_eta": s_eta,
             "frames_encoded": s.frames_encoded,
             "wall_seconds": s.wall_seconds,
+            "effort_max": s.effort_max,
         }
     enc = make_encoder(encoder, weights=weights)
     summary = {
@@ -122,7 +128,10 @@ def train_patch(
         "arms": summaries,
         "wall_seconds": time.perf_counter() - t0,
     }
-    return FitResult(cell, enc, models, calibration, dyn, stride, summary, work)
+    peaks = [v["effort_max"] for v in summaries.values() if math.isfinite(v["effort_max"])]
+    effort = max(peaks) if peaks else float("nan")
+    summary["effort_max"] = effort
+    return FitResult(cell, enc, models, calibration, dyn, stride, summary, work, effort)
 
 
 __all__ = ["DYNAMICS_PRESETS", "FitResult", "train_patch"]

@@ -29,6 +29,7 @@ calibration; :meth:`freeze` makes them immutable before an evaluation is scored.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import threading
 import time
@@ -211,6 +212,17 @@ class PatchConfig:
     pushing into the change it triggered on covers it with its body; α = S writes what it
     shows there into the belief, the change becomes "normal" and the latch releases with the
     obstacle still there."""
+    effort_gate_margin: float = 1.25
+    """Fitting sets the stall / contact gate (``latch.effort_gate``) to this margin × the
+    largest effort measure either arm reaches on D_train (0: keep the configured gate). The
+    gate means "more effort than this robot ever needs doing its task unobstructed", which is
+    a property of the rig (its gravity torques, payload, controller), not a constant: in the
+    simulated cell clean rollouts reach 7.1–8.0 N·m, an arm stalled on a soft foam sheet holds
+    8–12 N·m for seconds, and the fixed 12 N·m gate chosen before let that stall pass as free
+    motion (its S_t covered the sheet, eq. 6 learned it, the latch released with the arm still
+    on it: seed 1 `s410012`, seed 5 `s450014`). On the development split no non-C4 episode
+    stays above 8.3 N·m for more than two ticks (one contact transient), so the margin changes
+    none of its windows (docs/results/offline_dev2/README.md, round 7)."""
     use_latch: bool = True
     stride: int = DEFAULTS.monitor_stride
     """The monitor sees every ``stride``-th camera frame (its rate is ``rate_hz``)."""
@@ -232,7 +244,19 @@ class PatchConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ConfigError(f"unknown PATCH settings {unknown}; known: {sorted(known)}")
+        margin = d.get("effort_gate_margin", 1.25)
+        if not (isinstance(margin, int | float) and margin >= 0 and math.isfinite(margin)):
+            raise ConfigError(f"effort_gate_margin must be a number >= 0, got {margin!r}")
         return PatchConfig(**d)
+
+    def fitted(self, effort_max: float) -> PatchConfig:
+        """These settings with the stall / contact gate set from D_train's largest effort
+        (``effort_gate_margin`` × ``effort_max``); unchanged when the margin is 0 or no
+        effort was seen."""
+        gate = self.effort_gate_margin * float(effort_max)
+        if not (self.effort_gate_margin > 0 and math.isfinite(gate) and gate > 0):
+            return self
+        return replace(self, latch=replace(self.latch, effort_gate=round(gate, 3)))
 
 
 @dataclass
@@ -352,7 +376,7 @@ class PatchMonitor(Monitor):
         self.roi, self.kins = self.geometry.roi, self.geometry.kins
         self.config = replace(
             self.config, stride=res.stride, rate_hz=self.cell.rate_hz / res.stride
-        )
+        ).fitted(res.effort_max)
         self.reset()
         if out is not None:
             self.save(Path(out), extra={"train_summary": res.summary})
@@ -948,6 +972,7 @@ def fit_patch(
         **options,
     )
     cfg = replace(cfg, stride=res.stride, rate_hz=res.cell.rate_hz / res.stride)
+    cfg = cfg.fitted(res.effort_max)
     calibration = {a: Calibration(*c) for a, c in res.calibration.items()}
     monitor = PatchMonitor(res.cell, cfg, res.encoder, res.models, calibration)
     monitor.extra = {"train_summary": res.summary}

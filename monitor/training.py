@@ -339,6 +339,20 @@ class WindowSamples:
         return np.concatenate(states), np.concatenate(actions)
 
 
+def effort_max(entries: Sequence[CacheEntry], arm: str) -> float:
+    """The largest effort measure (``max_j |τ_j|``, 6 arm joints, N·m; the latch's
+    :func:`~monitor.equations.effort_measure` without a reference) of ``arm`` over the valid,
+    finite ticks of ``entries``; NaN when there is none."""
+    i = ARMS.index(arm)
+    peaks = []
+    for e in entries:
+        tau = np.abs(np.asarray(e.tau, dtype=np.float64)[np.asarray(e.valid, bool), i, :6])
+        tau = tau[np.isfinite(tau).all(axis=1)]
+        if tau.size:
+            peaks.append(float(tau.max()))
+    return max(peaks) if peaks else float("nan")
+
+
 def build_samples(
     cache_entries: Sequence[CacheEntry],
     arm: str,
@@ -428,6 +442,10 @@ class TrainSummary:
     cache_hits: int
     train_residuals: np.ndarray = field(repr=False)
     val_residuals: np.ndarray = field(repr=False)
+    effort_max: float = float("nan")
+    """The largest effort measure of this arm (``max_j |τ_j|`` over its 6 joints, N·m) on
+    any valid tick of the D_train episodes used (train and validation); NaN if none. What a
+    fitted PATCH sets its stall / contact gate from (``PatchConfig.effort_gate_margin``)."""
 
     @property
     def train_nll(self) -> list[float]:
@@ -702,6 +720,7 @@ def train_dynamics(
             cache_hits=cache.hits,
             train_residuals=r_train,
             val_residuals=r_val,
+            effort_max=effort_max(entries, arm),
         )
         log.info("%s", summary.format())
         return summary

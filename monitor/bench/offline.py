@@ -118,11 +118,11 @@ PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
     "patch-memory": ("effnet", {**_REGION_RULES, "belief_fill": "memory"}, "model"),
     # PATCH as it was before (issue #11): the rise count reset by any dip below ρ_on, release
     # on the corridor alone, the latched region learned under S, no re-settling while a rise
-    # is counted, σ growth not seen as uncertainty
+    # is counted, σ growth not seen as uncertainty, the stall gate the fixed 12 N·m
     "patch-no-region": (
         "effnet",
         {
-            "latch": {"rise_hold": False, "release_region": False},
+            "latch": {"rise_hold": False, "release_region": False, "effort_gate": 12.0},
             "latched_keeps": False,
             "settle_rising": False,
             "sigma_hides": 0.0,
@@ -181,6 +181,8 @@ def _identity(manifest: dict, encoder: str, cfg: OfflineConfig) -> dict:
         "encoder": encoder,
         "dynamics": cfg.dynamics.to_dict(),
         "epochs": cfg.epochs,
+        # a model fitted before the stall gate was calibrated on D_train is fitted again
+        "effort_gate_margin": PatchConfig().effort_gate_margin,
     }
 
 

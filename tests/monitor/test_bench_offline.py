@@ -15,9 +15,20 @@ from drivers.sim.cell import EpisodeConfig
 from drivers.sim.dataset import record_episode
 from monitor.baselines import PCAKMeans
 from monitor.bench.metrics import ThresholdsChanged
-from monitor.bench.offline import METHODS, OfflineConfig, persistence_calibration, run_offline
+from monitor.bench.offline import (
+    METHODS,
+    PATCH_ROWS,
+    OfflineConfig,
+    persistence_calibration,
+    run_offline,
+)
 from monitor.dynamics import DynamicsConfig
+from monitor.equations import effort_measure
+from monitor.patch import PatchMonitor
 from patchmon.cell import load_cell
+from patchmon.contracts import ARMS
+from patchmon.recording import RecordingReader
+from patchmon.settings import DEFAULTS
 
 
 @pytest.fixture(scope="module")
@@ -107,6 +118,22 @@ def test_offline_benchmark_all_rows(dataset, tmp_path):
     assert run["fitted"]["pca-kmeans"]["threshold"] > 0
     assert set(run["fitted"]["patch"]["calibration"]) == {"left", "right"}
     assert run["features_computed"] == 5
+    # the fitted stall gate: 1.25 × the largest effort either arm shows on D_train's ticks
+    # (recomputed from the recordings), the row before issue #11 keeps the fixed 12 N·m
+    peak = max(
+        effort_measure(rf.frame.arms[arm].tau)
+        for rel in ("train/C1_11.mcap", "train/C1_12.mcap")
+        for k, rf in enumerate(RecordingReader(dataset / rel).frames())
+        if k % DEFAULTS.monitor_stride == 0
+        for arm in ARMS
+    )
+    patch = PatchMonitor.from_checkpoint(out / "models" / "patch_effnet.pt")
+    assert 3.0 < peak < 12.0 / 1.25
+    assert patch.config.latch.effort_gate == pytest.approx(1.25 * peak, abs=2e-3)
+    before = PatchMonitor.from_checkpoint(
+        out / "models" / "patch_effnet.pt", **PATCH_ROWS["patch-no-region"][1]
+    )
+    assert before.config.latch.effort_gate == 12.0
     # a second run: nothing re-encoded, models reused
     res2 = run_offline(dataset, out, _cfg())
     assert res2["features_computed"] == 0

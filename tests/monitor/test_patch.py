@@ -21,7 +21,7 @@ from monitor.encoders import make_encoder
 from monitor.equations import LatchConfig
 from monitor.patch import Calibration, PatchConfig, PatchMonitor
 from patchmon.contracts import ARMS, ArmState, Frame
-from patchmon.errors import FrozenError
+from patchmon.errors import ConfigError, FrozenError
 
 
 @pytest.fixture(scope="module")
@@ -694,6 +694,20 @@ def test_a_corridor_that_moves_off_a_latched_change_does_not_release_it(cell, en
 
     assert any(ys(True)[:10]) and all(ys(True)[10:])
     assert not ys(False)[-1]
+
+
+def test_the_fitted_stall_gate_is_a_margin_over_d_trains_largest_effort():
+    """``PatchConfig.fitted``: the stall / contact gate = ``effort_gate_margin`` × D_train's
+    largest effort; a margin of 0, or no effort seen, keeps the configured gate; a bad margin
+    in a stored config is refused by name."""
+    cfg = PatchConfig()
+    assert cfg.latch.effort_gate == 12.0 and cfg.effort_gate_margin == 1.25
+    assert cfg.fitted(8.0).latch.effort_gate == 10.0
+    assert cfg.fitted(8.0).latch.rho_on == cfg.latch.rho_on  # nothing else moves
+    assert cfg.fitted(float("nan")) == cfg
+    assert replace(cfg, effort_gate_margin=0.0).fitted(8.0).latch.effort_gate == 12.0
+    with pytest.raises(ConfigError, match="effort_gate_margin"):
+        PatchConfig.from_dict({**cfg.to_dict(), "effort_gate_margin": -1})
 
 
 def test_a_partial_latch_change_keeps_the_rest_of_the_checkpoints_latch():

@@ -108,6 +108,21 @@ def test_residuals_for_calibration(trained, dataset, cache_dir):
     assert cache.frames_encoded == 0
 
 
+def test_the_largest_effort_on_d_train_is_reported(trained, dataset):
+    """``effort_max``: the largest ``max_j |τ_j|`` (6 joints) of the arm over the monitor ticks
+    of every D_train episode used, recomputed here from the recordings."""
+    from monitor.equations import effort_measure
+
+    peak = max(
+        effort_measure(rf.frame.arms["left"].tau)
+        for p in trained.train_episodes + trained.val_episodes
+        for k, rf in enumerate(RecordingReader(dataset / p).frames())
+        if k % STRIDE == 0
+    )
+    assert trained.effort_max == pytest.approx(peak, rel=1e-6)
+    assert 0.0 < trained.effort_max < 12.0
+
+
 def test_cache_is_reused_and_same_seed_gives_same_result(trained, dataset, cache_dir, tmp_path):
     assert trained.frames_encoded > 0  # the first run encoded (3 episodes × 23 ticks)
     again = train_dynamics(

@@ -38,6 +38,12 @@ ROWS: dict[str, dict] = {
     # then rule 11 (F_θ's σ grown 1.5× over the region holds the count); both adopted
     "dev-rising": {**off.PATCH_ROWS["patch"][1], "sigma_hides": 0.0},
     "dev-rising-sigma": dict(off.PATCH_ROWS["patch"][1]),
+    # round 7: the stall / contact gate at 1.25 × the largest effort of the development D_clean
+    # (7.9 N·m, both arms) instead of the fixed 12 N·m
+    "dev-gate-clean": {
+        **off.PATCH_ROWS["patch"][1],
+        "latch": {**off.PATCH_ROWS["patch"][1]["latch"], "effort_gate": 9.9},
+    },
 }
 
 
