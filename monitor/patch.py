@@ -220,9 +220,9 @@ class PatchConfig:
     simulated cell clean rollouts reach 7.1–8.0 N·m, an arm stalled on a soft foam sheet holds
     8–12 N·m for seconds, and the fixed 12 N·m gate chosen before let that stall pass as free
     motion (its S_t covered the sheet, eq. 6 learned it, the latch released with the arm still
-    on it: seed 1 `s410012`, seed 5 `s450014`). On the development split no non-C4 episode
-    stays above 8.3 N·m for more than two ticks (one contact transient), so the margin changes
-    none of its windows (docs/results/offline_dev2/README.md, round 7)."""
+    on it: seed 1 `s410012`, seed 5 `s450014`). On the development split no run above
+    8.5 N·m in a non-C4 episode lasts more than two ticks (one contact transient), and the
+    margin changes none of its windows (docs/results/offline_dev2/README.md, round 7)."""
     use_latch: bool = True
     stride: int = DEFAULTS.monitor_stride
     """The monitor sees every ``stride``-th camera frame (its rate is ``rate_hz``)."""
@@ -244,7 +244,7 @@ class PatchConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ConfigError(f"unknown PATCH settings {unknown}; known: {sorted(known)}")
-        margin = d.get("effort_gate_margin", 1.25)
+        margin = d.get("effort_gate_margin", PatchConfig.effort_gate_margin)
         if not (isinstance(margin, int | float) and margin >= 0 and math.isfinite(margin)):
             raise ConfigError(f"effort_gate_margin must be a number >= 0, got {margin!r}")
         return PatchConfig(**d)
