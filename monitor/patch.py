@@ -212,6 +212,21 @@ class PatchConfig:
     pushing into the change it triggered on covers it with its body; α = S writes what it
     shows there into the belief, the change becomes "normal" and the latch releases with the
     obstacle still there."""
+    stall_rollback_s: float = 0.5
+    """Eq. 6 undone where the stall shows S_t was wrong (0 turns it off). Once an arm's
+    high-effort run outlasts ``latch.transient_frames`` (sustained contact, the latch's own
+    reading), its self-motion support of the last ``stall_rollback_s`` before the run began —
+    the sweep its chunk predicted and its body did not make — explained nothing: in that arm's
+    belief history the patches its own S_t covered (≥ 0.5) since then are set back to the
+    belief of that moment, so F_θ predicts the scene as it was before the blocked sweep and
+    what stopped the arm is innovation again. Without it an obstacle that meets the arm where
+    its chunk was already sweeping (a hand reaching the towel arm over its path; a soft sheet
+    the arm's body covers before it stalls) is written into the belief under S in the tenth
+    of a second before contact, and the stalled arm's corridor shows nothing (issue #11,
+    cause 1; seed 6 eval ``s360033``: ψ over the hand gone 0.1 s after the stall gate engaged).
+    The default matches the self-motion horizon (15 steps at 30 Hz), how far ahead of the body
+    S_t reaches. Only the stalled arm's own belief is set back, and only where its own sweep
+    wrote; no clean rollout reaches the effort gate."""
     effort_gate_margin: float = 1.25
     """Fitting sets the stall / contact gate (``latch.effort_gate``) to this margin × the
     largest effort measure either arm reaches on D_train (0: keep the configured gate). The
@@ -247,6 +262,9 @@ class PatchConfig:
         margin = d.get("effort_gate_margin", PatchConfig.effort_gate_margin)
         if not (isinstance(margin, int | float) and margin >= 0 and math.isfinite(margin)):
             raise ConfigError(f"effort_gate_margin must be a number >= 0, got {margin!r}")
+        back = d.get("stall_rollback_s", PatchConfig.stall_rollback_s)
+        if not (isinstance(back, int | float) and back >= 0 and math.isfinite(back)):
+            raise ConfigError(f"stall_rollback_s must be seconds >= 0, got {back!r}")
         return PatchConfig(**d)
 
     def fitted(self, effort_max: float) -> PatchConfig:
@@ -275,6 +293,12 @@ class _ArmState:
     """The last ``settle_rest_ticks + 1`` observations (is the held scene at rest?)."""
     sigma_low: float | None = None
     """The lowest mean σ over the evidence region since the count began (rule 11)."""
+    stall_run: int = 0
+    """Consecutive monitor frames in high-effort contact (``stall_rollback_s``)."""
+    b_past: deque | None = None
+    """The last beliefs b_t, long enough to set back ``stall_rollback_s`` before a stall."""
+    s_own: deque | None = None
+    """This arm's own S_t over the same frames, before the stall gate withheld it."""
 
 
 @dataclass
@@ -338,6 +362,7 @@ class PatchMonitor(Monitor):
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
         L = self.dyn_config.L
+        keep = self._rollback_ticks() + self.config.latch.transient_frames + 2
         self._states = deque(maxlen=self.dyn_config.n_states)
         self._arm = {
             arm: _ArmState(
@@ -345,9 +370,18 @@ class PatchMonitor(Monitor):
                 zw_hist=deque(maxlen=L),
                 actions=deque(maxlen=self.dyn_config.n_actions),
                 latch=Latch(self.config.latch),
+                b_past=deque(maxlen=keep),
+                s_own=deque(maxlen=keep),
             )
             for arm in ARMS
         }
+
+    def _rollback_ticks(self) -> int:
+        """``stall_rollback_s`` in monitor frames (0: the rule is off)."""
+        cfg = self.config
+        if not (cfg.stall_rollback_s > 0 and cfg.use_belief and cfg.stall_gate):
+            return 0
+        return max(1, math.ceil(cfg.stall_rollback_s * cfg.rate_hz - 1e-9))
 
     def fit(self, dataset: Any, clean: Any = None, **options: Any) -> dict:
         """Re-fit F_θ per arm and (η, s_η) on the ``train`` split of ``dataset`` (a
@@ -500,9 +534,35 @@ class PatchMonitor(Monitor):
         out = dict(S_arm)
         for arm, S in S_arm.items():
             effort = effort_measure(tau[arm])
-            if not effort <= gate:
+            high = not effort <= gate
+            if high:
                 out[arm] = np.zeros_like(S)
+            self._note_stall(arm, S, high)
         return out
+
+    def _note_stall(self, arm: str, S_own: np.ndarray, high: bool) -> None:
+        """Count the arm's high-effort run and, on the frame it becomes sustained contact, set
+        its belief back where its own sweep wrote (``PatchConfig.stall_rollback_s``). Runs
+        before this frame's prediction, so F_θ already predicts from the restored belief."""
+        st = self._arm[arm]
+        n = self._rollback_ticks()
+        if n == 0 or st.s_own is None or st.b_past is None:
+            return
+        st.s_own.append(np.asarray(S_own, np.float32))
+        st.stall_run = st.stall_run + 1 if high else 0
+        if st.stall_run != self.config.latch.transient_frames + 1 or not st.b_past:
+            return
+        # b_past[-1] is b_{t-1}; the run began at t0 = t - run + 1, so b_{t0-1-n} is
+        # b_past[-(run + n)] (the oldest kept where the session is younger than that)
+        back = min(len(st.b_past), st.stall_run + n)
+        ref = st.b_past[-back]
+        swept = np.zeros(self.grid.shape, bool)
+        for S in list(st.s_own)[-min(len(st.s_own), back + 1) :]:
+            swept |= S >= 0.5
+        if not swept.any():
+            return
+        for k, b in enumerate(st.b_hist):
+            st.b_hist[k] = np.where(swept[None], ref, b).astype(np.float32)
 
     def _combined_S(self, S_arm: dict[str, np.ndarray]) -> np.ndarray:
         zero = np.zeros(self.grid.shape, np.float32)
@@ -748,6 +808,8 @@ class PatchMonitor(Monitor):
         else:
             b = z_top
         st.b_hist.append(np.asarray(b, dtype=np.float32))
+        if st.b_past is not None and st.b_past.maxlen:
+            st.b_past.append(st.b_hist[-1])
 
         if P is None or not cfg.use_corridor:
             P = self.roi.astype(np.float32)

@@ -118,7 +118,8 @@ PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
     "patch-memory": ("effnet", {**_REGION_RULES, "belief_fill": "memory"}, "model"),
     # PATCH as it was before (issue #11): the rise count reset by any dip below ρ_on, release
     # on the corridor alone, the latched region learned under S, no re-settling while a rise
-    # is counted, σ growth not seen as uncertainty, the stall gate the fixed 12 N·m
+    # is counted, σ growth not seen as uncertainty, the stall gate the fixed 12 N·m, no
+    # rollback of what the stalled arm's sweep wrote into the belief
     "patch-no-region": (
         "effnet",
         {
@@ -126,6 +127,7 @@ PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
             "latched_keeps": False,
             "settle_rising": False,
             "sigma_hides": 0.0,
+            "stall_rollback_s": 0.0,
         },
         "model",
     ),

@@ -505,12 +505,15 @@ def test_a_change_an_uncertain_prediction_discounts_is_not_learned(cell, encoder
     assert not any(_uncertain_obstacle(off))
 
 
-def _stalled_hand(mon, *, tau_contact: float, n_before=4, n_free=6, n_stall=40):
+def _stalled_hand(
+    mon, *, tau_contact: float, n_before=4, n_free=6, n_stall=40, s_free=0.0, s_stall=0.4
+):
     """Through ``step_features``: background → a strong change on a 2×2 block of the right
-    arm's corridor for ``n_free`` ticks while the arm is still away (S = 0 there) → the arm
-    reaches it and stays against it for ``n_stall`` ticks: its S covers the block partly
-    (S = 0.4, below the occlusion level; its chunk still sweeps through it) and its effort
-    measure is ``tau_contact``. Returns y per tick."""
+    arm's corridor for ``n_free`` ticks while the arm is still away (S = ``s_free`` there,
+    and over the background ticks too) → the arm reaches it and stays against it for
+    ``n_stall`` ticks: its S covers the block (by default partly, S = 0.4, below the
+    occlusion level; its chunk still sweeps through it) and its effort measure is
+    ``tau_contact``. Returns y per tick."""
     from monitor.features import TickFeatures
 
     rng = np.random.default_rng(1)
@@ -521,8 +524,8 @@ def _stalled_hand(mon, *, tau_contact: float, n_before=4, n_free=6, n_stall=40):
     P = np.zeros((2, h, w), np.float32)
     P[1, 5:9, 5:9] = 1.0
     ys = []
-    ticks = [(bg, 0.0, 0.0)] * n_before + [(hand, 0.0, 0.0)] * n_free
-    ticks += [(hand, 0.4, tau_contact)] * n_stall
+    ticks = [(bg, s_free, 0.0)] * n_before + [(hand, s_free, 0.0)] * n_free
+    ticks += [(hand, s_stall, tau_contact)] * n_stall
     for k, (z, s_cov, tau) in enumerate(ticks):
         S = np.zeros((2, h, w), np.float32)
         S[1, 6:8, 6:8] = s_cov
@@ -559,6 +562,40 @@ def test_a_stalled_arm_does_not_explain_away_what_it_is_stuck_against(cell, enco
     assert any(run(40.0))  # stuck against it: external evidence, held
     assert not any(run(5.0))  # moving through it in free motion: self-motion
     assert not any(run(40.0, stall_gate=False))  # the old behaviour: explained away
+
+
+def test_a_stall_takes_back_what_the_blocked_sweep_wrote_into_the_belief(cell, encoder):
+    """``stall_rollback_s`` (issue #11, seed 6 eval s360033): the hand reaches the arm where
+    its chunk is already sweeping (S = 1 over the block before and while it arrives), so
+    eq. 6 writes the hand into the belief under S and, once the stall gate withholds S,
+    nothing is left to see. When the high-effort run becomes sustained contact the arm's
+    belief is set back where its own sweep wrote, the hand is innovation again and y rises
+    and stays up; without the rollback y never rises. The same sweep without a stall (free
+    motion), or with a high-effort transient no longer than ``transient_frames``, changes
+    nothing: y stays down."""
+    latch = LatchConfig(
+        rho_on=0.2, rho_off=0.08, n_on=12, n_off=5, patch_on=0.25, min_region_patches=2,
+        effort_gate=12.0,
+    )  # fmt: skip
+
+    def run(tau_contact, n_free=3, n_stall=40, **cfg):
+        mon = _persistence_monitor(cell, encoder, **cfg).with_config(latch=latch)
+        return _stalled_hand(
+            mon, tau_contact=tau_contact, n_before=10, n_free=n_free, n_stall=n_stall,
+            s_free=1.0, s_stall=1.0,
+        )  # fmt: skip
+
+    ys = run(40.0)
+    assert any(ys) and ys[-1] and all(ys[ys.index(True) :])
+    assert not any(run(40.0, stall_rollback_s=0.0))  # the hand absorbed under S
+    assert not any(run(5.0))  # free motion through the block: self-motion
+    assert not any(run(40.0, n_stall=3) + run(5.0, n_free=0, n_stall=1))  # a transient
+
+
+def test_the_stall_rollback_setting_is_checked():
+    assert PatchConfig.from_dict({"stall_rollback_s": 0.0}).stall_rollback_s == 0.0
+    with pytest.raises(ConfigError, match="stall_rollback_s"):
+        PatchConfig.from_dict({"stall_rollback_s": -1.0})
 
 
 def _block_scene(seed, change=2.0):
@@ -724,4 +761,11 @@ def test_a_partial_latch_change_keeps_the_rest_of_the_checkpoints_latch():
     assert not before.config.latch.rise_hold and not before.config.latch.release_region
     assert not before.config.latched_keeps and not before.config.settle_rising
     assert before.config.sigma_hides == 0.0
-    assert replace(before.config.latch, rise_hold=True, release_region=True) == full.config.latch
+    assert full.config.stall_rollback_s == 0.5 and before.config.stall_rollback_s == 0.0
+    # the shipped checkpoint's gate is fitted on its D_train; the row keeps the old 12 N·m
+    assert full.config.latch.effort_gate < 12.0 == before.config.latch.effort_gate
+    gate = full.config.latch.effort_gate
+    assert (
+        replace(before.config.latch, rise_hold=True, release_region=True, effort_gate=gate)
+        == full.config.latch
+    )

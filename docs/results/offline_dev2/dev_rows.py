@@ -44,6 +44,8 @@ ROWS: dict[str, dict] = {
         **off.PATCH_ROWS["patch"][1],
         "latch": {**off.PATCH_ROWS["patch"][1]["latch"], "effort_gate": 9.9},
     },
+    # round 8: the stall rollback (PatchConfig.stall_rollback_s) off — "patch" has it on
+    "dev-no-rollback": {**off.PATCH_ROWS["patch"][1], "stall_rollback_s": 0.0},
 }
 
 
