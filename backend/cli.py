@@ -665,6 +665,14 @@ def train(
     log_sigma_min: Annotated[
         float, typer.Option(help="Floor of log σ (sensor-noise level).")
     ] = -2.5,
+    cache_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--cache-dir",
+            help="Latent cache folder (default DATA/train/.latent_cache; DATA/.bench_cache "
+            "reuses the offline benchmark's latents).",
+        ),
+    ] = None,
     threads: ThreadsOpt = SETTINGS.threads,
     force: ForceOpt = False,
 ) -> None:
@@ -702,6 +710,7 @@ def train(
         seed=seed,
         resume=resume,
         max_episodes=max_episodes,
+        cache_dir=cache_dir,
         threads=threads,
     )
     t = Table(title=f"PATCH checkpoint → {out}")
