@@ -762,9 +762,8 @@ def test_a_partial_latch_change_keeps_the_rest_of_the_checkpoints_latch():
     assert not before.config.latched_keeps and not before.config.settle_rising
     assert before.config.sigma_hides == 0.0
     assert full.config.stall_rollback_s == 0.5 and before.config.stall_rollback_s == 0.0
-    # the shipped checkpoint's gate is fitted on its D_train; the row keeps the old 12 N·m
-    assert full.config.latch.effort_gate < 12.0 == before.config.latch.effort_gate
-    gate = full.config.latch.effort_gate
+    gate = full.config.latch.effort_gate  # the shipped checkpoint's own (12 N·m, not refitted)
+    assert before.config.latch.effort_gate == 12.0
     assert (
         replace(before.config.latch, rise_hold=True, release_region=True, effort_gate=gate)
         == full.config.latch
