@@ -236,3 +236,26 @@ def test_no_train_split_fails_clearly(tmp_path):
 
     with pytest.raises(DatasetError, match="patchmon sim dataset"):
         train_dynamics(tmp_path, tmp_path / "x.pt", arm="left", epochs=1, progress=False)
+
+
+def test_patchmon_train_reads_latents_from_the_cache_dir_it_is_given(
+    trained, dataset, cache_dir, tmp_path
+):
+    """``patchmon train --cache-dir``: a PATCH checkpoint fitted from the latents another run
+    (here the fixture's training, at the same stride) already cached there — nothing is
+    encoded again, and the default cache folder under the dataset is not created.
+    (``trained`` is what filled ``cache_dir``.)"""
+    from backend.cli import main
+    from monitor.patch import PatchMonitor
+
+    out = tmp_path / "patch.pt"
+    args = ["train", "--data", str(dataset), "--out", str(out), "--cache-dir", str(cache_dir)]
+    args += ["--epochs", "1", "--stride", str(STRIDE), "--threads", "1"]
+    try:
+        main(args)
+    except SystemExit as exc:
+        assert not exc.code
+    arms = PatchMonitor.from_checkpoint(out).extra["train_summary"]["arms"]
+    assert set(arms) == set(ARMS)
+    assert all(s["frames_encoded"] == 0 for s in arms.values())
+    assert not (dataset / "train" / ".latent_cache").exists()
