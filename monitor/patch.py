@@ -362,7 +362,8 @@ class PatchMonitor(Monitor):
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
         L = self.dyn_config.L
-        keep = self._rollback_ticks() + self.config.latch.transient_frames + 2
+        n = self._rollback_ticks()  # beliefs kept for the stall rollback (none when it is off)
+        keep = n + self.config.latch.transient_frames + 2 if n else 0
         self._states = deque(maxlen=self.dyn_config.n_states)
         self._arm = {
             arm: _ArmState(
@@ -808,7 +809,7 @@ class PatchMonitor(Monitor):
         else:
             b = z_top
         st.b_hist.append(np.asarray(b, dtype=np.float32))
-        if st.b_past is not None and st.b_past.maxlen:
+        if st.b_past is not None and st.b_past.maxlen:  # the stall rollback is on
             st.b_past.append(st.b_hist[-1])
 
         if P is None or not cfg.use_corridor:
