@@ -259,12 +259,10 @@ class PatchConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ConfigError(f"unknown PATCH settings {unknown}; known: {sorted(known)}")
-        margin = d.get("effort_gate_margin", PatchConfig.effort_gate_margin)
-        if not (isinstance(margin, int | float) and margin >= 0 and math.isfinite(margin)):
-            raise ConfigError(f"effort_gate_margin must be a number >= 0, got {margin!r}")
-        back = d.get("stall_rollback_s", PatchConfig.stall_rollback_s)
-        if not (isinstance(back, int | float) and back >= 0 and math.isfinite(back)):
-            raise ConfigError(f"stall_rollback_s must be seconds >= 0, got {back!r}")
+        for name, what in (("effort_gate_margin", "a number"), ("stall_rollback_s", "seconds")):
+            v = d.get(name, getattr(PatchConfig, name))
+            if not (isinstance(v, int | float) and v >= 0 and math.isfinite(v)):
+                raise ConfigError(f"{name} must be {what} >= 0, got {v!r}")
         return PatchConfig(**d)
 
     def fitted(self, effort_max: float) -> PatchConfig:
