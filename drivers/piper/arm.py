@@ -526,7 +526,7 @@ class PiperArm:
                     "resume_from_estop=True (PiperCell.reconnect(arm, resume_from_estop=True))"
                 )
             log.warning("arm '%s': resuming from emergency stop (motor power cycles)", self.arm)
-            sdk.MotionCtrl_1(0x02, 0x00, 0x00)
+            self._resume(deadline)
         q0 = self.limits.clamp(self._measured_q())
         while not self._enabled():
             if time.monotonic() > deadline:
@@ -544,6 +544,31 @@ class PiperArm:
             )
             time.sleep(0.02)
         self._send_target(q0)
+
+    def _resume(self, deadline: float) -> None:
+        """Send the e-stop resume and wait until a status frame received after it says the arm
+        left e-stop. Until then the motors' enable bits on the bus are the ones from before the
+        power cycle, so they are forgotten here: enabling waits for fresh ones."""
+        sdk = self._sdk
+        sent = -math.inf
+        while True:
+            now = time.monotonic()
+            with self._lock:
+                fresh = self._status_t > sent
+            if fresh and sdk.GetArmStatus().arm_status.arm_status != ESTOP_STATUS:
+                break
+            if now > deadline:
+                raise DriverError(
+                    f"arm '{self.arm}' on {self.channel} still reports emergency stop "
+                    f"{self.config.connect_timeout_s} s after the resume. Is the arm's "
+                    "emergency-stop button released?"
+                )
+            if now - sent > 0.2:  # (re)send: a frame can be lost
+                sent = time.monotonic()
+                sdk.MotionCtrl_1(0x02, 0x00, 0x00)
+            time.sleep(0.005)
+        with self._lock:
+            self._low_t = [-math.inf] * ARM_JOINTS
 
     def _have_feedback(self) -> bool:
         with self._lock:

@@ -72,6 +72,7 @@ class PiperEmulator:
         gripper0: float = 0.03,
         joint_speed: float = 2.0,
         enable_delay_s: float = 0.0,
+        resume_delay_s: float = 0.0,
     ) -> None:
         self.channel = channel
         self.rate_hz = rate_hz
@@ -81,6 +82,9 @@ class PiperEmulator:
         self.target_gripper = self.gripper
         self.joint_speed = joint_speed
         self.enable_delay_s = enable_delay_s
+        self.resume_delay_s = resume_delay_s
+        """How long the firmware takes to leave e-stop after a resume (it keeps reporting the
+        e-stop, and its motors' old enable bits, until then)."""
         self.tau = np.zeros(6)
         """Joint torques (N·m) the emulator reports, through the motor current."""
         self.gripper_effort_raw = 0
@@ -94,6 +98,7 @@ class PiperEmulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._enable_at: float | None = None
+        self._resume_at: float | None = None
         self._bus: can.BusABC | None = None
         self._cycle = 0
 
@@ -176,6 +181,8 @@ class PiperEmulator:
             now = time.monotonic()
             if self._enable_at is not None and now >= self._enable_at:
                 self.enabled, self._enable_at = True, None
+            if self._resume_at is not None and now >= self._resume_at:
+                self.arm_status, self.enabled, self._resume_at = 0x00, False, None
             self._move(period)
             if not self.silent:
                 self._publish()
@@ -219,7 +226,9 @@ class PiperEmulator:
             if d[0] == 0x01:
                 kind, self.arm_status = "estop", 0x01
             elif d[0] == 0x02:
-                kind, self.arm_status, self.enabled = "resume", 0x00, False
+                kind = "resume"
+                if self.arm_status != 0x00 and self._resume_at is None:
+                    self._resume_at = time.monotonic() + self.resume_delay_s
         with self._lock:
             self.received.append(Received(time.monotonic(), cid, d, kind, values))
 

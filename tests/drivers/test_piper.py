@@ -296,6 +296,34 @@ def test_emergency_stop_latches_and_needs_an_explicit_resume(rig):
     arm.state()
 
 
+def test_resume_waits_for_the_arm_to_leave_estop_before_enabling(channel):
+    """The firmware keeps reporting the e-stop, and its motors' old enable bits, for a while
+    after the resume frame; the driver must not take those bits for the power-cycled motors'."""
+    with PiperEmulator(channel, resume_delay_s=0.3) as emu:
+        arm = PiperArm("left", channel, LIMITS, fast_config())
+        arm.connect()
+        arm.estop()
+        assert wait_for(lambda: emu.commands("estop"))
+        arm.reconnect(resume_from_estop=True)
+        assert arm.fault is None and emu.arm_status == 0x00
+        assert emu.enabled, "connected to an arm whose motors were left disabled by the resume"
+        resumed = min(r.t for r in emu.commands("resume"))
+        assert [r for r in emu.commands("enable") if r.t > resumed + 0.25]
+        arm.state()
+        arm.disconnect()
+
+
+def test_an_arm_that_never_leaves_estop_is_a_clear_error(channel):
+    with PiperEmulator(channel, resume_delay_s=60.0) as emu:
+        arm = PiperArm("left", channel, LIMITS, fast_config())
+        arm.connect()
+        arm.estop()
+        assert wait_for(lambda: emu.commands("estop"))
+        with pytest.raises(DriverError, match="still reports emergency stop"):
+            arm.reconnect(resume_from_estop=True)
+        assert len(emu.commands("resume")) >= 2, "a lost resume frame is sent again"
+
+
 # ----------------------------------------------------------------------------- faults
 
 
