@@ -352,6 +352,16 @@ class LatchConfig:
     fallen below ``rho_on`` but not below ``rho_off``, with the region still there, neither
     counts nor resets ``count_on`` (``gated = "rise-hold"``)."""
 
+    rise_core_free: bool = True
+    """Rule 12: the latched region is where the event was localised while the arm was free.
+    Once a high-effort run begins while a rise is counted, the region stops being learned
+    (``region_free``: the union of ``region_now`` over the counted frames before it); on the
+    rising frame ``K_rise = region_now ∩ region_free`` when that keeps at least
+    ``min_region_patches`` (else ``region_now``). In contact the stall gate withholds the
+    arm's own S_t, so its own body and whatever it pushed show as evidence (and stay in R̄_t
+    through the EMA); latched into K_rise, that is a region the release (rule 10) waits on
+    and that never returns to the pre-event view while the arm holds where it stalled."""
+
     def __post_init__(self) -> None:
         if not self.rho_off < self.rho_on:
             raise ValueError(f"latch needs rho_off < rho_on, got {self.rho_off}, {self.rho_on}")
@@ -475,6 +485,16 @@ class Latch:
        σ over a region a hand has reached into and left does not come back down to the low
        of the count.
 
+    12. *The latched region is localised free* (``rise_core_free``): ``K_rise`` is
+       ``region_now`` on the rising frame narrowed to the patches the region showed on the
+       frames of the count before its first high-effort frame, when at least
+       ``min_region_patches`` remain (else ``region_now``). A count that saw no contact
+       latches ``region_now`` as before. Measured (Table 2, C4 hand 500003, with the gate
+       fitted on D_train at 9.97 N·m): the first contact frame fell in the transient, the rise
+       waited 0.27 s of withheld S and latched 10 patches (the hand's 4 and the arm's own
+       push); after the hand had gone 4 of them stayed at ψ = 1 and rule 10 never released.
+       With the rule K_rise is 7 patches and the arm resumes at 7.9 s.
+
     ``q`` is taken for fidelity with eq. 8 and validated, but the default gating uses only τ
     (the effort measure); ``count_on`` is 0 while y is up.
     """
@@ -491,6 +511,34 @@ class Latch:
         self.count_off = 0
         self.high_run = 0
         self.region_rise: BoolArray | None = None
+        self.region_free: BoolArray | None = None
+        self.contact_seen = False
+
+    def _learn_free_region(self, region_now: BoolArray, high: bool) -> None:
+        """Rule 12's bookkeeping, while y is down: the region localised on counted frames before
+        the first high-effort frame of the count (``count_on == 0`` starts afresh)."""
+        if self.count_on == 0:
+            self.region_free, self.contact_seen = None, False
+            return
+        if high:
+            self.contact_seen = True
+        if self.contact_seen:
+            return
+        if self.region_free is None or self.region_free.shape != region_now.shape:
+            self.region_free = region_now.copy()
+        else:
+            self.region_free |= region_now
+
+    def _rise_region(self, region_now: BoolArray) -> BoolArray:
+        """K_rise (rule 12): ``region_now`` narrowed to where the event showed while the arm
+        was free, when that keeps enough patches."""
+        free = self.region_free
+        if not self.config.rise_core_free or free is None or free.shape != region_now.shape:
+            return region_now.copy()
+        core = region_now & free
+        if int(core.sum()) < max(1, self.config.min_region_patches):
+            return region_now.copy()
+        return core
 
     def update(
         self,
@@ -554,11 +602,13 @@ class Latch:
                 gated = "rise-hold"
             else:
                 self.count_on = 0
+            self._learn_free_region(region_now, high)
             if self.count_on >= cfg.n_on:
                 self.y = True
                 self.count_on = 0
                 self.count_off = 0
-                self.region_rise = region_now.copy()
+                self.region_rise = self._rise_region(region_now)
+                self.region_free, self.contact_seen = None, False
         else:
             if occluded:
                 gated = "occluded"

@@ -104,7 +104,7 @@ _NO_PERSIST = {"use_self_motion": False, "use_latch": False, "lam": 0.0}
 # the full monitor's latch and belief rules named in every row, so that a checkpoint fitted
 # before they existed (its stored config says off) is scored as today's PATCH
 _REGION_RULES = {
-    "latch": {"rise_hold": True, "release_region": True},
+    "latch": {"rise_hold": True, "release_region": True, "rise_core_free": True},
     "latched_keeps": True,
     "settle_rising": True,
     "sigma_hides": 1.5,
@@ -119,11 +119,17 @@ PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
     # PATCH as it was before (issue #11): the rise count reset by any dip below ρ_on, release
     # on the corridor alone, the latched region learned under S, no re-settling while a rise
     # is counted, σ growth not seen as uncertainty, the stall gate the fixed 12 N·m, no
-    # rollback of what the stalled arm's sweep wrote into the belief
+    # rollback of what the stalled arm's sweep wrote into the belief, the latched region not
+    # narrowed to where the event showed before contact
     "patch-no-region": (
         "effnet",
         {
-            "latch": {"rise_hold": False, "release_region": False, "effort_gate": 12.0},
+            "latch": {
+                "rise_hold": False,
+                "release_region": False,
+                "rise_core_free": False,
+                "effort_gate": 12.0,
+            },
             "latched_keeps": False,
             "settle_rising": False,
             "sigma_hides": 0.0,

@@ -579,3 +579,41 @@ def test_rule_11_an_uncertain_frame_holds_the_count_on_the_rise_side_only():
     st = latch.update(R * 0, 0.0, q, tau, uncertain=True)  # a release frame as any other
     assert st.y and st.gated == "" and st.count_off == 1
     assert not latch.update(R * 0, 0.0, q, tau).y
+
+
+def test_rule_12_the_latched_region_is_where_the_event_showed_before_contact():
+    """``rise_core_free``: a count that meets contact (the stall gate then withholds the arm's
+    own S, so its body and what it pushes light up) latches ``K_rise`` as the region the event
+    showed on the free frames of the count; without contact, or with too little left, the
+    rising frame's region as before; off, the rising frame's region always."""
+    wide = np.zeros((4, 4))
+    wide[0:3, 1:4] = 0.9  # the hand's two patches and seven the pushing arm lit up
+    cfg = replace(CFG, n_on=4, min_region_patches=2)
+    latch = Latch(cfg)
+    out = _run(latch, _active(2) + [(wide, 0.9, TAU_HIGH)] * 5 + [(wide, 0.9, TAU_LOW)])
+    assert [s.y for s in out] == [False] * 5 + [True] * 3
+    assert out[5].region.sum() == 9  # K_t = K_rise ∪ region_now
+    free = np.greater_equal(HOT, cfg.patch_on)  # the hand, localised on the free frames
+    assert latch.region_rise.tolist() == free.tolist()
+    # no contact in the count: the rising frame's region, wide or not
+    latch = Latch(cfg)
+    _run(latch, _active(2) + [(wide, 0.9, TAU_LOW)] * 2)
+    assert latch.y and latch.region_rise.sum() == 9
+    # contact from the count's first frame: nothing was localised free
+    latch = Latch(cfg)
+    _run(latch, [(wide, 0.9, TAU_HIGH)] * 8)
+    assert latch.y and latch.region_rise.sum() == 9
+    # the free region and the rising frame's share fewer than min_region_patches
+    elsewhere = np.zeros((4, 4))
+    elsewhere[3, 0] = elsewhere[3, 1] = 0.9
+    latch = Latch(cfg)
+    _run(latch, _active(2) + [(elsewhere, 0.9, TAU_HIGH)] * 5 + [(elsewhere, 0.9, TAU_LOW)])
+    assert latch.y and latch.region_rise.tolist() == (elsewhere >= cfg.patch_on).tolist()
+    # a reset count forgets its free region
+    latch = Latch(cfg)
+    _run(latch, _active(2) + [(COLD, 0.0, TAU_LOW)] + [(wide, 0.9, TAU_HIGH)] * 8)
+    assert latch.y and latch.region_rise.sum() == 9
+    # off: the rising frame's region
+    latch = Latch(replace(cfg, rise_core_free=False))
+    _run(latch, _active(2) + [(wide, 0.9, TAU_HIGH)] * 5 + [(wide, 0.9, TAU_LOW)])
+    assert latch.y and latch.region_rise.sum() == 9

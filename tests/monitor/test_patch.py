@@ -759,12 +759,19 @@ def test_a_partial_latch_change_keeps_the_rest_of_the_checkpoints_latch():
     assert full.config.sigma_hides == 1.5
     before = PatchMonitor.from_checkpoint(ckpt, **PATCH_ROWS["patch-no-region"][1])
     assert not before.config.latch.rise_hold and not before.config.latch.release_region
+    assert full.config.latch.rise_core_free and not before.config.latch.rise_core_free
     assert not before.config.latched_keeps and not before.config.settle_rising
     assert before.config.sigma_hides == 0.0
     assert full.config.stall_rollback_s == 0.5 and before.config.stall_rollback_s == 0.0
     gate = full.config.latch.effort_gate  # the shipped checkpoint's own (12 N·m, not refitted)
     assert before.config.latch.effort_gate == 12.0
     assert (
-        replace(before.config.latch, rise_hold=True, release_region=True, effort_gate=gate)
+        replace(
+            before.config.latch,
+            rise_hold=True,
+            release_region=True,
+            rise_core_free=True,
+            effort_gate=gate,
+        )
         == full.config.latch
     )

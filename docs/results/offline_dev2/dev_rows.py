@@ -46,6 +46,12 @@ ROWS: dict[str, dict] = {
     },
     # round 8: the stall rollback (PatchConfig.stall_rollback_s) off — "patch" has it on
     "dev-no-rollback": {**off.PATCH_ROWS["patch"][1], "stall_rollback_s": 0.0},
+    # round 9: rule 12 (the latched region narrowed to where the event showed before contact)
+    # off — "patch" has it on
+    "dev-no-free-core": {
+        **off.PATCH_ROWS["patch"][1],
+        "latch": {**off.PATCH_ROWS["patch"][1]["latch"], "rise_core_free": False},
+    },
 }
 
 
