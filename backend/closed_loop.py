@@ -112,6 +112,18 @@ class Episode:
         v = f"-{self.variant}" if self.variant else ""
         return f"{self.scenario}{v}-{self.target_arm or 'any'}-s{self.seed}"
 
+    def config(self, seconds: float, policy: str = "scripted") -> EpisodeConfig:
+        """The simulated episode this study episode runs."""
+        return EpisodeConfig(
+            task=self.task,
+            scenario=self.scenario,
+            variant=self.variant,
+            target_arm=self.target_arm,
+            seed=self.seed,
+            seconds=seconds,
+            policy=policy,
+        )
+
 
 def plan_episodes(n: int, seed: int = 0) -> list[Episode]:
     """The matched episode list: ``n`` disturbed, ``n // 4`` C3 and ``n // 4`` C2."""
@@ -281,15 +293,7 @@ def _monitor(name: str) -> Monitor:
 def _job(args: tuple) -> dict:
     name, ep_d, cfg_d, record = args
     ep = Episode(**ep_d)
-    cfg = EpisodeConfig(
-        task=ep.task,
-        scenario=ep.scenario,
-        variant=ep.variant,
-        target_arm=ep.target_arm,
-        seed=ep.seed,
-        seconds=cfg_d["seconds"],
-        policy=cfg_d.get("policy", "scripted"),
-    )
+    cfg = ep.config(cfg_d["seconds"], cfg_d.get("policy", "scripted"))
     mon = _monitor(name)
     mon.reset()
     res = run_sim_session(

@@ -21,7 +21,6 @@ import torch
 from backend import closed_loop as cl
 from backend.executor import ExecutorConfig
 from backend.sim_session import run_sim_session
-from drivers.sim.cell import EpisodeConfig
 from monitor import make_monitor
 
 
@@ -41,14 +40,7 @@ def main() -> int:
         task="both",
         seed=a.seed,
     )
-    cfg = EpisodeConfig(
-        task=ep.task,
-        scenario=ep.scenario,
-        variant=ep.variant,
-        target_arm=ep.target_arm,
-        seed=ep.seed,
-        seconds=30.0,
-    )
+    cfg = ep.config(seconds=30.0)
     mon = make_monitor("patch", checkpoint=a.checkpoint)
     changes = json.loads(a.changes)
     if "latch" in changes:
