@@ -336,37 +336,86 @@ def _rho_job(path: str) -> dict[str, np.ndarray]:
     return out
 
 
-def _train_rhos(
-    recipes, train, store_args: tuple, *, workers: int, progress: Progress | None
-) -> dict:
-    """ρ_t of each unlatched row over every valid D_train tick (both arms), rows unfrozen."""
-    paths = [e.source for e in train]
-    out: dict[str, list] = {r.key: [] for r in recipes}
+def _baseline_job(key: str, train: list[str], clean: list[str], epochs: int | None) -> tuple:
+    """Fit one scalar baseline on D_train / D_clean in a scoring process (one torch thread)."""
+    store = _SCORER["store"]
+    m = BASELINES[key]()
+    if epochs is not None and isinstance(getattr(m, "cfg", None), RNDConfig):
+        m.cfg = replace(m.cfg, epochs=epochs)
+    tr = [store.load(Path(p)) for p in train]
+    cl = [store.load(Path(p)) for p in clean]
+    fitted = m.fit_features(tr, cl, store.cell)
+    return key, m, fitted
+
+
+BASELINE_ORDER = ("rnd-a", "fiper", "pca-kmeans")
+"""Submission order of the baseline fits: the longest first (RND-A ≈ 95 s, FIPER-style 35 s,
+PCA-kmeans 10 s on this CPU), so the per-episode ρ_t jobs fill the other process meanwhile."""
+
+
+def _fit_on_train(
+    recipes: list,
+    baseline_keys: list[str],
+    train: list[str],
+    clean: list[str],
+    store_args: tuple,
+    *,
+    workers: int,
+    baseline_epochs: int | None,
+    progress: Progress | None,
+) -> tuple[dict, dict]:
+    """The fits that read only D_train / D_clean features, in one pool of processes: each
+    baseline's fit is one job, and ``recipes``' ρ_t over every valid D_train tick (both arms,
+    rows unfrozen) one job per episode. Returns ``({key: ρ_t}, {key: (baseline, fitted)})``."""
+    order = sorted(
+        baseline_keys,
+        key=lambda k: BASELINE_ORDER.index(k) if k in BASELINE_ORDER else len(BASELINE_ORDER),
+    )
+    rho_paths = train if recipes else []
+    rhos: dict[str, list] = {r.key: [] for r in recipes}
+    fits: dict[str, tuple] = {}
+    n = len(order) + len(rho_paths)
+    what = "fit baselines and ablation thresholds"
     if progress:
-        progress("fit ablation thresholds", 0, len(paths))
+        progress(what, 0, n)
 
-    def add(res):
-        for k, v in res.items():
-            out[k].append(v[np.isfinite(v)])
+    def add(res) -> None:
+        if isinstance(res, tuple):
+            key, m, fitted = res
+            fits[key] = (m, fitted)
+        else:
+            for k, v in res.items():
+                rhos[k].append(v[np.isfinite(v)])
 
-    if workers > 1 and len(paths) > 1:
+    if workers > 1 and n > 1:
         with ProcessPoolExecutor(
-            max_workers=workers,
+            max_workers=min(workers, n),
             mp_context=spawn_context(),
             initializer=_scorer_init,
             initargs=(store_args, recipes, b"", False),
         ) as pool:
-            for k, f in enumerate(as_completed([pool.submit(_rho_job, p) for p in paths]), 1):
+            futs = [pool.submit(_baseline_job, k, train, clean, baseline_epochs) for k in order]
+            futs += [pool.submit(_rho_job, p) for p in rho_paths]
+            for k, f in enumerate(as_completed(futs), 1):
                 add(f.result())
                 if progress:
-                    progress("fit ablation thresholds", k, len(paths))
+                    progress(what, k, n)
     else:
-        _scorer_init(store_args, recipes, b"", False)
-        for k, p in enumerate(paths, 1):
-            add(_rho_job(p))
-            if progress:
-                progress("fit ablation thresholds", k, len(paths))
-    return {k: np.concatenate(v) for k, v in out.items()}
+        threads = torch.get_num_threads()
+        try:
+            _scorer_init(store_args, recipes, b"", False)
+            for k, key in enumerate(order, 1):
+                add(_baseline_job(key, train, clean, baseline_epochs))
+                if progress:
+                    progress(what, k, n)
+            for k, p in enumerate(rho_paths, len(order) + 1):
+                add(_rho_job(p))
+                if progress:
+                    progress(what, k, n)
+        finally:
+            torch.set_num_threads(threads)
+            _SCORER.clear()
+    return {k: np.concatenate(v) for k, v in rhos.items()}, fits
 
 
 # --------------------------------------------------------------------------- the run
@@ -418,8 +467,6 @@ def run_offline(
     ckpts = fit_patch_models(data_dir, out_dir, manifest, cfg, cache_dir, model_encs, progress)
     timings["fit_patch"] = time.perf_counter() - t1
     t1 = time.perf_counter()
-    train = [store.load(p) for p in paths["train"]]
-    clean = [store.load(p) for p in paths["clean"]]
     fitted: dict[str, Any] = {}
     recipes = []
     persist = None
@@ -427,32 +474,30 @@ def run_offline(
         enc, changes, cal = PATCH_ROWS[key]
         calib = None
         if cal == "persist":
-            persist = persist or persistence_calibration(train)
+            if persist is None:
+                persist = persistence_calibration([store.load(p) for p in paths["train"]])
             calib = {a: persist for a in ARMS}
         recipes.append(PatchRecipe(key, str(ckpts[enc]), changes, calib))
     # rows without the latch alarm on ρ_t ≥ their own D_train operating point: the
     # RHO_PERCENTILE of their ρ_t over every D_train tick (ρ_on = 0.2 was set for the latch)
     unlatched = [r for r in recipes if r.changes.get("use_latch") is False]
-    if unlatched:
-        t2 = time.perf_counter()
-        rhos = _train_rhos(unlatched, train, store_args, workers=cfg.workers, progress=progress)
-        for r in unlatched:
-            r.rho_on = max(float(np.percentile(rhos[r.key], RHO_PERCENTILE)), 1e-3)
-        timings["fit_rho_on"] = time.perf_counter() - t2
+    baseline_keys = [k for k in cfg.methods if k in BASELINES]
+    rhos, fits = _fit_on_train(
+        unlatched,
+        baseline_keys,
+        [str(p) for p in paths["train"]],
+        [str(p) for p in paths["clean"]],
+        store_args,
+        workers=cfg.workers,
+        baseline_epochs=cfg.baseline_epochs,
+        progress=progress,
+    )
+    for r in unlatched:
+        r.rho_on = max(float(np.percentile(rhos[r.key], RHO_PERCENTILE)), 1e-3)
     baselines = {}
-    for key in cfg.methods:
-        if key in BASELINES:
-            m = BASELINES[key]()
-            if cfg.baseline_epochs is not None and isinstance(getattr(m, "cfg", None), RNDConfig):
-                m.cfg = replace(m.cfg, epochs=cfg.baseline_epochs)
-            if progress:
-                progress(f"fit {m.name}", 0, 1)
-            fitted[key] = m.fit_features(train, clean, cell)
-            if progress:
-                progress(f"fit {m.name}", 1, 1)
-            baselines[key] = m
-    del train, clean
-    timings["fit_baselines"] = time.perf_counter() - t1
+    for key in baseline_keys:  # in the methods' order
+        baselines[key], fitted[key] = fits[key]
+    timings["fit_baselines_rho_on"] = time.perf_counter() - t1
 
     # 3. freeze, snapshot the operating points
     methods_main = {r.key: r.build() for r in recipes}

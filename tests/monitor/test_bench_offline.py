@@ -160,3 +160,23 @@ def test_persistence_calibration_is_from_train_residuals(dataset, cell):
     eta, s_eta = persistence_calibration(eps)
     assert np.isfinite(eta) and s_eta > 0
     assert eta > 0.5 * np.log(2 * np.pi)  # the residual floor of a σ = 1 Gaussian
+
+
+def test_fits_in_a_pool_equal_the_fits_in_one_process(dataset, tmp_path):
+    """The baselines and the unlatched rows' ρ_on are fitted in one pool of processes (the
+    baselines one job each, ρ_t one job per D_train episode): the same operating points and
+    tables as fitted in this process."""
+    import shutil
+
+    methods = ("pca-kmeans", "rnd-a", "li")
+    one = run_offline(dataset, tmp_path / "one", _cfg(methods=methods))
+    shutil.copytree(tmp_path / "one" / "models", tmp_path / "two" / "models")  # same F_θ
+    two = run_offline(dataset, tmp_path / "two", _cfg(methods=methods, workers=2))
+    f1 = json.loads((tmp_path / "one" / "run.json").read_text())["fitted"]
+    f2 = json.loads((tmp_path / "two" / "run.json").read_text())["fitted"]
+    assert f1["li"]["rho_on_from_train"] > 0
+    for f in (f1, f2):
+        del f["li"]["checkpoint"]  # each run's own folder
+    assert f1 == f2
+    assert one["tables"]["eval"] == two["tables"]["eval"]
+    assert "fit_baselines_rho_on" in two["timings_s"]
