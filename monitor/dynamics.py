@@ -58,7 +58,9 @@ STD_FLOOR = 1e-3
 @dataclass(frozen=True)
 class DynamicsConfig:
     """Shape and width of F_θ. Defaults are the paper's (:meth:`paper`); :meth:`light` is a
-    CPU-sized variant (hidden 128, two residual blocks)."""
+    CPU-sized variant (hidden 64, two residual blocks: 3.5× less compute per window than
+    hidden 128, which it replaced on 2026-12-21 — the same development-split windows but 25
+    of ≈ 12,000, docs/BENCHMARKS.md)."""
 
     channels: int = 128
     grid: int = 16
@@ -82,7 +84,7 @@ class DynamicsConfig:
 
     @classmethod
     def light(cls, **overrides: Any) -> DynamicsConfig:
-        return replace(cls(hidden=128, n_res=2), **overrides)
+        return replace(cls(hidden=64, n_res=2), **overrides)
 
     @property
     def ctx_in(self) -> int:

@@ -56,7 +56,7 @@ def test_paper_config_is_the_appendix_architecture():
 
 def test_light_config_builds_and_is_smaller():
     light = DynamicsConfig.light()
-    assert (light.hidden, light.n_res) == (128, 2)
+    assert (light.hidden, light.n_res) == (64, 2)
     assert light.in_channels == 1088
     n_light = sum(p.numel() for p in LatentDynamics(light).parameters())
     n_paper = sum(p.numel() for p in LatentDynamics(DynamicsConfig.paper()).parameters())
@@ -79,6 +79,7 @@ def test_output_shapes(cfg):
 
 def test_mu_is_last_belief_plus_delta():
     cfg = DynamicsConfig.light(hidden=32, n_res=1)
+    torch.manual_seed(0)  # the init below, whatever ran before in this process
     m = LatentDynamics(cfg).eval()
     randomize_heads(m)
     b_hist, zw, s, a = inputs(cfg)
