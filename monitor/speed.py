@@ -244,10 +244,10 @@ def speed_results(
          every, 1),
         ("patch-stride1-1lane", f"PATCH {path.name} (stride 1, one lane)", one_lane, every, 1),
         ("patch-torch", f"PATCH {path.name}, PyTorch", torch_mon, at_stride, stride),
-        ("patch-paper", "paper dynamics (256 wide, 4 res)",
-         untrained_patch(cell, DynamicsConfig.paper()), at_stride, stride),
-        ("patch-light", "light dynamics (128 wide, 2 res)",
-         untrained_patch(cell, DynamicsConfig.light()), at_stride, stride),
+        ("patch-paper", _dyn_title("paper", paper := DynamicsConfig.paper()),
+         untrained_patch(cell, paper), at_stride, stride),
+        ("patch-light", _dyn_title("light", light := DynamicsConfig.light()),
+         untrained_patch(cell, light), at_stride, stride),
         ("fiper", "FIPER-style", fiper_mon, at_stride, stride),
     ]  # fmt: skip
     rows = [_Row(n, t, m, fr, s, _runtime_of(m)) for n, t, m, fr, s in specs]
@@ -264,6 +264,10 @@ def speed_results(
         "load_avg_before": load_before,
         "load_avg_after": load_average(),
     }
+
+
+def _dyn_title(preset: str, cfg: DynamicsConfig) -> str:
+    return f"{preset} dynamics ({cfg.hidden} wide, {cfg.n_res} res)"
 
 
 def component_results(

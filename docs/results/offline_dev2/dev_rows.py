@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from monitor.bench import offline as off
@@ -63,6 +64,9 @@ def main() -> int:
     ap.add_argument("--splits", default="eval,unseen")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--no-patch", action="store_true", help="score only the rows")
+    ap.add_argument(
+        "--hidden", type=int, default=None, help="F_θ's width (default: the light preset's)"
+    )
     a = ap.parse_args()
     keys = [k for k in a.rows.split(",") if k]
     for k in keys:
@@ -74,6 +78,8 @@ def main() -> int:
         workers=a.workers,
         trace=False,
     )
+    if a.hidden is not None:  # round 10: F_θ's width (the checkpoint is fitted again)
+        cfg = replace(cfg, dynamics=replace(cfg.dynamics, hidden=a.hidden))
 
     def progress(what: str, i: int, n: int) -> None:
         if i == n or i % 10 == 0:
