@@ -387,6 +387,8 @@ def _fit_on_train(
             for k, v in res.items():
                 rhos[k].append(v[np.isfinite(v)])
 
+    jobs = [(_baseline_job, (k, train, clean, baseline_epochs)) for k in order]
+    jobs += [(_rho_job, (p,)) for p in rho_paths]
     if workers > 1 and n > 1:
         with ProcessPoolExecutor(
             max_workers=min(workers, n),
@@ -394,9 +396,8 @@ def _fit_on_train(
             initializer=_scorer_init,
             initargs=(store_args, recipes, b"", False),
         ) as pool:
-            futs = [pool.submit(_baseline_job, k, train, clean, baseline_epochs) for k in order]
-            futs += [pool.submit(_rho_job, p) for p in rho_paths]
-            for k, f in enumerate(as_completed(futs), 1):
+            done = as_completed([pool.submit(fn, *args) for fn, args in jobs])
+            for k, f in enumerate(done, 1):
                 add(f.result())
                 if progress:
                     progress(what, k, n)
@@ -404,12 +405,8 @@ def _fit_on_train(
         threads = torch.get_num_threads()
         try:
             _scorer_init(store_args, recipes, b"", False)
-            for k, key in enumerate(order, 1):
-                add(_baseline_job(key, train, clean, baseline_epochs))
-                if progress:
-                    progress(what, k, n)
-            for k, p in enumerate(rho_paths, len(order) + 1):
-                add(_rho_job(p))
+            for k, (fn, args) in enumerate(jobs, 1):
+                add(fn(*args))
                 if progress:
                     progress(what, k, n)
         finally:
