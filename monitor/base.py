@@ -39,6 +39,7 @@ from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS, Frame, InterventionSignal
 from patchmon.errors import CheckpointError, ConfigError, FrozenError, PatchmonError
 from patchmon.outputs import atomic_output
+from patchmon.settings import get_settings
 
 log = logging.getLogger(__name__)
 
@@ -127,6 +128,9 @@ class Monitor(ABC):
         self._frozen = False
         self.cell: CellConfig | None = None
         self._extractor: FeatureExtractor | None = None
+        self.wrist_size: int = get_settings().wrist_size
+        """The side its wrist views are encoded at (a fitted monitor keeps the one its features
+        had; :meth:`~monitor.encoders.DenseEncoder.encode_wrist`)."""
 
     # ------------------------------------------------------------------ lifecycle
     @abstractmethod
@@ -201,7 +205,9 @@ class Monitor(ABC):
             if self.cell is None:
                 raise MonitorError(f"{self.name} has no cell: fit or load it before stepping")
             self._extractor = FeatureExtractor(
-                self.cell, {e: make_encoder(e) for e in self.encoders}, GeometrySettings()
+                self.cell,
+                {e: make_encoder(e, wrist_size=self.wrist_size) for e in self.encoders},
+                GeometrySettings(),
             )
         return self._extractor
 

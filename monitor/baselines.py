@@ -357,7 +357,13 @@ class Baseline(Monitor):
         cds = as_dataset(clean) if clean is not None else ds
         cell = ds.cell
         cache = options.get("cache_dir") or ds.root / ".bench_cache"
-        store = FeatureStore(cache, cell, tuple(self.encoders), stride=options.get("stride", 2))
+        store = FeatureStore(
+            cache,
+            cell,
+            tuple(self.encoders),
+            stride=options.get("stride", 2),
+            wrist_size=self.wrist_size,
+        )
         tr = ds.paths("train", require=True)
         cl = cds.paths("clean", require=self.clean_calib)
         store.ensure(tr + cl, workers=options.get("workers", 1), progress=options.get("progress"))
@@ -452,6 +458,7 @@ class Baseline(Monitor):
             "cell": self.cell.to_dict() if self.cell is not None else None,
             "state": self._state(),
             "frozen": self.frozen,
+            "wrist_size": self.wrist_size,
         }
         save_blob(blob, Path(path))
 
@@ -952,6 +959,7 @@ def _load_baseline(blob: dict, path: Path) -> Baseline:
         raise CheckpointError(f"{path}: a damaged {name} checkpoint ({exc})") from None
     if blob.get("cell") is not None:
         mon.cell = CellConfig.from_dict(blob["cell"])
+    mon.wrist_size = int(blob.get("wrist_size", 256))  # saved before it was a setting: 256
     if blob.get("frozen"):
         mon.freeze()
     return mon

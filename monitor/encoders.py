@@ -187,13 +187,24 @@ class EncoderSpec:
     projection_seed: int
     weights: str
     weights_id: str
+    wrist_size: int | None = None
+    """The side the wrist views are encoded at where it is not ``input_size`` (None: the same;
+    left out of :meth:`to_dict` then, so specs and cache keys written before it existed hold)."""
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        if d["wrist_size"] is None:
+            del d["wrist_size"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EncoderSpec:
-        return cls(**{k: d[k] for k in cls.__dataclass_fields__})
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d or k != "wrist_size"})
+
+    @property
+    def wrist_input(self) -> int:
+        """The side the wrist views are encoded at."""
+        return self.wrist_size or self.input_size
 
     def digest(self) -> str:
         """A stable hash of the spec (hex sha256 of its sorted JSON)."""
@@ -207,7 +218,17 @@ class DenseEncoder(ABC):
     base does preprocessing, batching, the fixed random projection and the channel
     normalisation (module docstring). ``batch_size`` images go through the backbone at a
     time: on a 2-core CPU, 1–2 is fastest per image (larger batches spill the caches).
+
+    ``wrist_size`` (default ``input_size``): the side :meth:`encode_wrist` squashes the wrist
+    views to. At 128 the backbone sees a quarter of the pixels and gives an 8×8 grid, whose
+    latents (projected and normalised per patch like any other) are repeated 2×2 to the
+    16×16 grid F_θ reads, so its input keeps its shape. Only a backbone whose grid scales with
+    the input (a CNN) allows it.
     """
+
+    wrist_scalable: bool = False
+    """Whether the backbone's grid scales with the input side (a CNN), so that wrist views
+    may be encoded smaller."""
 
     kind: str = ""
     name: str = ""
@@ -221,6 +242,7 @@ class DenseEncoder(ABC):
         channels: int = LATENT_CHANNELS,
         input_size: int = INPUT_SIZE,
         batch_size: int = 2,
+        wrist_size: int | None = None,
     ) -> None:
         self.raw_channels = int(raw_channels)
         self.seed = int(seed)
@@ -228,6 +250,22 @@ class DenseEncoder(ABC):
         self.input_size = int(input_size)
         self.batch_size = int(batch_size)
         self.grid = GRID
+        self.wrist_size = self.input_size if wrist_size is None else int(wrist_size)
+        if self.wrist_size != self.input_size:
+            if not self.wrist_scalable:
+                raise EncoderError(
+                    f"{type(self).__name__} encodes every view at {self.input_size}²: its grid "
+                    f"does not scale with the input (wrist_size {self.wrist_size} asked)"
+                )
+            if (
+                not 0 < self.wrist_size < self.input_size
+                or self.input_size % self.wrist_size
+                or (GRID * self.wrist_size) % self.input_size
+            ):
+                raise EncoderError(
+                    f"wrist_size {self.wrist_size} must divide the input size {self.input_size} "
+                    f"into a whole grid (e.g. 128: an 8×8 grid repeated 2×2)"
+                )
         self.projection = torch.from_numpy(random_projection(self.raw_channels, channels, seed))
 
     # ------------------------------------------------------------------ to implement
@@ -262,6 +300,7 @@ class DenseEncoder(ABC):
             projection_seed=self.seed,
             weights=self.weights,
             weights_id=self.weights_id,
+            wrist_size=None if self.wrist_size == self.input_size else self.wrist_size,
         )
 
     def raw_features(self, images: ImageBatch) -> Latents:
@@ -277,6 +316,31 @@ class DenseEncoder(ABC):
 
     __call__ = encode
 
+    def encode_wrist(self, images: ImageBatch, *, threads: int | None = None) -> Latents:
+        """:meth:`encode` for wrist views: squashed to ``wrist_size`` (class docstring), still
+        ``(B, 128, 16, 16)``; equal to :meth:`encode` where ``wrist_size == input_size``."""
+        return self._run(images, project=True, threads=threads, size=self.wrist_size)
+
+    def view_size(self, wrist: bool) -> int:
+        """The side a top (``wrist=False``) or wrist view is squashed to."""
+        return self.wrist_size if wrist else self.input_size
+
+    def finish(self, f: npt.NDArray[np.float32], *, project: bool = True) -> Latents:
+        """Raw features ``(B, raw, g, g)`` of a grid ``g`` dividing the latent grid → latents
+        (or, ``project=False``, raw features) on the ``(grid, grid)`` lattice, each of the
+        ``g × g`` patches repeated ``grid / g`` times along both axes."""
+        g = f.shape[-1]
+        if f.shape[1:] != (self.raw_channels, g, g) or self.grid % g:
+            raise EncoderError(
+                f"{self.name} produced features {tuple(f.shape[1:])}, expected "
+                f"({self.raw_channels}, g, g) with g dividing {self.grid}"
+            )
+        z = self.project(f) if project else f
+        rep = self.grid // g
+        if rep > 1:
+            z = np.ascontiguousarray(z.repeat(rep, axis=2).repeat(rep, axis=3))
+        return z
+
     def _batch(self, threads: int | None = None) -> int:
         """Images per backbone call."""
         return self.batch_size
@@ -287,20 +351,29 @@ class DenseEncoder(ABC):
             z = torch.einsum("oc,bchw->bohw", self.projection, torch.from_numpy(f))
             return np.ascontiguousarray(channel_normalize(z).numpy())
 
-    def _run(self, images: ImageBatch, *, project: bool, threads: int | None = None) -> Latents:
+    def _run(
+        self,
+        images: ImageBatch,
+        *,
+        project: bool,
+        threads: int | None = None,
+        size: int | None = None,
+    ) -> Latents:
         imgs = _as_image_list(images)
+        size = self.input_size if size is None else size
+        g = self.grid * size // self.input_size
         c = self.channels if project else self.raw_channels
         out = np.empty((len(imgs), c, self.grid, self.grid), dtype=np.float32)
         bs = self._batch(threads)
         with torch.inference_mode():
             for i in range(0, len(imgs), bs):
-                f = self._raw(preprocess_array(imgs[i : i + bs], self.input_size), threads)
-                if f.shape[1:] != (self.raw_channels, self.grid, self.grid):
+                f = self._raw(preprocess_array(imgs[i : i + bs], size), threads)
+                if f.shape[1:] != (self.raw_channels, g, g):
                     raise EncoderError(
                         f"{self.name} produced features {tuple(f.shape[1:])}, expected "
-                        f"({self.raw_channels}, {self.grid}, {self.grid})"
+                        f"({self.raw_channels}, {g}, {g})"
                     )
-                out[i : i + len(f)] = self.project(f) if project else f
+                out[i : i + len(f)] = self.finish(f, project=project)
         return out
 
     def __repr__(self) -> str:
@@ -429,6 +502,7 @@ class EfficientNetLite0Encoder(DenseEncoder):
     encoder (``enc.runtime = "torch"``); the features agree to ≈1e-5.
     """
 
+    wrist_scalable = True
     ORT_BATCH = {1: 1}
     """Images per ONNX Runtime call by thread count (absent: 3, a tick's images at once).
     On this CPU one thread runs one image at a time 7–12 % faster than a batch of three (the
@@ -445,6 +519,7 @@ class EfficientNetLite0Encoder(DenseEncoder):
         input_size: int = INPUT_SIZE,
         batch_size: int = 2,
         runtime: str | None = None,
+        wrist_size: int | None = None,
     ) -> None:
         if variant not in _EFFNET_CUTS:
             raise EncoderError(
@@ -453,7 +528,13 @@ class EfficientNetLite0Encoder(DenseEncoder):
         n_blocks, raw, stride, pool = _EFFNET_CUTS[variant]
         if input_size // stride // pool != GRID:
             raise EncoderError(f"input size {input_size} does not give a {GRID}×{GRID} grid")
-        super().__init__(raw_channels=raw, seed=seed, input_size=input_size, batch_size=batch_size)
+        super().__init__(
+            raw_channels=raw,
+            seed=seed,
+            input_size=input_size,
+            batch_size=batch_size,
+            wrist_size=wrist_size,
+        )
         self.kind = "effnet" if variant == "s16" else "effnet-shallow"
         self.name = f"{EFFNET_MODEL}/{variant}"
         self.variant = variant
@@ -512,14 +593,17 @@ class EfficientNetLite0Encoder(DenseEncoder):
         n = threads if threads is not None else torch.get_num_threads()
         return self.ORT_BATCH.get(n, 3)
 
-    def ort_backbone(self, variants: Sequence[str] | None = None) -> OrtModule:
+    def ort_backbone(
+        self, variants: Sequence[str] | None = None, size: int | None = None
+    ) -> OrtModule:
         """The ONNX Runtime backbone giving the raw features at ``variants`` (default this
-        encoder's cut), exported from this encoder's fused module at first use."""
+        encoder's cut) for ``size``² inputs (default ``input_size``), exported from this
+        encoder's fused module at first use."""
         cuts = tuple(variants) if variants is not None else (self.variant,)
-        key = (self._sha256, cuts, self.input_size)
+        s = self.input_size if size is None else int(size)
+        key = (self._sha256, cuts, s)
         mod = _ORT_BACKBONES.get(key)
         if mod is None:
-            s = self.input_size
             mod = OrtModule(
                 lambda: (_Cuts(self, cuts).eval(), (torch.zeros(1, 3, s, s),)),
                 ["image"],
@@ -539,7 +623,7 @@ class EfficientNetLite0Encoder(DenseEncoder):
         """:meth:`cut_features` on a preprocessed array, run by this encoder's runtime
         (``threads``: the ONNX Runtime session's intra-op threads; default torch's count)."""
         if self._runtime == "onnx":
-            outs = self.ort_backbone(variants).run(x, threads=threads)
+            outs = self.ort_backbone(variants, size=x.shape[-1]).run(x, threads=threads)
             return dict(zip(variants, outs, strict=True))
         with torch.inference_mode():
             feats = self.cut_features(torch.from_numpy(x), variants)
@@ -572,29 +656,32 @@ class EfficientNetLite0Encoder(DenseEncoder):
         return out
 
 
-def encode_shared(encoders: Sequence[DenseEncoder], images: ImageBatch) -> list[Latents]:
+def encode_shared(
+    encoders: Sequence[DenseEncoder], images: ImageBatch, *, wrist: bool = False
+) -> list[Latents]:
     """Latents of the same images under several encoders. EfficientNet-Lite0 variants with the
     same weights share one backbone pass (the shallow cut is a prefix of the s16 network), so
     ``[effnet, effnet-shallow]`` costs one s16 pass; any other mix encodes one by one. Each
-    result equals ``enc.encode(images)``."""
+    result equals ``enc.encode(images)`` (``wrist=True``: ``enc.encode_wrist(images)``)."""
     effs = [e for e in encoders if isinstance(e, EfficientNetLite0Encoder)]
     shareable = (
         len(effs) == len(encoders) > 1
         and len({e.weights_id for e in effs}) == 1
-        and len({e.input_size for e in effs}) == 1
+        and len({(e.input_size, e.view_size(wrist)) for e in effs}) == 1
     )
     if not shareable:
-        return [e.encode(images) for e in encoders]
+        return [e.encode_wrist(images) if wrist else e.encode(images) for e in encoders]
     deep = max(effs, key=lambda e: len(e.blocks))
     imgs = _as_image_list(images)
     outs = [np.empty((len(imgs), e.channels, e.grid, e.grid), np.float32) for e in effs]
     bs = max(1, min(e._batch() for e in effs))
     variants = [e.variant for e in effs]
+    size = deep.view_size(wrist)
     for i in range(0, len(imgs), bs):
-        feats = deep.cuts(preprocess_array(imgs[i : i + bs], deep.input_size), variants)
+        feats = deep.cuts(preprocess_array(imgs[i : i + bs], size), variants)
         for e, o in zip(effs, outs, strict=True):
             f = feats[e.variant]
-            o[i : i + len(f)] = e.project(f)
+            o[i : i + len(f)] = e.finish(f)
     return outs
 
 
@@ -621,7 +708,13 @@ class DinoV3Encoder(DenseEncoder):
         seed: int = 0,
         input_size: int = INPUT_SIZE,
         batch_size: int = 2,
+        wrist_size: int | None = None,
     ) -> None:
+        if wrist_size is not None and wrist_size != input_size:
+            raise EncoderError(
+                f"DINOv3 encodes every view at {input_size}² (its 16×16 patch grid is fixed by "
+                f"the input): wrist_size {wrist_size} is for the EfficientNet encoders"
+            )
         folder = Path(weights_dir)
         config = self._read_config(folder)
         patch = config.get("patch_size", 16)
@@ -715,24 +808,24 @@ class DinoV3Encoder(DenseEncoder):
 # --------------------------------------------------------------------------- registry
 
 
-def _make_effnet(weights: Path | None, seed: int) -> DenseEncoder:
-    return EfficientNetLite0Encoder("s16", weights=weights, seed=seed)
+def _make_effnet(weights: Path | None, seed: int, wrist_size: int | None) -> DenseEncoder:
+    return EfficientNetLite0Encoder("s16", weights=weights, seed=seed, wrist_size=wrist_size)
 
 
-def _make_effnet_shallow(weights: Path | None, seed: int) -> DenseEncoder:
-    return EfficientNetLite0Encoder("s8-shallow", weights=weights, seed=seed)
+def _make_effnet_shallow(weights: Path | None, seed: int, wrist_size: int | None) -> DenseEncoder:
+    return EfficientNetLite0Encoder("s8-shallow", weights=weights, seed=seed, wrist_size=wrist_size)
 
 
-def _make_dinov3(weights: Path | None, seed: int) -> DenseEncoder:
+def _make_dinov3(weights: Path | None, seed: int, wrist_size: int | None) -> DenseEncoder:
     if weights is None:
         raise EncoderError(
             "the 'dinov3' encoder needs weights=<local DINOv3 ViT-B/16 folder> (config.json + "
             "model.safetensors); nothing is downloaded"
         )
-    return DinoV3Encoder(weights, seed=seed)
+    return DinoV3Encoder(weights, seed=seed, wrist_size=wrist_size)
 
 
-ENCODERS: dict[str, Callable[[Path | None, int], DenseEncoder]] = {
+ENCODERS: dict[str, Callable[[Path | None, int, int | None], DenseEncoder]] = {
     "effnet": _make_effnet,
     "effnet-shallow": _make_effnet_shallow,
     "dinov3": _make_dinov3,
@@ -741,15 +834,28 @@ DEFAULT_ENCODER = "effnet"
 
 
 def make_encoder(
-    name: str = DEFAULT_ENCODER, *, weights: Path | None = None, seed: int = 0
+    name: str = DEFAULT_ENCODER,
+    *,
+    weights: Path | None = None,
+    seed: int = 0,
+    wrist_size: int | None = None,
 ) -> DenseEncoder:
     """Build a registered encoder: ``"effnet"`` (default), ``"effnet-shallow"`` or ``"dinov3"``
-    (which needs ``weights``, a local folder)."""
+    (which needs ``weights``, a local folder). ``wrist_size``: the side of the wrist views
+    (:meth:`DenseEncoder.encode_wrist`; default the input size, 256)."""
     try:
         factory = ENCODERS[name]
     except KeyError:
         raise EncoderError(f"unknown encoder {name!r}; choose one of {sorted(ENCODERS)}") from None
-    return factory(Path(weights) if weights is not None else None, seed)
+    return factory(Path(weights) if weights is not None else None, seed, wrist_size)
+
+
+def make_monitor_encoder(
+    name: str = DEFAULT_ENCODER, *, weights: Path | None = None, seed: int = 0
+) -> DenseEncoder:
+    """:func:`make_encoder` with the wrist views at the monitor's ``wrist_size`` setting (what a
+    monitor trained or scored now is built with; a checkpoint keeps its own)."""
+    return make_encoder(name, weights=weights, seed=seed, wrist_size=get_settings().wrist_size)
 
 
 def encoder_from_spec(
@@ -767,9 +873,19 @@ def encoder_from_spec(
     spec = EncoderSpec.from_dict(spec) if isinstance(spec, dict) else spec
     if weights is None and spec.kind == "dinov3":
         weights = Path(spec.weights)
-    enc = make_encoder(spec.kind, weights=weights, seed=spec.projection_seed)
+    enc = make_encoder(
+        spec.kind, weights=weights, seed=spec.projection_seed, wrist_size=spec.wrist_size
+    )
     got = enc.spec()
-    for field in ("name", "raw_channels", "channels", "grid", "input_size", "weights_id"):
+    for field in (
+        "name",
+        "raw_channels",
+        "channels",
+        "grid",
+        "input_size",
+        "weights_id",
+        "wrist_size",
+    ):
         if getattr(got, field) != getattr(spec, field):
             raise EncoderError(
                 f"rebuilt encoder differs from its spec in {field}: "
@@ -806,6 +922,7 @@ __all__ = [
     "encode_shared",
     "encoder_from_spec",
     "make_encoder",
+    "make_monitor_encoder",
     "preprocess",
     "preprocess_array",
     "random_projection",

@@ -45,7 +45,7 @@ from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS, JOINT_DIM, ArmTruth, Frame
 from patchmon.errors import PatchmonError
 from patchmon.recording import RecordingReader
-from patchmon.settings import DEFAULTS
+from patchmon.settings import DEFAULTS, get_settings
 
 log = logging.getLogger(__name__)
 
@@ -184,7 +184,9 @@ class FeatureExtractor:
         if ok:
             top = encode_shared([self.encoders[n] for n in names], [f.top for f in ok])
             wrist = encode_shared(
-                [self.encoders[n] for n in names], [f.wrist[a] for f in ok for a in ARMS]
+                [self.encoders[n] for n in names],
+                [f.wrist[a] for f in ok for a in ARMS],
+                wrist=True,
             )
             for n, zt, zw in zip(names, top, wrist, strict=True):
                 z_top[n] = zt
@@ -389,14 +391,17 @@ class FeatureStore:
         *,
         stride: int = DEFAULTS.monitor_stride,
         geometry: GeometrySettings | None = None,
+        wrist_size: int | None = None,
     ) -> None:
-
+        """``wrist_size``: the side the wrist views are encoded at (default the ``wrist_size``
+        setting); its latents are cached apart from those of another size."""
         self.dir = Path(cache_dir)
         self.cell = cell
         self.stride = int(stride)
         self.geometry = geometry or GeometrySettings()
         self.encoder_names = tuple(encoders)
-        self.encoders = {n: make_encoder(n) for n in self.encoder_names}
+        self.wrist_size = int(wrist_size) if wrist_size else get_settings().wrist_size
+        self.encoders = {n: make_encoder(n, wrist_size=self.wrist_size) for n in self.encoder_names}
         self.caches = {
             n: LatentCache(self.dir, e, stride=self.stride, progress=False)
             for n, e in self.encoders.items()
@@ -580,7 +585,14 @@ class FeatureStore:
                 if progress:
                     progress("features", done, len(todo))
             return done
-        args = (str(self.dir), self.cell.to_dict(), self.encoder_names, self.stride, self.geometry)
+        args = (
+            str(self.dir),
+            self.cell.to_dict(),
+            self.encoder_names,
+            self.stride,
+            self.geometry,
+            self.wrist_size,
+        )
         with ProcessPoolExecutor(
             max_workers=workers, mp_context=spawn_context(), initializer=_worker_init, initargs=args
         ) as pool:
@@ -603,13 +615,18 @@ def spawn_context():
 _WORKER: FeatureStore | None = None
 
 
-def _worker_init(cache_dir, cell_dict, encoders, stride, geometry) -> None:
+def _worker_init(cache_dir, cell_dict, encoders, stride, geometry, wrist_size) -> None:
     global _WORKER
 
     torch.set_num_threads(1)
     os.environ.setdefault("MUJOCO_GL", "egl")
     _WORKER = FeatureStore(
-        cache_dir, CellConfig.from_dict(cell_dict), encoders, stride=stride, geometry=geometry
+        cache_dir,
+        CellConfig.from_dict(cell_dict),
+        encoders,
+        stride=stride,
+        geometry=geometry,
+        wrist_size=wrist_size,
     )
 
 

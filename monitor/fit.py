@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from monitor.dynamics import DynamicsConfig, LatentDynamics
-from monitor.encoders import DenseEncoder, make_encoder
+from monitor.encoders import DenseEncoder, make_monitor_encoder
 from monitor.equations import calibrate
 from monitor.training import load_dynamics, train_dynamics
 from patchmon.cell import CellConfig
@@ -120,7 +120,7 @@ def train_patch(
             "wall_seconds": s.wall_seconds,
             "effort_max": s.effort_max,
         }
-    enc = make_encoder(encoder, weights=weights)
+    enc = make_monitor_encoder(encoder, weights=weights)
     summary = {
         "data": str(ds.root),
         "dynamics": dyn.to_dict(),

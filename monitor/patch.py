@@ -601,25 +601,41 @@ class PatchMonitor(Monitor):
         ok_arms = [arm for arm in ARMS if problems[arm] is None]
         images = [frame.top] + [frame.wrist[arm] for arm in ok_arms]
         lanes = self.lanes()
+        enc = self.encoder
+        small = enc.wrist_size < enc.input_size
         t0 = time.perf_counter()
-        if lanes > 1:
-            k = (len(images) + 1) // 2
 
-            def rest() -> tuple[np.ndarray, tuple]:
-                z_rest = self.encoder.encode(images[k:], threads=1) if images[k:] else None
+        def encode(first: int, stop: int, threads: int | None = None) -> np.ndarray | None:
+            """Latents of ``images[first:stop]`` (index 0 the top view, the rest wrists)."""
+            if first >= stop:
+                return None
+            if not small:  # every view at one size: one call, as before wrist_size existed
+                return enc.encode(images[first:stop], threads=threads)
+            parts = []
+            if first == 0:
+                parts.append(enc.encode(images[:1], threads=threads))
+            if stop > max(first, 1):
+                parts.append(enc.encode_wrist(images[max(first, 1) : stop], threads=threads))
+            return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+        if lanes > 1:
+            # balance the lanes by pixels: full-size wrists split as top + one wrist | the
+            # other; quarter-size wrists as top | both wrists (beside the maps either way)
+            k = 1 if small else (len(images) + 1) // 2
+
+            def rest() -> tuple[np.ndarray | None, tuple]:
+                z_rest = encode(k, len(images), threads=1)
                 t1 = time.perf_counter()
                 maps = self._maps(frame, ok_arms)
                 self.timings["geometry_beside"] += time.perf_counter() - t1
                 return z_rest, maps
 
-            z_first, (z_rest, (S, P_arm)) = _beside(
-                lambda: self.encoder.encode(images[:k], threads=1), rest
-            )
+            z_first, (z_rest, (S, P_arm)) = _beside(lambda: encode(0, k, threads=1), rest)
             z = z_first if z_rest is None else np.concatenate([z_first, z_rest])
             self.timings["encode"] += time.perf_counter() - t0
             self.timings["geometry"] += 0.0  # drawn beside the encoder: no time of its own
         else:
-            z = self.encoder.encode(images)
+            z = encode(0, len(images))
             t1 = time.perf_counter()
             self.timings["encode"] += t1 - t0
             S, P_arm = self._maps(frame, ok_arms)

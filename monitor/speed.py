@@ -37,7 +37,7 @@ from monitor import DEFAULT_CHECKPOINT
 from monitor.base import Monitor, load_monitor
 from monitor.baselines import FIPERStyle, RNDConfig
 from monitor.dynamics import DynamicsConfig, LatentDynamics
-from monitor.encoders import EfficientNetLite0Encoder, make_encoder
+from monitor.encoders import EfficientNetLite0Encoder, make_monitor_encoder
 from monitor.features import EpisodeFeatures, FeatureExtractor, TickFeatures, stack_common
 from monitor.patch import Calibration, PatchConfig, PatchMonitor
 from monitor.training import CacheEntry
@@ -80,7 +80,7 @@ def untrained_patch(cell: CellConfig, dynamics: DynamicsConfig) -> PatchMonitor:
     """A PATCH monitor with randomly initialised F_θ (same cost as a trained one)."""
     models = {arm: LatentDynamics(dynamics) for arm in ARMS}
     cal = {arm: Calibration(1.0, 0.5) for arm in ARMS}
-    return PatchMonitor(cell, PatchConfig(), make_encoder("effnet"), models, cal)
+    return PatchMonitor(cell, PatchConfig(), make_monitor_encoder("effnet"), models, cal)
 
 
 # --------------------------------------------------------------------------- FIPER-style
@@ -120,7 +120,7 @@ def fiper_on_frames(frames: Sequence[Frame], cell: CellConfig) -> FIPERStyle:
     learned, so the bench needs no dataset; pass a fitted checkpoint to time that instead."""
     mon = FIPERStyle(cfg=RNDConfig(epochs=2))
     enc = mon.encoders[0]
-    ticks = FeatureExtractor(cell, {enc: make_encoder(enc)}).extract_many(frames)
+    ticks = FeatureExtractor(cell, {enc: make_monitor_encoder(enc)}).extract_many(frames)
     while len(ticks) <= mon.window:  # its windowed sums want an episode longer than the window
         ticks = ticks + ticks
     ep = _episode_features(ticks, enc)

@@ -41,7 +41,7 @@ import torch
 from tqdm.auto import tqdm
 
 from monitor.dynamics import DynamicsConfig, LatentDynamics, innovation
-from monitor.encoders import DenseEncoder, EncoderSpec, make_encoder
+from monitor.encoders import DenseEncoder, EncoderSpec, make_monitor_encoder
 from patchmon.contracts import ARMS, JOINT_DIM
 from patchmon.dataset import episodes, load_manifest
 from patchmon.errors import PatchmonError
@@ -180,7 +180,7 @@ class LatentCache:
             zw = np.zeros((len(pending), len(ARMS), C, g, g), np.float16)
             if ok:
                 top = enc.encode([f.top for f in ok]).astype(np.float16)
-                wrist = enc.encode([f.wrist[a] for f in ok for a in ARMS]).astype(np.float16)
+                wrist = enc.encode_wrist([f.wrist[a] for f in ok for a in ARMS]).astype(np.float16)
                 wrist = wrist.reshape(len(ok), len(ARMS), C, g, g)
                 k = 0
                 for i, f in enumerate(pending):
@@ -553,7 +553,7 @@ def train_dynamics(
                 "no validation episode (%d train episodes); val NLL will be NaN", len(paths)
             )
 
-        encoder = make_encoder(encoder_name, weights=encoder_weights, seed=encoder_seed)
+        encoder = make_monitor_encoder(encoder_name, weights=encoder_weights, seed=encoder_seed)
         if encoder.channels != cfg.channels or encoder.grid != cfg.grid:
             raise TrainingError(
                 f"encoder gives ({encoder.channels}, {encoder.grid}, {encoder.grid}) latents "

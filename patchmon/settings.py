@@ -16,7 +16,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic.fields import FieldInfo
 from pydantic_settings import (
     BaseSettings,
@@ -47,11 +47,24 @@ class Settings(BaseSettings):
         2, ge=1, description="Torch / ONNX threads per process (1 on a busy machine)."
     )
     workers: int = Field(2, ge=1, description="Worker processes for dataset and benchmark jobs.")
+    wrist_size: int = Field(
+        256,
+        description="Side the wrist views are encoded at by a monitor built now: 256 (the top "
+        "view's, the paper's) or 128 (a quarter of the pixels, the 8×8 latent grid repeated to "
+        "16×16). A checkpoint keeps the size it was trained with.",
+    )
     encoder_runtime: Literal["onnx", "torch"] = Field(
         "onnx",
         description="Runtime of the EfficientNet-Lite0 encoder and of F_θ's per-tick call: onnx "
         "(ONNX Runtime: the same features, faster on CPU) or torch (PyTorch, only when asked).",
     )
+
+    @field_validator("wrist_size")
+    @classmethod
+    def _wrist_size(cls, v: int) -> int:
+        if v not in (128, 256):
+            raise ValueError(f"must be 128 or 256, got {v}")
+        return v
 
     # the dashboard (backend/app.py, backend/store.py, backend/auth.py)
     database_url: str = Field(

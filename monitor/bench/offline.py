@@ -67,7 +67,7 @@ from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS
 from patchmon.dataset import Dataset
 from patchmon.errors import DatasetError
-from patchmon.settings import DEFAULTS
+from patchmon.settings import DEFAULTS, get_settings
 
 log = logging.getLogger(__name__)
 
@@ -189,6 +189,7 @@ def _identity(manifest: dict, encoder: str, cfg: OfflineConfig) -> dict:
         "encoder": encoder,
         "dynamics": cfg.dynamics.to_dict(),
         "epochs": cfg.epochs,
+        "wrist_size": get_settings().wrist_size,
         # a model fitted before the stall gate was calibrated on D_train is fitted again
         "effort_gate_margin": PatchConfig().effort_gate_margin,
     }
@@ -557,6 +558,7 @@ def run_offline(
     timings["total"] = time.perf_counter() - t0
     summary = {
         "config": cfg.to_dict(),
+        "wrist_size": get_settings().wrist_size,
         "data": str(data_dir),
         "dataset": {k: manifest.get(k) for k in ("created", "seed", "sizes", "policy")},
         "timings_s": timings,

@@ -12,7 +12,7 @@ from patchmon.settings import DEFAULTS, Settings, get_settings, load_settings
 
 @pytest.fixture(autouse=True)
 def clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
-    for name in ("DATA_DIR", "MONITOR_STRIDE", "THREADS", "WORKERS", "SETTINGS_FILE"):
+    for name in ("DATA_DIR", "MONITOR_STRIDE", "THREADS", "WORKERS", "WRIST_SIZE", "SETTINGS_FILE"):
         monkeypatch.delenv(f"PATCHMON_{name}", raising=False)
     get_settings.cache_clear()
     yield
@@ -38,6 +38,18 @@ def test_bad_value_is_a_config_error(monkeypatch: pytest.MonkeyPatch, value: str
     monkeypatch.setenv("PATCHMON_MONITOR_STRIDE", value)
     with pytest.raises(ConfigError, match=f"monitor_stride.*PATCHMON_MONITOR_STRIDE.*{value}"):
         get_settings()
+
+
+@pytest.mark.parametrize("value", ["64", "200", "512"])
+def test_a_wrist_size_other_than_128_or_256_is_a_config_error(
+    monkeypatch: pytest.MonkeyPatch, value: str
+) -> None:
+    monkeypatch.setenv("PATCHMON_WRIST_SIZE", value)
+    with pytest.raises(ConfigError, match=f"wrist_size.*128 or 256.*{value}"):
+        get_settings()
+    monkeypatch.setenv("PATCHMON_WRIST_SIZE", "128")
+    get_settings.cache_clear()
+    assert get_settings().wrist_size == 128
 
 
 def test_file_then_env_then_overrides(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

@@ -258,9 +258,10 @@ def test_stepping_equals_the_batch_fast_path_and_survives_save_load(make, data, 
     again = [m.step_features(ep.tick(k, ["effnet"]))["left"].score for k in range(T)]
     np.testing.assert_allclose(again, batch["left"][1], rtol=1e-5, atol=1e-7)
     path = tmp_path / f"{m.name}.pt"
+    m.wrist_size = 128  # fitted on 128² wrist views: its live extractor must encode them so
     m.save(path)
     back = load_monitor(path)
-    assert type(back) is type(m) and back.frozen
+    assert type(back) is type(m) and back.frozen and back.wrist_size == 128
     assert back.operating_point() == m.operating_point()
     got = back.run_features(ep)
     np.testing.assert_allclose(got["right"][1], batch["right"][1], rtol=1e-6, atol=1e-7)

@@ -244,3 +244,57 @@ def test_dinov3_missing_or_wrong_folder_fails_clearly(tmp_path):
     (other / "config.json").write_text(json.dumps({"model_type": "bert"}))
     with pytest.raises(EncoderError, match="not DINOv3"):
         DinoV3Encoder(other)
+
+
+# --------------------------------------------------------------------------- wrist views at 128²
+
+
+def test_wrist_views_at_128_are_their_8x8_grid_repeated(effnet, images):
+    """``wrist_size=128``: the backbone sees the wrist view squashed to 128² (an 8×8 grid of
+    stride-16 features), projected and normalised per patch like any latent, each patch then
+    repeated 2×2 onto the 16×16 lattice F_θ reads. The top view keeps 256²."""
+    small = make_encoder("effnet", wrist_size=128)
+    z = small.encode_wrist(images["wrist"])
+    assert z.shape == (2, LATENT_CHANNELS, GRID, GRID) and np.isfinite(z).all()
+    for dy in (0, 1):
+        for dx in (0, 1):
+            np.testing.assert_array_equal(z[:, :, dy::2, dx::2], z[:, :, 0::2, 0::2])
+    # the same as the torch backbone on the 128² images, projected, normalised, repeated
+    with torch.inference_mode():
+        f = small._features(preprocess(images["wrist"], 128))
+        assert tuple(f.shape[1:]) == (112, 8, 8)
+        ref = channel_normalize(torch.einsum("oc,bchw->bohw", small.projection, f)).numpy()
+    ref = ref.repeat(2, axis=2).repeat(2, axis=3)
+    np.testing.assert_allclose(z, ref, atol=1e-4)
+    # the top view and an encoder at 256 are untouched; 128 is another (coarser) feature
+    np.testing.assert_array_equal(small.encode(images["top"]), effnet.encode(images["top"]))
+    np.testing.assert_array_equal(
+        effnet.encode_wrist(images["wrist"]), effnet.encode(images["wrist"])
+    )
+    full = effnet.encode(images["wrist"])
+    cos = (z * full).sum(axis=1) / (np.linalg.norm(z, axis=1) * np.linalg.norm(full, axis=1))
+    assert 0.2 < float(cos.mean()) < 0.99
+
+
+def test_wrist_size_is_part_of_the_spec_only_where_it_differs(effnet, images):
+    d256 = effnet.spec().to_dict()
+    assert "wrist_size" not in d256  # specs (and cache keys) written before it existed hold
+    assert EncoderSpec.from_dict(d256).wrist_input == 256
+    small = make_encoder("effnet", wrist_size=128)
+    d = json.loads(json.dumps(small.spec().to_dict()))
+    assert d["wrist_size"] == 128 and EncoderSpec.from_dict(d).wrist_input == 128
+    assert small.spec().digest() != effnet.spec().digest()
+    rebuilt = encoder_from_spec(d)
+    assert rebuilt.wrist_size == 128
+    np.testing.assert_array_equal(
+        rebuilt.encode_wrist(images["wrist"]), small.encode_wrist(images["wrist"])
+    )
+    assert encoder_from_spec(d256).wrist_size == 256
+
+
+def test_a_wrist_size_that_cannot_work_fails_clearly(tmp_path):
+    for bad in (100, 512, 0):
+        with pytest.raises(EncoderError, match="wrist_size"):
+            make_encoder("effnet", wrist_size=bad)
+    with pytest.raises(EncoderError, match="wrist_size 128"):
+        DinoV3Encoder(tmp_path / "none", wrist_size=128)

@@ -147,3 +147,37 @@ def test_streaming_baseline_matches_the_offline_scores(cell, recording, encoders
         assert [s["left"].seq for s in sigs] == [f.seq for f in frames]
         sig = mon.step(replace(frames[0], top=None))
         assert all(sig[a].y and sig[a].failsafe for a in ARMS)
+
+
+def test_wrist_views_at_128_cache_apart_and_stream_as_stored(cell, recording, encoders, tmp_path):
+    """A store at ``wrist_size=128`` keeps its latents beside those at 256 (another spec, another
+    cache key: the top latents agree, the wrist latents do not), and PATCH streaming frames with
+    a 128-wrist encoder scores what it scores from that store's features."""
+    big = FeatureStore(tmp_path / "c", cell, ["effnet"], stride=2, wrist_size=256).get(recording)
+    store = FeatureStore(tmp_path / "c", cell, ["effnet"], stride=2, wrist_size=128)
+    assert not store.cached(recording)
+    ep = store.get(recording)
+    assert store.computed == 1
+    a, b = big.latents["effnet"], ep.latents["effnet"]
+    np.testing.assert_array_equal(np.asarray(a.z_top), np.asarray(b.z_top))
+    zw = np.asarray(b.z_wrist, np.float32)
+    assert not np.allclose(np.asarray(a.z_wrist, np.float32), zw, atol=0.1)
+    np.testing.assert_array_equal(zw[..., 0::2, 0::2], zw[..., 1::2, 1::2])
+
+    torch.manual_seed(0)
+    models = {a: LatentDynamics(DynamicsConfig.light(hidden=32, n_res=1)) for a in ARMS}
+    cal = {a: Calibration(1.0, 0.3) for a in ARMS}
+    enc = make_encoder("effnet", wrist_size=128)
+    mon = PatchMonitor(cell, PatchConfig(), enc, models, cal)
+    live = []
+    for k, rf in enumerate(RecordingReader(recording).frames()):
+        if k % 2 == 0:
+            s = mon.step(rf.frame)
+            live.append([s[a].rho for a in ARMS])
+    mon.reset()
+    feat = [
+        [s.rho for s in mon.step_features(ep.tick(k, ["effnet"])).values()]
+        for k in range(ep.n_ticks)
+    ]
+    np.testing.assert_allclose(np.array(feat), np.array(live), atol=0.02)
+    assert np.array(feat).max() > 0

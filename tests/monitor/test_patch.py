@@ -92,6 +92,30 @@ def test_two_lanes_decide_as_one_lane(cell, encoder, frames):
         torch.set_num_threads(before)
 
 
+def test_two_lanes_decide_as_one_lane_with_wrists_at_128(cell, frames, tmp_path):
+    """Quarter-size wrist views split the lanes as top | both wrists (the sizes' pixels
+    balance); the numbers stay those of one lane."""
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        enc = make_encoder("effnet", wrist_size=128)
+        two, one = _monitor(cell, enc), _monitor(cell, enc)
+        one.max_lanes = 1
+        assert two.lanes() == 2
+        for f in frames[:6]:
+            a, b = two.step(f), one.step(f)
+            for arm in ARMS:
+                assert not a[arm].failsafe
+                np.testing.assert_allclose(a[arm].e, b[arm].e, rtol=1e-4, atol=1e-4)
+                assert a[arm].rho == pytest.approx(b[arm].rho, abs=1e-5)
+        # the checkpoint keeps the size it was built with, whatever the setting says now
+        two.save(tmp_path / "w128.pt")
+        back = PatchMonitor.from_checkpoint(tmp_path / "w128.pt")
+        assert back.encoder.wrist_size == 128 and back.encoder.spec() == enc.spec()
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_lane_error_fails_safe_and_leaves_no_call_running(cell, encoder, frames):
     """An exception on the worker lane reaches the tick (both arms hold, the reason says why)
     and the next tick runs normally: the lane was waited for, nothing is left half-done."""

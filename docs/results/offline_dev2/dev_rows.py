@@ -3,17 +3,20 @@ PATCH (full) beside candidate monitor changes, each a PatchConfig change on the 
 models. Never run on the eval dataset.
 
     python docs/results/offline_dev2/dev_rows.py --data DEV_DATA --out OUT [--rows a,b]
+        [--hidden N] [--wrist-size 128|256]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from dataclasses import replace
 from pathlib import Path
 
 from monitor.bench import offline as off
+from patchmon.settings import get_settings
 
 
 def _r12(rise_hold: bool, release_region: bool, latched_keeps: bool) -> dict:
@@ -67,7 +70,17 @@ def main() -> int:
     ap.add_argument(
         "--hidden", type=int, default=None, help="F_θ's width (default: the light preset's)"
     )
+    ap.add_argument(
+        "--wrist-size",
+        type=int,
+        choices=(128, 256),
+        default=None,
+        help="the side the wrist views are encoded at (round 11; default the setting's)",
+    )
     a = ap.parse_args()
+    if a.wrist_size is not None:  # the scoring and feature processes inherit the environment
+        os.environ["PATCHMON_WRIST_SIZE"] = str(a.wrist_size)
+        get_settings.cache_clear()
     keys = [k for k in a.rows.split(",") if k]
     for k in keys:
         off.METHODS[k] = (k, False)
