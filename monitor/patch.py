@@ -34,7 +34,7 @@ import os
 import threading
 import time
 from collections import defaultdict, deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -305,6 +305,49 @@ class Calibration:
     s_eta: float
 
 
+class PredictionMemo:
+    """F_θ's outputs shared by monitors that run the same weights over the same episode.
+
+    The offline benchmark scores several rows of one checkpoint (``ld``, ``patch``,
+    ``patch-memory``, ``patch-no-region``) on each episode; they differ in what they do with a
+    prediction, and their beliefs — F_θ's only row-dependent input — agree on most ticks.
+    A monitor given a memo (:attr:`PatchMonitor.memo`, with a ``memo_scope`` naming its
+    weights) looks its call up by the weights, the arm and the *bytes* of every input (the
+    belief, wrist, state and action histories), and runs F_θ only on a miss: the outputs are
+    those it would have computed, bit for bit (the key is a 64-bit hash of each input array plus
+    the belief's sum; a false hit would need two different inputs to agree in all of them).
+    Hits hand out copies. Clear it between episodes (it keeps every call until then)."""
+
+    def __init__(self) -> None:
+        self._d: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self.calls = 0
+        self.hits = 0
+
+    def clear(self) -> None:
+        self._d.clear()
+
+    @staticmethod
+    def key(scope: str, arm: str, inputs: Sequence[np.ndarray]) -> tuple:
+        b = inputs[0]
+        return (
+            scope,
+            arm,
+            float(b.sum(dtype=np.float64)),
+            *(hash(np.ascontiguousarray(x).tobytes()) for x in inputs),
+        )
+
+    def get(self, key: tuple) -> tuple[np.ndarray, np.ndarray] | None:
+        self.calls += 1
+        got = self._d.get(key)
+        if got is None:
+            return None
+        self.hits += 1
+        return got[0].copy(), got[1].copy()
+
+    def put(self, key: tuple, mu: np.ndarray, log_sigma: np.ndarray) -> None:
+        self._d[key] = (mu.copy(), log_sigma.copy())
+
+
 class PatchMonitor(Monitor):
     """The PATCH monitor for a two-arm cell. Build with :meth:`from_checkpoint` (or
     :meth:`Monitor.load`), train with :func:`fit_patch`, or construct with an encoder, per-arm
@@ -341,6 +384,11 @@ class PatchMonitor(Monitor):
         self.extra: dict[str, Any] = {}
         self.max_lanes = 2
         """At most this many lanes a tick (:meth:`lanes`); how it runs, not what it decides."""
+        self.memo: PredictionMemo | None = None
+        """F_θ's outputs shared with other monitors of the same weights (:class:`PredictionMemo`;
+        the offline benchmark's scoring processes); None: every call runs F_θ."""
+        self.memo_scope = ""
+        """What names this monitor's weights in :attr:`memo` (e.g. its checkpoint's path)."""
         self.reset()
 
     @property
@@ -760,13 +808,20 @@ class PatchMonitor(Monitor):
         self, arm: str, st: _ArmState, threads: int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         model = self.models[arm]
+        inputs = [np.stack(h) for h in (st.b_hist, st.zw_hist, self._states, st.actions)]
+        memo, key = self.memo, None
+        if memo is not None:
+            key = memo.key(self.memo_scope, arm, inputs)
+            hit = memo.get(key)
+            if hit is not None:
+                return hit
         with torch.inference_mode():  # per thread: a lane enters it too
-            b = torch.from_numpy(np.stack(st.b_hist))[None]
-            zw = torch.from_numpy(np.stack(st.zw_hist))[None]
-            s = torch.from_numpy(np.stack(self._states))[None]
-            a = torch.from_numpy(np.stack(st.actions))[None]
+            b, zw, s, a = (torch.from_numpy(x)[None] for x in inputs)
             mu, log_sigma = model(b, zw, s, a, threads=threads)
-        return mu[0].numpy(), log_sigma[0].numpy()
+        out = mu[0].numpy(), log_sigma[0].numpy()
+        if memo is not None:
+            memo.put(key, *out)
+        return out
 
     def _arm_step(
         self,

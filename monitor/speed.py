@@ -15,7 +15,9 @@ machine hits every row alike:
 - ``patch-stride1-1lane``: the same on one lane (encoder, geometry and both arms' F_θ in turn,
   each on all the threads), what :meth:`~monitor.patch.PatchMonitor.lanes` buys;
 - ``patch-torch``: the same monitor on PyTorch, encoder and F_θ (what the runtime buys);
-- ``patch-paper`` / ``patch-light``: untrained paper-sized and light F_θ (same cost as trained);
+- ``patch-paper`` / ``patch-light``: untrained paper-sized and light F_θ (same cost as trained),
+  the wrist views at the ``wrist_size`` setting; ``patch-light-w128`` (or ``-w256``): the light
+  one with its wrist views at the other size (what 128² wrists buy);
 - ``fiper``: FIPER-style (a fitted checkpoint, or one fitted on the bench frames themselves);
   ``patch_over_fiper`` is the ratio of the ``patch`` and ``fiper`` times.
 """
@@ -37,7 +39,7 @@ from monitor import DEFAULT_CHECKPOINT
 from monitor.base import Monitor, load_monitor
 from monitor.baselines import FIPERStyle, RNDConfig
 from monitor.dynamics import DynamicsConfig, LatentDynamics
-from monitor.encoders import EfficientNetLite0Encoder, make_monitor_encoder
+from monitor.encoders import EfficientNetLite0Encoder, make_encoder, make_monitor_encoder
 from monitor.features import EpisodeFeatures, FeatureExtractor, TickFeatures, stack_common
 from monitor.patch import Calibration, PatchConfig, PatchMonitor
 from monitor.training import CacheEntry
@@ -45,6 +47,7 @@ from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS, Frame
 from patchmon.errors import ConfigError
 from patchmon.recording import RecordingError, RecordingReader
+from patchmon.settings import get_settings
 
 STAGES = ("encode", "dynamics", "geometry", "evidence")
 BESIDE = "geometry_beside"
@@ -76,11 +79,19 @@ def frames_from_recording(path: Path, n: int, stride: int = 1) -> list[Frame]:
     return out
 
 
-def untrained_patch(cell: CellConfig, dynamics: DynamicsConfig) -> PatchMonitor:
-    """A PATCH monitor with randomly initialised F_θ (same cost as a trained one)."""
+def untrained_patch(
+    cell: CellConfig, dynamics: DynamicsConfig, wrist_size: int | None = None
+) -> PatchMonitor:
+    """A PATCH monitor with randomly initialised F_θ (same cost as a trained one), its wrist
+    views at ``wrist_size`` (default the setting's)."""
     models = {arm: LatentDynamics(dynamics) for arm in ARMS}
     cal = {arm: Calibration(1.0, 0.5) for arm in ARMS}
-    return PatchMonitor(cell, PatchConfig(), make_monitor_encoder("effnet"), models, cal)
+    enc = (
+        make_monitor_encoder("effnet")
+        if wrist_size is None
+        else make_encoder("effnet", wrist_size=wrist_size)
+    )
+    return PatchMonitor(cell, PatchConfig(), enc, models, cal)
 
 
 # --------------------------------------------------------------------------- FIPER-style
@@ -238,16 +249,21 @@ def speed_results(
         raise ConfigError(f"{fiper} holds monitor {fiper_mon.name!r}, not a FIPER-style one")
     if fiper_mon.cell is None:
         fiper_mon.cell = cell
+    wrist = get_settings().wrist_size
+    other = 128 if wrist == 256 else 256
     specs: list[tuple[str, str, Monitor, list[Frame], int]] = [
-        ("patch", f"PATCH {path.name} (stride {stride})", default, at_stride, stride),
+        ("patch", f"PATCH {path.name} (stride {stride}, {_wrist_title(default)})", default,
+         at_stride, stride),
         ("patch-stride1", f"PATCH {path.name} (stride 1)", PatchMonitor.from_checkpoint(path),
          every, 1),
         ("patch-stride1-1lane", f"PATCH {path.name} (stride 1, one lane)", one_lane, every, 1),
         ("patch-torch", f"PATCH {path.name}, PyTorch", torch_mon, at_stride, stride),
-        ("patch-paper", _dyn_title("paper", paper := DynamicsConfig.paper()),
+        ("patch-paper", f"{_dyn_title('paper', paper := DynamicsConfig.paper())}, wrists {wrist}²",
          untrained_patch(cell, paper), at_stride, stride),
-        ("patch-light", _dyn_title("light", light := DynamicsConfig.light()),
+        ("patch-light", f"{_dyn_title('light', light := DynamicsConfig.light())}, wrists {wrist}²",
          untrained_patch(cell, light), at_stride, stride),
+        (f"patch-light-w{other}", f"{_dyn_title('light', light)}, wrists {other}²",
+         untrained_patch(cell, light, other), at_stride, stride),
         ("fiper", "FIPER-style", fiper_mon, at_stride, stride),
     ]  # fmt: skip
     rows = [_Row(n, t, m, fr, s, _runtime_of(m)) for n, t, m, fr, s in specs]
@@ -268,6 +284,10 @@ def speed_results(
 
 def _dyn_title(preset: str, cfg: DynamicsConfig) -> str:
     return f"{preset} dynamics ({cfg.hidden} wide, {cfg.n_res} res)"
+
+
+def _wrist_title(mon: PatchMonitor) -> str:
+    return f"wrists {mon.encoder.wrist_size}²"
 
 
 def component_results(

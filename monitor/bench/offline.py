@@ -60,7 +60,7 @@ from monitor.bench.windows import SEEDS, candidate_windows, decisions, sample_ba
 from monitor.dynamics import DynamicsConfig
 from monitor.equations import LOG_2PI_HALF, calibrate
 from monitor.features import BENCH_ENCODERS, FeatureStore, spawn_context
-from monitor.patch import PatchConfig, PatchMonitor, fit_patch
+from monitor.patch import PatchConfig, PatchMonitor, PredictionMemo, fit_patch
 from monitor.replay import evidence_trace, replay
 from monitor.training import split_episodes
 from patchmon.cell import CellConfig
@@ -309,17 +309,27 @@ def _scorer_init(store_args: tuple, recipes: list, baselines: bytes, freeze: boo
         cache_dir, CellConfig.from_dict(cell_dict), encoders, stride=stride
     )
     methods: dict[str, Monitor] = {r.key: r.build(freeze=freeze) for r in recipes}
+    # the rows of one checkpoint share F_θ's outputs where their inputs agree (bit for bit)
+    memo = PredictionMemo()
+    for r in recipes:
+        m = methods[r.key]
+        if isinstance(m, PatchMonitor) and m.config.use_dynamics:
+            m.memo, m.memo_scope = memo, r.checkpoint
     if baselines:
         methods.update(pickle.loads(baselines))
     _SCORER["methods"] = methods
+    _SCORER["memo"] = memo
 
 
 def _score_job(path: str) -> tuple[str, dict, dict, dict]:
     ep = _SCORER["store"].load(Path(path))
+    memo: PredictionMemo = _SCORER["memo"]
+    memo.clear()
     out, ops = {}, {}
     for key, m in _SCORER["methods"].items():
         out[key] = m.run_features(ep)
         ops[key] = m.operating_point()
+    memo.clear()
     truth = {arm: ep.truth(arm) for arm in ARMS}
     return path, out, truth, ops
 

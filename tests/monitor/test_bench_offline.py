@@ -180,3 +180,38 @@ def test_fits_in_a_pool_equal_the_fits_in_one_process(dataset, tmp_path):
     assert f1 == f2
     assert one["tables"]["eval"] == two["tables"]["eval"]
     assert "fit_baselines_rho_on" in two["timings_s"]
+
+
+def test_rows_of_one_checkpoint_share_f_theta_bit_for_bit(dataset, tmp_path):
+    """The scoring processes hand F_θ's outputs between the rows of one checkpoint where their
+    inputs are the same bytes (:class:`~monitor.patch.PredictionMemo`): every row's decisions
+    and scores equal those of rows that each run F_θ themselves, bit for bit — including the
+    ticks where the rows' beliefs differ and the memo must miss."""
+    import torch
+
+    from monitor.bench import offline as off
+    from monitor.features import BENCH_ENCODERS
+
+    rows = ("ld", "patch", "patch-memory", "patch-no-region")
+    run_offline(dataset, tmp_path / "o", _cfg(methods=rows))
+    ckpt = str(tmp_path / "o" / "models" / "patch_effnet.pt")
+    recipes = [off.PatchRecipe(k, ckpt, PATCH_ROWS[k][1]) for k in rows]
+    store_args = (str(dataset / ".bench_cache"), load_cell().to_dict(), BENCH_ENCODERS, 2)
+    threads = torch.get_num_threads()
+    try:
+        off._scorer_init(store_args, recipes, b"")
+        memo = off._SCORER["memo"]
+        path = str(dataset / "eval" / "C2_42.mcap")
+        _, shared, _, _ = off._score_job(path)
+        per_row = memo.calls // len(rows)
+        assert memo.hits > 0
+        assert memo.calls - memo.hits > per_row  # some ticks' inputs differed between rows
+        for m in off._SCORER["methods"].values():
+            m.memo = None
+        _, alone, _, _ = off._score_job(path)
+    finally:
+        torch.set_num_threads(threads)
+    for key in rows:
+        for arm in ARMS:
+            np.testing.assert_array_equal(shared[key][arm][0], alone[key][arm][0])
+            np.testing.assert_array_equal(shared[key][arm][1], alone[key][arm][1])
