@@ -673,10 +673,21 @@ def train(
             "reuses the offline benchmark's latents).",
         ),
     ] = None,
+    effort_gate: Annotated[
+        float | None,
+        typer.Option(
+            "--effort-gate",
+            help="Keep this stall / contact gate (N·m) instead of the one fitted from "
+            "D_train's largest effort (the checkpoint notes both).",
+        ),
+    ] = None,
     threads: ThreadsOpt = SETTINGS.threads,
     force: ForceOpt = False,
 ) -> None:
-    """Fit PATCH on D_train (no labels): F_θ per arm, then η (p99.5) and s_η; one checkpoint."""
+    """Fit PATCH on D_train (no labels): F_θ per arm, then η (p99.5) and s_η; one checkpoint.
+
+    The wrist views are encoded at the ``PATCHMON_WRIST_SIZE`` setting (256 or 128); the
+    checkpoint keeps that size."""
     from monitor.encoders import ENCODERS
     from monitor.fit import DYNAMICS_PRESETS
 
@@ -712,6 +723,7 @@ def train(
         max_episodes=max_episodes,
         cache_dir=cache_dir,
         threads=threads,
+        effort_gate=effort_gate,
     )
     t = Table(title=f"PATCH checkpoint → {out}")
     for col in ("arm", "windows (train/val)", "val NLL first → last", "η", "s_η"):

@@ -1081,11 +1081,16 @@ def fit_patch(
     *,
     config: PatchConfig | None = None,
     dynamics: str | DynamicsConfig = "light",
+    effort_gate: float | None = None,
     **options: Any,
 ) -> tuple[PatchMonitor, dict]:
     """Train and calibrate PATCH on D_train; write the checkpoint ``out``; return
-    (monitor, summary). ``options`` go to :func:`~monitor.fit.train_patch`."""
+    (monitor, summary). ``effort_gate`` (N·m): the stall / contact gate to keep instead of the
+    one fitted from D_train's largest effort (both are recorded in the checkpoint's
+    ``extra``). ``options`` go to :func:`~monitor.fit.train_patch`."""
     cfg = config or PatchConfig()
+    if effort_gate is not None and not (math.isfinite(effort_gate) and effort_gate > 0):
+        raise ConfigError(f"effort_gate must be a positive N·m value, got {effort_gate!r}")
     if isinstance(dynamics, str):
         if dynamics not in DYNAMICS_PRESETS:
             raise ConfigError(
@@ -1105,9 +1110,16 @@ def fit_patch(
     )
     cfg = replace(cfg, stride=res.stride, rate_hz=res.cell.rate_hz / res.stride)
     cfg = cfg.fitted(res.effort_max)
+    extra: dict[str, Any] = {"train_summary": res.summary}
+    if effort_gate is not None:
+        extra["effort_gate_note"] = (
+            f"stall / contact gate set to {effort_gate:g} N·m (the fit on D_train gave "
+            f"{cfg.latch.effort_gate:g})"
+        )
+        cfg = replace(cfg, latch=replace(cfg.latch, effort_gate=float(effort_gate)))
     calibration = {a: Calibration(*c) for a, c in res.calibration.items()}
     monitor = PatchMonitor(res.cell, cfg, res.encoder, res.models, calibration)
-    monitor.extra = {"train_summary": res.summary}
+    monitor.extra = extra
     monitor.save(out)
     res.cleanup()
     return monitor, res.summary

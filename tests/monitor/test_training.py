@@ -250,12 +250,17 @@ def test_patchmon_train_reads_latents_from_the_cache_dir_it_is_given(
 
     out = tmp_path / "patch.pt"
     args = ["train", "--data", str(dataset), "--out", str(out), "--cache-dir", str(cache_dir)]
-    args += ["--epochs", "1", "--stride", str(STRIDE), "--threads", "1"]
+    args += ["--epochs", "1", "--stride", str(STRIDE), "--threads", "1", "--effort-gate", "12"]
     try:
         main(args)
     except SystemExit as exc:
         assert not exc.code
-    arms = PatchMonitor.from_checkpoint(out).extra["train_summary"]["arms"]
+    mon = PatchMonitor.from_checkpoint(out)
+    arms = mon.extra["train_summary"]["arms"]
     assert set(arms) == set(ARMS)
     assert all(s["frames_encoded"] == 0 for s in arms.values())
     assert not (dataset / "train" / ".latent_cache").exists()
+    # --effort-gate keeps the gate asked for and notes the fitted one beside it
+    assert mon.config.latch.effort_gate == 12.0
+    fitted = round(mon.config.effort_gate_margin * mon.extra["train_summary"]["effort_max"], 3)
+    assert f"set to 12 N·m (the fit on D_train gave {fitted:g})" in mon.extra["effort_gate_note"]
