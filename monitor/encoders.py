@@ -29,6 +29,14 @@ Every encoder here does the same three steps:
    the 128 channels and divide by their standard deviation (a parameter-free layer norm over
    the channel axis). Each patch of ``z`` therefore has mean 0 and std 1 over its channels.
 
+**Wrist views** go through :meth:`DenseEncoder.encode_wrist`: squashed to ``wrist_size``
+(the monitor's ``wrist_size`` setting, :func:`make_monitor_encoder`; 128 by default since issue
+#11, 256 before — the paper's) instead of 256. At 128 the CNN gives an 8×8 grid whose latents
+are repeated 2×2 onto the 16×16 lattice, so F_θ's input keeps its shape; a quarter of the
+pixels, the encoder's time on a tick's three images about halved. On the development split
+F_θ at 128² wrists decides every eval window as at 256² (docs/results/offline_dev2, round 11).
+The top view, the monitored latent, stays at 256².
+
 The EfficientNet-Lite0 backbone runs on ONNX Runtime by default (``runtime="onnx"``; the
 ``encoder_runtime`` setting, ``PATCHMON_ENCODER_RUNTIME``): the graph is exported in memory from
 the fused torch module at first use (:mod:`monitor.onnxrt`), so both runtimes compute the same

@@ -16,7 +16,7 @@ machine hits every row alike:
   each on all the threads), what :meth:`~monitor.patch.PatchMonitor.lanes` buys;
 - ``patch-torch``: the same monitor on PyTorch, encoder and F_θ (what the runtime buys);
 - ``patch-paper`` / ``patch-light``: untrained paper-sized and light F_θ (same cost as trained),
-  the wrist views at the ``wrist_size`` setting; ``patch-light-w128`` (or ``-w256``): the light
+  the wrist views at the ``wrist_size`` setting; ``patch-light-w256`` (or ``-w128``): the light
   one with its wrist views at the other size (what 128² wrists buy);
 - ``fiper``: FIPER-style (a fitted checkpoint, or one fitted on the bench frames themselves);
   ``patch_over_fiper`` is the ratio of the ``patch`` and ``fiper`` times.

@@ -48,10 +48,10 @@ class Settings(BaseSettings):
     )
     workers: int = Field(2, ge=1, description="Worker processes for dataset and benchmark jobs.")
     wrist_size: int = Field(
-        256,
-        description="Side the wrist views are encoded at by a monitor built now: 256 (the top "
-        "view's, the paper's) or 128 (a quarter of the pixels, the 8×8 latent grid repeated to "
-        "16×16). A checkpoint keeps the size it was trained with.",
+        128,
+        description="Side the wrist views are encoded at by a monitor built now: 128 (a "
+        "quarter of the pixels, the 8×8 latent grid repeated to 16×16) or 256 (the top view's, "
+        "the paper's). A checkpoint keeps the size it was trained with.",
     )
     encoder_runtime: Literal["onnx", "torch"] = Field(
         "onnx",

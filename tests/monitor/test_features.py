@@ -12,7 +12,7 @@ import torch
 from drivers.sim.cell import EpisodeConfig
 from drivers.sim.dataset import record_episode
 from monitor.dynamics import DynamicsConfig, LatentDynamics
-from monitor.encoders import encode_shared, make_encoder
+from monitor.encoders import encode_shared, make_encoder, make_monitor_encoder
 from monitor.features import FeatureExtractor, FeatureStore
 from monitor.geometry import corridor
 from monitor.patch import Calibration, PatchConfig, PatchMonitor
@@ -22,7 +22,8 @@ from patchmon.recording import RecordingReader
 
 @pytest.fixture(scope="module")
 def encoders():
-    return {"effnet": make_encoder("effnet"), "effnet-shallow": make_encoder("effnet-shallow")}
+    # as a store builds them: the wrist views at the wrist_size setting
+    return {n: make_monitor_encoder(n) for n in ("effnet", "effnet-shallow")}
 
 
 @pytest.fixture(scope="module")

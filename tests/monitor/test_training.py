@@ -15,7 +15,7 @@ import torch  # noqa: E402
 
 from drivers.sim.dataset import DatasetSizes, build_dataset, episodes, load_manifest  # noqa: E402
 from monitor.dynamics import DynamicsConfig  # noqa: E402
-from monitor.encoders import make_encoder  # noqa: E402
+from monitor.encoders import make_monitor_encoder  # noqa: E402
 from monitor.training import (  # noqa: E402
     LatentCache,
     TrainingError,
@@ -102,7 +102,7 @@ def test_residuals_for_calibration(trained, dataset, cache_dir):
     np.testing.assert_array_equal(saved["val"], s.val_residuals)
     # residuals() recomputes them from the model and the windows
     model, _ = load_dynamics(s.checkpoint)
-    cache = LatentCache(cache_dir, make_encoder("effnet"), stride=STRIDE, progress=False)
+    cache = LatentCache(cache_dir, make_monitor_encoder("effnet"), stride=STRIDE, progress=False)
     val = build_samples(cache.entries([dataset / p for p in s.val_episodes]), "left")
     np.testing.assert_allclose(residuals(model, val), s.val_residuals, atol=1e-5)
     assert cache.frames_encoded == 0
@@ -169,7 +169,7 @@ def test_resume_continues_from_the_saved_epoch(trained, dataset, cache_dir, tmp_
 def test_cache_entries_hold_the_recorded_streams(dataset, cache_dir):
     manifest = load_manifest(dataset)
     path = dataset / episodes(manifest, "train")[0]["path"]
-    cache = LatentCache(cache_dir, make_encoder("effnet"), stride=STRIDE, progress=False)
+    cache = LatentCache(cache_dir, make_monitor_encoder("effnet"), stride=STRIDE, progress=False)
     e = cache.get(path)
     assert cache.frames_encoded == 0 and cache.hits == 1
     frames = list(RecordingReader(path).frames())
@@ -188,14 +188,15 @@ def test_cache_entries_hold_the_recorded_streams(dataset, cache_dir):
         np.testing.assert_allclose(e.action[k, a], pol.chunk[pol.chunk_step], rtol=1e-6)
         assert e.chunk_step[k, a] == pol.chunk_step and e.policy_id[k, a] == pol.policy_id
     assert list(e.seq) == [r.frame.seq for r in ticks]
-    z = make_encoder("effnet").encode([fr.top, fr.wrist["right"]])
-    np.testing.assert_allclose(e.z_top[k].astype(np.float32), z[0], atol=2e-2)
-    np.testing.assert_allclose(e.z_wrist[k, 1].astype(np.float32), z[1], atol=2e-2)
+    enc = make_monitor_encoder("effnet")  # the wrist views at the wrist_size setting
+    np.testing.assert_allclose(e.z_top[k].astype(np.float32), enc.encode([fr.top])[0], atol=2e-2)
+    zw = enc.encode_wrist([fr.wrist["right"]])[0]
+    np.testing.assert_allclose(e.z_wrist[k, 1].astype(np.float32), zw, atol=2e-2)
 
 
 def test_build_samples_windows(dataset, cache_dir):
     manifest = load_manifest(dataset)
-    cache = LatentCache(cache_dir, make_encoder("effnet"), stride=STRIDE, progress=False)
+    cache = LatentCache(cache_dir, make_monitor_encoder("effnet"), stride=STRIDE, progress=False)
     entries = cache.entries([dataset / e["path"] for e in episodes(manifest, "train")])
     s = build_samples(entries, "right", L=4)
     assert len(s) == sum(e.n_frames - 4 for e in entries)
