@@ -657,13 +657,14 @@ class PatchMonitor(Monitor):
             """Latents of ``images[first:stop]`` (index 0 the top view, the rest wrists)."""
             if first >= stop:
                 return None
+            kw = {} if threads is None else {"threads": threads}
             if not small:  # every view at one size: one call, as before wrist_size existed
-                return enc.encode(images[first:stop], threads=threads)
+                return enc.encode(images[first:stop], **kw)
             parts = []
             if first == 0:
-                parts.append(enc.encode(images[:1], threads=threads))
+                parts.append(enc.encode(images[:1], **kw))
             if stop > max(first, 1):
-                parts.append(enc.encode_wrist(images[max(first, 1) : stop], threads=threads))
+                parts.append(enc.encode_wrist(images[max(first, 1) : stop], **kw))
             return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
         if lanes > 1:

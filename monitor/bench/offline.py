@@ -463,7 +463,8 @@ def run_offline(
     # 1. features of every episode any method reads
     paths = {s: [data_dir / e["path"] for e in v] for s, v in split_eps.items()}
     every = [p for s in paths for p in paths[s]]
-    store.ensure(every, workers=cfg.workers, progress=progress)
+    # what was encoded now, in this process or its workers (store.computed counts only here)
+    n_computed = store.ensure(every, workers=cfg.workers, progress=progress)
     timings["features"] = time.perf_counter() - t0
 
     # 2. fit on D_train (+ D_clean operating points)
@@ -579,7 +580,7 @@ def run_offline(
             if s != "trace"
         },
         "trace": results.get("trace"),
-        "features_computed": store.computed,
+        "features_computed": n_computed,
     }
     (out_dir / "run.json").write_text(json.dumps(summary, indent=1, default=_json))
     summary["tables"] = {s: r["table"] for s, r in results.items() if s != "trace"}

@@ -5,6 +5,7 @@ outside the spec, threads from torch's setting, and clear errors when the runtim
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -93,7 +94,8 @@ def test_runtime_is_not_part_of_the_spec(pair, images):
     # the shipped checkpoint's encoder is rebuilt on the ONNX runtime with its recorded spec
     mon = PatchMonitor.from_checkpoint(DEFAULT_CHECKPOINT)
     assert mon.encoder.runtime == "onnx"
-    assert mon.encoder.spec() == torch_enc.spec()
+    # (the same encoder but for the wrist views' side, which the checkpoint records: 128²)
+    assert mon.encoder.spec() == replace(torch_enc.spec(), wrist_size=mon.encoder.wrist_size)
     rebuilt = encoder_from_spec(mon.encoder.spec().to_dict())
     rebuilt.runtime = "torch"
     np.testing.assert_allclose(

@@ -187,6 +187,8 @@ def test_internal_error_holds_instead_of_raising(cell, encoder, frames):
     mon = _monitor(cell, encoder)
 
     class Broken:
+        input_size = wrist_size = 256
+
         def encode(self, images):
             raise RuntimeError("encoder exploded")
 
