@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -189,15 +189,13 @@ class Monitor(ABC):
 
     def run_features(self, ep: EpisodeFeatures) -> dict[str, ArmResult]:
         """A whole episode from its first tick, causally: per arm ``(y, score)``."""
-        self.reset()
-        n = ep.n_ticks
-        y = np.zeros((n, len(ARMS)), bool)
-        s = np.zeros((n, len(ARMS)))
-        for k in range(n):
-            sig = self.step_features(ep.tick(k, self.encoders))
-            for i, arm in enumerate(ARMS):
-                y[k, i], s[k, i] = sig[arm].y, sig[arm].score
-        return {arm: (y[:, i], s[:, i]) for i, arm in enumerate(ARMS)}
+        return _step_episode([self], ep)[0]
+
+    @property
+    def steps_features(self) -> bool:
+        """Whether :meth:`run_features` steps the ticks one by one (the default) — then
+        :func:`run_features_together` may interleave this monitor with others."""
+        return type(self).run_features is Monitor.run_features
 
     def extractor(self) -> FeatureExtractor:
         """The frame → features pass this monitor's :meth:`step` uses (built once)."""
@@ -223,6 +221,38 @@ class Monitor(ABC):
         if not isinstance(mon, cls):
             raise CheckpointError(f"{path} holds a {type(mon).__name__}, not a {cls.__name__}")
         return mon
+
+
+def run_features_together(
+    monitors: Sequence[Monitor], ep: EpisodeFeatures
+) -> list[dict[str, ArmResult]]:
+    """Several monitors over one episode, each from its first tick: per monitor what its
+    :meth:`~Monitor.run_features` returns. Monitors that step tick by tick
+    (:attr:`~Monitor.steps_features`) run in lockstep — every monitor's tick k before any
+    tick k + 1 — so calls they share within a tick (F_θ through a
+    :class:`~monitor.patch.PredictionMemo`) meet while both are still held; each monitor gets
+    its own tick object, and monitors share no state, so the order changes nothing else. The
+    others run their own (batch) path."""
+    stepped = [m for m in monitors if m.steps_features]
+    together = iter(_step_episode(stepped, ep))
+    return [next(together) if m.steps_features else m.run_features(ep) for m in monitors]
+
+
+def _step_episode(monitors: Sequence[Monitor], ep: EpisodeFeatures) -> list[dict[str, ArmResult]]:
+    """Step ``monitors`` through ``ep`` tick by tick, in lockstep."""
+    n = ep.n_ticks
+    ys = [np.zeros((n, len(ARMS)), bool) for _ in monitors]
+    ss = [np.zeros((n, len(ARMS))) for _ in monitors]
+    for m in monitors:
+        m.reset()
+    for t in range(n):
+        for m, y, s in zip(monitors, ys, ss, strict=True):
+            sig = m.step_features(ep.tick(t, m.encoders))
+            for i, arm in enumerate(ARMS):
+                y[t, i], s[t, i] = sig[arm].y, sig[arm].score
+    return [
+        {arm: (y[:, i], s[:, i]) for i, arm in enumerate(ARMS)} for y, s in zip(ys, ss, strict=True)
+    ]
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -397,6 +427,7 @@ __all__ = [
     "load_monitor",
     "read_blob",
     "register_format",
+    "run_features_together",
     "save_blob",
     "signal_row",
     "stamp",

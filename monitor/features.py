@@ -62,6 +62,15 @@ class FeatureError(PatchmonError, RuntimeError):
     pass
 
 
+def _stack_f16(arrays: Sequence[np.ndarray]) -> np.ndarray:
+    """``np.stack(arrays).astype(np.float16)`` without the float32 stack in between (each array
+    is rounded straight into its row: the same values, a third of the memory traffic)."""
+    out = np.empty((len(arrays), *np.shape(arrays[0])), np.float16)
+    for k, a in enumerate(arrays):
+        out[k] = a
+    return out
+
+
 def _trim_ends(ends: np.ndarray) -> np.ndarray:
     """``ends`` (T, 2, N_ENDS, 3) cut to the most endpoints any tick holds (rows fill from 0,
     so nothing is lost): a scripted episode keeps 5 of the 257 slots."""
@@ -495,8 +504,8 @@ class FeatureStore:
         common = stack_common(ticks)
         for name, cache in self.caches.items():
             arrays = {
-                "z_top": np.stack([t.z_top[name] for t in ticks]).astype(np.float16),
-                "z_wrist": np.stack([t.z_wrist[name] for t in ticks]).astype(np.float16),
+                "z_top": _stack_f16([t.z_top[name] for t in ticks]),
+                "z_wrist": _stack_f16([t.z_wrist[name] for t in ticks]),
                 **common,
             }
             meta = {
@@ -526,8 +535,8 @@ class FeatureStore:
                 gt_present[k, i] = bool(at.event_present)
                 gt_in[k, i] = bool(at.in_corridor)
         extra = {
-            "S": np.stack([t.S for t in ticks]).astype(np.float16),
-            "P": np.stack([t.P for t in ticks]).astype(np.float16),
+            "S": _stack_f16([t.S for t in ticks]),
+            "P": _stack_f16([t.P for t in ticks]),
             "effort": np.stack([t.effort for t in ticks]).astype(np.float32),
             "chunk": chunk,
             "ends": _trim_ends(np.stack([t.ends for t in ticks]).astype(np.float32)),

@@ -310,16 +310,21 @@ class PredictionMemo:
 
     The offline benchmark scores several rows of one checkpoint (``ld``, ``patch``,
     ``patch-memory``, ``patch-no-region``) on each episode; they differ in what they do with a
-    prediction, and their beliefs — F_θ's only row-dependent input — agree on most ticks.
-    A monitor given a memo (:attr:`PatchMonitor.memo`, with a ``memo_scope`` naming its
-    weights) looks its call up by the weights, the arm and the *bytes* of every input (the
-    belief, wrist, state and action histories), and runs F_θ only on a miss: the outputs are
-    those it would have computed, bit for bit (the key is a 64-bit hash of each input array plus
-    the belief's sum; a false hit would need two different inputs to agree in all of them).
-    Hits hand out copies. Clear it between episodes (it keeps every call until then)."""
+    prediction, and their beliefs — F_θ's only row-dependent input — agree on many ticks. The
+    rows step the episode in lockstep (:func:`~monitor.base.run_features_together`), and a
+    monitor given a memo (:attr:`PatchMonitor.memo`, with a ``memo_scope`` naming its weights)
+    first looks for a call of the same weights and arm, among the last :attr:`keep`, whose every
+    input (the belief, wrist, state and action histories) has the *same bytes* as its own; only
+    on a miss it runs F_θ. A hit hands out a copy of that call's outputs: what F_θ would have
+    computed, bit for bit, by construction (an exact comparison, not a hash). Comparing costs
+    little against F_θ: the small histories (actions, states) differ from one tick to the next
+    and are compared first. Older calls are dropped as new ones come in."""
+
+    keep = 8
+    """Calls kept per (weights, arm): enough for the rows of one checkpoint within a tick."""
 
     def __init__(self) -> None:
-        self._d: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._d: dict[tuple[str, str], deque] = {}
         self.calls = 0
         self.hits = 0
 
@@ -327,25 +332,43 @@ class PredictionMemo:
         self._d.clear()
 
     @staticmethod
-    def key(scope: str, arm: str, inputs: Sequence[np.ndarray]) -> tuple:
-        b = inputs[0]
-        return (
-            scope,
-            arm,
-            float(b.sum(dtype=np.float64)),
-            *(hash(np.ascontiguousarray(x).tobytes()) for x in inputs),
-        )
+    def _same(a: Sequence[np.ndarray], b: Sequence[np.ndarray]) -> bool:
+        if len(a) != len(b):
+            return False
+        # smallest first: a call of another tick differs in its actions and states already
+        for k in sorted(range(len(a)), key=lambda k: a[k].size):
+            x, y = a[k], b[k]
+            if x.shape != y.shape or x.dtype != y.dtype:
+                return False
+            xb = np.ascontiguousarray(x).reshape(-1).view(np.uint8)
+            yb = np.ascontiguousarray(y).reshape(-1).view(np.uint8)
+            if not np.array_equal(xb, yb):
+                return False
+        return True
 
-    def get(self, key: tuple) -> tuple[np.ndarray, np.ndarray] | None:
+    def get(
+        self, scope: str, arm: str, inputs: Sequence[np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The outputs of a kept call with these exact inputs (copies), or None."""
         self.calls += 1
-        got = self._d.get(key)
-        if got is None:
-            return None
-        self.hits += 1
-        return got[0].copy(), got[1].copy()
+        for kept, mu, log_sigma in self._d.get((scope, arm), ()):
+            if self._same(inputs, kept):
+                self.hits += 1
+                return mu.copy(), log_sigma.copy()
+        return None
 
-    def put(self, key: tuple, mu: np.ndarray, log_sigma: np.ndarray) -> None:
-        self._d[key] = (mu.copy(), log_sigma.copy())
+    def put(
+        self,
+        scope: str,
+        arm: str,
+        inputs: Sequence[np.ndarray],
+        mu: np.ndarray,
+        log_sigma: np.ndarray,
+    ) -> None:
+        """Keep a call: its outputs (copied) and its inputs, as given — the caller hands over
+        arrays it will not change (:meth:`PatchMonitor._predict` stacks them afresh)."""
+        q = self._d.setdefault((scope, arm), deque(maxlen=self.keep))
+        q.appendleft((list(inputs), mu.copy(), log_sigma.copy()))
 
 
 class PatchMonitor(Monitor):
@@ -810,10 +833,9 @@ class PatchMonitor(Monitor):
     ) -> tuple[np.ndarray, np.ndarray]:
         model = self.models[arm]
         inputs = [np.stack(h) for h in (st.b_hist, st.zw_hist, self._states, st.actions)]
-        memo, key = self.memo, None
+        memo = self.memo
         if memo is not None:
-            key = memo.key(self.memo_scope, arm, inputs)
-            hit = memo.get(key)
+            hit = memo.get(self.memo_scope, arm, inputs)
             if hit is not None:
                 return hit
         with torch.inference_mode():  # per thread: a lane enters it too
@@ -821,7 +843,7 @@ class PatchMonitor(Monitor):
             mu, log_sigma = model(b, zw, s, a, threads=threads)
         out = mu[0].numpy(), log_sigma[0].numpy()
         if memo is not None:
-            memo.put(key, *out)
+            memo.put(self.memo_scope, arm, inputs, *out)
         return out
 
     def _arm_step(

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from monitor.base import Monitor
+from monitor.base import Monitor, run_features_together
 from monitor.baselines import BASELINES, RNDConfig
 from monitor.bench.metrics import (
     FrozenThresholds,
@@ -325,10 +325,11 @@ def _score_job(path: str) -> tuple[str, dict, dict, dict]:
     ep = _SCORER["store"].load(Path(path))
     memo: PredictionMemo = _SCORER["memo"]
     memo.clear()
-    out, ops = {}, {}
-    for key, m in _SCORER["methods"].items():
-        out[key] = m.run_features(ep)
-        ops[key] = m.operating_point()
+    methods: dict[str, Monitor] = _SCORER["methods"]
+    # in lockstep: the rows of one checkpoint meet in the memo within each tick
+    res = run_features_together(list(methods.values()), ep)
+    out = dict(zip(methods, res, strict=True))
+    ops = {key: m.operating_point() for key, m in methods.items()}
     memo.clear()
     truth = {arm: ep.truth(arm) for arm in ARMS}
     return path, out, truth, ops
@@ -340,10 +341,13 @@ RHO_PERCENTILE = 99.5
 
 def _rho_job(path: str) -> dict[str, np.ndarray]:
     ep = _SCORER["store"].load(Path(path))
+    methods: dict[str, Monitor] = _SCORER["methods"]
+    memo: PredictionMemo = _SCORER["memo"]
+    memo.clear()
     out = {}
-    for k, m in _SCORER["methods"].items():
-        res = m.run_features(ep)
+    for k, res in zip(methods, run_features_together(list(methods.values()), ep), strict=True):
         out[k] = np.concatenate([s[ep.valid] for _, s in res.values()])
+    memo.clear()
     return out
 
 
@@ -532,40 +536,37 @@ def run_offline(
     else:
         _scorer_init(store_args, recipes, blob)
     results: dict[str, Any] = {}
-    trace_pick = None
+    trace_job = None
     try:
+        # the trace figure (its episode is picked from the ground truth alone) is drawn in the
+        # pool beside the scoring, queued first; every split's episodes are queued at once
+        # (longest first), so the pool never idles while this process draws a split's tables
+        if cfg.trace and "patch" in patch_keys and "eval" in cfg.splits:
+            pick = _trace_pick(store, split_eps["eval"], data_dir)
+            if pick is not None:
+                eid, arm, path = pick
+                args = (path, ckpts["effnet"], arm, out_dir)
+                trace_job = (eid, arm, pool.submit(draw_trace, *args) if pool else args)
+        queued = {split: _submit_split(split_eps[split], data_dir, pool) for split in cfg.splits}
+        t1 = time.perf_counter()
         for split in cfg.splits:
-            t1 = time.perf_counter()
             eps = split_eps[split]
-            truth, ys, scores = _score_split(split, eps, data_dir, guards, pool, progress)
+            truth, ys, scores = _collect_split(split, queued[split], guards, progress)
             for key, m in methods_main.items():
                 guards[key].check(m.operating_point())
             timings[f"score_{split}"] = time.perf_counter() - t1
-            meta = {
-                e["episode_id"]: {
-                    "scenario": e["config"]["scenario"],
-                    "target_arm": e["config"]["target_arm"],
-                    "contact_peak_n": (e.get("scenario") or {}).get("contact_peak_n"),
-                    "variant": (e.get("scenario") or {}).get("variant") or "none",
-                }
-                for e in eps
-            }
+            meta = _split_meta(eps)
             results[split] = _tables(split, truth, meta, ys, scores, cfg, out_dir)
-            if split == "eval" and trace_pick is None:
-                trace_pick = pick_trace_episode(truth, meta)
+            t1 = time.perf_counter()
+        if trace_job is not None:
+            t1 = time.perf_counter()
+            eid, arm, job = trace_job
+            figure = job.result() if pool else draw_trace(*job)
+            results["trace"] = {"episode_id": eid, "arm": arm, "figure": str(figure)}
+            timings["trace"] = time.perf_counter() - t1  # what was left once scoring ended
     finally:
         if pool is not None:
-            pool.shutdown()
-    if cfg.trace and trace_pick is not None and "patch" in patch_keys:
-        t1 = time.perf_counter()
-        eid, arm = trace_pick
-        ep = next(e for e in split_eps["eval"] if e["episode_id"] == eid)
-        results["trace"] = {
-            "episode_id": eid,
-            "arm": arm,
-            "figure": str(draw_trace(data_dir / ep["path"], ckpts["effnet"], arm, out_dir)),
-        }
-        timings["trace"] = time.perf_counter() - t1
+            pool.shutdown(cancel_futures=True)
     timings["total"] = time.perf_counter() - t0
     summary = {
         "config": cfg.to_dict(),
@@ -587,16 +588,36 @@ def run_offline(
     return summary
 
 
-def _score_split(split, eps, data_dir, guards, pool, progress):
-    """Every method over every episode of one split: (truth, y, scores) by episode and arm.
-    Each scoring process returns the operating point it scored with; it must be the frozen
-    one (``ThresholdsChanged`` otherwise)."""
+def _submit_split(eps: list[dict], data_dir: Path, pool) -> dict:
+    """Queue one split's episodes on ``pool`` (None: nothing runs until collected): the longest
+    recordings first, so the last jobs are short. ``{"by_path", "done"}``."""
     by_path = {str(Path(data_dir) / e["path"]): e for e in eps}
+
+    def size(p: str) -> int:
+        try:
+            return Path(p).stat().st_size
+        except OSError:
+            return 0
+
+    order = sorted(by_path, key=size, reverse=True)
+    if pool is not None:
+        futs = [pool.submit(_score_job, p) for p in order]
+        done = (f.result() for f in as_completed(futs))
+    else:
+        done = (_score_job(p) for p in order)
+    return {"by_path": by_path, "done": done}
+
+
+def _collect_split(split, queued, guards, progress):
+    """Every method over every episode of one split (queued by :func:`_submit_split`): (truth,
+    y, scores) by episode and arm. Each scoring process returns the operating point it scored
+    with; it must be the frozen one (``ThresholdsChanged`` otherwise)."""
+    by_path = queued["by_path"]
     truth: dict = {}
     ys: dict = {k: {} for k in guards}
     scores: dict = {k: {} for k in guards}
     if progress:
-        progress(f"score {split}", 0, len(eps))
+        progress(f"score {split}", 0, len(by_path))
 
     def collect(path, out, tr, ops):
         eid = by_path[path]["episode_id"]
@@ -607,15 +628,10 @@ def _score_split(split, eps, data_dir, guards, pool, progress):
                 ys[key][(eid, arm)] = np.asarray(y, bool)
                 scores[key][(eid, arm)] = np.asarray(s, float)
 
-    if pool is not None:
-        futs = [pool.submit(_score_job, p) for p in by_path]
-        done = (f.result() for f in as_completed(futs))
-    else:
-        done = (_score_job(p) for p in by_path)
-    for k, res in enumerate(done, start=1):
+    for k, res in enumerate(queued["done"], start=1):
         collect(*res)
         if progress:
-            progress(f"score {split}", k, len(eps))
+            progress(f"score {split}", k, len(by_path))
     return truth, ys, scores
 
 
@@ -712,6 +728,35 @@ def _tables(split, truth, meta, ys, scores, cfg: OfflineConfig, out_dir: Path) -
         },
         "summary": {METHODS[k][0]: v for k, v in summaries.items()},
     }
+
+
+def _split_meta(eps: list[dict]) -> dict[str, dict]:
+    """What the tables group one split's episodes by, by episode id."""
+    return {
+        e["episode_id"]: {
+            "scenario": e["config"]["scenario"],
+            "target_arm": e["config"]["target_arm"],
+            "contact_peak_n": (e.get("scenario") or {}).get("contact_peak_n"),
+            "variant": (e.get("scenario") or {}).get("variant") or "none",
+        }
+        for e in eps
+    }
+
+
+def _trace_pick(store: FeatureStore, eps: list[dict], data_dir: Path) -> tuple | None:
+    """:func:`pick_trace_episode` over the eval episodes' cached ground truth (no scoring
+    needed): ``(episode_id, arm, recording)`` or None."""
+    meta = _split_meta(eps)
+    c4 = [e for e in eps if meta[e["episode_id"]]["scenario"] == "C4"]
+    truth = {}
+    for e in c4:
+        ep = store.load(Path(data_dir) / e["path"])
+        truth[e["episode_id"]] = {arm: ep.truth(arm) for arm in ARMS}
+    pick = pick_trace_episode(truth, {e["episode_id"]: meta[e["episode_id"]] for e in c4})
+    if pick is None:
+        return None
+    path = next(Path(data_dir) / e["path"] for e in c4 if e["episode_id"] == pick[0])
+    return (*pick, path)
 
 
 def pick_trace_episode(truth: dict, meta: dict) -> tuple[str, str] | None:
