@@ -209,9 +209,41 @@ def test_rows_of_one_checkpoint_share_f_theta_bit_for_bit(dataset, tmp_path):
         for m in off._SCORER["methods"].values():
             m.memo = None
         _, alone, _, _ = off._score_job(path)
+        # in lockstep or one row after the other (each its own run_features): the same
+        ep = off._SCORER["store"].load(path)
+        one_by_one = {k: m.run_features(ep) for k, m in off._SCORER["methods"].items()}
     finally:
         torch.set_num_threads(threads)
     for key in rows:
         for arm in ARMS:
-            np.testing.assert_array_equal(shared[key][arm][0], alone[key][arm][0])
-            np.testing.assert_array_equal(shared[key][arm][1], alone[key][arm][1])
+            for other in (alone, one_by_one):
+                np.testing.assert_array_equal(shared[key][arm][0], other[key][arm][0])
+                np.testing.assert_array_equal(shared[key][arm][1], other[key][arm][1])
+
+
+def test_monitors_together_equal_each_alone(dataset, tmp_path):
+    """run_features_together: a batch-path baseline (its own run_features) and stepping PATCH
+    rows in lockstep give what each gives alone, in the order asked for."""
+    from monitor.base import run_features_together
+    from monitor.bench import offline as off
+    from monitor.features import BENCH_ENCODERS, FeatureStore
+
+    rows = ("patch", "ld")
+    run_offline(dataset, tmp_path / "o", _cfg(methods=("pca-kmeans", *rows)))
+    ckpt = str(tmp_path / "o" / "models" / "patch_effnet.pt")
+    store = FeatureStore(dataset / ".bench_cache", load_cell(), BENCH_ENCODERS, stride=2)
+    train = [store.load(dataset / "train" / f"C1_{s}.mcap") for s in (11, 12)]
+    pca = PCAKMeans()
+    pca.fit_features(train, [store.load(dataset / "clean" / "C1_21.mcap")], store.cell)
+    mons = [off.PatchRecipe("patch", ckpt, PATCH_ROWS["patch"][1]).build(), pca]
+    mons.append(off.PatchRecipe("ld", ckpt, PATCH_ROWS["ld"][1]).build())
+    assert [m.steps_features for m in mons] == [True, False, True]
+    ep = store.load(dataset / "eval" / "C2_42.mcap")
+    together = run_features_together(mons, ep)
+    for m, got in zip(mons, together, strict=True):
+        want = m.run_features(ep)
+        for arm in ARMS:
+            np.testing.assert_array_equal(got[arm][0], want[arm][0])
+            np.testing.assert_array_equal(got[arm][1], want[arm][1])
+    # each result is its own monitor's: PCA-kmeans' scores are not PATCH's
+    assert not np.array_equal(together[1]["left"][1], together[0]["left"][1])

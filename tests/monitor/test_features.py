@@ -182,3 +182,16 @@ def test_wrist_views_at_128_cache_apart_and_stream_as_stored(cell, recording, en
     ]
     np.testing.assert_allclose(np.array(feat), np.array(live), atol=0.02)
     assert np.array(feat).max() > 0
+
+
+def test_stacked_float16_equals_stack_then_cast():
+    from monitor.features import _stack_f16
+
+    rng = np.random.default_rng(1)
+    arrays = [(rng.standard_normal((3, 4, 4)) * 300).astype(np.float32) for _ in range(5)]
+    arrays[2][0, 0, 0] = np.nan
+    arrays[3][1, 1, 1] = -0.0
+    want = np.stack(arrays).astype(np.float16)
+    got = _stack_f16(arrays)
+    assert got.dtype == np.float16 and got.shape == want.shape
+    assert np.array_equal(got.view(np.uint16), want.view(np.uint16))

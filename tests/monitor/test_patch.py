@@ -19,7 +19,7 @@ from drivers.sim.cell import EpisodeConfig, run_episode
 from monitor.dynamics import DynamicsConfig, LatentDynamics
 from monitor.encoders import make_encoder
 from monitor.equations import LatchConfig
-from monitor.patch import Calibration, PatchConfig, PatchMonitor
+from monitor.patch import Calibration, PatchConfig, PatchMonitor, PredictionMemo
 from patchmon.contracts import ARMS, ArmState, Frame
 from patchmon.errors import ConfigError, FrozenError
 
@@ -801,3 +801,30 @@ def test_a_partial_latch_change_keeps_the_rest_of_the_checkpoints_latch():
         )
         == full.config.latch
     )
+
+
+def test_prediction_memo_hits_only_the_same_bytes():
+    """The memo hands out a kept call's outputs (copies) only for inputs of the same bytes —
+    not for -0.0 against 0.0, another shape or dtype, another arm or weights — and keeps the
+    last ``keep`` calls per (weights, arm)."""
+    rng = np.random.default_rng(0)
+    memo = PredictionMemo()
+    x = [rng.standard_normal((4, 8, 2, 2)).astype(np.float32), np.zeros((5, 14), np.float32)]
+    mu, ls = np.ones((8, 2, 2), np.float32), np.zeros((8, 2, 2), np.float32)
+    assert memo.get("w", "left", x) is None
+    memo.put("w", "left", x, mu, ls)
+    got = memo.get("w", "left", [a.copy() for a in x])
+    assert got is not None and np.array_equal(got[0], mu)
+    got[0][:] = 7  # a copy: the kept output is untouched
+    assert np.array_equal(memo.get("w", "left", x)[0], mu)
+    neg = [x[0], -x[1]]  # -0.0 equals 0.0 but is not the same bytes
+    assert np.array_equal(neg[1], x[1]) and memo.get("w", "left", neg) is None
+    assert memo.get("w", "right", x) is None and memo.get("v", "left", x) is None
+    assert memo.get("w", "left", [x[0], x[1].astype(np.float64)]) is None
+    assert memo.get("w", "left", [x[0], x[1][:4]]) is None
+    assert memo.get("w", "left", x[:1]) is None
+    for k in range(PredictionMemo.keep):
+        memo.put("w", "left", [x[0] + k + 1, x[1]], mu + k, ls)
+    assert memo.get("w", "left", x) is None  # pushed out by newer calls
+    assert np.array_equal(memo.get("w", "left", [x[0] + 1, x[1]])[0], mu)
+    assert memo.hits == 3 and memo.calls == 11
