@@ -1,0 +1,54 @@
+"""Do this machine's two cores compute side by side? (issue #11: the monitor's two lanes.) One
+ONNX Runtime call of the top-view backbone (256², one thread) timed alone, then the same call on
+two Python threads at once (ONNX Runtime releases the GIL): on two independent cores each
+thread's time a call stays the same; where they share one core's execution units (or its
+memory bandwidth) it rises towards twice.
+
+    python docs/results/speed/two_lanes_probe.py DATA
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+from monitor.encoders import make_monitor_encoder, preprocess_array
+from patchmon.dataset import Dataset
+from patchmon.recording import RecordingReader
+
+
+def main() -> int:
+    data = Path(sys.argv[1])
+    rec = data / Dataset.open(data).entries("train")[0]["path"]
+    top = next(iter(RecordingReader(rec).frames())).frame.top
+    enc = make_monitor_encoder("effnet")
+    x = preprocess_array([top])
+    for _ in range(5):
+        enc.cuts(x, [enc.variant], threads=1)
+
+    def loop(n: int, out: list) -> None:
+        t = time.perf_counter()
+        for _ in range(n):
+            enc.cuts(x, [enc.variant], threads=1)
+        out.append((time.perf_counter() - t) / n * 1e3)
+
+    for _ in range(3):
+        alone: list = []
+        loop(40, alone)
+        both: list = []
+        threads = [threading.Thread(target=loop, args=(40, both)) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        print(
+            f"alone {alone[0]:.1f} ms a call; two at once {both[0]:.1f} / {both[1]:.1f} ms a "
+            f"call each (× {sum(both) / 2 / alone[0]:.2f})"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
