@@ -21,6 +21,15 @@ from patchmon.dataset import Dataset
 from patchmon.recording import RecordingReader
 
 
+def side_by_side(*calls: tuple) -> None:
+    """Run each ``(function, args)`` on its own thread, all at once; wait for all."""
+    threads = [threading.Thread(target=fn, args=args) for fn, args in calls]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+
+
 def main() -> int:
     data = Path(sys.argv[1])
     rec = data / Dataset.open(data).entries("train")[0]["path"]
@@ -52,11 +61,7 @@ def main() -> int:
         alone: list = []
         loop(40, alone)
         both: list = []
-        threads = [threading.Thread(target=loop, args=(40, both)) for _ in range(2)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        side_by_side((loop, (40, both)), (loop, (40, both)))
         print(
             f"alone {alone[0]:.1f} ms a call; two at once {both[0]:.1f} / {both[1]:.1f} ms a "
             f"call each (× {sum(both) / 2 / alone[0]:.2f})"
@@ -68,14 +73,7 @@ def main() -> int:
         maps(40, geo_alone)
         enc_beside: list = []
         geo_beside: list = []
-        threads = [
-            threading.Thread(target=loop, args=(40, enc_beside)),
-            threading.Thread(target=maps, args=(60, geo_beside)),
-        ]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        side_by_side((loop, (40, enc_beside)), (maps, (60, geo_beside)))
         print(
             f"alone: backbone {enc_alone[0]:.1f} ms a call, corridor + S both arms "
             f"{geo_alone[0]:.1f} ms a tick; side by side: {enc_beside[0]:.1f} / "
