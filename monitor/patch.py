@@ -108,67 +108,6 @@ def _beside(on_lane: Callable[[], Any], here: Callable[[], Any]) -> tuple[Any, A
 
 
 @dataclass(frozen=True)
-class _Task:
-    """One piece of a tick for :func:`_two_lanes`: ``fn(done)`` (``done``: the results of the
-    tasks finished so far, by name) once every task in ``after`` is done; ``pin``: "lane" (the
-    worker), "here" (the calling thread) or None (whichever is free first)."""
-
-    name: str
-    fn: Callable[[dict[str, Any]], Any]
-    after: tuple[str, ...] = ()
-    pin: str | None = None
-
-
-def _two_lanes(tasks: Sequence[_Task]) -> tuple[dict[str, Any], dict[str, float]]:
-    """Run ``tasks`` on this thread and the lane worker (:func:`_beside`): each lane takes
-    the first task in list order that is not taken, may run on it and whose inputs are done,
-    and waits while none is ready. Returns each task's result and its own seconds. The first
-    exception stops both lanes (no new task starts; the running one finishes) and is raised
-    here once the lane has stopped."""
-    cond = threading.Condition()
-    done: dict[str, Any] = {}
-    seconds: dict[str, float] = {}
-    taken: set[str] = set()
-    failed: list[BaseException] = []
-    names = {t.name for t in tasks}
-    for t in tasks:
-        if not set(t.after) <= names:
-            raise ValueError(f"task {t.name!r} waits for unknown tasks {set(t.after) - names}")
-
-    def work(who: str) -> None:
-        while True:
-            with cond:
-                while True:
-                    if failed:
-                        return
-                    mine = [t for t in tasks if t.name not in taken and t.pin in (None, who)]
-                    if not mine:
-                        return
-                    task = next((t for t in mine if all(d in done for d in t.after)), None)
-                    if task is not None:
-                        break
-                    cond.wait()
-                taken.add(task.name)
-                inputs = dict(done)
-            t0 = time.perf_counter()
-            try:
-                out = task.fn(inputs)
-            except BaseException as exc:
-                with cond:
-                    failed.append(exc)
-                    cond.notify_all()
-                return
-            with cond:
-                done[task.name], seconds[task.name] = out, time.perf_counter() - t0
-                cond.notify_all()
-
-    _beside(lambda: work("lane"), lambda: work("here"))
-    if failed:
-        raise failed[0]
-    return done, seconds
-
-
-@dataclass(frozen=True)
 class PatchConfig:
     """Everything that decides a trigger, fixed before evaluation.
 
@@ -715,15 +654,15 @@ class PatchMonitor(Monitor):
         return 2 if runtimes == {"onnx"} else 1
 
     def _step(self, frame: Frame) -> dict[str, InterventionSignal]:
-        """One tick. With :meth:`lanes` = 2 the work runs on two lanes (:meth:`_on_lanes`),
-        each ONNX Runtime call on one thread (ORT releases the GIL): the top view is encoded on
-        a worker thread while this thread encodes the wrist views; both arms' S_t and P_t and
-        each arm's F_θ (which needs this tick's wrist latent, not its top one) then go to
-        whichever lane is free. On this CPU one thread per image is as fast as two threads on
-        the batch, so the second core is better spent beside the encoder than inside it. Same
-        numbers as the sequential path (the lanes change which call runs where, not what is
-        computed); stage timings are then the wall time of the phase (``encode``), with the
-        geometry's and F_θ's own time kept as ``geometry_beside`` / ``dynamics_beside``."""
+        """One tick. With :meth:`lanes` = 2 the work runs on two lanes, each an ONNX Runtime
+        session of one thread (ORT releases the GIL): the top and one wrist image are encoded
+        on a worker thread while this thread encodes the other wrist image and draws both
+        arms' S_t and P_t; then the two arms' F_θ run one per lane. On this CPU one thread per
+        image is as fast as two threads on the batch (21 ms for three images either way), so
+        the second core is better spent beside the encoder than inside it. Same numbers as
+        the sequential path (the lanes change which call runs where, not what is computed);
+        stage timings are then wall time of the phases, with the geometry's own time kept as
+        ``geometry_beside``."""
         if frame.top is None:
             return {
                 arm: self._failsafe(frame, arm, "camera 'top' returned no frame; holding both arms")
@@ -751,6 +690,31 @@ class PatchMonitor(Monitor):
                 parts.append(enc.encode_wrist(images[max(first, 1) : stop], **kw))
             return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
+        if lanes > 1:
+            # balance the lanes by pixels: full-size wrists split as top + one wrist | the
+            # other; quarter-size wrists as top | both wrists (beside the maps either way)
+            k = 1 if small else (len(images) + 1) // 2
+
+            def rest() -> tuple[np.ndarray | None, tuple]:
+                z_rest = encode(k, len(images), threads=1)
+                t1 = time.perf_counter()
+                maps = self._maps(frame, ok_arms)
+                self.timings["geometry_beside"] += time.perf_counter() - t1
+                return z_rest, maps
+
+            z_first, (z_rest, (S, P_arm)) = _beside(lambda: encode(0, k, threads=1), rest)
+            z = z_first if z_rest is None else np.concatenate([z_first, z_rest])
+            self.timings["encode"] += time.perf_counter() - t0
+            self.timings["geometry"] += 0.0  # drawn beside the encoder: no time of its own
+        else:
+            z = encode(0, len(images))
+            t1 = time.perf_counter()
+            self.timings["encode"] += t1 - t0
+            S, P_arm = self._maps(frame, ok_arms)
+            self.timings["geometry"] += time.perf_counter() - t1
+        z_top = z[0].astype(np.float32)
+        z_wrist = {arm: z[1 + k].astype(np.float32) for k, arm in enumerate(ok_arms)}
+
         # joint-state history: both arms' q (NaN arms keep their last good value)
         q_now = []
         for arm in ARMS:
@@ -762,32 +726,14 @@ class PatchMonitor(Monitor):
             else:
                 q_now.append(np.zeros(7))
         self._push(self._states, np.concatenate(q_now).astype(np.float32))
+
         actions = {
             arm: frame.policy[arm].chunk[frame.policy[arm].chunk_step].astype(np.float32)
             for arm in ok_arms
         }
-
-        if lanes > 1:
-            # balance the lanes by pixels: full-size wrists split as top + one wrist | the
-            # other; quarter-size wrists as top | both wrists (beside the maps either way)
-            k = 1 if small else (len(images) + 1) // 2
-            z, (S, P_arm), preds = self._on_lanes(frame, ok_arms, k, encode, actions)
-            self.timings["encode"] += time.perf_counter() - t0
-            self.timings["geometry"] += 0.0  # drawn beside the encoder: no time of its own
-        else:
-            z = encode(0, len(images))
-            t1 = time.perf_counter()
-            self.timings["encode"] += t1 - t0
-            S, P_arm = self._maps(frame, ok_arms)
-            self.timings["geometry"] += time.perf_counter() - t1
-            preds = None
-        z_top = z[0].astype(np.float32)
-        z_wrist = {arm: z[1 + k].astype(np.float32) for k, arm in enumerate(ok_arms)}
-        inputs = {arm: (z_top, z_wrist[arm], actions[arm]) for arm in ok_arms}
-        if preds is None:
-            preds = self._predict_arms(inputs)
-        else:
-            self._push_inputs(inputs)
+        preds = self._predict_arms(
+            {arm: (z_top, z_wrist[arm], actions[arm]) for arm in ok_arms}, lanes
+        )
         out: dict[str, InterventionSignal] = {}
         for arm in ARMS:
             if problems[arm] is not None:
@@ -844,40 +790,34 @@ class PatchMonitor(Monitor):
     def _predict_arms(
         self, inputs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], lanes: int = 1
     ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Predict each arm's ``(μ_t, log σ_t)`` (eq. 2) from its histories and this tick's
-        (top latent, wrist latent, action), then push those into the histories — on two lanes
-        at once when ``lanes`` > 1 and two arms are predicted. Without dynamics (the
-        persistence ablation) the prediction is the last belief with unit scale."""
-        t0 = time.perf_counter()
-        arms = list(inputs)
-        if not self.config.use_dynamics:
-            out = {}
-            for arm, (z_top, _, _) in inputs.items():
-                b_hist = self._arm[arm].b_hist
-                mu = b_hist[-1] if b_hist else z_top
-                out[arm] = (mu, np.zeros_like(mu))
-        elif lanes > 1 and len(arms) == 2:
-            first, second = _beside(
-                lambda: self._predict(arms[0], self._window(arms[0], *inputs[arms[0]]), 1),
-                lambda: self._predict(arms[1], self._window(arms[1], *inputs[arms[1]]), 1),
-            )
-            out = {arms[0]: first, arms[1]: second}
-        else:
-            out = {arm: self._predict(arm, self._window(arm, *inputs[arm])) for arm in arms}
-        if self.config.use_dynamics:
-            self.timings["dynamics"] += time.perf_counter() - t0
-        self._push_inputs(inputs)
-        return out
-
-    def _push_inputs(self, inputs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]) -> None:
-        """Push each arm's tick (top latent, wrist latent, action) into its histories (the top
-        latent only fills an empty belief history: after that eq. 6 writes it)."""
+        """Push each arm's tick (top latent, wrist latent, action) into its histories and
+        predict ``(μ_t, log σ_t)`` (eq. 2) — on two lanes at once when ``lanes`` > 1 and two
+        arms are predicted. Without dynamics (the persistence ablation) the prediction is the
+        last belief with unit scale."""
         for arm, (z_top, z_wrist, action) in inputs.items():
             st = self._arm[arm]
             if not st.b_hist:
                 self._push(st.b_hist, z_top)
             self._push(st.zw_hist, z_wrist)
             self._push(st.actions, action)
+        t0 = time.perf_counter()
+        if not self.config.use_dynamics:
+            out = {}
+            for arm in inputs:
+                mu = self._arm[arm].b_hist[-1]
+                out[arm] = (mu, np.zeros_like(mu))
+            return out
+        arms = list(inputs)
+        if lanes > 1 and len(arms) == 2:
+            first, second = _beside(
+                lambda: self._predict(arms[0], self._arm[arms[0]], threads=1),
+                lambda: self._predict(arms[1], self._arm[arms[1]], threads=1),
+            )
+            out = {arms[0]: first, arms[1]: second}
+        else:
+            out = {arm: self._predict(arm, self._arm[arm]) for arm in arms}
+        self.timings["dynamics"] += time.perf_counter() - t0
+        return out
 
     @staticmethod
     def _push(hist: deque, value: np.ndarray) -> None:
@@ -888,29 +828,11 @@ class PatchMonitor(Monitor):
         else:
             hist.append(value)
 
-    @staticmethod
-    def _pushed(hist: deque, value: np.ndarray) -> np.ndarray:
-        """``np.stack(hist)`` as it will be after :meth:`_push` of ``value`` (hist untouched)."""
-        if not hist:
-            return np.stack([value] * hist.maxlen)
-        items = list(hist)
-        return np.stack([*items[len(items) == hist.maxlen :], value])
-
-    def _window(
-        self, arm: str, z_top: np.ndarray, z_wrist: np.ndarray, action: np.ndarray
-    ) -> list[np.ndarray]:
-        """F_θ's inputs at this tick (beliefs, wrist latents, states, actions), as the
-        histories will hold them once this tick's values are pushed; reads, writes nothing
-        (so a lane may build it while another draws the maps)."""
-        st = self._arm[arm]
-        b = np.stack(st.b_hist) if st.b_hist else np.stack([z_top] * st.b_hist.maxlen)
-        return [b, self._pushed(st.zw_hist, z_wrist), np.stack(self._states),
-                self._pushed(st.actions, action)]  # fmt: skip
-
     def _predict(
-        self, arm: str, inputs: list[np.ndarray], threads: int | None = None
+        self, arm: str, st: _ArmState, threads: int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         model = self.models[arm]
+        inputs = [np.stack(h) for h in (st.b_hist, st.zw_hist, self._states, st.actions)]
         memo = self.memo
         if memo is not None:
             hit = memo.get(self.memo_scope, arm, inputs)
@@ -923,75 +845,6 @@ class PatchMonitor(Monitor):
         if memo is not None:
             memo.put(self.memo_scope, arm, inputs, *out)
         return out
-
-    def _rollback_due(self, arm: str, tau: Any) -> bool:
-        """Whether drawing this tick's maps may set the arm's belief back (the stall rollback
-        of :meth:`_note_stall`, on the frame a high-effort run becomes sustained): then its
-        F_θ must wait for the maps. Errs towards True."""
-        cfg = self.config
-        if not (cfg.stall_gate and cfg.use_self_motion and self._rollback_ticks()):
-            return False
-        high = not effort_measure(tau) <= cfg.latch.effort_gate
-        return high and self._arm[arm].stall_run == cfg.latch.transient_frames
-
-    def _on_lanes(
-        self,
-        frame: Frame,
-        ok_arms: list[str],
-        k: int,
-        encode: Callable[..., np.ndarray | None],
-        actions: dict[str, np.ndarray],
-    ) -> tuple[np.ndarray, tuple, dict[str, tuple[np.ndarray, np.ndarray]] | None]:
-        """A tick's work on the two lanes (:func:`_two_lanes`): the lane worker encodes
-        ``images[:k]`` (the top view first), this thread the rest; the maps and each arm's F_θ
-        go to whichever lane is free once their inputs exist. F_θ needs this tick's wrist
-        latent but not its top latent (eq. 2 predicts it), so it runs beside the top view's
-        encoder — except on the first tick after a reset (the top latent fills the empty belief
-        history) and where the maps may roll the belief back first (:meth:`_rollback_due`).
-        Returns the latents, ``(S, P_arm)`` and the predictions (None without dynamics:
-        :meth:`_predict_arms` then gives persistence)."""
-        n = 1 + len(ok_arms)
-        where = {arm: "first" if 1 + i < k else "rest" for i, arm in enumerate(ok_arms)}
-
-        def latents(done: dict[str, Any]) -> np.ndarray:
-            parts = [done["first"], done["rest"]]
-            return np.concatenate([p for p in parts if p is not None])
-
-        def predict(arm: str) -> Callable[[dict[str, Any]], tuple[np.ndarray, np.ndarray]]:
-            i = 1 + ok_arms.index(arm)
-
-            def run(done: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-                z = done["first"] if i < k else done["rest"]
-                z_wrist = z[i if i < k else i - k].astype(np.float32)
-                z_top = done["first"][0].astype(np.float32) if "first" in done else None
-                return self._predict(arm, self._window(arm, z_top, z_wrist, actions[arm]), 1)
-
-            return run
-
-        # the maps before F_θ: the longest free task first, so the lane that ends its encoder
-        # first draws them and the other takes the (shorter) F_θ calls (both arms' maps ≈ 11
-        # ms, one light F_θ ≈ 4: the phase 34 → 29 ms here)
-        tasks = [
-            _Task("first", lambda done: encode(0, k, threads=1), pin="lane"),
-            _Task("rest", lambda done: encode(k, n, threads=1), pin="here"),
-            _Task("maps", lambda done: self._maps(frame, ok_arms)),
-        ]
-        if self.config.use_dynamics:
-            for arm in ok_arms:
-                after = {where[arm]}
-                if not self._arm[arm].b_hist:
-                    after.add("first")  # the top latent fills the belief history
-                if self._rollback_due(arm, frame.arms[arm].tau):
-                    after.add("maps")
-                tasks.append(_Task(f"F:{arm}", predict(arm), after=tuple(sorted(after))))
-        done, seconds = _two_lanes(tasks)
-        self.timings["geometry_beside"] += seconds["maps"]
-        preds = None
-        if self.config.use_dynamics:
-            preds = {arm: done[f"F:{arm}"] for arm in ok_arms}
-            self.timings["dynamics_beside"] += sum(seconds[f"F:{arm}"] for arm in ok_arms)
-            self.timings["dynamics"] += 0.0  # run beside the encoder: no time of its own
-        return latents(done), done["maps"], preds
 
     def _arm_step(
         self,

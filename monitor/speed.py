@@ -50,9 +50,8 @@ from patchmon.recording import RecordingError, RecordingReader
 from patchmon.settings import get_settings
 
 STAGES = ("encode", "dynamics", "geometry", "evidence")
-BESIDE = ("geometry_beside", "dynamics_beside")
-"""PATCH's corridor + S and F_θ time when they run beside the top view's encoder on two lanes:
-their own seconds, inside ``encode`` (not added to the total)."""
+BESIDE = "geometry_beside"
+"""PATCH's corridor + S time on its second lane, inside ``encode`` (not added to the total)."""
 WARMUP = 5
 """Ticks each monitor runs before it is timed (first-call allocations, the ORT export)."""
 
@@ -207,7 +206,7 @@ def _time_rounds(rows: Sequence[_Row], n: int, rounds: int) -> None:
             row.seconds += dt
             row.ticks += hi - lo
             row.round_ms.append(1e3 * dt / (hi - lo))
-            for k in (*STAGES, *BESIDE) if timings is not None else ():
+            for k in (*STAGES, BESIDE) if timings is not None else ():
                 if k in timings or k in STAGES:
                     row.stages[k] = row.stages.get(k, 0.0) + timings.get(k, 0.0)
 
@@ -340,7 +339,7 @@ def speed_table(res: dict[str, Any]) -> list[str]:
             f"{res['load_avg_before']} → {res['load_avg_after']}; median ms per call"
         )
         return [head, *(f"{k:<36}{v:>10.2f}" for k, v in res["components"].items())]
-    cols = ("lanes", *STAGES, "S+P bes.", "F_θ bes.", "total", "Hz", "cam Hz")
+    cols = ("lanes", *STAGES, "beside", "total", "Hz", "cam Hz")
     wide = max(40, *(len(m["title"]) + 2 for m in res["monitors"]))
     lines = [
         f"machine: {res['machine']}, torch / ONNX Runtime threads {res['threads']}, "
@@ -350,15 +349,14 @@ def speed_table(res: dict[str, Any]) -> list[str]:
     for m in res["monitors"]:
         st = m["stages"]
         cells = [f"{m.get('lanes', 1):>10}"]
-        cells += [f"{st[s]:>10.1f}" if s in st else f"{'-':>10}" for s in (*STAGES, *BESIDE)]
+        cells += [f"{st[s]:>10.1f}" if s in st else f"{'-':>10}" for s in (*STAGES, BESIDE)]
         cells += [f"{m['ms_per_tick']:>10.1f}", f"{m['hz']:>10.1f}", f"{m['camera_hz']:>10.1f}"]
         lines.append(f"{m['title']:<{wide}}{m['encoder_runtime']:>8}" + "".join(cells))
     lines.append(
         f"PATCH / FIPER-style time ratio {res['patch_over_fiper']:.2f} (paper 4.6). ms per "
         "monitor tick, both arms (top + 2 wrist images); cam Hz = camera frames per second at "
         f"the row's stride; {res['frames']} ticks in {res['rounds']} interleaved rounds; with 2 "
-        "lanes corridor + S and F_θ run beside the top view's encoder (their own time in "
-        "'bes.' columns, inside 'encode')"
+        "lanes corridor + S are drawn beside the encoder ('beside', inside 'encode')"
     )
     return lines
 

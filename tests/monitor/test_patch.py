@@ -8,7 +8,6 @@ plumbing and the fail-safe contract, not detection quality.
 from __future__ import annotations
 
 import csv
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -61,8 +60,7 @@ def test_signals_for_both_arms_with_maps_and_audit(cell, encoder, frames):
     # the self-motion support covers both arms' bodies (shared top view)
     assert sigs["left"].S.sum() == pytest.approx(sigs["right"].S.sum())
     stages = {"encode", "dynamics", "geometry", "evidence"}
-    beside = {"geometry_beside", "dynamics_beside"}
-    assert set(mon.timings) == (stages | beside if mon.lanes() == 2 else stages)
+    assert set(mon.timings) == (stages | {"geometry_beside"} if mon.lanes() == 2 else stages)
 
 
 def test_two_lanes_decide_as_one_lane(cell, encoder, frames):
@@ -87,8 +85,7 @@ def test_two_lanes_decide_as_one_lane(cell, encoder, frames):
                     )
                 assert a[arm].rho == pytest.approx(b[arm].rho, abs=1e-5)
                 assert a[arm].y == b[arm].y
-        for k in ("geometry_beside", "dynamics_beside"):
-            assert two.timings[k] > 0 and k not in one.timings
+        assert two.timings["geometry_beside"] > 0 and "geometry_beside" not in one.timings
         torch.set_num_threads(1)
         assert two.lanes() == 1  # one thread: one lane, whatever max_lanes says
     finally:
@@ -117,88 +114,6 @@ def test_two_lanes_decide_as_one_lane_with_wrists_at_128(cell, frames, tmp_path)
         assert back.encoder.wrist_size == 128 and back.encoder.spec() == enc.spec()
     finally:
         torch.set_num_threads(before)
-
-
-def test_f_theta_beside_the_top_encoder_waits_for_a_stall_rollback(cell, encoder, frames):
-    """On two lanes each arm's F_θ runs beside the top view's encoder (it needs this tick's
-    wrist latent, not its top one), except on the tick the maps may roll the belief back
-    (the stall rollback, on the frame a high-effort run becomes sustained): then it waits for
-    the maps. The left arm pushes at 40 N·m from tick 4; the rollback on tick 7 changes what
-    F_θ predicts (against a monitor without the rollback), and two lanes still decide as
-    one, tick for tick."""
-    latch = LatchConfig(effort_gate=12.0)
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(2)
-        two, one = _monitor(cell, encoder, latch=latch), _monitor(cell, encoder, latch=latch)
-        off = _monitor(cell, encoder, latch=latch, stall_rollback_s=0.0)
-        one.max_lanes = off.max_lanes = 1
-        draw = two._maps  # drawn slowly, so an F_θ that does not wait would run before it
-
-        def slow_maps(*args):
-            time.sleep(0.05)
-            return draw(*args)
-
-        two._maps = slow_maps
-        differs = []
-        for k, f in enumerate(frames[:10]):
-            if k >= 4:
-                f = _with_arm(f, "left", tau=np.full(7, 40.0))
-            a, b, c = two.step(f), one.step(f), off.step(f)
-            for arm in ARMS:
-                assert not a[arm].failsafe
-                np.testing.assert_allclose(a[arm].e, b[arm].e, rtol=1e-4, atol=1e-4)
-                assert a[arm].rho == pytest.approx(b[arm].rho, abs=1e-5)
-            differs.append(not np.allclose(b["left"].e, c["left"].e, atol=1e-4))
-        assert differs.index(True) == 7 and not any(differs[:7])
-        assert two.timings["dynamics_beside"] > 0
-    finally:
-        torch.set_num_threads(before)
-
-
-def test_two_lanes_run_tasks_in_order_of_their_inputs_and_stop_on_an_error():
-    """The tick scheduler: a task starts once its inputs are done, pinned tasks stay on
-    their lane, unpinned ones go to whichever lane is free; an error stops both lanes and
-    is raised once the worker has stopped; a task waiting for an unknown name is refused."""
-    import threading
-
-    from monitor.patch import _Task, _two_lanes
-
-    seen = []
-
-    def note(name, value, delay=0.0):
-        def fn(done):
-            time.sleep(delay)
-            seen.append((name, threading.current_thread().name, dict(done)))
-            return value
-
-        return fn
-
-    done, secs = _two_lanes([
-        _Task("a", note("a", 1, 0.05), pin="lane"),
-        _Task("b", note("b", 2), pin="here"),
-        _Task("c", note("c", 3), after=("a", "b")),
-        _Task("d", note("d", 4), after=("b",)),
-    ])  # fmt: skip
-    assert done == {"a": 1, "b": 2, "c": 3, "d": 4} and set(secs) == set(done)
-    by = {name: (who, inputs) for name, who, inputs in seen}
-    assert by["a"][0].startswith("patch-lane") and not by["b"][0].startswith("patch-lane")
-    assert {"a", "b"} <= set(by["c"][1]) and "b" in by["d"][1]
-    assert [n for n, _, _ in seen].index("d") < [n for n, _, _ in seen].index("c")
-
-    ran = []
-
-    def boom(done):
-        raise RuntimeError("boom")
-
-    with pytest.raises(RuntimeError, match="boom"):
-        _two_lanes([
-            _Task("a", boom, pin="lane"),
-            _Task("b", lambda done: ran.append("b"), after=("a",)),
-        ])  # fmt: skip
-    assert ran == []
-    with pytest.raises(ValueError, match="unknown"):
-        _two_lanes([_Task("a", lambda done: 1, after=("nope",))])
 
 
 def test_a_lane_error_fails_safe_and_leaves_no_call_running(cell, encoder, frames):
