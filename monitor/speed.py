@@ -20,6 +20,10 @@ machine hits every row alike:
   one with its wrist views at the other size (what 128² wrists buy);
 - ``fiper``: FIPER-style (a fitted checkpoint, or one fitted on the bench frames themselves);
   ``patch_over_fiper`` is the ratio of the ``patch`` and ``fiper`` times.
+
+Before every round the machine reference (:func:`reference_ms`: the top view encoded alone on
+one thread) is timed too: the code is fixed, so it says how fast the machine is right now, and
+figures from different hours are compared through it.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from __future__ import annotations
 import os
 import platform
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -182,8 +186,29 @@ def _runtime_of(mon: Monitor) -> str:
     return str(getattr(enc, "runtime", "torch"))
 
 
-def _time_rounds(rows: Sequence[_Row], n: int, rounds: int) -> None:
-    """Time ``n`` ticks of every row in ``rounds`` interleaved slices (order rotated)."""
+REFERENCE_CALLS = 5
+"""Calls of the machine reference per round (:func:`reference_ms`)."""
+
+
+def reference_ms(encoder: Any, image: np.ndarray, calls: int = REFERENCE_CALLS) -> float:
+    """The machine reference: the median ms of ``calls`` encodings of one top view alone, one
+    thread (the monitor's longest single call). The code is fixed, so this moves only with
+    the machine: on this project's 2-core VM it ranged 12–25 ms within one afternoon, and a
+    tick's time follows it (docs/BENCHMARKS.md, issue 11)."""
+    times = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        encoder.encode([image], threads=1)
+        times.append(1e3 * (time.perf_counter() - t0))
+    return float(np.median(times))
+
+
+def _time_rounds(
+    rows: Sequence[_Row], n: int, rounds: int, reference: Callable[[], float] | None = None
+) -> list[float]:
+    """Time ``n`` ticks of every row in ``rounds`` interleaved slices (order rotated); with
+    ``reference``, call it before every round and return its values (ms)."""
+    refs: list[float] = []
     for row in rows:  # warm-up: first calls, the ORT export and its sessions
         row.monitor.reset()
         for f in row.frames[:WARMUP]:
@@ -193,6 +218,8 @@ def _time_rounds(rows: Sequence[_Row], n: int, rounds: int) -> None:
         lo, hi = WARMUP + r * per, WARMUP + min(n, (r + 1) * per)
         if lo >= hi:
             break
+        if reference is not None:
+            refs.append(reference())
         for row in (*rows[r % len(rows) :], *rows[: r % len(rows)]):
             mon = row.monitor
             mon.reset()
@@ -209,6 +236,7 @@ def _time_rounds(rows: Sequence[_Row], n: int, rounds: int) -> None:
             for k in (*STAGES, BESIDE) if timings is not None else ():
                 if k in timings or k in STAGES:
                     row.stages[k] = row.stages.get(k, 0.0) + timings.get(k, 0.0)
+    return refs
 
 
 def speed_results(
@@ -267,12 +295,16 @@ def speed_results(
         ("fiper", "FIPER-style", fiper_mon, at_stride, stride),
     ]  # fmt: skip
     rows = [_Row(n, t, m, fr, s, _runtime_of(m)) for n, t, m, fr, s in specs]
-    _time_rounds(rows, frames, rounds)
+    top = every[0].top
+    reference_ms(default.encoder, top, 2)  # warm-up: the session of one thread
+    refs = _time_rounds(rows, frames, rounds, lambda: reference_ms(default.encoder, top))
     results = [r.result() for r in rows]
     by = {r["name"]: r for r in results}
     return {
         "monitors": results,
         "patch_over_fiper": round(by["patch"]["ms_per_tick"] / by["fiper"]["ms_per_tick"], 3),
+        "reference_ms": round(float(np.median(refs)), 2),
+        "reference_round_ms": [round(x, 2) for x in refs],
         "threads": torch.get_num_threads(),
         "frames": frames,
         "rounds": rounds,
@@ -344,6 +376,8 @@ def speed_table(res: dict[str, Any]) -> list[str]:
     lines = [
         f"machine: {res['machine']}, torch / ONNX Runtime threads {res['threads']}, "
         f"load average {res['load_avg_before']} → {res['load_avg_after']}",
+        f"machine reference (the top view encoded alone, one thread): {res['reference_ms']:.1f}"
+        f" ms, rounds {res['reference_round_ms']}",
         f"{'model':<{wide}}{'runtime':>8}" + "".join(f"{c:>10}" for c in cols),
     ]
     for m in res["monitors"]:

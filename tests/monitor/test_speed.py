@@ -48,11 +48,17 @@ def test_json_shape(result):
     assert sum(st.values()) <= by["patch"]["ms_per_tick"] * 1.01
     assert by["fiper"]["stages"] == {}
     assert result["threads"] == 1 and len(result["load_avg_before"]) == 3
+    # the machine reference: one value a round, their median reported
+    refs = result["reference_round_ms"]
+    assert len(refs) == 2 and all(x > 0 for x in refs)
+    assert min(refs) <= result["reference_ms"] <= max(refs)
 
 
 def test_table_lists_every_row(result):
     lines = speed_table(result)
     assert "load average" in lines[0] and "threads 1" in lines[0]
+    assert lines[1].startswith("machine reference")
+    assert f"{result['reference_ms']:.1f} ms" in lines[1]
     for m in result["monitors"]:
         assert any(line.startswith(m["title"]) for line in lines)
     assert f"time ratio {result['patch_over_fiper']:.2f}" in lines[-1]
