@@ -1041,6 +1041,13 @@ def bench_offline(
     console.print(
         "time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in t.items()) + f"  → {out}"
     )
+    ref = res.get("machine_reference_ms") or {}
+    if ref.get("before") is not None:
+        after = "?" if ref.get("after") is None else f"{ref['after']:.1f}"
+        console.print(
+            f"machine reference (the top view encoded alone, one thread): {ref['before']:.1f} "
+            f"ms at the start, {after} ms at the end"
+        )
 
 
 @bench_app.command("closed-loop")

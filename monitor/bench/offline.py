@@ -463,6 +463,7 @@ def run_offline(
     stride = DEFAULTS.monitor_stride
     store = FeatureStore(cache_dir, cell, BENCH_ENCODERS, stride=stride)
     store_args = (str(cache_dir), cell.to_dict(), BENCH_ENCODERS, stride)
+    reference = _MachineReference(data_dir / split_eps["train"][0]["path"])
 
     # 1. features of every episode any method reads
     paths = {s: [data_dir / e["path"] for e in v] for s, v in split_eps.items()}
@@ -569,6 +570,7 @@ def run_offline(
             pool.shutdown(cancel_futures=True)
     timings["total"] = time.perf_counter() - t0
     summary = {
+        "machine_reference_ms": reference.both(),
         "config": cfg.to_dict(),
         "wrist_size": get_settings().wrist_size,
         "data": str(data_dir),
@@ -586,6 +588,44 @@ def run_offline(
     (out_dir / "run.json").write_text(json.dumps(summary, indent=1, default=_json))
     summary["tables"] = {s: r["table"] for s, r in results.items() if s != "trace"}
     return summary
+
+
+class _MachineReference:
+    """:func:`monitor.speed.reference_ms` (one top view encoded alone, one thread) on the
+    first frame of ``recording``, timed when built and again by :meth:`both`: how fast the
+    machine was while the benchmark ran (its time moves with it; docs/BENCHMARKS.md). A
+    recording or encoder that fails here gives None with a warning — the benchmark itself
+    still runs and reports its own errors."""
+
+    def __init__(self, recording: Path) -> None:
+        self.encoder: Any = None
+        self.image: Any = None
+        self.before: float | None = None
+        try:
+            from monitor.encoders import make_monitor_encoder
+            from monitor.speed import reference_ms
+            from patchmon.recording import RecordingReader
+
+            self.image = next(iter(RecordingReader(recording).frames())).frame.top
+            self.encoder = make_monitor_encoder("effnet")
+            reference_ms(self.encoder, self.image, 2)  # warm-up: export, session
+            self.before = reference_ms(self.encoder, self.image)
+        except Exception as exc:  # an auxiliary figure: never the reason a benchmark fails
+            log.warning("machine reference not timed (%s): %s", recording, exc)
+            self.encoder = None
+
+    def both(self) -> dict[str, float | None]:
+        """``{"before", "after"}`` in ms (None where it could not be timed)."""
+        after = None
+        if self.encoder is not None:
+            from monitor.speed import reference_ms
+
+            try:
+                after = reference_ms(self.encoder, self.image)
+            except Exception as exc:
+                log.warning("machine reference not timed at the end: %s", exc)
+        r = {"before": self.before, "after": after}
+        return {k: (None if v is None else round(v, 2)) for k, v in r.items()}
 
 
 def _submit_split(eps: list[dict], data_dir: Path, pool) -> dict:

@@ -118,6 +118,9 @@ def test_offline_benchmark_all_rows(dataset, tmp_path):
     assert run["fitted"]["pca-kmeans"]["threshold"] > 0
     assert set(run["fitted"]["patch"]["calibration"]) == {"left", "right"}
     assert run["features_computed"] == 5
+    # the machine reference, timed at the start and at the end of the run
+    ref = run["machine_reference_ms"]
+    assert set(ref) == {"before", "after"} and all(v > 0 for v in ref.values())
     # the fitted stall gate: 1.25 × the largest effort either arm shows on D_train's ticks
     # (recomputed from the recordings), the row before issue #11 keeps the fixed 12 N·m
     peak = max(
@@ -247,3 +250,16 @@ def test_monitors_together_equal_each_alone(dataset, tmp_path):
             np.testing.assert_array_equal(got[arm][1], want[arm][1])
     # each result is its own monitor's: PCA-kmeans' scores are not PATCH's
     assert not np.array_equal(together[1]["left"][1], together[0]["left"][1])
+
+
+def test_the_machine_reference_is_none_where_it_cannot_be_timed(tmp_path, caplog):
+    """The reference is an auxiliary figure: a recording it cannot read gives None and a
+    warning, never an error that stops the benchmark."""
+    from monitor.bench.offline import _MachineReference
+
+    bad = tmp_path / "broken.mcap"
+    bad.write_bytes(b"not an mcap file")
+    with caplog.at_level("WARNING"):
+        ref = _MachineReference(bad)
+    assert ref.both() == {"before": None, "after": None}
+    assert "machine reference not timed" in caplog.text
