@@ -58,15 +58,18 @@ from monitor.bench.metrics import (
 )
 from monitor.bench.windows import SEEDS, candidate_windows, decisions, sample_balanced
 from monitor.dynamics import DynamicsConfig
+from monitor.encoders import make_monitor_encoder
 from monitor.equations import LOG_2PI_HALF, calibrate
 from monitor.features import BENCH_ENCODERS, FeatureStore, spawn_context
 from monitor.patch import PatchConfig, PatchMonitor, PredictionMemo, fit_patch
 from monitor.replay import evidence_trace, replay
+from monitor.speed import reference_ms
 from monitor.training import split_episodes
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS
 from patchmon.dataset import Dataset
 from patchmon.errors import DatasetError
+from patchmon.recording import RecordingReader
 from patchmon.settings import DEFAULTS, get_settings
 
 log = logging.getLogger(__name__)
@@ -601,29 +604,27 @@ class _MachineReference:
         self.encoder: Any = None
         self.image: Any = None
         self.before: float | None = None
+        self.error: str | None = None
+        """Why the reference was not timed (None: it was)."""
         try:
-            from monitor.encoders import make_monitor_encoder
-            from monitor.speed import reference_ms
-            from patchmon.recording import RecordingReader
-
             self.image = next(iter(RecordingReader(recording).frames())).frame.top
             self.encoder = make_monitor_encoder("effnet")
             reference_ms(self.encoder, self.image, 2)  # warm-up: export, session
             self.before = reference_ms(self.encoder, self.image)
         except Exception as exc:  # an auxiliary figure: never the reason a benchmark fails
-            log.warning("machine reference not timed (%s): %s", recording, exc)
+            self.error = f"machine reference not timed ({recording}): {exc}"
+            log.warning("%s", self.error)
             self.encoder = None
 
     def both(self) -> dict[str, float | None]:
         """``{"before", "after"}`` in ms (None where it could not be timed)."""
         after = None
         if self.encoder is not None:
-            from monitor.speed import reference_ms
-
             try:
                 after = reference_ms(self.encoder, self.image)
             except Exception as exc:
-                log.warning("machine reference not timed at the end: %s", exc)
+                self.error = f"machine reference not timed at the end: {exc}"
+                log.warning("%s", self.error)
         r = {"before": self.before, "after": after}
         return {k: (None if v is None else round(v, 2)) for k, v in r.items()}
 

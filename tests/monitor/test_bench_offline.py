@@ -252,14 +252,13 @@ def test_monitors_together_equal_each_alone(dataset, tmp_path):
     assert not np.array_equal(together[1]["left"][1], together[0]["left"][1])
 
 
-def test_the_machine_reference_is_none_where_it_cannot_be_timed(tmp_path, caplog):
-    """The reference is an auxiliary figure: a recording it cannot read gives None and a
-    warning, never an error that stops the benchmark."""
+def test_the_machine_reference_is_none_where_it_cannot_be_timed(tmp_path):
+    """The reference is an auxiliary figure: a recording it cannot read gives None and says
+    why (also logged as a warning), never an error that stops the benchmark."""
     from monitor.bench.offline import _MachineReference
 
     bad = tmp_path / "broken.mcap"
     bad.write_bytes(b"not an mcap file")
-    with caplog.at_level("WARNING"):
-        ref = _MachineReference(bad)
+    ref = _MachineReference(bad)
     assert ref.both() == {"before": None, "after": None}
-    assert "machine reference not timed" in caplog.text
+    assert ref.error.startswith("machine reference not timed") and "broken.mcap" in ref.error
