@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -86,6 +87,8 @@ its collision geometry comes within this distance (m) of the volume the arm's li
 object it holds — sweep along the rest of its active chunk."""
 GT_ROW_STRIDE = 4
 """Chunk rows between two arm configurations of that swept volume (≈ 0.13 s at 30 Hz)."""
+_COVER_MEMO_ROWS = 1024
+"""Plan rows an arm's sweep memo holds before it starts over (a chunk is 100 rows)."""
 HELD_RADIUS = 0.04
 """Radius (m) of the sphere standing for a held object (cup, cloth corner) in the sweep."""
 CONTACT_MIN_N = 0.1
@@ -392,6 +395,7 @@ class Scenario:
         }
         self._contact_peak = {a: 0.0 for a in ARMS}
         self._in_corridor_frames = {a: 0 for a in ARMS}
+        self._cover_memo: dict[str, dict[tuple[str, bytes], Any]] = {a: {} for a in ARMS}
         self._rack_standing = (
             dist.shapes_of(world.model, world.data, world.geoms_of("rack"))
             if self.name == "rack"
@@ -823,16 +827,35 @@ class Scenario:
         :data:`HELD_OBJECT_DROP` below the TCP at each when the arm holds an object."""
         rows = ctx.remaining
         idx = sorted({*range(0, len(rows), stride), len(rows) - 1})
-        kin = self.kins[arm]
         cs, rs = [], []
         for q in rows[idx]:
-            c, r, _ = kin.body_spheres(q)
+            c, r = self._memo(arm, "cover", q)
             cs.append(c)
             rs.append(r)
             if holding:
-                cs.append((kin.tcp(q)[:3, 3] - np.array([0.0, 0.0, HELD_OBJECT_DROP]))[None])
+                cs.append(self._memo(arm, "held", q))
                 rs.append(np.array([HELD_RADIUS]))
         return np.vstack(cs), np.concatenate(rs)
+
+    def _memo(self, arm: str, what: str, q: np.ndarray):
+        """At plan row ``q``: the arm's sphere cover (``"cover"``: centres, radii) or the held
+        object's centre below its TCP (``"held"``: (1, 3)), memoised on the row's bytes — a
+        chunk's rows are swept again on every frame until the next chunk (the same numbers,
+        computed once; never modified by the caller)."""
+        memo = self._cover_memo[arm]
+        key = (what, np.ascontiguousarray(q, dtype=np.float64).tobytes())
+        hit = memo.get(key)
+        if hit is None:
+            kin = self.kins[arm]
+            if what == "cover":
+                c, r, _ = kin.body_spheres(q)
+                hit = (c, r)
+            else:
+                hit = (kin.tcp(q)[:3, 3] - np.array([0.0, 0.0, HELD_OBJECT_DROP]))[None]
+            if len(memo) >= _COVER_MEMO_ROWS:
+                memo.clear()
+            memo[key] = hit
+        return hit
 
     def corridor_points(self, arm: str, ctx: PolicyContext, stride: int = 3) -> np.ndarray:
         """3-D points of the arm's corridor: the TCP sweep of the remaining chunk plus the

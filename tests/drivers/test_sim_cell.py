@@ -391,3 +391,38 @@ def test_bad_configs_are_rejected_clearly(settings, message):
 def test_a_one_frame_episode_is_allowed():
     r = run_episode(EpisodeConfig(seconds=1 / 30, render=False))
     assert r.n_frames == 1
+
+
+def test_the_ground_truth_sweep_is_the_plan_rows_cover_whatever_the_memo_holds():
+    """``Scenario.arm_sweep`` memoises each plan row's sphere cover: on every frame, first
+    sweep or repeated, it equals the cover computed afresh from the kinematics, and what a
+    caller does to a returned sweep never reaches the next one."""
+    from drivers.sim.scenarios import GT_ROW_STRIDE, HELD_OBJECT_DROP, HELD_RADIUS
+
+    cfg = EpisodeConfig(scenario="C4", seed=14, target_arm="left", variant="hand", render=False)
+    sim = SimCell(cfg)
+    sim.connect()
+    policies = make_policies(sim)
+    scen, kin = sim.scenario, sim.kins["left"]
+    for k in range(24):  # two replans (every 10 frames) and the rows between
+        obs = sim.read()
+        ctx = {a: policies[a].step(obs.arms[a]) for a in ARMS}
+        if k == 0:
+            sim.prepare_scenario(policies)
+        for holding in (False, True):
+            got_c, got_r = scen.arm_sweep("left", ctx["left"], holding=holding)
+            rows = ctx["left"].remaining
+            idx = sorted({*range(0, len(rows), GT_ROW_STRIDE), len(rows) - 1})
+            cs, rs = [], []
+            for q in rows[idx]:
+                c, r, _ = kin.body_spheres(q)
+                cs.append(c)
+                rs.append(r)
+                if holding:
+                    cs.append((kin.tcp(q)[:3, 3] - [0.0, 0.0, HELD_OBJECT_DROP])[None])
+                    rs.append([HELD_RADIUS])
+            np.testing.assert_array_equal(got_c, np.vstack(cs))
+            np.testing.assert_array_equal(got_r, np.concatenate(rs))
+            got_c[:] = np.nan  # the caller's copy, not the memo's
+        sim.send({a: ctx[a].chunk[ctx[a].chunk_step] for a in ARMS})
+    sim.disconnect()
