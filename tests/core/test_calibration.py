@@ -351,7 +351,8 @@ def test_cli_intrinsics_then_extrinsics_into_the_cell(cell, tmp_path, charuco_vi
     args += ["--cell", str(rig), "--in-place"]
     r = runner.invoke(calibrate_app, args)
     assert r.exit_code == 0, r.output
-    assert (tmp_path / "rig.toml.bak").exists() and "rig.toml.bak" in r.output
+    # the console wraps long paths at its width (a deeper tmp_path wraps elsewhere)
+    assert (tmp_path / "rig.toml.bak").exists() and "rig.toml.bak" in "".join(r.output.split())
     mm, deg = pose_error(cell.arms[arm].base, load_cell(rig).arms[arm].base)
     assert mm < 5.0 and deg < 0.5
 
