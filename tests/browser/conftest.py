@@ -33,8 +33,10 @@ ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
 FIGURES = ROOT / "docs" / "figures"
 
 VIEWPORT = {"width": 1280, "height": 800}
-DEFAULT_TIMEOUT_MS = 20_000
-"""For any one page action or expectation (the machine running the server is busy)."""
+DEFAULT_TIMEOUT_MS = 60_000
+"""For any one page action or expectation (the machine running the server is busy: pinned to
+one core beside a second test worker, a click on the live page waited more than 20 s for the
+software-rendered 3D view to let the page settle)."""
 
 STARTUP_TIMEOUT_S = 240.0
 """The server imports torch, MuJoCo and the PATCH checkpoint before it answers (slow on a busy
