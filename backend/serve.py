@@ -89,11 +89,11 @@ def build_server(
 ) -> Server:
     """Migrate the database, create the first admin if there is none, and build the app, the
     live service and the view (nothing runs yet: :func:`serve` starts them)."""
-    from backend.app import create_app
-    from backend.auth import user_from_connection
-    from backend.live import LiveConfig, LiveService
-    from backend.migrate import upgrade
-    from backend.store import Store
+    from backend.api.app import create_app
+    from backend.api.auth import user_from_connection
+    from backend.data.migrate import upgrade
+    from backend.data.store import Store
+    from backend.runtime.live import LiveConfig, LiveService
 
     if driver not in DRIVERS:
         raise ConfigError(f"driver {driver!r} cannot be served; choose one of {DRIVERS}")
@@ -123,7 +123,7 @@ def build_server(
     lv = None
     proxy = None
     if view:
-        from backend.view_proxy import make_view_router
+        from backend.api.view_proxy import make_view_router
         from frontend.view import LiveView
         from patchmon.cell import load_cell
 

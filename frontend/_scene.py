@@ -25,8 +25,7 @@ import numpy.typing as npt
 import viser
 import viser.transforms as vtf
 
-from backend.executor import table_point
-from patchmon.camera import Camera
+from patchmon.camera import Camera, table_point
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS, Frame, InterventionSignal, SceneObject
 from patchmon.kinematics import PiperKinematics, UrdfGeom

@@ -2,8 +2,8 @@
 
 :class:`LiveView` runs a viser server on a loopback port (setting ``PATCHMON_VISER_PORT``,
 default 8081); the app reaches it only through the authenticated proxy at ``/view/``
-(:mod:`backend.view_proxy`). The executor thread hands it each tick's
-:class:`~backend.live.LiveSnapshot` with :meth:`LiveView.update` (cheap: it keeps the newest,
+(:mod:`backend.api.view_proxy`). The executor thread hands it each tick's
+:class:`~patchmon.contracts.LiveSnapshot` with :meth:`LiveView.update` (cheap: it keeps the newest,
 the ρ history and any trigger edge); a publisher thread pushes the newest snapshot to viser at
 most ``image_hz`` times a second, in one atomic batch per publish:
 
@@ -36,12 +36,11 @@ import numpy as np
 import viser
 import viser.uplot as vup
 
-from backend.live import LiveSnapshot
 from frontend._scene import SceneNodes
-from frontend.overlay import ARM_COLORS, LAYERS, compose_top
 from patchmon.cell import CellConfig
-from patchmon.contracts import ARMS, InterventionSignal
+from patchmon.contracts import ARMS, InterventionSignal, LiveSnapshot
 from patchmon.errors import PatchmonError
+from patchmon.overlay import ARM_COLORS, LAYERS, compose_top
 
 log = logging.getLogger(__name__)
 

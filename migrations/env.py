@@ -1,9 +1,10 @@
-"""Alembic environment: the schema of ``backend.db``'s models.
+"""Alembic environment: the schema of ``backend.data.db``'s models.
 
-Run through :mod:`backend.migrate` (``patchmon db upgrade``; the app applies it at start), which
-hands over an open connection in ``config.attributes["connection"]``; without one the URL comes
-from the option ``sqlalchemy.url`` or, failing that, the ``database_url`` setting. SQLite runs
-in batch mode (``render_as_batch``), so later versions can alter columns there.
+Run through :mod:`backend.data.migrate` (``patchmon db upgrade``; the app applies it at
+start), which hands over an open connection in ``config.attributes["connection"]``; without
+one the URL comes from the option ``sqlalchemy.url`` or, failing that, the ``database_url``
+setting. SQLite runs in batch mode (``render_as_batch``), so later versions can alter columns
+there.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 from alembic import context
 from sqlalchemy.engine import Connection
 
-from backend.db import Base, make_engine
+from backend.data.db import Base, make_engine
 from patchmon.settings import get_settings
 
 config = context.config

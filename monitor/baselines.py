@@ -4,7 +4,7 @@ Details"), on the shared per-tick features of :mod:`monitor.features`.
 Each baseline is a :class:`~monitor.base.Monitor` (:class:`Baseline`): ``fit(dataset, clean)``
 (or ``fit_features(train, clean)`` on precomputed features) fits its models on D_train and sets
 its operating point on D_clean only; ``freeze()`` fixes it; ``operating_point()`` is what
-:class:`~monitor.bench.metrics.FrozenThresholds` checks. ``step(frame)`` / ``step_features``
+:class:`~backend.bench.metrics.FrozenThresholds` checks. ``step(frame)`` / ``step_features``
 score one tick with streaming state (the windowed sums of FIPER-style are running sums);
 ``run_features`` scores a whole episode at once with the same arithmetic (tested equal to
 stepping) and **causally** (every tick's score uses that tick and earlier ticks only — tested

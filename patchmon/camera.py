@@ -168,6 +168,19 @@ class Camera:
         )
 
 
+def table_point(camera: Camera, box: tuple[float, float, float, float], z: float) -> tuple:
+    """The world point on the table plane (height ``z``) under the centre of an image box."""
+    uv = np.array([[(box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0]])
+    xn, yn = camera.rays(uv)[0]
+    R, o = camera.T_world_cam[:3, :3], camera.T_world_cam[:3, 3]
+    d = R @ np.array([xn, yn, 1.0])
+    if abs(d[2]) < 1e-9:
+        raise ValueError("the ray is parallel to the table")
+    s = (z - o[2]) / d[2]
+    p = o + s * d
+    return (float(p[0]), float(p[1]), float(z))
+
+
 def fisheye_remap_tables(
     fisheye: Intrinsics, pinhole: Intrinsics
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:

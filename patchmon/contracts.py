@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -196,8 +196,8 @@ class SceneObject:
     follow MuJoCo's geom conventions: ``box`` half-extents (3), ``cylinder`` / ``capsule``
     (radius, half-length), ``sphere`` (radius,). ``quat`` is w, x, y, z.
 
-    Drivers that know their scene (the simulator) list these; ``backend.live`` passes them to
-    the view in each snapshot."""
+    Drivers that know their scene (the simulator) list these; the live service passes them to the
+    view in each snapshot."""
 
     name: str
     shape: str
@@ -205,6 +205,28 @@ class SceneObject:
     pos: tuple[float, float, float]
     quat: tuple[float, float, float, float]
     rgba: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class LiveSnapshot:
+    """The newest control tick, as the live view and ``GET /api/live`` see it.
+
+    ``signals`` are each arm's newest monitor signal (it may come from an earlier tick than
+    ``frame``: the monitor runs at its own rate); ``wall`` is ``time.time()`` when the frame was
+    read from the cell (frame-to-browser latency is measured from it)."""
+
+    seq: int
+    t: float
+    wall: float
+    session_id: int | None
+    frame: Frame
+    signals: Mapping[str, InterventionSignal]
+    decisions: Mapping[str, Decision]
+    objects: tuple[SceneObject, ...] = ()
+    episode: Mapping[str, Any] = field(default_factory=dict)
+    tcp_paths: Mapping[str, np.ndarray] = field(default_factory=dict)
+    """Per arm the world-frame TCP path (N, 3) of the active chunk (empty: the view computes
+    it from ``frame.policy[arm].chunk`` with the cell's FK)."""
 
 
 # --------------------------------------------------------------------------- ground truth

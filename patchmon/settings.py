@@ -66,7 +66,7 @@ class Settings(BaseSettings):
             raise ValueError(f"must be 128 or 256, got {v}")
         return v
 
-    # the dashboard (backend/app.py, backend/store.py, backend/auth.py)
+    # the dashboard (backend/api/app.py, backend/data/store.py, backend/api/auth.py)
     database_url: str = Field(
         "",
         description="SQLAlchemy URL of the dashboard's database; empty: "

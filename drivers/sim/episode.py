@@ -12,9 +12,9 @@ a policy, resume it, or swap in a recovery skill.
 One :class:`EpisodeConfig` fully determines an episode (same seed → same episode): the world's
 settings (:class:`~drivers.sim.config_sim_cell.SimCellConfig`) plus the policies'. Its
 ``policy`` says who acts: ``scripted`` (the experts, built here) or ``learned`` (the ACT-style
-policies, built by a :class:`PolicyFactory` from above this layer — ``backend.policy_kinds``;
-this layer does not import them). The kind is part of the config, so every recording and
-manifest says which policy ran.
+policies, built by a :class:`PolicyFactory` from above this layer —
+``backend.runtime.policy_kinds``; this layer does not import them). The kind is part of the
+config, so every recording and manifest says which policy ran.
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ def episode_policies(
     if factory is None:
         raise ConfigError(
             f"the episode runs the {cfg.policy} policy: give its factory "
-            "(backend.policy_kinds.policy_factory)"
+            "(backend.runtime.policy_kinds.policy_factory)"
         )
     return factory(cell, replan_every=cfg.replan_every, n_samples=cfg.n_samples)
 

@@ -1,9 +1,9 @@
 """The dashboard's first schema: users, login sessions, run sessions, events, interventions,
 labels, audit log.
 
-Written out from an autogenerate against ``backend.db`` and reviewed: times are
+Written out from an autogenerate against ``backend.data.db`` and reviewed: times are
 ``DateTime(timezone=True)`` (the models' ``UTCDateTime`` stores UTC through it), constraint
-names follow ``backend.db.NAMING``, and parents are created before the tables that refer to
+names follow ``backend.data.db.NAMING``, and parents are created before the tables that refer to
 them (dropped in the reverse order).
 
 Revision ID: 0001

@@ -24,13 +24,15 @@ file yields every frame that lies intact before the damage and then reports a
 there is dropped, never yielded half-fill
 
 The implementation lives in private modules by concern — ``_schemas`` (format constants,
-topics, schemas), ``_codec`` (JSON encoding), ``_errors``, ``_writer``, ``_reader`` — and the
-public names are re-exported here; import them from ``patchmon.recording``.
+topics, schemas), ``_codec`` (JSON encoding), ``_messages`` (signals and decisions as JSON),
+``_errors``, ``_writer``, ``_reader`` — and the public names are re-exported here; import them
+from ``patchmon.recording``.
 """
 
 from __future__ import annotations
 
 from patchmon.recording._errors import RecordingError
+from patchmon.recording._messages import decision_json, signal_from_json, signal_json
 from patchmon.recording._reader import RecordedFrame, RecordingReader
 from patchmon.recording._schemas import (
     CELL_METADATA,
@@ -67,4 +69,7 @@ __all__ = [
     "TOPIC_FRAME",
     "TOPIC_TRUTH",
     "TRUTH_SCHEMA",
+    "decision_json",
+    "signal_from_json",
+    "signal_json",
 ]

@@ -26,13 +26,23 @@ MAY_IMPORT: dict[str, set[str]] = {
     "router": {"patchmon", "router"},
     "policies": {"patchmon", "drivers", "policies"},
     "backend": {"patchmon", "drivers", "monitor", "router", "policies", "backend"},
-    "frontend": {"patchmon", "backend", "frontend"},
+    "frontend": {"patchmon", "frontend"},
 }
 ROUTER_CORE = {"patchmon", "patchmon.contracts", "patchmon.errors", "patchmon.skills"}
 """The router imports the contracts only (with the error base and the skill interface)."""
 COMPOSITION_ROOTS: dict[str, set[str]] = {"backend.serve": {"frontend"}}
 """Named exceptions: ``patchmon serve`` assembles the app and the viser view in one process, so
 its module (and only it) may import the frontend (docs/dashboard.md)."""
+ROOMS: dict[str, set[str]] = {
+    "backend.data": {"backend.data"},
+    "backend.runtime": {"backend.runtime", "backend.data"},
+    "backend.api": {"backend.api", "backend.data", "backend.runtime"},
+    "backend.bench": {"backend.bench", "backend.runtime", "backend.data"},
+    "backend.cli": {"backend"},
+    "backend.serve": {"backend.api", "backend.data", "backend.runtime"},
+}
+"""The backend's rooms (DESIGN.md): storage below the runtime, the runtime below the web app and
+the benchmarks, the CLI over all of them; ``backend.serve`` is the one composition root."""
 LAZY_ALLOWED = {"backend", "frontend"}
 """The CLI and app may import heavy layers at call time (start-up speed), nobody else."""
 
@@ -113,6 +123,31 @@ def test_folder_rules_of_design_md(pkg):
     assert not bad, f"{pkg} may import only {sorted(MAY_IMPORT[pkg])}:\n" + "\n".join(bad)
 
 
+def _room(mod: str) -> str | None:
+    return next((r for r in ROOMS if mod == r or mod.startswith(r + ".")), None)
+
+
+def test_the_backend_lives_in_rooms():
+    loose = sorted(
+        m for m in GRAPH if m.startswith("backend.") and _room(m) is None and m != "backend"
+    )
+    assert not loose, f"backend modules outside a room ({', '.join(ROOMS)}): {loose}"
+
+
+def test_room_rules_of_the_backend():
+    bad = []
+    for mod, imps in GRAPH.items():
+        room = _room(mod)
+        if room is None:
+            continue
+        for target, line, _ in imps:
+            if not target.startswith("backend") or target == "backend":
+                continue
+            if not any(target == r or target.startswith(r + ".") for r in ROOMS[room]):
+                bad.append(f"{mod}:{line} imports {target} (room {room} may use {ROOMS[room]})")
+    assert not bad, "\n".join(bad)
+
+
 def test_no_import_cycles():
     """Tarjan's strongly connected components over module → module edges."""
     nodes = set(GRAPH)
@@ -176,8 +211,8 @@ def _lazy_registry(mod: str, target: str) -> bool:
 
 def test_monitor_router_and_backend_do_not_load_the_simulator():
     code = (
-        "import sys, patchmon, monitor, monitor.bench.offline, router, backend, drivers.base\n"
-        "import drivers.replay, policies, policies.lerobot, backend.cli_policy\n"
+        "import sys, patchmon, monitor, backend.bench.offline, router, backend, drivers.base\n"
+        "import drivers.replay, policies, policies.lerobot, backend.cli.policy\n"
         "bad = [m for m in ('mujoco', 'drivers.sim') if m in sys.modules]\n"
         "assert not bad, bad\n"
     )

@@ -1,6 +1,6 @@
 """Fixtures of the dashboard's storage, auth and API tests: a real SQLite file per test (a
 copy of one migrated template holding three users, so argon2 runs once per user per test
-run), a :class:`~backend.store.Store` on it, and the app with logged-in test clients."""
+run), a :class:`~backend.data.store.Store` on it, and the app with logged-in test clients."""
 
 from __future__ import annotations
 
@@ -14,10 +14,10 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import text
 
-from backend.app import create_app
-from backend.auth import COOKIE, CSRF_HEADER, new_csrf_token, new_token, token_digest
-from backend.migrate import upgrade
-from backend.store import Store
+from backend.api.app import create_app
+from backend.api.auth import COOKIE, CSRF_HEADER, new_csrf_token, new_token, token_digest
+from backend.data.migrate import upgrade
+from backend.data.store import Store
 from patchmon.errors import ConfigError
 from patchmon.settings import Settings, load_settings
 
@@ -110,8 +110,8 @@ def h(store: Store) -> Helpers:
 
 
 class RecordingLive:
-    """Stands in for the LiveService (``backend.live``; its own tests are the lead's): a small
-    real object with the protocol the API calls, which records every call and closes
+    """Stands in for the LiveService (``backend.runtime.live``; its own tests are the lead's): a
+    small real object with the protocol the API calls, which records every call and closes
     interventions through the real store like the service does."""
 
     SCENARIOS = ("C1", "C2", "C3", "C4", "rack")

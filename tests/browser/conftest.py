@@ -26,7 +26,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from backend.chromium import CHROMIUM_ARGS, chromium_executable
+from backend.bench.chromium import CHROMIUM_ARGS, chromium_executable
 
 ROOT = Path(__file__).resolve().parents[2]
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"

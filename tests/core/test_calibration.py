@@ -308,7 +308,7 @@ def test_cli_intrinsics_then_extrinsics_into_the_cell(cell, tmp_path, charuco_vi
     cell TOML the monitor loads (a wrong starting base is corrected)."""
     from typer.testing import CliRunner
 
-    from backend.cli_calibrate import calibrate_app
+    from backend.cli.calibrate import calibrate_app
     from patchmon.cell import DEFAULT_CELL, load_cell, pose_toml, update_cell_toml
 
     runner = CliRunner()
@@ -360,7 +360,7 @@ def test_cli_intrinsics_then_extrinsics_into_the_cell(cell, tmp_path, charuco_vi
 def test_cli_errors_are_clear(tmp_path):
     from typer.testing import CliRunner
 
-    from backend.cli_calibrate import calibrate_app
+    from backend.cli.calibrate import calibrate_app
     from patchmon.cell import DEFAULT_CELL
 
     runner = CliRunner()

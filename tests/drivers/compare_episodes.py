@@ -62,7 +62,7 @@ def frame_record(frame, truth) -> dict[str, np.ndarray]:
 
 
 def dump(cfg_kwargs: dict, path: Path) -> int:
-    from drivers.sim.cell import EpisodeConfig, run_episode
+    from drivers.sim.episode import EpisodeConfig, run_episode
 
     cfg = EpisodeConfig(**cfg_kwargs)
     records: dict[str, np.ndarray] = {}
@@ -167,8 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         n = dump(kw, args.out)
         print(f"dumped {n} frames to {args.out}")
         if args.mcap is not None:
-            from drivers.sim.cell import EpisodeConfig
             from drivers.sim.dataset import record_episode
+            from drivers.sim.episode import EpisodeConfig
 
             record_episode(EpisodeConfig(**kw), args.mcap, image_format="png")
             print(f"recorded {args.mcap}")

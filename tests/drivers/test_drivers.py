@@ -18,15 +18,15 @@ from drivers.base import (
     make_config,
     make_driver,
 )
-from drivers.sim.cell import (
+from drivers.sim.config_sim_cell import SimCellConfig
+from drivers.sim.dataset import DatasetSizes
+from drivers.sim.episode import (
     EpisodeConfig,
-    SimCell,
-    SimCellConfig,
     make_policies,
     policy_phases,
     run_episode,
 )
-from drivers.sim.dataset import DatasetSizes
+from drivers.sim.sim_cell import SimCell
 from patchmon.contracts import ARMS, Frame, FrameTruth
 from patchmon.errors import ConfigError, DriverError, NotConnectedError
 from patchmon.policy import ChunkPolicy, PolicyError

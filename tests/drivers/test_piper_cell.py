@@ -1,5 +1,5 @@
 """PiperCell (driver ``piper``): both arms through ``make_driver``, and the real executor
-(``backend.executor``) running it against two emulated Pipers on python-can's virtual bus.
+(``backend.runtime.executor``) running it against two emulated Pipers on python-can's virtual bus.
 
 Only the arms are emulated (``piper_emulator.PiperEmulator``; a physical Piper cannot run
 here); the driver, ``piper_sdk``, python-can, the executor and the router are the real ones.
@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import pytest
 
-from backend.executor import Executor
+from backend.runtime.executor import Executor
 from drivers import make_driver
 from drivers.piper import ArmFaultError, CanInterfaceError, PiperCell, PiperConfig
 from monitor.base import NullMonitor

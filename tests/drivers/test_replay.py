@@ -9,7 +9,7 @@ import pytest
 
 from drivers.base import make_driver
 from drivers.replay import ReplayCell, ReplayError, ReplayExhaustedError
-from drivers.sim.cell import EpisodeConfig, run_episode
+from drivers.sim.episode import EpisodeConfig, run_episode
 from patchmon.cell import load_cell
 from patchmon.contracts import ARMS
 from patchmon.errors import DriverError, NotConnectedError

@@ -10,9 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.sim.cell import EpisodeConfig, SimCell, make_policies, run_episode
+from drivers.sim.episode import EpisodeConfig, make_policies, run_episode
 from drivers.sim.policies import ScriptedChunkPolicy
 from drivers.sim.scenarios import C3_CLEARANCE, C3_MAX_IN_CORRIDOR, C4_ENTRY_CLEARANCE
+from drivers.sim.sim_cell import SimCell
 from patchmon.contracts import ARMS, CHUNK_HORIZON, Frame
 from patchmon.errors import ConfigError
 

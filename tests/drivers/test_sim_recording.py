@@ -10,7 +10,6 @@ import sys
 import numpy as np
 import pytest
 
-from drivers.sim.cell import EpisodeConfig, run_episode
 from drivers.sim.dataset import (
     DatasetSizes,
     build_dataset,
@@ -18,6 +17,7 @@ from drivers.sim.dataset import (
     plan_dataset,
     record_episode,
 )
+from drivers.sim.episode import EpisodeConfig, run_episode
 from patchmon.errors import DatasetError
 from patchmon.recording import RecordingReader
 

@@ -15,13 +15,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from backend.executor import Executor, TickResult
-from backend.live import LiveSnapshot
+from backend.runtime.executor import Executor, TickResult
 from drivers.sim.episode import EpisodeConfig, make_policies, policy_phases
 from drivers.sim.sim_cell import SimCell
 from frontend.view import LiveView, LiveViewError
 from monitor import make_monitor
-from patchmon.contracts import ARMS, SceneObject
+from patchmon.contracts import ARMS, LiveSnapshot, SceneObject
 from patchmon.skills import SkillLibrary
 
 N_TICKS = 12

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from drivers.sim.cell import EpisodeConfig, run_episode
+from drivers.sim.episode import EpisodeConfig, run_episode
 from monitor import DEFAULT_CHECKPOINT
 from monitor.encoders import (
     EfficientNetLite0Encoder,

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from drivers.sim.cell import EpisodeConfig
 from drivers.sim.dataset import record_episode
+from drivers.sim.episode import EpisodeConfig
 from monitor.dynamics import DynamicsConfig, LatentDynamics
 from monitor.encoders import encode_shared, make_encoder, make_monitor_encoder
 from monitor.features import FeatureExtractor, FeatureStore

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from drivers.sim.cell import EpisodeConfig, run_episode
+from drivers.sim.episode import EpisodeConfig, run_episode
 from monitor.dynamics import DynamicsConfig, LatentDynamics
 from monitor.encoders import make_encoder
 from monitor.equations import LatchConfig
@@ -776,7 +776,7 @@ def test_the_fitted_stall_gate_is_a_margin_over_d_trains_largest_effort():
 def test_a_partial_latch_change_keeps_the_rest_of_the_checkpoints_latch():
     """Ablation rows change one latch switch by name (``latch={...}``); every other latch
     setting stays the checkpoint's, and the full monitor's rules are on by default."""
-    from monitor.bench.offline import PATCH_ROWS
+    from backend.bench.offline import PATCH_ROWS
 
     ckpt = Path(__file__).resolve().parents[2] / "monitor/checkpoints/patch_sim_default.pt"
     full = PatchMonitor.from_checkpoint(ckpt)

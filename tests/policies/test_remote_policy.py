@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import torch
 
-from backend.executor import Executor
+from backend.runtime.executor import Executor
 from drivers.sim.episode import EpisodeConfig, make_policies
 from drivers.sim.sim_cell import SimCell
 from monitor.base import NullMonitor
@@ -369,8 +369,8 @@ def _free_port() -> int:
 
 def test_patchmon_policy_serve_command_serves_until_stopped():
     port = _free_port()
-    code = (  # mounted as the lead mounts it in backend/cli.py: `patchmon policy serve`
-        "import typer; from backend.cli_policy import policy_app; app = typer.Typer(); "
+    code = (  # mounted as the lead mounts it in backend/cli/__init__.py: `patchmon policy serve`
+        "import typer; from backend.cli.policy import policy_app; app = typer.Typer(); "
         "app.add_typer(policy_app, name='policy'); app()"
     )
     env = {**os.environ, "MUJOCO_GL": "egl"}
@@ -407,7 +407,7 @@ def test_patchmon_policy_serve_command_serves_until_stopped():
 def test_patchmon_policy_serve_rejects_a_bad_port():
     from typer.testing import CliRunner
 
-    from backend.cli_policy import policy_app
+    from backend.cli.policy import policy_app
 
     r = CliRunner().invoke(policy_app, ["serve", "--port", "70000"])
     assert r.exit_code != 0 and isinstance(r.exception, ConfigError)

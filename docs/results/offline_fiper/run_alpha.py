@@ -18,9 +18,9 @@ import functools
 from pathlib import Path
 
 import torch
+from monitor.bench.offline import OfflineConfig, run_offline
 
 import monitor.baselines as baselines
-from monitor.bench.offline import OfflineConfig, run_offline
 
 
 def main() -> None:

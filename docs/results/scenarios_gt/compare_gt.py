@@ -13,6 +13,7 @@ import argparse
 from dataclasses import replace
 
 from monitor.bench.windows import MONITOR_STRIDE, TickTruth, candidate_windows
+
 from patchmon.contracts import ARMS
 from patchmon.dataset import Dataset
 from patchmon.recording import RecordingReader

@@ -19,9 +19,9 @@ import statistics
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+from drivers.sim.cell import EpisodeConfig, run_episode  # noqa: E402
 
 import drivers.sim.scenarios as sc  # noqa: E402
-from drivers.sim.cell import EpisodeConfig, run_episode  # noqa: E402
 from patchmon.contracts import ARMS, peer_of  # noqa: E402
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from drivers.sim.bench import policy_success
+from backend.bench.sim import policy_success
 from drivers.sim.episode import EpisodeConfig
 from drivers.sim.sim_cell import SimCell
 from patchmon.errors import CheckpointError

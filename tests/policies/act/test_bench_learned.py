@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.backend.test_cli_errors import assert_one_error, cli
+from tests.backend.cli.test_cli_errors import assert_one_error, cli
 
 
 @pytest.fixture(scope="module")

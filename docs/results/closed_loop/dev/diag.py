@@ -18,9 +18,9 @@ import sys
 
 import numpy as np
 import torch
-
 from backend.executor import ExecutorConfig
 from backend.sim_session import run_sim_session
+
 from drivers.sim.episode import EpisodeConfig
 from drivers.sim.skills import present_obstacles
 from monitor import make_monitor

@@ -17,10 +17,10 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 import torch
-
-from backend import closed_loop as cl
 from backend.executor import ExecutorConfig
 from backend.sim_session import run_sim_session
+
+from backend import closed_loop as cl
 from monitor import make_monitor
 
 

@@ -19,10 +19,10 @@ ROOT = Path(__file__).resolve().parents[4]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests" / "backend"))
 
-from test_executor import TruthMonitor  # noqa: E402
-
 from backend.executor import ExecutorConfig  # noqa: E402
 from backend.sim_session import run_sim_session  # noqa: E402
+from test_executor import TruthMonitor  # noqa: E402
+
 from drivers.sim.episode import EpisodeConfig  # noqa: E402
 from router import RouterConfig  # noqa: E402
 

@@ -1,0 +1,143 @@
+"""Login, logout, the current user; user administration and the audit log (admins)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from fastapi import APIRouter, HTTPException, Query, Request, Response, status
+from pydantic import BaseModel, ConfigDict, Field
+
+from backend.api.auth import (
+    COOKIE,
+    AdminUser,
+    Login,
+    clear_login_cookie,
+    client_address,
+    limiter_keys,
+    new_csrf_token,
+    new_token,
+    set_login_cookie,
+    token_digest,
+    too_many,
+)
+from backend.api.routes.deps import SettingsDep, StoreDep
+from backend.data.db import ROLES
+
+router = APIRouter(prefix="/api", tags=["auth"])
+
+Role = Literal[ROLES]  # type: ignore[valid-type]
+
+
+class LoginBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    username: str = Field(min_length=1, max_length=64)
+    password: str = Field(min_length=1, max_length=1024)
+
+
+class NewUser(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    username: str = Field(min_length=1, max_length=64)
+    password: str = Field(min_length=1, max_length=1024)
+    role: Role
+
+
+class UserChange(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    role: Role | None = None
+    password: str | None = Field(None, min_length=1, max_length=1024)
+
+
+def _public(user: dict[str, Any]) -> dict[str, Any]:
+    return {k: user[k] for k in ("id", "username", "role")}
+
+
+@router.post("/auth/login")
+def login(
+    body: LoginBody, request: Request, response: Response, store: StoreDep, settings: SettingsDep
+) -> dict[str, Any]:
+    """Log in: sets the ``patchmon_session`` cookie; returns the user and the CSRF token to
+    send as ``X-CSRF-Token`` on every mutating request. 401 for a wrong name or password, 429
+    (``Retry-After``) after too many failures from this address or for this name."""
+    client = client_address(request)
+    keys = limiter_keys(client, body.username)
+    limiter = request.app.state.login_limiter
+    wait = limiter.retry_after(keys)
+    if wait is not None:
+        raise too_many(wait)
+    user = store.authenticate(username=body.username, password=body.password)
+    if user is None:
+        limiter.fail(keys)
+        store.login_failed(username=body.username, client=client)
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "wrong username or password")
+    limiter.clear(keys)
+    token, csrf = new_token(), new_csrf_token()
+    store.create_login(
+        user_id=user["id"],
+        token_sha256=token_digest(token),
+        csrf_token=csrf,
+        client=client,
+        ttl_s=settings.session_ttl_s,
+    )
+    set_login_cookie(response, token, ttl_s=settings.session_ttl_s, secure=settings.secure_cookies)
+    return {"user": _public(user), "csrf_token": csrf}
+
+
+@router.post("/auth/logout")
+def logout(
+    login: Login, request: Request, response: Response, store: StoreDep, settings: SettingsDep
+) -> dict[str, bool]:
+    """End this login and clear its cookie."""
+    store.delete_login(token_sha256=token_digest(request.cookies[COOKIE]), by=login["user"]["id"])
+    clear_login_cookie(response, secure=settings.secure_cookies)
+    return {"ok": True}
+
+
+@router.get("/auth/me")
+def me(login: Login) -> dict[str, Any]:
+    """The logged-in user and the login's CSRF token (for a page reload)."""
+    return {
+        "user": _public(login["user"]),
+        "csrf_token": login["csrf_token"],
+        "expires_at": login["expires_at"],
+    }
+
+
+@router.get("/users", tags=["users"])
+def list_users(_: AdminUser, store: StoreDep) -> list[dict[str, Any]]:
+    """All accounts."""
+    return store.list_users()
+
+
+@router.post("/users", tags=["users"], status_code=status.HTTP_201_CREATED)
+def create_user(body: NewUser, admin: AdminUser, store: StoreDep) -> dict[str, Any]:
+    """A new account (409 when the name is taken)."""
+    return store.create_user(
+        username=body.username, password=body.password, role=body.role, by=admin["id"]
+    )
+
+
+@router.patch("/users/{user_id}", tags=["users"])
+def update_user(
+    user_id: int, body: UserChange, admin: AdminUser, store: StoreDep
+) -> dict[str, Any]:
+    """Change a role and/or a password (a new password ends that user's logins; 409 when it
+    would leave no admin)."""
+    return store.update_user(user_id, by=admin["id"], role=body.role, password=body.password)
+
+
+@router.delete("/users/{user_id}", tags=["users"])
+def delete_user(user_id: int, admin: AdminUser, store: StoreDep) -> dict[str, Any]:
+    """Disable an account: it can no longer log in, its logins end, and what it did keeps its
+    name (labels, decisions, audit). 409 for the last admin."""
+    return store.disable_user(user_id, by=admin["id"])
+
+
+@router.get("/audit", tags=["users"])
+def audit_log(
+    _: AdminUser,
+    store: StoreDep,
+    limit: int = Query(100, ge=1, le=1000),
+    offset: int = Query(0, ge=0),
+) -> list[dict[str, Any]]:
+    """The audit log, newest first: who did what, when."""
+    return store.list_audit(limit=limit, offset=offset)

@@ -1,0 +1,189 @@
+"""Past sessions (list, one, events, timeline, frames), labels and the dataset export.
+
+The timeline, the frame and the export come from the lead's modules, imported when first
+asked for: ``backend.data.review.timeline(path) -> dict``, ``backend.data.review.frame_jpeg(path, t,
+layers) -> bytes`` and ``backend.data.export.export_dataset(store, out_dir, session_ids) -> dict``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import importlib
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Literal
+
+from fastapi import APIRouter, HTTPException, Query, Response, status
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from backend.api.auth import CurrentUser, OperatorUser
+from backend.api.routes.deps import SettingsDep, StoreDep
+from backend.data.db import LABEL_CLASSES
+from patchmon.contracts import ARMS
+from patchmon.settings import Settings
+
+router = APIRouter(prefix="/api")
+
+Arm = Literal[ARMS]  # type: ignore[valid-type]
+LabelClass = Literal[LABEL_CLASSES]  # type: ignore[valid-type]
+Seconds = Field(ge=0, allow_inf_nan=False)
+
+
+class NewLabel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    session_id: int
+    arm: Arm
+    t0: float = Seconds
+    t1: float = Seconds
+    cls: LabelClass
+    note: str = Field("", max_length=2000)
+
+    @model_validator(mode="after")
+    def _span(self) -> NewLabel:
+        if self.t1 < self.t0:
+            raise ValueError(f"t1 ({self.t1:g}) must not be before t0 ({self.t0:g})")
+        return self
+
+
+class LabelChange(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    arm: Arm | None = None
+    t0: float | None = Field(None, ge=0, allow_inf_nan=False)
+    t1: float | None = Field(None, ge=0, allow_inf_nan=False)
+    cls: LabelClass | None = None
+    note: str | None = Field(None, max_length=2000)
+
+
+class ExportBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    session_ids: list[int] | None = Field(None, description="None: every ended session.")
+
+
+def _lead_module(name: str) -> ModuleType:
+    """``backend.<name>``; 501 while it is not part of this build."""
+    try:
+        return importlib.import_module(f"backend.{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name != f"backend.{name}":
+            raise
+        raise HTTPException(
+            status.HTTP_501_NOT_IMPLEMENTED, f"backend.{name} is not available in this build"
+        ) from None
+
+
+def _recording(store: Any, settings: Settings, session_id: int) -> Path:
+    """The recording file of a session (relative paths: from the working folder, else from
+    ``data_dir``); 404 when it has none or the file is gone."""
+    session = store.get_session(session_id)
+    if not session["recording"]:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"session {session_id} has no recording")
+    path = Path(session["recording"])
+    if not path.is_absolute() and not path.exists():
+        path = settings.data_dir / path
+    if not path.is_file():
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND,
+            f"the recording of session {session_id} ({session['recording']}) is missing",
+        )
+    return path
+
+
+@router.get("/sessions", tags=["sessions"])
+def list_sessions(
+    _: CurrentUser,
+    store: StoreDep,
+    limit: int = Query(50, ge=1, le=500),
+    offset: int = Query(0, ge=0),
+) -> list[dict[str, Any]]:
+    """Sessions, newest first."""
+    return store.list_sessions(limit=limit, offset=offset)
+
+
+@router.get("/sessions/{session_id}", tags=["sessions"])
+def get_session(session_id: int, _: CurrentUser, store: StoreDep) -> dict[str, Any]:
+    """One session."""
+    return store.get_session(session_id)
+
+
+@router.get("/sessions/{session_id}/events", tags=["sessions"])
+def session_events(session_id: int, _: CurrentUser, store: StoreDep) -> list[dict[str, Any]]:
+    """A session's events in time order."""
+    return store.list_events(session_id)
+
+
+@router.get("/sessions/{session_id}/timeline", tags=["sessions"])
+def session_timeline(
+    session_id: int, _: CurrentUser, store: StoreDep, settings: SettingsDep
+) -> dict[str, Any]:
+    """The session's signals over time, from its recording (``backend.data.review.timeline``)."""
+    path = _recording(store, settings, session_id)
+    return _lead_module("review").timeline(path)
+
+
+@router.get(
+    "/sessions/{session_id}/frame",
+    tags=["sessions"],
+    response_class=Response,
+    responses={200: {"content": {"image/jpeg": {}}}},
+)
+def session_frame(
+    session_id: int,
+    _: CurrentUser,
+    store: StoreDep,
+    settings: SettingsDep,
+    t: float = Query(ge=0, allow_inf_nan=False, description="Session time (s)."),
+    layers: str = Query("", max_length=64, description="Overlays, comma separated: P,X,K."),
+) -> Response:
+    """The recorded top view at time ``t`` with the overlays (``data.review.frame_jpeg``)."""
+    path = _recording(store, settings, session_id)
+    names = [x.strip() for x in layers.split(",") if x.strip()]
+    jpeg = _lead_module("review").frame_jpeg(path, t, names)
+    return Response(jpeg, media_type="image/jpeg")
+
+
+@router.get("/labels", tags=["labels"])
+def list_labels(
+    _: CurrentUser, store: StoreDep, session_id: int | None = None
+) -> list[dict[str, Any]]:
+    """Labels (``?session_id=``: of one session)."""
+    return store.list_labels(session_id=session_id)
+
+
+@router.post("/labels", tags=["labels"], status_code=status.HTTP_201_CREATED)
+def create_label(body: NewLabel, user: OperatorUser, store: StoreDep) -> dict[str, Any]:
+    """A new label of a time span of one arm (404 for an unknown session)."""
+    return store.create_label(by=user["id"], **body.model_dump())
+
+
+@router.patch("/labels/{label_id}", tags=["labels"])
+def update_label(
+    label_id: int, body: LabelChange, user: OperatorUser, store: StoreDep
+) -> dict[str, Any]:
+    """Change some fields of a label (who and when are kept, and the audit log has the
+    values before and after)."""
+    return store.update_label(label_id, by=user["id"], **body.model_dump(exclude_none=True))
+
+
+@router.delete("/labels/{label_id}", tags=["labels"])
+def delete_label(label_id: int, user: OperatorUser, store: StoreDep) -> dict[str, Any]:
+    """Delete a label; returns what it was."""
+    return store.delete_label(label_id, by=user["id"])
+
+
+@router.post("/export", tags=["export"])
+def export(
+    body: ExportBody, user: OperatorUser, store: StoreDep, settings: SettingsDep
+) -> dict[str, Any]:
+    """Write a dataset folder (manifest, recordings, ``labels.json``) under
+    ``<data_dir>/exports/``; ``{path, n_episodes, n_windows}``."""
+    exporter = _lead_module("export")
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
+    out_dir = settings.data_dir / "exports" / stamp
+    result = exporter.export_dataset(store, out_dir, body.session_ids)
+    store.audit(
+        user_id=user["id"],
+        action="export",
+        target=str(out_dir),
+        detail={"session_ids": body.session_ids, "path": str(result.get("path", out_dir))},
+    )
+    return result

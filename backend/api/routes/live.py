@@ -1,0 +1,136 @@
+"""The live cell (status, start, stop, inject) and the interventions (list, approve, deny).
+
+The live routes call the LiveService given to :func:`backend.api.app.create_app` as ``live``:
+
+    live.status() -> dict                     live.start() -> dict      live.stop() -> dict
+    live.inject(scenario, arm, variant, *, user[, seed]) -> dict   (ConfigError: bad values)
+    live.reconnect(arm, *, user) -> dict      (a rig's faulted arm; ConfigError → 422,
+                                              ValueError: no rig session → 409)
+    live.approve(intervention_id, *, user) -> dict
+    live.deny(intervention_id, *, user, reason) -> dict
+      (LookupError: unknown id → 404; ValueError / ConfigError: not pending → 409)
+
+Without one they answer 503. Starting and stopping are audited here; the service audits an
+injection itself, and approving and denying are audited by the store when the service closes
+the intervention (``Store.close_intervention``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from fastapi import APIRouter, HTTPException, Query, status
+from pydantic import BaseModel, ConfigDict, Field
+
+from backend.api.auth import CurrentUser, OperatorUser
+from backend.api.routes.deps import LiveDep, StoreDep
+from backend.data.db import INTERVENTION_STATUSES
+from patchmon.errors import ConfigError, DriverError
+
+router = APIRouter(prefix="/api", tags=["live"])
+
+
+class InjectBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    scenario: str = Field(min_length=1, max_length=32, description="C1, C2, C3, C4 or rack.")
+    arm: str | None = Field(None, max_length=16, description="left or right (the target arm).")
+    variant: str | None = Field(None, max_length=64)
+    seed: int | None = Field(
+        None, ge=0, le=2**31 - 1, description="The episode's seed (default: the next one)."
+    )
+
+
+class ReconnectBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    arm: str | None = Field(
+        None, max_length=16, description="left or right (default: every faulted arm)."
+    )
+
+
+class DenyBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    reason: str = Field("", max_length=1000)
+
+
+@router.get("/live")
+def live_status(_: CurrentUser, live: LiveDep) -> dict[str, Any]:
+    """The LiveService's status (docs/dashboard.md, "Live status")."""
+    return live.status()
+
+
+@router.post("/live/start")
+def live_start(user: OperatorUser, live: LiveDep, store: StoreDep) -> dict[str, Any]:
+    """Start the live cell; its status."""
+    result = live.start()
+    store.audit(user_id=user["id"], action="live.start", target="live", detail={})
+    return result
+
+
+@router.post("/live/stop")
+def live_stop(user: OperatorUser, live: LiveDep, store: StoreDep) -> dict[str, Any]:
+    """Stop the live cell; its status."""
+    result = live.stop()
+    store.audit(user_id=user["id"], action="live.stop", target="live", detail={})
+    return result
+
+
+@router.post("/live/inject")
+def live_inject(body: InjectBody, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
+    """End the current episode; the next one runs this disturbance scenario. 422 for a
+    scenario or arm the cell does not know."""
+    try:
+        extra = {"seed": body.seed} if body.seed is not None else {}
+        return live.inject(body.scenario, body.arm, body.variant, user=user, **extra)
+    except ConfigError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
+
+
+@router.post("/live/reconnect")
+def live_reconnect(body: ReconnectBody, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
+    """Reconnect a real rig's faulted arm (after its watchdog fired or an e-stop): never
+    automatic, always an operator's action (audited). 422 off a rig, 409 with no session."""
+    try:
+        return live.reconnect(body.arm, user=user)
+    except ConfigError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
+    except DriverError as exc:  # the driver could not reconnect: say why, the arm stays faulted
+        raise HTTPException(status.HTTP_409_CONFLICT, f"reconnect failed: {exc}") from None
+    except ValueError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+
+
+@router.get("/interventions", tags=["interventions"])
+def list_interventions(
+    _: CurrentUser,
+    store: StoreDep,
+    status_: Literal[INTERVENTION_STATUSES] | None = Query(None, alias="status"),  # type: ignore[valid-type]
+) -> list[dict[str, Any]]:
+    """Interventions, oldest first (``?status=pending``: the ones waiting for an operator)."""
+    return store.list_interventions(status=status_)
+
+
+def _decide(call: Any, intervention_id: int) -> dict[str, Any]:
+    try:
+        return call()
+    except LookupError:
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, f"intervention {intervention_id} not found"
+        ) from None
+    except ValueError as exc:  # ConfigError is a ValueError too
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+
+
+@router.post("/interventions/{intervention_id}/approve", tags=["interventions"])
+def approve(intervention_id: int, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
+    """Approve a pending human intervention (404 unknown, 409 not pending)."""
+    return _decide(lambda: live.approve(intervention_id, user=user), intervention_id)
+
+
+@router.post("/interventions/{intervention_id}/deny", tags=["interventions"])
+def deny(
+    intervention_id: int, user: OperatorUser, live: LiveDep, body: DenyBody | None = None
+) -> dict[str, Any]:
+    """Deny a pending human intervention, with an optional reason (404 unknown, 409 not
+    pending)."""
+    reason = body.reason if body is not None else ""
+    return _decide(lambda: live.deny(intervention_id, user=user, reason=reason), intervention_id)

@@ -1,0 +1,170 @@
+"""The authenticated reverse proxy in front of the viser live view (docs/dashboard.md).
+
+viser listens on loopback only (``127.0.0.1:<viser_port>``); browsers reach it through the
+app under ``/view/``. Every HTTP request and every websocket upgrade is checked with the
+``authorize`` callback first (the app passes its login-cookie check): HTTP requests without it
+get 401; a websocket upgrade without it is refused before it is accepted (an HTTP 401 denial
+response where the server supports it — uvicorn does —, otherwise a 403 handshake failure).
+
+How viser's client finds its websocket: the page takes its own URL, swaps ``http`` for ``ws``,
+drops the query and one trailing slash (``getDefaultServerFromUrl`` in the client's
+``App.tsx``). So the page served at ``/view/`` connects to ``ws(s)://<host>/view`` — the proxy
+accepts the upgrade at ``/view`` (and, for robustness, at any path below it) and forwards it to
+viser's root. A plain ``GET /view`` is redirected to ``/view/`` so the page always loads from
+the trailing-slash URL. The client offers one subprotocol, ``viser-v<version>``; the proxy
+offers the browser's subprotocols upstream and accepts the browser with the one viser chose.
+Messages are relayed both ways unchanged (binary msgpack frames, text if any).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import Awaitable, Callable
+
+import httpx
+import websockets
+from fastapi import APIRouter, Request, WebSocket
+from fastapi.responses import JSONResponse, RedirectResponse, Response
+from starlette.requests import HTTPConnection
+from starlette.websockets import WebSocketDisconnect
+from websockets.asyncio.client import connect as ws_connect
+
+log = logging.getLogger(__name__)
+
+Authorize = Callable[[HTTPConnection], Awaitable[bool]]
+
+UPSTREAM_HOST = "127.0.0.1"
+WS_MAX_MESSAGE = 50 * 1024 * 1024
+"""viser's own websocket limit (large scene messages)."""
+HTTP_TIMEOUT_S = 10.0
+_FORWARD_REQUEST_HEADERS = ("accept", "accept-encoding", "if-none-match", "if-modified-since")
+_FORWARD_RESPONSE_HEADERS = (
+    "content-type",
+    "content-encoding",
+    "cache-control",
+    "etag",
+    "last-modified",
+)
+_UNAUTHORIZED = {"detail": "not logged in"}
+
+
+def make_view_router(upstream_port: int, authorize: Authorize, prefix: str = "/view") -> APIRouter:
+    """Routes that proxy viser (``http://127.0.0.1:{upstream_port}``) under ``prefix``.
+
+    ``authorize(conn)`` decides every request and upgrade (a :class:`~starlette.requests.Request`
+    or :class:`~starlette.websockets.WebSocket`); the app's is the login-cookie check of
+    ``backend/api/auth.py``. ``GET {prefix}`` → 307 to ``{prefix}/``; ``GET {prefix}/{path}`` →
+    viser's static file ``/{path}`` (index.html for ``{prefix}/``); websocket ``{prefix}``
+    (and below) ↔ viser's websocket. Viser unreachable: HTTP 502, websocket closed 1011.
+    """
+    prefix = "/" + prefix.strip("/")
+    if prefix == "/":
+        raise ValueError("the view proxy needs a non-root prefix such as '/view'")
+    upstream_http = f"http://{UPSTREAM_HOST}:{int(upstream_port)}"
+    upstream_ws = f"ws://{UPSTREAM_HOST}:{int(upstream_port)}/"
+    router = APIRouter()
+
+    @router.get(prefix, include_in_schema=False)
+    async def view_redirect(request: Request) -> Response:
+        if not await authorize(request):
+            return JSONResponse(_UNAUTHORIZED, status_code=401)
+        query = request.url.query
+        return RedirectResponse(prefix + "/" + (f"?{query}" if query else ""), status_code=307)
+
+    @router.get(prefix + "/{path:path}", include_in_schema=False)
+    async def view_http(request: Request, path: str) -> Response:
+        if not await authorize(request):
+            return JSONResponse(_UNAUTHORIZED, status_code=401)
+        headers = {k: v for k in _FORWARD_REQUEST_HEADERS if (v := request.headers.get(k))}
+        try:
+            async with httpx.AsyncClient(timeout=HTTP_TIMEOUT_S) as client:
+                req = client.build_request(
+                    "GET", f"{upstream_http}/{path}", params=request.query_params, headers=headers
+                )
+                resp = await client.send(req, stream=True)
+                try:
+                    body = b"".join([chunk async for chunk in resp.aiter_raw()])
+                finally:
+                    await resp.aclose()
+        except httpx.HTTPError as exc:
+            log.warning("live view proxy: viser on port %s unreachable: %s", upstream_port, exc)
+            return JSONResponse(
+                {"detail": f"the live view (viser on 127.0.0.1:{upstream_port}) is not running"},
+                status_code=502,
+            )
+        out = {k: v for k in _FORWARD_RESPONSE_HEADERS if (v := resp.headers.get(k))}
+        return Response(content=body, status_code=resp.status_code, headers=out)
+
+    async def view_ws(websocket: WebSocket) -> None:
+        if not await authorize(websocket):
+            # refused before accept: HTTP 401 where the server can send a denial response
+            # (uvicorn), a 403 handshake failure otherwise
+            await websocket.send_denial_response(JSONResponse(_UNAUTHORIZED, status_code=401))
+            return
+        offered = list(websocket.scope.get("subprotocols") or [])
+        try:
+            upstream = await ws_connect(
+                upstream_ws,
+                subprotocols=offered or None,  # type: ignore[arg-type]
+                max_size=WS_MAX_MESSAGE,
+                compression=None,
+                open_timeout=HTTP_TIMEOUT_S,
+            )
+        except (TimeoutError, OSError, websockets.WebSocketException) as exc:
+            log.warning("live view proxy: viser websocket on port %s: %s", upstream_port, exc)
+            await websocket.accept()
+            await websocket.close(code=1011, reason="the live view is not running")
+            return
+        await websocket.accept(subprotocol=upstream.subprotocol)
+        await _relay(websocket, upstream)
+
+    router.add_api_websocket_route(prefix, view_ws)
+    router.add_api_websocket_route(prefix + "/{path:path}", view_ws)
+    return router
+
+
+async def _relay(browser: WebSocket, upstream: websockets.ClientConnection) -> None:
+    """Pump frames both ways until either side closes; then close the other side."""
+
+    async def to_upstream() -> None:
+        while True:
+            msg = await browser.receive()
+            if msg["type"] == "websocket.disconnect":
+                return
+            data = msg.get("bytes")
+            if data is not None:
+                await upstream.send(data)
+            elif msg.get("text") is not None:
+                await upstream.send(msg["text"])
+
+    async def to_browser() -> None:
+        async for data in upstream:
+            if isinstance(data, bytes):
+                await browser.send_bytes(data)
+            else:
+                await browser.send_text(data)
+
+    tasks = [asyncio.create_task(to_upstream()), asyncio.create_task(to_browser())]
+    try:
+        done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        for task in pending:
+            task.cancel()
+        for task in pending:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        for task in done:
+            exc = task.exception()
+            if exc is not None and not isinstance(
+                exc, (WebSocketDisconnect, websockets.ConnectionClosed)
+            ):
+                log.warning("live view proxy: relay ended with %r", exc)
+    finally:
+        await upstream.close()
+        code = upstream.close_code or 1000
+        with contextlib.suppress(Exception):  # the browser may be gone already
+            await browser.close(code=code if code != 1006 else 1011)
+
+
+__all__ = ["make_view_router"]

@@ -1,0 +1,5 @@
+"""``python -m backend.cli``: the same entry point as ``patchmon``."""
+
+from backend.cli import main
+
+main()

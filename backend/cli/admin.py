@@ -1,0 +1,151 @@
+"""``patchmon db ...`` and ``patchmon users ...``: the dashboard database from the shell.
+
+    patchmon db upgrade [--url URL] [--rev REV]   apply the migrations (default: the newest)
+    patchmon db downgrade REV [--url URL]         go back to REV (``base``: no tables)
+    patchmon db current [--url URL]               the database's revision
+    patchmon users add NAME --role operator       a new account (password prompted, or
+                                                  ``--password-stdin``: the first stdin line)
+    patchmon users list                           every account
+    patchmon users set-role NAME ROLE             change a role
+
+``--url`` defaults to the setting ``database_url`` (``PATCHMON_DATABASE_URL``; unset:
+``sqlite:///<data_dir>/patchmon.db``). Errors are :class:`~patchmon.errors.PatchmonError`\\ s
+that ``backend.cli.main`` prints as one ``error:`` line (exit code 2). Changes made here are
+audited without a user (``user_id`` NULL: the local shell). The database layers are imported
+when a command runs, so ``patchmon --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Annotated
+
+import typer
+
+from patchmon.errors import ConfigError
+from patchmon.settings import get_settings
+
+db_app = typer.Typer(no_args_is_help=True, help="The dashboard database (Alembic migrations).")
+users_app = typer.Typer(no_args_is_help=True, help="Dashboard accounts.")
+
+UrlOpt = Annotated[
+    str | None,
+    typer.Option("--url", help="SQLAlchemy database URL (default: the setting database_url)."),
+]
+
+
+def _url(url: str | None) -> str:
+    return url or get_settings().database_url
+
+
+def _migrated_store(url: str):
+    """A store on a database that is at the newest revision (else a clear error)."""
+    from backend.data.migrate import current, head
+    from backend.data.store import Store
+
+    have, want = current(url), head()
+    if have != want:
+        raise ConfigError(
+            f"the database {url} is at revision {have or 'none'}, not {want}; "
+            "run `patchmon db upgrade` first"
+        )
+    return Store(url)
+
+
+@db_app.command("upgrade")
+def db_upgrade(
+    url: UrlOpt = None,
+    rev: Annotated[str, typer.Option(help="Target revision.")] = "head",
+) -> None:
+    """Apply the migrations up to REV (default: the newest)."""
+    from backend.data.migrate import current, upgrade
+
+    target = _url(url)
+    upgrade(target, rev)
+    typer.echo(f"{target}: at revision {current(target)}")
+
+
+@db_app.command("downgrade")
+def db_downgrade(
+    rev: Annotated[str, typer.Argument(help="Target revision (base: no tables).")],
+    url: UrlOpt = None,
+) -> None:
+    """Undo the migrations down to REV."""
+    from backend.data.migrate import current, downgrade
+
+    target = _url(url)
+    downgrade(target, rev)
+    typer.echo(f"{target}: at revision {current(target) or 'base'}")
+
+
+@db_app.command("current")
+def db_current(url: UrlOpt = None) -> None:
+    """Print the database's revision ('none': not migrated) and the newest one."""
+    from backend.data.migrate import current, head
+
+    target = _url(url)
+    have = current(target)
+    note = "" if have == head() else f" (newest: {head()}; run `patchmon db upgrade`)"
+    typer.echo(f"{have or 'none'}{note}")
+
+
+def _read_password(from_stdin: bool) -> str:
+    if from_stdin:
+        password = sys.stdin.readline().rstrip("\r\n")
+        if not password:
+            raise ConfigError("--password-stdin read an empty line; pipe the password in")
+        return password
+    return typer.prompt("Password", hide_input=True, confirmation_prompt=True)
+
+
+@users_app.command("add")
+def users_add(
+    name: Annotated[str, typer.Argument(help="The login name.")],
+    role: Annotated[str, typer.Option(help="viewer, operator or admin.")] = "viewer",
+    password_stdin: Annotated[
+        bool, typer.Option("--password-stdin", help="Read the password from the first stdin line.")
+    ] = False,
+    url: UrlOpt = None,
+) -> None:
+    """Add an account (the password is prompted for, twice, unless --password-stdin)."""
+    from backend.data.db import ROLES
+
+    if role not in ROLES:
+        raise ConfigError(f"--role {role!r} is not allowed; choose one of: {', '.join(ROLES)}")
+    store = _migrated_store(_url(url))
+    try:
+        user = store.create_user(username=name, password=_read_password(password_stdin), role=role)
+    finally:
+        store.close()
+    typer.echo(f"added {user['username']} ({user['role']}, id {user['id']})")
+
+
+@users_app.command("list")
+def users_list(url: UrlOpt = None) -> None:
+    """List the accounts: id, name, role, created, disabled."""
+    store = _migrated_store(_url(url))
+    try:
+        users = store.list_users()
+    finally:
+        store.close()
+    for u in users:
+        state = "  disabled" if u["disabled"] else ""
+        typer.echo(f"{u['id']:>4}  {u['username']:<24} {u['role']:<9} {u['created_at']}{state}")
+
+
+@users_app.command("set-role")
+def users_set_role(
+    name: Annotated[str, typer.Argument(help="The login name.")],
+    role: Annotated[str, typer.Argument(help="viewer, operator or admin.")],
+    url: UrlOpt = None,
+) -> None:
+    """Change an account's role."""
+    store = _migrated_store(_url(url))
+    try:
+        user = store.set_role(username=name, role=role)
+    finally:
+        store.close()
+    typer.echo(f"{user['username']} is now {user['role']}")
+
+
+__all__ = ["db_app", "users_app"]

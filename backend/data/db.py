@@ -1,0 +1,284 @@
+"""The dashboard's ORM models (SQLAlchemy 2.x) and the engine factory.
+
+Tables: ``users``, ``login_sessions`` (hashed login tokens), ``sessions`` (one row per live
+episode: :class:`RunSession`), ``events``, ``interventions``, ``labels`` and ``audit_log``.
+The schema is written by the Alembic versions in ``migrations/`` (``backend.data.migrate``), never by
+``create_all``; ``tests/backend/data/test_migrations.py`` checks that both agree.
+
+Times are timezone-aware UTC (:class:`UTCDateTime`); ``t``, ``t0`` and ``t1`` are seconds on the
+session clock. The models use portable types only (``JSON``, ``DateTime(timezone=True)``, strings
+with named CHECK constraints), so the URL setting ``database_url`` may point at PostgreSQL; the
+SQLite specifics (WAL, foreign keys, busy timeout, ``BEGIN IMMEDIATE`` for writes) live in
+:func:`make_engine` only.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    CheckConstraint,
+    DateTime,
+    Engine,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    MetaData,
+    String,
+    Text,
+    TypeDecorator,
+    create_engine,
+    event,
+)
+from sqlalchemy.engine import Dialect, make_url
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+from patchmon.errors import ConfigError
+
+ROLES = ("viewer", "operator", "admin")
+"""Dashboard roles, weakest first: each may do what the ones before it may."""
+SESSION_STATUSES = ("running", "ended", "ended_abnormally")
+INTERVENTION_STATUSES = ("pending", "approved", "denied", "done", "cancelled")
+LABEL_CLASSES = ("C1", "C2", "C3", "C4")
+BUSY_TIMEOUT_MS = 5000
+"""How long a SQLite connection waits for another writer before 'database is locked'."""
+
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+"""Constraint names fixed by convention, so migrations can name what they alter or drop."""
+
+
+def utcnow() -> dt.datetime:
+    """Now, timezone-aware UTC."""
+    return dt.datetime.now(dt.UTC)
+
+
+class UTCDateTime(TypeDecorator[dt.datetime]):
+    """``DateTime(timezone=True)`` that always hands back aware UTC datetimes.
+
+    SQLite keeps no offset: values are stored converted to UTC and read back tagged as UTC.
+    A naive datetime is refused (it would be ambiguous)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: dt.datetime | None, dialect: Dialect) -> dt.datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError(f"naive datetime {value!r}: give an aware (UTC) datetime")
+        return value.astimezone(dt.UTC)
+
+    def process_result_value(
+        self, value: dt.datetime | None, dialect: Dialect
+    ) -> dt.datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=dt.UTC)
+        return value.astimezone(dt.UTC)
+
+
+def _one_of(column: str, values: tuple[str, ...], name: str) -> CheckConstraint:
+    allowed = ", ".join(f"'{v}'" for v in values)
+    return CheckConstraint(f"{column} IN ({allowed})", name=name)
+
+
+class Base(DeclarativeBase):
+    """Declarative base: the metadata Alembic compares against."""
+
+    metadata = MetaData(naming_convention=NAMING)
+    type_annotation_map = {dt.datetime: UTCDateTime(), dict[str, Any]: JSON, list[Any]: JSON}
+
+
+class User(Base):
+    """A dashboard account. ``password_hash`` is an argon2 hash (``backend.api.auth``)."""
+
+    __tablename__ = "users"
+    __table_args__ = (_one_of("role", ROLES, "role"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    username: Mapped[str] = mapped_column(String(64), unique=True)
+    password_hash: Mapped[str] = mapped_column(String(255))
+    role: Mapped[str] = mapped_column(String(16))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    disabled: Mapped[bool] = mapped_column(Boolean, default=False)
+
+
+class LoginSession(Base):
+    """A browser login: only the SHA-256 of the cookie's token is stored."""
+
+    __tablename__ = "login_sessions"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    token_sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[dt.datetime] = mapped_column(index=True)
+    csrf_token: Mapped[str] = mapped_column(String(64))
+    client: Mapped[str] = mapped_column(String(255), default="")
+
+
+class RunSession(Base):
+    """One live episode of the cell (table ``sessions``; "run" to keep it apart from logins)."""
+
+    __tablename__ = "sessions"
+    __table_args__ = (_one_of("status", SESSION_STATUSES, "status"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    started_at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+    ended_at: Mapped[dt.datetime | None] = mapped_column()
+    status: Mapped[str] = mapped_column(String(24), default="running")
+    cell: Mapped[str] = mapped_column(String(128))
+    driver: Mapped[str] = mapped_column(String(64))
+    monitor: Mapped[str] = mapped_column(String(64))
+    checkpoint: Mapped[str | None] = mapped_column(String(1024))
+    recording: Mapped[str | None] = mapped_column(String(1024))
+    outcome: Mapped[dict[str, Any] | None] = mapped_column()
+    episode: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    pid: Mapped[int] = mapped_column(Integer)
+    host: Mapped[str] = mapped_column(String(255))
+
+
+class Event(Base):
+    """Something that happened in a session at session time ``t`` (trigger, decision, ...)."""
+
+    __tablename__ = "events"
+    __table_args__ = (Index("ix_events_session_id_t", "session_id", "t"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"))
+    t: Mapped[float] = mapped_column(Float)
+    arm: Mapped[str | None] = mapped_column(String(16))
+    kind: Mapped[str] = mapped_column(String(32))
+    data: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class Intervention(Base):
+    """A human intervention the router asked for, and what an operator decided."""
+
+    __tablename__ = "interventions"
+    __table_args__ = (_one_of("status", INTERVENTION_STATUSES, "status"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        ForeignKey("sessions.id", ondelete="CASCADE"), index=True
+    )
+    arm: Mapped[str] = mapped_column(String(16))
+    t: Mapped[float] = mapped_column(Float)
+    mode: Mapped[str] = mapped_column(String(32))
+    box: Mapped[list[Any] | None] = mapped_column()
+    status: Mapped[str] = mapped_column(String(16), default="pending", index=True)
+    requested_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    decided_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    decided_at: Mapped[dt.datetime | None] = mapped_column()
+    reason: Mapped[str] = mapped_column(Text, default="")
+    data: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class Label(Base):
+    """An operator's label of a time span of one arm in a session (class C1..C4)."""
+
+    __tablename__ = "labels"
+    __table_args__ = (
+        _one_of("cls", LABEL_CLASSES, "cls"),
+        CheckConstraint("t1 >= t0", name="span"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        ForeignKey("sessions.id", ondelete="CASCADE"), index=True
+    )
+    arm: Mapped[str] = mapped_column(String(16))
+    t0: Mapped[float] = mapped_column(Float)
+    t1: Mapped[float] = mapped_column(Float)
+    cls: Mapped[str] = mapped_column(String(4))
+    note: Mapped[str] = mapped_column(Text, default="")
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    updated_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class AuditLog(Base):
+    """Who did what, when: one row per mutation (``user_id`` None: the system or the CLI)."""
+
+    __tablename__ = "audit_log"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    user_id: Mapped[int | None] = mapped_column(
+        ForeignKey("users.id", ondelete="SET NULL"), index=True
+    )
+    at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+    action: Mapped[str] = mapped_column(String(64))
+    target: Mapped[str] = mapped_column(String(255))
+    detail: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+# --------------------------------------------------------------------------- engine
+
+
+def make_engine(url: str) -> Engine:
+    """An engine for ``url``. For SQLite files: the parent folder is created, and every
+    connection runs in WAL mode with foreign keys on and a busy timeout; transactions begin
+    with ``BEGIN IMMEDIATE`` when the connection's execution option ``sqlite_immediate`` is set
+    (the store's writes), so a read-then-write never fails with 'database is locked' because
+    another writer committed in between."""
+    try:
+        parsed = make_url(url)
+    except Exception as exc:  # sqlalchemy.exc.ArgumentError; keep the message, not the type
+        raise ConfigError(
+            f"database_url {url!r} is not a SQLAlchemy URL ({exc}); "
+            "give e.g. sqlite:///data/patchmon.db (PATCHMON_DATABASE_URL)"
+        ) from None
+    if parsed.get_backend_name() != "sqlite":
+        return create_engine(url, pool_pre_ping=True)
+    database = parsed.database or ""
+    if database and database != ":memory:" and not database.startswith("file:"):
+        Path(database).parent.mkdir(parents=True, exist_ok=True)
+    engine = create_engine(url, connect_args={"check_same_thread": False})
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_connection: Any, _record: Any) -> None:
+        dbapi_connection.isolation_level = None  # transactions are begun by _on_begin
+        cursor = dbapi_connection.cursor()
+        cursor.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn: Any) -> None:
+        immediate = conn.get_execution_options().get("sqlite_immediate", False)
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+    return engine
+
+
+__all__ = [
+    "INTERVENTION_STATUSES",
+    "LABEL_CLASSES",
+    "ROLES",
+    "SESSION_STATUSES",
+    "AuditLog",
+    "Base",
+    "Event",
+    "Intervention",
+    "Label",
+    "LoginSession",
+    "RunSession",
+    "User",
+    "make_engine",
+    "utcnow",
+]

@@ -1,0 +1,153 @@
+"""``patchmon db ...`` and ``patchmon users ...`` in-process through ``backend.cli.main`` (the
+real entry point), on real SQLite files: what they print, what they store, and that a mistake
+is one ``error:`` line with exit code 2 that changes nothing."""
+
+from __future__ import annotations
+
+import io
+import shutil
+from pathlib import Path
+
+import pytest
+
+from backend.data.migrate import current, upgrade
+from backend.data.store import Store
+from tests.backend.cli.test_cli_errors import assert_one_error as one_error
+from tests.backend.cli.test_cli_errors import cli as run_cli
+
+
+def cli(capsys, monkeypatch, *args: object, stdin: str = "") -> tuple[int, str, str]:
+    """Run ``patchmon ARGS`` in-process with ``stdin``; (exit code, stdout, stderr)."""
+    monkeypatch.setattr("sys.stdin", io.StringIO(stdin))
+    return run_cli(capsys, *args)
+
+
+@pytest.fixture
+def url(tmp_path: Path) -> str:
+    return f"sqlite:///{tmp_path / 'cli.db'}"
+
+
+@pytest.fixture(scope="module")
+def with_admin(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A migrated database whose one user is the admin olga (made once: argon2 is slow)."""
+    path = tmp_path_factory.mktemp("cli") / "admin.db"
+    upgrade(f"sqlite:///{path}")
+    store = Store(f"sqlite:///{path}")
+    store.create_user(username="olga", password="olga-pass-1", role="admin")
+    store.close()
+    return path
+
+
+def test_db_upgrade_current_downgrade(capsys, monkeypatch, url: str) -> None:
+    code, out, _ = cli(capsys, monkeypatch, "db", "current", "--url", url)
+    assert code == 0 and out.startswith("none (newest: 0001")
+    code, out, _ = cli(capsys, monkeypatch, "db", "upgrade", "--url", url)
+    assert code == 0 and "at revision 0001" in out and current(url) == "0001"
+    code, out, _ = cli(capsys, monkeypatch, "db", "current", "--url", url)
+    assert (code, out.strip()) == (0, "0001")
+    code, out, _ = cli(capsys, monkeypatch, "db", "downgrade", "base", "--url", url)
+    assert code == 0 and "at revision base" in out and current(url) is None
+
+
+def test_db_url_defaults_to_the_setting(capsys, monkeypatch, tmp_path: Path) -> None:
+    from patchmon.settings import get_settings
+
+    monkeypatch.setenv("PATCHMON_DATA_DIR", str(tmp_path / "data"))
+    get_settings.cache_clear()
+    try:
+        code, out, err = cli(capsys, monkeypatch, "db", "upgrade")
+    finally:
+        get_settings.cache_clear()
+    assert code == 0, err
+    assert (tmp_path / "data" / "patchmon.db").is_file()
+
+
+def test_users_add_list_set_role(capsys, monkeypatch, url: str) -> None:
+    cli(capsys, monkeypatch, "db", "upgrade", "--url", url)
+    code, out, err = cli(
+        capsys,
+        monkeypatch,
+        "users",
+        "add",
+        "olga",
+        "--role",
+        "operator",
+        "--password-stdin",
+        "--url",
+        url,
+        stdin="olga-pass-1\n",
+    )
+    assert code == 0, err
+    assert out.strip() == "added olga (operator, id 1)"
+    code, out, _ = cli(capsys, monkeypatch, "users", "list", "--url", url)
+    assert code == 0 and out.split()[:3] == ["1", "olga", "operator"]
+    code, out, _ = cli(capsys, monkeypatch, "users", "set-role", "olga", "admin", "--url", url)
+    assert (code, out.strip()) == (0, "olga is now admin")
+    store = Store(url)
+    try:
+        user = store.authenticate(username="olga", password="olga-pass-1")
+        assert user is not None and user["role"] == "admin"
+        actions = [(a["action"], a["user_id"]) for a in store.list_audit()]
+        assert actions == [("user.update", None), ("user.create", None)]
+    finally:
+        store.close()
+
+
+@pytest.mark.filterwarnings("ignore::getpass.GetPassWarning")  # stdin is no terminal here
+def test_users_add_prompts_for_the_password_twice(capsys, monkeypatch, url: str) -> None:
+    cli(capsys, monkeypatch, "db", "upgrade", "--url", url)
+    code, _, err = cli(
+        capsys,
+        monkeypatch,
+        "users",
+        "add",
+        "vera",
+        "--url",
+        url,
+        stdin="vera-pass-1\nvera-pass-1\n",
+    )
+    assert code == 0, err
+    store = Store(url)
+    try:
+        assert store.authenticate(username="vera", password="vera-pass-1")["role"] == "viewer"
+    finally:
+        store.close()
+
+
+@pytest.mark.parametrize(
+    ("args", "stdin", "needles"),
+    [
+        (["users", "add", "olga", "--password-stdin"], "olga-pass-2\n", ["exists"]),
+        (["users", "add", "nina", "--password-stdin"], "short\n", ["at least 8"]),
+        (["users", "add", "nina", "--password-stdin"], "\n", ["empty line"]),
+        (
+            ["users", "add", "nina", "--role", "boss", "--password-stdin"],
+            "nina-pass-1\n",
+            ["--role", "viewer, operator, admin"],
+        ),
+        (["users", "set-role", "bob", "admin"], "", ["'bob' not found", "users list"]),
+        (["users", "set-role", "olga", "root"], "", ["role 'root'", "viewer, operator"]),
+        (["users", "set-role", "olga", "viewer"], "", ["last admin"]),
+        (["db", "downgrade", "nope"], "", ["cannot downgrade", "'nope'"]),
+    ],
+)
+def test_mistakes_are_one_error_line_and_change_nothing(
+    capsys, monkeypatch, tmp_path, with_admin, args, stdin, needles
+) -> None:
+    path = tmp_path / "admin.db"
+    shutil.copyfile(with_admin, path)
+    url = f"sqlite:///{path}"
+    store = Store(url)
+    users_before, audit_before = store.list_users(), store.list_audit()
+    code, _, err = cli(capsys, monkeypatch, *args, "--url", url, stdin=stdin)
+    one_error(code, err, *needles)
+    assert (store.list_users(), store.list_audit()) == (users_before, audit_before)
+    store.close()
+    assert path.is_file() and current(url) == "0001"
+
+
+def test_users_commands_on_an_unmigrated_database_say_what_to_run(
+    capsys, monkeypatch, url: str
+) -> None:
+    code, _, err = cli(capsys, monkeypatch, "users", "list", "--url", url)
+    one_error(code, err, "revision none", "patchmon db upgrade")

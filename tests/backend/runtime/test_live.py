@@ -1,0 +1,224 @@
+"""The dashboard's live service (backend/runtime/live.py) on the real simulated cell and a real
+SQLite store with the migrations applied.
+
+The intervention tests use the executor tests' ground-truth stand-in monitor (``TruthMonitor``:
+y while the obstacle is inside the arm's corridor) so that the service's bookkeeping — pending
+intervention, approval by a user, resume, events, audit — is tested apart from PATCH's
+accuracy; PATCH itself closes the same loop in ``test_patch_serves_a_human_intervention``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from backend.runtime.live import LiveConfig, LiveService
+from patchmon.errors import ConfigError, PatchmonError
+from patchmon.recording import RecordingReader
+from tests.backend.runtime.test_executor import TruthMonitor
+
+
+@pytest.fixture
+def store(empty_store):
+    return empty_store
+
+
+@pytest.fixture
+def operator(store):
+    return store.create_user(username="olga", password="a long password 1", role="operator")
+
+
+def _wait(pred, timeout=60.0, step=0.02):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    raise AssertionError(f"timed out waiting; last: {v!r}")
+
+
+def test_every_episode_is_a_session_with_its_recording(store, tmp_path):
+    svc = LiveService(
+        store,
+        tmp_path,
+        LiveConfig(monitor="none", realtime=False, seconds=1.5, max_episodes=2, pause_s=0),
+    )
+    svc.start()
+    svc._thread.join(120)
+    assert not svc.running and svc.status()["error"] == ""
+    sessions = sorted(store.list_sessions(), key=lambda s: s["id"])
+    assert [s["status"] for s in sessions] == ["ended", "ended"]
+    assert [s["episode"]["seed"] for s in sessions] == [7, 8]
+    for s in sessions:
+        assert s["outcome"]["end"] == "timeout" and s["outcome"]["ticks"] == 45
+        assert s["monitor"] == "none" and s["ended_at"] is not None
+        assert RecordingReader(s["recording"]).n_frames == 45
+    assert svc.latest() is not None and svc.latest().frame.top is not None
+
+
+def test_inject_ends_the_episode_and_runs_the_disturbance(store, operator, tmp_path):
+    svc = LiveService(store, tmp_path, LiveConfig(monitor="none", seconds=60.0, pause_s=0))
+    with pytest.raises(ConfigError, match="scenario"):
+        svc.inject("C9", "right", user=operator)
+    with pytest.raises(ConfigError, match="arm"):
+        svc.inject("C4", "middle", user=operator)
+    with pytest.raises(ConfigError, match="variant"):
+        svc.inject("C4", "right", "pillow", user=operator)
+    assert store.list_sessions() == [] and not svc.running  # nothing started, nothing written
+    try:
+        svc.start()
+        _wait(lambda: svc.status()["ticks"] > 5)
+        first = svc.status()["session_id"]
+        st = svc.inject("C4", "right", "box", user=operator)
+        assert st["running"]
+        _wait(lambda: svc.status()["session_id"] not in (None, first))
+        _wait(lambda: svc.status()["ticks"] > 3)
+        ep = svc.status()["episode"]
+        assert (ep["scenario"], ep["target_arm"], ep["variant"]) == ("C4", "right", "box")
+        # real-time pacing runs: ≈ 30 Hz on a quiet machine, 4.7 Hz measured with the suite's
+        # two workers on one core; the rate itself is a benchmark (bench dashboard)
+        assert svc.status()["loop_hz"] > 1
+    finally:
+        svc.stop()
+    old = store.get_session(first)
+    assert old["status"] == "ended" and old["outcome"]["end"] == "injected"
+    assert store.get_session(svc.status()["session_id"])["outcome"]["end"] == "stopped"
+    audit = [a for a in store.list_audit() if a["action"] == "inject"]
+    assert audit and audit[0]["user_id"] == operator["id"]
+
+
+def _truth_service(store, tmp_path, **kw):
+    cfg = LiveConfig(  # the executor tests' human-mode episode (no robot-side skill offered)
+        scenario="C4",
+        seed=4,
+        seconds=35.0,
+        realtime=False,
+        render=False,
+        max_episodes=1,
+        pause_s=0,
+        modes=("human_int",),
+        **kw,
+    )
+    svc = LiveService(store, tmp_path, cfg, monitor_factory=TruthMonitor)
+    svc._next = {"scenario": "C4", "target_arm": "right", "variant": "box"}
+    return svc
+
+
+def test_an_operator_approves_the_human_intervention(store, operator, tmp_path):
+    svc = _truth_service(store, tmp_path)
+    svc.start()
+    try:
+        pending = _wait(lambda: svc.status()["pending"], timeout=90)
+        iid = pending[0]["id"]
+        assert pending[0]["arm"] == "right" and pending[0]["mode"] == "human_int"
+        assert pending[0]["box"] is not None and pending[0]["t"] > 0
+        assert svc.status()["arms"]["right"]["mode"] == "human_int"
+        row = store.get_intervention(iid)
+        assert row["status"] == "pending" and row["arm"] == "right"
+        with pytest.raises(LookupError):
+            svc.approve(999_999, user=operator)
+        out = svc.approve(iid, user=operator)
+        assert out["status"] == "approved" and out["decided_by"] == operator["id"]
+        with pytest.raises(ValueError, match="not pending"):
+            svc.approve(iid, user=operator)
+        try:
+            _wait(lambda: svc.status()["arms"]["right"]["mode"] == "run", timeout=90)
+        except AssertionError:
+            raise AssertionError(str(svc.status())) from None
+    finally:
+        svc._thread.join(120)
+    sid = store.list_sessions()[0]["id"]
+    kinds = [e["kind"] for e in store.list_events(sid)]
+    assert "trigger" in kinds and "approval" in kinds and "resume" in kinds
+    assert (
+        kinds.index("trigger")
+        < kinds.index("approval")
+        < len(kinds) - 1 - kinds[::-1].index("resume")
+    )
+    assert store.get_intervention(iid)["status"] == "done"
+    s = store.get_session(sid)
+    assert s["status"] == "ended" and s["outcome"]["success"]["right"] is True
+    assert s["outcome"]["interventions"] == 1
+    assert any(a["action"] == "intervention.approved" for a in store.list_audit())
+
+
+def test_a_denied_intervention_keeps_the_arm_held(store, operator, tmp_path):
+    svc = _truth_service(store, tmp_path)
+    svc.config.seconds = 12.0
+    svc.start()
+    try:
+        iid = _wait(lambda: svc.status()["pending"], timeout=90)[0]["id"]
+        out = svc.deny(iid, user=operator, reason="not now")
+        assert out["status"] == "denied" and out["reason"] == "not now"
+        time.sleep(0.5)
+        assert svc.status()["arms"]["right"]["mode"] != "run"
+    finally:
+        svc._thread.join(120)
+    s = store.list_sessions()[0]
+    assert s["outcome"]["success"]["right"] is False  # held to the end: the fold never happened
+
+
+def test_a_failing_monitor_build_ends_the_session_abnormally(store, tmp_path):
+    def broken(cell, policies):
+        raise PatchmonError("the checkpoint is unreadable")
+
+    svc = LiveService(
+        store, tmp_path, LiveConfig(realtime=False, max_episodes=1), monitor_factory=broken
+    )
+    svc.start()
+    svc._thread.join(60)
+    st = svc.status()
+    assert "checkpoint is unreadable" in st["error"] and not st["running"]
+    assert store.list_sessions() == [] or store.list_sessions()[0]["status"] == "ended_abnormally"
+
+
+def test_a_recording_plays_through_the_live_loop(store, operator, tmp_path):
+    """``--driver replay``: a recorded session played back through the live monitor, router
+    and recorder as its own session (a recording cannot be steered, nor disturbed)."""
+    src = LiveService(
+        None,
+        tmp_path / "src",
+        LiveConfig(monitor="none", realtime=False, seconds=1.0, max_episodes=1),
+    )
+    src.start()
+    src._thread.join(120)
+    (rec,) = sorted((tmp_path / "src" / "sessions").glob("*.mcap"))
+    with pytest.raises(ConfigError, match="recordings not found"):
+        LiveConfig(driver="replay", recordings=(tmp_path / "nope.mcap",))
+    svc = LiveService(
+        store,
+        tmp_path,
+        LiveConfig(
+            driver="replay",
+            recordings=(rec,),
+            monitor="none",
+            realtime=False,
+            max_episodes=1,
+            pause_s=0,
+        ),
+    )
+    with pytest.raises(ConfigError, match="simulated cell only"):
+        svc.inject("C4", "right", user=operator)
+    svc.start()
+    svc._thread.join(120)
+    assert svc.status()["error"] == ""
+    (s,) = store.list_sessions()
+    assert s["driver"] == "replay" and s["status"] == "ended"
+    assert s["episode"]["recording"] == str(rec) and s["outcome"]["ticks"] == 30
+    assert RecordingReader(s["recording"]).n_frames == 30
+
+
+def test_the_status_rates_count_events_over_a_window():
+    from backend.runtime.live import _Rate
+
+    r = _Rate(window_s=3.0)
+    assert r.hz(0.0) == 0.0
+    for k in range(31):  # 30 Hz for one second
+        r.add(100.0 + k / 30.0)
+    assert r.hz(101.0) == pytest.approx(30.0)
+    for k in range(1, 29):  # then 7 Hz for four seconds: the window forgets the fast second
+        r.add(101.0 + k / 7.0)
+    assert r.hz(105.0) == pytest.approx(7.0, rel=0.05)
+    assert r.hz(200.0) == 0.0
