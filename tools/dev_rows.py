@@ -1,98 +1,112 @@
-"""Development rows for issue #11: Table 1 on a development dataset (its own dataset seed),
-PATCH (full) beside candidate monitor changes, each a PatchConfig change on the same fitted
-models. Never run on the eval dataset.
+"""Score candidate PATCH changes on a development dataset, beside PATCH (full).
 
-    python docs/results/offline_dev2/dev_rows.py --data DEV_DATA --out OUT [--rows a,b]
-        [--hidden N] [--wrist-size 128|256]
+A monitor change is chosen on a development dataset (a dataset seed of its own, e.g.
+``patchmon sim dataset --out data/bench_dev --seed 2``) and scored once on a fresh one; this
+runs the first step. Each ``--row NAME=JSON`` is PATCH (full) with the JSON's ``PatchConfig``
+changes on top (a ``"latch"`` object changes only the ``LatchConfig`` fields it names), scored
+by ``patchmon bench offline``'s own pipeline on the same fitted models, windows and seeds, so
+its rows differ from PATCH (full) only by the change. Tables, window CSVs and ``run.json`` go to
+``--out`` as the benchmark writes them; a second run on the same ``--out`` reuses the cached
+features and fitted models. Never point it at the dataset a result is reported on.
+
+    python tools/dev_rows.py --data DEV_DATA --out OUT \
+        --row no-rollback='{"stall_rollback_s": 0.0}' \
+        --row gate-10='{"latch": {"effort_gate": 10.0}}' [--splits eval,unseen,stress]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
-from dataclasses import replace
 from pathlib import Path
 
-from monitor.bench import offline as off
+from backend.bench import offline as off
+from monitor.equations import LatchConfig
+from monitor.patch import PatchConfig
 from patchmon.settings import get_settings
 
-
-def _r12(rise_hold: bool, release_region: bool, latched_keeps: bool) -> dict:
-    """A row of rounds 1–2: their three switches, round 3's off (scored before it existed)."""
-    return {
-        "latch": {"rise_hold": rise_hold, "release_region": release_region},
-        "latched_keeps": latched_keeps,
-        "settle_rising": False,
-        "sigma_hides": 0.0,
-    }
+_PATCH_FIELDS = {f.name for f in dataclasses.fields(PatchConfig)}
+_LATCH_FIELDS = {f.name for f in dataclasses.fields(LatchConfig)}
 
 
-ROWS: dict[str, dict] = {
-    # what was scored on 2026-12-20 (docs/results/offline_dev2/README.md); the rules are now
-    # PATCH's defaults, so each row names every switch
-    "dev-none": off.PATCH_ROWS["patch-no-region"][1],
-    "dev-risehold": _r12(True, False, False),
-    "dev-latched": _r12(False, False, True),
-    "dev-hold-latched": _r12(True, False, True),
-    "dev-hlr": _r12(True, True, True),
-    "dev-lr": _r12(False, True, True),
-    # round 3, on dev-hlr: re-settling while a rise is counted (the C3 transients' linger),
-    # then rule 11 (F_θ's σ grown 1.5× over the region holds the count); both adopted
-    "dev-rising": {**off.PATCH_ROWS["patch"][1], "sigma_hides": 0.0},
-    "dev-rising-sigma": dict(off.PATCH_ROWS["patch"][1]),
-    # round 7: the stall / contact gate at 1.25 × the largest effort of the development D_clean
-    # (7.9 N·m, both arms) instead of the fixed 12 N·m
-    "dev-gate-clean": {
-        **off.PATCH_ROWS["patch"][1],
-        "latch": {**off.PATCH_ROWS["patch"][1]["latch"], "effort_gate": 9.9},
-    },
-    # round 8: the stall rollback (PatchConfig.stall_rollback_s) off — "patch" has it on
-    "dev-no-rollback": {**off.PATCH_ROWS["patch"][1], "stall_rollback_s": 0.0},
-    # round 9: rule 12 (the latched region narrowed to where the event showed before contact)
-    # off — "patch" has it on
-    "dev-no-free-core": {
-        **off.PATCH_ROWS["patch"][1],
-        "latch": {**off.PATCH_ROWS["patch"][1]["latch"], "rise_core_free": False},
-    },
-}
+def parse_row(spec: str) -> tuple[str, dict]:
+    """``NAME=JSON`` → (name, PATCH (full)'s changes with the JSON's on top); ValueError says
+    what is wrong with ``spec``."""
+    name, sep, text = spec.partition("=")
+    name = name.strip()
+    if not sep or not name:
+        raise ValueError(f"--row {spec!r}: expected NAME=JSON, e.g. gate-10='{{\"lam\": 0.5}}'")
+    if name in off.METHODS:
+        raise ValueError(f"--row {name!r}: the benchmark already has a row of that name")
+    try:
+        changes = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--row {name!r}: not JSON ({e})") from None
+    if not isinstance(changes, dict):
+        raise ValueError(f"--row {name!r}: the JSON must be an object of PatchConfig fields")
+    unknown = set(changes) - _PATCH_FIELDS
+    latch = changes.get("latch", {})
+    if not isinstance(latch, dict):
+        raise ValueError(f"--row {name!r}: 'latch' must be an object of LatchConfig fields")
+    unknown |= {f"latch.{k}" for k in set(latch) - _LATCH_FIELDS}
+    if unknown:
+        raise ValueError(f"--row {name!r}: unknown field(s) {sorted(unknown)}")
+    base = off.PATCH_ROWS["patch"][1]
+    row = {**base, **changes}
+    if "latch" in changes:
+        row["latch"] = {**base.get("latch", {}), **latch}
+    return name, row
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--data", required=True, type=Path)
-    ap.add_argument("--out", required=True, type=Path)
-    ap.add_argument("--rows", default=",".join(ROWS))
-    ap.add_argument("--splits", default="eval,unseen")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--no-patch", action="store_true", help="score only the rows")
-    ap.add_argument(
-        "--hidden", type=int, default=None, help="F_θ's width (default: the light preset's)"
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="tools/dev_rows.py",
+        description="Score candidate PATCH changes on a development dataset, beside PATCH (full).",
     )
+    ap.add_argument("--data", required=True, type=Path, help="a development dataset folder")
+    ap.add_argument("--out", required=True, type=Path, help="output folder (reused if present)")
+    ap.add_argument(
+        "--row",
+        action="append",
+        default=[],
+        metavar="NAME=JSON",
+        help="a candidate: PatchConfig changes on top of PATCH (full); repeatable",
+    )
+    ap.add_argument("--splits", default="eval,unseen", help="comma-separated splits to score")
+    ap.add_argument("--workers", type=int, default=2, help="worker processes")
+    ap.add_argument("--no-patch", action="store_true", help="score only the candidate rows")
+    ap.add_argument("--hidden", type=int, default=None, help="F_θ's width (refits F_θ)")
     ap.add_argument(
         "--wrist-size",
         type=int,
         choices=(128, 256),
         default=None,
-        help="the side the wrist views are encoded at (round 11; default the setting's)",
+        help="the side the wrist views are encoded at (default: the setting's)",
     )
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
+    try:
+        rows = dict(parse_row(s) for s in a.row)
+    except ValueError as e:
+        ap.error(str(e))
+    if a.no_patch and not rows:
+        ap.error("--no-patch needs at least one --row")
     if a.wrist_size is not None:  # the scoring and feature processes inherit the environment
         os.environ["PATCHMON_WRIST_SIZE"] = str(a.wrist_size)
         get_settings.cache_clear()
-    keys = [k for k in a.rows.split(",") if k]
-    for k in keys:
-        off.METHODS[k] = (k, False)
-        off.PATCH_ROWS[k] = ("effnet", ROWS[k], "model")
+    for name, changes in rows.items():
+        off.METHODS[name] = (name, False)
+        off.PATCH_ROWS[name] = ("effnet", changes, "model")
     cfg = off.OfflineConfig(
-        splits=tuple(a.splits.split(",")),
-        methods=tuple(keys) if a.no_patch else ("patch", *keys),
+        splits=tuple(s for s in a.splits.split(",") if s),
+        methods=tuple(rows) if a.no_patch else ("patch", *rows),
         workers=a.workers,
         trace=False,
     )
-    if a.hidden is not None:  # round 10: F_θ's width (the checkpoint is fitted again)
-        cfg = replace(cfg, dynamics=replace(cfg.dynamics, hidden=a.hidden))
+    if a.hidden is not None:
+        cfg = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, hidden=a.hidden))
 
     def progress(what: str, i: int, n: int) -> None:
         if i == n or i % 10 == 0:

@@ -1,12 +1,14 @@
-"""One arm's latch inputs per monitor tick of a recording: ρ_t, ρ of ψ without the self-motion
-discount, mean S_t over the corridor and over the region, the region, ψ over the region being
-counted, the rise count and its gating, the effort measure, and the ground truth.
+"""Print one arm's latch inputs, tick by tick, as PATCH scores a recording.
 
-    python docs/results/offline_dev2/trace_arm.py REC CKPT ARM [T0 T1] [--changes JSON]
+How a miss or a false alarm is diagnosed: one line per monitor tick between T0 and T1 with ρ_t,
+ρ of ψ without the self-motion discount, the mean S_t over the corridor and over the evidence
+region, the region's size, the region being counted for a rise and ψ over it, the rise count
+and why a frame was not counted (``gated``), the effort measure, the corridor's size and the
+ground truth's ``in_corridor`` (simulated recordings). ``--changes`` overrides PatchConfig
+fields as ``tools/dev_rows.py`` rows do, so a candidate change can be traced on the episode it
+is meant for before it is scored.
 
-``--changes`` overrides PATCH settings as the bench's rows do, e.g.
-``'{"latch": {"rise_hold": false}}'``. Used to diagnose the development misses
-(docs/results/offline_dev2/README.md).
+    python tools/trace_arm.py REC.mcap CKPT.pt right [T0 T1] [--changes '{"lam": 0.5}']
 """
 
 from __future__ import annotations
@@ -17,23 +19,35 @@ from pathlib import Path
 
 from monitor.equations import effort_measure, psi
 from monitor.patch import PatchMonitor
+from patchmon.contracts import ARMS
 from patchmon.recording import RecordingReader
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("recording", type=Path)
-    ap.add_argument("ckpt", type=Path)
-    ap.add_argument("arm")
-    ap.add_argument("t0", type=float, nargs="?", default=0.0)
-    ap.add_argument("t1", type=float, nargs="?", default=1e9)
-    ap.add_argument("--changes", default="{}")
-    a = ap.parse_args()
-    mon = PatchMonitor.from_checkpoint(a.ckpt, **json.loads(a.changes))
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="tools/trace_arm.py",
+        description="One arm's latch inputs per monitor tick of a recording, scored by PATCH.",
+    )
+    ap.add_argument("recording", type=Path, help="an .mcap recording")
+    ap.add_argument("ckpt", type=Path, help="a PATCH checkpoint")
+    ap.add_argument("arm", choices=ARMS, help="the arm to trace")
+    ap.add_argument("t0", type=float, nargs="?", default=0.0, help="first time printed (s)")
+    ap.add_argument("t1", type=float, nargs="?", default=1e9, help="last time printed (s)")
+    ap.add_argument("--changes", default="{}", help="PatchConfig changes as a JSON object")
+    a = ap.parse_args(argv)
+    for p in (a.recording, a.ckpt):
+        if not p.is_file():
+            ap.error(f"{p}: no such file")
+    try:
+        changes = json.loads(a.changes)
+    except json.JSONDecodeError as e:
+        ap.error(f"--changes: not JSON ({e})")
+    if not isinstance(changes, dict):
+        ap.error("--changes: expected a JSON object of PatchConfig fields")
+    mon = PatchMonitor.from_checkpoint(a.ckpt, **changes)
     cal = mon.calibration[a.arm]
-    reader = RecordingReader(a.recording)
     mon.reset()
-    for k, rf in enumerate(reader.frames()):
+    for k, rf in enumerate(RecordingReader(a.recording).frames()):
         if k % mon.config.stride:
             continue
         f = rf.frame
@@ -44,7 +58,7 @@ def main() -> int:
         ps = psi(s.e, cal.eta, cal.s_eta)
         cor = P > 0.5
         reg = s.R_bar >= mon.config.latch.patch_on
-        mem = mon._arm[a.arm].region_mem
+        mem = mon._arm[a.arm].region_mem  # the region counted toward a rise
         mem = mem if mem is not None and mem.any() else None
         truth = rf.truth.arms[a.arm] if rf.truth else None
         print(

@@ -1,0 +1,94 @@
+"""The scripts in tools/: each one's ``--help`` runs in a fresh interpreter (so its imports
+match today's modules), and bad input ends with a usage error, not a traceback."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+TOOLS = sorted((ROOT / "tools").glob("*.py"))
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(f"tools_{name}", ROOT / "tools" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_there_are_tools() -> None:
+    assert {p.name for p in TOOLS} >= {"dev_rows.py", "trace_arm.py"}
+
+
+@pytest.mark.parametrize("tool", TOOLS, ids=lambda p: p.name)
+def test_help_runs(tool: Path) -> None:
+    r = _run(str(tool.relative_to(ROOT)), "--help")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith(f"usage: tools/{tool.name}"), r.stdout
+    assert "Traceback" not in r.stderr
+
+
+def test_dev_rows_builds_a_row_on_patch_full() -> None:
+    dev_rows = _load("dev_rows")
+    full = dev_rows.off.PATCH_ROWS["patch"][1]
+    name, row = dev_rows.parse_row('gate-10={"latch": {"effort_gate": 10.0}, "lam": 0.5}')
+    assert name == "gate-10"
+    assert row["lam"] == 0.5
+    # the latch change names one field; PATCH (full)'s other latch switches stay as they are
+    assert row["latch"] == {**full["latch"], "effort_gate": 10.0}
+    assert {k: v for k, v in row.items() if k not in ("latch", "lam")} == {
+        k: v for k, v in full.items() if k not in ("latch", "lam")
+    }
+
+
+@pytest.mark.parametrize(
+    ("spec", "says"),
+    [
+        ("no-equals", "expected NAME=JSON"),
+        ('patch={"lam": 0.5}', "already has a row"),
+        ("x={lam: 0.5}", "not JSON"),
+        ("x=[1]", "must be an object"),
+        ('x={"no_such_field": 1}', "unknown field(s) ['no_such_field']"),
+        ('x={"latch": {"no_such": 1}}', "latch.no_such"),
+    ],
+)
+def test_dev_rows_refuses_a_bad_row(spec: str, says: str) -> None:
+    dev_rows = _load("dev_rows")
+    with pytest.raises(ValueError, match="--row") as e:
+        dev_rows.parse_row(spec)
+    assert says in str(e.value)
+
+
+def test_dev_rows_bad_row_is_a_usage_error(tmp_path: Path) -> None:
+    r = _run(
+        "tools/dev_rows.py",
+        "--data",
+        str(tmp_path),
+        "--out",
+        str(tmp_path / "o"),
+        "--row",
+        'x={"no_such_field": 1}',
+    )
+    assert r.returncode == 2
+    assert "unknown field(s) ['no_such_field']" in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_trace_arm_names_a_missing_recording(tmp_path: Path) -> None:
+    missing = tmp_path / "none.mcap"
+    r = _run("tools/trace_arm.py", str(missing), str(tmp_path / "none.pt"), "right")
+    assert r.returncode == 2
+    assert f"{missing}: no such file" in r.stderr
+    assert "Traceback" not in r.stderr
