@@ -1,4 +1,5 @@
-"""Robot-conditioned latent dynamics F_θ (paper eq. 2) and the patch innovation e_t (eq. 3).
+"""Robot-conditioned latent dynamics F_θ (paper eq. 2); its innovation e_t (eq. 3) is
+:func:`monitor.equations.innovation`.
 
 Eq. 2: ``(μ_t, σ_t) = F_θ(b_{t-K:t-1}, z^wrist_{t-K:t}, q_t, U_t)``, a lightweight spatial ConvNet
 that predicts a diagonal Gaussian over the current top-view latent. The architecture follows the
@@ -48,7 +49,6 @@ from torch import nn
 from monitor.onnxrt import RUNTIMES, OrtModule, check_runtime
 from patchmon.settings import get_settings
 
-LOG_2PI = math.log(2.0 * math.pi)
 INPUT_CLIP = 10.0
 """Standardised state/action inputs are clipped to ±INPUT_CLIP."""
 STD_FLOOR = 1e-3
@@ -328,29 +328,8 @@ class _TorchForward(nn.Module):
         return self.model._forward(*inputs)
 
 
-# --------------------------------------------------------------------------- eq. 3
-
-
-def gaussian_nll(z: torch.Tensor, mu: torch.Tensor, log_sigma: torch.Tensor) -> torch.Tensor:
-    """Per-element ``-log N(z; μ, σ²) = ½ log 2π + log σ + ½ ((z - μ) / σ)²``."""
-    return 0.5 * LOG_2PI + log_sigma + 0.5 * ((z - mu) * torch.exp(-log_sigma)) ** 2
-
-
-def innovation(z: Any, mu: Any, log_sigma: Any) -> Any:
-    """Eq. 3, the patch innovation ``e_t(i, j) = (1/C) Σ_c -log N(z(c,i,j); μ, σ²)``.
-
-    ``(…, C, h, w)`` → ``(…, h, w)``; torch tensors in, a tensor out; numpy in, numpy out.
-    """
-    if isinstance(z, np.ndarray):
-        t = [torch.as_tensor(np.asarray(a, dtype=np.float32)) for a in (z, mu, log_sigma)]
-        return gaussian_nll(*t).mean(dim=-3).numpy()
-    return gaussian_nll(z, mu, log_sigma).mean(dim=-3)
-
-
 __all__ = [
     "DynamicsConfig",
     "LatentDynamics",
     "ResBlock",
-    "gaussian_nll",
-    "innovation",
 ]

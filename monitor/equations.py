@@ -16,12 +16,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import torch
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
+Array = Any
+"""A numpy array or a torch tensor (eq. 3 takes either)."""
 
 LOG_2PI_HALF = 0.5 * math.log(2.0 * math.pi)
 """The constant 0.5·log(2π) of the Gaussian negative log-likelihood."""
@@ -43,29 +47,48 @@ def _same_shape(**maps: np.ndarray) -> None:
 # --------------------------------------------------------------------------- eq. 3
 
 
-def innovation(z: npt.ArrayLike, mu: npt.ArrayLike, log_sigma: npt.ArrayLike) -> FloatArray:
-    """Patch-wise latent innovation e_t (eq. 3, ``eq:innovation``).
+def gaussian_nll(z: Array, mu: Array, log_sigma: Array) -> Array:
+    """Per element ``−log N(z; μ, σ²) = ½ log 2π + log σ + ½ ((z − μ) / σ)²``, the summand of
+    eq. 3, for numpy arrays or torch tensors in their own precision (torch keeps the graph)."""
+    exp = torch.exp if isinstance(z, torch.Tensor) else np.exp
+    return LOG_2PI_HALF + log_sigma + 0.5 * ((z - mu) * exp(-log_sigma)) ** 2
 
-    ``e(i, j) = 1/C · Σ_c −log N(z(c,i,j); μ(c,i,j), σ²(c,i,j))``
-    ``       = 1/C · Σ_c [0.5·log(2π) + log σ + 0.5·((z − μ)/σ)²]``.
 
-    ``z``, ``mu``, ``log_sigma``: ``(C, h, w)`` (the observed latent, the predicted mean and
-    the predicted log standard deviation of F_θ, eq. 2). Returns ``e`` ``(h, w)`` in nats
-    per channel. ``z = μ`` with ``σ = 1`` gives ``e = 0.5·log(2π)`` everywhere.
+def innovation(
+    z: Array,
+    mu: Array,
+    log_sigma: Array | None = None,
+    *,
+    dtype: npt.DTypeLike = np.float64,
+) -> Array:
+    """Patch-wise latent innovation e_t (eq. 3, ``eq:innovation``), nats per channel:
+    ``e(i, j) = 1/C · Σ_c −log N(z(c,i,j); μ(c,i,j), σ²(c,i,j))``.
+
+    ``z``, ``mu``, ``log_sigma``: ``(…, C, h, w)`` (the observed latent, F_θ's predicted mean
+    and log standard deviation, eq. 2); returns ``(…, h, w)``. ``log_sigma`` None: σ = 1
+    (the persistence model), ``e = ½ log 2π + ½ · mean_c (z − μ)²``. Torch tensors in: a
+    tensor of their dtype out (the training loss). numpy in: numpy out, computed in ``dtype``
+    (float64 as every map here; float32 halves a calibration's memory).
     """
-    z = np.asarray(z, dtype=np.float64)
-    mu = np.asarray(mu, dtype=np.float64)
-    log_sigma = np.asarray(log_sigma, dtype=np.float64)
-    if z.ndim != 3:
-        raise ValueError(f"latent z must be (C, h, w), got shape {z.shape}")
-    if mu.shape != z.shape or log_sigma.shape != z.shape:
-        raise ValueError(
-            f"z, mu and log_sigma must share one (C, h, w) shape, got "
-            f"{z.shape}, {mu.shape}, {log_sigma.shape}"
-        )
-    d = (z - mu) * np.exp(-log_sigma)
-    nll = LOG_2PI_HALF + log_sigma + 0.5 * d * d
-    return nll.mean(axis=0)
+    ins = (z, mu) if log_sigma is None else (z, mu, log_sigma)
+    on_torch = isinstance(z, torch.Tensor)
+    if any(isinstance(a, torch.Tensor) != on_torch for a in ins):
+        raise TypeError("innovation: give z, mu and log_sigma all as numpy or all as torch")
+    if not on_torch:
+        ins = tuple(np.asarray(a, dtype=dtype) for a in ins)
+    _check_latents(*ins)
+    if log_sigma is None:
+        d = ins[0] - ins[1]
+        return LOG_2PI_HALF + 0.5 * (d * d).mean(axis=-3)
+    return gaussian_nll(*ins).mean(axis=-3)
+
+
+def _check_latents(z: Array, *others: Array) -> None:
+    if z.ndim < 3:
+        raise ValueError(f"latent z must be (C, h, w) or (…, C, h, w), got shape {tuple(z.shape)}")
+    if any(tuple(o.shape) != tuple(z.shape) for o in others):
+        shapes = ", ".join(str(tuple(a.shape)) for a in (z, *others))
+        raise ValueError(f"z, mu and log_sigma must share one (C, h, w) shape, got {shapes}")
 
 
 # --------------------------------------------------------------------------- eq. 4

@@ -40,8 +40,9 @@ import numpy.typing as npt
 import torch
 from tqdm.auto import tqdm
 
-from monitor.dynamics import DynamicsConfig, LatentDynamics, innovation
+from monitor.dynamics import DynamicsConfig, LatentDynamics
 from monitor.encoders import DenseEncoder, EncoderSpec, make_monitor_encoder
+from monitor.equations import innovation
 from patchmon.contracts import ARMS, JOINT_DIM
 from patchmon.dataset import episodes, load_manifest
 from patchmon.errors import PatchmonError

@@ -60,7 +60,7 @@ from monitor.base import Monitor, run_features_together
 from monitor.baselines import BASELINES, RNDConfig
 from monitor.dynamics import DynamicsConfig
 from monitor.encoders import make_monitor_encoder
-from monitor.equations import LOG_2PI_HALF, calibrate
+from monitor.equations import calibrate, innovation
 from monitor.features import BENCH_ENCODERS, FeatureStore, spawn_context
 from monitor.patch import PatchConfig, PatchMonitor, PredictionMemo, fit_patch
 from monitor.replay import evidence_trace, replay
@@ -262,8 +262,7 @@ def persistence_calibration(
     def resid(ep) -> np.ndarray:
         z = np.asarray(ep.latents[encoder].z_top, np.float32)
         ok = ep.valid[1:] & ep.valid[:-1]
-        d = (z[1:] - z[:-1])[ok]
-        return LOG_2PI_HALF + 0.5 * (d * d).mean(axis=1)
+        return innovation(z[1:][ok], z[:-1][ok], dtype=np.float32)  # eq. 3 with σ = 1
 
     r_tr = np.concatenate([resid(by[n]) for n in tr])
     r_va = np.concatenate([resid(by[n]) for n in (va or tr)])

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from monitor.dynamics import DynamicsConfig, LatentDynamics, gaussian_nll, innovation
+from monitor.dynamics import DynamicsConfig, LatentDynamics
+from monitor.equations import gaussian_nll, innovation
 
 torch.set_num_threads(2)
 

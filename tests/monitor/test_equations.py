@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 from monitor.equations import (
     LOG_2PI_HALF,
@@ -21,6 +22,7 @@ from monitor.equations import (
     ema,
     event_departed,
     external_evidence,
+    gaussian_nll,
     innovation,
     latent_change,
     psi,
@@ -50,6 +52,70 @@ def test_innovation_by_hand():
     e = innovation(z, mu, log_sigma)
     c = 0.5 * math.log(2 * math.pi)
     np.testing.assert_allclose(e, [[c + 1.5, c + (math.log(2.0) + 0.125) / 2]])
+
+
+def _eq3_inputs(rng, shape, scale_ls=1.0):
+    z, mu = rng.normal(size=shape), rng.normal(size=shape)
+    return z, mu, scale_ls * rng.normal(size=shape)
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["random", "tiny variances", "large residuals", "sigma = 1", "batched"],
+)
+def test_innovation_numpy_and_torch_agree(case):
+    """One eq. 3 for every caller: the monitor's numpy step (float64), training's torch loss
+    (float32, float64) and the persistence model (σ = 1) give the same e to float tolerance,
+    on random inputs and at the edges (σ down to e⁻¹², residuals of 1e4)."""
+    rng = np.random.default_rng(7)
+    shape = (3, 16, 5, 5) if case == "batched" else (16, 5, 5)
+    z, mu, ls = _eq3_inputs(rng, shape)
+    if case == "tiny variances":
+        ls = rng.uniform(-12.0, -8.0, size=shape)
+    if case == "large residuals":
+        z = mu + rng.choice([-1.0, 1.0], size=shape) * rng.uniform(1e3, 1e4, size=shape)
+    if case == "sigma = 1":
+        ls = np.zeros(shape)
+    e_np = innovation(z, mu, ls)
+    assert e_np.dtype == np.float64 and e_np.shape == shape[:-3] + shape[-2:]
+    ref = -torch.distributions.Normal(torch.tensor(mu), torch.tensor(ls).exp()).log_prob(
+        torch.tensor(z)
+    )
+    np.testing.assert_allclose(e_np, ref.mean(dim=-3).numpy(), rtol=1e-12)
+    e64 = innovation(*(torch.tensor(a) for a in (z, mu, ls)))
+    assert isinstance(e64, torch.Tensor) and e64.dtype == torch.float64
+    np.testing.assert_allclose(e64.numpy(), e_np, rtol=1e-12)
+    e32 = innovation(*(torch.tensor(a, dtype=torch.float32) for a in (z, mu, ls)))
+    assert e32.dtype == torch.float32
+    np.testing.assert_allclose(e32.numpy(), e_np, rtol=2e-6)
+    np_32 = innovation(z, mu, ls, dtype=np.float32)
+    assert np_32.dtype == np.float32
+    np.testing.assert_allclose(np_32, e_np, rtol=2e-6)
+    if case == "sigma = 1":  # the persistence form (no log σ given) is the same number
+        np.testing.assert_allclose(innovation(z, mu), e_np, rtol=1e-12)
+        np.testing.assert_allclose(
+            innovation(torch.tensor(z), torch.tensor(mu)).numpy(), e_np, rtol=1e-12
+        )
+
+
+def test_eq3_keeps_the_torch_graph():
+    z = torch.randn(4, 3, 3, dtype=torch.float64)
+    ls = torch.zeros(4, 3, 3, dtype=torch.float64, requires_grad=True)
+    mu = torch.zeros(4, 3, 3, dtype=torch.float64, requires_grad=True)
+    innovation(z, mu, ls).sum().backward()
+    # d e / d μ = −(z − μ) / (C σ²); d e / d log σ = (1 − (z − μ)² / σ²) / C
+    torch.testing.assert_close(mu.grad, -z / 4)
+    torch.testing.assert_close(ls.grad, (1 - z * z) / 4)
+    np.testing.assert_allclose(
+        gaussian_nll(z.numpy(), np.zeros((4, 3, 3)), np.zeros((4, 3, 3))),
+        LOG_2PI_HALF + 0.5 * z.numpy() ** 2,
+    )
+
+
+def test_innovation_refuses_mixed_array_types():
+    z = np.zeros((2, 3, 3))
+    with pytest.raises(TypeError, match="all as numpy or all as torch"):
+        innovation(torch.zeros(2, 3, 3), z, z)
 
 
 def test_innovation_shape_errors():
