@@ -24,7 +24,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter, FastAPI, Request, status
+from fastapi import APIRouter, FastAPI, Request, Response, status
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
@@ -33,10 +33,11 @@ from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
 from backend.api.auth import CurrentUser, RateLimiter
+from backend.api.models import Health
 from backend.api.routes import auth as auth_routes
 from backend.api.routes import data as data_routes
 from backend.api.routes import live as live_routes
-from backend.api.routes.deps import StoreDep
+from backend.api.routes.deps import MaybeLiveDep, StoreDep
 from backend.api.routes.pages import STATIC, pages_router
 from backend.data.migrate import upgrade
 from backend.data.store import ConflictError, NotFoundError, Store
@@ -113,24 +114,28 @@ def _install_error_handlers(app: FastAPI) -> None:
 def _meta_router(app: FastAPI) -> APIRouter:
     router = APIRouter()
 
-    @router.get("/api/health", tags=["meta"])
-    def health(request: Request, store: StoreDep) -> JSONResponse:
+    @router.get(
+        "/api/health",
+        tags=["meta"],
+        response_model=Health,
+        responses={503: {"model": Health, "description": "The database does not answer."}},
+    )
+    def health(response: Response, store: StoreDep, live: MaybeLiveDep) -> dict[str, Any]:
         """Liveness for anyone: database and live cell."""
         db_ok = store.ping()
-        live = request.app.state.live
         running = False
         if live is not None:
             try:
                 running = bool(live.status().get("running", False))
             except Exception:  # the service's trouble is reported by /api/live
                 log.exception("live.status() failed in /api/health")
-        body = {
+        response.status_code = 200 if db_ok else 503
+        return {
             "status": "ok" if db_ok else "error",
             "db": "ok" if db_ok else "error",
             "live": {"running": running},
             "version": _version(),
         }
-        return JSONResponse(body, status_code=200 if db_ok else 503)
 
     @router.get("/api/openapi.json", include_in_schema=False)
     def openapi(_: CurrentUser) -> dict[str, Any]:

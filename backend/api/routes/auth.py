@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from pydantic import BaseModel, ConfigDict, Field
@@ -20,7 +20,8 @@ from backend.api.auth import (
     token_digest,
     too_many,
 )
-from backend.api.routes.deps import SettingsDep, StoreDep
+from backend.api.models import Account, AuditEntry, LoginResult, Me, Ok
+from backend.api.routes.deps import LimiterDep, SettingsDep, StoreDep
 from backend.data.db import ROLES
 
 router = APIRouter(prefix="/api", tags=["auth"])
@@ -51,16 +52,20 @@ def _public(user: dict[str, Any]) -> dict[str, Any]:
     return {k: user[k] for k in ("id", "username", "role")}
 
 
-@router.post("/auth/login")
+@router.post("/auth/login", response_model=LoginResult)
 def login(
-    body: LoginBody, request: Request, response: Response, store: StoreDep, settings: SettingsDep
+    body: LoginBody,
+    request: Request,
+    response: Response,
+    store: StoreDep,
+    settings: SettingsDep,
+    limiter: LimiterDep,
 ) -> dict[str, Any]:
     """Log in: sets the ``patchmon_session`` cookie; returns the user and the CSRF token to
     send as ``X-CSRF-Token`` on every mutating request. 401 for a wrong name or password, 429
     (``Retry-After``) after too many failures from this address or for this name."""
     client = client_address(request)
     keys = limiter_keys(client, body.username)
-    limiter = request.app.state.login_limiter
     wait = limiter.retry_after(keys)
     if wait is not None:
         raise too_many(wait)
@@ -82,7 +87,7 @@ def login(
     return {"user": _public(user), "csrf_token": csrf}
 
 
-@router.post("/auth/logout")
+@router.post("/auth/logout", response_model=Ok)
 def logout(
     login: Login, request: Request, response: Response, store: StoreDep, settings: SettingsDep
 ) -> dict[str, bool]:
@@ -92,7 +97,7 @@ def logout(
     return {"ok": True}
 
 
-@router.get("/auth/me")
+@router.get("/auth/me", response_model=Me)
 def me(login: Login) -> dict[str, Any]:
     """The logged-in user and the login's CSRF token (for a page reload)."""
     return {
@@ -102,13 +107,13 @@ def me(login: Login) -> dict[str, Any]:
     }
 
 
-@router.get("/users", tags=["users"])
+@router.get("/users", tags=["users"], response_model=list[Account])
 def list_users(_: AdminUser, store: StoreDep) -> list[dict[str, Any]]:
     """All accounts."""
     return store.list_users()
 
 
-@router.post("/users", tags=["users"], status_code=status.HTTP_201_CREATED)
+@router.post("/users", tags=["users"], status_code=status.HTTP_201_CREATED, response_model=Account)
 def create_user(body: NewUser, admin: AdminUser, store: StoreDep) -> dict[str, Any]:
     """A new account (409 when the name is taken)."""
     return store.create_user(
@@ -116,7 +121,7 @@ def create_user(body: NewUser, admin: AdminUser, store: StoreDep) -> dict[str, A
     )
 
 
-@router.patch("/users/{user_id}", tags=["users"])
+@router.patch("/users/{user_id}", tags=["users"], response_model=Account)
 def update_user(
     user_id: int, body: UserChange, admin: AdminUser, store: StoreDep
 ) -> dict[str, Any]:
@@ -125,19 +130,19 @@ def update_user(
     return store.update_user(user_id, by=admin["id"], role=body.role, password=body.password)
 
 
-@router.delete("/users/{user_id}", tags=["users"])
+@router.delete("/users/{user_id}", tags=["users"], response_model=Account)
 def delete_user(user_id: int, admin: AdminUser, store: StoreDep) -> dict[str, Any]:
     """Disable an account: it can no longer log in, its logins end, and what it did keeps its
     name (labels, decisions, audit). 409 for the last admin."""
     return store.disable_user(user_id, by=admin["id"])
 
 
-@router.get("/audit", tags=["users"])
+@router.get("/audit", tags=["users"], response_model=list[AuditEntry])
 def audit_log(
     _: AdminUser,
     store: StoreDep,
-    limit: int = Query(100, ge=1, le=1000),
-    offset: int = Query(0, ge=0),
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
 ) -> list[dict[str, Any]]:
     """The audit log, newest first: who did what, when."""
     return store.list_audit(limit=limit, offset=offset)

@@ -1,24 +1,22 @@
-"""Past sessions (list, one, events, timeline, frames), labels and the dataset export.
-
-The timeline, the frame and the export come from the lead's modules, imported when first
-asked for: ``backend.data.review.timeline(path) -> dict``, ``backend.data.review.frame_jpeg(path, t,
-layers) -> bytes`` and ``backend.data.export.export_dataset(store, out_dir, session_ids) -> dict``.
-"""
+"""Past sessions (list, one, events, timeline, frames), labels and the dataset export: the
+rows come from the store, the timeline and the frames from the session's recording
+(``backend.data.review``), the dataset from ``backend.data.export``."""
 
 from __future__ import annotations
 
 import datetime as dt
-import importlib
 from pathlib import Path
-from types import ModuleType
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from backend.api.auth import CurrentUser, OperatorUser
+from backend.api.models import ExportResult, LabelPublic, RunSession, SessionEvent, Timeline
 from backend.api.routes.deps import SettingsDep, StoreDep
+from backend.data import review
 from backend.data.db import LABEL_CLASSES
+from backend.data.export import export_dataset
 from patchmon.contracts import ARMS
 from patchmon.settings import Settings
 
@@ -59,18 +57,6 @@ class ExportBody(BaseModel):
     session_ids: list[int] | None = Field(None, description="None: every ended session.")
 
 
-def _lead_module(name: str) -> ModuleType:
-    """``backend.<name>``; 501 while it is not part of this build."""
-    try:
-        return importlib.import_module(f"backend.{name}")
-    except ModuleNotFoundError as exc:
-        if exc.name != f"backend.{name}":
-            raise
-        raise HTTPException(
-            status.HTTP_501_NOT_IMPLEMENTED, f"backend.{name} is not available in this build"
-        ) from None
-
-
 def _recording(store: Any, settings: Settings, session_id: int) -> Path:
     """The recording file of a session (relative paths: from the working folder, else from
     ``data_dir``); 404 when it has none or the file is gone."""
@@ -88,36 +74,36 @@ def _recording(store: Any, settings: Settings, session_id: int) -> Path:
     return path
 
 
-@router.get("/sessions", tags=["sessions"])
+@router.get("/sessions", tags=["sessions"], response_model=list[RunSession])
 def list_sessions(
     _: CurrentUser,
     store: StoreDep,
-    limit: int = Query(50, ge=1, le=500),
-    offset: int = Query(0, ge=0),
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
 ) -> list[dict[str, Any]]:
     """Sessions, newest first."""
     return store.list_sessions(limit=limit, offset=offset)
 
 
-@router.get("/sessions/{session_id}", tags=["sessions"])
+@router.get("/sessions/{session_id}", tags=["sessions"], response_model=RunSession)
 def get_session(session_id: int, _: CurrentUser, store: StoreDep) -> dict[str, Any]:
     """One session."""
     return store.get_session(session_id)
 
 
-@router.get("/sessions/{session_id}/events", tags=["sessions"])
+@router.get("/sessions/{session_id}/events", tags=["sessions"], response_model=list[SessionEvent])
 def session_events(session_id: int, _: CurrentUser, store: StoreDep) -> list[dict[str, Any]]:
     """A session's events in time order."""
     return store.list_events(session_id)
 
 
-@router.get("/sessions/{session_id}/timeline", tags=["sessions"])
+@router.get("/sessions/{session_id}/timeline", tags=["sessions"], response_model=Timeline)
 def session_timeline(
     session_id: int, _: CurrentUser, store: StoreDep, settings: SettingsDep
 ) -> dict[str, Any]:
     """The session's signals over time, from its recording (``backend.data.review.timeline``)."""
     path = _recording(store, settings, session_id)
-    return _lead_module("review").timeline(path)
+    return review.timeline(path)
 
 
 @router.get(
@@ -131,17 +117,19 @@ def session_frame(
     _: CurrentUser,
     store: StoreDep,
     settings: SettingsDep,
-    t: float = Query(ge=0, allow_inf_nan=False, description="Session time (s)."),
-    layers: str = Query("", max_length=64, description="Overlays, comma separated: P,X,K."),
+    t: Annotated[float, Query(ge=0, allow_inf_nan=False, description="Session time (s).")],
+    layers: Annotated[
+        str, Query(max_length=64, description="Overlays, comma separated: P,X,K.")
+    ] = "",
 ) -> Response:
-    """The recorded top view at time ``t`` with the overlays (``data.review.frame_jpeg``)."""
+    """The recorded top view at time ``t`` with the overlays (``review.frame_jpeg``)."""
     path = _recording(store, settings, session_id)
     names = [x.strip() for x in layers.split(",") if x.strip()]
-    jpeg = _lead_module("review").frame_jpeg(path, t, names)
+    jpeg = review.frame_jpeg(path, t, names)
     return Response(jpeg, media_type="image/jpeg")
 
 
-@router.get("/labels", tags=["labels"])
+@router.get("/labels", tags=["labels"], response_model=list[LabelPublic])
 def list_labels(
     _: CurrentUser, store: StoreDep, session_id: int | None = None
 ) -> list[dict[str, Any]]:
@@ -149,13 +137,15 @@ def list_labels(
     return store.list_labels(session_id=session_id)
 
 
-@router.post("/labels", tags=["labels"], status_code=status.HTTP_201_CREATED)
+@router.post(
+    "/labels", tags=["labels"], status_code=status.HTTP_201_CREATED, response_model=LabelPublic
+)
 def create_label(body: NewLabel, user: OperatorUser, store: StoreDep) -> dict[str, Any]:
     """A new label of a time span of one arm (404 for an unknown session)."""
     return store.create_label(by=user["id"], **body.model_dump())
 
 
-@router.patch("/labels/{label_id}", tags=["labels"])
+@router.patch("/labels/{label_id}", tags=["labels"], response_model=LabelPublic)
 def update_label(
     label_id: int, body: LabelChange, user: OperatorUser, store: StoreDep
 ) -> dict[str, Any]:
@@ -164,22 +154,21 @@ def update_label(
     return store.update_label(label_id, by=user["id"], **body.model_dump(exclude_none=True))
 
 
-@router.delete("/labels/{label_id}", tags=["labels"])
+@router.delete("/labels/{label_id}", tags=["labels"], response_model=LabelPublic)
 def delete_label(label_id: int, user: OperatorUser, store: StoreDep) -> dict[str, Any]:
     """Delete a label; returns what it was."""
     return store.delete_label(label_id, by=user["id"])
 
 
-@router.post("/export", tags=["export"])
+@router.post("/export", tags=["export"], response_model=ExportResult)
 def export(
     body: ExportBody, user: OperatorUser, store: StoreDep, settings: SettingsDep
 ) -> dict[str, Any]:
     """Write a dataset folder (manifest, recordings, ``labels.json``) under
-    ``<data_dir>/exports/``; ``{path, n_episodes, n_windows}``."""
-    exporter = _lead_module("export")
+    ``<data_dir>/exports/``."""
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
     out_dir = settings.data_dir / "exports" / stamp
-    result = exporter.export_dataset(store, out_dir, body.session_ids)
+    result = export_dataset(store, out_dir, body.session_ids)
     store.audit(
         user_id=user["id"],
         action="export",

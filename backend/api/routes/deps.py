@@ -1,14 +1,32 @@
-"""Dependencies shared by the routes: the store, the settings and the live service of the app
-(``app.state``, set by :func:`backend.api.app.create_app`)."""
+"""Dependencies shared by the routes, as ``Annotated`` aliases: the store, the settings, the
+login rate limiter and the live service of the app (``app.state``, set by
+:func:`backend.api.app.create_app`)."""
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Protocol
 
 from fastapi import Depends, HTTPException, Request, status
 
+from backend.api.auth import RateLimiter
 from backend.data.store import Store
 from patchmon.settings import Settings
+
+
+class LiveControl(Protocol):
+    """What the routes call on the live service (``backend.runtime.live.LiveService``).
+
+    Each call returns the status dict (:class:`backend.api.models.LiveStatus`), approve and deny
+    the closed intervention. ``inject``/``reconnect`` raise ``ConfigError`` for bad values;
+    approve/deny ``LookupError`` for an unknown id and ``ValueError`` when it is not pending."""
+
+    def status(self) -> dict[str, Any]: ...
+    def start(self) -> dict[str, Any]: ...
+    def stop(self) -> dict[str, Any]: ...
+    def inject(self, scenario: str, arm: str | None, variant: str | None, **kw: Any) -> dict: ...
+    def reconnect(self, arm: str | None, **kw: Any) -> dict[str, Any]: ...
+    def approve(self, intervention_id: int, **kw: Any) -> dict[str, Any]: ...
+    def deny(self, intervention_id: int, **kw: Any) -> dict[str, Any]: ...
 
 
 def get_store(request: Request) -> Store:
@@ -21,9 +39,18 @@ def get_settings_of_app(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_live(request: Request) -> Any:
-    """The app's LiveService; 503 when this process runs no live cell."""
-    live = request.app.state.live
+def get_login_limiter(request: Request) -> RateLimiter:
+    """The app's limiter of failed logins."""
+    return request.app.state.login_limiter
+
+
+def get_live_or_none(request: Request) -> LiveControl | None:
+    """The app's live service, or None when this process runs no live cell."""
+    return request.app.state.live
+
+
+def get_live(live: Annotated[LiveControl | None, Depends(get_live_or_none)]) -> LiveControl:
+    """The app's live service; 503 when this process runs no live cell."""
     if live is None:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "no live cell in this process")
     return live
@@ -31,5 +58,6 @@ def get_live(request: Request) -> Any:
 
 StoreDep = Annotated[Store, Depends(get_store)]
 SettingsDep = Annotated[Settings, Depends(get_settings_of_app)]
-LiveDep = Annotated[Any, Depends(get_live)]
-"""The LiveService (status/start/stop/inject/approve/deny; see ``backend.api.routes.live``)."""
+LimiterDep = Annotated[RateLimiter, Depends(get_login_limiter)]
+MaybeLiveDep = Annotated[LiveControl | None, Depends(get_live_or_none)]
+LiveDep = Annotated[LiveControl, Depends(get_live)]

@@ -1,33 +1,29 @@
-"""The live cell (status, start, stop, inject) and the interventions (list, approve, deny).
+"""The live cell (status, start, stop, inject, reconnect) and the interventions (list, approve,
+deny), over the live service given to :func:`backend.api.app.create_app` as ``live``
+(:class:`~backend.api.routes.deps.LiveControl`; without one they answer 503).
 
-The live routes call the LiveService given to :func:`backend.api.app.create_app` as ``live``:
-
-    live.status() -> dict                     live.start() -> dict      live.stop() -> dict
-    live.inject(scenario, arm, variant, *, user[, seed]) -> dict   (ConfigError: bad values)
-    live.reconnect(arm, *, user) -> dict      (a rig's faulted arm; ConfigError → 422,
-                                              ValueError: no rig session → 409)
-    live.approve(intervention_id, *, user) -> dict
-    live.deny(intervention_id, *, user, reason) -> dict
-      (LookupError: unknown id → 404; ValueError / ConfigError: not pending → 409)
-
-Without one they answer 503. Starting and stopping are audited here; the service audits an
-injection itself, and approving and denying are audited by the store when the service closes
-the intervention (``Store.close_intervention``).
+Errors: a bad scenario, arm or driver 422; no rig session or a failed reconnect 409; an unknown
+intervention 404, one that is not pending 409. Starting and stopping are audited here; the
+service audits an injection itself, and the store audits approving and denying when the
+service closes the intervention (``Store.close_intervention``).
 """
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, status
 from pydantic import BaseModel, ConfigDict, Field
 
 from backend.api.auth import CurrentUser, OperatorUser
+from backend.api.models import InterventionPublic, LiveStatus
 from backend.api.routes.deps import LiveDep, StoreDep
 from backend.data.db import INTERVENTION_STATUSES
 from patchmon.errors import ConfigError, DriverError
 
 router = APIRouter(prefix="/api", tags=["live"])
+
+StatusFilter = Literal[INTERVENTION_STATUSES]  # type: ignore[valid-type]
 
 
 class InjectBody(BaseModel):
@@ -52,13 +48,13 @@ class DenyBody(BaseModel):
     reason: str = Field("", max_length=1000)
 
 
-@router.get("/live")
+@router.get("/live", response_model=LiveStatus)
 def live_status(_: CurrentUser, live: LiveDep) -> dict[str, Any]:
     """The LiveService's status (docs/dashboard.md, "Live status")."""
     return live.status()
 
 
-@router.post("/live/start")
+@router.post("/live/start", response_model=LiveStatus)
 def live_start(user: OperatorUser, live: LiveDep, store: StoreDep) -> dict[str, Any]:
     """Start the live cell; its status."""
     result = live.start()
@@ -66,7 +62,7 @@ def live_start(user: OperatorUser, live: LiveDep, store: StoreDep) -> dict[str, 
     return result
 
 
-@router.post("/live/stop")
+@router.post("/live/stop", response_model=LiveStatus)
 def live_stop(user: OperatorUser, live: LiveDep, store: StoreDep) -> dict[str, Any]:
     """Stop the live cell; its status."""
     result = live.stop()
@@ -74,7 +70,7 @@ def live_stop(user: OperatorUser, live: LiveDep, store: StoreDep) -> dict[str, A
     return result
 
 
-@router.post("/live/inject")
+@router.post("/live/inject", response_model=LiveStatus)
 def live_inject(body: InjectBody, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
     """End the current episode; the next one runs this disturbance scenario. 422 for a
     scenario or arm the cell does not know."""
@@ -85,7 +81,7 @@ def live_inject(body: InjectBody, user: OperatorUser, live: LiveDep) -> dict[str
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
 
 
-@router.post("/live/reconnect")
+@router.post("/live/reconnect", response_model=LiveStatus)
 def live_reconnect(body: ReconnectBody, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
     """Reconnect a real rig's faulted arm (after its watchdog fired or an e-stop): never
     automatic, always an operator's action (audited). 422 off a rig, 409 with no session."""
@@ -99,11 +95,11 @@ def live_reconnect(body: ReconnectBody, user: OperatorUser, live: LiveDep) -> di
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
 
 
-@router.get("/interventions", tags=["interventions"])
+@router.get("/interventions", tags=["interventions"], response_model=list[InterventionPublic])
 def list_interventions(
     _: CurrentUser,
     store: StoreDep,
-    status_: Literal[INTERVENTION_STATUSES] | None = Query(None, alias="status"),  # type: ignore[valid-type]
+    status_: Annotated[StatusFilter | None, Query(alias="status")] = None,
 ) -> list[dict[str, Any]]:
     """Interventions, oldest first (``?status=pending``: the ones waiting for an operator)."""
     return store.list_interventions(status=status_)
@@ -120,13 +116,21 @@ def _decide(call: Any, intervention_id: int) -> dict[str, Any]:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
 
 
-@router.post("/interventions/{intervention_id}/approve", tags=["interventions"])
+@router.post(
+    "/interventions/{intervention_id}/approve",
+    tags=["interventions"],
+    response_model=InterventionPublic,
+)
 def approve(intervention_id: int, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
     """Approve a pending human intervention (404 unknown, 409 not pending)."""
     return _decide(lambda: live.approve(intervention_id, user=user), intervention_id)
 
 
-@router.post("/interventions/{intervention_id}/deny", tags=["interventions"])
+@router.post(
+    "/interventions/{intervention_id}/deny",
+    tags=["interventions"],
+    response_model=InterventionPublic,
+)
 def deny(
     intervention_id: int, user: OperatorUser, live: LiveDep, body: DenyBody | None = None
 ) -> dict[str, Any]:

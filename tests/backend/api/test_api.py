@@ -2,7 +2,7 @@
 migrated SQLite file.
 
 The live routes are served by ``RecordingLive`` (tests/backend/conftest.py): it stands in for
-the LiveService (``backend.runtime.live``), whose own tests are the lead's; it implements the
+the LiveService (``backend.runtime.live``, tested in tests/backend/runtime/); it implements the
 protocol the API calls, records each call and closes interventions through the real store.
 """
 

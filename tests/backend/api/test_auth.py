@@ -3,7 +3,7 @@ approve, relabel or inject, and their refused requests change nothing; CSRF; exp
 stored of passwords and login tokens; the cookie check of websockets; the login rate limiter.
 
 The live routes are served by ``RecordingLive`` (tests/backend/conftest.py), which stands in
-for the LiveService (its own tests are the lead's) and records every call it gets.
+for the LiveService (tested in tests/backend/runtime/) and records every call it gets.
 """
 
 from __future__ import annotations

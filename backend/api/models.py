@@ -1,0 +1,262 @@
+"""The JSON the REST API answers with: one pydantic model per response shape.
+
+The routes declare them as ``response_model``, so the OpenAPI at ``/api/openapi.json`` is the
+contract the pages in ``frontend/static/`` and any other client read. Each model holds exactly
+the keys the store (``backend.data.store``), the review and export modules and
+``LiveService.status()`` produce: a key the source adds but a model lacks is refused
+(``extra="forbid"``, a 500 the API tests catch) rather than silently dropped. Times are the
+store's ISO-8601 UTC strings, kept as strings so the bytes on the wire do not change.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from backend.data.db import INTERVENTION_STATUSES, LABEL_CLASSES, ROLES, SESSION_STATUSES
+from patchmon.contracts import DECISION_MODES
+
+Role = Literal[ROLES]  # type: ignore[valid-type]
+SessionStatus = Literal[SESSION_STATUSES]  # type: ignore[valid-type]
+InterventionStatus = Literal[INTERVENTION_STATUSES]  # type: ignore[valid-type]
+LabelClass = Literal[LABEL_CLASSES]  # type: ignore[valid-type]
+Mode = Literal[DECISION_MODES]  # type: ignore[valid-type]
+Timestamp = Annotated[str, Field(description="ISO-8601, UTC.")]
+Box = Annotated[list[float], Field(description="Image box [x0, y0, x1, y1] (px).")]
+JSONObject = dict[str, Any]
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# --------------------------------------------------------------------------- meta, auth, users
+
+
+class HealthLive(_Out):
+    running: bool
+
+
+class Health(_Out):
+    status: Literal["ok", "error"]
+    db: Literal["ok", "error"]
+    live: HealthLive
+    version: str
+
+
+class UserPublic(_Out):
+    """Who is logged in."""
+
+    id: int
+    username: str
+    role: Role
+
+
+class Account(UserPublic):
+    """An account as admins manage it."""
+
+    created_at: Timestamp
+    disabled: bool
+
+
+class LoginResult(_Out):
+    user: UserPublic
+    csrf_token: str = Field(description="Send it as X-CSRF-Token on every mutating request.")
+
+
+class Me(LoginResult):
+    expires_at: Timestamp
+
+
+class Ok(_Out):
+    ok: bool
+
+
+class AuditEntry(_Out):
+    id: int
+    user_id: int | None = Field(description="None: the system or the local CLI.")
+    username: str | None
+    at: Timestamp
+    action: str
+    target: str
+    detail: JSONObject
+
+
+# --------------------------------------------------------------------------- sessions, review
+
+
+class RunSession(_Out):
+    """One live episode of the cell."""
+
+    id: int
+    started_at: Timestamp
+    ended_at: Timestamp | None
+    status: SessionStatus
+    cell: str
+    driver: str
+    monitor: str
+    checkpoint: str | None
+    recording: str | None
+    outcome: JSONObject | None
+    episode: JSONObject
+    pid: int
+    host: str
+
+
+class SessionEvent(_Out):
+    id: int
+    t: float = Field(description="Session time (s).")
+    arm: str | None
+    kind: str
+    data: JSONObject
+    created_at: Timestamp
+
+
+class Timeline(_Out):
+    """A recorded session's signals over time (points are ``[t, value...]``)."""
+
+    t0: float
+    t1: float
+    n_frames: int
+    rate_hz: float
+    threshold: dict[str, float | None]
+    rho: dict[str, list[tuple[float, float | None]]]
+    y: dict[str, list[tuple[float, bool]]]
+    modes: dict[str, list[tuple[float, str | None]]] = Field(description="Changes of mode.")
+    truth: dict[str, list[tuple[float, bool, bool]]] = Field(
+        description="Changes of (present, in_corridor); empty off the simulator."
+    )
+    events: list[JSONObject]
+    episode: JSONObject
+    monitor: str | None
+    damaged: str | None = Field(description="Why the recording ends early, if it does.")
+
+
+class LabelPublic(_Out):
+    id: int
+    session_id: int
+    arm: str
+    t0: float
+    t1: float
+    cls: LabelClass
+    note: str
+    created_by: int | None
+    created_by_name: str | None
+    created_at: Timestamp
+    updated_by: int | None
+    updated_by_name: str | None
+    updated_at: Timestamp
+
+
+class ExportResult(_Out):
+    path: str
+    n_episodes: int
+    n_windows: int
+    splits: dict[str, int]
+
+
+# --------------------------------------------------------------------------- live, interventions
+
+
+class InterventionPublic(_Out):
+    id: int
+    session_id: int
+    arm: str
+    t: float
+    mode: str
+    box: Box | None
+    status: InterventionStatus
+    requested_at: Timestamp
+    decided_by: int | None
+    decided_by_name: str | None
+    decided_at: Timestamp | None
+    reason: str
+    data: JSONObject
+
+
+class LatchCounts(_Out):
+    count_on: int
+    count_off: int
+    n_on: int
+    n_off: int
+
+
+class ArmStatus(_Out):
+    """One arm in the live status: the router's decision and the monitor's signal."""
+
+    mode: Mode
+    skill: str | None
+    actor: str | None
+    reason: str
+    rho: float | None
+    threshold: float | None
+    y: bool
+    failsafe: bool
+    box: Box | None
+    latch: LatchCounts | None
+    approval: str | None = Field(description="pending, approved or denied (human_int).")
+    pending_intervention: int | None
+    policy_step: int | None
+
+
+class PendingIntervention(_Out):
+    id: int
+    arm: str
+    session_id: int | None
+    t: float
+    mode: str
+    box: Box | None
+    skill: str | None
+    status: str
+
+
+class LastTrigger(_Out):
+    arm: str
+    t: float
+    session_id: int | None
+
+
+class LiveStatus(_Out):
+    """``LiveService.status()``: the live cell, its arms and what waits for an operator."""
+
+    running: bool
+    session_id: int | None
+    t: float | None = Field(description="Session time of the newest tick (s).")
+    seq: int | None
+    episode: JSONObject
+    episodes: int
+    arms: dict[str, ArmStatus]
+    pending: list[PendingIntervention]
+    last_trigger: LastTrigger | None
+    monitor: str
+    loop_hz: float
+    monitor_hz: float
+    error: str
+    ticks: int
+    driver: str
+    arm_faults: dict[str, str | None]
+    sensor_problems: dict[str, str]
+
+
+__all__ = [
+    "Account",
+    "ArmStatus",
+    "AuditEntry",
+    "ExportResult",
+    "Health",
+    "HealthLive",
+    "InterventionPublic",
+    "LabelPublic",
+    "LastTrigger",
+    "LatchCounts",
+    "LiveStatus",
+    "LoginResult",
+    "Me",
+    "Ok",
+    "PendingIntervention",
+    "RunSession",
+    "SessionEvent",
+    "Timeline",
+    "UserPublic",
+]
