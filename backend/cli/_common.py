@@ -1,0 +1,247 @@
+"""What the command modules share: the consoles, the settings behind the options' defaults, the
+options written once as ``Annotated`` aliases, the checks run before any work starts, and the
+progress bars (on stderr, so stdout holds the results)."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from patchmon.errors import CheckpointError, ConfigError
+from patchmon.settings import DEFAULTS, Settings, get_settings
+
+console = Console(stderr=False)
+err = Console(stderr=True)
+
+
+def _settings() -> tuple[Settings, ConfigError | None]:
+    """The settings for the options' defaults; a bad value is reported by ``main``."""
+    try:
+        return get_settings(), None
+    except ConfigError as exc:
+        return DEFAULTS, exc
+
+
+SETTINGS, SETTINGS_ERROR = _settings()
+DATA = SETTINGS.data_dir / "sim"
+"""The simulated dataset's default folder (``<data_dir>/sim``)."""
+
+
+def _default_ckpt() -> Path:
+    """``monitor.DEFAULT_CHECKPOINT``, found without importing the monitor (and torch)."""
+    spec = importlib.util.find_spec("monitor")
+    root = Path(next(iter(spec.submodule_search_locations)))
+    return root.resolve() / "checkpoints" / "patch_sim_default.pt"
+
+
+DEFAULT_CKPT = _default_ckpt()
+TASKS = ("towel", "cup_rack")
+"""The simulated tasks, each with a learned policy (``drivers.sim.tasks.TASK_ARM``)."""
+
+# --------------------------------------------------------------------------- options
+
+OutMcapOpt = Annotated[Path, typer.Option("--out", "-o", help="Output .mcap file.")]
+DataOpt = Annotated[
+    Path, typer.Option("--data", help="Dataset folder from `patchmon sim dataset`.")
+]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Replace an existing output.")]
+TaskOpt = Annotated[str, typer.Option(help="towel | cup_rack | both")]
+ScenarioOpt = Annotated[str, typer.Option(help="C1 | C2 | C3 | C4 | rack")]
+SecondsOpt = Annotated[float, typer.Option(help="Episode length (sim seconds).")]
+LongestOpt = Annotated[float, typer.Option(help="Longest episode (sim seconds).")]
+SeedOpt = Annotated[int, typer.Option(help="Randomises objects, appearance and the disturbance.")]
+TargetArmOpt = Annotated[str | None, typer.Option(help="C3/C4: left | right (default: by seed).")]
+VariantOpt = Annotated[
+    str | None, typer.Option(help="Obstacle variant (hand, towel, box, foam, clutter...).")
+]
+ImageFormatOpt = Annotated[str, typer.Option(help="jpeg | png (lossless)")]
+PolicyOpt = Annotated[
+    str,
+    typer.Option(
+        help="Who acts: scripted (the tasks' experts) | learned (the ACT-style policies)."
+    ),
+]
+CheckpointsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--checkpoints",
+        help="--policy learned: folder of act_<task>.pt (default: the shipped ones).",
+    ),
+]
+ThreadsOpt = Annotated[
+    int, typer.Option(min=1, help="Torch threads (PATCHMON_THREADS; 1 on a busy machine).")
+]
+MonitorOpt = Annotated[str, typer.Option(help="patch, none, or a fitted baseline.")]
+MonitorCkptOpt = Annotated[
+    Path | None, typer.Option(help="The monitor's checkpoint (default: the shipped one).")
+]
+PatchCkptOpt = Annotated[
+    Path | None, typer.Option(help="PATCH checkpoint (default: the shipped one).")
+]
+ApproveAfterOpt = Annotated[
+    float,
+    typer.Option(min=0.0, help="Auto-approve a human intervention after this many seconds."),
+]
+BeliefFillOpt = Annotated[
+    str, typer.Option(help="PATCH's belief fill (eq. 6): memory | prediction (the paper's).")
+]
+PortOpt = Annotated[int | None, typer.Option(min=1, max=65535, help="The dashboard's HTTP port.")]
+
+# --------------------------------------------------------------------------- checks
+
+
+def one_of(option: str, value: str, allowed: Iterable[str]) -> str:
+    """``value`` if it is one of ``allowed`` (else a clear error naming them)."""
+    allowed = list(allowed)
+    if value not in allowed:
+        raise ConfigError(f"{option} {value!r} is not allowed; choose one of: {', '.join(allowed)}")
+    return value
+
+
+def names(text: str) -> tuple[str, ...]:
+    """The non-empty items of a comma-separated option (``"a, b,"`` → ``("a", "b")``)."""
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+def episode_seconds(option: str, value: float, rate_hz: float = 30.0) -> float:
+    """An episode length that holds at least one frame at ``rate_hz``."""
+    if not (math.isfinite(value) and value > 0 and round(value * rate_hz) >= 1):
+        raise ConfigError(
+            f"{option} {value:g} is too short for one frame at {rate_hz:g} Hz; "
+            f"give at least {1 / rate_hz:.3f} s"
+        )
+    return value
+
+
+def check_image_format(value: str) -> str:
+    from patchmon.recording import IMAGE_FORMATS
+
+    return one_of("--image-format", value, IMAGE_FORMATS)
+
+
+def existing_file(option: str, path: Path, what: str) -> Path:
+    if not path.exists():
+        raise ConfigError(f"{option} {path} not found; give the path of {what}")
+    if not path.is_file():
+        raise ConfigError(f"{option} {path} is not a file; give the path of {what}")
+    return path
+
+
+def open_recording(path: Path):
+    """Open a recording that holds at least one frame (a clear error otherwise)."""
+    from patchmon.recording import RecordingError, RecordingReader
+
+    existing_file("recording", path, "an .mcap recording")
+    reader = RecordingReader(path)
+    if reader.n_frames == 0:
+        raise RecordingError(path, "holds no frames; record an episode with `patchmon sim record`")
+    return reader
+
+
+def train_dataset(data: Path, splits: Iterable[str] = (), policy: str | None = None):
+    """Open a dataset that has D_train episodes (and every one of ``splits``), of the
+    ``policy`` kind where given."""
+    from patchmon.dataset import Dataset
+
+    ds = Dataset.open(data)
+    if policy is not None:
+        ds.require_policy(policy)
+    for split in ("train", *splits):
+        ds.paths(split, require=True)
+    return ds
+
+
+def check_ckpt(path: Path) -> Path:
+    """A cheap look at a checkpoint before a long job: a file in torch's (zip) format. Its kind
+    is checked by the loader."""
+    import zipfile
+
+    existing_file("--ckpt", path, "a PATCH checkpoint (.pt from `patchmon train`)")
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(
+            f"{path} is not a torch checkpoint file; give a .pt written by `patchmon train`"
+        )
+    return path
+
+
+def load_monitor(ckpt: Path | None):
+    """The PATCH monitor of ``--ckpt`` (default: the shipped checkpoint, said on stderr)."""
+    from monitor.patch import PatchMonitor
+
+    path = ckpt or DEFAULT_CKPT
+    if ckpt is not None:
+        check_ckpt(ckpt)
+    else:
+        if not path.exists():
+            raise ConfigError(
+                f"no --ckpt given and the shipped checkpoint {path} is missing; train one with "
+                "`patchmon sim dataset --out data/sim` and "
+                "`patchmon train --data data/sim --out CKPT`"
+            )
+        err.print(f"using the shipped checkpoint for the simulated cell: {path}")
+    return PatchMonitor.from_checkpoint(path)
+
+
+def set_threads(n: int) -> None:
+    import torch
+
+    torch.set_num_threads(n)
+
+
+def acting_policies(policy: str, checkpoints: Path | None, threads: int = 1):
+    """The policy factory of ``--policy`` (None: the scripted experts), checked now."""
+    from backend.runtime.policy_kinds import policy_factory
+
+    return policy_factory(policy, checkpoints=checkpoints, threads=threads)
+
+
+def episode_config(**kw):
+    """A simulated episode's config from the options (a bad combination is a clear error)."""
+    from drivers.sim.episode import EpisodeConfig
+
+    try:
+        return EpisodeConfig(**kw)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+# --------------------------------------------------------------------------- progress
+
+
+def progress(*, figures: bool = False, transient: bool = False) -> Progress:
+    """Bars on stderr: description, bar, k/n, time left (and a bar's ``figures`` field)."""
+    extra = (TextColumn("{task.fields[figures]}"),) if figures else ()
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        *extra,
+        console=err,
+        transient=transient,
+    )
+
+
+def bar(prog: Progress, name: str, total: int | None = None) -> Callable[[int, int], None]:
+    """A new bar on ``prog`` and its ``progress(k, n)`` callback."""
+    tid = prog.add_task(name, total=total, figures="")
+    return lambda k, n: prog.update(tid, completed=k, total=n)
+
+
+def stage_ticker(prog: Progress) -> Callable[[str, int, int], None]:
+    """A ``progress(stage, k, n)`` callback drawing one bar per stage."""
+    tasks: dict[str, int] = {}
+
+    def tick(stage: str, k: int, n: int) -> None:
+        if stage not in tasks:
+            tasks[stage] = prog.add_task(stage, total=n, figures="")
+        prog.update(tasks[stage], completed=k, total=n)
+
+    return tick

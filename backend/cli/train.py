@@ -1,0 +1,238 @@
+"""``patchmon train`` and ``patchmon train-policy``: fit PATCH, or a learned ACT-style policy of
+one simulated task, on a dataset from ``patchmon sim dataset``.
+
+    patchmon train --data DIR --out CKPT                   PATCH (no labels: D_train only)
+    patchmon sim dataset --out DIR --train 60 --clean 0 --eval-per-class 0 --rack 0 \\
+        --unseen-per-class 0 --unseen-rack 0               clean scripted demonstrations
+    patchmon train-policy --task towel --data DIR --out towel.pt [--steps N] [--resume]
+
+A policy learns from the dataset's clean episodes (splits ``train`` and ``clean``) in which the
+task's arm succeeded; their image features (frozen EfficientNet-Lite0) are cached in
+``DIR/.act_cache``, and ``--resume`` continues from the state written beside ``--out``. The
+backend is where the encoder (``monitor``) meets the policy (``policies``): this module builds
+the one and hands it to the other.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from backend.cli._common import (
+    DATA,
+    SETTINGS,
+    TASKS,
+    DataOpt,
+    ForceOpt,
+    ThreadsOpt,
+    bar,
+    console,
+    one_of,
+    progress,
+    set_threads,
+    train_dataset,
+)
+from patchmon.errors import ConfigError
+from patchmon.outputs import check_output
+
+train_app = typer.Typer()
+"""Mounted without a name: its commands are top-level ones."""
+
+
+@train_app.command("train-policy")
+def train_policy_cmd(
+    task: Annotated[str, typer.Option("--task", help="towel | cup_rack")],
+    data: DataOpt,
+    out: Annotated[Path, typer.Option("--out", "-o", help="The policy checkpoint (.pt).")],
+    steps: Annotated[int, typer.Option(min=1, help="Optimizer steps in all.")] = 4000,
+    batch_size: Annotated[int, typer.Option(min=1, help="Samples per step.")] = 64,
+    lr: Annotated[float, typer.Option(help="Peak learning rate (AdamW).")] = 3e-4,
+    beta: Annotated[float, typer.Option(help="KL weight of the CVAE (ACT: 10).")] = 10.0,
+    every: Annotated[
+        int, typer.Option(min=1, help="Use every N-th demo frame as a sample (features cached).")
+    ] = 2,
+    val_fraction: Annotated[float, typer.Option(help="Episodes held out for validation.")] = 0.1,
+    eval_every: Annotated[
+        int, typer.Option(min=1, help="Steps between validation + checkpoint writes.")
+    ] = 250,
+    seed: Annotated[int, typer.Option(help="Random seed of the initialisation and batches.")] = 0,
+    threads: ThreadsOpt = SETTINGS.threads,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue from --out's training state.")
+    ] = False,
+    force: ForceOpt = False,
+) -> None:
+    """Train the learned ACT-style policy of one task on clean scripted demonstrations."""
+    import torch
+
+    from drivers.sim.tasks import TASK_ARM
+    from monitor.encoders import make_encoder
+    from patchmon.dataset import Dataset
+    from policies.act.demos import load_demos
+    from policies.act.train import TrainConfig, train_policy, train_state_path
+
+    if task not in TASKS:
+        raise ConfigError(f"--task must be one of {TASKS}, got {task!r}")
+    cfg = TrainConfig(
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        beta=beta,
+        val_fraction=val_fraction,
+        eval_every=eval_every,
+        seed=seed,
+    )
+    if not resume:
+        check_output(out, force=force)
+    elif not train_state_path(out).exists():
+        raise ConfigError(
+            f"--resume: no training state {train_state_path(out)} beside {out}; start without "
+            "--resume"
+        )
+    Dataset.open(data)  # a missing or broken dataset is one error, before any progress bar
+    torch.set_num_threads(threads)
+    arm = TASK_ARM[task]
+    encoder = make_encoder("effnet")
+    t0, load0 = time.perf_counter(), os.getloadavg()[0]
+    with progress(figures=True) as prog:
+        demos = load_demos(data, arm, encoder, every=every, progress=bar(prog, "demo features"))
+        features_s = time.perf_counter() - t0
+        tid = prog.add_task(f"training {task}", total=steps, figures="")
+
+        def tick(step: int, n: int, fig: dict[str, float]) -> None:
+            text = f"loss {fig['loss']:.4f}" + (f"  val {fig['val']:.4f}" if "val" in fig else "")
+            prog.update(tid, completed=step, total=n, figures=text)
+
+        ck = train_policy(
+            demos,
+            task=task,
+            arm=arm,
+            encoder=encoder,
+            out=out,
+            cfg=cfg,
+            resume=resume,
+            progress=tick,
+            meta={"data": str(data), "every": every, "features_wall_s": round(features_s, 1)},
+        )
+    m = ck.meta
+    val = m["history"][-1].get("val") if m["history"] else None
+    console.print(
+        f"{ck.policy_id} ({arm} arm): {m['step']} steps on {m['train_samples']} samples of "
+        f"{m['train_demos']} demos; val L1 {val:.4f} (normalised) on {m['val_demos']} demos"
+    )
+    console.print(
+        f"training {m['wall_s'] / 60:.1f} min wall, {m['cpu_s'] / 60:.1f} min CPU "
+        f"({threads} thread(s); load average {load0:.1f} at start, {os.getloadavg()[0]:.1f} "
+        f"now); demo features {features_s / 60:.1f} min → {out} "
+        f"({out.stat().st_size / 2**20:.1f} MB)"
+    )
+
+
+@train_app.command("train")
+def train(
+    out: Annotated[Path, typer.Option("--out", "-o", help="PATCH checkpoint to write.")],
+    data: DataOpt = DATA,
+    dynamics: Annotated[
+        str, typer.Option(help="light | paper (the appendix architecture).")
+    ] = "light",
+    encoder: Annotated[str, typer.Option(help="effnet | effnet-shallow | dinov3")] = "effnet",
+    encoder_weights: Annotated[Path | None, typer.Option(help="DINOv3 weights folder.")] = None,
+    epochs: Annotated[int, typer.Option(min=1)] = 8,
+    batch_size: Annotated[int, typer.Option(min=1)] = 32,
+    lr: Annotated[float, typer.Option(help="Learning rate (> 0).")] = 1e-3,
+    stride: Annotated[
+        int,
+        typer.Option(min=1, help="Monitor every k-th camera frame (PATCHMON_MONITOR_STRIDE)."),
+    ] = SETTINGS.monitor_stride,
+    seed: Annotated[int, typer.Option()] = 0,
+    resume: Annotated[bool, typer.Option(help="Continue an interrupted run.")] = False,
+    max_episodes: Annotated[
+        int | None, typer.Option(min=1, help="Use at most N training episodes.")
+    ] = None,
+    log_sigma_min: Annotated[
+        float, typer.Option(help="Floor of log σ (sensor-noise level).")
+    ] = -2.5,
+    cache_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--cache-dir",
+            help="Latent cache folder (default DATA/train/.latent_cache; DATA/.bench_cache "
+            "reuses the offline benchmark's latents).",
+        ),
+    ] = None,
+    effort_gate: Annotated[
+        float | None,
+        typer.Option(
+            "--effort-gate",
+            help="Keep this stall / contact gate (N·m) instead of the one fitted from "
+            "D_train's largest effort (the checkpoint notes both).",
+        ),
+    ] = None,
+    threads: ThreadsOpt = SETTINGS.threads,
+    force: ForceOpt = False,
+) -> None:
+    """Fit PATCH on D_train (no labels): F_θ per arm, then η (p99.5) and s_η; one checkpoint.
+
+    The wrist views are encoded at the ``PATCHMON_WRIST_SIZE`` setting (256 or 128); the
+    checkpoint keeps that size."""
+    from monitor.encoders import ENCODERS
+    from monitor.fit import DYNAMICS_PRESETS
+
+    if not lr > 0:
+        raise ConfigError(f"--lr {lr:g} must be positive (e.g. 1e-3)")
+    one_of("--dynamics", dynamics, DYNAMICS_PRESETS)
+    one_of("--encoder", encoder, ENCODERS)
+    if encoder == "dinov3" and encoder_weights is None:
+        raise ConfigError("--encoder dinov3 needs --encoder-weights DIR (a local DINOv3 folder)")
+    if encoder_weights is not None and not encoder_weights.is_dir():
+        raise ConfigError(f"--encoder-weights {encoder_weights} is not a folder")
+    train_dataset(data)
+    check_output(out, force=force)
+    set_threads(threads)
+    from monitor.patch import PatchConfig, fit_patch
+
+    dynamics = DYNAMICS_PRESETS[dynamics](log_sigma_min=log_sigma_min)
+
+    cfg = PatchConfig(
+        encoder=encoder, encoder_weights=str(encoder_weights) if encoder_weights else None
+    )
+    _, summary = fit_patch(
+        data,
+        out,
+        config=cfg,
+        dynamics=dynamics,
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        stride=stride,
+        seed=seed,
+        resume=resume,
+        max_episodes=max_episodes,
+        cache_dir=cache_dir,
+        threads=threads,
+        effort_gate=effort_gate,
+    )
+    t = Table(title=f"PATCH checkpoint → {out}")
+    for col in ("arm", "windows (train/val)", "val NLL first → last", "η", "s_η"):
+        t.add_column(col)
+    for arm, s in summary["arms"].items():
+        h = s["history"]
+        first = (
+            s["initial_val_nll"]
+            if s["initial_val_nll"] is not None
+            else (h[0]["val_nll"] if h else float("nan"))
+        )
+        t.add_row(
+            arm,
+            f"{s['n_train_windows']}/{s['n_val_windows']}",
+            f"{first:.4f} → {h[-1]['val_nll']:.4f}" if h else "-",
+            f"{s['eta']:.4f}",
+            f"{s['s_eta']:.4f}",
+        )
+    console.print(t)
+    console.print(f"trained in {summary['wall_seconds'] / 60:.1f} min")
