@@ -92,3 +92,38 @@ def test_trace_arm_names_a_missing_recording(tmp_path: Path) -> None:
     assert r.returncode == 2
     assert f"{missing}: no such file" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+OWN_DOCS = [
+    "README.md",
+    "docs/BENCHMARKS.md",
+    "docs/dashboard.md",
+    "docs/hardware.md",
+    "docs/act_policy.md",
+    *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs" / "results").rglob("README.md")),
+]
+
+
+def test_the_docs_point_at_things_that_exist() -> None:
+    check_docs = _load("check_docs")
+    problems = [p for f in OWN_DOCS for p in check_docs.check(ROOT / f)]
+    assert problems == []
+
+
+def test_check_docs_names_each_broken_reference(tmp_path: Path) -> None:
+    check_docs = _load("check_docs")
+    (tmp_path / "here.md").write_text("x")
+    md = tmp_path / "doc.md"
+    md.write_text(
+        "fine: [a](here.md) `backend/runtime/executor.py` `backend.runtime.executor.Executor`\n"
+        "skipped: `act_<task>.pt` `OUT/models/` `data/sim` `patchmon.events` `router.py`\n"
+        "broken: [b](gone.md) `backend/runtime/gone.py`\n"
+        "broken: `backend.runtime.executor.NoSuchThing` `../gone/`\n"
+    )
+    assert check_docs.check(md) == [
+        f"{md}:3: link 'gone.md': no such file or folder",
+        f"{md}:3: `backend/runtime/gone.py`: no such file or folder",
+        f"{md}:4: `backend.runtime.executor.NoSuchThing`: backend/runtime/executor.py "
+        "defines no 'NoSuchThing'",
+        f"{md}:4: `../gone/`: no such file or folder",
+    ]
