@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import socket
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -56,22 +56,42 @@ def _port_free(host: str, port: int) -> bool:
     return True
 
 
-def preflight_rig(cell_path: Path | None) -> Path:
-    """Everything about a rig that can be checked before an arm moves, so that ``serve`` fails
-    at once with one clear message, not in the live thread: the cell file (arms, cameras and
-    their sources, ``[piper]``, ``[policy.<arm>]``) parses, and every arm's CAN interface
-    exists and is up. Returns the cell file's path (default: the shipped cell file)."""
-    from drivers.piper import PiperCell, PiperConfig
-    from patchmon.cell import DEFAULT_CELL, load_cell
-    from policies.lerobot.config import remote_policies_from_cell_toml
+def live_source(
+    driver: str = "sim",
+    *,
+    cell_path: Path | None = None,
+    recordings: tuple[Path, ...] = (),
+    policy: str = "scripted",
+    policies: Any = None,
+):
+    """The session source ``serve`` drives, from its options (each checked with one clear
+    message): the simulated cell, recordings played back, or a rig's cell file and its remote
+    policies."""
+    from drivers.session import make_source
 
-    path = Path(cell_path) if cell_path is not None else DEFAULT_CELL
-    if not path.is_file():
-        raise ConfigError(f"the rig's cell file {path} does not exist (--cell CELL.toml)")
-    load_cell(path)
-    remote_policies_from_cell_toml(path)
-    PiperCell(PiperConfig.from_cell_toml(path)).preflight()
-    return path
+    if driver not in DRIVERS:
+        raise ConfigError(f"driver {driver!r} cannot be served; choose one of {DRIVERS}")
+    if cell_path is not None and driver != "piper":
+        raise ConfigError(
+            "--cell is for a real rig (--driver piper); the simulated cell uses its shipped "
+            "cell file and replay the cell inside each recording"
+        )
+    if driver == "piper":
+        from patchmon.cell import DEFAULT_CELL
+        from policies.lerobot.config import RigPolicies
+
+        path = Path(cell_path) if cell_path is not None else DEFAULT_CELL
+        if not path.is_file():
+            raise ConfigError(f"the rig's cell file {path} does not exist (--cell CELL.toml)")
+        return make_source("piper", cell_file=path, policies=RigPolicies(path))
+    if driver == "replay":
+        return make_source("replay", recordings=tuple(recordings))
+    from backend.runtime.live import default_source
+
+    src = default_source()
+    if policy != "scripted" or policies is not None:
+        src = make_source("sim", episode=replace(src.episode, policy=policy), policies=policies)
+    return src
 
 
 def build_server(
@@ -95,37 +115,25 @@ def build_server(
     from backend.data.store import Store
     from backend.runtime.live import LiveConfig, LiveService
 
-    if driver not in DRIVERS:
-        raise ConfigError(f"driver {driver!r} cannot be served; choose one of {DRIVERS}")
-    if cell_path is not None and driver != "piper":
-        raise ConfigError(
-            "--cell is for a real rig (--driver piper); the simulated cell uses its shipped "
-            "cell file and replay the cell inside each recording"
+    if live_config is None:
+        source = live_source(
+            driver, cell_path=cell_path, recordings=recordings, policy=policy, policies=policies
         )
-    if driver == "piper":
-        cell_path = preflight_rig(cell_path)
+        source.preflight()  # a rig: its cell file and CAN interfaces, before anything moves
+        live_config = LiveConfig(source=source, monitor=monitor, checkpoint=checkpoint)
     data = Path(settings.data_dir)
     data.mkdir(parents=True, exist_ok=True)
     url = settings.database_url
     upgrade(url)
     store = Store(url)
     password = store.ensure_admin()
-    cfg = live_config or LiveConfig(
-        monitor=monitor,
-        checkpoint=checkpoint,
-        driver=driver,
-        recordings=tuple(recordings),
-        cell=cell_path,
-        policy=policy,
-        policies=policies,
-    )
+    cfg = live_config
     live = LiveService(store, data, cfg)
     lv = None
     proxy = None
     if view:
         from backend.api.view_proxy import make_view_router
         from frontend.view import LiveView
-        from patchmon.cell import load_cell
 
         port = int(settings.viser_port)
         if not _port_free("127.0.0.1", port):
@@ -134,14 +142,7 @@ def build_server(
                 f"the live view's port {port} on 127.0.0.1 is in use; set PATCHMON_VISER_PORT "
                 "to a free port"
             )
-        if driver == "replay":
-            from patchmon.recording import RecordingReader
-
-            view_cell = RecordingReader(cfg.recordings[0]).cell
-        elif driver == "piper":
-            view_cell = load_cell(cfg.cell)
-        else:
-            view_cell = load_cell()
+        view_cell = cfg.source.cell_config()
         lv = LiveView(view_cell, host="127.0.0.1", port=port)
         live.subscribe(lv.update)
 
@@ -207,4 +208,4 @@ def serve(
         srv.close()
 
 
-__all__ = ["DRIVERS", "Server", "build_server", "preflight_rig", "serve"]
+__all__ = ["DRIVERS", "Server", "build_server", "live_source", "serve"]

@@ -41,10 +41,10 @@ import numpy as np
 import torch
 
 from backend.runtime.executor import ExecutorConfig
-from backend.runtime.session import SessionResult, run_sim_session
+from backend.runtime.session import SessionResult, build_monitor, run_sim_session
 from drivers.sim.dataset import policy_meta
 from drivers.sim.episode import EpisodeConfig, PolicyFactory
-from monitor import BASELINES, DEFAULT_CHECKPOINT, make_monitor
+from monitor import BASELINES, DEFAULT_CHECKPOINT
 from monitor.base import Monitor
 from monitor.features import spawn_context
 from patchmon.dataset import Dataset
@@ -283,10 +283,9 @@ def _monitor(name: str) -> Monitor:
     paths = _W.get("paths", {})
     key = f"mon:{name}"
     if key not in _W:
-        mon = make_monitor(name, checkpoint=paths.get(name))
-        if name == "patch":
-            mon = mon.with_config(belief_fill=_W.get("belief_fill", "memory"))
-        _W[key] = mon
+        _W[key] = build_monitor(
+            name, checkpoint=paths.get(name), belief_fill=_W.get("belief_fill", "memory")
+        )
     return _W[key]
 
 

@@ -48,6 +48,7 @@ import numpy as np
 from drivers.base import Cell, Observation
 from monitor.base import Monitor, failsafe_frame
 from patchmon.camera import table_point
+from patchmon.cell import CellConfig
 from patchmon.contracts import (
     ARMS,
     Decision,
@@ -137,6 +138,13 @@ class _ActiveRun:
     """Set when stepping the run raised: it is reported as failed and no longer stepped."""
 
 
+def router_config(cell: CellConfig, **overrides: Any) -> RouterConfig:
+    """The router's configuration for ``cell`` (each arm's gripper effort that means holding)."""
+    return RouterConfig(
+        gripper_thresholds={a: cell.arms[a].holding_effort for a in ARMS}, **overrides
+    )
+
+
 def _hold_context(policy_id: str, q: np.ndarray, horizon: int = 100) -> PolicyContext:
     return PolicyContext(
         policy_id, np.tile(np.asarray(q, np.float64), (horizon, 1)), 0, paused=True
@@ -176,7 +184,7 @@ class Executor:
         self.config = config or ExecutorConfig()
         cc = cell.cell
         self.router = router or Router(
-            RouterConfig(gripper_thresholds={a: cc.arms[a].holding_effort for a in ARMS})
+            router_config(cc)
         )
         self.library = library or SkillLibrary()
         self.recorder = recorder
@@ -665,4 +673,5 @@ __all__ = [
     "ExecutorError",
     "Fault",
     "TickResult",
+    "router_config",
 ]

@@ -1,31 +1,34 @@
-"""A closed-loop session on the simulated cell: world + policies (the scripted experts, or the
-learned ones through their factory) + monitor + router + recovery skills, run by the
-:class:`~backend.runtime.executor.Executor`.
+"""Run a session: the one path from an open :class:`~drivers.session.Session` to its result.
 
-:func:`run_sim_session` is what ``patchmon bench closed-loop`` runs per episode (batch pacing,
-deterministic) and what the tests use to show each mode end to end.
+The live dashboard, ``patchmon sim session`` and the closed-loop study all run their sessions
+through :func:`run_session`: the session's cell, policies, skills and ground truth, the given
+monitor, the router configured for the cell, the executor and (optionally) the session's MCAP
+recording. A session ends when its caller's ``stop`` says so, when every arm's task has been
+done for :data:`DONE_TICKS` calm ticks (both arms back in ``run``), or at its tick limit.
+
+:func:`run_sim_session` opens one simulated episode through the sim source and runs it (what the
+study runs per episode and the tests use to show each mode end to end).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from backend.runtime.executor import Executor, ExecutorConfig, Fault, TickResult
-from drivers.sim.dataset import policy_meta
-from drivers.sim.episode import (
-    EpisodeConfig,
-    PolicyFactory,
-    episode_policies,
-    policy_phases,
-    tasks_done,
+from backend.runtime.executor import (
+    Executor,
+    ExecutorConfig,
+    Fault,
+    TickResult,
+    router_config,
 )
-from drivers.sim.sim_cell import SimCell
-from drivers.sim.skills import sim_skill_library
+from drivers.session import Session
+from monitor import make_monitor
 from monitor.base import Monitor
+from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS
 from patchmon.errors import ConfigError
 from patchmon.policy import ChunkPolicy
@@ -33,10 +36,34 @@ from patchmon.recording import RecordingWriter
 from patchmon.skills import SkillLibrary
 from router import Router, RouterConfig, RouterEvent
 
+if TYPE_CHECKING:  # the simulator loads MuJoCo: only the sim's sessions import it
+    from drivers.sim.episode import EpisodeConfig, PolicyFactory
+
+DONE_TICKS = 15
+"""Calm ticks with every task done that end a session (0.5 s at 30 Hz)."""
+
+MonitorFactory = Callable[[Any, Mapping[str, ChunkPolicy]], Monitor]
+"""Builds a session's monitor from its connected cell and its policies."""
+
+
+def build_monitor(
+    name: str,
+    *,
+    checkpoint: Path | str | None = None,
+    cell: CellConfig | None = None,
+    belief_fill: str | None = None,
+) -> Monitor:
+    """A monitor by name (:func:`monitor.make_monitor`) with PATCH's eq. 6 belief fill set
+    where one is given (the other monitors have no belief to fill)."""
+    mon = make_monitor(name, checkpoint=checkpoint, cell=cell)
+    if belief_fill and hasattr(mon, "with_config"):
+        mon = mon.with_config(belief_fill=belief_fill)
+    return mon
+
 
 @dataclass
 class TickSummary:
-    """What the study needs of one control tick."""
+    """What the closed-loop study needs of one control tick."""
 
     seq: int
     t: float
@@ -54,17 +81,21 @@ class SessionResult:
     config: dict[str, Any]
     monitor: str
     n_ticks: int
-    sim_seconds: float
+    cell_seconds: float
+    """The cell's clock after the last tick."""
     wall_seconds: float
     monitor_ms: float
-    success: dict[str, bool]
+    success: dict[str, bool] | None
+    """Each arm's task success at the end (None: the cell cannot tell)."""
     events: list[RouterEvent]
     faults: list[Fault]
     ticks: list[TickSummary] = field(default_factory=list)
     scenario: dict[str, Any] = field(default_factory=dict)
+    end: str = ""
+    """``completed``, ``timeout``, or the reason the caller's ``stop`` gave."""
 
 
-def _summary(res: TickResult) -> TickSummary:
+def summarize_tick(res: TickResult) -> TickSummary:
     tr = res.truth
     return TickSummary(
         seq=res.frame.seq,
@@ -78,11 +109,106 @@ def _summary(res: TickResult) -> TickSummary:
     )
 
 
+def run_session(
+    session: Session,
+    monitor: Monitor,
+    *,
+    executor: ExecutorConfig | None = None,
+    router: RouterConfig | None = None,
+    record: Path | None = None,
+    record_meta: Mapping[str, Any] | None = None,
+    jpeg_quality: int = 90,
+    stop: Callable[[TickResult], str | bool | None] | None = None,
+    on_tick: Callable[[TickResult], None] | None = None,
+    on_start: Callable[[Executor], None] | None = None,
+    stop_when_done: bool = True,
+    keep_ticks: bool = True,
+) -> SessionResult:
+    """Run ``session`` under ``monitor`` until it ends (see the module docstring).
+
+    ``record``: the session's MCAP recording (its metadata: the session's, the monitor's name
+    and ``record_meta``); ``stop(tick)``: a reason (or True) ends the session after that tick;
+    ``on_start(executor)``: called before the first tick (the live service keeps the executor
+    for approvals); ``keep_ticks``: keep a :class:`TickSummary` per tick in the result. The
+    caller closes the session."""
+    t0 = time.perf_counter()
+    cell = session.cell
+    cc = cell.cell
+    writer = None
+    try:
+        if record is not None:
+            meta = {**session.meta, "monitor": monitor.name, **(record_meta or {})}
+            writer = RecordingWriter(Path(record), cc, meta, jpeg_quality=jpeg_quality)
+        ex = Executor(
+            cell,
+            session.policies,
+            monitor,
+            router=Router(router or router_config(cc)),
+            library=session.library,
+            config=executor or ExecutorConfig(),
+            recorder=writer,
+            truth=session.truth,
+            holding=session.holding,
+            before_frame=session.before_frame,
+            on_tick=on_tick,
+        )
+        if on_start is not None:
+            on_start(ex)
+        ticks: list[TickSummary] = []
+        done_for = [0]
+        end = ["timeout"]
+        last_t = [0.0]
+
+        def _stop(res: TickResult) -> bool:
+            last_t[0] = res.frame.t
+            if keep_ticks:
+                ticks.append(summarize_tick(res))
+            if stop is not None:
+                why = stop(res)
+                if why:
+                    end[0] = why if isinstance(why, str) else "stopped"
+                    return True
+            if not (stop_when_done and session.ends_when_done):
+                return False
+            calm = all(d.mode == "run" for d in res.decisions.values())
+            if calm and session.tasks_done(res.truth):
+                done_for[0] += 1
+                if done_for[0] >= DONE_TICKS:
+                    end[0] = "completed"
+                    return True
+            else:
+                done_for[0] = 0
+            return False
+
+        try:
+            ex.run(session.max_ticks, stop=_stop)
+        finally:
+            ex.close()
+        success = session.success.success() if session.success is not None else None
+        return SessionResult(
+            config=dict(session.config.__dict__) if session.config is not None else {},
+            monitor=monitor.name,
+            n_ticks=ex.n_ticks,
+            cell_seconds=last_t[0] + 1.0 / float(cc.rate_hz) if ex.n_ticks else 0.0,
+            wall_seconds=time.perf_counter() - t0,
+            monitor_ms=1e3 * ex.monitor_seconds / max(ex.monitor_ticks, 1),
+            success=success,
+            events=list(ex.events),
+            faults=list(ex.faults),
+            ticks=ticks,
+            scenario=session.describe() if session.describe is not None else {},
+            end=end[0],
+        )
+    finally:
+        if writer is not None:
+            writer.close()
+
+
 def run_sim_session(
     cfg: EpisodeConfig,
     monitor: Monitor | None,
     *,
-    monitor_factory: Callable[[SimCell, dict[str, ChunkPolicy]], Monitor] | None = None,
+    monitor_factory: MonitorFactory | None = None,
     executor: ExecutorConfig | None = None,
     router: RouterConfig | None = None,
     library: SkillLibrary | None = None,
@@ -90,90 +216,44 @@ def run_sim_session(
     record: Path | None = None,
     jpeg_quality: int = 90,
     stop_when_done: bool = True,
-    on_tick=None,
+    on_tick: Callable[[TickResult], None] | None = None,
     policies: PolicyFactory | None = None,
 ) -> SessionResult:
-    """Run one simulated episode under ``monitor`` (or the one ``monitor_factory`` builds
-    from the connected cell and its policies) and the router (``library``: the sim's recovery
-    skills by default; pass an empty library to allow only hold and an operator's "done";
-    ``modes`` keeps only the skills of those modes, e.g. no self-recovery). ``policies``: the
-    factory of a ``learned`` episode. A scripted expert says when its task is done; a learned
-    policy never does, so with ``stop_when_done`` its arm counts as done while the world says
-    its task succeeded (the same 15 calm ticks end the session)."""
+    """Open the simulated episode ``cfg`` and run it under ``monitor`` (or the one
+    ``monitor_factory`` builds from the connected cell and its policies). ``library``: the
+    recovery skills (the sim's by default; an empty one allows only hold and an operator's
+    "done"); ``modes`` keeps only the skills of those modes; ``policies``: the factory of a
+    learned episode."""
+    from drivers.sim.session import SimSource
+
     if (monitor is None) == (monitor_factory is None):
         raise ConfigError("give exactly one of monitor and monitor_factory")
-    t0 = time.perf_counter()
-    cell = SimCell(cfg)
-    cell.connect()
-    writer = None
-    try:
-        factory = policies
-        policies = episode_policies(cell, cfg, factory)
-        lib = library if library is not None else sim_skill_library(cell)
-        if modes is not None:  # which recovery sources this cell offers (L^self, L^peer, human)
-            lib = SkillLibrary([sk for sk in lib if sk.mode in set(modes)])
+    source = SimSource(
+        cfg, policies=policies, modes=tuple(modes) if modes is not None else None, library=library
+    )
+    with source.open_episode(cfg) as session:
         if monitor is None:
-            monitor = monitor_factory(cell, policies)
-        if record is not None:
-            meta = {
-                "source": "sim",
-                "episode": cfg.__dict__,
-                "policy": policy_meta(cfg.policy, factory),
-                "monitor": monitor.name,
-            }
-            writer = RecordingWriter(Path(record), cell.cell, meta, jpeg_quality=jpeg_quality)
-        cc = cell.cell
-        rcfg = router or RouterConfig(
-            gripper_thresholds={a: cc.arms[a].holding_effort for a in ARMS}
-        )
-        ex = Executor(
-            cell,
-            policies,
+            monitor = monitor_factory(session.cell, session.policies)
+        return run_session(
+            session,
             monitor,
-            router=Router(rcfg),
-            library=lib,
-            config=executor or ExecutorConfig(),
-            recorder=writer,
-            truth=lambda ctx: cell.truth(ctx, policy_phases(policies)),
-            holding=cell.holding_object,
-            before_frame=lambda ctx: cell.prepare_scenario(policies),
+            executor=executor,
+            router=router,
+            record=record,
+            jpeg_quality=jpeg_quality,
+            stop_when_done=stop_when_done,
             on_tick=on_tick,
         )
-        n_total = int(round(cfg.seconds * cc.rate_hz))
-        ticks: list[TickSummary] = []
-        done_at: list[int] = []
-
-        def stop(res: TickResult) -> bool:
-            ticks.append(_summary(res))
-            if not stop_when_done:
-                return False
-            calm = all(d.mode == "run" for d in res.decisions.values())
-            if calm and tasks_done(policies, res.truth):
-                done_at.append(res.frame.seq)
-                return len(done_at) >= 15
-            done_at.clear()
-            return False
-
-        ex.run(n_total, stop=stop)
-        success = cell.success()
-        result = SessionResult(
-            config=dict(cfg.__dict__),
-            monitor=monitor.name,
-            n_ticks=ex.n_ticks,
-            sim_seconds=cell.time,
-            wall_seconds=time.perf_counter() - t0,
-            monitor_ms=1e3 * ex.monitor_seconds / max(ex.monitor_ticks, 1),
-            success=success,
-            events=list(ex.events),
-            faults=list(ex.faults),
-            ticks=ticks,
-            scenario=cell.scenario.plan.describe(),
-        )
-    finally:
-        if writer is not None:
-            writer.close()
-        cell.disconnect()
-    return result
 
 
-__all__ = ["SessionResult", "TickSummary", "run_sim_session"]
+__all__ = [
+    "DONE_TICKS",
+    "MonitorFactory",
+    "SessionResult",
+    "TickSummary",
+    "build_monitor",
+    "router_config",
+    "run_session",
+    "run_sim_session",
+    "summarize_tick",
+]

@@ -18,7 +18,7 @@ start.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 
 from drivers.base import Cell, Observation, register_driver
 from drivers.replay.config_replay import ReplayConfig
@@ -111,8 +111,9 @@ class ReplayCell(Cell):
         self.require_connected("policy_contexts()")
         return dict(self._recorded().frame.policy)
 
-    def truth(self) -> FrameTruth | None:
-        """The recorded ground truth of the current frame (None if the recording has none)."""
+    def truth(self, contexts: Mapping[str, PolicyContext] | None = None) -> FrameTruth | None:
+        """The recorded ground truth of the current frame (None if the recording has none).
+        ``contexts`` is ignored: the truth was computed when the frame was recorded."""
         self.require_connected("truth()")
         return self._recorded().truth
 

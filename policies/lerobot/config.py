@@ -23,9 +23,9 @@ from pathlib import Path
 from typing import Any
 
 from patchmon.cell import read_cell_toml
-from patchmon.contracts import ARMS
+from patchmon.contracts import ARMS, ArmState
 from patchmon.errors import ConfigError
-from policies.lerobot.client import RemotePolicyOptions
+from policies.lerobot.client import RemotePolicy, RemotePolicyOptions
 
 _OPTION_KEYS = tuple(f.name for f in dataclasses.fields(RemotePolicyOptions))
 POLICY_KEYS = ("server", *_OPTION_KEYS)
@@ -90,9 +90,36 @@ def remote_policies_from_cell_toml(path: Path | str) -> dict[str, RemotePolicySp
     return remote_policies_from_mapping(raw, where=str(path))
 
 
+@dataclasses.dataclass
+class RigPolicies:
+    """A rig's policies from its cell TOML (the piper session source's ``policies``): called
+    with the arms' start states, one :class:`~policies.lerobot.RemotePolicy` per arm with a
+    ``[policy.<arm>]`` table, reset. The tables are checked when this is made."""
+
+    cell_file: Path
+
+    def __post_init__(self) -> None:
+        self.cell_file = Path(self.cell_file)
+        self.specs = remote_policies_from_cell_toml(self.cell_file)
+
+    def __call__(self, states: Mapping[str, ArmState]) -> dict[str, RemotePolicy]:
+        out: dict[str, RemotePolicy] = {}
+        try:
+            for arm, spec in self.specs.items():
+                pol = RemotePolicy(arm, spec.server, spec.options)
+                out[arm] = pol
+                pol.reset(states[arm])
+        except BaseException:
+            for pol in out.values():
+                pol.close()
+            raise
+        return out
+
+
 __all__ = [
     "POLICY_KEYS",
     "RemotePolicySpec",
+    "RigPolicies",
     "remote_policies_from_cell_toml",
     "remote_policies_from_mapping",
 ]

@@ -213,6 +213,8 @@ def test_monitor_router_and_backend_do_not_load_the_simulator():
     code = (
         "import sys, patchmon, monitor, backend.bench.offline, router, backend, drivers.base\n"
         "import drivers.replay, policies, policies.lerobot, backend.cli.policy\n"
+        "import backend.runtime.live, backend.serve, drivers.session, drivers.replay.session\n"
+        "import drivers.piper.session\n"
         "bad = [m for m in ('mujoco', 'drivers.sim') if m in sys.modules]\n"
         "assert not bad, bad\n"
     )

@@ -9,6 +9,7 @@ import pytest
 
 from backend.data.export import ExportError, export_dataset
 from backend.runtime.live import LiveConfig, LiveService
+from drivers.sim.session import SimSource
 from patchmon.dataset import Dataset
 from patchmon.recording import RecordingReader
 
@@ -22,10 +23,16 @@ def _two_sessions(store, tmp_path):
     svc = LiveService(
         store,
         tmp_path,
-        LiveConfig(monitor="none", realtime=False, seconds=1.0, max_episodes=2, pause_s=0),
+        LiveConfig(
+            source=SimSource.of(seed=7, seconds=1.0),
+            monitor="none",
+            realtime=False,
+            max_episodes=2,
+            pause_s=0,
+        ),
     )
     svc.start()
-    svc._thread.join(120)
+    svc.join(120)
     return sorted(s["id"] for s in store.list_sessions())
 
 

@@ -14,9 +14,16 @@ import time
 import pytest
 
 from backend.runtime.live import LiveConfig, LiveService
+from drivers.replay.session import ReplaySource
+from drivers.sim.session import SimSource
 from patchmon.errors import ConfigError, PatchmonError
 from patchmon.recording import RecordingReader
 from tests.backend.runtime.test_executor import TruthMonitor
+
+
+def sim(**episode) -> SimSource:
+    """The simulated cell's source with the dashboard's defaults (seed 7, both tasks)."""
+    return SimSource.of(**{"seed": 7, "seconds": 30.0, **episode})
 
 
 @pytest.fixture
@@ -43,10 +50,12 @@ def test_every_episode_is_a_session_with_its_recording(store, tmp_path):
     svc = LiveService(
         store,
         tmp_path,
-        LiveConfig(monitor="none", realtime=False, seconds=1.5, max_episodes=2, pause_s=0),
+        LiveConfig(
+            source=sim(seconds=1.5), monitor="none", realtime=False, max_episodes=2, pause_s=0
+        ),
     )
     svc.start()
-    svc._thread.join(120)
+    assert svc.join(120)
     assert not svc.running and svc.status()["error"] == ""
     sessions = sorted(store.list_sessions(), key=lambda s: s["id"])
     assert [s["status"] for s in sessions] == ["ended", "ended"]
@@ -59,7 +68,9 @@ def test_every_episode_is_a_session_with_its_recording(store, tmp_path):
 
 
 def test_inject_ends_the_episode_and_runs_the_disturbance(store, operator, tmp_path):
-    svc = LiveService(store, tmp_path, LiveConfig(monitor="none", seconds=60.0, pause_s=0))
+    svc = LiveService(
+        store, tmp_path, LiveConfig(source=sim(seconds=60.0), monitor="none", pause_s=0)
+    )
     with pytest.raises(ConfigError, match="scenario"):
         svc.inject("C9", "right", user=operator)
     with pytest.raises(ConfigError, match="arm"):
@@ -90,19 +101,12 @@ def test_inject_ends_the_episode_and_runs_the_disturbance(store, operator, tmp_p
 
 
 def _truth_service(store, tmp_path, **kw):
-    cfg = LiveConfig(  # the executor tests' human-mode episode (no robot-side skill offered)
-        scenario="C4",
-        seed=4,
-        seconds=35.0,
-        realtime=False,
-        render=False,
-        max_episodes=1,
-        pause_s=0,
-        modes=("human_int",),
-        **kw,
-    )
+    # the executor tests' human-mode episode (no robot-side skill offered)
+    source = sim(scenario="C4", seed=4, seconds=kw.pop("seconds", 35.0), render=False)
+    source.modes = ("human_int",)
+    cfg = LiveConfig(source=source, realtime=False, max_episodes=1, pause_s=0, **kw)
     svc = LiveService(store, tmp_path, cfg, monitor_factory=TruthMonitor)
-    svc._next = {"scenario": "C4", "target_arm": "right", "variant": "box"}
+    source.plan_next("C4", "right", "box")
     return svc
 
 
@@ -128,7 +132,7 @@ def test_an_operator_approves_the_human_intervention(store, operator, tmp_path):
         except AssertionError:
             raise AssertionError(str(svc.status())) from None
     finally:
-        svc._thread.join(120)
+        svc.join(120)
     sid = store.list_sessions()[0]["id"]
     kinds = [e["kind"] for e in store.list_events(sid)]
     assert "trigger" in kinds and "approval" in kinds and "resume" in kinds
@@ -145,8 +149,7 @@ def test_an_operator_approves_the_human_intervention(store, operator, tmp_path):
 
 
 def test_a_denied_intervention_keeps_the_arm_held(store, operator, tmp_path):
-    svc = _truth_service(store, tmp_path)
-    svc.config.seconds = 12.0
+    svc = _truth_service(store, tmp_path, seconds=12.0)
     svc.start()
     try:
         iid = _wait(lambda: svc.status()["pending"], timeout=90)[0]["id"]
@@ -155,7 +158,7 @@ def test_a_denied_intervention_keeps_the_arm_held(store, operator, tmp_path):
         time.sleep(0.5)
         assert svc.status()["arms"]["right"]["mode"] != "run"
     finally:
-        svc._thread.join(120)
+        svc.join(120)
     s = store.list_sessions()[0]
     assert s["outcome"]["success"]["right"] is False  # held to the end: the fold never happened
 
@@ -168,7 +171,7 @@ def test_a_failing_monitor_build_ends_the_session_abnormally(store, tmp_path):
         store, tmp_path, LiveConfig(realtime=False, max_episodes=1), monitor_factory=broken
     )
     svc.start()
-    svc._thread.join(60)
+    svc.join(60)
     st = svc.status()
     assert "checkpoint is unreadable" in st["error"] and not st["running"]
     assert store.list_sessions() == [] or store.list_sessions()[0]["status"] == "ended_abnormally"
@@ -180,19 +183,18 @@ def test_a_recording_plays_through_the_live_loop(store, operator, tmp_path):
     src = LiveService(
         None,
         tmp_path / "src",
-        LiveConfig(monitor="none", realtime=False, seconds=1.0, max_episodes=1),
+        LiveConfig(source=sim(seconds=1.0), monitor="none", realtime=False, max_episodes=1),
     )
     src.start()
-    src._thread.join(120)
+    src.join(120)
     (rec,) = sorted((tmp_path / "src" / "sessions").glob("*.mcap"))
     with pytest.raises(ConfigError, match="recordings not found"):
-        LiveConfig(driver="replay", recordings=(tmp_path / "nope.mcap",))
+        ReplaySource((tmp_path / "nope.mcap",))
     svc = LiveService(
         store,
         tmp_path,
         LiveConfig(
-            driver="replay",
-            recordings=(rec,),
+            source=ReplaySource((rec,)),
             monitor="none",
             realtime=False,
             max_episodes=1,
@@ -202,7 +204,7 @@ def test_a_recording_plays_through_the_live_loop(store, operator, tmp_path):
     with pytest.raises(ConfigError, match="simulated cell only"):
         svc.inject("C4", "right", user=operator)
     svc.start()
-    svc._thread.join(120)
+    svc.join(120)
     assert svc.status()["error"] == ""
     (s,) = store.list_sessions()
     assert s["driver"] == "replay" and s["status"] == "ended"
@@ -211,9 +213,9 @@ def test_a_recording_plays_through_the_live_loop(store, operator, tmp_path):
 
 
 def test_the_status_rates_count_events_over_a_window():
-    from backend.runtime.live import _Rate
+    from backend.runtime.status import Rate
 
-    r = _Rate(window_s=3.0)
+    r = Rate(window_s=3.0)
     assert r.hz(0.0) == 0.0
     for k in range(31):  # 30 Hz for one second
         r.add(100.0 + k / 30.0)

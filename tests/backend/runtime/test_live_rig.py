@@ -1,8 +1,8 @@
-"""The live service on a rig (``LiveConfig(driver="piper")``, what ``patchmon serve --driver
-piper --cell CELL.toml`` runs), end to end on this machine: two emulated Pipers on python-can's
-virtual bus (a physical arm cannot run here: ``tests/drivers/piper_emulator.py``), the cameras
-read by OpenCV from real video files, the left arm's chunks from ``patchmon policy serve``'s
-gRPC server over a real loopback socket, the real executor, router, SQLite store and MCAP
+"""The live service on a rig (``live_source("piper", cell_path=...)``, what ``patchmon serve
+--driver piper --cell CELL.toml`` runs), end to end on this machine: two emulated Pipers on
+python-can's virtual bus (a physical arm cannot run here: ``tests/drivers/piper_emulator.py``),
+the cameras read by OpenCV from real video files, the left arm's chunks from ``patchmon policy
+serve``'s gRPC server over a real loopback socket, the real executor, router, SQLite store and MCAP
 recorder. Only the arms are emulated.
 """
 
@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 
 from backend.runtime.live import LiveConfig, LiveService
+from backend.serve import live_source
+from drivers.piper.session import PiperSource
 from drivers.sim.episode import EpisodeConfig
 from patchmon.cell import DEFAULT_CELL
 from patchmon.contracts import ARMS
@@ -104,7 +106,9 @@ def rig(tmp_path):
 def test_a_rig_session_runs_faults_and_reconnects(rig, tmp_path, empty_store):
     path, emus = rig
     live = LiveService(
-        empty_store, tmp_path / "data", LiveConfig(driver="piper", cell=path, monitor="none")
+        empty_store,
+        tmp_path / "data",
+        LiveConfig(source=live_source("piper", cell_path=path), monitor="none"),
     )
     try:
         live.start()
@@ -192,13 +196,17 @@ def test_policy_tables_are_checked():
         remote_policies_from_mapping({"policy": {"left": {"server": "h:1", "replan_every": 0}}})
 
 
-def test_live_config_for_a_rig():
-    cfg = LiveConfig(driver="piper")
-    assert cfg.cell == DEFAULT_CELL
+def test_the_rig_source_and_its_checks():
+    src = live_source("piper")
+    assert isinstance(src, PiperSource) and src.cell_file == DEFAULT_CELL
+    assert src.arms_reconnect and not src.waits_for_monitor
+    assert LiveConfig(source=src).driver == "piper"
     with pytest.raises(ConfigError, match="does not exist"):
-        LiveConfig(driver="piper", cell=Path("/nonexistent/rig.toml"))
-    with pytest.raises(ConfigError, match="piper driver"):
-        LiveConfig(driver="sim", cell=DEFAULT_CELL)
+        live_source("piper", cell_path=Path("/nonexistent/rig.toml"))
+    with pytest.raises(ConfigError, match="does not exist"):
+        PiperSource(Path("/nonexistent/rig.toml"))
+    with pytest.raises(ConfigError, match="real rig"):
+        live_source("sim", cell_path=DEFAULT_CELL)
 
 
 def test_the_reconnect_route(dash_factory, store, tmp_path, rig):
@@ -210,7 +218,9 @@ def test_the_reconnect_route(dash_factory, store, tmp_path, rig):
     assert r.status_code == 422 and "only a rig" in r.json()["detail"]
 
     live = LiveService(
-        store, tmp_path / "rig", LiveConfig(driver="piper", cell=path, monitor="none")
+        store,
+        tmp_path / "rig",
+        LiveConfig(source=live_source("piper", cell_path=path), monitor="none"),
     )
     d = dash_factory(live=live)
     olga, vera = d.client("olga"), d.client("vera")

@@ -15,6 +15,7 @@ from backend.runtime.executor import ExecutorConfig
 from backend.runtime.live import LiveConfig, LiveService
 from backend.runtime.policy_kinds import LearnedPolicies, policy_factory
 from backend.runtime.session import run_sim_session
+from backend.serve import live_source
 from drivers.sim.dataset import DatasetSizes, build_dataset, record_episode
 from drivers.sim.episode import (
     EpisodeConfig,
@@ -186,18 +187,13 @@ def test_a_closed_loop_session_runs_the_learned_policies(learned, tmp_path):
 
 
 def test_the_live_service_serves_the_learned_policies(learned, empty_store, tmp_path):
-    svc = LiveService(
-        empty_store,
-        tmp_path,
-        LiveConfig(monitor="none", policy="learned", policies=learned, render=True),
-    )
-    opened = svc._open_cell()
-    try:
-        assert isinstance(opened["policies"]["right"], ACTPolicy)
-        assert isinstance(opened["policies"]["left"], ACTPolicy)
-        assert opened["meta"]["policy"]["kind"] == "learned"
-    finally:
-        opened["cell"].disconnect()
+    source = live_source("sim", policy="learned", policies=learned)
+    svc = LiveService(empty_store, tmp_path, LiveConfig(source=source, monitor="none"))
+    with svc.source.open() as session:
+        assert isinstance(session.policies["right"], ACTPolicy)
+        assert isinstance(session.policies["left"], ACTPolicy)
+        assert session.meta["policy"]["kind"] == "learned"
+        assert session.config.seed == 7 and session.config.seconds == 30.0
 
 
 def test_datasets_of_two_policy_kinds_never_mix(learned, tmp_path, capsys):
