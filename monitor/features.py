@@ -135,6 +135,8 @@ class TickFeatures:
     ends: np.ndarray
     policy_id: list[str] = field(default_factory=lambda: ["", ""])
     policy_emb: np.ndarray | None = None
+    paused: np.ndarray | None = None
+    """(2,) bool: the arms' policies are held (a live frame's; a stored tick has none)."""
 
 
 def _policy_embedding(f: Frame) -> np.ndarray | None:
@@ -149,57 +151,134 @@ def _policy_embedding(f: Frame) -> np.ndarray | None:
 
 
 class FeatureExtractor:
-    """Frame → :class:`TickFeatures` for one cell and a set of encoders (by registry name)."""
+    """Frame → :class:`TickFeatures` for one cell and a set of encoders (by registry name): the
+    one frame path. PATCH's live step encodes its views (:meth:`latents`) and draws its maps
+    (:meth:`arm_maps`) here too, so a frame gives it the features the benchmark stores."""
 
     def __init__(
         self,
         cell: CellConfig,
         encoders: dict[str, Any],
         geometry: GeometrySettings | None = None,
+        *,
+        cell_geometry: CellGeometry | None = None,
     ) -> None:
+        """``cell_geometry``: the cell's :class:`CellGeometry` where the caller holds one."""
         self.cell = cell
         self.encoders = dict(encoders)
         self.geometry = geometry or GeometrySettings()
-        self.geo = CellGeometry(cell)
+        self.geo = cell_geometry or CellGeometry(cell)
         self.top, self.grid = self.geo.top, self.geo.grid
         self.roi, self.kins = self.geo.roi, self.geo.kins
-        any_enc = next(iter(self.encoders.values()))
-        self.C, self.g = any_enc.channels, any_enc.grid
+
+    @property
+    def C(self) -> int:
+        """Latent channels (every encoder's)."""
+        return next(iter(self.encoders.values())).channels
+
+    @property
+    def g(self) -> int:
+        """Latent grid side."""
+        return next(iter(self.encoders.values())).grid
+
+    def arm_problem(self, frame: Frame, arm: str) -> str | None:
+        """Why ``arm`` cannot be monitored on this frame (the first reason), or None."""
+        st, pol = frame.arms.get(arm), frame.policy.get(arm)
+        if st is None:
+            return f"no joint state for arm '{arm}'"
+        if not st.finite():
+            return f"arm '{arm}' reports non-finite joint states (NaN/inf in q or tau)"
+        if pol is None:
+            return f"no policy context for arm '{arm}'"
+        if not np.all(np.isfinite(pol.chunk)):
+            return f"arm '{arm}' action chunk contains NaN/inf"
+        if frame.wrist.get(arm) is None:
+            return f"camera 'wrist_{arm}' returned no frame"
+        return None
 
     def problem(self, frame: Frame) -> str | None:
         """Why this frame cannot be scored (the first reason), or None."""
         if frame.top is None:
             return "camera 'top' returned no frame"
         for arm in ARMS:
-            st, pol = frame.arms.get(arm), frame.policy.get(arm)
-            if st is None or not st.finite():
-                return f"arm '{arm}' has no finite joint state"
-            if pol is None or not np.all(np.isfinite(pol.chunk)):
-                return f"arm '{arm}' has no finite policy chunk"
-            if frame.wrist.get(arm) is None:
-                return f"camera 'wrist_{arm}' returned no frame"
+            reason = self.arm_problem(frame, arm)
+            if reason is not None:
+                return reason
         return None
+
+    def latents(
+        self,
+        tops: Sequence[np.ndarray],
+        wrists: Sequence[np.ndarray],
+        *,
+        threads: int | None = None,
+    ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Every encoder's latents of top views and wrist views: ``({name: (len(tops), C, g,
+        g)}, {name: (len(wrists), C, g, g)})``. One encoder that sees both at one size encodes
+        them in one call; otherwise each kind in one pass (the EfficientNet cuts share it,
+        :func:`~monitor.encoders.encode_shared`). ``threads``: ONNX Runtime threads of one
+        encoder's calls (None: torch's count)."""
+        names = list(self.encoders)
+        if len(names) > 1:
+            encs = [self.encoders[n] for n in names]
+            zt = encode_shared(encs, tops) if len(tops) else [self._none(n) for n in names]
+            zw = (
+                encode_shared(encs, wrists, wrist=True)
+                if len(wrists)
+                else [self._none(n) for n in names]
+            )
+            return dict(zip(names, zt, strict=True)), dict(zip(names, zw, strict=True))
+        name = names[0]
+        enc = self.encoders[name]
+        kw = {} if threads is None else {"threads": threads}
+        if enc.wrist_size >= enc.input_size:  # every view at one size: one call
+            views = [*tops, *wrists]
+            z = enc.encode(views, **kw) if views else self._none(name)
+            return {name: z[: len(tops)]}, {name: z[len(tops) :]}
+        zt = enc.encode(tops, **kw) if len(tops) else self._none(name)
+        zw = enc.encode_wrist(wrists, **kw) if len(wrists) else self._none(name)
+        return {name: zt}, {name: zw}
+
+    def _none(self, name: str) -> np.ndarray:
+        enc = self.encoders[name]
+        return np.empty((0, enc.channels, enc.grid, enc.grid), np.float32)
+
+    def arm_maps(
+        self, frame: Frame, arm: str, *, corridor: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``arm``'s self-motion support S_t (eq. 4; a held arm follows no chunk, so then its
+        body only) and its corridor P_t (eq. 5; None with ``corridor=False``), ``(h, w)``
+        float32 each."""
+        gs = self.geometry
+        st, pol = frame.arms[arm], frame.policy[arm]
+        S = self.geo.self_motion(
+            arm,
+            st,
+            pol,
+            horizon_steps=0 if pol.paused else gs.self_motion_horizon,
+            blend_steps=gs.blend_steps,
+        )
+        P = (
+            self.geo.corridor(arm, st, pol, stride=gs.corridor_stride, blend_steps=gs.blend_steps)
+            if corridor
+            else None
+        )
+        return S, P
 
     def extract(self, frame: Frame) -> TickFeatures:
         return self.extract_many([frame])[0]
 
     def extract_many(self, frames: Sequence[Frame]) -> list[TickFeatures]:
-
         reasons = [self.problem(f) for f in frames]
         ok = [f for f, r in zip(frames, reasons, strict=True) if r is None]
         names = list(self.encoders)
         z_top: dict[str, np.ndarray] = {}
         z_wrist: dict[str, np.ndarray] = {}
         if ok:
-            top = encode_shared([self.encoders[n] for n in names], [f.top for f in ok])
-            wrist = encode_shared(
-                [self.encoders[n] for n in names],
-                [f.wrist[a] for f in ok for a in ARMS],
-                wrist=True,
-            )
-            for n, zt, zw in zip(names, top, wrist, strict=True):
-                z_top[n] = zt
-                z_wrist[n] = zw.reshape(len(ok), len(ARMS), self.C, self.g, self.g)
+            z_top, wrist = self.latents([f.top for f in ok], [f.wrist[a] for f in ok for a in ARMS])
+            z_wrist = {
+                n: zw.reshape(len(ok), len(ARMS), self.C, self.g, self.g) for n, zw in wrist.items()
+            }
         out, k = [], 0
         for f, reason in zip(frames, reasons, strict=True):
             if reason is None:
@@ -214,7 +293,6 @@ class FeatureExtractor:
         return out
 
     def _tick(self, f: Frame, zt: dict, zw: dict) -> TickFeatures:
-        gs = self.geometry
         n = len(ARMS)
         S = np.zeros((n, *self.grid.shape), np.float32)
         P = np.zeros_like(S)
@@ -222,14 +300,9 @@ class FeatureExtractor:
         H = max(len(f.policy[a].chunk) for a in ARMS)
         chunk = np.zeros((n, H, JOINT_DIM), np.float32)
         for i, arm in enumerate(ARMS):
-            st, pol = f.arms[arm], f.policy[arm]
+            pol = f.policy[arm]
             kin = self.kins[arm]
-            S[i] = self.geo.self_motion(
-                arm, st, pol, horizon_steps=gs.self_motion_horizon, blend_steps=gs.blend_steps
-            )
-            P[i] = self.geo.corridor(
-                arm, st, pol, stride=gs.corridor_stride, blend_steps=gs.blend_steps
-            )
+            S[i], P[i] = self.arm_maps(f, arm)
             rows = [pol.chunk[-1]]
             ends_of = getattr(pol, "sample_ends", None)
             if ends_of is not None:
@@ -260,6 +333,7 @@ class FeatureExtractor:
             ends=ends,
             policy_id=[f.policy[a].policy_id for a in ARMS],
             policy_emb=_policy_embedding(f),
+            paused=np.array([bool(f.policy[a].paused) for a in ARMS]),
         )
 
     def _invalid(self, f: Frame, reason: str) -> TickFeatures:

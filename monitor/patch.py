@@ -71,7 +71,7 @@ from monitor.equations import (
     psi,
     settled_patches,
 )
-from monitor.features import TickFeatures
+from monitor.features import FeatureExtractor, GeometrySettings, TickFeatures
 from monitor.fit import DYNAMICS_PRESETS, train_patch
 from monitor.geometry import CellGeometry, combined_self_motion
 from patchmon.cell import CellConfig
@@ -555,6 +555,7 @@ class PatchMonitor(Monitor):
                 tau=np.asarray(tf.tau[i]),
                 policy_id=tf.policy_id[i],
                 pred=preds[arm],
+                paused=tf.paused is not None and bool(tf.paused[i]),
             )
         return out
 
@@ -577,21 +578,6 @@ class PatchMonitor(Monitor):
     def _failsafe(self, frame: Frame, arm: str, reason: str) -> InterventionSignal:
         sig = failsafe_frame(frame, reason, monitor=self.name)[arm]
         return replace(sig, tau_innov=self._eta(arm))
-
-    def _check_arm(self, frame: Frame, arm: str) -> str | None:
-        st = frame.arms.get(arm)
-        if st is None:
-            return f"no joint state for arm '{arm}'; holding it"
-        if not st.finite():
-            return f"arm '{arm}' reports non-finite joint states (NaN/inf in q or tau); holding it"
-        pol = frame.policy.get(arm)
-        if pol is None:
-            return f"no policy context for arm '{arm}'; holding it"
-        if not np.all(np.isfinite(pol.chunk)):
-            return f"arm '{arm}' action chunk contains NaN/inf; holding it"
-        if frame.wrist.get(arm) is None:
-            return f"camera 'wrist_{arm}' returned no frame; holding arm '{arm}'"
-        return None
 
     def _withhold_stalled(
         self, S_arm: dict[str, np.ndarray], tau: dict[str, Any]
@@ -653,67 +639,64 @@ class PatchMonitor(Monitor):
             runtimes |= {getattr(m, "runtime", "torch") for m in self.models.values()}
         return 2 if runtimes == {"onnx"} else 1
 
+    def extractor(self) -> FeatureExtractor:
+        """The frame → features pass of :meth:`step`: this monitor's encoder and geometry
+        settings (rebuilt when either changes), the benchmark's own extractor."""
+        name, geo = self.config.encoder, GeometrySettings.of(self.config)
+        ex = self._extractor
+        stale = ex is None or ex.geo is not self.geometry or ex.geometry != geo
+        if stale or ex.encoders.get(name) is not self.encoder:
+            ex = FeatureExtractor(self.cell, {name: self.encoder}, geo, cell_geometry=self.geometry)
+            self._extractor = ex
+        return ex
+
     def _step(self, frame: Frame) -> dict[str, InterventionSignal]:
-        """One tick. With :meth:`lanes` = 2 the work runs on two lanes, each an ONNX Runtime
-        session of one thread (ORT releases the GIL): the top and one wrist image are encoded
-        on a worker thread while this thread encodes the other wrist image and draws both
-        arms' S_t and P_t; then the two arms' F_θ run one per lane. On this CPU one thread per
-        image is as fast as two threads on the batch (21 ms for three images either way), so
-        the second core is better spent beside the encoder than inside it. Same numbers as
-        the sequential path (the lanes change which call runs where, not what is computed);
-        stage timings are then wall time of the phases, with the geometry's own time kept as
-        ``geometry_beside``."""
+        """One tick: the frame's features (:meth:`extractor`), then eqs. 2–9 per arm. With
+        :meth:`lanes` = 2 the work runs on two lanes, each an ONNX Runtime session of one
+        thread (ORT releases the GIL): the top view (and, where wrists are encoded at full
+        size, one wrist) on a worker thread while this thread encodes the other wrist views and
+        draws both arms' S_t and P_t; then the two arms' F_θ run one per lane. Same numbers as
+        the sequential path (which call runs where, not what is computed); stage timings are
+        then wall time of the phases, the geometry's own time kept as ``geometry_beside``."""
         if frame.top is None:
             return {
                 arm: self._failsafe(frame, arm, "camera 'top' returned no frame; holding both arms")
                 for arm in ARMS
             }
-        problems = {arm: self._check_arm(frame, arm) for arm in ARMS}
+        ex = self.extractor()
+        problems = {arm: ex.arm_problem(frame, arm) for arm in ARMS}
         ok_arms = [arm for arm in ARMS if problems[arm] is None]
-        images = [frame.top] + [frame.wrist[arm] for arm in ok_arms]
+        wrists = [frame.wrist[arm] for arm in ok_arms]
         lanes = self.lanes()
-        enc = self.encoder
-        small = enc.wrist_size < enc.input_size
+        name = self.config.encoder
         t0 = time.perf_counter()
-
-        def encode(first: int, stop: int, threads: int | None = None) -> np.ndarray | None:
-            """Latents of ``images[first:stop]`` (index 0 the top view, the rest wrists)."""
-            if first >= stop:
-                return None
-            kw = {} if threads is None else {"threads": threads}
-            if not small:  # every view at one size: one call, as before wrist_size existed
-                return enc.encode(images[first:stop], **kw)
-            parts = []
-            if first == 0:
-                parts.append(enc.encode(images[:1], **kw))
-            if stop > max(first, 1):
-                parts.append(enc.encode_wrist(images[max(first, 1) : stop], **kw))
-            return parts[0] if len(parts) == 1 else np.concatenate(parts)
-
         if lanes > 1:
             # balance the lanes by pixels: full-size wrists split as top + one wrist | the
-            # other; quarter-size wrists as top | both wrists (beside the maps either way)
-            k = 1 if small else (len(images) + 1) // 2
+            # other; smaller wrists as top | both wrists (beside the maps either way)
+            j = 0 if self.encoder.wrist_size < self.encoder.input_size else len(wrists) // 2
 
-            def rest() -> tuple[np.ndarray | None, tuple]:
-                z_rest = encode(k, len(images), threads=1)
+            def rest() -> tuple[np.ndarray, tuple]:
+                zw = ex.latents([], wrists[j:], threads=1)[1][name]
                 t1 = time.perf_counter()
                 maps = self._maps(frame, ok_arms)
                 self.timings["geometry_beside"] += time.perf_counter() - t1
-                return z_rest, maps
+                return zw, maps
 
-            z_first, (z_rest, (S, P_arm)) = _beside(lambda: encode(0, k, threads=1), rest)
-            z = z_first if z_rest is None else np.concatenate([z_first, z_rest])
+            (zt, zw_first), (zw_rest, (S, P_arm)) = _beside(
+                lambda: ex.latents([frame.top], wrists[:j], threads=1), rest
+            )
+            z_top, z_wrists = zt[name][0], np.concatenate([zw_first[name], zw_rest])
             self.timings["encode"] += time.perf_counter() - t0
             self.timings["geometry"] += 0.0  # drawn beside the encoder: no time of its own
         else:
-            z = encode(0, len(images))
+            zt, zw = ex.latents([frame.top], wrists)
+            z_top, z_wrists = zt[name][0], zw[name]
             t1 = time.perf_counter()
             self.timings["encode"] += t1 - t0
             S, P_arm = self._maps(frame, ok_arms)
             self.timings["geometry"] += time.perf_counter() - t1
-        z_top = z[0].astype(np.float32)
-        z_wrist = {arm: z[1 + k].astype(np.float32) for k, arm in enumerate(ok_arms)}
+        z_top = z_top.astype(np.float32)
+        z_wrist = {arm: z_wrists[k].astype(np.float32) for k, arm in enumerate(ok_arms)}
 
         # joint-state history: both arms' q (NaN arms keep their last good value)
         q_now = []
@@ -737,7 +720,7 @@ class PatchMonitor(Monitor):
         out: dict[str, InterventionSignal] = {}
         for arm in ARMS:
             if problems[arm] is not None:
-                out[arm] = self._failsafe(frame, arm, problems[arm])
+                out[arm] = self._failsafe(frame, arm, f"{problems[arm]}; holding arm '{arm}'")
                 self._arm[arm].latch.reset()
                 continue
             st, pol = frame.arms[arm], frame.policy[arm]
@@ -758,33 +741,15 @@ class PatchMonitor(Monitor):
         self, frame: Frame, ok_arms: list[str]
     ) -> tuple[np.ndarray, dict[str, np.ndarray | None]]:
         """Both arms' combined self-motion support S_t (eq. 4; the peer's motion is self-motion
-        too) and each arm's corridor P_t (eq. 5; None: the no-corridor ablation)."""
-        cfg = self.config
-        S_arm = {}
-        if cfg.use_self_motion:
-            for arm in ok_arms:
-                st, pol = frame.arms[arm], frame.policy[arm]
-                # a held arm follows no chunk: its body explains change, not the sweep of the
-                # chunk it would resume (which would write whatever is there into the belief,
-                # and hide it from rule 7, for as long as the hold lasts)
-                S_arm[arm] = self.geometry.self_motion(
-                    arm,
-                    st,
-                    pol,
-                    horizon_steps=0 if pol.paused else cfg.self_motion_horizon,
-                    blend_steps=cfg.blend_steps,
-                )
-        S_arm = self._withhold_stalled(S_arm, {arm: frame.arms[arm].tau for arm in S_arm})
+        too) and each arm's corridor P_t (eq. 5; None: the no-corridor ablation), from the
+        extractor's maps. S_t is drawn also where it is not used (the no-self-motion
+        ablation): the stall rollback reads it, as from stored features."""
+        ex = self.extractor()
+        S_arm: dict[str, np.ndarray] = {}
         P_arm: dict[str, np.ndarray | None] = {}
         for arm in ok_arms:
-            st, pol = frame.arms[arm], frame.policy[arm]
-            P_arm[arm] = (
-                self.geometry.corridor(
-                    arm, st, pol, stride=cfg.corridor_stride, blend_steps=cfg.blend_steps
-                )
-                if cfg.use_corridor
-                else None
-            )
+            S_arm[arm], P_arm[arm] = ex.arm_maps(frame, arm, corridor=self.config.use_corridor)
+        S_arm = self._withhold_stalled(S_arm, {arm: frame.arms[arm].tau for arm in S_arm})
         return self._combined_S(S_arm), P_arm
 
     def _predict_arms(

@@ -11,9 +11,10 @@ import torch
 
 from drivers.sim.dataset import record_episode
 from drivers.sim.episode import EpisodeConfig
+from monitor import DEFAULT_CHECKPOINT
 from monitor.dynamics import DynamicsConfig, LatentDynamics
 from monitor.encoders import encode_shared, make_encoder, make_monitor_encoder
-from monitor.features import FeatureExtractor, FeatureStore
+from monitor.features import FeatureExtractor, FeatureStore, GeometrySettings
 from monitor.geometry import corridor
 from monitor.patch import Calibration, PatchConfig, PatchMonitor
 from patchmon.contracts import ARMS
@@ -103,6 +104,37 @@ def test_patch_from_features_matches_patch_from_frames(cell, recording, encoders
     # the stored latents are float16 (as the training cache): equal up to that rounding
     np.testing.assert_allclose(feat_rho, live_rho, atol=0.02)
     assert feat_rho.max() > 0  # the comparison is not between two all-zero traces
+
+
+def test_the_live_step_decides_from_the_extractors_features(cell, recording):
+    """PATCH's frame path is the feature extractor's: ``step(frame)`` equals
+    ``step_features`` of an independent :class:`FeatureExtractor`'s features of the same
+    frame, bit for bit, tick after tick (the shipped checkpoint, its wrists at 128²; the right
+    arm's policy held for a stretch, so a held arm's maps and re-settling are on the path)."""
+    live = PatchMonitor.from_checkpoint(DEFAULT_CHECKPOINT, cell)
+    feat = PatchMonitor.from_checkpoint(DEFAULT_CHECKPOINT, cell)
+    for mon in (live, feat):  # a low η, so that evidence, the EMA and the latch have work
+        for arm in ARMS:
+            mon.set_calibration(arm, 0.2, 0.5)
+    ext = FeatureExtractor(cell, {"effnet": feat.encoder}, GeometrySettings.of(feat.config))
+    maps = ("e", "X", "S", "P", "R_bar", "region")
+    held = 0
+    for k, rf in enumerate(RecordingReader(recording).frames(every=2)):
+        f = rf.frame
+        if 8 <= k < 16:  # the right arm held: its S_t is its body only
+            f = replace(f, policy={**f.policy, "right": replace(f.policy["right"], paused=True)})
+            held += 1
+        tf = ext.extract(f)
+        a, b = live.step(f), feat.step_features(tf)
+        for arm in ARMS:
+            assert not a[arm].failsafe and not b[arm].failsafe
+            for m in maps:
+                np.testing.assert_array_equal(getattr(a[arm], m), getattr(b[arm], m), err_msg=m)
+            assert (a[arm].y, a[arm].rho, a[arm].latch) == (b[arm].y, b[arm].rho, b[arm].latch)
+        # and the features are the monitor's own: its encoder, its maps
+        np.testing.assert_array_equal(tf.z_top["effnet"], live.encoder.encode([f.top])[0])
+        np.testing.assert_array_equal(a["left"].P, tf.P[0])
+    assert held == 8 and max(s.rho for s in a.values()) > 0
 
 
 def test_invalid_tick_holds(cell, recording, encoders):
