@@ -26,7 +26,7 @@ from backend.runtime.executor import (
     router_config,
 )
 from drivers.session import Session
-from monitor import make_monitor
+from monitor import PatchMonitor, make_monitor
 from monitor.base import Monitor
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS
@@ -56,7 +56,7 @@ def build_monitor(
     """A monitor by name (:func:`monitor.make_monitor`) with PATCH's eq. 6 belief fill set
     where one is given (the other monitors have no belief to fill)."""
     mon = make_monitor(name, checkpoint=checkpoint, cell=cell)
-    if belief_fill and hasattr(mon, "with_config"):
+    if belief_fill and isinstance(mon, PatchMonitor):
         mon = mon.with_config(belief_fill=belief_fill)
     return mon
 
