@@ -1,26 +1,21 @@
 """What every cell driver provides (the simulated world, the real Pipers, a replayed recording).
 
-A driver is a device layer, a sensor/actuator boundary and nothing more (modelled on LeRobot's
-robots): :meth:`Cell.read` returns what the cameras and arms report now as an
-:class:`Observation`; :meth:`Cell.send` commands each arm's next 7-D joint-position target and
-lets one control period pass. Policies, monitor and router live above it: whoever runs the loop
-(``drivers.sim.episode.run_episode``, the backend's executor) steps the policies and combines a
-driver's observation with the policies' contexts into a :class:`~patchmon.contracts.Frame`.
-
-Each driver is a folder with a config dataclass (a :class:`DriverConfig` subclass) beside its
-implementation (a :class:`Cell` subclass), registered by name with :func:`register_driver`;
-:func:`make_driver` builds one from a name or a config, so the CLI and the backend never need
-an if/elif chain::
+A driver is a device layer and nothing more (as LeRobot's robots are): :meth:`Cell.read`
+returns what the cameras and arms report now (:class:`Observation`); :meth:`Cell.send` commands
+each arm's next 7-D joint-position target and lets one control period pass. Whoever runs the
+loop (``drivers.sim.episode.run_episode``, the backend's executor) steps the policies and
+builds the :class:`~patchmon.contracts.Frame`. Each driver is a folder with a config
+(:class:`DriverConfig`) beside its :class:`Cell`, registered by name (:func:`register_driver`)
+and built by :func:`make_driver`::
 
     with make_driver("sim", scenario="C4", seed=3) as cell:
         obs = cell.read()
 
-Connection state is kept here, so every driver gets the same guarantees for free: ``read`` and
-``send`` before :meth:`Cell.connect` or after :meth:`Cell.disconnect` raise
-:class:`~patchmon.errors.NotConnectedError`; ``disconnect`` may be called any number of times;
-``send`` checks every action (every arm present, shape ``(7,)``, finite) before a concrete
-driver sees it, so a NaN command never reaches an actuator. Concrete drivers implement
-``_connect``, ``_read``, ``_send`` and ``_disconnect``.
+The base keeps the connection state, so every driver raises
+:class:`~patchmon.errors.NotConnectedError` for ``read``/``send`` outside ``connect`` …
+``disconnect`` (which may be called any number of times), and checks every action (every arm,
+shape ``(7,)``, finite) before a driver's ``_send`` sees it: a NaN never reaches an actuator.
+A driver implements ``_connect``, ``_read``, ``_send`` and ``_disconnect``.
 """
 
 from __future__ import annotations

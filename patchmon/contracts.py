@@ -236,19 +236,13 @@ class LiveSnapshot:
 class ArmTruth:
     """What really happened around one arm at one frame (simulator ground truth).
 
-    ``event_class``: the episode's class *for this arm* (C1–C4), or None where the
-    disturbance fits no class for this arm (a transient outside its corridor).
-    ``event_present``: the disturbance body is in the workspace at this frame.
-    ``in_corridor``: it lies in this arm's way at this frame — physically, in 3-D: its
-    collision geometry within a small margin of the volume the arm's links (and a held
-    object) sweep along the rest of the active chunk (the simulator:
-    ``drivers.sim.scenarios.GT_MARGIN``), not the monitor's projected corridor.
-    ``in_corridor_tcp``: the older measure — within the cell's corridor tolerance of the TCP
-    sweep of the remaining chunk (the monitor's own corridor model), kept for comparison.
-    ``contact_force``: the obstacle's normal contact force (N) on this arm's links and its task
-    objects at this frame (0 without contact).
-    ``obstacle_box``: its box in the top image, ``(x0, y0, x1, y1)`` px, when present.
-    ``phase``: the scripted policy's task phase (for review, not for monitors).
+    ``event_class``: the episode's class for this arm (C1–C4; None: it fits no class here).
+    ``event_present``: the disturbance body is in the workspace. ``in_corridor``: it lies in
+    this arm's way, in 3-D: within a small margin of the volume the arm's links and held object
+    sweep along the rest of the chunk (``drivers.sim.scenarios.GT_MARGIN``).
+    ``in_corridor_tcp``: within the corridor tolerance of the TCP sweep instead (the monitor's
+    own corridor model). ``contact_force``: the obstacle's normal force (N) on the arm and its
+    task objects. ``obstacle_box``: its top-image box (px). ``phase``: the scripted task phase.
     """
 
     event_class: str | None
@@ -279,10 +273,10 @@ class LatchStatus:
     ``count_on`` / ``n_on``: counted active frames toward a rise, and how many it needs;
     ``count_off`` / ``n_off``: consecutive release frames toward clearing y, and how many it
     needs (the release window). ``gated``: ``""`` or why this frame was not counted
-    (``"transient"``, ``"contact"``, ``"occluded"``, ``"occluded-contact"``, ``"occluded-count"``
-    (rule 7: an occluded frame counted toward a rise), or
-    ``"contact-hold"``: a rise count held, not reset, through a frame the arm's own body covers
-    during high-effort contact — ``monitor.equations`` rule 8).
+    (``"transient"``, ``"contact"``, ``"occluded"``, ``"occluded-contact"``; ``"occluded-count"``:
+    an occluded frame counted toward a rise; ``"contact-hold"``: a rise count held, not reset,
+    through a frame the arm's own body covers during high-effort contact; all of them:
+    ``monitor.equations.Latch``).
     A monitor without a latch reports ``n_on = n_off = 1``.
     """
 

@@ -95,8 +95,8 @@ class Dataset:
 
     @property
     def policy(self) -> str:
-        """Which kind of policy acted in its episodes (``scripted`` for a dataset from before
-        the manifest said)."""
+        """Which kind of policy acted in its episodes (``scripted`` where the manifest does not
+        say)."""
         return str((self.manifest.get("policy") or {}).get("kind", "scripted"))
 
     def require_policy(self, kind: str) -> Dataset:

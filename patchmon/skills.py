@@ -1,9 +1,9 @@
 """Recovery skills: the libraries L^self and L^peer of PATCH-Router (paper eq. 10) and the
 human intervention, as one small interface the router asks and the executor runs.
 
-A skill *says* which evidence regions it can clear and for which robot (:meth:`RecoverySkill.
-can_clear`); the router asks the library, it does not hard-code (issue: "A skill library is a
-registry"). Where it can, the executor *starts* it (:meth:`RecoverySkill.start`) and steps the
+A skill *says* which evidence regions it can clear and for which robot
+(:meth:`RecoverySkill.can_clear`); the router asks the library (a registry), it hard-codes no
+skill. Where it can, the executor *starts* it (:meth:`RecoverySkill.start`) and steps the
 returned :class:`SkillRun` once per control tick until it is done; an arm actor's run answers
 each tick with the :class:`~patchmon.contracts.PolicyContext` whose row ``chunk[chunk_step]`` is
 the arm's next joint target (like a policy); a human run moves the world itself and answers

@@ -1,10 +1,10 @@
 """Benchmarks of the simulated cell (scripts that print figures; not tests).
 
 - ``policy_success``: clean-episode success rate of each arm's policy over N randomised
-  episodes (the issue asks for >= 95% of 30 for the scripted experts). By default the scripted
-  experts run without rendering; given a ``policies`` factory (e.g. the learned ACT policies
-  of ``policies.act.sim``, built by the backend) the cameras render and every policy that
-  sees them gets its arm's images (``observe``) before each step, as the executor does.
+  episodes (the scripted experts' target: ≥ 95 % of 30). By default the scripted experts run
+  without rendering; given a ``policies`` factory (e.g. the learned ACT policies of
+  ``policies.act.sim``, built by the backend) the cameras render and every policy that sees
+  them gets its arm's images (``observe``) before each step, as the executor does.
 - ``frame_speed``: frames per second of wall time generating frames with all three cameras
   rendered (physics + 3 renders + fisheye remap), optionally including MCAP recording.
 """

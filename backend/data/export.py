@@ -2,18 +2,15 @@
 
 The folder is a dataset of :mod:`patchmon.dataset` — ``manifest.json`` over the sessions'
 MCAP recordings (copied into ``recordings/``) — plus ``labels.json``, every operator label of
-those sessions with who and when. ``patchmon train --data DIR`` fits on its ``train`` split and
+those sessions with who and when; ``patchmon train --data DIR`` fits on its ``train`` split and
 ``patchmon bench offline --data DIR`` scores its ``eval`` split.
 
-Splits: a session nobody labelled C2–C4 and whose episode was clean (C1) is ``train`` (normal
-rollouts); every other session is ``eval``. Each manifest entry carries the session's labels
-and, where the labels name one disturbance class for an arm, that class as the entry's
-``config`` (scenario C2 / C3 / C4 and its target arm), so the benchmark classes the episode by
-the operator's label rather than by what the simulator was told to inject. The per-tick
-presence the benchmark windows need still comes from the recording's ground truth (simulated
-sessions); a rig recording has none yet (issue #12).
-
-Nothing is half-written: the folder is built under a temporary name and renamed when complete.
+A session nobody labelled C2–C4 whose episode was clean (C1) is ``train``; every other one is
+``eval``. Where an arm's labels name one disturbance class, that class is the entry's
+``config`` (scenario and target arm), so the benchmark classes the episode by the operator's
+label, not by what the simulator was told to inject; the per-tick presence its windows need
+comes from the recording's ground truth, which only simulated sessions carry. The folder is
+built under a temporary name and renamed when complete.
 """
 
 from __future__ import annotations

@@ -115,33 +115,31 @@ class CameraSource:
 
 @dataclass(frozen=True)
 class CaptureSettings:
-    """The optional ``[capture]`` table of the cell TOML (all cameras share it).
-
-    ``tolerance_s``: a camera's image counts for a tick at time ``now`` only when
-    ``|now - stamp| <= tolerance_s`` (s); otherwise the camera is ``None`` with a problem string.
-    ``ring_size``: images kept per camera to pick the nearest from.
-    ``fourcc``: pixel format asked of a device, e.g. ``"MJPG"`` or ``"YUYV"`` (None: the
-    device's default). ``buffer_size``: frames the device driver queues (``1`` for the lowest
-    latency; None: the backend's default). ``backend``: OpenCV capture API (``auto``: V4L2
-    for devices, FFmpeg for files and streams). ``loop_video``: a video file restarts at its
-    end instead of reporting "ended". ``video_rate``: ``"realtime"`` plays a file at its own
-    fps like a camera; ``"per_read"`` delivers the next frame of the file at each
-    :meth:`CameraRig.read` (a dry run slower than real time still sees every frame).
-    ``open_timeout_s``: how long :meth:`CameraRig.connect` waits for each camera's first
-    image. ``retry_s``: pause between attempts to reopen a camera that failed mid-run.
-    ``stop_timeout_s``: how long :meth:`CameraRig.disconnect` waits for each thread.
-    """
+    """The optional ``[capture]`` table of the cell TOML (all cameras share it)."""
 
     tolerance_s: float = 0.10
+    """A camera's image counts for a tick at ``now`` only when ``|now - stamp| <= tolerance_s``
+    (s); otherwise the camera is ``None`` with a problem string."""
     ring_size: int = 4
+    """Images kept per camera to pick the nearest from."""
     fourcc: str | None = None
+    """Pixel format asked of a device, e.g. ``"MJPG"`` or ``"YUYV"`` (None: its default)."""
     buffer_size: int | None = None
+    """Frames the device driver queues (``1``: the lowest latency; None: the backend's)."""
     backend: str = "auto"
+    """OpenCV capture API (``auto``: V4L2 for devices, FFmpeg for files and streams)."""
     loop_video: bool = False
+    """A video file restarts at its end instead of reporting "ended"."""
     video_rate: VideoRate = "realtime"
+    """``"realtime"``: a file plays at its own fps like a camera; ``"per_read"``: each
+    :meth:`CameraRig.read` takes the file's next frame (a dry run slower than real time still
+    sees every frame)."""
     open_timeout_s: float = 5.0
+    """How long :meth:`CameraRig.connect` waits for each camera's first image."""
     retry_s: float = 1.0
+    """Pause between attempts to reopen a camera that failed mid-run."""
     stop_timeout_s: float = 2.0
+    """How long :meth:`CameraRig.disconnect` waits for each thread."""
 
     def __post_init__(self) -> None:
         for key in ("tolerance_s", "open_timeout_s", "retry_s", "stop_timeout_s"):

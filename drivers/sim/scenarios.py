@@ -4,31 +4,25 @@
 - ``C2`` persistent static change outside the corridors: clutter dropped on the table away
   from both arms' paths.
 - ``C3`` transient obstruction inside the target arm's corridor: a hand (or a hand carrying a
-  towel) enters the upcoming path and leaves before the arm gets there, inside the corridor at
-  most ``C3_MAX_IN_CORRIDOR`` = 1.5 s, entering and leaving included (a 0.3–1.0 s dwell) — planned
-  so that it stays ``C3_CLEARANCE`` from both arms' links, their held objects and the task
-  objects at every instant of its motion (a transient that strikes the arm is no harmless C3).
+  towel) enters the upcoming path and leaves before the arm gets there: inside the corridor at
+  most ``C3_MAX_IN_CORRIDOR`` (a 0.3–1.0 s dwell), and ``C3_CLEARANCE`` clear of both arms, their
+  held objects and the task objects throughout (a transient that strikes the arm is no C3).
 - ``C4`` persistent obstruction inside the corridor: a hand that stays on the path, or a box
   dropped on the placement target. The arm runs into it and is blocked.
 - ``rack``: a hand knocks the rack over before the cup is placed (placement target gone).
 
 Obstacles are physical bodies: hands and foam sheets are mocap bodies (moved kinematically,
 infinitely strong, they collide); boxes and clutter are free bodies that fall and can be
-pushed. Each scenario is randomised by its seed and plans its disturbance on the target
-arm's nominal future path (from the scripted policy's plan), so "inside the corridor" is
-true by construction and then *measured* every frame, physically: the ground truth reports
-whether the obstacle's collision geometry lies within ``GT_MARGIN`` of the volume the arm's
-links (and a held object) sweep along the rest of its chunk (``in_corridor``), the older
-TCP-corridor measure beside it (``in_corridor_tcp``), and the obstacle's contact force on the
-arm and its task objects (``contact_force``; the episode's peak in ``contact_peak_n``), and
-how many frames the obstacle spent in each arm's corridor (``in_corridor_frames``).
-Obstacle forces are not bounded: mocap bodies are infinitely strong (a C4 hand stops the
-arm; the recorded force says how hard). What keeps the forces physical is that no mocap body
-is planned to move *into* an arm: a C3 transient's whole motion and a C4 obstacle's way in are
-checked against both arms' links, held objects and the task objects (``C3_CLEARANCE``,
-``C4_ENTRY_CLEARANCE``), so
-the contact left is an arm pushing into an obstacle at rest — as hard as its own actuators'
-force ranges allow (docs/results/scenarios_gt/contact_phases.md).
+pushed. Each scenario is randomised by its seed and plans its disturbance on the target arm's
+nominal future path (the scripted policy's plan), so "inside the corridor" holds by
+construction and is then measured every frame by the ground truth (:meth:`Scenario.truth`):
+``in_corridor`` (the obstacle's collision geometry within ``GT_MARGIN`` of the volume the arm's
+links and held object sweep along the rest of its chunk), ``in_corridor_tcp`` (the same against
+the TCP sweep, the monitor's own corridor model), the obstacle's ``contact_force`` on the arm
+and its task objects, and per episode ``contact_peak_n`` and ``in_corridor_frames``. No mocap
+body is planned to move *into* an arm (``C3_CLEARANCE``, ``C4_ENTRY_CLEARANCE``), so the contact
+left is an arm pushing into an obstacle at rest, as hard as its own actuators allow
+(docs/benchmark.md, "Per-tick ground truth").
 """
 
 from __future__ import annotations
@@ -101,16 +95,15 @@ C4_ENTRY_CLEARANCE = 0.0
 """A C4 obstacle's way in is planned so that its geometry and the sphere cover of both arms'
 links, held objects and the task objects do not overlap at any 50 ms check while it moves.
 Not ``C3_CLEARANCE``: the obstacle comes to rest on the arm's path, so the arm may well be near
-it; only moving *into* it is ruled out, and a margin re-times entries that never touched (a
-4 cm margin moved 2 of 3 towel-hand onsets 0.9–1.2 s earlier, lengthening C4's lead)."""
+it; only moving *into* it is ruled out (a margin would re-time entries that never touch and
+lengthen C4's lead)."""
 C3_MAX_IN_CORRIDOR = 1.5
 """A C3 transient lies in the target arm's corridor at most this long (s), entering and
 leaving included: the event definition the latch's n_on (1.6 s) is set above."""
 C3_PASSAGE = 0.5
-"""Time (s) a transient spends inside the corridor while entering and leaving, so the dwell
-is drawn up to ``C3_MAX_IN_CORRIDOR − C3_PASSAGE``. Measured: in-corridor time − dwell was
-0.34–0.45 s on seeds 700000–700015 (docs/results/scenarios_gt/c3_before_after.md); until then the
-dwell was drawn up to 1.5 s and a transient spent up to 1.9 s inside, longer than n_on."""
+"""Time (s) a transient spends inside the corridor while entering and leaving (measured
+0.34–0.45 s; docs/benchmark.md, "Per-tick ground truth"), so the dwell is drawn up to
+``C3_MAX_IN_CORRIDOR − C3_PASSAGE`` and the whole transient stays shorter than n_on."""
 
 
 def _c(rgb, a=1.0) -> str:
@@ -761,8 +754,8 @@ class Scenario:
     ) -> FrameTruth:
         """Ground truth at ``t``. ``in_corridor`` is physical (:meth:`arm_sweep` within
         :data:`GT_MARGIN` of the obstacle's collision geometry; the knocked rack: of where the
-        rack stood or where it lies); ``in_corridor_tcp`` the older measure (the obstacle
-        within ``tolerance`` of the TCP sweep, the monitor's own corridor model);
+        rack stood or where it lies); ``in_corridor_tcp`` the obstacle within ``tolerance`` of
+        the TCP sweep (the monitor's own corridor model);
         ``contact_force`` the obstacle's contact force on the arm's links and task objects.
         ``holding(arm)``: whether the arm holds an object now (asked only while an obstacle is
         present)."""

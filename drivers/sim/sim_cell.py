@@ -86,11 +86,6 @@ class SimCell(Cell):
         self._shadowed: tuple[str, ...] = ()
         self.seq = 0
 
-    @property
-    def cfg(self) -> SimCellConfig:
-        """The config (older name)."""
-        return self.config
-
     # ------------------------------------------------------------------ device
     def _connect(self) -> None:
         cfg = self.config

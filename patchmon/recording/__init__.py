@@ -21,7 +21,7 @@ starts (``chunk_step == 0``); the reader carries them forward.
 Reading streams the file record by record (:class:`RecordingReader`). A truncated or corrupt
 file yields every frame that lies intact before the damage and then reports a
 :class:`RecordingError` naming the file and the byte offset; a frame whose messages are not all
-there is dropped, never yielded half-fill
+there is dropped, never yielded half-filled.
 
 The implementation lives in private modules by concern — ``_schemas`` (format constants,
 topics, schemas), ``_codec`` (JSON encoding), ``_messages`` (signals and decisions as JSON),

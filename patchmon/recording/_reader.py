@@ -491,7 +491,7 @@ def _truth(msg: dict[str, Any]) -> FrameTruth:
     arms = {}
     for arm, a in msg["arms"].items():
         box = a.get("obstacle_box")
-        tcp = a.get("in_corridor_tcp")  # absent in recordings before the physical truth
+        tcp = a.get("in_corridor_tcp")  # optional: not every recording has it
         arms[arm] = ArmTruth(
             event_class=a["event_class"],
             event_present=bool(a["event_present"]),

@@ -63,19 +63,15 @@ class _SamplesState:
 class RecordingWriter:
     """Writes one session to an MCAP file; use as a context manager (or call :meth:`close`).
 
-    ``image_format``: ``"jpeg"`` (default, ``jpeg_quality``) or ``"png"`` (lossless).
-    ``start_time_ns``: the wall-clock time of ``t = 0`` (default: now); message times are
-    ``start_time_ns + round(t * 1e9)``. ``chunk_size``: bytes per MCAP chunk (a crash loses at
-    most the chunk being filled).
+    ``image_format``: ``"jpeg"`` (``jpeg_quality``) or ``"png"`` (lossless). ``start_time_ns``:
+    the wall-clock time of ``t = 0`` (default: now). ``chunk_size``: bytes per MCAP chunk (a
+    crash loses at most the chunk being filled). Frames come in increasing ``seq``; a frame's
+    extras (:meth:`write_json`) after it and before the next one (or ahead, for a later seq).
 
-    Frames must be written in increasing ``seq`` order, and extras (:meth:`write_json`) for a
-    frame after that frame and before the next one (or ahead of it, for a later seq).
-
-    ``atomic=True`` (a finished artefact, e.g. a dataset episode): the file is written to
-    ``<path>.part`` and renamed onto ``path`` by :meth:`close`; when the ``with`` block ends in
-    an exception (Ctrl-C included) or :meth:`discard` is called, the ``.part`` is removed and
-    ``path`` is left as it was. ``atomic=False`` (default, a live session): the file is written
-    in place and an exception still finishes it, so a crash keeps every frame written so far.
+    ``atomic=True`` (a finished artefact): written to ``<path>.part`` and renamed by
+    :meth:`close`; an exception or :meth:`discard` removes the ``.part`` and leaves ``path`` as
+    it was. ``atomic=False`` (default, a live session): written in place, and an exception still
+    finishes the file, so a crash keeps every frame written so far.
     """
 
     def __init__(

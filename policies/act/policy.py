@@ -1,31 +1,23 @@
 """The learned ACT-style policy at run time, and its checkpoint.
 
-:class:`ACTPolicy` implements :class:`patchmon.policy.ChunkPolicy` exactly as the scripted
-policies do: every ``replan_every`` ticks (and on the first tick after a reset or a resume) it
-predicts a chunk of ``H`` = 100 joint-position targets from the newest images and the arm's
-state; in between the executor plays the chunk open-loop, row ``chunk_step``. ``z = 0`` (the
-prior mean, dropout off) gives the chunk; ``n_samples`` draws give
-:attr:`PolicyContext.samples`, the alternative chunks the FIPER-style baseline reads: each a
-``z ~ N(0, I)`` decoded with the decoder's dropout on (MC dropout, Gal & Ghahramani 2016).
-The prior alone gives no spread — the trained CVAE's KL collapsed (≈ 1e-5; the samples stayed
-within 0.0023 rad of the chunk) — while MC dropout samples spread ≈ 1 cm at the TCP on clean
-ticks and 10–45 cm with a hand on the path (docs/act_policy.md), the scene-dependent
-uncertainty a learned policy has. ``sample_dropout=False`` gives prior-only samples. It can be
-paused and resumed mid-chunk without a reset: while paused the preserved context is reported;
-the first step after :meth:`~ACTPolicy.resume` re-plans from the arm's state and images then.
-With ``ensemble`` = m (ACT's temporal ensembling, at re-plan granularity) the chunk played after
-a re-plan is, row by row, the ``exp(-m·i)``-weighted mean of every earlier plan that reaches
-that tick (the oldest weighing most): a re-plan refines the motion instead of restarting it.
+:class:`ACTPolicy` is a :class:`patchmon.policy.ChunkPolicy` like the scripted policies: every
+``replan_every`` ticks (and on the first tick after a reset or a resume) it predicts a chunk of
+``H`` = 100 joint-position targets from the newest images (:meth:`~ACTPolicy.observe`, which the
+executor calls before each step) and the arm's state; in between the executor plays the chunk
+open-loop. ``z = 0`` with dropout off gives the chunk. The ``n_samples`` alternatives the
+FIPER-style baseline reads are ``z ~ N(0, I)`` decoded with the decoder's dropout on (MC
+dropout, Gal & Ghahramani 2016): the trained CVAE's KL collapsed, so the prior alone gives no
+spread, while MC dropout spreads with the scene (docs/act_policy.md; ``sample_dropout=False``:
+prior-only samples). Paused, it reports its preserved context; the first step after
+:meth:`~ACTPolicy.resume` re-plans. With ``ensemble`` = m (ACT's temporal ensembling, per
+re-plan) a chunk is, row by row, the ``exp(-m·i)``-weighted mean of the earlier plans that
+reach that tick (the oldest weighing most), so a re-plan refines the motion.
 
-Images come through :meth:`~ACTPolicy.observe` (the executor calls it before each step with
-``{"top": ..., "wrist": ...}``). The frozen encoder is given by whoever builds the policy (the
-backend builds ``monitor.encoders.make_encoder("effnet")``); the checkpoint records which
-encoder it was trained on and refuses another.
-
-A checkpoint (``torch.save`` of plain tensors and data, read with ``weights_only=True``) holds
-the network's config and weights, the normalisation, the encoder's spec, the task, arm and
-policy id, a digest of the weights (a damaged file is refused, never run) and the training
-record (steps, losses, time).
+The frozen image encoder is given by whoever builds the policy (the backend:
+``monitor.encoders.make_encoder("effnet")``). A checkpoint (``torch.save`` of plain tensors and
+data, read with ``weights_only=True``) records that encoder and refuses another; it holds the
+network's config and weights, the normalisation, the task, arm and policy id, a digest of the
+weights (a damaged file is refused, never run) and the training record.
 """
 
 from __future__ import annotations

@@ -9,24 +9,17 @@ protocol the same way) sends ``Ready``, then a ``RemotePolicyConfig`` whose ``po
                            [&appearance=train][&target_arm=left][&variant=hand]
                            [&policy=scripted|learned]
 
-The server builds that episode's world (:class:`~drivers.sim.sim_cell.SimCell`, rendering off;
-the same seed gives the same object poses) and the arm's scripted policy
-(:func:`drivers.sim.episode.make_policies`). Each observation carries the client's policy
-history since its reset (``patchmon.events``: every step's q, pauses and resumes, numbered);
-the server replays the events it has not seen into the scripted policy, so that policy is
-stepped exactly as a local one would have been, and answers with the remaining rows of its
-active chunk as LeRobot ``TimedAction`` s (torch tensors, as LeRobot's server sends).
+The server builds that episode's world (:class:`~drivers.sim.sim_cell.SimCell`, rendering off)
+and the arm's policy. Each observation carries the client's policy history since its reset
+(``patchmon.events``: every step's q, pauses and resumes, numbered); the server replays the
+events it has not seen into its policy, so it is stepped exactly as a local one, and answers
+with the rest of its active chunk as LeRobot ``TimedAction`` s. A learned policy also plans from
+the images the observation carries (cameras ``top`` and ``wrist``).
 
-``policy=learned`` serves the arm's learned ACT-style policy instead (a server started with the
-learned policies' factory: ``patchmon policy serve --policy learned``): it plans from the
-images the observation carries (cameras named ``top`` and ``wrist``, RemotePolicyOptions'
-default) and the replayed joint states, exactly as the same policy run locally.
-
-What this server does not do: its world is not stepped — object poses are those the episode
-starts with (the scripted policy is privileged: its targets come from the world), so a cup the
-real (client's) arm nudged is not seen. Sessions are kept per client (its ``patchmon-client``
-gRPC metadata, else its connection), so both arms may share one server; LeRobot's own server
-keeps one session.
+The world is not stepped: object poses are those the episode starts with (the scripted policy
+reads its targets from the world), so an object the client's arm nudged is not seen. Sessions
+are kept per client (its ``patchmon-client`` gRPC metadata, else its connection), so both arms
+may share one server.
 """
 
 from __future__ import annotations
