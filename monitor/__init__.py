@@ -6,8 +6,8 @@
 
 Public names are re-exported here; the modules hold the implementation (``equations`` the
 paper's formulas, ``geometry`` corridor and self-motion, ``encoders``, ``dynamics``,
-``training`` / ``fit`` the fitting, ``features`` the shared per-tick features, ``bench`` the
-offline benchmark).
+``training`` the fitting (:func:`fit_patch` its entry), ``features`` the shared per-tick
+features).
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from monitor.base import (
     signal_row,
 )
 from monitor.baselines import BASELINES, RNDA, Baseline, FIPERStyle, PCAKMeans
-from monitor.fit import DYNAMICS_PRESETS, train_patch
 from monitor.patch import PatchConfig, PatchMonitor, fit_patch
 from monitor.replay import ReplayResult, evidence_trace, replay
+from monitor.training import DYNAMICS_PRESETS, TrainingConfig
 from patchmon.cell import CellConfig
 from patchmon.errors import ConfigError
 
@@ -76,11 +76,11 @@ __all__ = [
     "PatchConfig",
     "PatchMonitor",
     "ReplayResult",
+    "TrainingConfig",
     "evidence_trace",
     "fit_patch",
     "load_monitor",
     "make_monitor",
     "replay",
     "signal_row",
-    "train_patch",
 ]

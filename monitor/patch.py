@@ -31,6 +31,8 @@ from __future__ import annotations
 import logging
 import math
 import os
+import shutil
+import tempfile
 import threading
 import time
 from collections import defaultdict, deque
@@ -55,12 +57,13 @@ from monitor.base import (
     stamp,
 )
 from monitor.dynamics import DynamicsConfig, LatentDynamics
-from monitor.encoders import encoder_from_spec
+from monitor.encoders import encoder_from_spec, make_monitor_encoder
 from monitor.equations import (
     Latch,
     LatchConfig,
     audit,
     belief_update,
+    calibrate,
     corridor_evidence,
     effort_measure,
     ema,
@@ -72,8 +75,8 @@ from monitor.equations import (
     settled_patches,
 )
 from monitor.features import FeatureExtractor, GeometrySettings, TickFeatures
-from monitor.fit import DYNAMICS_PRESETS, train_patch
 from monitor.geometry import CellGeometry, combined_self_motion
+from monitor.training import TrainingConfig, load_dynamics, train_dynamics
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS, Frame, InterventionSignal, LatchStatus
 from patchmon.dataset import as_dataset
@@ -454,38 +457,25 @@ class PatchMonitor(Monitor):
         return max(1, math.ceil(cfg.stall_rollback_s * cfg.rate_hz - 1e-9))
 
     def fit(self, dataset: Any, clean: Any = None, **options: Any) -> dict:
-        """Re-fit F_θ per arm and (η, s_η) on the ``train`` split of ``dataset`` (a
-        :class:`~patchmon.dataset.Dataset` or its folder), keeping this monitor's settings.
-        PATCH uses no clean-rollout calibration (``clean`` is ignored, as in the paper).
-        ``options`` go to :func:`~monitor.fit.train_patch` (epochs, cache_dir, threads...);
-        ``out`` also writes the checkpoint. Returns the training summary."""
+        """Re-fit F_θ per arm and (η, s_η) on the ``train`` split of ``dataset`` by
+        :func:`fit_patch`, keeping this monitor's settings, its F_θ shape and stride (the
+        training defaults here); ``options`` are :func:`fit_patch`'s keywords (``out`` also
+        writes the checkpoint). PATCH uses no clean-rollout calibration (``clean`` is ignored,
+        as in the paper). Returns the training summary."""
         self._check_unfrozen()
-        out = options.pop("out", None)
-        options.setdefault("stride", self.config.stride)
-        options.setdefault("dynamics", self.dyn_config)
-        res = train_patch(
-            as_dataset(dataset),
-            encoder=self.config.encoder,
-            encoder_weights=self.config.encoder_weights,
-            percentile=self.config.percentile,
-            work_dir=Path(out).with_name(Path(out).stem + ".work") if out else None,
-            **options,
+        training = options.pop("training", None) or TrainingConfig(
+            dynamics=self.dyn_config, stride=self.config.stride
         )
-        self.encoder, self.models = res.encoder, res.models
-        self.calibration = {a: Calibration(*c) for a, c in res.calibration.items()}
-        self.dyn_config = res.dyn_config
-        self.cell = res.cell
-        self.geometry = CellGeometry(self.cell)
+        out = options.pop("out", None)
+        fitted, summary = fit_patch(dataset, out, config=self.config, training=training, **options)
+        self.cell, self.config, self.encoder = fitted.cell, fitted.config, fitted.encoder
+        self.models, self.calibration = fitted.models, fitted.calibration
+        self.dyn_config, self.extra = fitted.dyn_config, fitted.extra
+        self.geometry = fitted.geometry
         self.top, self.grid = self.geometry.top, self.geometry.grid
         self.roi, self.kins = self.geometry.roi, self.geometry.kins
-        self.config = replace(
-            self.config, stride=res.stride, rate_hz=self.cell.rate_hz / res.stride
-        ).fitted(res.effort_max)
         self.reset()
-        if out is not None:
-            self.save(Path(out), extra={"train_summary": res.summary})
-        res.cleanup()
-        return res.summary
+        return summary
 
     def with_config(self, **changes) -> PatchMonitor:
         """A copy with other settings (ablations); refused once frozen."""
@@ -1065,49 +1055,91 @@ def _from_blob(
 
 def fit_patch(
     dataset: Any,
-    out: Path,
+    out: Path | str | None = None,
     *,
     config: PatchConfig | None = None,
-    dynamics: str | DynamicsConfig = "light",
+    training: TrainingConfig | None = None,
     effort_gate: float | None = None,
-    **options: Any,
+    cache_dir: Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    threads: int | None = None,
+    **changes: Any,
 ) -> tuple[PatchMonitor, dict]:
-    """Train and calibrate PATCH on D_train; write the checkpoint ``out``; return
-    (monitor, summary). ``effort_gate`` (N·m): the stall / contact gate to keep instead of the
-    one fitted from D_train's largest effort (both are recorded in the checkpoint's
-    ``extra``). ``options`` go to :func:`~monitor.fit.train_patch`."""
+    """Fit PATCH on D_train, no labels: F_θ per arm (:func:`~monitor.training.train_dynamics`),
+    η = the ``config.percentile`` of its training residuals and s_η their validation scale
+    (:func:`~monitor.equations.calibrate`), the stall / contact gate from D_train's largest
+    effort (:meth:`PatchConfig.fitted`). The one fitting entry: ``patchmon train``, the
+    offline benchmark and :meth:`PatchMonitor.fit` call it. Returns (monitor, summary).
+
+    ``dataset``: a :class:`~patchmon.dataset.Dataset` or its folder. ``out``: the checkpoint
+    to write (the per-arm training checkpoints live beside it until the end, so ``resume``
+    continues an interrupted fit). ``training`` (default :class:`TrainingConfig` at
+    ``config.stride``), with ``changes`` to its fields (``epochs=2``, ``dynamics="paper"``).
+    ``effort_gate`` (N·m): keep this gate instead of the fitted one (both are noted in the
+    checkpoint's ``extra``). ``cache_dir``: the latent cache (default under the dataset);
+    ``threads``: torch threads for the fit."""
     cfg = config or PatchConfig()
+    tc = (training or TrainingConfig(stride=cfg.stride)).with_changes(**changes)
     if effort_gate is not None and not (math.isfinite(effort_gate) and effort_gate > 0):
         raise ConfigError(f"effort_gate must be a positive N·m value, got {effort_gate!r}")
-    if isinstance(dynamics, str):
-        if dynamics not in DYNAMICS_PRESETS:
-            raise ConfigError(
-                f"unknown dynamics {dynamics!r}; choose one of {', '.join(DYNAMICS_PRESETS)}"
-            )
-        dynamics = DYNAMICS_PRESETS[dynamics]()
-    options.setdefault("stride", cfg.stride)
-    out = Path(out)
-    res = train_patch(
-        as_dataset(dataset),
-        encoder=cfg.encoder,
-        encoder_weights=cfg.encoder_weights,
-        percentile=cfg.percentile,
-        dynamics=dynamics,
-        work_dir=out.with_name(out.stem + ".work"),
-        **options,
-    )
-    cfg = replace(cfg, stride=res.stride, rate_hz=res.cell.rate_hz / res.stride)
-    cfg = cfg.fitted(res.effort_max)
-    extra: dict[str, Any] = {"train_summary": res.summary}
+    t0 = time.perf_counter()
+    ds = as_dataset(dataset)
+    out = Path(out) if out is not None else None
+    work = out.with_name(out.stem + ".work") if out else Path(tempfile.mkdtemp(prefix="patch-fit-"))
+    work.mkdir(parents=True, exist_ok=True)
+    weights = Path(cfg.encoder_weights) if cfg.encoder_weights else None
+    models, calibration, arms = {}, {}, {}
+    for arm in ARMS:
+        s = train_dynamics(
+            ds.root,
+            work / f"dynamics.{arm}.pt",
+            arm=arm,
+            training=tc,
+            encoder_name=cfg.encoder,
+            encoder_weights=weights,
+            resume=resume,
+            cache_dir=cache_dir,
+            progress=progress,
+            threads=threads,
+        )
+        models[arm], _ = load_dynamics(work / f"dynamics.{arm}.pt", arm)
+        eta, s_eta = calibrate(s.train_residuals, s.val_residuals, percentile=cfg.percentile)
+        calibration[arm] = Calibration(eta, s_eta)
+        arms[arm] = {
+            "epochs": s.epochs,
+            "history": s.history,
+            "initial_val_nll": s.initial_val_nll,
+            "n_train_windows": s.n_train_windows,
+            "n_val_windows": s.n_val_windows,
+            "eta": eta,
+            "s_eta": s_eta,
+            "frames_encoded": s.frames_encoded,
+            "wall_seconds": s.wall_seconds,
+            "effort_max": s.effort_max,
+        }
+    peaks = [v["effort_max"] for v in arms.values() if math.isfinite(v["effort_max"])]
+    effort = max(peaks) if peaks else float("nan")
+    summary = {
+        "data": str(ds.root),
+        "dynamics": tc.dynamics.to_dict(),
+        "stride": tc.stride,
+        "arms": arms,
+        "wall_seconds": time.perf_counter() - t0,
+        "effort_max": effort,
+    }
+    cfg = replace(cfg, stride=tc.stride, rate_hz=ds.cell.rate_hz / tc.stride).fitted(effort)
+    extra: dict[str, Any] = {"train_summary": summary}
     if effort_gate is not None:
         extra["effort_gate_note"] = (
             f"stall / contact gate set to {effort_gate:g} N·m (the fit on D_train gave "
             f"{cfg.latch.effort_gate:g})"
         )
         cfg = replace(cfg, latch=replace(cfg.latch, effort_gate=float(effort_gate)))
-    calibration = {a: Calibration(*c) for a, c in res.calibration.items()}
-    monitor = PatchMonitor(res.cell, cfg, res.encoder, res.models, calibration)
+    encoder = make_monitor_encoder(cfg.encoder, weights=weights)
+    monitor = PatchMonitor(ds.cell, cfg, encoder, models, calibration)
     monitor.extra = extra
-    monitor.save(out)
-    res.cleanup()
-    return monitor, res.summary
+    if out is not None:
+        monitor.save(out)
+    shutil.rmtree(work, ignore_errors=True)
+    return monitor, summary

@@ -24,6 +24,7 @@ wrist latents, states, actions) are in these monitor ticks. Train and deploy wit
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import logging
@@ -45,8 +46,9 @@ from monitor.encoders import DenseEncoder, EncoderSpec, make_monitor_encoder
 from monitor.equations import innovation
 from patchmon.contracts import ARMS, JOINT_DIM
 from patchmon.dataset import episodes, load_manifest
-from patchmon.errors import PatchmonError
+from patchmon.errors import ConfigError, PatchmonError
 from patchmon.recording import RecordingReader
+from patchmon.settings import DEFAULTS
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +59,68 @@ _ARRAYS = ("z_top", "z_wrist", "q", "tau", "action", "chunk_step", "policy_id", 
 
 class TrainingError(PatchmonError, RuntimeError):
     """Training could not start or continue (no data, a checkpoint that does not match...)."""
+
+
+DYNAMICS_PRESETS = {"light": DynamicsConfig.light, "paper": DynamicsConfig.paper}
+"""F_θ's shapes by name: ``light`` (CPU-sized) and ``paper`` (the appendix architecture)."""
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """How F_θ is fitted on D_train: the one home of every fit's defaults."""
+
+    epochs: int = 8
+    batch_size: int = 32
+    lr: float = 1e-3
+    """Adam's learning rate."""
+    stride: int = DEFAULTS.monitor_stride
+    """Monitor ticks are every ``stride``-th camera frame; train and deploy alike."""
+    seed: int = 0
+    """Seeds the episode split, the batch order and F_θ's initial weights."""
+    val_fraction: float = 0.1
+    """Share of the D_train episodes held out to validate and to set s_η."""
+    max_episodes: int | None = None
+    """Use at most this many D_train episodes (None: all)."""
+    dynamics: DynamicsConfig = field(
+        default_factory=lambda: DynamicsConfig.light(log_sigma_min=-2.5)
+    )
+    """F_θ's shape; the floor of log σ at the simulated sensor-noise level."""
+
+    def __post_init__(self) -> None:
+        ok = (
+            self.epochs >= 1
+            and self.batch_size >= 1
+            and self.lr > 0
+            and self.stride >= 1
+            and 0.0 <= self.val_fraction < 1.0
+            and (self.max_episodes is None or self.max_episodes >= 1)
+        )
+        if not ok:
+            raise ConfigError(
+                "training needs epochs, batch_size, stride (and max_episodes) ≥ 1, lr > 0 and "
+                f"val_fraction in [0, 1); got {self}"
+            )
+
+    def with_changes(self, **changes: Any) -> TrainingConfig:
+        """These settings with ``changes`` (field names); ``dynamics`` may name a preset."""
+        unknown = sorted(set(changes) - set(self.__dataclass_fields__))
+        if unknown:
+            raise TypeError(
+                f"unknown training settings {unknown}; known: {sorted(self.__dataclass_fields__)}"
+            )
+        if isinstance(changes.get("dynamics"), str):
+            changes["dynamics"] = dynamics_preset(changes["dynamics"])
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def dynamics_preset(name: str, **overrides: Any) -> DynamicsConfig:
+    """The :data:`DYNAMICS_PRESETS` entry ``name`` with ``overrides``."""
+    if name not in DYNAMICS_PRESETS:
+        raise ConfigError(f"unknown dynamics {name!r}; choose one of {', '.join(DYNAMICS_PRESETS)}")
+    return DYNAMICS_PRESETS[name](**overrides)
 
 
 # --------------------------------------------------------------------------- latent cache
@@ -507,23 +571,17 @@ def train_dynamics(
     out: Path,
     *,
     arm: str,
-    config: DynamicsConfig | None = None,
+    training: TrainingConfig | None = None,
     encoder_name: str = "effnet",
     encoder_weights: Path | None = None,
     encoder_seed: int = 0,
-    epochs: int = 10,
-    batch_size: int = 32,
-    lr: float = 1e-3,
-    val_fraction: float = 0.1,
-    seed: int = 0,
     resume: bool = False,
     cache_dir: Path | None = None,
-    stride: int = 1,
-    max_episodes: int | None = None,
     progress: bool = True,
     threads: int | None = None,
 ) -> TrainSummary:
-    """Fit F_θ for one arm on the ``train`` split of the dataset at ``train_dir``.
+    """Fit F_θ for one arm on the ``train`` split of the dataset at ``train_dir``, as
+    ``training`` says (default :class:`TrainingConfig`).
 
     Episodes are split into train/validation by a seeded permutation (``val_fraction`` of the
     episodes, at least one when there are two or more). Each epoch shuffles the training
@@ -535,20 +593,22 @@ def train_dynamics(
     (``train``, ``val``: (N, 16, 16)) and into the summary. ``threads``: torch intra-op
     threads for this call (restored after); on a busy 2-core machine 1 is much faster than 2.
     """
+    tc = training or TrainingConfig()
+    cfg, stride, seed = tc.dynamics, tc.stride, tc.seed
+    epochs, batch_size, lr = tc.epochs, tc.batch_size, tc.lr
     with _torch_threads(threads):
         t_start = time.perf_counter()
         train_dir, out = Path(train_dir), Path(out)
-        cfg = config or DynamicsConfig.paper()
         manifest = load_manifest(train_dir)
         paths = sorted(e["path"] for e in episodes(manifest, "train"))
-        if max_episodes is not None:
-            paths = paths[: int(max_episodes)]
+        if tc.max_episodes is not None:
+            paths = paths[: tc.max_episodes]
         if not paths:
             raise TrainingError(
                 f"{train_dir} has no episode in split 'train': build one with "
                 f"`patchmon sim dataset --out {train_dir}`"
             )
-        train_eps, val_eps = split_episodes(paths, val_fraction, seed)
+        train_eps, val_eps = split_episodes(paths, tc.val_fraction, seed)
         if not val_eps:
             log.warning(
                 "no validation episode (%d train episodes); val NLL will be NaN", len(paths)
@@ -746,36 +806,10 @@ def _short(v: Any) -> str:
     return s if len(s) < 80 else s[:77] + "..."
 
 
-def train_both(
-    train_dir: Path,
-    out: Path,
-    *,
-    arms: Sequence[str] = ARMS,
-    **kwargs: Any,
-) -> dict[str, TrainSummary]:
-    """Train one F_θ per arm (each into ``<out stem>.<arm><suffix>``, resumable on its own)
-    and combine them into ``out`` as ``{"left": checkpoint, "right": checkpoint}``. The latent
-    cache is shared, so the second arm encodes nothing."""
-    out = Path(out)
-    summaries, combined = {}, {}
-    for arm in arms:
-        arm_out = out.with_name(f"{out.stem}.{arm}{out.suffix or '.pt'}")
-        summaries[arm] = train_dynamics(train_dir, arm_out, arm=arm, **kwargs)
-        combined[arm] = torch.load(arm_out, map_location="cpu", weights_only=True)
-    _atomic_save(combined, out)
-    return summaries
-
-
 def load_dynamics(path: Path, arm: str | None = None) -> tuple[LatentDynamics, dict[str, Any]]:
-    """Load a trained F_θ (eval mode) and its checkpoint dict, from a per-arm file or from a
-    combined ``{"left": ..., "right": ...}`` file (then ``arm`` picks one)."""
+    """Load a trained F_θ (eval mode) and its checkpoint dict; ``arm``: the arm it must have
+    been trained for (None: any)."""
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
-    if "format" not in ckpt:
-        if arm is None or arm not in ckpt:
-            raise TrainingError(
-                f"{path} holds checkpoints for {sorted(ckpt)}; pass arm= one of them"
-            )
-        ckpt = ckpt[arm]
     if ckpt.get("format") != CHECKPOINT_FORMAT:
         raise TrainingError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
     if arm is not None and ckpt["arm"] != arm:
@@ -786,16 +820,18 @@ def load_dynamics(path: Path, arm: str | None = None) -> tuple[LatentDynamics, d
 
 
 __all__ = [
+    "DYNAMICS_PRESETS",
     "CacheEntry",
     "LatentCache",
     "TrainSummary",
+    "TrainingConfig",
     "TrainingError",
     "WindowSamples",
     "build_samples",
+    "dynamics_preset",
     "load_dynamics",
     "mean_nll",
     "residuals",
     "residuals_path_for",
-    "train_both",
     "train_dynamics",
 ]

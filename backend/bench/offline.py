@@ -64,7 +64,7 @@ from monitor.equations import calibrate, innovation
 from monitor.features import BENCH_ENCODERS, FeatureStore, spawn_context
 from monitor.patch import PatchConfig, PatchMonitor, PredictionMemo, fit_patch
 from monitor.replay import evidence_trace, replay
-from monitor.training import split_episodes
+from monitor.training import TrainingConfig, split_episodes
 from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS
 from patchmon.dataset import Dataset
@@ -151,9 +151,7 @@ class OfflineConfig:
     n_per_subset: int = 50
     workers: int = 2
     epochs: int = 2
-    dynamics: DynamicsConfig = field(
-        default_factory=lambda: DynamicsConfig.light(log_sigma_min=-2.5)
-    )
+    dynamics: DynamicsConfig = field(default_factory=lambda: TrainingConfig().dynamics)
     refit: bool = False
     trace: bool = True
     cache_dir: Path | None = None
@@ -171,13 +169,14 @@ class OfflineConfig:
 
 def _fit_patch_job(args: tuple) -> tuple[str, str, dict]:
     data_dir, out, encoder, dyn_dict, epochs, cache_dir = args
+    training = TrainingConfig(
+        dynamics=DynamicsConfig.from_dict(dyn_dict), epochs=epochs, stride=DEFAULTS.monitor_stride
+    )
     _, summary = fit_patch(
         Path(data_dir),
         Path(out),
         config=PatchConfig(encoder=encoder),
-        dynamics=DynamicsConfig.from_dict(dyn_dict),
-        epochs=epochs,
-        stride=DEFAULTS.monitor_stride,
+        training=training,
         cache_dir=Path(cache_dir),
         progress=False,
         threads=1,

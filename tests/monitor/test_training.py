@@ -18,11 +18,11 @@ from monitor.dynamics import DynamicsConfig  # noqa: E402
 from monitor.encoders import make_monitor_encoder  # noqa: E402
 from monitor.training import (  # noqa: E402
     LatentCache,
+    TrainingConfig,
     TrainingError,
     build_samples,
     load_dynamics,
     residuals,
-    train_both,
     train_dynamics,
 )
 from patchmon.contracts import ARMS  # noqa: E402
@@ -31,17 +31,16 @@ from patchmon.recording import RecordingReader  # noqa: E402
 torch.set_num_threads(2)
 
 STRIDE = 2  # 15 Hz monitor ticks from the 30 Hz recordings
-TINY = DynamicsConfig.light(hidden=32, n_res=1)
+TINY = TrainingConfig(
+    dynamics=DynamicsConfig.light(hidden=32, n_res=1), batch_size=8, lr=3e-3, stride=STRIDE
+)
 # one torch thread: the tiny model gains nothing from two, and a second thread makes a busy
 # 2-core machine (tests running beside other work) many times slower
-TRAIN = {
-    "config": TINY,
-    "batch_size": 8,
-    "lr": 3e-3,
-    "stride": STRIDE,
-    "progress": False,
-    "threads": 1,
-}
+RUN = {"progress": False, "threads": 1}
+
+
+def tiny(**changes) -> TrainingConfig:
+    return TINY.with_changes(**changes)
 
 
 @pytest.fixture(scope="session")
@@ -63,7 +62,9 @@ def cache_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def trained(dataset, cache_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("ckpt") / "left.pt"
-    return train_dynamics(dataset, out, arm="left", epochs=4, seed=0, cache_dir=cache_dir, **TRAIN)
+    return train_dynamics(
+        dataset, out, arm="left", training=tiny(epochs=4, seed=0), cache_dir=cache_dir, **RUN
+    )
 
 
 def test_validation_nll_falls_and_checkpoint_holds_everything(trained):
@@ -89,7 +90,7 @@ def test_validation_nll_falls_and_checkpoint_holds_everything(trained):
     assert ckpt["encoder"]["name"] == "efficientnet-lite0/s16"
     assert ckpt["projection"].shape == (128, 112)
     model, _ = load_dynamics(s.checkpoint, arm="left")
-    assert model.config == TINY
+    assert model.config == TINY.dynamics
 
 
 def test_residuals_for_calibration(trained, dataset, cache_dir):
@@ -126,7 +127,12 @@ def test_the_largest_effort_on_d_train_is_reported(trained, dataset):
 def test_cache_is_reused_and_same_seed_gives_same_result(trained, dataset, cache_dir, tmp_path):
     assert trained.frames_encoded > 0  # the first run encoded (3 episodes × 23 ticks)
     again = train_dynamics(
-        dataset, tmp_path / "again.pt", arm="left", epochs=4, seed=0, cache_dir=cache_dir, **TRAIN
+        dataset,
+        tmp_path / "again.pt",
+        arm="left",
+        training=tiny(epochs=4, seed=0),
+        cache_dir=cache_dir,
+        **RUN,
     )
     assert again.frames_encoded == 0 and again.cache_hits == 3
     assert again.train_nll == trained.train_nll
@@ -135,7 +141,12 @@ def test_cache_is_reused_and_same_seed_gives_same_result(trained, dataset, cache
     b = torch.load(again.checkpoint, weights_only=True)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
     other = train_dynamics(
-        dataset, tmp_path / "seed1.pt", arm="left", epochs=1, seed=1, cache_dir=cache_dir, **TRAIN
+        dataset,
+        tmp_path / "seed1.pt",
+        arm="left",
+        training=tiny(epochs=1, seed=1),
+        cache_dir=cache_dir,
+        **RUN,
     )
     assert other.frames_encoded == 0
     assert other.train_nll[0] != trained.train_nll[0]
@@ -144,11 +155,19 @@ def test_cache_is_reused_and_same_seed_gives_same_result(trained, dataset, cache
 def test_resume_continues_from_the_saved_epoch(trained, dataset, cache_dir, tmp_path):
     out = tmp_path / "resumable.pt"
     before = torch.get_num_threads()
-    first = train_dynamics(dataset, out, arm="left", epochs=2, seed=0, cache_dir=cache_dir, **TRAIN)
+    first = train_dynamics(
+        dataset, out, arm="left", training=tiny(epochs=2, seed=0), cache_dir=cache_dir, **RUN
+    )
     assert torch.get_num_threads() == before  # `threads` holds for the call only
     assert torch.load(out, weights_only=True)["epoch"] == 2
     resumed = train_dynamics(
-        dataset, out, arm="left", epochs=4, seed=0, cache_dir=cache_dir, resume=True, **TRAIN
+        dataset,
+        out,
+        arm="left",
+        training=tiny(epochs=4, seed=0),
+        cache_dir=cache_dir,
+        resume=True,
+        **RUN,
     )
     assert resumed.resumed_from_epoch == 2
     assert [h["epoch"] for h in resumed.history] == [1, 2, 3, 4]
@@ -157,12 +176,24 @@ def test_resume_continues_from_the_saved_epoch(trained, dataset, cache_dir, tmp_
     np.testing.assert_allclose(resumed.val_nll, trained.val_nll, rtol=1e-5)
     # a finished run resumed again trains nothing more
     done = train_dynamics(
-        dataset, out, arm="left", epochs=4, seed=0, cache_dir=cache_dir, resume=True, **TRAIN
+        dataset,
+        out,
+        arm="left",
+        training=tiny(epochs=4, seed=0),
+        cache_dir=cache_dir,
+        resume=True,
+        **RUN,
     )
     assert done.resumed_from_epoch == 4 and len(done.history) == 4
     with pytest.raises(TrainingError, match="cannot resume"):
         train_dynamics(
-            dataset, out, arm="right", epochs=5, seed=0, cache_dir=cache_dir, resume=True, **TRAIN
+            dataset,
+            out,
+            arm="right",
+            training=tiny(epochs=5, seed=0),
+            cache_dir=cache_dir,
+            resume=True,
+            **RUN,
         )
 
 
@@ -218,25 +249,11 @@ def test_build_samples_windows(dataset, cache_dir):
     assert len(fewer) == len(s) - 5
 
 
-def test_train_both_arms_into_one_file(dataset, cache_dir, tmp_path):
-    out = tmp_path / "both.pt"
-    summaries = train_both(dataset, out, epochs=1, seed=0, cache_dir=cache_dir, **TRAIN)
-    assert set(summaries) == set(ARMS)
-    assert all(s.frames_encoded == 0 for s in summaries.values())
-    combined = torch.load(out, weights_only=True)
-    assert set(combined) == set(ARMS)
-    for arm in ARMS:
-        model, ckpt = load_dynamics(out, arm=arm)
-        assert ckpt["arm"] == arm
-    with pytest.raises(TrainingError, match="arm="):
-        load_dynamics(out)
-
-
 def test_no_train_split_fails_clearly(tmp_path):
     from patchmon.errors import DatasetError
 
     with pytest.raises(DatasetError, match="patchmon sim dataset"):
-        train_dynamics(tmp_path, tmp_path / "x.pt", arm="left", epochs=1, progress=False)
+        train_dynamics(tmp_path, tmp_path / "x.pt", arm="left", training=tiny(epochs=1), **RUN)
 
 
 def test_patchmon_train_reads_latents_from_the_cache_dir_it_is_given(
@@ -265,3 +282,54 @@ def test_patchmon_train_reads_latents_from_the_cache_dir_it_is_given(
     assert mon.config.latch.effort_gate == 12.0
     fitted = round(mon.config.effort_gate_margin * mon.extra["train_summary"]["effort_max"], 3)
     assert f"set to 12 N·m (the fit on D_train gave {fitted:g})" in mon.extra["effort_gate_note"]
+
+
+def test_training_settings_have_one_home():
+    """Every fit's defaults are :class:`TrainingConfig`'s; a change by name is checked, and a
+    dynamics preset may be named."""
+    from monitor.dynamics import DynamicsConfig
+    from patchmon.errors import ConfigError
+    from patchmon.settings import DEFAULTS
+
+    t = TrainingConfig()
+    assert (t.epochs, t.batch_size, t.lr, t.stride, t.seed) == (
+        8,
+        32,
+        1e-3,
+        DEFAULTS.monitor_stride,
+        0,
+    )
+    assert t.dynamics == DynamicsConfig.light(log_sigma_min=-2.5)
+    assert t.with_changes(dynamics="paper", epochs=2) == TrainingConfig(
+        dynamics=DynamicsConfig.paper(), epochs=2
+    )
+    with pytest.raises(TypeError, match="unknown training settings"):
+        t.with_changes(epoch=2)
+    with pytest.raises(ConfigError, match="unknown dynamics"):
+        t.with_changes(dynamics="huge")
+    for bad in ({"epochs": 0}, {"lr": 0.0}, {"stride": 0}, {"val_fraction": 1.0}):
+        with pytest.raises(ConfigError, match="training needs"):
+            TrainingConfig(**bad)
+
+
+def test_one_fit_entry_for_monitor_fit_and_settings_by_name(trained, dataset, cache_dir, tmp_path):
+    """``fit_patch`` is the one fitting entry: ``PatchMonitor.fit`` re-fits through it, and
+    training settings given by name are the same fit as the config object — the same F_θ
+    weights, calibration and fitted gate, bit for bit (``trained`` filled the latent cache)."""
+    from monitor.patch import PatchMonitor, fit_patch
+
+    out = tmp_path / "a.pt"
+    a, summary = fit_patch(dataset, out, training=tiny(epochs=1), cache_dir=cache_dir, **RUN)
+    assert not (tmp_path / "a.work").exists()  # the per-arm checkpoints are gone once saved
+    assert set(summary["arms"]) == set(ARMS) and summary["stride"] == STRIDE
+    b = PatchMonitor.from_checkpoint(out)
+    b.fit(dataset, training=tiny(epochs=1), cache_dir=cache_dir, **RUN)
+    c, _ = fit_patch(dataset, training=TINY, epochs=1, cache_dir=cache_dir, **RUN)
+    for m in (b, c):
+        assert m.config == a.config and m.calibration == a.calibration
+        for arm in ARMS:
+            sa, sm = a.models[arm].state_dict(), m.models[arm].state_dict()
+            assert all(torch.equal(sa[k], sm[k]) for k in sa)
+    assert a.config.stride == STRIDE and a.config.latch.effort_gate == pytest.approx(
+        round(1.25 * summary["effort_max"], 3)
+    )
