@@ -2,30 +2,24 @@
 
 :func:`sim_skill_library` gives the library the router asks and the executor runs:
 
-- ``sim_self_push`` (``self_recovery``): the blocked arm itself pushes a dropped box / clutter
-  out of its own corridor with its closed gripper (off the towel's corner, off the rack's top
-  plate), then goes back to the configuration it started from.
+- ``sim_self_push`` (``self_recovery``): the blocked arm pushes a dropped box / clutter out of
+  its own corridor (off the towel's corner, off the rack's top plate) with its closed gripper,
+  then goes back to where it started.
 - ``sim_peer_push`` (``peer_robot_int``): the other, free arm does the same for its peer.
-- ``sim_peer_rack`` (``peer_robot_int``): the other arm stands a knocked-down rack back up: it
-  grasps an edge of the top plate, lifts, turns the rack upright and sets it down where the
-  cup policy expects it, lets go and returns.
-- ``sim_human`` (``human_int``): a person removes the obstacle. A hand, a hand carrying a towel
-  or a held foam sheet is withdrawn (the person takes it away); a box or clutter is taken by a
-  hand that reaches in and carries it off the table; a knocked rack is stood back up by hand.
+- ``sim_peer_rack`` (``peer_robot_int``): the other arm grasps a knocked rack's top plate,
+  stands it upright where the cup policy expects it, lets go and returns.
+- ``sim_human`` (``human_int``): a person removes the obstacle — withdraws a hand, towel or
+  held foam sheet, carries a box or clutter off the table, or stands the rack back up.
 
-The skills are scripted and privileged (they read the simulator's object poses, like the
-scripted task policies), and they move obstacles *physically*: pushes are contacts between
-the gripper and a free body; carried bodies hang on a weld constraint that is engaged only
-when the hand (or both closed fingers of an arm) has reached the body, like the cloth pinch.
-Nothing is teleported. Arm motions are :class:`~drivers.sim.policies.ScriptedChunkPolicy`
-segments between IK solutions of the shared :class:`~patchmon.kinematics.PiperKinematics`, so a
-run answers 100-row chunks like a policy.
-
-``can_clear`` is an honest feasibility test: the obstacle nearest to the target (by its
-``point``, else its image ``box``) must be of a kind the skill handles and still be in the
-blocked arm's way, the actor must be the right one for the mode and hold nothing, and every
-waypoint of the planned motion must have an IK solution. Arms cannot move a person's hand or a
-sheet a person holds (mocap bodies): those are the human's.
+The skills are scripted and privileged (they read the simulator's object poses, like the task
+policies) and move obstacles physically: pushes are gripper contacts, and a carried body hangs
+on a weld engaged only once the hand or both closed fingers reach it; nothing is teleported.
+Arm motions are :class:`~drivers.sim.policies.ScriptedChunkPolicy` segments between IK
+solutions, so a run answers 100-row chunks like a policy. ``can_clear`` is a real feasibility
+test: the obstacle nearest the target (its ``point``, else its image ``box``) must be of a kind
+the skill handles and still in the blocked arm's way, the actor right for the mode and holding
+nothing, and every waypoint reachable by IK. Arms cannot move a person's hand or held sheet
+(mocap bodies).
 """
 
 from __future__ import annotations
