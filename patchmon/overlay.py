@@ -1,10 +1,9 @@
 """The top view with the monitor's explanation drawn on it: corridor P_t, innovation X_t, 𝒦.
 
 Pure array code (numpy, plus OpenCV for the colour map, outlines and JPEG), shared by the live
-view (:mod:`frontend.view`, through :mod:`frontend.overlay`) and the review endpoint
-(:mod:`backend.data.review`: recorded frames with signals rebuilt from the recording); it lives in
-the backend because the backend may not import the frontend. Layers, each drawn only when
-named in ``layers``:
+view (:mod:`frontend.view`) and the review endpoint (:mod:`backend.data.review`: recorded frames
+with signals rebuilt from the recording); it lives in the core so that both may import it.
+Layers, each drawn only when named in ``layers``:
 
 - ``"X"``: the external innovation X_t (paper eq. 4) as a heat map, blended in proportion to its
   value (a patch with X = 0 is left untouched);
