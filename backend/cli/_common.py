@@ -4,11 +4,15 @@ progress bars (on stderr, so stdout holds the results)."""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import importlib.util
+import inspect
 import math
+import typing
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
@@ -17,6 +21,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from patchmon.errors import CheckpointError, ConfigError
 from patchmon.settings import DEFAULTS, Settings, get_settings
 
+T = TypeVar("T")
 console = Console(stderr=False)
 err = Console(stderr=True)
 
@@ -93,6 +98,43 @@ BeliefFillOpt = Annotated[
     str, typer.Option(help="PATCH's belief fill (eq. 6): memory | prediction (the paper's).")
 ]
 PortOpt = Annotated[int | None, typer.Option(min=1, max=65535, help="The dashboard's HTTP port.")]
+
+
+def option_groups(command: Callable[..., Any]) -> Callable[..., Any]:
+    """Expand each parameter of ``command`` whose default is a dataclass (an option group: its
+    fields annotated with options) into those options, in place, the default's values theirs.
+    Typer then calls the command with the group rebuilt, so an option block shared by several
+    commands is written once, and each command gives it its own defaults."""
+    sig = inspect.signature(command, eval_str=True)
+    params: list[inspect.Parameter] = []
+    groups: dict[str, Any] = {}
+    for p in sig.parameters.values():
+        if not dataclasses.is_dataclass(p.default):
+            params.append(p.replace(kind=inspect.Parameter.KEYWORD_ONLY))
+            continue
+        groups[p.name] = p.default
+        hints = typing.get_type_hints(type(p.default), include_extras=True)
+        params += [
+            inspect.Parameter(
+                f.name,
+                inspect.Parameter.KEYWORD_ONLY,
+                default=getattr(p.default, f.name),
+                annotation=hints[f.name],
+            )
+            for f in dataclasses.fields(p.default)
+        ]
+
+    @functools.wraps(command)
+    def run(**kw: Any) -> Any:
+        for name, default in groups.items():
+            if name not in kw:  # typer's call (or Python's): the group's options one by one
+                fields = [f.name for f in dataclasses.fields(default) if f.name in kw]
+                kw[name] = dataclasses.replace(default, **{f: kw.pop(f) for f in fields})
+        return command(**kw)
+
+    run.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+    return run
+
 
 # --------------------------------------------------------------------------- checks
 
@@ -235,13 +277,15 @@ def bar(prog: Progress, name: str, total: int | None = None) -> Callable[[int, i
     return lambda k, n: prog.update(tid, completed=k, total=n)
 
 
-def stage_ticker(prog: Progress) -> Callable[[str, int, int], None]:
-    """A ``progress(stage, k, n)`` callback drawing one bar per stage."""
+def with_stage_bars(job: Callable[..., T], *args: Any) -> T:
+    """``job(*args, progress=tick)`` drawing a bar for each stage that ``tick(stage, k, n)``
+    names."""
     tasks: dict[str, int] = {}
+    with progress() as prog:
 
-    def tick(stage: str, k: int, n: int) -> None:
-        if stage not in tasks:
-            tasks[stage] = prog.add_task(stage, total=n, figures="")
-        prog.update(tasks[stage], completed=k, total=n)
+        def tick(stage: str, k: int, n: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = prog.add_task(stage, total=n)
+            prog.update(tasks[stage], completed=k, total=n)
 
-    return tick
+        return job(*args, progress=tick)

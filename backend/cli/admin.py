@@ -22,6 +22,7 @@ from typing import Annotated
 
 import typer
 
+from backend.cli._common import one_of
 from patchmon.errors import ConfigError
 from patchmon.settings import get_settings
 
@@ -110,8 +111,7 @@ def users_add(
     """Add an account (the password is prompted for, twice, unless --password-stdin)."""
     from backend.data.db import ROLES
 
-    if role not in ROLES:
-        raise ConfigError(f"--role {role!r} is not allowed; choose one of: {', '.join(ROLES)}")
+    one_of("--role", role, ROLES)
     store = _migrated_store(_url(url))
     try:
         user = store.create_user(username=name, password=_read_password(password_stdin), role=role)

@@ -42,8 +42,8 @@ from backend.cli._common import (
     one_of,
     progress,
     set_threads,
-    stage_ticker,
     train_dataset,
+    with_stage_bars,
 )
 from patchmon.errors import ConfigError
 from patchmon.outputs import atomic_output, check_output, check_resumable_dir
@@ -179,8 +179,7 @@ def bench_sim_learned(
         raise ConfigError("give --ensemble M or --no-ensemble, not both")
     ensemble = None if no_ensemble else ENSEMBLE if ensemble is None else ensemble
 
-    if task not in (*TASKS, "both"):
-        raise ConfigError(f"--task must be one of {(*TASKS, 'both')}, got {task!r}")
+    one_of("--task", task, (*TASKS, "both"))
     tasks = list(TASKS) if task == "both" else [task]
     cks = load_task_checkpoints(tasks=tasks, folder=folder)
     torch.set_num_threads(threads)
@@ -257,8 +256,7 @@ def bench_calibration(
     from backend.bench.calibration import run, tables
 
     check_output(out, force=force)
-    with progress() as prog:
-        res = run(views, progress=stage_ticker(prog))
+    res = with_stage_bars(run, views)
     with atomic_output(out, force=force) as tmp:
         tmp.write_text(json.dumps(res, indent=2) + "\n")
     for t in tables(res):
@@ -405,6 +403,12 @@ def bench_dashboard(
 # --------------------------------------------------------------------------- offline
 
 
+def _run_folder(out: Path, what: str, allowed: tuple[str, ...], force: bool) -> None:
+    """A benchmark's output folder: new, empty, or one of its own runs (``run.json``) to
+    continue; any other folder only with ``--force``."""
+    check_resumable_dir(out, what=what, marker="run.json", allowed=allowed, force=force)
+
+
 @bench_app.command("offline")
 def bench_offline(
     out: Annotated[
@@ -462,13 +466,7 @@ def bench_offline(
         raise ConfigError("--splits is empty; give e.g. eval,unseen")
     one_of("--policy", policy, ("scripted", "learned"))
     train_dataset(data, split_names, policy)
-    check_resumable_dir(
-        out,
-        what="benchmark folder",
-        marker="run.json",
-        allowed=("models", "windows", "table1*", "evidence_trace*"),
-        force=force,
-    )
+    _run_folder(out, "benchmark folder", ("models", "windows", "table1*", "evidence_trace*"), force)
     set_threads(threads)
     cfg = OfflineConfig(
         splits=split_names,
@@ -479,8 +477,7 @@ def bench_offline(
         refit=refit,
         trace=trace,
     )
-    with progress() as prog:
-        res = run_offline(data, out, cfg, progress=stage_ticker(prog))
+    res = with_stage_bars(run_offline, data, out, cfg)
     for split, table in res["tables"].items():
         info = res["splits"][split]
         console.print(f"[bold]{split}[/] ({info['n_episodes']} episodes)")
@@ -560,12 +557,8 @@ def bench_closed_loop(
     factory = acting_policies(policy, checkpoints, threads)
     if data is not None:
         train_dataset(data, ("clean",), policy)
-    check_resumable_dir(
-        out,
-        what="closed-loop folder",
-        marker="run.json",
-        allowed=("models", "recordings", "table2*", "episodes.json"),
-        force=force,
+    _run_folder(
+        out, "closed-loop folder", ("models", "recordings", "table2*", "episodes.json"), force
     )
     cfg = ClosedLoopConfig(
         episodes=episodes,
@@ -582,7 +575,6 @@ def bench_closed_loop(
         policies=factory,
         threads=threads,
     )
-    with progress() as prog:
-        res = run_closed_loop(out, cfg, progress=stage_ticker(prog))
+    res = with_stage_bars(run_closed_loop, out, cfg)
     console.print(format_table(res["table"]))
     console.print(f"{len(res['results'])} sessions in {res['wall_s'] / 60:.1f} min → {out}")

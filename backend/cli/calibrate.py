@@ -13,23 +13,22 @@ corners). ``--out`` equal to ``--cell`` (or ``--in-place``) updates the file in 
 copying it to ``<name>.bak``; another existing ``--out`` is replaced only with ``--force``. The
 new file is checked by ``load_cell`` before anything is replaced. Errors are
 :class:`~patchmon.errors.PatchmonError`\\ s that ``backend.cli.main`` prints as one line.
-The lead registers :data:`calibrate_app` in ``backend/cli/__init__.py`` as ``patchmon calibrate``.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
 import cv2
 import numpy as np
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 from rich.table import Table
 
+from backend.cli._common import ForceOpt, console, option_groups, progress
 from patchmon.calibration import (
     BOARD_KINDS,
     CHARUCO,
@@ -50,7 +49,6 @@ from patchmon.errors import OutputExistsError
 from patchmon.kinematics import TCP_FRAME, PiperKinematics, pose_xyz_rpy
 
 log = logging.getLogger(__name__)
-console = Console()
 
 calibrate_app = typer.Typer(
     no_args_is_help=True,
@@ -71,38 +69,70 @@ OutOpt = Annotated[Path | None, typer.Option("--out", help="Where to write the u
 InPlaceOpt = Annotated[
     bool, typer.Option("--in-place", help="Update --cell itself (a .bak copy is kept).")
 ]
-ForceOpt = Annotated[bool, typer.Option("--force", help="Replace an existing --out file.")]
 CameraOpt = Annotated[str, typer.Option("--camera", help="The cell's camera the images are from.")]
 ReportOpt = Annotated[
     Path | None, typer.Option("--report", help="Also write the full result as JSON here.")
 ]
 
 
-def _board(kind: str, cols: int, rows: int, square_mm: float, marker_mm, dictionary) -> Board:
-    if kind not in BOARD_KINDS:
-        raise CalibrationError(f"--board must be one of {BOARD_KINDS}, got {kind!r}")
-    return board_from_mm(
-        kind, cols, rows, square_mm, marker_mm if kind == CHARUCO else None, dictionary
-    )
+def _refuse_existing(path: Path, force: bool) -> None:
+    if path.exists() and not force:
+        raise OutputExistsError(f"{path} exists; add --force to replace it")
 
 
-def _out(
-    cell: Path, out: Path | None, in_place: bool, force: bool, report: Path | None = None
-) -> Path:
-    """The output path, checked before any work starts (the report's too)."""
-    if report is not None and report.exists() and not force:
-        raise OutputExistsError(f"{report} exists; add --force to replace it")
-    if not cell.is_file():
-        raise CalibrationError(f"cell file {cell} does not exist (give --cell IN.toml)")
-    if in_place:
-        if out is not None and out.resolve() != cell.resolve():
-            raise CalibrationError("give either --out or --in-place, not both")
-        return cell
-    if out is None:
-        raise CalibrationError("give --out OUT.toml (or --in-place to update --cell itself)")
-    if out.exists() and out.resolve() != cell.resolve() and not force:
-        raise OutputExistsError(f"{out} exists; add --force to replace it")
-    return out
+@dataclass(frozen=True)
+class BoardOptions:
+    """The calibration board's options (each command gives its own default board)."""
+
+    board: BoardOpt = "charuco"
+    cols: ColsOpt = 7
+    rows: RowsOpt = 5
+    square_mm: SquareOpt = 30.0
+    marker_mm: MarkerOpt = None
+    dictionary: DictOpt = "4X4_50"
+
+    def make(self) -> Board:
+        if self.board not in BOARD_KINDS:
+            raise CalibrationError(f"--board must be one of {BOARD_KINDS}, got {self.board!r}")
+        marker_mm = self.marker_mm if self.board == CHARUCO else None
+        return board_from_mm(
+            self.board, self.cols, self.rows, self.square_mm, marker_mm, self.dictionary
+        )
+
+
+@dataclass(frozen=True)
+class CellOutput:
+    """Where the updated cell TOML goes (and the JSON report, where asked for)."""
+
+    out: OutOpt = None
+    in_place: InPlaceOpt = False
+    force: ForceOpt = False
+    report: ReportOpt = None
+
+    def path(self, cell: Path) -> Path:
+        """The output path, checked before any work starts (the report's too)."""
+        if self.report is not None:
+            _refuse_existing(self.report, self.force)
+        if not cell.is_file():
+            raise CalibrationError(f"cell file {cell} does not exist (give --cell IN.toml)")
+        if self.in_place:
+            if self.out is not None and self.out.resolve() != cell.resolve():
+                raise CalibrationError("give either --out or --in-place, not both")
+            return cell
+        if self.out is None:
+            raise CalibrationError("give --out OUT.toml (or --in-place to update --cell itself)")
+        if self.out.resolve() != cell.resolve():
+            _refuse_existing(self.out, self.force)
+        return self.out
+
+    def write(self, cell: Path, dst: Path, report: dict, *, note: str, **entries: dict) -> None:
+        """Write ``dst`` (``cell`` with ``entries``: ``cameras=`` / ``arms=``), then the
+        report, and say where they went."""
+        backup = update_cell_toml(cell, dst, overwrite=self.force, note=note, **entries)
+        if self.report is not None:
+            _refuse_existing(self.report, self.force)
+            self.report.write_text(json.dumps(report, indent=2) + "\n")
+        console.print(f"wrote {dst}" + (f" (the original is in {backup})" if backup else ""))
 
 
 def _detect(folder: Path, board: Board, names: list[str] | None = None):
@@ -110,20 +140,13 @@ def _detect(folder: Path, board: Board, names: list[str] | None = None):
     if names is not None:
         by_name = {p.name: p for p in files}
         files = [by_name[n] for n in names if n in by_name]
-    with Progress(
-        TextColumn("[bold]finding the board"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.description}"),
-        console=console,
-        transient=True,
-    ) as bar:
-        task = bar.add_task("", total=len(files))
+    with progress(transient=True) as bar:
+        task = bar.add_task("finding the board", total=len(files))
 
         def images():
             for p in files:
                 yield p.name, read_gray(p)
-                bar.update(task, advance=1, description=p.name)
+                bar.update(task, advance=1, description=f"finding the board: {p.name}")
 
         return detect_all(images(), board)
 
@@ -137,14 +160,6 @@ def _table(title: str, rows: list[tuple], columns: tuple[str, ...]) -> None:
     console.print(t)
 
 
-def _write_report(path: Path | None, data: dict, force: bool) -> None:
-    if path is None:
-        return
-    if path.exists() and not force:
-        raise OutputExistsError(f"{path} exists; add --force to replace it")
-    path.write_text(json.dumps(data, indent=2) + "\n")
-
-
 def _floats(text: str, n: int, opt: str) -> list[float]:
     try:
         vals = [float(v) for v in text.replace(" ", "").split(",")]
@@ -156,54 +171,42 @@ def _floats(text: str, n: int, opt: str) -> list[float]:
 
 
 @calibrate_app.command("board")
+@option_groups
 def board_cmd(
     out: Annotated[Path, typer.Option("--out", help="PNG file to write.")],
-    board: BoardOpt = "charuco",
-    cols: ColsOpt = 7,
-    rows: RowsOpt = 5,
-    square_mm: SquareOpt = 30.0,
-    marker_mm: MarkerOpt = None,
-    dictionary: DictOpt = "4X4_50",
+    spec: BoardOptions = BoardOptions(),
     px_per_square: Annotated[int, typer.Option(min=8, help="Pixels per square.")] = 120,
     force: ForceOpt = False,
 ) -> None:
     """Write a printable board image (print it at PX-PER-SQUARE pixels per SQUARE-MM)."""
-    b = _board(board, cols, rows, square_mm, marker_mm, dictionary)
-    if out.exists() and not force:
-        raise OutputExistsError(f"{out} exists; add --force to replace it")
+    b = spec.make()
+    _refuse_existing(out, force)
     img = b.image(px_per_square, px_per_square // 2)
     if not cv2.imwrite(str(out), img):
         raise CalibrationError(f"could not write {out} (use a .png name in a writable folder)")
-    dpi = px_per_square / (square_mm / 25.4)
+    dpi = px_per_square / (spec.square_mm / 25.4)
     console.print(
         f"wrote {out}: {img.shape[1]}x{img.shape[0]} px; print at {dpi:.0f} dpi "
-        f"for {square_mm:g} mm squares, then measure a square and use that size"
+        f"for {spec.square_mm:g} mm squares, then measure a square and use that size"
     )
 
 
 @calibrate_app.command("intrinsics")
+@option_groups
 def intrinsics_cmd(
     images: ImagesOpt,
     cell: CellOpt,
-    board: BoardOpt = "chessboard",
-    cols: ColsOpt = 9,
-    rows: RowsOpt = 6,
-    square_mm: SquareOpt = 25.0,
-    marker_mm: MarkerOpt = None,
-    dictionary: DictOpt = "4X4_50",
+    spec: BoardOptions = BoardOptions(board="chessboard", cols=9, rows=6, square_mm=25.0),
     model: Annotated[str, typer.Option(help=f"Camera model: {' | '.join(MODELS)}.")] = "pinhole",
     k3: Annotated[bool, typer.Option("--k3", help="Fit the pinhole's k3 (wide lenses).")] = False,
     camera: CameraOpt = "top",
-    out: OutOpt = None,
-    in_place: InPlaceOpt = False,
-    force: ForceOpt = False,
-    report: ReportOpt = None,
+    dest: CellOutput = CellOutput(),
 ) -> None:
     """Fit a camera's intrinsics to board images; write them into the cell's cameras.CAMERA."""
     if model not in MODELS:
         raise CalibrationError(f"--model must be one of {MODELS}, got {model!r}")
-    b = _board(board, cols, rows, square_mm, marker_mm, dictionary)
-    dst = _out(cell, out, in_place, force, report)
+    b = spec.make()
+    dst = dest.path(cell)
     cfg = load_cell(cell)
     if camera not in cfg.cameras:
         raise CalibrationError(f"{cell} has no camera {camera!r} (it has {', '.join(cfg.cameras)})")
@@ -231,40 +234,31 @@ def intrinsics_cmd(
             i.width,
             i.height,
         )
-    backup = update_cell_toml(
+    report = {
+        "camera": camera,
+        "intrinsics": intrinsics_toml(i),
+        "rms_px": res.rms_px,
+        "per_image_px": res.per_image_px,
+        "skipped": res.skipped,
+    }
+    dest.write(
         cell,
         dst,
+        report,
         cameras={camera: intrinsics_toml(i)},
-        overwrite=force,
         note=f"cameras.{camera}: {model} intrinsics from {len(found)} images of {images} "
         f"(rms {res.rms_px:.3f} px)",
     )
-    _write_report(
-        report,
-        {
-            "camera": camera,
-            "intrinsics": intrinsics_toml(i),
-            "rms_px": res.rms_px,
-            "per_image_px": res.per_image_px,
-            "skipped": res.skipped,
-        },
-        force,
-    )
-    console.print(f"wrote {dst}" + (f" (the original is in {backup})" if backup else ""))
 
 
 @calibrate_app.command("extrinsics")
+@option_groups
 def extrinsics_cmd(
     images: ImagesOpt,
     poses: Annotated[Path, typer.Option("--poses", help="JSON: image name -> q (rad).")],
     arm: Annotated[str, typer.Option("--arm", help="The arm the board is mounted on.")],
     cell: CellOpt,
-    board: BoardOpt = "charuco",
-    cols: ColsOpt = 5,
-    rows: RowsOpt = 4,
-    square_mm: SquareOpt = 35.0,
-    marker_mm: MarkerOpt = None,
-    dictionary: DictOpt = "4X4_50",
+    spec: BoardOptions = BoardOptions(board="charuco", cols=5, rows=4, square_mm=35.0),
     mount_xyz: Annotated[
         str, typer.Option(help="Board origin in the mount frame, x,y,z (m).")
     ] = "0,0,0",
@@ -276,15 +270,12 @@ def extrinsics_cmd(
         bool, typer.Option(help="Also fit the mount (given only roughly); needs varied tilts.")
     ] = False,
     camera: CameraOpt = "top",
-    out: OutOpt = None,
-    in_place: InPlaceOpt = False,
-    force: ForceOpt = False,
-    report: ReportOpt = None,
+    dest: CellOutput = CellOutput(),
 ) -> None:
     """Fit an arm's base pose (world frame of the cell's CAMERA pose) from images of a board on
     its gripper and the joints recorded with them; write arms.ARM base_xyz / base_rpy_deg."""
-    b = _board(board, cols, rows, square_mm, marker_mm, dictionary)
-    dst = _out(cell, out, in_place, force, report)
+    b = spec.make()
+    dst = dest.path(cell)
     cfg = load_cell(cell)
     if arm not in cfg.arms:
         raise CalibrationError(f"{cell} has no arm {arm!r} (it has {', '.join(cfg.arms)})")
@@ -332,29 +323,24 @@ def extrinsics_cmd(
             f"fitted mount: xyz {[round(v, 4) for v in m['xyz']]} m, "
             f"rpy {[round(v, 3) for v in m['rpy_deg']]} deg"
         )
-    backup = update_cell_toml(
+    report = {
+        "arm": arm,
+        **entry,
+        "mount": pose_toml(res.mount),
+        "mount_refined": refine_mount,
+        "rms_px": res.rms_px,
+        "rms_mm": res.rms_mm,
+        "rms_deg": res.rms_deg,
+        "per_image_px": res.per_image_px,
+        "per_image_mm": res.per_image_mm,
+        "per_image_deg": res.per_image_deg,
+        "skipped": res.skipped,
+    }
+    dest.write(
         cell,
         dst,
+        report,
         arms={arm: entry},
-        overwrite=force,
         note=f"arms.{arm}: base from {len(res.per_image_px)} images of {images} seen by "
         f"cameras.{camera} (rms {res.rms_px:.3f} px, {res.rms_mm:.2f} mm)",
     )
-    _write_report(
-        report,
-        {
-            "arm": arm,
-            **entry,
-            "mount": pose_toml(res.mount),
-            "mount_refined": refine_mount,
-            "rms_px": res.rms_px,
-            "rms_mm": res.rms_mm,
-            "rms_deg": res.rms_deg,
-            "per_image_px": res.per_image_px,
-            "per_image_mm": res.per_image_mm,
-            "per_image_deg": res.per_image_deg,
-            "skipped": res.skipped,
-        },
-        force,
-    )
-    console.print(f"wrote {dst}" + (f" (the original is in {backup})" if backup else ""))

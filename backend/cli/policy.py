@@ -20,11 +20,11 @@ from __future__ import annotations
 import logging
 import signal
 import threading
-from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from backend.cli._common import CheckpointsOpt
 from patchmon.errors import ConfigError
 from patchmon.settings import default_threads
 
@@ -47,22 +47,27 @@ def serve_cmd(
     port: Annotated[int, typer.Option("--port", help="TCP port (0: any free port).")] = 8080,
     latency: Annotated[
         float,
-        typer.Option("--latency", help="Answer each chunk no sooner than this (s; a stand-in "
-                     "for inference time)."),
+        typer.Option(
+            "--latency",
+            help="Answer each chunk no sooner than this (s; a stand-in for inference time).",
+        ),
     ] = 0.0,
     policy: Annotated[
-        str, typer.Option("--policy", help="scripted | learned (serves both kinds; a client "
-                          "asks for one with &policy= in its URI).")
+        str,
+        typer.Option(
+            "--policy",
+            help="scripted | learned (serves both kinds; a client asks for one with &policy= "
+            "in its URI).",
+        ),
     ] = "scripted",
-    checkpoints: Annotated[
-        Path | None, typer.Option("--checkpoints", help="--policy learned: folder of "
-                                  "act_<task>.pt (default: the shipped ones).")
-    ] = None,
+    checkpoints: CheckpointsOpt = None,
     threads: Annotated[
-        int, typer.Option("--threads", min=0, help="--policy learned: torch threads "
-                          "(0: PATCHMON_THREADS).")
+        int,
+        typer.Option(
+            "--threads", min=0, help="--policy learned: torch threads (0: PATCHMON_THREADS)."
+        ),
     ] = 0,
-) -> None:  # fmt: skip
+) -> None:
     """Serve the simulated cell's policies (scripted, and with --policy learned the ACT-style
     ones too) over LeRobot's async-inference protocol."""
     if not 0 <= port <= 65535:

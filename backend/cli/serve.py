@@ -28,7 +28,7 @@ from backend.cli._common import (
 )
 from backend.cli.recording import recording_info
 from backend.cli.replay import replay_cmd
-from backend.cli.sim import sim_record
+from backend.cli.sim import Episode, sim_record
 from patchmon.errors import ConfigError
 from patchmon.outputs import check_output
 from patchmon.settings import get_settings
@@ -163,10 +163,7 @@ def demo(
     )
     sim_record(
         out=out,
-        task="both",
-        scenario="C4",
-        seconds=seconds,
-        seed=seed,
+        episode=Episode(task="both", scenario="C4", seconds=seconds, seed=seed),
         appearance="train",
         target_arm="right",
         variant=None,

@@ -3,6 +3,8 @@ sessions and the benchmark dataset."""
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
@@ -38,6 +40,7 @@ from backend.cli._common import (
     episode_seconds,
     names,
     one_of,
+    option_groups,
     progress,
     set_threads,
 )
@@ -75,6 +78,27 @@ def _print_result(result, out: Path | None = None) -> None:
     console.print(t)
 
 
+@dataclass(frozen=True)
+class Episode:
+    """The episode options of ``sim record`` and ``sim session`` (each with its defaults)."""
+
+    task: TaskOpt = "both"
+    scenario: ScenarioOpt = "C1"
+    seconds: SecondsOpt = 13.0
+    seed: SeedOpt = 0
+
+    def config(self, **kw):
+        """The episode's :class:`~drivers.sim.episode.EpisodeConfig` (``kw``: its other fields)."""
+        return episode_config(**dataclasses.asdict(self), **kw)
+
+
+@dataclass(frozen=True)
+class SessionEpisode(Episode):
+    """A session's episode: ``--seconds`` is its longest."""
+
+    seconds: LongestOpt = 20.0
+
+
 def _target_arm(target_arm: str | None) -> None:
     from patchmon.contracts import ARMS
 
@@ -83,12 +107,10 @@ def _target_arm(target_arm: str | None) -> None:
 
 
 @sim_app.command("record")
+@option_groups
 def sim_record(
     out: OutMcapOpt,
-    task: TaskOpt = "both",
-    scenario: ScenarioOpt = "C1",
-    seconds: SecondsOpt = 13.0,
-    seed: SeedOpt = 0,
+    episode: Episode = Episode(),
     appearance: Annotated[str, typer.Option(help="train | unseen | drift")] = "train",
     target_arm: TargetArmOpt = None,
     variant: VariantOpt = None,
@@ -101,25 +123,19 @@ def sim_record(
     """Record one simulated episode to an MCAP file (its metadata says which policy acted)."""
     from drivers.sim.dataset import record_episode
 
-    episode_seconds("--seconds", seconds)
+    episode_seconds("--seconds", episode.seconds)
     check_image_format(image_format)
     _target_arm(target_arm)
     check_output(out, force=force)
     factory = acting_policies(policy, checkpoints, threads)
-    cfg = episode_config(
-        task=task,
-        scenario=scenario,
-        seconds=seconds,
-        seed=seed,
-        appearance=appearance,
-        target_arm=target_arm,
-        variant=variant,
-        policy=policy,
+    cfg = episode.config(
+        appearance=appearance, target_arm=target_arm, variant=variant, policy=policy
     )
     part = out.with_name(out.name + ".part")  # record_episode's temporary
     try:
         with progress() as prog:
-            tick = bar(prog, f"{scenario} {task} seed {seed}", int(seconds * 30))
+            what = f"{episode.scenario} {episode.task} seed {episode.seed}"
+            tick = bar(prog, what, int(episode.seconds * 30))
             result = record_episode(
                 cfg, out, image_format=image_format, progress=tick, policies=factory
             )
@@ -130,12 +146,10 @@ def sim_record(
 
 
 @sim_app.command("session")
+@option_groups
 def sim_session(
     out: OutMcapOpt,
-    task: TaskOpt = "both",
-    scenario: ScenarioOpt = "C4",
-    seconds: LongestOpt = 20.0,
-    seed: SeedOpt = 7,
+    episode: SessionEpisode = SessionEpisode(scenario="C4", seed=7),
     target_arm: TargetArmOpt = None,
     variant: VariantOpt = None,
     monitor: MonitorOpt = "patch",
@@ -158,7 +172,7 @@ def sim_session(
     from monitor import make_monitor
     from patchmon.contracts import DECISION_MODES
 
-    episode_seconds("--seconds", seconds)
+    episode_seconds("--seconds", episode.seconds)
     _target_arm(target_arm)
     chosen = names(modes)
     for m in chosen:
@@ -167,15 +181,7 @@ def sim_session(
     check_output(out, force=force)
     set_threads(threads)
     factory = acting_policies(policy, checkpoints, threads)
-    cfg = episode_config(
-        task=task,
-        scenario=scenario,
-        seconds=seconds,
-        seed=seed,
-        target_arm=target_arm,
-        variant=variant,
-        policy=policy,
-    )
+    cfg = episode.config(target_arm=target_arm, variant=variant, policy=policy)
     mon = make_monitor(monitor, checkpoint=ckpt)
     if hasattr(mon, "with_config"):
         mon = mon.with_config(belief_fill=belief_fill)

@@ -76,8 +76,7 @@ def train_policy_cmd(
     from policies.act.demos import load_demos
     from policies.act.train import TrainConfig, train_policy, train_state_path
 
-    if task not in TASKS:
-        raise ConfigError(f"--task must be one of {TASKS}, got {task!r}")
+    one_of("--task", task, TASKS)
     cfg = TrainConfig(
         steps=steps,
         batch_size=batch_size,

@@ -64,19 +64,8 @@ def test_db_url_defaults_to_the_setting(capsys, monkeypatch, tmp_path: Path) -> 
 
 def test_users_add_list_set_role(capsys, monkeypatch, url: str) -> None:
     cli(capsys, monkeypatch, "db", "upgrade", "--url", url)
-    code, out, err = cli(
-        capsys,
-        monkeypatch,
-        "users",
-        "add",
-        "olga",
-        "--role",
-        "operator",
-        "--password-stdin",
-        "--url",
-        url,
-        stdin="olga-pass-1\n",
-    )
+    add = ["users", "add", "olga", "--role", "operator", "--password-stdin", "--url", url]
+    code, out, err = cli(capsys, monkeypatch, *add, stdin="olga-pass-1\n")
     assert code == 0, err
     assert out.strip() == "added olga (operator, id 1)"
     code, out, _ = cli(capsys, monkeypatch, "users", "list", "--url", url)
@@ -96,16 +85,8 @@ def test_users_add_list_set_role(capsys, monkeypatch, url: str) -> None:
 @pytest.mark.filterwarnings("ignore::getpass.GetPassWarning")  # stdin is no terminal here
 def test_users_add_prompts_for_the_password_twice(capsys, monkeypatch, url: str) -> None:
     cli(capsys, monkeypatch, "db", "upgrade", "--url", url)
-    code, _, err = cli(
-        capsys,
-        monkeypatch,
-        "users",
-        "add",
-        "vera",
-        "--url",
-        url,
-        stdin="vera-pass-1\nvera-pass-1\n",
-    )
+    twice = "vera-pass-1\nvera-pass-1\n"
+    code, _, err = cli(capsys, monkeypatch, "users", "add", "vera", "--url", url, stdin=twice)
     assert code == 0, err
     store = Store(url)
     try:
