@@ -15,19 +15,26 @@ pytestmark = pytest.mark.slow
 NOTE = "hand stays on the right arm's path (browser test)"
 
 
-def _ended_session(page, timeout_s: float = 180.0) -> dict:
-    """A session that ended (its recording complete), the newest C4 one if any. Without one,
-    an injected episode ends the current one."""
+def _ended_session(page, timeout_s: float = 180.0, min_ticks: int = 30) -> dict:
+    """A session that ended with at least ``min_ticks`` recorded (the newest C4 one if any).
+    Without one, the running episode is ended by an injection once it has that many ticks."""
     deadline = time.monotonic() + timeout_s
     injected = False
     while time.monotonic() < deadline:
         r = page.request.get("/api/sessions?limit=100")
         assert r.ok, r.text()
-        ended = [s for s in r.json() if s["status"] == "ended" and s.get("recording")]
+        ended = [
+            s
+            for s in r.json()
+            if s["status"] == "ended"
+            and s.get("recording")
+            and (s.get("outcome") or {}).get("ticks", 0) >= min_ticks
+        ]
         if ended:
             c4 = [s for s in ended if "C4" in json.dumps(s.get("episode"))]
             return max(c4 or ended, key=lambda s: s["id"])
-        if not injected:
+        live = page.request.get("/api/live").json()
+        if not injected and live.get("ticks", 0) >= min_ticks:
             csrf = page.request.get("/api/auth/me").json()["csrf_token"]
             r = page.request.post(
                 "/api/live/inject", data={"scenario": "C1"}, headers={"X-CSRF-Token": csrf}
