@@ -19,7 +19,7 @@ by scoring prefixes). A tick the features mark invalid (missing camera, NaN stat
   trained Conv1d predictor over the action-conditioned input — the next 50 chunk rows from the
   executed step, relative to the arm's current joint state, and that state; score = the
   predictor's squared error.
-- **FIPER-style** (Römer et al. 2025, made faithful — issue 13): observation support (RND on
+- **FIPER-style** (Römer et al. 2025): observation support (RND on
   the policy's own observation embedding where the policy gives one, else on the shared
   embedding above, an MLP pair) AND action-chunk reliability (ACE: the entropy, in bits, of the
   sampled chunks' TCP endpoints binned on FIPER's grid — a cell of 3 % of each axis's range

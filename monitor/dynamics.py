@@ -28,11 +28,10 @@ k, the histories are every k-th recorded frame.
 **The per-tick call runs on ONNX Runtime** (``runtime="onnx"``, the ``encoder_runtime``
 setting): a forward in inference mode, in eval mode, on one window (batch 1 — the monitor's
 tick) runs a graph exported in memory from this very module, re-exported whenever its weights
-change (:mod:`monitor.onnxrt`); the outputs equal the torch path to ≈1e-6. On this CPU it is
-1.25–1.3× faster per call with one thread; with two on a loaded machine it stays near that
-while PyTorch's call takes 4–12× longer (docs/BENCHMARKS.md, issue 11). Training, validation
-and calibration (gradients, or batches of windows) always run in PyTorch, like
-``nn.MultiheadAttention``'s inference fast path.
+change (:mod:`monitor.onnxrt`); the outputs equal the torch path to ≈1e-6, and it is faster
+per call (docs/benchmark.md, "Implementation choices"). Training, validation and calibration
+(gradients, or batches of windows) always run in PyTorch, like ``nn.MultiheadAttention``'s
+inference fast path.
 """
 
 from __future__ import annotations
@@ -58,9 +57,8 @@ STD_FLOOR = 1e-3
 @dataclass(frozen=True)
 class DynamicsConfig:
     """Shape and width of F_θ. Defaults are the paper's (:meth:`paper`); :meth:`light` is a
-    CPU-sized variant (hidden 64, two residual blocks: 3.5× less compute per window than
-    hidden 128, which it replaced on 2026-12-21 — the same development-split windows but 25
-    of ≈ 12,000, docs/BENCHMARKS.md)."""
+    CPU-sized variant (hidden 64, two residual blocks; docs/benchmark.md, "Implementation
+    choices")."""
 
     channels: int = 128
     grid: int = 16

@@ -29,13 +29,12 @@ Every encoder here does the same three steps:
    the 128 channels and divide by their standard deviation (a parameter-free layer norm over
    the channel axis). Each patch of ``z`` therefore has mean 0 and std 1 over its channels.
 
-**Wrist views** go through :meth:`DenseEncoder.encode_wrist`: squashed to ``wrist_size``
-(the monitor's ``wrist_size`` setting, :func:`make_monitor_encoder`; 128 by default since issue
-#11, 256 before — the paper's) instead of 256. At 128 the CNN gives an 8×8 grid whose latents
-are repeated 2×2 onto the 16×16 lattice, so F_θ's input keeps its shape; a quarter of the
-pixels, the encoder's time on a tick's three images about halved. On the development split
-F_θ at 128² wrists decides every eval window as at 256² (docs/results/offline_dev2, round 11).
-The top view, the monitored latent, stays at 256².
+**Wrist views** go through :meth:`DenseEncoder.encode_wrist`: squashed to ``wrist_size`` (the
+monitor's ``wrist_size`` setting, :func:`make_monitor_encoder`; default 128, the paper's 256
+where set). At 128 the CNN gives an 8×8 grid whose latents are repeated 2×2 onto the 16×16
+lattice, so F_θ's input keeps its shape; a quarter of the pixels (why, and what it was measured
+to change: docs/benchmark.md, "Implementation choices"). The top view, the monitored latent,
+stays at 256².
 
 The EfficientNet-Lite0 backbone runs on ONNX Runtime by default (``runtime="onnx"``; the
 ``encoder_runtime`` setting, ``PATCHMON_ENCODER_RUNTIME``): the graph is exported in memory from
@@ -512,11 +511,9 @@ class EfficientNetLite0Encoder(DenseEncoder):
 
     wrist_scalable = True
     ORT_BATCH = {1: 1}
-    """Images per ONNX Runtime call by thread count (absent: 3, a tick's images at once).
-    On this CPU one thread runs one image at a time 7–12 % faster than a batch of three (the
-    working set stays in cache); two threads run the batch 11–15 % faster (more work per
-    operator to split).
-    docs/BENCHMARKS.md, issue 11."""
+    """Images per ONNX Runtime call by thread count (absent: 3, a tick's images at once): on
+    this CPU one thread runs one image at a time faster than a batch (the working set stays
+    in cache), two threads the batch (more work per operator to split)."""
 
     def __init__(
         self,

@@ -1,8 +1,10 @@
 """The PATCH monitor's equations (paper section 3.2), one small pure function each.
 
-Every function here is a pure numpy function of arrays, named after the paper, with the
-equation it implements in its docstring, so the code can be held against the paper line by
-line. The only state is :class:`Latch` (``Latch_int`` of eq. 8), a small class.
+Every function here is a pure function of arrays (numpy; eq. 3 also torch), named after the
+paper, with the equation it implements in its docstring, so the code can be held against the
+paper line by line. The only state is :class:`Latch` (``Latch_int`` of eq. 8), a small class.
+The rules beyond the paper are named for what they do; their reasons and measurements are in
+docs/benchmark.md, "The monitor's rules beyond the paper".
 
 Shapes: a latent ``z`` is ``(C, h, w)``; every map (``e``, ``psi``, ``S``, ``P``, ``X``, ``R``,
 ``R_bar``, ``alpha``) is ``(h, w)``. Maps are returned as ``float64``.
@@ -129,13 +131,10 @@ def belief_update(
     """Belief memory b_t (eq. 6, ``eq:belief``).
 
     ``α(i,j) = max(1 − ψ(e(i,j)), S(i,j))``, ``b(c,i,j) = α z(c,i,j) + (1 − α) μ(c,i,j)``:
-    the observed latent is kept where innovation is low or self-explained, the predicted
-    normal latent is written where external innovation is active.
-
-    ``settled`` (optional boolean ``(h, w)``, see :func:`settled_patches`): patches of a
-    latched event whose change has receded while the robot holds still; the observation is
-    accepted there too (``α = 1``), so a region that re-settled close to — but not exactly at
-    — its pre-event view becomes the monitor's context again instead of staying frozen.
+    the observation is kept where innovation is low or self-explained, the predicted normal
+    latent written where external innovation is active. ``settled`` (boolean ``(h, w)``,
+    :func:`settled_patches` / :func:`event_departed`, the re-settling rules): patches whose
+    event has receded are accepted too (α = 1).
 
     ``z``, ``mu``: ``(C, h, w)``; ``psi_map``, ``S``: ``(h, w)``. Returns ``(b (C, h, w),
     alpha (h, w))``.
@@ -174,27 +173,16 @@ def settled_patches(
     core: npt.ArrayLike | None = None,
     at_rest: npt.ArrayLike | None = None,
 ) -> BoolArray:
-    """Where a latched event has receded (the release side of eq. 6 and the latch, eq. 8).
+    """Re-settling while held: where a latched event has receded (eq. 6's release side).
 
-    ``change_now``: :func:`latent_change` of the current observation from the belief held
-    before the event began; ``change_event``: the largest such change each patch showed while
-    the event was being localised (up to the latch rising). A patch is settled when the event
-    changed it (``change_event > 0``) and what is left of that change is at most the fraction
-    ``kappa`` of it: ``change_now ≤ κ · change_event``. Relative to the event's own change, so
-    no absolute latent scale enters (obstacle colour, lighting and camera set the scale).
-
-    ``core`` (optional boolean ``(h, w)``): the region where the event was localised (the
-    latch's K at the rise). Once what is left in *every* core patch is at most κ of the
-    core's largest change (``change_now ≤ κ · max_core change_event`` — the event itself has
-    gone), every patch the event changed is settled where that holds too, core or periphery:
-    a cloth the arm carried or pulled aside under a box, the box's edge, are small beside what
-    the event did and stay put, so their own ratio never falls. The core patch with the
-    largest change must come down to κ of its *own* change, so an obstacle that stays (its
-    strongest patch still changed) settles nothing this way. Where a core patch has not
-    settled by its own ratio, this needs the view at rest (``at_rest``, boolean ``(h, w)``;
-    None: everywhere): a person still standing a rack up passes through views that are, for
-    a moment, close to the pre-event one (development split 3, rack 503008: released while
-    the hand was still moving, then re-triggered on the rack's final pose).
+    ``change_now``: :func:`latent_change` of the observation from the belief before the event;
+    ``change_event``: the largest such change per patch while the event was localised. A patch
+    is settled where the event changed it and at most ``kappa`` of that is left (relative, so
+    no latent scale enters). With ``core`` (K at the rise, boolean ``(h, w)``): once every core
+    patch is down to κ of the core's largest change, every changed patch where that holds
+    settles too — unless a core patch has not settled by its own ratio and the view is not
+    ``at_rest`` (boolean ``(h, w)``; None: everywhere). An obstacle that stays keeps its
+    strongest patch changed and settles nothing this way.
     """
     now, ev = _map("change_now", change_now), _map("change_event", change_event)
     _same_shape(change_now=now, change_event=ev)
@@ -225,16 +213,11 @@ def event_departed(
     kappa: float,
     core: npt.ArrayLike,
 ) -> BoolArray:
-    """Where an event whose rise is being counted has gone (the rise side of eq. 6).
-
-    The event has departed when what is left of it in *every* patch of ``core`` (the region
-    where it has been localised while counted) is at most the fraction ``kappa`` of the
-    core's largest change: ``max_core change_now ≤ κ · max_core change_event``. Then every
-    patch it changed where that holds (``change_event > 0`` and ``change_now ≤ κ · max``) is
-    returned; otherwise none. A whole-event test, unlike the per-patch ratio of
-    :func:`settled_patches`: an obstacle that stays but looks smaller at rest than while it
-    came in (closer to the camera) recedes in the patches it only passed through, while
-    its strongest patch stays changed, so nothing of it departs.
+    """Re-settling while a rise is counted: where the counted event has gone (eq. 6's rise
+    side). The event has gone when what is left in *every* ``core`` patch (where it was
+    localised) is at most ``kappa`` of the core's largest change; then every patch it changed
+    where that holds is returned, else none. A whole-event test: an obstacle that stays but
+    recedes in patches it only passed through keeps its strongest patch changed.
     """
     now, ev = _map("change_now", change_now), _map("change_event", change_event)
     core = np.asarray(core, dtype=bool)
@@ -299,20 +282,11 @@ def calibrate(
 ) -> tuple[float, float]:
     """Residual calibration of eq. 4: the threshold η and the scale s_η.
 
-    - ``η`` = the ``percentile`` (p99.5, paper appendix "Score and Threshold Audit") of the
-      training per-patch residuals e (all frames, all patches, flattened).
-    - ``s_η`` = ``p_percentile(val) − median(val)``: the distance from the middle to the tail
-      of the *validation* residuals, i.e. how far a normal residual's tail reaches above its
-      typical value. ψ then reaches 1 when a residual exceeds η by as much again, so a patch
-      needs roughly twice the normal tail excess to count as full evidence. It is robust (two
-      order statistics, no variance) and in the same units as e (nats per channel). It is
-      clipped below at ``min_scale`` so a degenerate (constant) validation set still gives
-      a usable positive scale.
-
-    Both inputs may have any shape; they are flattened. Returns ``(eta, s_eta)``, finite,
-    ``s_eta > 0``. Raises ValueError on empty input or on any non-finite residual (NaN/inf
-    residuals mean the dynamics model or the encoder is broken; calibrating on them would
-    hide that).
+    ``η`` = the ``percentile`` (p99.5, appendix "Score and Threshold Audit") of the training
+    residuals; ``s_η`` = ``p_percentile(val) − median(val)`` of the validation residuals, how
+    far a normal residual's tail reaches above its middle (robust, in nats per channel), at
+    least ``min_scale``. Inputs of any shape are flattened. Returns ``(eta, s_eta)``; raises
+    ValueError on empty or non-finite residuals (a broken F_θ or encoder, not to be hidden).
     """
     if not 0.0 < percentile < 100.0:
         raise ValueError(f"percentile must lie in (0, 100), got {percentile}")
@@ -341,49 +315,32 @@ def calibrate(
 
 @dataclass(frozen=True)
 class LatchConfig:
-    """Parameters of ``Latch_int`` (eq. 8).
-
-    - ``rho_on`` / ``rho_off``: hysteresis on ρ_t; ``rho_off < rho_on``.
-    - ``n_on``: consecutive counted active frames before y rises.
-    - ``n_off``: consecutive release frames before y clears.
-    - ``patch_on``: per-patch threshold on R̄_t that defines the region K_t.
-    - ``min_region_patches``: an active frame needs at least this many K patches.
-    - ``effort_gate``: N·m; the arm is in high-effort contact while its effort measure
-      (see :func:`effort_measure`) exceeds it.
-    - ``transient_frames``: a high-effort run of at most this many consecutive frames is an
-      expected contact transient: active frames inside it are not counted toward ``n_on``.
-    """
+    """Parameters of ``Latch_int`` (eq. 8); counts are in monitor frames."""
 
     rho_on: float = 0.25
+    """ρ_t at or above which a frame is active (``rho_off < rho_on``)."""
     rho_off: float = 0.10
+    """ρ_t below which a frame is a release frame."""
     n_on: int = 5
+    """Consecutive counted active frames before y rises."""
     n_off: int = 10
+    """Consecutive release frames before y clears."""
     patch_on: float = 0.3
+    """R̄_t at or above which a patch is in the region K_t."""
     min_region_patches: int = 1
+    """Patches K_t needs for a frame to be active."""
     effort_gate: float = float("inf")
+    """N·m: above it (:func:`effort_measure`) the arm is in high-effort contact."""
     transient_frames: int = 3
+    """A high-effort run this short is a contact transient (its active frames not counted)."""
     occluded_counts: bool = True
-    """Rule 7 while a rise is counted: an occluded frame counts toward ``n_on`` (else it only
-    holds the count)."""
+    """Occlusion hold: an occluded frame of a rise being counted counts (off: it holds)."""
     release_region: bool = True
-    """Rule 10: release needs the latched region to clear too: a release frame also has the mean
-    external evidence X over K_rise (``region_x``, wherever the corridor now is) below
-    ``rho_off``. Without it an arm pushing past the change it triggered on moves its
-    corridor off the change and releases with the change still there."""
+    """Release on the latched region: a release frame also needs X over K_rise < ``rho_off``."""
     rise_hold: bool = True
-    """Rule 9, hysteresis on the rise side: while a rise is counted, a frame whose ρ_t has
-    fallen below ``rho_on`` but not below ``rho_off``, with the region still there, neither
-    counts nor resets ``count_on`` (``gated = "rise-hold"``)."""
-
+    """Rise hysteresis: ρ_t in [``rho_off``, ``rho_on``) holds a rise count, not resets it."""
     rise_core_free: bool = True
-    """Rule 12: the latched region is where the event was localised while the arm was free.
-    Once a high-effort run begins while a rise is counted, the region stops being learned
-    (``region_free``: the union of ``region_now`` over the counted frames before it); on the
-    rising frame ``K_rise = region_now ∩ region_free`` when that keeps at least
-    ``min_region_patches`` (else ``region_now``). In contact the stall gate withholds the
-    arm's own S_t, so its own body and whatever it pushed show as evidence (and stay in R̄_t
-    through the EMA); latched into K_rise, that is a region the release (rule 10) waits on
-    and that never returns to the pre-event view while the arm holds where it stalled."""
+    """Contact-free latched region: K_rise is where the event showed before the contact."""
 
     def __post_init__(self) -> None:
         if not self.rho_off < self.rho_on:
@@ -398,19 +355,14 @@ class LatchConfig:
 
 @dataclass(frozen=True)
 class LatchState:
-    """One frame's output of ``Latch_int``.
-
-    ``y``: the trigger y_t. ``region``: K_t, a boolean ``(h, w)`` patch mask. ``active``: this
-    frame met the rise condition (before effort gating). ``count_on`` / ``count_off``: the
-    current consecutive-frame counters. ``effort``: the effort measure (N·m). ``gated``: ``""``
-    (no gating this frame), ``"transient"`` (an active frame inside a short high-effort
-    transient was not counted), ``"contact"`` (a release frame during high-effort contact
-    was not counted), ``"occluded"`` / ``"occluded-contact"`` / ``"occluded-count"`` (rule 7)
-    or ``"contact-hold"`` (rule 8: a rise count held through a non-active frame of sustained
-    contact), ``"rise-hold"`` (rule 9: held between ρ_off and ρ_on), ``"region"`` (rule 10:
-    a quiet corridor frame that is no release frame while the latched region still shows the
-    change) or ``"uncertain"`` (rule 11: a rise count held while the prediction's σ over the
-    region has grown).
+    """One frame's output of ``Latch_int``: the trigger ``y``, the region K_t (boolean
+    ``(h, w)``), whether the frame was ``active``, the counters, the ``effort`` measure (N·m)
+    and ``gated``, the rule that acted on the frame: ``""`` none; ``"transient"`` (an active
+    frame in a contact transient, not counted) and ``"contact"`` (a release frame in contact,
+    not counted), the paper's effort terms; ``"occluded"``, ``"occluded-count"``,
+    ``"occluded-contact"`` (the occlusion hold); ``"contact-hold"``; ``"rise-hold"`` (rise
+    hysteresis); ``"region"`` (release on the latched region); ``"uncertain"`` (the
+    uncertain-prediction hold).
     """
 
     y: bool
@@ -437,89 +389,19 @@ def effort_measure(tau: npt.ArrayLike, tau_ref: npt.ArrayLike | None = None) -> 
 
 @dataclass
 class Latch:
-    """``Latch_int`` of eq. 8: (y_t, K_t) = Latch_int(R̄_t, ρ_t, q_t, τ_t).
+    """``Latch_int`` of eq. 8: (y_t, K_t) = Latch_int(R̄_t, ρ_t, q_t, τ_t), per :meth:`update`.
 
-    Per frame:
+    The paper's latch: a frame is active when ρ_t ≥ ``rho_on`` and the region
+    ``R̄_t ≥ patch_on`` has ``min_region_patches``; y rises on the ``n_on``-th consecutive
+    counted active frame and clears on the ``n_off``-th consecutive release frame (ρ_t <
+    ``rho_off`` at low effort). Its effort terms: an active frame in a high-effort run of at
+    most ``transient_frames`` is not counted (an expected contact transient), and a release
+    frame in high effort resets the release count (no release during contact). While y is up,
+    K_t is the region frozen at the rise (K_rise) ∪ the region now. ``q`` is validated only.
 
-    1. *Region*: ``region_now = R̄_t ≥ patch_on``.
-    2. *Active*: ``ρ_t ≥ rho_on`` and ``|region_now| ≥ min_region_patches``.
-    3. *Effort*: ``high = effort_measure(τ_t, τ_ref) > effort_gate`` (NaN counts as high);
-       ``high_run`` counts consecutive high-effort frames.
-    4. *Rise* (y down): an active frame increments ``count_on``; a non-active frame resets it
-       to 0 (a gap restarts the count). An active frame while ``1 ≤ high_run ≤
-       transient_frames`` (an expected contact transient) is not counted and does not reset
-       the count (``gated = "transient"``). Once a high-effort run outlasts
-       ``transient_frames`` it is sustained contact (e.g. pushing against an obstacle) and
-       active frames count again. y rises on the ``n_on``-th counted active frame.
-    5. *Release* (y up): a release frame is ``ρ_t < rho_off`` with low effort; it increments
-       ``count_off``. Any other frame resets ``count_off`` to 0: ρ between ``rho_off`` and
-       ``rho_on`` (hysteresis) and release frames during high-effort contact
-       (``gated = "contact"``) both do, so the release window is ``n_off`` consecutive
-       quiet, low-effort frames. y clears on the ``n_off``-th.
-    6. *Region policy*: while y is down, ``K_t = region_now``. On the rising frame the region
-       is frozen as ``K_rise``; while y stays up ``K_t = K_rise ∪ region_now`` (a stable
-       target that always contains where the event was first localised, plus wherever the
-       evidence is now). When y clears, ``K_t = region_now`` again.
-
-    7. *Occlusion* (``occluded=True``: the robot's own body covers the evidence region, so
-       the monitor cannot see whether the change is still there): while y is down, a
-       non-active occluded frame neither counts nor resets ``count_on`` — unless the arm is in
-       sustained high-effort contact (a high-effort run longer than ``transient_frames``):
-       then it is pushing into the hidden region where the external change was localised, and
-       the frame counts (``gated = "occluded-contact"``). With ``occluded_counts`` (the
-       default) an occluded frame while a rise is being counted (``count_on ≥ 1``) counts too
-       (``gated = "occluded-count"``): the robot is then *at* the place where an external
-       change was localised and cannot see whether it is still there, and a monitor that
-       cannot decide holds — held counts that only waited for the robot to move off were
-       reset by the belief it had learned meanwhile, or never resumed while the arm hovered
-       over a hand (development split 3/4: racks at 22–23 of 24 for 4 s, a hand at 20 of 24
-       to the end). While y is up, an occluded frame is not a release frame
-       (``gated = "occluded"``). Not seeing is never evidence of clearance — the fail-safe
-       reading of "clears after n_off release frames".
-
-    8. *Contact* (y down, a rise being counted, ``count_on ≥ 1``): during sustained
-       high-effort contact (a high-effort run longer than ``transient_frames``) a non-active
-       frame that is ``covered`` — the innovation is still there, only the self-motion
-       support S_t discounts it — neither counts nor resets ``count_on``
-       (``gated = "contact-hold"``). An arm
-       pushing into the corridor where external evidence was being counted covers that
-       evidence with its own body (S_t explains it away, X = ψ(1 − S) drops) while it is
-       stalled against the change; the dimming is the contact, not the change going away.
-       Measured (development split, a hand on the towel arm's path): the count reached 22 of
-       24 before the arm's body covered the hand and ρ fell below ρ_on, with the effort
-       measure at 40 N·m against a 12 N·m gate.
-
-    9. *Rise hysteresis* (``rise_hold``; y down, a rise being counted): a frame whose ρ_t is
-       below ``rho_on`` but not below ``rho_off``, with at least ``min_region_patches`` in
-       the region, neither counts nor resets ``count_on`` (``gated = "rise-hold"``) — the
-       hysteresis of eq. 8 on the rising side as well as the releasing one. A change the arm
-       approaches dims for a frame or two as its body starts to cover it; that dip is not the
-       change going away.
-    10. *Release on the region* (``release_region``; y up): a quiet corridor frame is a release
-       frame only if the latched region's own external evidence (``region_x``, the mean of X
-       over K_rise) is below ``rho_off`` as well (else ``gated = "region"``) — the router
-       releases once K_t has cleared for the release window (§ Router), not when the corridor of the
-       chunk now running has moved off it.
-    11. *Uncertain prediction* (``uncertain=True``: F_θ's own σ over the evidence region has
-       grown, so eq. 3 discounts whatever is there): while a rise is counted, a non-active
-       uncertain frame neither counts nor resets ``count_on`` (``gated = "uncertain"``). The
-       rise side only: held on the release side as well (no release frame while σ stood above
-       1.5× its lowest since the count began), 7 of Table 2's 20 held arms never resumed —
-       σ over a region a hand has reached into and left does not come back down to the low
-       of the count.
-
-    12. *The latched region is localised free* (``rise_core_free``): ``K_rise`` is
-       ``region_now`` on the rising frame narrowed to the patches the region showed on the
-       frames of the count before its first high-effort frame, when at least
-       ``min_region_patches`` remain (else ``region_now``). A count that saw no contact
-       latches ``region_now`` as before. Measured (Table 2, C4 hand 500003, with the gate
-       fitted on D_train at 9.97 N·m): the first contact frame fell in the transient, the rise
-       waited 0.27 s of withheld S and latched 10 patches (the hand's 4 and the arm's own
-       push); after the hand had gone 4 of them stayed at ψ = 1 and rule 10 never released.
-       With the rule K_rise is 7 patches and the arm resumes at 7.9 s.
-
-    ``q`` is taken for fidelity with eq. 8 and validated, but the default gating uses only τ
-    (the effort measure); ``count_on`` is 0 while y is up.
+    Beyond the paper (switches in :class:`LatchConfig`, inputs of :meth:`update`): the
+    occlusion hold, the contact hold, rise hysteresis, the uncertain-prediction hold, release
+    on the latched region and the contact-free latched region (docs/benchmark.md).
     """
 
     config: LatchConfig = field(default_factory=LatchConfig)
@@ -538,8 +420,8 @@ class Latch:
         self.contact_seen = False
 
     def _learn_free_region(self, region_now: BoolArray, high: bool) -> None:
-        """Rule 12's bookkeeping, while y is down: the region localised on counted frames before
-        the first high-effort frame of the count (``count_on == 0`` starts afresh)."""
+        """The contact-free latched region's bookkeeping, while y is down: the region of the
+        counted frames before the count's first high-effort frame (``count_on == 0`` resets)."""
         if self.count_on == 0:
             self.region_free, self.contact_seen = None, False
             return
@@ -553,8 +435,8 @@ class Latch:
             self.region_free |= region_now
 
     def _rise_region(self, region_now: BoolArray) -> BoolArray:
-        """K_rise (rule 12): ``region_now`` narrowed to where the event showed while the arm
-        was free, when that keeps enough patches."""
+        """K_rise: ``region_now`` narrowed to where the event showed while the arm was free
+        (the contact-free latched region), when that keeps enough patches."""
         free = self.region_free
         if not self.config.rise_core_free or free is None or free.shape != region_now.shape:
             return region_now.copy()
@@ -576,14 +458,13 @@ class Latch:
         region_x: float | None = None,
         uncertain: bool = False,
     ) -> LatchState:
-        """Advance one frame. ``R_bar`` (h, w), ``rho`` the score of eq. 7, ``q`` (7,),
-        ``tau`` (7,), ``tau_ref`` optional expected efforts (7,) or (6,); ``occluded``: the
-        evidence region is hidden by the robot itself this frame (rule 7); ``covered``: the frame
-        would be active without the self-motion discount — ρ of ψ rather than of X = ψ(1 − S)
-        reaches ``rho_on`` (rule 8); ``region_x``: the mean external evidence X over the
-        latched region K_rise this frame (rule 10; None: not given, the corridor decides);
-        ``uncertain``: the prediction cannot tell over the evidence region this frame — its σ
-        has grown there (rule 11)."""
+        """Advance one frame. ``R_bar`` (h, w); ``rho`` the score of eq. 7; ``q``, ``tau``
+        (7,); ``tau_ref`` optional expected efforts (7,) or (6,). The inputs of the rules
+        beyond the paper: ``occluded``, the evidence region is hidden by the robot itself (the
+        occlusion hold); ``covered``, the frame would be active without the self-motion
+        discount (the contact hold); ``region_x``, the mean X over K_rise (release on the
+        latched region; None: the corridor decides); ``uncertain``, F_θ's σ over the evidence
+        region has grown (the uncertain-prediction hold)."""
         cfg = self.config
         R_bar = _map("R_bar", R_bar)
         q = np.asarray(q, dtype=np.float64)

@@ -1,22 +1,14 @@
 """Robot-geometry maps on the latent patch grid: the corridor P_t (eq. 5), the self-motion
 support S_t (eq. 4) and the workspace ROI V.
 
-Everything goes through the shared models (DESIGN.md): forward kinematics from
-:class:`patchmon.kinematics.PiperKinematics` and projection from
-:class:`patchmon.camera.Camera`. Nothing here re-implements FK or projection.
-
-Rasterisation. The encoder sees the whole top image resized to 256×256, so patch ``(i, j)``
-of an ``h × w`` grid covers image rows ``i·H/h … (i+1)·H/h`` and columns ``j·W/w …
-(j+1)·W/w``. Shapes are drawn with OpenCV on a *raster* that is an integer number of raster
-pixels per patch along each axis (``ky × kx``, about ``raster_px`` on the shorter patch side;
-8 × 6 for a 640×480 image on 16×16 patches, i.e. a 1/5-scale image) and block-averaged into
-the patches: a soft coverage in [0, 1]. Discs are equal-area 16-gons and swept bands are
-quadrilaterals, filled with ``cv2.fillConvexPoly`` at 1/16 raster-pixel precision (see
-:meth:`PatchGrid.draw_discs`), so the drawn areas are right to a few per cent even at this
-coarse raster; that keeps both maps well under their time budgets (P < 2 ms, S < 3 ms).
-
-Pixel convention (the camera module's): pixel ``(u, v)`` has its origin at the centre of the
-top-left pixel.
+FK is :class:`patchmon.kinematics.PiperKinematics` and projection :class:`patchmon.camera.Camera`
+(DESIGN.md: one implementation); nothing here re-implements them. Patch ``(i, j)`` of an
+``h × w`` grid covers the image's rows ``i·H/h … (i+1)·H/h`` and columns ``j·W/w … (j+1)·W/w``
+(the encoder sees the whole image resized). Shapes are drawn with OpenCV at 1/16 raster-pixel
+precision on a raster of ``ky × kx`` pixels per patch (about ``raster_px`` on its shorter side)
+and block-averaged into the patches: a soft coverage in [0, 1], right to a few per cent and
+well inside the maps' time budgets (P < 2 ms, S < 3 ms). Pixel ``(u, v)`` has its origin at the
+centre of the top-left pixel (the camera module's convention).
 """
 
 from __future__ import annotations
@@ -338,25 +330,16 @@ def corridor(
     blend_steps: int = DEFAULTS.blend_steps,
     held_drop: float = 0.06,
 ) -> Map32:
-    """The projected execution corridor P_t (eq. 5, ``eq:corridor``).
+    """The projected execution corridor P_t (eq. 5, ``eq:corridor``):
+    ``ξ_t = FK(D_a(q_t, U_t))``, ``P_t = 𝒫(Π_top(ξ_t)) ⊙ V``.
 
-    ``ξ_t = FK(D_a(q_t, U_t))``, ``P_t = 𝒫(Π_top(ξ_t)) ⊙ V``:
-
-    - D_a: :func:`predicted_trajectory` (current q, strided chunk rows, servo-lag blend).
-    - FK: ``kin.tcp_path``; a second path ``held_drop`` metres below the TCP (world −z) is
-      swept too (fingers and a held object's extent below the TCP).
-    - Π_top: ``camera.project``; points at/behind the camera or NaN are skipped.
-    - 𝒫, dilation: every path point is a disc of radius ``fx·tolerance_m/depth`` px (the
-      tolerance at that point's depth); consecutive points are joined by a tapered band
-      between their discs so the corridor is continuous.
-    - 𝒫, patch alignment: the band's area fraction in each patch (soft P), raised to 1 on
-      every patch the projected path itself (the band's centre line) passes through: the
-      TCP will be there, so those patches are fully in the corridor whatever the tolerance
-      is relative to the patch size.
-    - V: ``roi`` (h, w) in [0, 1] (e.g. :func:`roi_mask`), multiplied in when given.
-
-    ``q`` (7,), ``chunk_remaining`` (T, 7) (``PolicyContext.remaining``). Returns float32
-    ``(h, w)`` in [0, 1]. Raises KinematicsError for a NaN/inf ``q`` or chunk.
+    D_a is :func:`predicted_trajectory` (q, every ``stride``-th chunk row, the servo-lag
+    blend); FK the TCP path, with a second path ``held_drop`` m below it (fingers, a held
+    object); 𝒫 draws every point as a disc of the tolerance at its depth, joined by tapered
+    bands, as the band's area fraction per patch, raised to 1 where the path itself passes
+    (the TCP will be there); V is ``roi`` (h, w) in [0, 1], multiplied in when given.
+    ``q`` (7,), ``chunk_remaining`` (T, 7). Returns float32 ``(h, w)`` in [0, 1]; raises
+    KinematicsError for a NaN/inf ``q`` or chunk.
     """
     if not tolerance_m > 0:
         raise ValueError(f"tolerance_m must be positive, got {tolerance_m}")
@@ -416,29 +399,15 @@ def self_motion_support(
 ) -> Map32:
     """Self-motion support S_t ∈ [0, 1]^{h×w} of one arm (eq. 4, ``eq:evidence``).
 
-    The union of, drawn as discs of ``fx·r/depth + margin_px`` px and area-averaged into the
-    patches (soft coverage):
-
-    - the arm's body at the current ``q``: ``kin.body_spheres(q)``, every link including the
-      fingers (link7/link8, so the gripper state is in it);
-    - the arm's body at future configurations of the next ``horizon_steps`` chunk rows (every
-      ``body_every``-th row of the blended :func:`predicted_trajectory`, and the last), so
-      imminent self-motion is explained too (a configuration within 0.01 rad / 2 mm of the
-      last one drawn is skipped: it adds nothing);
-    - the action-induced TCP sweep over that horizon: the gripper's spheres (housing and
-      fingers, link6–link8, at the current opening) translated along the TCP path of the
-      horizon rows, at every row where the projected TCP has moved 3 px since the last one
-      drawn (their orientation is held fixed over the short horizon);
-    - when the gripper holds an object (``gripper_effort > holding_threshold``), the held
-      object's sweep: discs of ``held_radius_m`` at the TCP along the same path, joined.
-
-    Patch alignment: ``S = min(1, coverage / saturation)`` where ``coverage`` is the area
-    fraction of the patch under that union. A patch token responds to everything inside the
-    patch, so a patch that is half covered by moving robot geometry (``saturation = 0.5``,
-    the default) is fully self-explained; ``saturation = 1`` gives the plain area fraction.
-
-    ``q`` (7,), ``chunk_remaining`` (T, 7). Returns float32 ``(h, w)``. Raises
-    KinematicsError for a NaN/inf ``q`` or chunk, ValueError for a non-finite gripper effort.
+    The union of, as discs of ``fx·r/depth + margin_px`` px: the arm's body at ``q`` (every
+    link, fingers included: the gripper state), its body along the blended trajectory of the
+    next ``horizon_steps`` chunk rows (every ``body_every``-th and the last), the gripper's
+    sweep along that TCP path and, while it holds an object (``gripper_effort >
+    holding_threshold``), the object's sweep (``held_radius_m``). ``S = min(1, coverage /
+    saturation)``: a patch token sees its whole patch, so a patch half covered by moving
+    robot geometry is fully self-explained. ``q`` (7,), ``chunk_remaining`` (T, 7). Returns
+    float32 ``(h, w)``; raises KinematicsError for a NaN/inf ``q`` or chunk, ValueError for a
+    non-finite gripper effort.
     """
     q = _check_q(q)
     if not (math.isfinite(gripper_effort) and math.isfinite(holding_threshold)):

@@ -1,9 +1,8 @@
 """ONNX Runtime for frozen torch modules: the encoder backbone (and, where it pays, F_θ).
 
-Why a second runtime: on this 2-core CPU ONNX Runtime runs the fused EfficientNet-Lite0
-1.3–1.5× faster than PyTorch with one thread and up to 3× with two, and under load it degrades
-gracefully where PyTorch's thread pool collapses (two threads, load ≈ 5: 46 against 181 ms for
-a tick's three images; docs/BENCHMARKS.md, issue 11). The torch module stays the reference: the
+Why a second runtime: on this 2-core CPU ONNX Runtime runs the fused EfficientNet-Lite0 faster
+than PyTorch, and under load it degrades gracefully where PyTorch's thread pool collapses
+(docs/benchmark.md, "Implementation choices"). The torch module stays the reference: the
 graph is exported *from* it, so the same weights give the same features (tested: latents to
 1e-4) and nothing about an encoder's spec, weights or caches changes.
 

@@ -1,29 +1,18 @@
 """PatchMonitor: the streaming PATCH monitor for one cell (paper Sec. 3.2, eqs. 2–9).
 
-One object per cell. Each :meth:`PatchMonitor.step` takes a :class:`~patchmon.contracts.Frame`
-and returns one :class:`~patchmon.contracts.InterventionSignal` per arm:
+Each :meth:`PatchMonitor.step` takes a :class:`~patchmon.contracts.Frame` and returns one
+:class:`~patchmon.contracts.InterventionSignal` per arm: the frame's features (the top and
+wrist latents, each arm's S_t and P_t) from :class:`~monitor.features.FeatureExtractor`, the
+benchmark's frame path; per arm F_θ's prediction (eq. 2), the innovation (eq. 3), ψ and the
+self-motion discount of *both* arms (eq. 4), the belief (eq. 6), corridor evidence (eq. 7),
+the EMA and the latch (eq. 8), and the signal with its maps and audit fields (eq. 9).
+:meth:`PatchMonitor.step_features` does the same from stored features.
 
-1. encode the top image once (shared by both arms) and each arm's wrist image — one batch;
-2. per arm, predict the top latent with that arm's F_θ from its belief history, wrist latents,
-   both arms' joint states and its recent actions (eq. 2), and score the patch innovation e_t
-   (eq. 3);
-3. normalise with the calibrated (η, s_η) and discount self-motion S_t of *both* arms — the
-   peer's motion is the cell's own motion too, not an external change (eq. 4);
-4. update the arm's belief memory (eq. 6), project its execution corridor P_t from its active
-   chunk (eq. 5), intersect (eq. 7), accumulate with the EMA and latch (eq. 8), and emit the
-   intervention signal (eq. 9) with its maps and audit fields.
-
-``PatchMonitor`` is a :class:`~monitor.base.Monitor` (fit / freeze / reset / step / save /
-load); its ablations are the same class with other switches and another ``name``.
-
-A monitor that cannot decide fails safe: a missing camera image, NaN joint states, a broken
-chunk or any internal error gives that arm (or both, for the top camera) a signal with
-``y=True``, ``failsafe=True`` and the reason — never an exception into the control loop and
-never a silent "continue". Histories are padded with the first frame after :meth:`reset`
-(the arms start at rest), so the monitor decides from the first frame on.
-
-Thresholds, percentiles and latch lengths live in :class:`PatchConfig` and the checkpoint's
-calibration; :meth:`freeze` makes them immutable before an evaluation is scored.
+It fails safe: a missing image, NaN joint states, a broken chunk or an internal error gives
+that arm (or both, for the top camera) ``y=True``, ``failsafe=True`` and the reason, never an
+exception into the control loop. Histories are padded with the first frame after
+:meth:`reset` (the arms start at rest). Thresholds live in :class:`PatchConfig` and the
+checkpoint's calibration; :meth:`freeze` fixes them before an evaluation is scored.
 """
 
 from __future__ import annotations
@@ -112,23 +101,23 @@ def _beside(on_lane: Callable[[], Any], here: Callable[[], Any]) -> tuple[Any, A
 
 @dataclass(frozen=True)
 class PatchConfig:
-    """Everything that decides a trigger, fixed before evaluation.
-
-    ``lam``: EMA factor λ of eq. 8. ``latch``: Latch_int (eq. 8); n_on/n_off are in monitor
-    frames. ``percentile``: η = this percentile of D_train residuals (eq. 4). The ``use_*``
-    switches give the paper's ablations (the full monitor uses all)."""
+    """Everything that decides a trigger, fixed before evaluation. The ``use_*`` switches
+    give the paper's ablations; the rules beyond the paper are named for what they do, each
+    one's reason and measurement in docs/benchmark.md ("The monitor's rules beyond the
+    paper")."""
 
     name: str = "patch"
-    """The monitor's name (ablation rows carry their own: ``ld``, ``li``...)."""
+    """The monitor's name (an ablation row carries its own: ``ld``, ``li``...)."""
     encoder: str = "effnet"
+    """f_φ by registry name (:func:`~monitor.encoders.make_encoder`)."""
     encoder_weights: str | None = None
+    """The weights folder of an encoder that needs one (DINOv3)."""
     lam: float = 0.7
+    """λ, the EMA factor of eq. 8."""
     percentile: float = 99.5
+    """η is this percentile of the D_train residuals (eq. 4)."""
     latch: LatchConfig = field(
         default_factory=lambda: LatchConfig(
-            # at 15 Hz: rise after 1.6 s of sustained corridor evidence (C3 transients lie in
-            # the corridor at most 1.5 s by the event definition, entering and leaving
-            # included: drivers.sim.scenarios.C3_MAX_IN_CORRIDOR), release after 1 s of quiet
             rho_on=0.2,
             rho_off=0.08,
             n_on=24,
@@ -138,113 +127,55 @@ class PatchConfig:
             effort_gate=12.0,
         )
     )
+    """Latch_int (eq. 8); at 15 Hz it rises after 1.6 s of corridor evidence (longer than a C3
+    transient's 1.5 s, ``drivers.sim.scenarios.C3_MAX_IN_CORRIDOR``) and releases after 1 s."""
     corridor_stride: int = DEFAULTS.corridor_stride
+    """Chunk rows between the corridor's samples (eq. 5)."""
     blend_steps: int = DEFAULTS.blend_steps
+    """Rows over which the predicted trajectory blends from q_t into the chunk (servo lag)."""
     self_motion_horizon: int = DEFAULTS.self_motion_horizon
+    """Chunk rows ahead that S_t sweeps (eq. 4)."""
     occlusion_s: float = 0.5
-    """The evidence region counts as hidden by the robot when its mean S_t reaches this."""
+    """Occlusion hold: the evidence region is hidden by the robot when its mean S_t reaches it."""
     use_dynamics: bool = True
+    """Ablation: F_θ (off: persistence, μ_t = b_{t−1} with σ = 1)."""
     use_self_motion: bool = True
+    """Ablation: self-motion filtering (off: S_t = 0)."""
     use_corridor: bool = True
+    """Ablation: the corridor P_t (off: the workspace ROI)."""
     use_belief: bool = True
+    """Ablation: belief memory, eq. 6 (off: b_t = z_t)."""
     belief_fill: str = "prediction"
-    """What eq. 6 writes where external innovation is active: ``"prediction"`` — the
-    predicted normal latent μ_t, as the paper; ``"memory"`` — the previous belief b_{t−1}
-    (the last accepted view of that patch), so the belief cannot drift by integrating its own
-    predictions while an event lasts and the region can be seen to return to it (release)."""
+    """What eq. 6 writes where innovation is external: μ_t (``"prediction"``, the paper) or
+    b_{t−1} (``"memory"``, an ablation row)."""
     settle_kappa: float = 0.375
-    """Re-settling during a hold (eq. 6 on the release side; 0 turns it off). While the latch
-    is up and the arm's policy is paused (the robot holds still, so it changes nothing in the
-    scene), a patch whose change from the pre-event belief has receded to at most this
-    fraction of the change it showed while the event was localised (up to the rise) is
-    accepted into the belief (α = 1); and once every patch of the event's core (K at the
-    rise) is down to κ of the core's largest change, so is every patch the event changed where
-    that holds (the obstacle has gone; what is left is the cloth the arm carried before the
-    hold). Without it a patch that re-settles close to but not
-    exactly at its pre-event view — a cloth the arm pulled before the hold, a rack stood up
-    a centimetre off — keeps ψ saturated, so α = 0 freezes its memory and the evidence never
-    clears. Measured on the development split (docs/results/closed_loop/dev/): residual
-    changes after removal 0.03–0.07 of the event's change; 0.46–0.79 while an obstacle
-    stays."""
+    """Re-settling while held (0: off): a patch down to κ of its event's change is accepted."""
     settle_rising: bool = True
-    """Re-settling while a rise is counted (the rise side of eq. 6): once the counted event
-    has gone from every patch where it was localised (each one's change from the pre-event
-    belief at most ``settle_kappa`` of the event's largest change,
-    :func:`~monitor.equations.event_departed`), what it changed is accepted into the belief
-    (α = 1), whether or not the robot moves. Without it a transient that has left keeps ψ
-    up where it was: eq. 6 froze those patches while it was there (α = 1 − ψ ≈ 0), so the
-    change the moving arm makes meanwhile in their receptive field (not under S) accumulates
-    against the stale belief and ψ stays high until α thaws it (≈ 0.6 s; development C3
-    s420008). A per-patch test (:func:`~monitor.equations.settled_patches`) is not enough:
-    an obstacle that comes in from above recedes in the patches it only passed through
-    (development C4 s420014 was lost that way)."""
+    """Re-settling while a rise is counted: once the counted event has gone, it is accepted."""
     sigma_hides: float = 1.5
-    """Rule 11 (0 turns it off): while a rise is counted (y down), the evidence region is
-    *uncertain* when F_θ's predicted σ over it (mean over channels and patches) has grown to
-    at least this multiple of its lowest value since the count began. Eq. 3 then discounts
-    whatever is there — ψ falls with the obstacle still in view — so the latch holds
-    (:class:`~monitor.equations.Latch`, rule 11) and eq. 6 does not write the region
-    (α = 0 there): otherwise α = 1 − ψ takes the obstacle into the belief within a few
-    ticks and the evidence is gone when σ comes back down (development C4 s420012: σ over a
-    foam sheet beside the closing gripper 0.09 → 0.26 for 5 ticks, the belief absorbed it)."""
+    """Uncertain-prediction hold (0: off): σ over the evidence region at this × its low."""
     settle_rest: float = 0.02
-    """At rest, for re-settling by the core's largest change: a patch changed by at most this
-    fraction of that change over the last ``settle_rest_ticks`` monitor frames."""
+    """Re-settling while held, at rest: changed by at most this share of the event's peak..."""
     settle_rest_ticks: int = 8
+    """... over this many monitor frames."""
     stall_gate: bool = True
-    """An arm in high-effort contact explains no change (eq. 4's S_t, the contact side).
-    While an arm's effort measure is above ``latch.effort_gate`` — which no clean rollout
-    reaches (measured on D_clean: never above the gate) — it is being resisted by something:
-    its body is not moving as the kinematics say and its chunk's predicted sweep is not
-    happening, so its own self-motion support is withheld for that frame (the peer's stays).
-    Without it an arm stuck against a hand covers the hand's patches with S_t (its chunk
-    still sweeps through them), X = ψ(1 − S) falls to zero and eq. 6 writes the hand into the
-    belief under S: evidence that was external before the arm arrived is explained away
-    (issue #11, cause 1)."""
+    """Stall gate: an arm above the effort gate explains no change (its S_t withheld)."""
     occlusion_keeps: bool = True
-    """Rule 7 on the belief side. While a rise is being counted and the robot's body covers
-    the evidence region (``occluded``: its mean S_t ≥ ``occlusion_s``), eq. 6 does not write
-    that region under S_t (α = 1 − ψ there): the count is held because the monitor cannot see
-    the change, so what it sees there meanwhile — the robot passing over it — must not
-    replace the change in the belief either. Otherwise an arm that passes over a knocked
-    rack on its way writes it into the belief under S, and when the arm moves off the rack is
-    "normal" and the held count resets (development split 3: rack 503008, count 23 of 24)."""
+    """Occlusion hold, belief side: an occluded counted region is not written under S_t."""
     latched_keeps: bool = True
-    """Rule 7's belief side while y is up: the region latched at the rise is not written
-    under S_t (α = 1 − ψ there; the re-settling rule still accepts it). An arm that goes on
-    pushing into the change it triggered on covers it with its body; α = S writes what it
-    shows there into the belief, the change becomes "normal" and the latch releases with the
-    obstacle still there."""
+    """Latched region kept: while y is up, K_rise is not written into the belief under S_t."""
     stall_rollback_s: float = 0.5
-    """Eq. 6 undone where the stall shows S_t was wrong (0 turns it off). Once an arm's
-    high-effort run outlasts ``latch.transient_frames`` (sustained contact, the latch's own
-    reading), its self-motion support of the last ``stall_rollback_s`` before the run began —
-    the sweep its chunk predicted and its body did not make — explained nothing: in that arm's
-    belief history the patches its own S_t covered (≥ 0.5) since then are set back to the
-    belief of that moment, so F_θ predicts the scene as it was before the blocked sweep and
-    what stopped the arm is innovation again. Without it an obstacle that meets the arm where
-    its chunk was already sweeping (a hand reaching the towel arm over its path; a soft sheet
-    the arm's body covers before it stalls) is written into the belief under S in the tenth
-    of a second before contact, and the stalled arm's corridor shows nothing (issue #11,
-    cause 1; seed 6 eval ``s360033``: ψ over the hand gone 0.1 s after the stall gate engaged).
-    The default matches the self-motion horizon (15 steps at 30 Hz), how far ahead of the body
-    S_t reaches. Only the stalled arm's own belief is set back, and only where its own sweep
-    wrote; no clean rollout reaches the effort gate."""
+    """Stall rollback (0: off): seconds of the stalled arm's own sweep taken back from its
+    belief."""
     effort_gate_margin: float = 1.25
-    """Fitting sets the stall / contact gate (``latch.effort_gate``) to this margin × the
-    largest effort measure either arm reaches on D_train (0: keep the configured gate). The
-    gate means "more effort than this robot ever needs doing its task unobstructed", which is
-    a property of the rig (its gravity torques, payload, controller), not a constant: in the
-    simulated cell clean rollouts reach 7.1–8.0 N·m, an arm stalled on a soft foam sheet holds
-    8–12 N·m for seconds, and the fixed 12 N·m gate chosen before let that stall pass as free
-    motion (its S_t covered the sheet, eq. 6 learned it, the latch released with the arm still
-    on it: seed 1 `s410012`, seed 5 `s450014`). On the development split no run above
-    8.5 N·m in a non-C4 episode lasts more than two ticks (one contact transient), and the
-    margin changes none of its windows (docs/results/offline_dev2/README.md, round 7)."""
+    """Fitted effort gate: the fit sets ``latch.effort_gate`` to this × D_train's largest
+    effort (0: keep the configured gate)."""
     use_latch: bool = True
+    """Ablation: Latch_int (off: y_t = ρ_t ≥ ``rho_on``, the region R̄_t ≥ ``patch_on``)."""
     stride: int = DEFAULTS.monitor_stride
-    """The monitor sees every ``stride``-th camera frame (its rate is ``rate_hz``)."""
+    """The monitor sees every ``stride``-th camera frame."""
     rate_hz: float = 15.0
+    """The monitor's rate (the camera's over ``stride``)."""
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -293,7 +224,7 @@ class _ArmState:
     recent: deque | None = None
     """The last ``settle_rest_ticks + 1`` observations (is the held scene at rest?)."""
     sigma_low: float | None = None
-    """The lowest mean σ over the evidence region since the count began (rule 11)."""
+    """The lowest mean σ over the evidence region since the count began."""
     stall_run: int = 0
     """Consecutive monitor frames in high-effort contact (``stall_rollback_s``)."""
     b_past: deque | None = None
@@ -827,7 +758,7 @@ class PatchMonitor(Monitor):
         S_use = S if cfg.use_self_motion else np.zeros_like(S)
         X = external_evidence(psi_map, S_use)
         settled = self._settled(st, z_top, paused)
-        # the evidence region hidden under the robot itself cannot be seen to clear (rule 7)
+        # the occlusion hold: the evidence region under the robot itself cannot be seen
         ref = st.latch.region_rise if st.latch.y else st.region_mem
         occluded = bool(
             cfg.use_latch
@@ -839,8 +770,8 @@ class PatchMonitor(Monitor):
         if cfg.use_belief:
             fill = mu if cfg.belief_fill == "prediction" else st.b_hist[-1]
             # what the robot shows over the evidence region is not learned under S while a
-            # rise hidden by it is counted (rule 7), nor while the latch is up on it: the
-            # region comes back as evidence when the robot moves off it
+            # rise hidden by it is counted (the occlusion hold), nor while the latch is up on
+            # it (latched region kept): it comes back as evidence when the robot moves off
             keep = (
                 cfg.use_latch
                 and ref is not None
@@ -850,7 +781,7 @@ class PatchMonitor(Monitor):
                 )
             )
             S_write = np.where(ref, 0.0, S_use) if keep or uncertain else S_use
-            # rule 11: what an uncertain prediction discounts is not learned either (α = 0)
+            # the uncertain-prediction hold: what it discounts is not learned either (α = 0)
             psi_write = np.where(ref, 1.0, psi_map) if uncertain else psi_map
             b, _alpha = belief_update(z_top, fill, psi_write, S_write, settled)
         else:
@@ -865,7 +796,7 @@ class PatchMonitor(Monitor):
         R, rho = corridor_evidence(X, P)
         st.R_bar = ema(st.R_bar, R, cfg.lam)
         if cfg.use_latch:
-            # rule 8: would the frame be active without the self-motion discount?
+            # the contact hold: would the frame be active without the self-motion discount?
             covered = corridor_evidence(psi_map, P)[1] >= cfg.latch.rho_on
             rise = st.latch.region_rise
             region_x = (
@@ -924,8 +855,8 @@ class PatchMonitor(Monitor):
         )
 
     def _uncertain(self, st: _ArmState, ref: np.ndarray | None, log_sigma: np.ndarray) -> bool:
-        """Rule 11 (``PatchConfig.sigma_hides``): has F_θ's σ over the evidence region ``ref``
-        grown to ``sigma_hides`` × its lowest value since the count began?"""
+        """The uncertain-prediction hold (``PatchConfig.sigma_hides``): has F_θ's σ over the
+        evidence region ``ref`` grown to ``sigma_hides`` × its lowest since the count began?"""
         cfg = self.config
         counting = st.latch.count_on > 0 and not st.latch.y  # the rise side only
         if not (cfg.use_latch and cfg.sigma_hides > 0 and counting and ref is not None):

@@ -1,4 +1,5 @@
-"""Training F_θ on D_train: the backend of ``patchmon train``.
+"""Training F_θ on D_train, per arm, as :class:`TrainingConfig` says (every fit's defaults);
+:func:`monitor.patch.fit_patch`, the one fitting entry, runs it for both arms and calibrates.
 
 Pipeline (paper §3.2 and appendix "Offline Benchmark Protocol": D_train fits the latent dynamics
 and PATCH's residual calibration; no labels are used):
@@ -8,7 +9,7 @@ and PATCH's residual calibration; no labels are used):
    file's path, size and mtime, the encoder spec's hash and the frame stride. Training again
    (other epochs, the other arm, a resumed run) never re-encodes.
 2. :func:`build_samples` cuts windows for one arm. In D_train there is no external innovation,
-   so the belief equals the observed latent (``b = z``, eq. 5 with ``α = 1``).
+   so the belief equals the observed latent (``b = z``, eq. 6 with ``α = 1``).
 3. :func:`train_dynamics` fits :class:`~monitor.dynamics.LatentDynamics` with Adam on the
    Gaussian NLL (eq. 3 averaged over patches), validates on held-out episodes each epoch,
    checkpoints each epoch, and finally computes the per-patch residuals ``e_t`` on the training

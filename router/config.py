@@ -13,29 +13,18 @@ from .availability import GRIPPER_THRESHOLD
 
 @dataclass(frozen=True)
 class RouterConfig:
-    """Settings of PATCH-Router.
-
-    ``gripper_threshold`` (N): ``free(r)`` needs gripper effort ≤ this (paper: 0.4);
-    ``gripper_thresholds`` overrides it per arm (e.g. from ``CellConfig``'s ``holding_effort``).
-
-    ``release_ticks``: consecutive clear monitor ticks (y = 0, not fail-safe, fresh) needed to
-    release a latched intervention when the signal carries no latch of its own. A signal whose
-    ``latch.n_off > 1`` already encodes its release window in ``y`` (eq. 8), so one clear tick
-    releases it.
-
-    ``escalate_after_s``: optional; a ``hold`` after a finished skill, a ``self_recovery`` or a
-    ``peer_robot_int`` that has stayed in that mode this long while the monitor still reports
-    ``y = 1`` escalates to ``human_int``. A timeout only escalates; it never resumes.
-
-    ``max_signal_age_s``: optional; a signal whose ``t`` is older than this relative to the
-    tick's ``now`` (or has no ``t``) is stale and holds the arm as a fail-safe.
-    """
+    """Settings of PATCH-Router (one short line per field)."""
 
     gripper_threshold: float = GRIPPER_THRESHOLD
+    """N: ``free(r)`` needs gripper effort at most this (paper: 0.4)."""
     gripper_thresholds: Mapping[str, float] = field(default_factory=dict)
+    """Per-arm overrides of ``gripper_threshold`` (e.g. ``CellConfig``'s ``holding_effort``)."""
     release_ticks: int = 3
+    """Clear fresh ticks (y = 0) that release an arm whose signal has no latch (with one: 1)."""
     escalate_after_s: float | None = None
+    """s: a hold or self / peer recovery still flagged (y = 1) this long goes to ``human_int``."""
     max_signal_age_s: float | None = 0.5
+    """A signal older than this (or without ``t``) is stale and holds the arm."""
 
     def __post_init__(self) -> None:
         thresholds = {

@@ -87,7 +87,7 @@ METHODS: dict[str, tuple[str, bool]] = {
     "ld-shallow": ("EffNet-shallow-Latent Dynamics + Corridor", False),
     "ld": ("EffNet-Latent Dynamics + Corridor", False),
     "patch-memory": ("PATCH (belief memory fill)", False),
-    "patch-no-region": ("PATCH without issue #11's rules", False),
+    "patch-no-region": ("PATCH without the rise, release and stall refinements", False),
 }
 MAIN_BLOCK = ("pca-kmeans", "rnd-a", "fiper", "li", "patch")
 ABLATION_BLOCK = (
@@ -104,8 +104,8 @@ ABLATION_BLOCK = (
 # no self-motion filtering, no temporal accumulation (EMA, latch): a tick alarms when ρ_t ≥ ρ_on.
 # The belief memory (eq. 6) stays: it is what the predictor is conditioned on (eq. 2).
 _NO_PERSIST = {"use_self_motion": False, "use_latch": False, "lam": 0.0}
-# the full monitor's latch and belief rules named in every row, so that a checkpoint fitted
-# before they existed (its stored config says off) is scored as today's PATCH
+# the full monitor's latch and belief rules named in the row, so that the row is PATCH (full)
+# whatever a checkpoint's stored config says of them
 _REGION_RULES = {
     "latch": {"rise_hold": True, "release_region": True, "rise_core_free": True},
     "latched_keeps": True,
@@ -119,11 +119,10 @@ PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
     "ld": ("effnet", dict(_NO_PERSIST), "model"),
     "patch": ("effnet", dict(_REGION_RULES), "model"),
     "patch-memory": ("effnet", {**_REGION_RULES, "belief_fill": "memory"}, "model"),
-    # PATCH as it was before (issue #11): the rise count reset by any dip below ρ_on, release
-    # on the corridor alone, the latched region learned under S, no re-settling while a rise
-    # is counted, σ growth not seen as uncertainty, the stall gate the fixed 12 N·m, no
-    # rollback of what the stalled arm's sweep wrote into the belief, the latched region not
-    # narrowed to where the event showed before contact
+    # PATCH without the refinements of the rise (rise hysteresis, re-settling while a rise is
+    # counted, the uncertain-prediction hold, the contact-free latched region), of the release
+    # (release on the latched region, latched region kept) and of the stall (the fitted effort
+    # gate: a fixed 12 N·m; the stall rollback); docs/benchmark.md names each
     "patch-no-region": (
         "effnet",
         {
@@ -192,7 +191,7 @@ def _identity(manifest: dict, encoder: str, cfg: OfflineConfig) -> dict:
         "dynamics": cfg.dynamics.to_dict(),
         "epochs": cfg.epochs,
         "wrist_size": get_settings().wrist_size,
-        # a model fitted before the stall gate was calibrated on D_train is fitted again
+        # a model fitted without the stall gate calibrated on D_train is fitted again
         "effort_gate_margin": PatchConfig().effort_gate_margin,
     }
 

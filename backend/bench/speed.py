@@ -11,7 +11,7 @@ machine hits every row alike:
 - ``patch``: the default PATCH monitor (the shipped checkpoint, or ``ckpt``) at its own frame
   stride, its encoder on the configured runtime (ONNX Runtime unless
   ``PATCHMON_ENCODER_RUNTIME=torch``);
-- ``patch-stride1``: the same monitor fed every camera frame (the ≥ 30 Hz target of issue 11);
+- ``patch-stride1``: the same monitor fed every camera frame (the camera's 30 Hz);
 - ``patch-stride1-1lane``: the same on one lane (encoder, geometry and both arms' F_θ in turn,
   each on all the threads), what :meth:`~monitor.patch.PatchMonitor.lanes` buys;
 - ``patch-torch``: the same monitor on PyTorch, encoder and F_θ (what the runtime buys);
@@ -193,8 +193,8 @@ REFERENCE_CALLS = 5
 def reference_ms(encoder: Any, image: np.ndarray, calls: int = REFERENCE_CALLS) -> float:
     """The machine reference: the median ms of ``calls`` encodings of one top view alone, one
     thread (the monitor's longest single call). The code is fixed, so this moves only with
-    the machine: on this project's 2-core VM it ranged 12–25 ms within one afternoon, and a
-    tick's time follows it (docs/BENCHMARKS.md, issue 11)."""
+    the machine, and a tick's time follows it (docs/BENCHMARKS.md reads every timing beside
+    it)."""
     times = []
     for _ in range(calls):
         t0 = time.perf_counter()

@@ -311,13 +311,12 @@ def _constant_spread(ep: EpisodeFeatures) -> EpisodeFeatures:
 
 
 def test_a_constant_ace_never_crosses_its_own_threshold():
-    """Issue 13: every FIPER-style trigger of the committed Table 1 was round-off: ACE was the
-    constant ln 5, and its window sums (differences of a running sum) landed ±2e-13 around
-    the threshold set from the same constant. Now the windowed ACE of a constant is one exact
-    value, and the threshold set from it is never strictly exceeded, however long the
-    episode — while the observation leg is above its own threshold all along."""
+    """A constant ACE (here ln 5) never crosses the threshold set from it: its window sums
+    are one exact value (integer micro-bits, summed exactly; differences of a running float
+    sum land ±2e-13 around it), however long the episode — while the observation leg is
+    above its own threshold all along."""
     full = window_sum(np.full((400, 2), math.log(5)), 15)[14:]
-    assert (full == full[0]).all()  # the old running-difference form drifts by ulps here
+    assert (full == full[0]).all()  # a running-difference float form drifts by ulps here
 
     clean = [_constant_spread(_episode(s)) for s in range(10, 13)]
     train = [_episode(s) for s in range(4)]

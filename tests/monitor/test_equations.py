@@ -521,7 +521,7 @@ def test_latch_counts_sustained_contact_inside_the_hidden_region():
 
 
 def test_latch_sustained_contact_holds_a_rise_count_through_dimmed_frames():
-    """Rule 8: the arm stalls against the change it was approaching; its body covers the
+    """The contact hold: the arm stalls against the change it was approaching; its body covers the
     evidence (rho drops) while the effort stays high — the count is held, not reset."""
 
     def dimmed(latch, n, tau=TAU_HIGH, covered=True):
@@ -537,7 +537,7 @@ def test_latch_sustained_contact_holds_a_rise_count_through_dimmed_frames():
     latch = Latch(CFG)
     _run(latch, _active(1) + _active(3, tau=TAU_HIGH))
     assert dimmed(latch, 1, covered=False)[0].count_on == 0
-    # the same covered frames at low effort reset the count (rule 4)
+    # the same covered frames at low effort reset the count (the paper's rise count)
     latch = Latch(CFG)
     _run(latch, _active(2))
     assert dimmed(latch, 1, tau=TAU_LOW)[0].count_on == 0
@@ -548,7 +548,7 @@ def test_latch_sustained_contact_holds_a_rise_count_through_dimmed_frames():
 
 
 def test_latch_counts_occluded_frames_of_a_rise_being_counted():
-    """Rule 7 with ``occluded_counts`` (the default): once external evidence is being counted,
+    """The occlusion hold with ``occluded_counts`` (the default): once evidence is being counted,
     a frame on which the robot's own body hides that region counts toward the rise (the
     robot is at the change and cannot see whether it is still there: fail safe). Occlusion
     alone, with nothing counted before, never rises; while y is up it is still no release."""
@@ -589,9 +589,9 @@ def test_settled_core_follows_its_largest_change():
 
 
 def test_latch_rise_hold_keeps_a_count_through_a_dip_between_the_thresholds():
-    """Rule 9 (``rise_hold``): a rise being counted survives a frame whose ρ dips between
-    ρ_off and ρ_on with the region still there (it neither counts nor resets); a dip below
-    ρ_off, or an empty region, still resets. Off, the same dip resets (rule 4)."""
+    """Rise hysteresis (``rise_hold``): a rise being counted survives a frame whose ρ dips
+    between ρ_off and ρ_on with the region still there (it neither counts nor resets); a dip
+    below ρ_off, or an empty region, still resets. Off, the same dip resets (the paper's)."""
     cfg = replace(CFG, rise_hold=True)
     latch = Latch(cfg)
     _run(latch, _active(2))
@@ -628,7 +628,7 @@ def test_latch_release_region_waits_for_the_latched_region_to_clear():
     assert not out[-1].y
 
 
-def test_rule_11_an_uncertain_frame_holds_the_count_on_the_rise_side_only():
+def test_an_uncertain_frame_holds_the_count_on_the_rise_side_only():
     cfg = LatchConfig(rho_on=0.2, rho_off=0.08, n_on=3, n_off=2, patch_on=0.25)
     R = np.zeros((4, 4))
     R[1, 1] = 1.0
@@ -647,11 +647,11 @@ def test_rule_11_an_uncertain_frame_holds_the_count_on_the_rise_side_only():
     assert not latch.update(R * 0, 0.0, q, tau).y
 
 
-def test_rule_12_the_latched_region_is_where_the_event_showed_before_contact():
+def test_the_latched_region_is_where_the_event_showed_before_contact():
     """``rise_core_free``: a count that meets contact (the stall gate then withholds the arm's
     own S, so its body and what it pushes light up) latches ``K_rise`` as the region the event
     showed on the free frames of the count; without contact, or with too little left, the
-    rising frame's region as before; off, the rising frame's region always."""
+    rising frame's region; off, the rising frame's region always."""
     wide = np.zeros((4, 4))
     wide[0:3, 1:4] = 0.9  # the hand's two patches and seven the pushing arm lit up
     cfg = replace(CFG, n_on=4, min_region_patches=2)

@@ -435,7 +435,7 @@ def _residual(bg):
 
 
 def test_a_held_region_that_resettles_near_its_pre_event_view_releases(cell, encoder):
-    """Issue #9: after the obstacle is removed, a patch that comes back *close to* its
+    """Re-settling while held: after the obstacle is removed, a patch that comes back *close to* its
     pre-event view (here 16% of the obstacle's latent change, which still saturates ψ) is
     accepted into the belief while the arm is held, so the evidence clears and y drops after
     n_off release frames; with re-settling off (``settle_kappa=0``) the memory fill freezes
@@ -470,7 +470,7 @@ def test_resettling_applies_only_while_the_arm_is_held(cell, encoder):
 
 
 def test_a_transient_that_left_while_its_rise_was_counted_does_not_latch(cell, encoder):
-    """Issue #11, the C3 transients: the change is gone after two ticks (the count is at 2 of
+    """Re-settling while a rise is counted: the change is gone after two ticks (the count is at 2 of
     n_on = 4) but the region comes back 16% off its pre-event view (the moving arm's change in
     the receptive field, say), which still saturates ψ against the frozen belief. Re-settling
     while the rise is counted accepts it and the count ends; without it the stale belief
@@ -519,7 +519,7 @@ def _uncertain_obstacle(mon, *, n_spike=3):
 
 
 def test_a_change_an_uncertain_prediction_discounts_is_not_learned(cell, encoder):
-    """Rule 11 (issue #11, development C4 s420012): F_θ's σ over an obstacle grows for three
+    """The uncertain-prediction hold: F_θ's σ over an obstacle grows for three
     ticks (beside a closing gripper) and ψ falls with the obstacle still there. With
     ``sigma_hides`` the count is held and the region not written into the belief, so when σ
     comes back the change is evidence again and the latch rises; without it α = 1 − ψ takes
@@ -570,11 +570,11 @@ def _stalled_hand(
 
 
 def test_a_stalled_arm_does_not_explain_away_what_it_is_stuck_against(cell, encoder):
-    """Issue #11 cause 1 (the missed towel hand): the change was external before the arm got
+    """The stall gate: the change was external before the arm got
     there; once the arm is stuck against it (sustained high effort) its S must not discount
     it, so y rises. An arm that covers the same patches in free motion (low effort) explains
     them — the evidence is absorbed and y never rises; with the stall gate off so does the
-    stuck arm (the old behaviour)."""
+    stuck arm."""
     latch = LatchConfig(
         rho_on=0.2, rho_off=0.08, n_on=12, n_off=5, patch_on=0.25, min_region_patches=2,
         effort_gate=12.0,
@@ -591,7 +591,7 @@ def test_a_stalled_arm_does_not_explain_away_what_it_is_stuck_against(cell, enco
 
 
 def test_a_stall_takes_back_what_the_blocked_sweep_wrote_into_the_belief(cell, encoder):
-    """``stall_rollback_s`` (issue #11, seed 6 eval s360033): the hand reaches the arm where
+    """The stall rollback (``stall_rollback_s``): the hand reaches the arm where
     its chunk is already sweeping (S = 1 over the block before and while it arrives), so
     eq. 6 writes the hand into the belief under S and, once the stall gate withholds S,
     nothing is left to see. When the high-effort run becomes sustained contact the arm's
@@ -664,8 +664,8 @@ def test_a_held_arm_explains_change_with_its_body_only(cell, encoder, frames):
     """A held (paused) arm follows no chunk, so its S_t is its body at q — not the sweep of
     the chunk it would resume (which stays its corridor P). With the sweep, a held arm writes
     whatever sits in its path into the belief (α = S in eq. 6) — a hand still there becomes
-    "normal" and the arm resumes into it — and hides the region from rule 7 for as long as
-    the hold lasts."""
+    "normal" and the arm resumes into it — and hides the region from the occlusion hold for as
+    long as the hold lasts."""
     f = frames[-1]
     pol = f.policy["right"]
     moving = replace(pol, chunk=pol.chunk.copy())
@@ -681,7 +681,7 @@ def test_a_held_arm_explains_change_with_its_body_only(cell, encoder, frames):
 
 
 def test_what_the_robot_covers_while_a_rise_is_counted_is_not_learned(cell, encoder):
-    """Rule 7 on the belief side (``PatchConfig.occlusion_keeps``): a change is being counted
+    """The occlusion hold, belief side (``PatchConfig.occlusion_keeps``): a change is being counted
     when the arm passes over it (S = 1 on the region: occluded, the count is held); the
     change is still there when the arm moves off, so the count goes on and y rises. With the
     region written into the belief under S (``occlusion_keeps=False``) the change has become
@@ -828,3 +828,36 @@ def test_prediction_memo_hits_only_the_same_bytes():
     assert memo.get("w", "left", x) is None  # pushed out by newer calls
     assert np.array_equal(memo.get("w", "left", [x[0] + 1, x[1]])[0], mu)
     assert memo.hits == 3 and memo.calls == 11
+
+
+def test_the_shipped_checkpoint_loads_with_the_settings_it_was_saved_with():
+    """The checkpoint stores its settings by field name; every field it holds still names a
+    setting, and it loads as exactly this PATCH configuration (the rules beyond the paper all
+    on, the stall / contact gate its stored 12 N·m)."""
+    from monitor import DEFAULT_CHECKPOINT
+    from monitor.base import read_blob
+
+    stored = read_blob(DEFAULT_CHECKPOINT)["config"]
+    assert set(stored) == set(PatchConfig.__dataclass_fields__)
+    assert set(stored["latch"]) == set(LatchConfig.__dataclass_fields__)
+    expected = PatchConfig(
+        name="patch",
+        encoder="effnet",
+        encoder_weights=None,
+        lam=0.7,
+        percentile=99.5,
+        latch=LatchConfig(
+            rho_on=0.2, rho_off=0.08, n_on=24, n_off=15, patch_on=0.25, min_region_patches=2,
+            effort_gate=12.0, transient_frames=3, occluded_counts=True, release_region=True,
+            rise_hold=True, rise_core_free=True,
+        ),
+        corridor_stride=2, blend_steps=5, self_motion_horizon=15, occlusion_s=0.5,
+        use_dynamics=True, use_self_motion=True, use_corridor=True, use_belief=True,
+        belief_fill="prediction", settle_kappa=0.375, settle_rising=True, sigma_hides=1.5,
+        settle_rest=0.02, settle_rest_ticks=8, stall_gate=True, occlusion_keeps=True,
+        latched_keeps=True, stall_rollback_s=0.5, effort_gate_margin=1.25, use_latch=True,
+        stride=2, rate_hz=15.0,
+    )  # fmt: skip
+    mon = PatchMonitor.from_checkpoint(DEFAULT_CHECKPOINT)
+    assert mon.config == expected
+    assert PatchConfig.from_dict(expected.to_dict()) == expected

@@ -122,7 +122,7 @@ def test_offline_benchmark_all_rows(dataset, tmp_path):
     ref = run["machine_reference_ms"]
     assert set(ref) == {"before", "after"} and all(v > 0 for v in ref.values())
     # the fitted stall gate: 1.25 × the largest effort either arm shows on D_train's ticks
-    # (recomputed from the recordings), the row before issue #11 keeps the fixed 12 N·m
+    # (recomputed from the recordings); the row without the stall refinements keeps 12 N·m
     peak = max(
         effort_measure(rf.frame.arms[arm].tau)
         for rel in ("train/C1_11.mcap", "train/C1_12.mcap")
