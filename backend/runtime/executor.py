@@ -18,7 +18,8 @@ error (the monitor itself returns fail-safe signals) holds every affected arm wi
 and the router latches the hold until the monitor reports the region clear again.
 
 Two pacing modes: **batch** (as fast as possible, deterministic: same seed → same session;
-the monitor runs in the loop) and **realtime** (wall-clock paced at the cell's rate; the
+the monitor runs in the loop) and **realtime** (paced at the cell's rate on the executor's
+clock, :data:`~patchmon.clock.SYSTEM_CLOCK` unless a test passes a simulated one; the
 monitor runs in its own thread on the newest frame, the control loop never waits for it, and
 the router uses the newest signal — one older than the router's ``max_signal_age_s`` is a
 fail-safe hold).
@@ -49,6 +50,7 @@ from drivers.base import Cell, Observation
 from monitor.base import Monitor, failsafe_frame
 from patchmon.camera import table_point
 from patchmon.cell import CellConfig
+from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import (
     ARMS,
     Decision,
@@ -84,10 +86,10 @@ class ExecutorConfig:
     approve_after_s: float | None = None
     record_maps: bool = True
     paced: bool = False
-    """Batch mode only: still no faster than the cell's rate (wall clock). The simulated cell
-    in the dashboard runs this way — the monitor sees exactly the frames it sees in the
-    benchmarks (every ``monitor_stride``-th) and the world waits for it when the CPU is short,
-    which a simulator may do and a real rig may not (real rigs use ``realtime``)."""
+    """Batch mode only: still no faster than the cell's rate (on the executor's clock). The
+    simulated cell in the dashboard runs this way — the monitor sees exactly the frames it sees
+    in the benchmarks (every ``monitor_stride``-th) and the world waits for it when the CPU is
+    short, which a simulator may do and a real rig may not (real rigs use ``realtime``)."""
     monitor_nice: int = 5
     """Real-time pacing: the monitor thread's CPU priority below the control loop's (Linux
     ``nice`` increment of that thread; 0 keeps it equal). On a busy machine the scheduler then
@@ -157,7 +159,8 @@ class Executor:
     ``cell`` must be connected; ``policies`` are reset and stepped by the executor only;
     ``truth`` (simulator only) gives the ground truth beside each frame; ``holding`` says
     whether an arm holds a task object (for the router's ``free(r)``); ``library`` the
-    recovery skills the router may select.
+    recovery skills the router may select; ``clock`` what realtime and paced runs keep time
+    by (give the cell's clock when the cell has one).
     """
 
     def __init__(
@@ -174,6 +177,7 @@ class Executor:
         holding: Callable[[str], bool] | None = None,
         on_tick: Callable[[TickResult], None] | None = None,
         before_frame: Callable[[Mapping[str, PolicyContext]], None] | None = None,
+        clock: Clock = SYSTEM_CLOCK,
     ) -> None:
         missing = [a for a in ARMS if a not in policies]
         if missing:
@@ -194,6 +198,7 @@ class Executor:
         self.before_frame = before_frame
         """Called with the tick's contexts before the frame is built (the simulator plans its
         disturbance from the policies' first plans here)."""
+        self.clock = clock
         self.top_camera = cc.top_camera()
         self.table_z = float(cc.workspace.z)
         self.decisions: dict[str, Decision] = {a: Decision(a, "run") for a in ARMS}
@@ -238,8 +243,9 @@ class Executor:
             self._worker = _MonitorWorker(self.monitor, nice=self.config.monitor_nice)
             self._worker.start()
         out: list[TickResult] = []
+        clock = self.clock
         try:
-            t_next = time.perf_counter()
+            t_next = clock.monotonic()
             for _ in range(int(n_ticks)):
                 res = self.tick()
                 out.append(res)
@@ -247,11 +253,11 @@ class Executor:
                     break
                 if self.config.realtime or self.config.paced:
                     t_next += period
-                    delay = t_next - time.perf_counter()
+                    delay = t_next - clock.monotonic()
                     if delay > 0:
-                        time.sleep(delay)
+                        clock.sleep(delay)
                     else:
-                        t_next = time.perf_counter()  # late: do not try to catch up
+                        t_next = clock.monotonic()  # late: do not try to catch up
         finally:
             if self._worker is not None:
                 self._worker.stop()

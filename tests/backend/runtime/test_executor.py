@@ -1,6 +1,7 @@
 """The executor loop on the real simulated cell: faults hold, hold preserves and resume
-continues the same policy, the session recording, determinism, real-time pacing, and each
-intervention mode end to end (trigger → hold → recovery → clear → resume → task completes).
+continues the same policy, the session recording, determinism, pacing (on a simulated clock,
+so the timing rules hold on a busy machine), and each intervention mode end to end
+(trigger → hold → recovery → clear → resume → task completes).
 
 The end-to-end mode tests drive the router with ``TruthMonitor``: a monitor (it implements the
 one monitor interface) that reads the simulator's ground truth — the obstacle present inside
@@ -17,7 +18,6 @@ import subprocess
 import sys
 import textwrap
 import threading
-import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -30,6 +30,7 @@ from backend.runtime.session import run_sim_session
 from drivers.sim.episode import EpisodeConfig, make_policies, policy_phases
 from drivers.sim.sim_cell import SimCell
 from monitor.base import Monitor, NullMonitor
+from patchmon.clock import SimulatedClock
 from patchmon.contracts import ARMS, InterventionSignal
 from patchmon.recording import RecordingReader, RecordingWriter
 from patchmon.skills import SkillLibrary
@@ -106,12 +107,9 @@ class ScriptedMonitor(_StandIn):
         super().__init__()
         self.arm, self.t_on, self.t_off, self.box = arm, t_on, t_off, box
         self.calls = 0
-        self.delay = 0.0
 
     def _step_frame(self, frame):
         self.calls += 1
-        if self.delay:
-            time.sleep(self.delay)
         on = self.t_on <= frame.t < self.t_off
         return {arm: self._signal(frame, arm, on and arm == self.arm, self.box) for arm in ARMS}
 
@@ -268,17 +266,16 @@ def test_a_killed_session_leaves_a_readable_recording(tmp_path):
         rec = RecordingWriter({str(path)!r}, cell.cell, {{"source": "sim"}})
         ex = _executor(cell, pols, NullMonitor(cell.cell), recorder=rec)
         def tick(res):
-            if res.frame.seq == 30:
-                print("ready", flush=True)
+            if res.frame.seq in (30, 40):
+                print(res.frame.seq, flush=True)
         ex.on_tick = tick
         ex.run(100000)
         """
     )
     p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
     try:
-        line = p.stdout.readline()
-        assert "ready" in line
-        time.sleep(0.5)
+        assert p.stdout.readline().strip() == "30"
+        assert p.stdout.readline().strip() == "40"  # killed while it runs on
         p.send_signal(signal.SIGKILL)
         p.wait(timeout=30)
     finally:
@@ -316,16 +313,29 @@ def test_the_monitor_thread_runs_below_the_control_loop():
     from backend.runtime.executor import _MonitorWorker
 
     seen = {}
+    probed = threading.Event()
 
     class Probe(ScriptedMonitor):
         def _step_frame(self, frame):
             tid = threading.get_native_id()
             seen["tid"], seen["nice"] = tid, os.getpriority(os.PRIO_PROCESS, tid)
+            probed.set()
             return super()._step_frame(frame)
+
+    def on_tick(res):
+        if res.frame.seq == 0:
+            assert probed.wait(60), "the monitor thread never stepped"
 
     cfg, cell, pols = _setup(seconds=1.0, render=False)
     try:
-        ex = _executor(cell, pols, Probe("left", 9.0, 9.5), config=ExecutorConfig(realtime=True))
+        ex = _executor(
+            cell,
+            pols,
+            Probe("left", 9.0, 9.5),
+            config=ExecutorConfig(realtime=True),
+            clock=SimulatedClock(),
+            on_tick=on_tick,
+        )
         ex.run(10)
     finally:
         cell.disconnect()
@@ -336,48 +346,113 @@ def test_the_monitor_thread_runs_below_the_control_loop():
 
 
 def test_paced_batch_mode_keeps_to_the_cell_rate_and_sees_every_strided_frame():
-    """``paced``: the monitor in the loop on every second frame (as in the benchmarks), and no
-    faster than 30 Hz of wall clock (the dashboard's simulated cell)."""
+    """``paced``: the monitor in the loop on every second frame (as in the benchmarks), and one
+    tick per period of the clock (the dashboard's simulated cell)."""
     cfg, cell, pols = _setup(seconds=2.0, render=False)
+    clock = SimulatedClock()
+    at: list[float] = []
     try:
         mon = ScriptedMonitor("left", 99.0, 100.0)
-        ex = _executor(cell, pols, mon, config=ExecutorConfig(paced=True))
-        t0 = time.perf_counter()
+        ex = _executor(
+            cell,
+            pols,
+            mon,
+            config=ExecutorConfig(paced=True),
+            clock=clock,
+            on_tick=lambda res: at.append(clock.monotonic()),
+        )
         ex.run(45)
-        wall = time.perf_counter() - t0
     finally:
         cell.disconnect()
-    assert wall >= 44 / 30.0 - 0.05
+    assert np.allclose(np.diff(at), 1 / 30.0)  # one tick per period, never faster
+    assert clock.monotonic() == pytest.approx(45 / 30.0)
     assert mon.calls == 23  # frames 0, 2, ..., 44: none dropped
 
 
-def test_realtime_control_never_waits_for_a_slow_monitor():
-    # no rendering: the ticks' own cost stays far below the 33 ms period on a busy machine
-    cfg, cell, pols = _setup(seconds=5.0, render=False)
+def test_a_late_tick_does_not_make_the_next_ones_hurry():
+    """A tick that overruns its period (0.2 s of clock time inside tick 10) starts the schedule
+    afresh: the next tick starts at once and the ones after it keep one period apart — no burst
+    of ticks catching up."""
+    cfg, cell, pols = _setup(seconds=2.0, render=False)
+    clock = SimulatedClock()
+    at: list[float] = []
+
+    def on_tick(res):
+        at.append(clock.monotonic())
+        if res.frame.seq == 10:
+            clock.advance(0.2)
+
     try:
         mon = ScriptedMonitor("left", 99.0, 100.0)
-        mon.delay = 0.4  # far slower than the 15 Hz it is asked for
+        ex = _executor(
+            cell, pols, mon, config=ExecutorConfig(paced=True), clock=clock, on_tick=on_tick
+        )
+        ex.run(20)
+    finally:
+        cell.disconnect()
+    period = 1 / 30.0
+    assert np.allclose(np.diff(at[:11]), period)
+    assert at[11] - at[10] == pytest.approx(0.2)  # late: no sleep before tick 11
+    assert np.allclose(np.diff(at[11:]), period)
+
+
+class GatedMonitor(ScriptedMonitor):
+    """Answers its first frame at once, then works on its second until ``gate`` is set: a
+    monitor far slower than the control loop. ``seqs``: the frames it was given."""
+
+    def __init__(self) -> None:
+        super().__init__("left", 99.0, 100.0)
+        self.gate = threading.Event()
+        self.second = threading.Event()
+        self.seqs: list[int] = []
+
+    def _step_frame(self, frame):
+        self.seqs.append(frame.seq)
+        if len(self.seqs) >= 2:
+            self.second.set()
+            self.gate.wait(60)
+        return super()._step_frame(frame)
+
+
+def test_realtime_control_never_waits_for_a_slow_monitor():
+    """Real-time pacing on a simulated clock: the monitor answers frame 0, then is stuck on
+    frame 2 for the rest of the run. The loop keeps its 30 Hz regardless, the router runs on
+    the newest signal, and once that is older than ``max_signal_age_s`` every arm holds."""
+    cfg, cell, pols = _setup(seconds=5.0, render=False)
+    clock = SimulatedClock()
+    mon = GatedMonitor()
+
+    def on_tick(res):
+        if res.frame.seq == 2:  # frame 0's signals are out; the monitor now works on frame 2
+            assert mon.second.wait(60), "the monitor thread never took frame 2"
+        if res.frame.seq == 59:
+            mon.gate.set()
+
+    try:
         ex = _executor(
             cell,
             pols,
             mon,
             config=ExecutorConfig(realtime=True),
-            router=None,
+            clock=clock,
+            on_tick=on_tick,
         )
-        # the default router: a signal older than 0.5 s is a fail-safe hold
-        t0 = time.perf_counter()
         res = ex.run(60)
-        wall = time.perf_counter() - t0
-        # paced at ~30 Hz (2 s), not at the monitor's pace (waiting would take ≥ 12 s)
-        assert 60 / 30.0 - 0.1 < wall < 60 / 30.0 + 2.0
-        assert mon.calls < 15  # it saw only the newest frames
-        stale = [r for r in res if r.decisions["left"].mode == "hold"]
-        assert stale, "a signal older than max_signal_age_s must hold the arms"
-        assert "stale" in stale[-1].decisions["left"].reason or stale[-1].decisions[
-            "left"
-        ].extras.get("failsafe")
     finally:
+        mon.gate.set()
         cell.disconnect()
+    assert len(res) == 60
+    assert clock.monotonic() == pytest.approx(60 / 30.0)  # paced, not at the monitor's pace
+    assert mon.seqs[:2] == [0, 2] and set(mon.seqs[2:]) <= {58}  # only the newest frames
+    age = RouterConfig().max_signal_age_s
+    t0 = res[0].frame.t
+    fresh = [r for r in res if r.frame.t - t0 <= age]
+    stale = [r for r in res if r.frame.t - t0 > age]
+    assert len(fresh) > 10 and len(stale) > 10
+    assert all(r.decisions[a].mode == "run" for r in fresh for a in ARMS)
+    assert all(r.decisions[a].mode == "hold" for r in stale for a in ARMS)
+    d = stale[-1].decisions["left"]
+    assert "stale" in d.reason or d.extras.get("failsafe")
 
 
 # ----------------------------------------------------------------------------- the three modes
