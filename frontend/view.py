@@ -17,7 +17,8 @@ most ``image_hz`` times a second, in one atomic batch per publish:
 - a notification to every connected client when an arm's trigger rises.
 
 Images travel as JPEG (``jpeg_quality``) at the bounded rate; several clients can watch at once
-(viser broadcasts every node and panel update).
+(viser broadcasts every node and panel update). The rate is kept on the view's ``clock``
+(:data:`~patchmon.clock.SYSTEM_CLOCK` unless a test passes a simulated one).
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ import ipaddress
 import logging
 import math
 import threading
-import time
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -38,6 +38,7 @@ import viser.uplot as vup
 
 from frontend._scene import SceneNodes
 from patchmon.cell import CellConfig
+from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARMS, InterventionSignal, LiveSnapshot
 from patchmon.errors import PatchmonError
 from patchmon.overlay import ARM_COLORS, LAYERS, compose_top
@@ -89,7 +90,8 @@ class LiveView:
     ``host`` must be a loopback address (the view is reachable only through the app's
     authenticated ``/view/`` proxy); ``port`` 0 picks a free port (tests), read it back from
     :attr:`port`. ``image_hz`` bounds the publish rate (images, poses, plots);
-    ``jpeg_quality`` is the images' JPEG quality (1–100).
+    ``jpeg_quality`` is the images' JPEG quality (1–100); ``clock`` keeps the publish rate and
+    stamps ``last_publish_wall``.
     """
 
     def __init__(
@@ -100,6 +102,7 @@ class LiveView:
         port: int = 8081,
         image_hz: float = 10.0,
         jpeg_quality: int = 75,
+        clock: Clock = SYSTEM_CLOCK,
     ) -> None:
         if not _is_loopback(host):
             raise LiveViewError(
@@ -117,6 +120,7 @@ class LiveView:
         self.requested_port = int(port)
         self.image_hz = float(image_hz)
         self.jpeg_quality = int(jpeg_quality)
+        self.clock = clock
         self.colors: dict[str, tuple[int, int, int]] = {a: ARM_COLORS[a] for a in ARMS}
 
         self._lock = threading.Lock()
@@ -226,7 +230,7 @@ class LiveView:
 
     def stats(self) -> dict[str, Any]:
         """Counters for tests and latency measurements: ``frames_published``,
-        ``last_publish_wall`` (``time.time()`` of the last publish), ``last_frame_wall`` (the
+        ``last_publish_wall`` (the clock's ``time()`` at the last publish), ``last_frame_wall`` (the
         published snapshot's ``wall``), ``last_seq``, ``clients``, ``updates`` (snapshots
         handed in), ``nodes_created`` (3D nodes created so far), ``notifications``,
         ``publish_errors``, ``port``."""
@@ -305,15 +309,16 @@ class LiveView:
 
     # ------------------------------------------------------------------ publisher
     def _run(self) -> None:
+        clock = self.clock
         period = 1.0 / self.image_hz
-        last = 0.0
+        last = -math.inf
         drawn: LiveSnapshot | None = None
         while not self._stop.is_set():
-            self._wake.wait(timeout=0.5)
+            clock.wait(self._wake, 0.5)
             if self._stop.is_set():
                 return
-            wait = last + period - time.monotonic()
-            if wait > 0 and self._stop.wait(wait):
+            wait = last + period - clock.monotonic()
+            if wait > 0 and clock.wait(self._stop, wait):
                 return
             self._wake.clear()
             with self._lock:
@@ -324,7 +329,7 @@ class LiveView:
                 history = {a: list(h) for a, h in self._rho.items()}
             if snap is None or (snap is drawn and not dirty and not triggers):
                 continue
-            last = time.monotonic()
+            last = clock.monotonic()
             try:
                 self._publish(snap, layers, history, triggers)
             except Exception:  # one bad snapshot must not end the view
@@ -371,7 +376,7 @@ class LiveView:
             self._notify(server, trig)
         with self._lock:
             self._n_published += 1
-            self._last_publish_wall = time.time()
+            self._last_publish_wall = self.clock.time()
             self._last_frame_wall = snap.wall
             self._last_seq = snap.seq
 

@@ -2,14 +2,15 @@
 
 A few ticks of the closed loop (SimCell → scripted policies → the "none" monitor → router)
 are turned into LiveSnapshots (with the cell's scene objects) once per module; each test then
-feeds them to a LiveView on a free loopback port.
+feeds them to a LiveView on a free loopback port. The publisher keeps its rate on a simulated
+clock: a test moves the clock, then waits until the publisher has done all it can
+(``SimulatedClock.settle``), so the counts below are exact on a busy machine too.
 """
 
 from __future__ import annotations
 
 import socket
 import time
-from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -20,6 +21,7 @@ from drivers.sim.episode import EpisodeConfig, make_policies, policy_phases
 from drivers.sim.sim_cell import SimCell
 from frontend.view import LiveView, LiveViewError
 from monitor import make_monitor
+from patchmon.clock import SimulatedClock
 from patchmon.contracts import ARMS, LiveSnapshot, SceneObject
 from patchmon.skills import SkillLibrary
 
@@ -70,13 +72,6 @@ def snapshots() -> list[LiveSnapshot]:
     return out
 
 
-def _wait(pred: Callable[[], bool], timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.02)
-
-
 def test_sim_cell_lists_its_scene_objects(snapshots: list[LiveSnapshot]) -> None:
     objs = {o.name: o for o in snapshots[0].objects}
     assert {"world/table", "cup/body", "rack/top", "towel"} <= set(objs)
@@ -85,26 +80,35 @@ def test_sim_cell_lists_its_scene_objects(snapshots: list[LiveSnapshot]) -> None
     assert not any(n.startswith(("human_hand", "left/", "right/")) for n in objs)  # hidden/arms
 
 
+def _view(cell, image_hz: float) -> tuple[LiveView, SimulatedClock]:
+    clock = SimulatedClock()
+    return LiveView(cell, port=0, image_hz=image_hz, clock=clock), clock
+
+
 def test_view_publishes_and_moves_nodes_without_recreating(
     cell, snapshots: list[LiveSnapshot]
 ) -> None:
-    with LiveView(cell, port=0, image_hz=50.0) as view:
+    view, clock = _view(cell, 50.0)
+    with view:
         assert view.stats()["frames_published"] == 0
         view.update(snapshots[0])
-        _wait(lambda: view.stats()["frames_published"] >= 1)
+        clock.settle(threads=1)
+        assert view.stats()["frames_published"] == 1
         created = view.stats()["nodes_created"]
         links = {a: dict(view._scene._links[a]) for a in ARMS}  # the link nodes, by identity
         # arms (one node per link + primitives), workspace, paths, evidence, objects
         assert created > 2 * len(links["left"]) + len(snapshots[0].objects)
         for snap in snapshots[1:]:
+            clock.advance(1 / 50.0)  # one publish period later
             view.update(snap)
-            time.sleep(0.03)
-        _wait(lambda: view.stats()["last_seq"] == snapshots[-1].seq)
+            clock.settle()
+            assert view.stats()["last_seq"] == snap.seq
         st = view.stats()
-        assert st["frames_published"] >= 3
+        assert st["frames_published"] == len(snapshots)
         assert st["nodes_created"] == created  # updates move nodes, never re-create them
         assert all(view._scene._links[a][k] is links[a][k] for a in ARMS for k in links[a])
         assert st["last_frame_wall"] == snapshots[-1].wall
+        assert st["last_publish_wall"] == clock.time()
         assert view._gui["frame_wall"].value == f"{snapshots[-1].wall:.6f}"
         assert st["updates"] == len(snapshots) and st["publish_errors"] == 0
         # the link frames follow FK of the last frame's q
@@ -116,16 +120,21 @@ def test_view_publishes_and_moves_nodes_without_recreating(
 
 
 def test_publish_rate_is_bounded(cell, snapshots: list[LiveSnapshot]) -> None:
-    with LiveView(cell, port=0, image_hz=5.0) as view:
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 1.0:  # a 100 Hz feed for one second
-            for snap in snapshots:
-                view.update(snap)
-                time.sleep(0.01)
-                if time.monotonic() - t0 >= 1.0:
-                    break
-        n = view.stats()["frames_published"]
-        assert 3 <= n <= 7  # ≈ 5 Hz, not 100 Hz
+    """A 64 Hz feed for one second of clock time into a view bounded to 4 Hz: one publish at
+    the first snapshot and one every 0.25 s after it, the last at t = 1 s — five, not 64."""
+    view, clock = _view(cell, 4.0)
+    with view:
+        view.update(snapshots[0])
+        clock.settle(threads=1)
+        for k in range(64):
+            clock.advance(1 / 64)
+            view.update(snapshots[(k + 1) % len(snapshots)])
+            clock.settle()
+        st = view.stats()
+    assert clock.monotonic() == 1.0
+    assert st["frames_published"] == 5
+    assert st["last_publish_wall"] == clock.time()  # the fifth at t = 1 s
+    assert st["updates"] == 65
 
 
 def test_trigger_notifies_and_draws_the_evidence_box(cell, snapshots: list[LiveSnapshot]) -> None:
@@ -141,17 +150,23 @@ def test_trigger_notifies_and_draws_the_evidence_box(cell, snapshots: list[LiveS
         t=sig.t + 1.0,
     )
     trig = replace(base, seq=base.seq + 1, signals={**base.signals, "right": hot})
-    with LiveView(cell, port=0, image_hz=50.0) as view:
+    view, clock = _view(cell, 50.0)
+    with view:
         view.update(base)
-        _wait(lambda: view.stats()["frames_published"] >= 1)
+        clock.settle(threads=1)
+        assert view.stats()["frames_published"] == 1
         assert not view._scene._evidence["right"].visible
+        clock.advance(1.0)
         view.update(trig)
-        _wait(lambda: view.stats()["notifications"] == 1)
-        _wait(lambda: view.stats()["last_seq"] == trig.seq)
+        clock.settle()
+        assert view.stats()["notifications"] == 1
+        assert view.stats()["last_seq"] == trig.seq
         assert view._scene._evidence["right"].visible
         assert "TRIGGER" in view._gui["arm_right"].content
+        clock.advance(1.0)
         view.update(replace(trig, seq=trig.seq + 1))  # still y: no second notification
-        _wait(lambda: view.stats()["last_seq"] == trig.seq + 1)
+        clock.settle()
+        assert view.stats()["last_seq"] == trig.seq + 1
         assert view.stats()["notifications"] == 1
 
 
