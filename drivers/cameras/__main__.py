@@ -12,26 +12,28 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import time
 from pathlib import Path
 
 from drivers.cameras.config_cameras import CamerasConfig
 from drivers.cameras.rig import CameraRig, CameraSet
+from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.errors import PatchmonError
 
 
-def check(cfg: CamerasConfig, seconds: float, rate_hz: float) -> tuple[list[str], bool]:
-    """Read the rig for ``seconds`` at ``rate_hz``; one report line per camera, and whether
-    every camera delivered on at least 90 % of the ticks."""
+def check(
+    cfg: CamerasConfig, seconds: float, rate_hz: float, *, clock: Clock = SYSTEM_CLOCK
+) -> tuple[list[str], bool]:
+    """Read the rig for ``seconds`` at ``rate_hz`` (on ``clock``); one report line per camera,
+    and whether every camera delivered on at least 90 % of the ticks."""
     sets: list[CameraSet] = []
     period = 1.0 / rate_hz
-    with CameraRig(cfg) as rig:
-        t_next = time.monotonic()
+    with CameraRig(cfg, clock=clock) as rig:
+        t_next = clock.monotonic()
         end = t_next + seconds
-        while time.monotonic() < end:
+        while clock.monotonic() < end:
             sets.append(rig.read())
             t_next += period
-            time.sleep(max(0.0, t_next - time.monotonic()))
+            clock.sleep(max(0.0, t_next - clock.monotonic()))
     lines, good = [], True
     for name, src in cfg.sources.items():
         got = [r for r in sets if r.images[name] is not None]
@@ -50,7 +52,7 @@ def check(cfg: CamerasConfig, seconds: float, rate_hz: float) -> tuple[list[str]
     return lines, good
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, clock: Clock = SYSTEM_CLOCK) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m drivers.cameras", description=__doc__.split("\n")[0]
     )
@@ -68,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 2
-        lines, good = check(cfg, args.seconds, args.rate)
+        lines, good = check(cfg, args.seconds, args.rate, clock=clock)
     except PatchmonError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -5,12 +5,13 @@ Private to :mod:`drivers.cameras`; :class:`~drivers.cameras.rig.CameraRig` owns 
 releases it; no other thread touches it), so a camera that hangs or dies cannot block the
 control loop: the loop only ever takes a lock for a few microseconds to copy out a reference.
 
-Clock: every image is stamped with ``time.monotonic()`` taken right after ``grab()`` returned
-(before the image is decoded), i.e. when the image reached this process. That lags the
-exposure by the device's and the driver's latency (typically one to two frame periods for USB
-cameras); OpenCV gives no exposure timestamp that is reliable across backends. A file played
-``per_read`` has no capture time: its image is stamped with the ``now`` of the read that took
-it.
+Clock: every image is stamped with the rig's clock (``time.monotonic()`` unless a test passes
+a simulated one) taken right after ``grab()`` returned (before the image is decoded), i.e. when
+the image reached this process. That lags the exposure by the device's and the driver's
+latency (typically one to two frame periods for USB cameras); OpenCV gives no exposure
+timestamp that is reliable across backends. A file played ``per_read`` has no capture time:
+its image is stamped with the ``now`` of the read that took it. A file played at its frame
+rate, the reopen retries and the tolerance are kept on the same clock.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ import os
 import re
 import sys
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from drivers.cameras.config_cameras import CameraSource, CaptureSettings
+from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ImageArray
 
 log = logging.getLogger(__name__)
@@ -60,7 +61,7 @@ class SizeMismatch(Exception):
 @dataclass(frozen=True)
 class Pick:
     """What one camera contributes to one tick: the image (None when there is none within
-    the tolerance), its stamp (monotonic s), and why it is None."""
+    the tolerance), its stamp (the rig's clock, s), and why it is None."""
 
     image: ImageArray | None
     stamp: float | None
@@ -181,12 +182,15 @@ class Grabber:
     States: ``opening`` → ``ok`` (delivering) → ``failed`` (a live source stopped delivering;
     reopened every ``retry_s``) / ``ended`` (a video file reached its end, not looped) /
     ``stopped``. :meth:`pick` never blocks longer than the tolerance (``per_read`` files) or a
-    lock (everything else).
+    lock (everything else). ``clock`` stamps the images and keeps every wait.
     """
 
-    def __init__(self, src: CameraSource, settings: CaptureSettings) -> None:
+    def __init__(
+        self, src: CameraSource, settings: CaptureSettings, clock: Clock = SYSTEM_CLOCK
+    ) -> None:
         self.src = src
         self.settings = settings
+        self.clock = clock
         self.name = src.name
         self._per_read = src.kind == "file" and settings.video_rate == "per_read"
         self._ring: deque[tuple[float, ImageArray]] = deque(maxlen=settings.ring_size)
@@ -209,7 +213,7 @@ class Grabber:
 
     def wait_first(self, timeout: float) -> bool:
         """Wait until the first image arrived or opening failed; False on timeout."""
-        return self._first.wait(timeout)
+        return self.clock.wait(self._first, timeout)
 
     def stop(self, timeout: float) -> bool:
         """Ask the thread to stop and join it; False if it did not end within ``timeout``."""
@@ -234,7 +238,7 @@ class Grabber:
 
     # ------------------------------------------------------------------ reading
     def pick(self, now: float) -> Pick:
-        """The image for a tick at ``now`` (monotonic s): the kept image nearest to ``now``
+        """The image for a tick at ``now`` (the rig's clock, s): the kept image nearest to ``now``
         with ``|now - stamp| <= tolerance_s``, else None and why."""
         tol = self.settings.tolerance_s
         if self._per_read:
@@ -251,13 +255,14 @@ class Grabber:
         return Pick(None, None, self._problem(now, ring[-1][0] if ring else None, state, detail))
 
     def _take(self, now: float, tol: float) -> Pick:
-        deadline = time.monotonic() + tol
+        clock = self.clock
+        deadline = clock.monotonic() + tol
         with self._cond:
             while self._pending is None and self.state in ("opening", "ok"):
-                left = deadline - time.monotonic()
+                left = deadline - clock.monotonic()
                 if left <= 0 or self._stop.is_set():
                     break
-                self._cond.wait(left)
+                clock.wait(self._cond, left)
             img, self._pending = self._pending, None
             state, detail = self.state, self.detail
             if img is not None:
@@ -292,7 +297,7 @@ class Grabber:
             return f"camera {self.name!r} delivered nothing for {age:.2f} s (tolerance {tol:.2f} s)"
         return (
             f"camera {self.name!r} has no image within {tol:.2f} s of t={now:.3f}; its newest "
-            f"is {-age:.2f} s later (is `now` on the time.monotonic() clock?)"
+            f"is {-age:.2f} s later (is `now` on the rig's clock, time.monotonic() by default?)"
         )
 
     # ------------------------------------------------------------------ thread
@@ -360,14 +365,14 @@ class Grabber:
         try:
             while not self._stop.is_set():
                 if cap is None:
-                    if self._stop.wait(retry):
+                    if self.clock.wait(self._stop, retry):
                         break
                     cap = self._open()
                     if cap is not None:
                         log.info("camera %r: reopened %s", self.name, self.src.describe())
                     continue
                 if cap.grab():
-                    stamp = time.monotonic()
+                    stamp = self.clock.monotonic()
                     ok, bgr = cap.retrieve()
                     if ok and bgr is not None:
                         self._deliver(stamp, bgr)
@@ -396,21 +401,22 @@ class Grabber:
             if not (math.isfinite(fps) and 0 < fps <= 1000):
                 fps = self.src.rate_hz
             period = 1.0 / fps
+            clock = self.clock
             k = 0  # frames delivered since t0
-            t0 = time.monotonic()
+            t0 = clock.monotonic()
             in_file = 0
             while not self._stop.is_set():
                 if not self._per_read:
                     due = t0 + k * period
-                    delay = due - time.monotonic()
-                    if delay > 0 and self._stop.wait(delay):
+                    delay = due - clock.monotonic()
+                    if delay > 0 and clock.wait(self._stop, delay):
                         break
                     # behind by more than a frame: drop frames, as a camera would
-                    while time.monotonic() - (t0 + (k + 1) * period) > 0 and cap.grab():
+                    while clock.monotonic() - (t0 + (k + 1) * period) > 0 and cap.grab():
                         k += 1
                         in_file += 1
                 ok = cap.grab()
-                stamp = time.monotonic()
+                stamp = clock.monotonic()
                 bgr = cap.retrieve()[1] if ok else None
                 if bgr is None:
                     if self.settings.loop_video and in_file > 0:

@@ -4,7 +4,7 @@
 
     cfg = CamerasConfig.from_cell_toml("cells/lab.toml")     # None for a simulated cell
     with CameraRig(cfg) as rig:
-        r = rig.read()             # now = time.monotonic()
+        r = rig.read()             # now = the rig's clock (time.monotonic())
         r.top, r.wrist["left"]     # (H, W, 3) uint8 RGB, or None
         r.problems                 # {"top": "camera 'top' delivered nothing for 0.52 s ..."}
 
@@ -18,17 +18,20 @@ mid-run is reopened every ``capture.retry_s`` seconds by its thread until it com
 the rig disconnects. Not guaranteed: that a live camera's picture is *fresh* when the device
 keeps delivering the same picture with new timestamps (a frozen sensor), and exposure-time
 accuracy of stamps (see :mod:`drivers.cameras._capture`).
+
+Every time here (stamps, ``now``, the tolerance, the open timeout, retries, video pacing) is on
+the rig's ``clock``: :data:`~patchmon.clock.SYSTEM_CLOCK` unless a test passes a simulated one.
 """
 
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 from drivers.cameras._capture import Grabber
 from drivers.cameras.config_cameras import CamerasConfig
+from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARMS, ImageArray
 from patchmon.errors import DriverError, NotConnectedError
 
@@ -52,8 +55,8 @@ class CameraSizeError(CaptureError):
 class CameraSet:
     """One synchronised set of images for one control tick.
 
-    ``now``: the tick's time (``time.monotonic()`` s). ``images[camera]``: ``(H, W, 3)`` uint8
-    RGB (read-only) or None. ``stamps[camera]``: when that image was grabbed (monotonic s,
+    ``now``: the tick's time (the rig's clock, s). ``images[camera]``: ``(H, W, 3)`` uint8
+    RGB (read-only) or None. ``stamps[camera]``: when that image was grabbed (same clock,
     ``|now - stamp| <= tolerance``) or None. ``problems[camera]``: why a camera is None (only
     cameras that are None appear).
     """
@@ -85,10 +88,11 @@ class CameraSet:
 
 class CameraRig:
     """The cameras of a cell (see the module docstring). Use as a context manager or call
-    :meth:`connect` / :meth:`disconnect`."""
+    :meth:`connect` / :meth:`disconnect`. ``clock``: what every time of the rig is on."""
 
-    def __init__(self, config: CamerasConfig) -> None:
+    def __init__(self, config: CamerasConfig, *, clock: Clock = SYSTEM_CLOCK) -> None:
         self.config = config
+        self.clock = clock
         self._grabbers: dict[str, Grabber] = {}
         self._connected = False
         self._missing: set[str] = set()
@@ -113,15 +117,16 @@ class CameraRig:
         if self._connected:
             raise CaptureError("the camera rig is already connected; disconnect() it first")
         cap = self.config.capture
-        self._grabbers = {n: Grabber(s, cap) for n, s in self.config.sources.items()}
+        clock = self.clock
+        self._grabbers = {n: Grabber(s, cap, clock) for n, s in self.config.sources.items()}
         for g in self._grabbers.values():
             g.start()
-        deadline = time.monotonic() + cap.open_timeout_s
+        deadline = clock.monotonic() + cap.open_timeout_s
         errors: list[str] = []
         size_errors: list[str] = []
         for name, g in self._grabbers.items():
             src = g.src.describe()
-            if not g.wait_first(max(0.0, deadline - time.monotonic())):
+            if not g.wait_first(max(0.0, deadline - clock.monotonic())):
                 errors.append(
                     f"camera {name!r} ({src}) opened but delivered no image within "
                     f"{cap.open_timeout_s:.1f} s; check that no other program uses it and "
@@ -168,15 +173,15 @@ class CameraRig:
 
     # ------------------------------------------------------------------ reading
     def read(self, now: float | None = None) -> CameraSet:
-        """The images for a control tick at ``now`` (``time.monotonic()`` seconds; default:
-        now). Per camera the kept image nearest to ``now`` within ``capture.tolerance_s``,
+        """The images for a control tick at ``now`` (seconds on the rig's clock; default: now).
+        Per camera the kept image nearest to ``now`` within ``capture.tolerance_s``,
         else None and a problem string. Never raises for a late or dead camera."""
         if not self._connected:
             raise NotConnectedError(
                 "CameraRig.read() before connect() (or after disconnect()); call connect() "
                 "first or use `with CameraRig(cfg) as rig:`"
             )
-        t = time.monotonic() if now is None else float(now)
+        t = self.clock.monotonic() if now is None else float(now)
         images: dict[str, ImageArray | None] = {}
         stamps: dict[str, float | None] = {}
         problems: dict[str, str] = {}

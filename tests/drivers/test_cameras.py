@@ -3,13 +3,17 @@ the test's tmp dir; FFV1, lossless, so a frame's pixels come back exactly).
 
 Each frame encodes which camera it is and its index: the left half is the camera's tag
 colour (RGB, so a BGR/RGB swap shows), the right half is grey level ``16 + 4 * index``.
+
+The rig runs on a simulated clock: video pacing, stamps, the tolerance and the retries all keep
+its time, and a test moves it with ``clock.sleep(dt)``, which returns once every capture thread
+has grabbed what was due by then. Decoding and opening stay real; only time is simulated, so
+what each read returns is exact on a busy machine too.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
-import time
 from pathlib import Path
 
 import cv2
@@ -25,6 +29,7 @@ from drivers.cameras import (
     CameraSource,
     CaptureSettings,
 )
+from patchmon.clock import SimulatedClock
 from patchmon.contracts import ArmState, Frame, PolicyContext
 from patchmon.errors import DriverError, NotConnectedError, PatchmonError
 
@@ -71,25 +76,35 @@ def camera_threads() -> list[threading.Thread]:
 @pytest.fixture(autouse=True)
 def _no_thread_left_behind():
     yield
-    deadline = time.monotonic() + 2.0
-    while camera_threads() and time.monotonic() < deadline:
-        time.sleep(0.01)
+    for t in camera_threads():
+        t.join(timeout=5.0)
     assert not camera_threads(), "a camera thread outlived its rig"
 
 
-def read_for(rig: CameraRig, seconds: float, period: float) -> list[CameraSet]:
-    out, end = [], time.monotonic() + seconds
-    while time.monotonic() < end:
+def sim_rig(cfg: CamerasConfig, start: float = 0.0) -> tuple[CameraRig, SimulatedClock]:
+    clock = SimulatedClock(start)
+    return CameraRig(cfg, clock=clock), clock
+
+
+def read_every(
+    rig: CameraRig, clock: SimulatedClock, seconds: float, period: float
+) -> list[CameraSet]:
+    """A read at once and then every ``period`` of clock time for ``seconds`` (each capture
+    thread first caught up with the clock)."""
+    clock.settle(threads=len(rig.names))
+    out = [rig.read()]
+    for _ in range(round(seconds / period)):
+        clock.sleep(period)
         out.append(rig.read())
-        time.sleep(period)
     return out
 
 
 def test_three_cameras_give_one_synced_rgb_set_per_tick(tmp_path: Path) -> None:
     cfg = rig_config(tmp_path, dict.fromkeys(TAGS, 30.0), dict.fromkeys(TAGS, 24), tolerance_s=0.2)
-    with CameraRig(cfg) as rig:
-        sets = read_for(rig, 0.5, 0.04)
-    assert len(sets) >= 6
+    rig, clock = sim_rig(cfg)
+    with rig:
+        sets = read_every(rig, clock, 0.5, 0.04)
+    assert len(sets) == 13
     seen = set()
     for r in sets:
         assert r.ok, r.problems
@@ -99,43 +114,39 @@ def test_three_cameras_give_one_synced_rgb_set_per_tick(tmp_path: Path) -> None:
             assert img.shape == (H, W, 3) and img.dtype == np.uint8
             assert tuple(int(v) for v in img[H // 2, 4]) == TAGS[name]  # RGB, not BGR
             assert not img.flags.writeable
-            assert abs(r.now - r.stamps[name]) <= 0.2
+            assert r.stamps[name] == r.now  # a frame fell due since the last read: grabbed now
         assert r.top is r.images["top"]
         assert r.wrist["left"] is r.images["wrist_left"]
         assert r.wrist["right"] is r.images["wrist_right"]
         idx = [index_of(r.images[n]) for n in TAGS]
-        assert max(idx) - min(idx) <= 2, f"cameras out of step: {idx}"
+        assert len(set(idx)) == 1, f"cameras out of step: {idx}"
+        assert abs(idx[0] - 30.0 * r.now) <= 1.0 + 1e-6  # the frame due at now (30 fps)
         seen.add(idx[0])
-    assert len(seen) >= 5, "the images did not advance with time"
+    assert len(seen) == len(sets), "the images did not advance with time"
 
 
 def test_a_slow_camera_goes_none_past_the_tolerance_never_reused(tmp_path: Path) -> None:
-    """Top at 4 fps (one image every 0.25 s), tolerance 0.08 s, read at ~50 Hz: between its
-    images the top camera is None with a problem; no image is handed out older than 0.08 s."""
+    """Top at 4 fps (one image every 0.25 s), tolerance 0.08 s, read at 64 Hz: the top camera
+    has an image for 0.08 s after each of its frames and is None with a problem in between;
+    the wrist cameras (30 fps) have one on every read."""
     fps = {"top": 4.0, "wrist_left": 30.0, "wrist_right": 30.0}
     cfg = rig_config(
         tmp_path, fps, {"top": 4, "wrist_left": 30, "wrist_right": 30}, tolerance_s=0.08
     )
-    with CameraRig(cfg) as rig:
-        sets = read_for(rig, 0.7, 0.02)
-    top_ok = [r for r in sets if r.top is not None]
-    top_none = [r for r in sets if r.top is None]
-    assert top_ok and top_none
-    for r in top_ok:
-        assert r.now - r.stamps["top"] <= 0.08
-    for r in top_none:
-        assert r.stamps["top"] is None
-        assert "camera 'top' delivered nothing for" in r.problems["top"]
-        assert "(tolerance 0.08 s)" in r.problems["top"]
-    # the other cameras keep delivering meanwhile (a load spike may starve one read)
-    assert sum(r.wrist["left"] is not None for r in top_none) >= 0.8 * len(top_none)
-    # each top image is served for at most the tolerance (plus one read period) after its stamp
-    by_index: dict[int, list[float]] = {}
-    for r in top_ok:
-        by_index.setdefault(index_of(r.top), []).append(r.now)
-    assert len(by_index) >= 2, "the slow camera never delivered a second image"
-    for times in by_index.values():
-        assert max(times) - min(times) <= 0.08 + 0.03
+    rig, clock = sim_rig(cfg)
+    with rig:
+        sets = read_every(rig, clock, 0.7, 1 / 64)
+    # reads at j / 64 s; the top frames are stamped at 0, 0.25 and 0.5 s (16 reads apart)
+    assert [r.top is not None for r in sets] == [j % 16 <= 5 for j in range(len(sets))]
+    for r in sets:
+        assert r.wrist["left"] is not None and r.wrist["right"] is not None
+        if r.top is not None:
+            assert r.stamps["top"] == int(r.now * 4) / 4 and r.now - r.stamps["top"] <= 0.08
+            assert index_of(r.top) == int(r.now * 4)
+        else:
+            assert r.stamps["top"] is None
+            assert "camera 'top' delivered nothing for" in r.problems["top"]
+            assert "(tolerance 0.08 s)" in r.problems["top"]
 
 
 def test_a_missing_source_is_a_clear_error_at_connect(tmp_path: Path) -> None:
@@ -181,21 +192,18 @@ def test_a_video_that_ends_goes_none_with_ended_and_joins(tmp_path: Path) -> Non
     cfg = rig_config(
         tmp_path, fps, {"top": 6, "wrist_left": 59, "wrist_right": 59}, tolerance_s=0.06
     )
-    rig = CameraRig(cfg)
+    rig, clock = sim_rig(cfg)
     rig.connect()
     try:
-        time.sleep(0.45)  # top's 6 frames last 0.2 s
+        read_every(rig, clock, 0.45, 1 / 60)  # top's 6 frames last 0.2 s
         r = rig.read()
         assert r.top is None and r.wrist["left"] is not None
         assert "ended after 6 frame(s)" in r.problems["top"]
         assert "loop_video" in r.problems["top"]
         assert rig.status()["top"]["state"] == "ended"
     finally:
-        t0 = time.monotonic()
         rig.disconnect()
-        took = time.monotonic() - t0
-    assert took < 1.0
-    assert not camera_threads()
+    assert not camera_threads()  # joined within capture.stop_timeout_s, not left running
     assert all(not s["thread"] for s in rig.status().values())
     rig.disconnect()  # idempotent
     with pytest.raises(NotConnectedError):
@@ -205,9 +213,10 @@ def test_a_video_that_ends_goes_none_with_ended_and_joins(tmp_path: Path) -> Non
 def test_loop_video_keeps_delivering_past_the_end(tmp_path: Path) -> None:
     fps = dict.fromkeys(TAGS, 30.0)
     cfg = rig_config(tmp_path, fps, dict.fromkeys(TAGS, 5), tolerance_s=0.1, loop_video=True)
-    with CameraRig(cfg) as rig:
-        sets = read_for(rig, 0.5, 0.03)
-    assert all(r.ok for r in sets[1:]), [r.problems for r in sets if not r.ok]
+    rig, clock = sim_rig(cfg)
+    with rig:
+        sets = read_every(rig, clock, 0.5, 1 / 32)
+    assert all(r.ok for r in sets), [r.problems for r in sets if not r.ok]
     idx = [index_of(r.top) for r in sets]
     assert max(idx) == 4 and any(b < a for a, b in zip(idx, idx[1:], strict=False)), idx
 
@@ -216,14 +225,15 @@ def test_per_read_delivers_every_frame_in_order_then_ends(tmp_path: Path) -> Non
     """video_rate = "per_read": one new frame per read() however slow the reads are."""
     fps = dict.fromkeys(TAGS, 30.0)
     cfg = rig_config(tmp_path, fps, dict.fromkeys(TAGS, 5), tolerance_s=0.2, video_rate="per_read")
-    with CameraRig(cfg) as rig:
+    rig, clock = sim_rig(cfg)
+    with rig:
         got = []
         for _ in range(5):
             r = rig.read()
             assert r.ok, r.problems
             assert all(r.stamps[n] == r.now for n in TAGS)
             got.append([index_of(r.images[n]) for n in TAGS])
-            time.sleep(0.07)  # two frame periods: real-time playback would skip frames
+            clock.sleep(0.07)  # two frame periods: real-time playback would skip frames
         last = rig.read()
     assert got == [[k, k, k] for k in range(5)]
     assert last.top is None and "ended after 5 frame(s)" in last.problems["top"]
@@ -237,30 +247,34 @@ def test_a_live_source_that_dies_is_none_and_retried_until_it_is_back(tmp_path: 
     src = CameraSource.parse("top", f"file://{path}", W, H, base_dir=tmp_path)
     assert src.kind == "stream"
     cfg = CamerasConfig({"top": src}, CaptureSettings(tolerance_s=0.05, retry_s=0.3))
-    with CameraRig(cfg) as rig:
-        time.sleep(0.1)  # the stream runs dry at once (no pacing): 10 frames, then nothing
+    rig, clock = sim_rig(cfg)
+    with rig:
+        clock.settle(threads=1)  # the stream ran dry at once (no pacing): 10 frames at t = 0
+        clock.sleep(0.1)
         r = rig.read()
         assert (
             r.top is None
             and "stopped delivering images; reopening every 0.3 s" in r.problems["top"]
         )
+        assert "last image 0.10 s ago" in r.problems["top"]
         path.rename(tmp_path / "gone.avi")
-        time.sleep(0.7)
+        clock.sleep(0.3)  # t = 0.4: the retry due at 0.3 found no source; next at 0.7
         r = rig.read()
         assert r.top is None and "cannot be reopened" in r.problems["top"]
         frames = rig.status()["top"]["frames"]
         (tmp_path / "gone.avi").rename(path)
-        time.sleep(0.7)
-        assert rig.status()["top"]["frames"] > frames, "the camera was not reopened"
+        clock.sleep(0.3)  # t = 0.7: the retry reopens it
+        assert rig.status()["top"]["frames"] == frames + 10, "the camera was not reopened"
         assert rig.status()["top"]["thread"]
 
 
 def test_same_aspect_is_resized_and_logged_once(tmp_path: Path, caplog) -> None:
     big = write_video(tmp_path / "big.avi", 10, 30.0, size=(2 * W, 2 * H), tag=TAGS["top"])
     cfg = CamerasConfig({"top": CameraSource("top", str(big), "file", W, H)})
-    with caplog.at_level(logging.WARNING, logger="drivers.cameras"), CameraRig(cfg) as rig:
-        sets = read_for(rig, 0.2, 0.03)
-    assert all(r.top.shape == (H, W, 3) for r in sets if r.top is not None)
+    rig, clock = sim_rig(cfg)
+    with caplog.at_level(logging.WARNING, logger="drivers.cameras"), rig:
+        sets = read_every(rig, clock, 0.2, 1 / 32)
+    assert all(r.ok and r.top.shape == (H, W, 3) for r in sets)
     assert tuple(int(v) for v in sets[0].top[H // 2, 4]) == TAGS["top"]
     resized = [m for m in caplog.messages if "resizing each to the cell's 64x48" in m]
     assert len(resized) == 1, caplog.messages
@@ -299,13 +313,14 @@ def test_a_missing_top_image_makes_the_monitor_and_router_hold(tmp_path: Path) -
         return sigs, router.step(sigs, robots, SkillLibrary(), now=frame.t, contexts=policy)
 
     router = Router()
-    with CameraRig(cfg) as rig:
+    rig, clock = sim_rig(cfg)
+    with rig:
         first = rig.read()
         assert first.ok, first.problems
         sigs, dec = tick(first, 0, router)
         assert all(s.clear for s in sigs.values())
         assert {d.mode for d in dec.values()} == {"run"}
-        time.sleep(0.3)  # the top video (3 frames) has ended
+        read_every(rig, clock, 0.3, 1 / 60)  # the top video (3 frames) has ended
         later = rig.read()
     assert later.top is None and "ended" in later.problems["top"]
     assert later.wrist["left"] is not None
@@ -316,12 +331,14 @@ def test_a_missing_top_image_makes_the_monitor_and_router_hold(tmp_path: Path) -
         assert dec[arm].mode == "hold" and dec[arm].extras.get("failsafe") is True
 
 
-def test_a_tick_time_off_the_monotonic_clock_is_explained(tmp_path: Path) -> None:
+def test_a_tick_time_off_the_rigs_clock_is_explained(tmp_path: Path) -> None:
     cfg = rig_config(tmp_path, dict.fromkeys(TAGS, 30.0), dict.fromkeys(TAGS, 30), tolerance_s=0.05)
-    with CameraRig(cfg) as rig:
-        r = rig.read(now=1.0)  # a session clock, not time.monotonic()
+    rig, clock = sim_rig(cfg, start=100.0)
+    with rig:
+        r = rig.read(now=1.0)  # a session clock, not the rig's
     assert not r.ok and r.now == 1.0
-    assert "is `now` on the time.monotonic() clock?" in r.problems["top"]
+    assert "its newest is 99.00 s later" in r.problems["top"]
+    assert "is `now` on the rig's clock, time.monotonic() by default?" in r.problems["top"]
 
 
 def test_the_camera_check_command(tmp_path: Path, capsys) -> None:
@@ -335,11 +352,12 @@ def test_the_camera_check_command(tmp_path: Path, capsys) -> None:
         text += f'[cameras.{name}]\nwidth = {W}\nheight = {H}\nsource = "{name}.avi"\n'
     cell = tmp_path / "cell.toml"
     cell.write_text(text)
-    assert main([str(cell), "--seconds", "0.3"]) == 0
+    assert main([str(cell), "--seconds", "0.3"], clock=SimulatedClock()) == 0
     out = capsys.readouterr().out.splitlines()
     assert len(out) == 3 and out[0].startswith("top") and "images/s, 64x48" in out[0]
+    assert all("image on 9/9 ticks" in line for line in out), out
     (tmp_path / "top.avi").unlink()
-    assert main([str(cell), "--seconds", "0.3"]) == 2
+    assert main([str(cell), "--seconds", "0.3"], clock=SimulatedClock()) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert (
         len(err) == 1
