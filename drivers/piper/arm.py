@@ -17,6 +17,9 @@ What the SDK does here and what patchmon does itself:
   the SDK's CAN object's ``SendCanMessage`` on this instance to count failures
   (``send_errors``) and fault the arm.
 
+Time: the feedback stamps, the watchdog, the connect timeout and the resend intervals are on
+the arm's ``clock`` (:data:`~patchmon.clock.SYSTEM_CLOCK` unless a test passes a simulated one).
+
 Safety model (docs/hardware.md): a fault (watchdog, bus error, failed send, emergency stop) is
 latched; :meth:`PiperArm.state` and :meth:`PiperArm.command` then raise
 :class:`ArmFaultError` until the operator calls :meth:`PiperArm.reconnect` — never
@@ -31,7 +34,6 @@ import logging
 import math
 import subprocess
 import threading
-import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -52,6 +54,7 @@ from drivers.piper.units import (
     raw_to_opening,
     raw_to_rad,
 )
+from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARM_JOINTS, JOINT_DIM, ArmState, FloatArray
 from patchmon.errors import DriverError
 from patchmon.kinematics import load_urdf
@@ -88,6 +91,11 @@ ESTOP_STATUS = 0x01
 """``arm_status`` of 0x2A1 while the firmware is in emergency stop."""
 TEACH_MODE = 0x02
 """``ctrl_mode`` of 0x2A1 in drag-teach mode (the arm follows a hand, not the bus)."""
+ENABLE_RESEND_S = 0.02
+"""connect() sends the enable command again this often until the motors report enabled."""
+RESUME_RESEND_S = 0.2
+"""The e-stop resume is sent again this often until the arm reports it left e-stop (a frame
+can be lost)."""
 
 
 class ArmFaultError(DriverError):
@@ -210,10 +218,20 @@ class PiperArm:
 
     ``arm`` is the arm id (``left``/``right``), ``channel`` its CAN channel, ``limits`` its URDF
     limits. Use :meth:`connect`, then :meth:`state` / :meth:`command` per control tick.
+    ``clock``: what the stamps, the watchdog and every timeout are on.
     """
 
-    def __init__(self, arm: str, channel: str, limits: JointLimits, config: PiperConfig) -> None:
+    def __init__(
+        self,
+        arm: str,
+        channel: str,
+        limits: JointLimits,
+        config: PiperConfig,
+        *,
+        clock: Clock = SYSTEM_CLOCK,
+    ) -> None:
         self.arm, self.channel, self.limits, self.config = arm, channel, limits, config
+        self.clock = clock
         self._sdk: Any = None
         self._can: Any = None
         self._reader: threading.Thread | None = None
@@ -222,6 +240,8 @@ class PiperArm:
         self._fault: str | None = None
         self._connected = False
         self._target: FloatArray | None = None
+        self._feedback = threading.Event()
+        """Set by the receive loop on every accepted feedback frame (connect waits on it)."""
         self._reset_feedback()
 
     # ------------------------------------------------------------------ status
@@ -247,8 +267,8 @@ class PiperArm:
 
     def feedback_age(self, now: float | None = None) -> float:
         """Seconds since the oldest of the latest joint and gripper feedback frames (inf:
-        none yet)."""
-        now = time.monotonic() if now is None else now
+        none yet); ``now`` on the arm's clock (default: now)."""
+        now = self.clock.monotonic() if now is None else now
         with self._lock:
             stamps = [*self._joint_t, self._gripper_t]
         return now - min(stamps)
@@ -330,7 +350,7 @@ class PiperArm:
         force = raw_to_gripper_force(gs.grippers_effort, self.config.gripper_effort_factor)
         tau = np.empty(JOINT_DIM)
         tau[:ARM_JOINTS] = raw_to_effort(raw_tau, self.config.effort_factor)
-        now = time.monotonic()
+        now = self.clock.monotonic()
         with self._lock:
             stale = [now - t > self.config.watchdog_s for t in self._high_t]
         tau[:ARM_JOINTS][np.asarray(stale)] = np.nan
@@ -399,6 +419,7 @@ class PiperArm:
             self._joint_t = [-math.inf] * len(JOINT_FEEDBACK_IDS)
             self._gripper_t = -math.inf
             self._status_t = -math.inf
+            self._status_n = 0
             self._high_t = [-math.inf] * ARM_JOINTS
             self._low_t = [-math.inf] * ARM_JOINTS
             self._counts = {k: 0 for k in ArmCounters.__dataclass_fields__}
@@ -500,18 +521,26 @@ class PiperArm:
             self.raise_if_faulted()
         self._target = target.copy()
 
+    def _wait_feedback(self, until: float) -> bool:
+        """Wait for the next feedback frame until ``until`` (the arm's clock) at most; False
+        when none came. Clear ``_feedback`` before checking what it waits for."""
+        left = until - self.clock.monotonic()
+        return left > 0 and self.clock.wait(self._feedback, left)
+
     def _enable(self, resume_from_estop: bool) -> None:
         cfg, sdk = self.config, self._sdk
-        deadline = time.monotonic() + cfg.connect_timeout_s
-        while not self._have_feedback():
-            if time.monotonic() > deadline:
+        deadline = self.clock.monotonic() + cfg.connect_timeout_s
+        while True:
+            self._feedback.clear()
+            if self._have_feedback():
+                break
+            if not self._wait_feedback(deadline):
                 raise DriverError(
                     f"arm '{self.arm}': no feedback from the Piper on CAN {self.channel} within "
                     f"{cfg.connect_timeout_s} s. Is the arm powered on, its CAN cable on this "
                     f"adapter, and the channel the arm's (`candump {self.channel}` should show "
                     "frames 2A5-2A8)?"
                 )
-            time.sleep(0.005)
         status = sdk.GetArmStatus().arm_status
         if status.ctrl_mode == TEACH_MODE:
             raise DriverError(
@@ -528,21 +557,28 @@ class PiperArm:
             log.warning("arm '%s': resuming from emergency stop (motor power cycles)", self.arm)
             self._resume(deadline)
         q0 = self.limits.clamp(self._measured_q())
-        while not self._enabled():
-            if time.monotonic() > deadline:
+        resend = -math.inf
+        while True:
+            self._feedback.clear()
+            if self._enabled():
+                break
+            now = self.clock.monotonic()
+            if now >= deadline:
                 raise DriverError(
                     f"arm '{self.arm}' on {self.channel}: the motors did not report enabled "
                     f"within {cfg.connect_timeout_s} s (low-speed feedback 261-266). Is the "
                     "arm's emergency-stop button released and its power supply on?"
                 )
-            sdk.EnableArm(7)
-            sdk.GripperCtrl(
-                abs(opening_to_raw(q0[ARM_JOINTS])),
-                force_to_gripper_raw(cfg.gripper_effort_nm),
-                0x01,
-                0x00,
-            )
-            time.sleep(0.02)
+            if now >= resend:
+                resend = now + ENABLE_RESEND_S
+                sdk.EnableArm(7)
+                sdk.GripperCtrl(
+                    abs(opening_to_raw(q0[ARM_JOINTS])),
+                    force_to_gripper_raw(cfg.gripper_effort_nm),
+                    0x01,
+                    0x00,
+                )
+            self._wait_feedback(min(deadline, resend))
         self._send_target(q0)
 
     def _resume(self, deadline: float) -> None:
@@ -550,23 +586,27 @@ class PiperArm:
         left e-stop. Until then the motors' enable bits on the bus are the ones from before the
         power cycle, so they are forgotten here: enabling waits for fresh ones."""
         sdk = self._sdk
-        sent = -math.inf
+        resend = -math.inf
+        seen = -1  # status frames received when the resume was last sent
         while True:
-            now = time.monotonic()
+            self._feedback.clear()
             with self._lock:
-                fresh = self._status_t > sent
+                fresh = seen >= 0 and self._status_n > seen
             if fresh and sdk.GetArmStatus().arm_status.arm_status != ESTOP_STATUS:
                 break
-            if now > deadline:
+            now = self.clock.monotonic()
+            if now >= deadline:
                 raise DriverError(
                     f"arm '{self.arm}' on {self.channel} still reports emergency stop "
                     f"{self.config.connect_timeout_s} s after the resume. Is the arm's "
                     "emergency-stop button released?"
                 )
-            if now - sent > 0.2:  # (re)send: a frame can be lost
-                sent = time.monotonic()
+            if now >= resend:
+                resend = now + RESUME_RESEND_S
+                with self._lock:
+                    seen = self._status_n
                 sdk.MotionCtrl_1(0x02, 0x00, 0x00)
-            time.sleep(0.005)
+            self._wait_feedback(min(deadline, resend))
         with self._lock:
             self._low_t = [-math.inf] * ARM_JOINTS
 
@@ -658,7 +698,7 @@ class PiperArm:
         except Exception as exc:  # the SDK's decoder raises plain ValueError on bad fields
             self._malformed(fid, f"the SDK could not decode it: {exc}")
             return
-        now = time.monotonic()
+        now = self.clock.monotonic()
         with self._lock:
             counts["feedback"] += 1
             if fid in JOINT_FEEDBACK_IDS:
@@ -667,10 +707,12 @@ class PiperArm:
                 self._gripper_t = now
             elif fid == STATUS_FEEDBACK_ID:
                 self._status_t = now
+                self._status_n += 1
             elif fid in HIGH_SPEED_IDS:
                 self._high_t[fid - HIGH_SPEED_IDS[0]] = now
             elif fid in LOW_SPEED_IDS:
                 self._low_t[fid - LOW_SPEED_IDS[0]] = now
+        self._feedback.set()
 
     def _malformed(self, fid: int, why: str) -> None:
         with self._lock:

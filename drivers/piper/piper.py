@@ -12,12 +12,15 @@ its last feedback, so the executor's driver-fault path holds both arms with that
 faulted, ``send()`` still commands the healthy arm (the executor's hold: its last target) and
 sends nothing to the faulted one. Only :meth:`PiperCell.reconnect` — an operator action —
 clears a fault.
+
+One ``clock`` for the whole cell (:data:`~patchmon.clock.SYSTEM_CLOCK` by default): the
+observations' ``t``, the arms' watchdogs and timeouts, and the camera rig's stamps and
+tolerance; give the executor the same clock (``Executor(..., clock=cell.clock)``).
 """
 
 from __future__ import annotations
 
 import logging
-import time
 
 from drivers.base import Cell, Observation, register_driver
 from drivers.cameras import CameraRig
@@ -31,6 +34,7 @@ from drivers.piper.arm import (
 )
 from drivers.piper.config_piper import INTERFACES_CHECKED, PiperConfig
 from patchmon.cell import CellConfig, load_cell
+from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARMS, FloatArray
 from patchmon.errors import DriverError
 
@@ -49,8 +53,9 @@ class PiperCell(Cell):
 
     config: PiperConfig
 
-    def __init__(self, config: PiperConfig) -> None:
+    def __init__(self, config: PiperConfig, *, clock: Clock = SYSTEM_CLOCK) -> None:
         super().__init__(config)
+        self.clock = clock
         self.cell: CellConfig = load_cell(config.cell)
         """The cell's configuration (the executor and the live service read it)."""
         channels = {a: self.cell.arms[a].can_channel for a in ARMS}
@@ -62,7 +67,9 @@ class PiperCell(Cell):
                 "its own channel (set arms.<arm>.can_channel in the cell TOML)"
             )
         self.arms_io: dict[str, PiperArm] = {
-            a: PiperArm(a, channels[a], JointLimits.from_urdf(self.cell.arms[a].urdf), config)
+            a: PiperArm(
+                a, channels[a], JointLimits.from_urdf(self.cell.arms[a].urdf), config, clock=clock
+            )
             for a in ARMS
         }
         self._rig: CameraRig | None = None
@@ -107,7 +114,7 @@ class PiperCell(Cell):
                 ) from exc
             done.append(io)
         if self.config.cameras is not None:
-            rig = CameraRig(self.config.cameras)
+            rig = CameraRig(self.config.cameras, clock=self.clock)
             try:
                 rig.connect()
             except Exception:
@@ -115,7 +122,7 @@ class PiperCell(Cell):
                     io.disconnect()
                 raise
             self._rig = rig
-        self._seq, self._t0 = 0, time.monotonic()
+        self._seq, self._t0 = 0, self.clock.monotonic()
         self._told_skip = {}
 
     def _read(self) -> Observation:
@@ -123,7 +130,7 @@ class PiperCell(Cell):
         if faults:
             for io in faults:
                 io.raise_if_faulted()  # the first faulted arm's ArmFaultError
-        now = time.monotonic()
+        now = self.clock.monotonic()
         states = {a: self.arms_io[a].state() for a in ARMS}
         top, wrist = None, {a: None for a in ARMS}
         if self._rig is not None:

@@ -13,6 +13,12 @@ independent reading of the protocol.
 
 Faults on demand: :meth:`go_silent` (no feedback), :meth:`send_malformed` (wrong lengths,
 impossible values, garbage IDs), :meth:`send_error_frames` (CAN error frames).
+
+Time: the emulated arm sends at ``rate_hz`` of real time (it stands in for a device), while its
+delays (``enable_delay_s``, ``resume_delay_s``) and the stamps of what it receives are on its
+``clock`` — the driver's simulated clock in the tests, so a delay is exactly as long as the
+driver sees it. :func:`settle_bus` and :func:`clock_running` keep a test in step with the bus
+and move simulated time while the driver waits.
 """
 
 from __future__ import annotations
@@ -21,10 +27,13 @@ import contextlib
 import math
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import can
 import numpy as np
+
+from patchmon.clock import SYSTEM_CLOCK, Clock, SimulatedClock
 
 MILLIDEG_PER_RAD = 180_000.0 / math.pi
 COEFF_1_3, COEFF_4_6 = 1.18125, 0.95844
@@ -73,8 +82,10 @@ class PiperEmulator:
         joint_speed: float = 2.0,
         enable_delay_s: float = 0.0,
         resume_delay_s: float = 0.0,
+        clock: Clock = SYSTEM_CLOCK,
     ) -> None:
         self.channel = channel
+        self.clock = clock
         self.rate_hz = rate_hz
         self.q = np.array([0.0, 0.5, -0.9, 0.0, 1.2, 0.0] if q0 is None else q0, np.float64)
         self.gripper = float(gripper0)
@@ -93,8 +104,14 @@ class PiperEmulator:
         self.ctrl_mode = 0x00
         self.arm_status = 0x00
         self.silent = False
+        self.high_speed = True
+        """Send the motors' high-speed frames 0x251–0x256 (False: only those stop)."""
         self.received: list[Received] = []
         self._lock = threading.Lock()
+        self._cycle_done = threading.Condition()
+        """Held while a cycle publishes; notified when one ends (see :meth:`next_cycle`)."""
+        self.cycles = 0
+        """Cycles completed."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._enable_at: float | None = None
@@ -127,8 +144,26 @@ class PiperEmulator:
 
     # ------------------------------------------------------------------ faults
     def go_silent(self, silent: bool = True) -> None:
-        """Stop (or resume) sending feedback; commands are still received and recorded."""
-        self.silent = silent
+        """Stop (or resume) sending feedback; commands are still received and recorded. Once
+        this returns no feedback frame follows (none is half sent)."""
+        with self._cycle_done:
+            self.silent = silent
+
+    def stop_high_speed(self) -> None:
+        """Stop sending the high-speed frames only (no half-sent cycle follows)."""
+        with self._cycle_done:
+            self.high_speed = False
+
+    def next_cycle(self, timeout: float = 10.0) -> None:
+        """Return once a whole cycle (receive, move, publish) ran after this call."""
+        with self._cycle_done:
+            target = self.cycles + 2  # the cycle running now may have started before the call
+            ok = self._cycle_done.wait_for(lambda: self.cycles >= target, timeout)
+        assert ok, f"the emulated arm on {self.channel} ran no cycle in {timeout} s"
+
+    def send_marker(self) -> None:
+        """One frame with an ID the Piper does not send: the driver counts it ``unknown``."""
+        self._send(can.Message(arbitration_id=0x7F1, data=b"\x00", is_extended_id=False))
 
     def send_malformed(self) -> int:
         """Send one of each kind of bad frame; returns how many are malformed feedback frames
@@ -173,24 +208,28 @@ class PiperEmulator:
         t_next = time.perf_counter()
         while not self._stop.is_set():
             assert self._bus is not None
-            while True:
-                msg = self._bus.recv(timeout=0)
-                if msg is None:
-                    break
-                self._handle(msg)
-            now = time.monotonic()
-            if self._enable_at is not None and now >= self._enable_at:
-                self.enabled, self._enable_at = True, None
-            if self._resume_at is not None and now >= self._resume_at:
-                self.arm_status, self.enabled, self._resume_at = 0x00, False, None
-            self._move(period)
-            if not self.silent:
-                self._publish()
-            self._cycle += 1
+            with self._cycle_done:
+                while True:
+                    msg = self._bus.recv(timeout=0)
+                    if msg is None:
+                        break
+                    self._handle(msg)
+                now = self.clock.monotonic()
+                if self._enable_at is not None and now >= self._enable_at:
+                    self.enabled, self._enable_at = True, None
+                if self._resume_at is not None and now >= self._resume_at:
+                    self.arm_status, self.enabled, self._resume_at = 0x00, False, None
+                self._move(period)
+                if not self.silent:
+                    self._publish()
+                self._cycle += 1
+                self.cycles += 1
+                self._cycle_done.notify_all()
+            # the device's own rate, in real time (a stop ends the wait at once)
             t_next += period
             delay = t_next - time.perf_counter()
             if delay > 0:
-                time.sleep(delay)
+                self._stop.wait(delay)
             else:
                 t_next = time.perf_counter()
 
@@ -202,7 +241,7 @@ class PiperEmulator:
             if d[1] == 0x02:
                 kind = "enable"
                 if not self.enabled and self._enable_at is None:
-                    self._enable_at = time.monotonic() + self.enable_delay_s
+                    self._enable_at = self.clock.monotonic() + self.enable_delay_s
             elif d[1] == 0x01:
                 kind, self.enabled = "disable", False
         elif cid == 0x151 and len(d) >= 4:
@@ -228,9 +267,9 @@ class PiperEmulator:
             elif d[0] == 0x02:
                 kind = "resume"
                 if self.arm_status != 0x00 and self._resume_at is None:
-                    self._resume_at = time.monotonic() + self.resume_delay_s
+                    self._resume_at = self.clock.monotonic() + self.resume_delay_s
         with self._lock:
-            self.received.append(Received(time.monotonic(), cid, d, kind, values))
+            self.received.append(Received(self.clock.monotonic(), cid, d, kind, values))
 
     def _move(self, dt: float) -> None:
         if not self.enabled or self.arm_status != 0x00:
@@ -248,7 +287,7 @@ class PiperEmulator:
         g_status = 0x40 if self.enabled else 0x00
         stroke = i32(round(self.gripper * 1e6))
         frames.append((0x2A8, stroke + i16(self.gripper_effort_raw) + bytes([g_status, 0])))
-        for j in range(6):
+        for j in range(6 if self.high_speed else 0):
             coeff = COEFF_1_3 if j < 3 else COEFF_4_6
             current = round(self.tau[j] * 1000.0 / coeff)  # 0.001 A
             frames.append((0x251 + j, i16(0) + i16(current) + i32(round(self.q[j]))))
@@ -263,3 +302,68 @@ class PiperEmulator:
         if self._bus is not None:
             with contextlib.suppress(can.CanError):
                 self._bus.send(msg)
+
+
+# --------------------------------------------------------------------------- test helpers
+
+
+def wait_for(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
+    """Poll ``cond`` until it holds or ``timeout`` seconds of real time passed (a wait for the
+    emulator's and the driver's threads over the bus, not a timing rule)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.002)
+    return cond()
+
+
+def bus_synced(emu: PiperEmulator, *arms, timeout: float = 10.0) -> bool:
+    """Whether each of ``arms`` (``PiperArm``) read every frame ``emu`` sent before this call
+    and one whole feedback cycle sent after it (none while silent) within ``timeout`` — so on
+    a simulated clock its feedback is stamped with the clock's time now. False when a bus was
+    closed or reopened meanwhile (a reconnect)."""
+    emu.next_cycle(timeout)
+    before = [a.counters.unknown for a in arms]
+    emu.send_marker()
+    return wait_for(
+        lambda: all(a.counters.unknown > n for a, n in zip(arms, before, strict=True)), timeout
+    )
+
+
+def settle_bus(emu: PiperEmulator, *arms, timeout: float = 10.0) -> None:
+    """:func:`bus_synced`, which must succeed."""
+    assert bus_synced(emu, *arms, timeout=timeout), (
+        f"the driver did not read the emulated arm's frames on {emu.channel} in {timeout} s"
+    )
+
+
+@contextlib.contextmanager
+def clock_running(
+    clock: SimulatedClock, step: float, sync: Callable[[], bool] | None = None
+) -> Iterator[SimulatedClock]:
+    """While the body runs, move ``clock`` on by ``step`` each time the threads waiting on it
+    are blocked there and ``sync()`` (e.g. :func:`bus_synced`) says the driver has read all the
+    emulated arm did: simulated time passes only while nothing else is under way, so the
+    driver's timeouts run out at their simulated time however slow the machine is."""
+    stop = threading.Event()
+
+    def run() -> None:
+        while not stop.is_set():
+            try:
+                clock.settle(threads=1, timeout=0.05)
+                if sync is not None:
+                    if not sync():
+                        continue
+                    clock.settle(threads=1, timeout=0.05)
+            except TimeoutError:
+                continue
+            clock.advance(step)
+
+    thread = threading.Thread(target=run, name="clock-running", daemon=True)
+    thread.start()
+    try:
+        yield clock
+    finally:
+        stop.set()
+        thread.join(timeout=30.0)

@@ -3,6 +3,11 @@
 The real driver code and the real ``piper_sdk`` run on python-can's ``virtual`` bus; the only
 stand-in is the arm itself (``piper_emulator.PiperEmulator``, our own encoding of the
 protocol), because a physical Piper cannot run here. Each test uses its own virtual channel.
+
+The driver and the emulated arm's delays run on a simulated clock: the watchdog, the connect
+timeout and the resend intervals see only the time a test gives them (``clock.advance``, or
+``clock_running`` while the driver waits), so a loaded machine cannot trip or stretch them;
+``settle_bus`` waits until the driver has read what the emulated arm sent.
 """
 
 from __future__ import annotations
@@ -11,7 +16,6 @@ import importlib.util
 import itertools
 import math
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +40,7 @@ from drivers.piper.units import (
     raw_to_rad,
 )
 from patchmon.cell import DEFAULT_CELL
+from patchmon.clock import SimulatedClock
 from patchmon.errors import ConfigError, DriverError
 from patchmon.kinematics import PIPER_URDF, PiperKinematics
 
@@ -51,12 +56,14 @@ def _load_emulator():
 
 emulator = _load_emulator()
 PiperEmulator = emulator.PiperEmulator
+wait_for, settle_bus = emulator.wait_for, emulator.settle_bus
+bus_synced, clock_running = emulator.bus_synced, emulator.clock_running
 _ids = itertools.count()
 LIMITS = JointLimits.from_urdf(PIPER_URDF)
 
 
 def fast_config(**kw) -> PiperConfig:
-    """Small timeouts so the tests stay fast."""
+    """Small timeouts (simulated seconds) so a test that runs one out stays short."""
     settings = {"interface": "virtual", "connect_timeout_s": 1.0, "watchdog_s": 0.3, **kw}
     return PiperConfig(**settings)
 
@@ -67,23 +74,23 @@ def channel(request) -> str:
 
 
 @pytest.fixture
-def rig(channel):
-    """An emulated arm and a connected PiperArm on one virtual channel."""
-    emu = PiperEmulator(channel).start()
-    arm = PiperArm("left", channel, LIMITS, fast_config())
+def clock() -> SimulatedClock:
+    return SimulatedClock()
+
+
+def make_arm(channel: str, clock: SimulatedClock, **kw) -> PiperArm:
+    return PiperArm("left", channel, LIMITS, fast_config(**kw), clock=clock)
+
+
+@pytest.fixture
+def rig(channel, clock):
+    """An emulated arm and a connected PiperArm on one virtual channel, on ``clock``."""
+    emu = PiperEmulator(channel, clock=clock).start()
+    arm = make_arm(channel, clock)
     arm.connect()
     yield emu, arm
     arm.disconnect()
     emu.stop()
-
-
-def wait_for(cond, timeout=1.0, step=0.005):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
 
 
 def joints_on_bus(emu) -> np.ndarray:
@@ -151,17 +158,18 @@ def test_config_from_cell_toml(tmp_path):
 # ----------------------------------------------------------------------------- connect
 
 
-def test_enable_sequence_as_the_arm_sees_it(channel):
-    cfg = fast_config(speed_percent=40)
-    with PiperEmulator(channel, enable_delay_s=0.08) as emu:
-        arm = PiperArm("left", channel, LIMITS, cfg)
-        arm.connect()
+def test_enable_sequence_as_the_arm_sees_it(channel, clock):
+    with PiperEmulator(channel, enable_delay_s=0.08, clock=clock) as emu:
+        arm = make_arm(channel, clock, speed_percent=40, connect_timeout_s=30.0)
+        with clock_running(clock, 0.01, sync=lambda: bus_synced(emu, arm, timeout=0.5)):
+            arm.connect()
         try:
             assert wait_for(lambda: emu.commands("mode") and len(emu.commands("joint")) >= 3)
             kinds = emu.kinds()
-            # enable (repeated until the motors report enabled), then mode, then the hold
+            # enable (repeated every 20 ms until the motors report enabled), then mode, then
+            # the hold
             assert kinds[0] == "enable"
-            assert len(emu.commands("enable")) >= 2
+            assert len(emu.commands("enable")) >= 4  # at 0, 0.02, 0.04, 0.06 s: enabled at 0.08
             first_mode = kinds.index("mode")
             assert "enable" not in kinds[first_mode:]
             mode = emu.commands("mode")[0].values
@@ -175,20 +183,28 @@ def test_enable_sequence_as_the_arm_sees_it(channel):
             arm.disconnect()
 
 
-def test_no_feedback_within_the_timeout(channel):
-    arm = PiperArm("left", channel, LIMITS, fast_config(connect_timeout_s=0.2))
-    t0 = time.monotonic()
-    with pytest.raises(DriverError, match="no feedback from the Piper on CAN"):
+def test_no_feedback_within_the_timeout(channel, clock):
+    arm = make_arm(channel, clock, connect_timeout_s=0.2)
+    with (
+        clock_running(clock, 0.01),
+        pytest.raises(DriverError, match="no feedback from the Piper on CAN"),
+    ):
         arm.connect()
-    assert time.monotonic() - t0 < 1.0
+    assert clock.monotonic() == pytest.approx(0.2, abs=0.011)  # it gave up at its timeout
     assert not arm.connected
 
 
-def test_motors_that_never_enable(channel):
-    with PiperEmulator(channel, enable_delay_s=10.0):
-        arm = PiperArm("left", channel, LIMITS, fast_config(connect_timeout_s=0.3))
-        with pytest.raises(DriverError, match="did not report enabled"):
+def test_motors_that_never_enable(channel, clock):
+    with PiperEmulator(channel, enable_delay_s=10.0, clock=clock) as emu:
+        arm = make_arm(channel, clock, connect_timeout_s=0.3)
+        with (
+            clock_running(clock, 0.01, sync=lambda: bus_synced(emu, arm, timeout=0.5)),
+            pytest.raises(DriverError, match="did not report enabled"),
+        ):
             arm.connect()
+        assert clock.monotonic() == pytest.approx(0.3, abs=0.011)
+        emu.next_cycle()  # it has received all the driver sent
+        assert len(emu.commands("enable")) >= 10  # sent again every 20 ms meanwhile
 
 
 def test_missing_can_interface_is_a_clear_error(tmp_path):
@@ -212,16 +228,14 @@ def test_missing_can_interface_is_a_clear_error(tmp_path):
 # ----------------------------------------------------------------------------- state
 
 
-def test_state_in_si_units_with_the_effort_factor(channel):
-    with PiperEmulator(channel, gripper0=0.042) as emu:
+def test_state_in_si_units_with_the_effort_factor(channel, clock):
+    with PiperEmulator(channel, gripper0=0.042, clock=clock) as emu:
         emu.tau[:] = [1.0, -2.0, 0.5, 0.25, -0.1, 0.3]
         emu.gripper_effort_raw = 900
-        arm = PiperArm(
-            "left", channel, LIMITS, fast_config(effort_factor=2.0, gripper_effort_factor=1.5)
-        )
+        arm = make_arm(channel, clock, effort_factor=2.0, gripper_effort_factor=1.5)
         arm.connect()
         try:
-            time.sleep(0.03)
+            settle_bus(emu, arm)
             st = arm.state()
             assert np.allclose(st.q[:6], emu.q, atol=2e-5)
             assert st.q[6] == pytest.approx(0.042, abs=1e-6)
@@ -261,10 +275,11 @@ def test_targets_are_clamped_to_the_urdf_and_step_limited(rig):
 def test_the_arm_follows_and_hold_commands_where_it_is(rig):
     emu, arm = rig
     goal = np.array([0.2, 0.7, -0.7, 0.1, 1.0, 0.1, 0.05])
-    for _ in range(30):
+    for _ in range(30):  # step-limited: the target reaches the goal within a few commands
         arm.command(goal)
-        time.sleep(0.01)
+    assert np.allclose(arm.target, goal)
     assert wait_for(lambda: np.allclose(emu.q, goal[:6], atol=1e-3))
+    settle_bus(emu, arm)  # the driver has read where the arm stands now
     emu.clear()
     held = arm.hold()
     assert np.allclose(held[:6], emu.q, atol=1e-4)
@@ -296,15 +311,16 @@ def test_emergency_stop_latches_and_needs_an_explicit_resume(rig):
     arm.state()
 
 
-def test_resume_waits_for_the_arm_to_leave_estop_before_enabling(channel):
+def test_resume_waits_for_the_arm_to_leave_estop_before_enabling(channel, clock):
     """The firmware keeps reporting the e-stop, and its motors' old enable bits, for a while
     after the resume frame; the driver must not take those bits for the power-cycled motors'."""
-    with PiperEmulator(channel, resume_delay_s=0.3) as emu:
-        arm = PiperArm("left", channel, LIMITS, fast_config())
+    with PiperEmulator(channel, resume_delay_s=0.3, clock=clock) as emu:
+        arm = make_arm(channel, clock)
         arm.connect()
         arm.estop()
         assert wait_for(lambda: emu.commands("estop"))
-        arm.reconnect(resume_from_estop=True)
+        with clock_running(clock, 0.05, sync=lambda: bus_synced(emu, arm, timeout=0.5)):
+            arm.reconnect(resume_from_estop=True)
         assert arm.fault is None and emu.arm_status == 0x00
         assert emu.enabled, "connected to an arm whose motors were left disabled by the resume"
         resumed = min(r.t for r in emu.commands("resume"))
@@ -313,40 +329,68 @@ def test_resume_waits_for_the_arm_to_leave_estop_before_enabling(channel):
         arm.disconnect()
 
 
-def test_an_arm_that_never_leaves_estop_is_a_clear_error(channel):
-    with PiperEmulator(channel, resume_delay_s=60.0) as emu:
-        arm = PiperArm("left", channel, LIMITS, fast_config())
+def test_an_arm_that_never_leaves_estop_is_a_clear_error(channel, clock):
+    with PiperEmulator(channel, resume_delay_s=60.0, clock=clock) as emu:
+        arm = make_arm(channel, clock)
         arm.connect()
         arm.estop()
         assert wait_for(lambda: emu.commands("estop"))
-        with pytest.raises(DriverError, match="still reports emergency stop"):
+        with (
+            clock_running(clock, 0.05, sync=lambda: bus_synced(emu, arm, timeout=0.5)),
+            pytest.raises(DriverError, match="still reports emergency stop"),
+        ):
             arm.reconnect(resume_from_estop=True)
-        assert len(emu.commands("resume")) >= 2, "a lost resume frame is sent again"
+        emu.next_cycle()  # it has received all the driver sent
+        assert len(emu.commands("resume")) >= 4, "a lost resume frame is sent again (every 0.2 s)"
 
 
 # ----------------------------------------------------------------------------- faults
 
 
-def test_watchdog_faults_and_only_reconnect_clears_it(rig):
+def test_watchdog_faults_and_only_reconnect_clears_it(rig, clock):
     emu, arm = rig
     arm.state()
     emu.go_silent()
-    time.sleep(0.45)
+    settle_bus(emu, arm)  # the last feedback is read: its age now counts from here
+    clock.advance(0.29)
+    arm.state()  # inside the watchdog (0.3 s)
+    assert arm.fault is None
+    clock.advance(0.02)
     with pytest.raises(ArmFaultError) as err:
         arm.state()
     e = err.value
-    assert e.arm == "left" and e.channel == arm.channel and e.age_s > 0.3
-    assert "no joint/gripper feedback" in str(e) and arm.channel in str(e)
+    assert e.arm == "left" and e.channel == arm.channel
+    assert e.age_s == pytest.approx(0.31)
+    assert "no joint/gripper feedback for 0.31 s (watchdog 0.3 s)" in str(e)
+    assert arm.channel in str(e)
     n_joint = len(emu.commands("joint"))
     with pytest.raises(ArmFaultError):
         arm.command(arm.target)
     assert len(emu.commands("joint")) == n_joint  # nothing sent to a faulted arm
     emu.go_silent(False)
-    time.sleep(0.1)
+    settle_bus(emu, arm)
+    assert arm.feedback_age() == 0.0
     assert arm.fault is not None  # feedback is back, the fault stays (never automatic)
     arm.reconnect()
     assert arm.fault is None
     arm.state()
+
+
+def test_efforts_without_fresh_motor_feedback_are_nan(rig, clock):
+    """A motor's high-speed frame older than the watchdog: its effort is unknown (NaN, so the
+    monitor fails safe); the joint feedback is fresh, so the arm is not faulted."""
+    emu, arm = rig
+    assert np.all(np.isfinite(arm.state().tau))
+    emu.stop_high_speed()
+    settle_bus(emu, arm)
+    clock.advance(0.29)
+    settle_bus(emu, arm)  # fresh joint and gripper feedback at the new time
+    assert np.all(np.isfinite(arm.state().tau))
+    clock.advance(0.02)
+    settle_bus(emu, arm)
+    st = arm.state()
+    assert arm.fault is None and np.all(np.isfinite(st.q))
+    assert np.all(np.isnan(st.tau[:6])) and np.isfinite(st.tau[6])
 
 
 def test_malformed_frames_are_ignored_and_counted(rig):
@@ -355,9 +399,9 @@ def test_malformed_frames_are_ignored_and_counted(rig):
     q_before = arm.state().q
     n_bad = emu.send_malformed()
     assert wait_for(lambda: arm.counters.malformed - before.malformed == n_bad)
-    time.sleep(0.02)
+    settle_bus(emu, arm)
     c = arm.counters
-    assert c.unknown - before.unknown == 1
+    assert c.unknown - before.unknown == 2  # the garbage ID and settle_bus's marker
     assert arm.fault is None
     assert np.allclose(arm.state().q, q_before, atol=1e-4)  # the bad values never landed
     assert c.feedback > before.feedback  # good frames still flow
@@ -377,32 +421,32 @@ def test_bus_errors(rig):
 def test_receive_failure_faults_at_once(rig):
     emu, arm = rig
     arm._can.recv_bus.shutdown()  # the adapter unplugged under the receive loop
-    assert wait_for(lambda: arm.fault is not None, timeout=0.5)
+    assert wait_for(lambda: arm.fault is not None)  # the clock stands still: not the watchdog
     assert "CAN receive failed" in arm.fault
     assert arm.counters.bus_errors >= 1
 
 
-def test_disconnect_leaves_the_arm_enabled_holding(channel):
-    with PiperEmulator(channel) as emu:
-        arm = PiperArm("left", channel, LIMITS, fast_config())
+def test_disconnect_leaves_the_arm_enabled_holding(channel, clock):
+    with PiperEmulator(channel, clock=clock) as emu:
+        arm = make_arm(channel, clock)
         arm.connect()
         arm.command(np.array([0.1, 0.6, -0.8, 0.0, 1.1, 0.0, 0.03]))
-        time.sleep(0.05)
+        settle_bus(emu, arm)
         emu.clear()
         arm.disconnect()
         arm.disconnect()  # any number of times
         on_bus = joints_on_bus(emu)
-        time.sleep(0.02)
+        emu.next_cycle()  # everything the driver sent has been received
         kinds = emu.kinds()
         assert "disable" not in kinds and "estop" not in kinds
         assert kinds[-1] == "gripper" and "joint" in kinds  # a hold was the last word
         assert emu.enabled
-        assert np.allclose(on_bus, emu.q, atol=2e-3)
+        assert wait_for(lambda: np.allclose(on_bus, emu.q, atol=2e-3))  # it holds there
 
 
-def test_disconnect_can_disable_an_arm_on_its_rest(channel):
-    with PiperEmulator(channel) as emu:
-        arm = PiperArm("left", channel, LIMITS, fast_config(disable_on_disconnect=True))
+def test_disconnect_can_disable_an_arm_on_its_rest(channel, clock):
+    with PiperEmulator(channel, clock=clock) as emu:
+        arm = make_arm(channel, clock, disable_on_disconnect=True)
         arm.connect()
         emu.clear()
         arm.disconnect()

@@ -3,6 +3,8 @@
 
 Only the arms are emulated (``piper_emulator.PiperEmulator``; a physical Piper cannot run
 here); the driver, ``piper_sdk``, python-can, the executor and the router are the real ones.
+The cell runs on a simulated clock (its watchdogs, timeouts, observation times and cameras),
+so only the time a test gives it passes; see ``tests/drivers/test_piper.py``.
 """
 
 from __future__ import annotations
@@ -11,7 +13,6 @@ import importlib.util
 import itertools
 import logging
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -23,6 +24,7 @@ from drivers import make_driver
 from drivers.piper import ArmFaultError, CanInterfaceError, PiperCell, PiperConfig
 from monitor.base import NullMonitor
 from patchmon.cell import DEFAULT_CELL
+from patchmon.clock import SimulatedClock
 from patchmon.contracts import ARMS
 from patchmon.errors import DriverError
 from patchmon.policy import HoldPolicy
@@ -39,9 +41,13 @@ def _load_emulator():
     return mod
 
 
-PiperEmulator = _load_emulator().PiperEmulator
+emulator = _load_emulator()
+PiperEmulator = emulator.PiperEmulator
+wait_for, settle_bus = emulator.wait_for, emulator.settle_bus
+bus_synced, clock_running = emulator.bus_synced, emulator.clock_running
 _ids = itertools.count()
 FAST = {"interface": "virtual", "connect_timeout_s": 1.0, "watchdog_s": 0.3}
+"""Simulated seconds."""
 
 
 @pytest.fixture
@@ -51,10 +57,19 @@ def channels(request) -> dict[str, str]:
 
 
 @pytest.fixture
-def emulators(channels):
+def clock() -> SimulatedClock:
+    return SimulatedClock()
+
+
+@pytest.fixture
+def emulators(channels, clock):
     emus = {
-        "left": PiperEmulator(channels["left"], q0=np.array([0.1, 0.5, -0.9, 0.0, 1.2, 0.0])),
-        "right": PiperEmulator(channels["right"], q0=np.array([-0.1, 0.6, -1.0, 0.0, 1.1, 0.2])),
+        "left": PiperEmulator(
+            channels["left"], q0=np.array([0.1, 0.5, -0.9, 0.0, 1.2, 0.0]), clock=clock
+        ),
+        "right": PiperEmulator(
+            channels["right"], q0=np.array([-0.1, 0.6, -1.0, 0.0, 1.1, 0.2]), clock=clock
+        ),
     }
     for e in emus.values():
         e.start()
@@ -63,21 +78,24 @@ def emulators(channels):
         e.stop()
 
 
-def wait_for(cond, timeout=1.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.005)
-    return cond()
+def make_cell(clock: SimulatedClock, **settings) -> PiperCell:
+    """The ``piper`` driver from the registry's config, on ``clock``."""
+    return PiperCell(make_driver("piper", **{**FAST, **settings}).config, clock=clock)
 
 
-def test_make_driver_reads_and_sends_both_arms(channels, emulators, caplog):
-    cell = make_driver("piper", channels=channels, **FAST)
-    assert isinstance(cell, PiperCell)
-    assert cell.cell.arms["left"].can_channel == "can_left"  # the TOML's; overridden here
+def settle_cell(cell: PiperCell, emulators) -> None:
+    """Each arm has read what its emulated Piper sent (and one fresh feedback cycle)."""
+    for arm in ARMS:
+        settle_bus(emulators[arm], cell.arms_io[arm])
+
+
+def test_make_driver_reads_and_sends_both_arms(channels, emulators, clock, caplog):
+    made = make_driver("piper", channels=channels, **FAST)
+    assert isinstance(made, PiperCell)
+    assert made.cell.arms["left"].can_channel == "can_left"  # the TOML's; overridden here
+    cell = PiperCell(made.config, clock=clock)
     with caplog.at_level(logging.WARNING, logger="drivers.piper.piper"), cell:
-        time.sleep(0.02)
+        settle_cell(cell, emulators)
         obs = cell.read()
         assert obs.top is None and obs.wrist == {"left": None, "right": None}
         for arm in ARMS:
@@ -90,16 +108,20 @@ def test_make_driver_reads_and_sends_both_arms(channels, emulators, caplog):
     assert sum("no camera configured" in r.message for r in caplog.records) == 1  # once
 
 
-def test_one_arm_failing_to_connect_names_it_and_leaves_the_other_safe(channels):
-    with PiperEmulator(channels["left"]) as left:  # no right arm on the bus
-        cell = make_driver("piper", channels=channels, **{**FAST, "connect_timeout_s": 0.3})
-        with pytest.raises(DriverError) as err:
+def test_one_arm_failing_to_connect_names_it_and_leaves_the_other_safe(channels, clock):
+    with PiperEmulator(channels["left"], clock=clock) as left:  # no right arm on the bus
+        cell = make_cell(clock, channels=channels, connect_timeout_s=0.3)
+        io = cell.arms_io["left"]
+        with (
+            clock_running(clock, 0.01, sync=lambda: bus_synced(left, io, timeout=0.5)),
+            pytest.raises(DriverError) as err,
+        ):
             cell.connect()
         msg = str(err.value)
         assert "'right'" in msg and channels["right"] in msg and "no feedback" in msg
         assert "left were left holding" in msg
         assert not cell.is_connected
-        time.sleep(0.02)
+        left.next_cycle()  # it has received all the driver sent
         assert left.enabled and "disable" not in left.kinds()  # left: enabled, holding
         assert left.kinds()[-1] == "gripper"
 
@@ -116,11 +138,13 @@ def test_missing_interface_on_a_rig_is_a_clear_error():
     assert not cell.is_connected
 
 
-def test_a_faulted_arm_makes_read_raise_and_send_still_holds_the_other(channels, emulators):
-    with make_driver("piper", channels=channels, **FAST) as cell:
+def test_a_faulted_arm_makes_read_raise_and_send_still_holds_the_other(channels, emulators, clock):
+    with make_cell(clock, channels=channels) as cell:
         obs = cell.read()
         emulators["left"].go_silent()
-        time.sleep(0.45)
+        settle_cell(cell, emulators)
+        clock.advance(0.45)
+        settle_bus(emulators["right"], cell.arms_io["right"])  # right's feedback is fresh
         with pytest.raises(ArmFaultError) as err:
             cell.read()
         assert err.value.arm == "left" and channels["left"] in str(err.value)
@@ -132,7 +156,7 @@ def test_a_faulted_arm_makes_read_raise_and_send_still_holds_the_other(channels,
         assert wait_for(lambda: len(right.commands("joint")) >= 3)
         assert len(emulators["left"].commands("joint")) == n_left
         emulators["left"].go_silent(False)
-        time.sleep(0.05)
+        settle_cell(cell, emulators)
         with pytest.raises(ArmFaultError):
             cell.read()  # still latched
         cell.reconnect()
@@ -151,19 +175,19 @@ class _Clear(NullMonitor):
         }
 
 
-def test_the_executor_holds_both_arms_when_an_arm_goes_silent(channels, emulators):
-    with make_driver("piper", channels=channels, **FAST) as cell:
+def test_the_executor_holds_both_arms_when_an_arm_goes_silent(channels, emulators, clock):
+    with make_cell(clock, channels=channels) as cell:
         obs = cell.read()
         goal = {
             "left": np.array([0.3, 0.6, -0.8, 0.1, 1.0, 0.1, 0.05]),
             "right": np.array([-0.3, 0.7, -0.9, 0.0, 1.0, 0.3, 0.02]),
         }
         pols = {a: HoldPolicy(a, goal[a]) for a in ARMS}
-        ex = Executor(cell, pols, _Clear(cell.cell))
+        ex = Executor(cell, pols, _Clear(cell.cell), clock=cell.clock)
         res = []
         for _ in range(8):
             res += ex.run(1)
-            time.sleep(0.01)
+            settle_cell(cell, emulators)  # the arms moved toward the new targets
         assert all(r.decisions[a].mode == "run" for r in res for a in ARMS)
         assert not ex.faults
         # the arms moved toward the policy's target, step-limited
@@ -172,7 +196,9 @@ def test_the_executor_holds_both_arms_when_an_arm_goes_silent(channels, emulator
             assert np.linalg.norm(moved[:6]) > 0.01
 
         emulators["left"].go_silent()
-        time.sleep(0.45)
+        settle_cell(cell, emulators)
+        clock.advance(0.45)
+        settle_bus(emulators["right"], cell.arms_io["right"])  # right's feedback is fresh
         right = emulators["right"]
         right.clear()
         held = ex.run(4)
@@ -187,8 +213,8 @@ def test_the_executor_holds_both_arms_when_an_arm_goes_silent(channels, emulator
         assert np.allclose(targets, targets[0])
 
 
-def test_executor_with_the_none_monitor_fails_safe_without_cameras(channels, emulators):
-    with make_driver("piper", channels=channels, **FAST) as cell:
+def test_executor_with_the_none_monitor_fails_safe_without_cameras(channels, emulators, clock):
+    with make_cell(clock, channels=channels) as cell:
         obs = cell.read()
         pols = {a: HoldPolicy(a, obs.arms[a].q) for a in ARMS}
         ex = Executor(cell, pols, NullMonitor(cell.cell))
@@ -209,7 +235,7 @@ def _video(path: Path, size: tuple[int, int], n: int = 30) -> None:
     out.release()
 
 
-def test_a_rig_cell_toml_with_cameras_and_a_piper_table(tmp_path, channels, emulators):
+def test_a_rig_cell_toml_with_cameras_and_a_piper_table(tmp_path, channels, emulators, clock):
     """The whole rig from one cell TOML: [piper] settings, the arms' channels, and the cameras
     (real OpenCV capture of real video files through drivers.cameras.CameraRig)."""
     text = DEFAULT_CELL.read_text()
@@ -224,14 +250,12 @@ def test_a_rig_cell_toml_with_cameras_and_a_piper_table(tmp_path, channels, emul
     path.write_text(text)
     cfg = PiperConfig.from_cell_toml(path, connect_timeout_s=1.0)
     assert cfg.cameras is not None and cfg.interface == "virtual" and cfg.channels is None
-    with make_driver(cfg) as cell:
+    assert isinstance(make_driver(cfg), PiperCell)
+    with PiperCell(cfg, clock=clock) as cell:
         assert cell.channels == channels
-        obs = None
-        for _ in range(60):  # the grabbers deliver their first images shortly after connect
-            obs = cell.read()
-            if obs.top is not None and all(obs.wrist[a] is not None for a in ARMS):
-                break
-            time.sleep(0.02)
+        settle_cell(cell, emulators)
+        obs = cell.read()  # connect returned once every camera delivered its first image
+        assert obs.problems == {}
         assert obs.top.shape == (480, 640, 3) and obs.top.dtype == np.uint8
         assert all(obs.wrist[a].shape == (240, 320, 3) for a in ARMS)
         assert np.allclose(obs.arms["left"].q[:6], emulators["left"].q, atol=1e-4)
