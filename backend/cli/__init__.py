@@ -1,15 +1,15 @@
 """``patchmon``: the one command-line entry point, one module per command family.
 
-    patchmon demo [--headless]             the dashboard on the simulated cell      serve.py
-    patchmon serve                         the dashboard (REST app, live cell, view) serve.py
-    patchmon sim record|session|dataset    simulated episodes, sessions, the dataset sim.py
-    patchmon recording info FILE.mcap      what a recording holds (and if intact)    recording.py
-    patchmon train / train-policy          fit PATCH / a learned policy on a dataset train.py
-    patchmon replay FILE.mcap              run PATCH over a recording                replay.py
-    patchmon bench sim|calibration|speed|dashboard|offline|closed-loop  benchmarks  bench.py
-    patchmon db ... / users ...            the dashboard database and accounts       admin.py
-    patchmon policy serve                  the cell's policies over LeRobot's gRPC   policy.py
-    patchmon calibrate board|intrinsics|extrinsics  cameras and arm bases into a TOML calibrate.py
+    patchmon demo [--headless]                the dashboard (or one scored episode) serve.py
+    patchmon serve                            REST app, live cell and live view     serve.py
+    patchmon sim record|session|dataset       episodes, sessions, the dataset       sim.py
+    patchmon recording info FILE.mcap         what a recording holds, intact?       recording.py
+    patchmon train | train-policy             fit PATCH | a learned policy          train.py
+    patchmon replay FILE.mcap                 PATCH over a recording                replay.py
+    patchmon bench sim|speed|offline|...      the benchmarks                        bench.py
+    patchmon db ... | users ...               the dashboard's database, accounts    admin.py
+    patchmon policy serve                     policies over LeRobot's gRPC          policy.py
+    patchmon calibrate board|intrinsics|...   cameras, arm bases into the cell      calibrate.py
 
 Options, checks and progress bars the commands share are in ``_common``. Errors are reported as
 one clear line on stderr (``error: ...``, exit code 2), never a bare traceback: every
