@@ -168,8 +168,7 @@ def sim_session(
     """Record one closed-loop session of the simulated cell: the monitor, the router and the
     recovery skills acting (frames + /monitor/<arm> + /router/<arm>), for review."""
     from backend.runtime.executor import ExecutorConfig
-    from backend.runtime.session import run_sim_session
-    from monitor import make_monitor
+    from backend.runtime.session import build_monitor, run_sim_session
     from patchmon.contracts import DECISION_MODES
 
     episode_seconds("--seconds", episode.seconds)
@@ -182,9 +181,7 @@ def sim_session(
     set_threads(threads)
     factory = acting_policies(policy, checkpoints, threads)
     cfg = episode.config(target_arm=target_arm, variant=variant, policy=policy)
-    mon = make_monitor(monitor, checkpoint=ckpt)
-    if hasattr(mon, "with_config"):
-        mon = mon.with_config(belief_fill=belief_fill)
+    mon = build_monitor(monitor, checkpoint=ckpt, belief_fill=belief_fill)
     with atomic_output(out, force=force) as tmp:
         res = run_sim_session(
             cfg,

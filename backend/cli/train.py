@@ -176,11 +176,12 @@ def train(
     force: ForceOpt = False,
 ) -> None:
     """Fit PATCH on D_train (no labels): F_θ per arm, then η (p99.5) and s_η; one checkpoint.
+    The options' defaults are :class:`monitor.training.TrainingConfig`'s (a test keeps them so).
 
     The wrist views are encoded at the ``PATCHMON_WRIST_SIZE`` setting (256 or 128); the
     checkpoint keeps that size."""
     from monitor.encoders import ENCODERS
-    from monitor.fit import DYNAMICS_PRESETS
+    from monitor.training import DYNAMICS_PRESETS
 
     if not lr > 0:
         raise ConfigError(f"--lr {lr:g} must be positive (e.g. 1e-3)")
@@ -194,24 +195,26 @@ def train(
     check_output(out, force=force)
     set_threads(threads)
     from monitor.patch import PatchConfig, fit_patch
-
-    dynamics = DYNAMICS_PRESETS[dynamics](log_sigma_min=log_sigma_min)
+    from monitor.training import TrainingConfig, dynamics_preset
 
     cfg = PatchConfig(
         encoder=encoder, encoder_weights=str(encoder_weights) if encoder_weights else None
     )
-    _, summary = fit_patch(
-        data,
-        out,
-        config=cfg,
-        dynamics=dynamics,
+    training = TrainingConfig(
         epochs=epochs,
         batch_size=batch_size,
         lr=lr,
         stride=stride,
         seed=seed,
-        resume=resume,
         max_episodes=max_episodes,
+        dynamics=dynamics_preset(dynamics, log_sigma_min=log_sigma_min),
+    )
+    _, summary = fit_patch(
+        data,
+        out,
+        config=cfg,
+        training=training,
+        resume=resume,
         cache_dir=cache_dir,
         threads=threads,
         effort_gate=effort_gate,

@@ -312,6 +312,26 @@ def test_training_settings_have_one_home():
             TrainingConfig(**bad)
 
 
+def test_patchmon_train_shows_the_training_configs_defaults():
+    """`patchmon train` lists its defaults at import (typer needs them then, before torch is
+    loaded); they are TrainingConfig's, so the CLI cannot drift from the one home."""
+    import inspect
+
+    from backend.cli.train import train
+
+    d = {k: p.default for k, p in inspect.signature(train).parameters.items()}
+    t = TrainingConfig()
+    assert (d["epochs"], d["batch_size"], d["lr"], d["seed"], d["stride"]) == (
+        t.epochs,
+        t.batch_size,
+        t.lr,
+        t.seed,
+        t.stride,
+    )
+    assert d["log_sigma_min"] == t.dynamics.log_sigma_min and d["dynamics"] == "light"
+    assert t.dynamics == DynamicsConfig.light(log_sigma_min=d["log_sigma_min"])
+
+
 def test_one_fit_entry_for_monitor_fit_and_settings_by_name(trained, dataset, cache_dir, tmp_path):
     """``fit_patch`` is the one fitting entry: ``PatchMonitor.fit`` re-fits through it, and
     training settings given by name are the same fit as the config object — the same F_θ
