@@ -23,6 +23,7 @@ from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
 
 from drivers.base import Cell
 from patchmon.cell import CellConfig
+from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import FrameTruth, PolicyContext, SceneObject
 from patchmon.errors import ConfigError
 from patchmon.policy import ChunkPolicy
@@ -102,6 +103,8 @@ class Session:
     """What the session's disturbance was (the simulator's scenario plan), for results."""
     config: Any = None
     """The source's own configuration of this session (an ``EpisodeConfig`` for the sim)."""
+    clock: Clock = SYSTEM_CLOCK
+    """What real-time pacing keeps time by: the cell's own clock where it has one (a rig)."""
 
     def tasks_done(self, truth: FrameTruth | None) -> bool:
         if self.done is not None:

@@ -187,9 +187,7 @@ class Executor:
         self.monitor = monitor
         self.config = config or ExecutorConfig()
         cc = cell.cell
-        self.router = router or Router(
-            router_config(cc)
-        )
+        self.router = router or Router(router_config(cc))
         self.library = library or SkillLibrary()
         self.recorder = recorder
         self.truth_fn = truth

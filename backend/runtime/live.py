@@ -31,6 +31,7 @@ from backend.runtime.executor import Executor, ExecutorConfig, TickResult
 from backend.runtime.session import MonitorFactory, build_monitor, run_session
 from backend.runtime.status import StatusBoard
 from drivers.session import Session, SessionSource, TakesDisturbances
+from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARMS, LiveSnapshot, SceneObject
 from patchmon.errors import ConfigError, PatchmonError
 
@@ -96,7 +97,8 @@ class LiveService:
     ``store``: a :class:`backend.data.store.Store` (None: nothing is persisted — headless
     tools); ``data_dir``: where ``sessions/<name>.mcap`` go; ``monitor_factory``: builds each
     session's monitor from its cell and policies (tests use a ground-truth stand-in; None:
-    ``config.monitor`` by name, built once)."""
+    ``config.monitor`` by name, built once); ``clock``: the wall time of snapshots and the
+    pause between sessions."""
 
     def __init__(
         self,
@@ -105,12 +107,14 @@ class LiveService:
         config: LiveConfig | None = None,
         *,
         monitor_factory: MonitorFactory | None = None,
+        clock: Clock = SYSTEM_CLOCK,
     ) -> None:
         self.store = store
+        self.clock = clock
         self.data_dir = Path(data_dir)
         self.config = config or LiveConfig()
         self.monitor_factory = monitor_factory
-        self.board = StatusBoard()
+        self.board = StatusBoard(clock.time)
         self.desk = InterventionDesk(store, now=lambda: self.board.t)
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
@@ -176,9 +180,7 @@ class LiveService:
             plan = source.plan_next(scenario, arm, variant, seed)
             self._restart.set()
             if self.store is not None:
-                self.store.audit(
-                    user_id=user_id(user), action="inject", target="live", detail=plan
-                )
+                self.store.audit(user_id=user_id(user), action="inject", target="live", detail=plan)
         if not self.running:
             self.start()
         return self.status()
@@ -266,16 +268,17 @@ class LiveService:
     # ------------------------------------------------------------------ the loop
     def _loop(self) -> None:
         try:
-            while not self._stop.is_set():
-                cap = self.config.max_episodes
-                if cap is not None and self._episodes >= cap:
-                    break
+            cap = self.config.max_episodes
+            while not self._stop.is_set() and (cap is None or self._episodes < cap):
                 with self._lock:  # an injected plan and its restart are taken together
                     self._restart.clear()
                     session = self.source.open()
                 self._run_one(session)
                 self._episodes += 1
-                if self._stop.wait(self.config.pause_s if not self._restart.is_set() else 0.0):
+                if cap is not None and self._episodes >= cap:
+                    break  # no pause after the last session
+                pause = self.config.pause_s if not self._restart.is_set() else 0.0
+                if self.clock.wait(self._stop, pause):
                     break
         except Exception as exc:  # the loop cannot go on: say so in the status
             log.exception("the live loop stopped")

@@ -151,6 +151,7 @@ def run_session(
             holding=session.holding,
             before_frame=session.before_frame,
             on_tick=on_tick,
+            clock=session.clock,
         )
         if on_start is not None:
             on_start(ex)

@@ -52,7 +52,7 @@ def box(b: Iterable[float] | None) -> list[float] | None:
 
 class StatusBoard:
     """The newest snapshot and the rates (see the module docstring). ``clock``: the wall time
-    of a snapshot (``time.time`` by default)."""
+    of a snapshot and of the rates' window (``time.time`` by default)."""
 
     def __init__(self, clock: Callable[[], float] = time.time) -> None:
         self._clock = clock

@@ -18,6 +18,7 @@ from drivers.piper.config_piper import PiperConfig
 from drivers.piper.piper import PiperCell
 from drivers.session import Session, SessionSource, close_policies, register_source
 from patchmon.cell import DEFAULT_CELL, CellConfig, load_cell
+from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARMS, ArmState
 from patchmon.errors import ConfigError
 from patchmon.policy import ChunkPolicy, HoldPolicy
@@ -38,6 +39,8 @@ class PiperSource(SessionSource):
 
     cell_file: Path | None = None
     policies: RigPolicyFactory | None = None
+    clock: Clock = SYSTEM_CLOCK
+    """The rig's clock: its arms' watchdogs, its cameras and the session's pacing."""
 
     waits_for_monitor: ClassVar[bool] = False
     arms_reconnect: ClassVar[bool] = True
@@ -57,7 +60,7 @@ class PiperSource(SessionSource):
 
     def open(self) -> Session:
         path = Path(self.cell_file)
-        cell = PiperCell(PiperConfig.from_cell_toml(path))
+        cell = PiperCell(PiperConfig.from_cell_toml(path), clock=self.clock)
         cell.connect()
         policies: dict[str, Any] = {}
         try:
@@ -93,6 +96,7 @@ class PiperSource(SessionSource):
                 "policies": {a: getattr(p, "address", None) for a, p in policies.items()},
             },
             meta={"source": "piper", "cell_file": str(path)},
+            clock=cell.clock,
         )
 
 

@@ -16,6 +16,7 @@ import pytest
 from backend.runtime.live import LiveConfig, LiveService
 from drivers.replay.session import ReplaySource
 from drivers.sim.session import SimSource
+from patchmon.clock import SimulatedClock
 from patchmon.errors import ConfigError, PatchmonError
 from patchmon.recording import RecordingReader
 from tests.backend.runtime.test_executor import TruthMonitor
@@ -224,3 +225,21 @@ def test_the_status_rates_count_events_over_a_window():
         r.add(101.0 + k / 7.0)
     assert r.hz(105.0) == pytest.approx(7.0, rel=0.05)
     assert r.hz(200.0) == 0.0
+
+
+def test_the_pause_between_sessions_and_the_snapshots_run_on_the_services_clock(store, tmp_path):
+    """An hour's pause between two sessions passes when the clock says so, not in real time;
+    snapshots carry the clock's wall time."""
+    clock = SimulatedClock(wall=1.9e9)
+    cfg = LiveConfig(
+        source=sim(seconds=0.5), monitor="none", realtime=False, max_episodes=2, pause_s=3600.0
+    )
+    svc = LiveService(store, tmp_path, cfg, clock=clock)
+    svc.start()
+    _wait(lambda: [s for s in store.list_sessions() if s["status"] == "ended"], timeout=120)
+    clock.settle(threads=1)  # the loop waits out its pause on the clock
+    assert len(store.list_sessions()) == 1 and svc.running
+    assert svc.latest().wall == pytest.approx(1.9e9)
+    clock.advance(3600.0)
+    assert svc.join(120)
+    assert [s["status"] for s in store.list_sessions()] == ["ended", "ended"]
