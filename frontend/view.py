@@ -12,7 +12,7 @@ most ``image_hz`` times a second, in one atomic batch per publish:
   each arm's evidence box on the table;
 - panel: the frame's time and wall time (``Frame wall time``, seconds since the epoch, for
   latency measurements in a browser), the top view with the overlays (checkboxes P / X / K;
-  :func:`frontend.overlay.compose_top`), both wrist views, per arm its router mode, trigger and
+  :func:`patchmon.overlay.compose_top`), both wrist views, per arm its router mode, trigger and
   latch state and a live ρ_t plot with its threshold;
 - a notification to every connected client when an arm's trigger rises.
 
