@@ -13,11 +13,12 @@ rig, a wrapper around a trained ACT checkpoint.
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from collections.abc import Mapping
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from patchmon.contracts import ArmState, PolicyContext
+from patchmon.contracts import ArmState, ImageArray, PolicyContext
 from patchmon.errors import PatchmonError
 
 
@@ -52,6 +53,23 @@ class ChunkPolicy(Protocol):
 
     @property
     def done(self) -> bool: ...
+
+
+@runtime_checkable
+class ObservesImages(Protocol):
+    """A policy that sees the cameras (a learned or remote one): before each step it is handed
+    its arm's images of the tick (``{"top": ..., "wrist": ...}``; None where a camera gave
+    nothing). A scripted policy reads the world instead and has no ``observe``."""
+
+    def observe(self, images: Mapping[str, ImageArray | None]) -> None: ...
+
+
+def observe_images(policies: Mapping[str, ChunkPolicy], obs: Any) -> None:
+    """Hand each policy that sees the cameras its arm's images of this tick (``obs``: the
+    driver's observation, with ``top`` and ``wrist[arm]``)."""
+    for arm, pol in policies.items():
+        if isinstance(pol, ObservesImages):
+            pol.observe({"top": obs.top, "wrist": obs.wrist.get(arm)})
 
 
 class HoldPolicy:

@@ -17,9 +17,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 from drivers.sim.dataset import record_episode
-from drivers.sim.episode import EpisodeConfig, observe_images, run_episode
+from drivers.sim.episode import EpisodeConfig, run_episode
 from drivers.sim.sim_cell import SimCell
-from patchmon.policy import ChunkPolicy
+from patchmon.policy import ChunkPolicy, observe_images
 
 PolicyBuilder = Callable[[SimCell], Mapping[str, ChunkPolicy]]
 """Builds an episode's policies beside a connected cell, reset at its arms' states (a plain

@@ -60,7 +60,7 @@ from patchmon.contracts import (
     PolicyContext,
 )
 from patchmon.errors import ConfigError, PatchmonError
-from patchmon.policy import ChunkPolicy
+from patchmon.policy import ChunkPolicy, observe_images
 from patchmon.recording import RecordingWriter, decision_json, signal_json
 from patchmon.settings import DEFAULTS
 from patchmon.skills import HUMAN, SkillLibrary, SkillRun
@@ -276,7 +276,7 @@ class Executor:
         self._last_seq = obs.seq
         self._last_obs = obs
         self._driver_fault_kind = None
-        self._feed_policies(obs)
+        observe_images(self.policies, obs)
         self._report_to_router(obs.t)
 
         # 1. contexts (the active chunk of every arm at this tick)
@@ -514,14 +514,6 @@ class Executor:
                 return hold
         row = np.asarray(ctx.chunk[ctx.chunk_step], np.float64)
         return row if np.all(np.isfinite(row)) else hold
-
-    def _feed_policies(self, obs) -> None:
-        """Hand each policy that sees the cameras (``observe``: a remote or learned policy)
-        this tick's images of its arm before it is stepped; a scripted policy has no ``observe``."""
-        for arm in ARMS:
-            observe = getattr(self.policies[arm], "observe", None)
-            if observe is not None:
-                observe({"top": obs.top, "wrist": obs.wrist.get(arm)})
 
     def _driver_fault(self, exc: Exception) -> TickResult:
         msg = f"the driver could not read the cell: {exc}; holding both arms"

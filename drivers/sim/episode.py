@@ -29,7 +29,7 @@ from drivers.sim.policies import ScriptedChunkPolicy
 from drivers.sim.sim_cell import SimCell
 from patchmon.contracts import ARMS, Frame, FrameTruth
 from patchmon.errors import ConfigError
-from patchmon.policy import ChunkPolicy, HoldPolicy
+from patchmon.policy import ChunkPolicy, HoldPolicy, observe_images
 
 POLICY_KINDS = ("scripted", "learned")
 """The kinds of policy an episode can run (``EpisodeConfig.policy``)."""
@@ -116,15 +116,6 @@ def episode_policies(
             "(backend.runtime.policy_kinds.policy_factory)"
         )
     return factory(cell, replan_every=cfg.replan_every, n_samples=cfg.n_samples)
-
-
-def observe_images(policies: Mapping[str, ChunkPolicy], obs) -> None:
-    """Hand each policy that sees the cameras (``observe``: a learned or remote policy) its
-    arm's images of this tick; a scripted policy has no ``observe``."""
-    for arm, pol in policies.items():
-        observe = getattr(pol, "observe", None)
-        if observe is not None:
-            observe({"top": obs.top, "wrist": obs.wrist.get(arm)})
 
 
 def policy_phases(policies: Mapping[str, ChunkPolicy]) -> dict[str, str]:
@@ -256,7 +247,6 @@ __all__ = [
     "episode_path_name",
     "episode_policies",
     "make_policies",
-    "observe_images",
     "policy_record",
     "tasks_done",
     "policy_phases",
