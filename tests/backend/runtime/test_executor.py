@@ -475,21 +475,21 @@ def _mode_session(cfg, **kw):
     )
 
 
+def _c4_box(task: str, arm: str, *, seed: int) -> EpisodeConfig:
+    """A box dropped on ``arm``'s target: the episode each recovery mode is shown on."""
+    return EpisodeConfig(
+        task=task, scenario="C4", variant="box", target_arm=arm, seed=seed, seconds=35.0,
+        render=False,
+    )  # fmt: skip
+
+
 def _transitions(res, arm):
     return [(e.from_mode, e.to_mode) for e in res.events if e.arm == arm]
 
 
 @pytest.mark.slow
 def test_human_mode_end_to_end():
-    cfg = EpisodeConfig(
-        task="both",
-        scenario="C4",
-        variant="box",
-        target_arm="right",
-        seed=4,
-        seconds=35.0,
-        render=False,
-    )
+    cfg = _c4_box("both", "right", seed=4)
     res = _mode_session(cfg, modes=("human_int",))  # a cell with no robot-side skill
     tr = _transitions(res, "right")
     assert ("run", "hold") in tr and ("hold", "human_int") in tr, tr
@@ -499,15 +499,7 @@ def test_human_mode_end_to_end():
 
 @pytest.mark.slow
 def test_self_recovery_mode_end_to_end():
-    cfg = EpisodeConfig(
-        task="towel",
-        scenario="C4",
-        variant="box",
-        target_arm="right",
-        seed=4,
-        seconds=35.0,
-        render=False,
-    )
+    cfg = _c4_box("towel", "right", seed=4)
     res = _mode_session(cfg)
     tr = _transitions(res, "right")
     assert ("hold", "self_recovery") in tr, tr
@@ -517,15 +509,7 @@ def test_self_recovery_mode_end_to_end():
 
 @pytest.mark.slow
 def test_peer_mode_end_to_end():
-    cfg = EpisodeConfig(
-        task="cup_rack",
-        scenario="C4",
-        variant="box",
-        target_arm="left",
-        seed=6,
-        seconds=35.0,
-        render=False,
-    )
+    cfg = _c4_box("cup_rack", "left", seed=6)
     res = _mode_session(cfg, modes=("peer_robot_int", "human_int"))  # no self-recovery skill
     tr = _transitions(res, "left")
     assert ("hold", "peer_robot_int") in tr, tr
