@@ -144,6 +144,10 @@ class RunSession(Base):
     monitor: Mapped[str] = mapped_column(String(64))
     checkpoint: Mapped[str | None] = mapped_column(String(1024))
     recording: Mapped[str | None] = mapped_column(String(1024))
+    recording_pruned_at: Mapped[dt.datetime | None] = mapped_column()
+    """When retention deleted the recording file (``recording`` keeps its path)."""
+    recording_pruned: Mapped[str | None] = mapped_column(String(255))
+    """Why it was deleted (``backend.data.retention``)."""
     outcome: Mapped[dict[str, Any] | None] = mapped_column()
     episode: Mapped[dict[str, Any]] = mapped_column(default=dict)
     pid: Mapped[int] = mapped_column(Integer)

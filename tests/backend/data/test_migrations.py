@@ -54,14 +54,14 @@ def url(tmp_path: Path) -> str:
 def test_upgrade_downgrade_upgrade(url: str) -> None:
     assert current(url) is None
     upgrade(url)
-    assert current(url) == head() == "0001"
+    assert current(url) == head() == "0002"
     assert _tables(url) == TABLES
     assert _diff(url, Base.metadata) == []
     downgrade(url, "base")
     assert current(url) is None
     assert _tables(url) == {"alembic_version"}
     upgrade(url)
-    assert current(url) == "0001"
+    assert current(url) == "0002"
     assert _diff(url, Base.metadata) == []
 
 
@@ -80,8 +80,8 @@ def test_the_comparison_sees_a_schema_that_differs(url: str) -> None:
 def test_one_linear_history() -> None:
     script = ScriptDirectory.from_config(alembic_config())
     assert Path(script.dir) == MIGRATIONS
-    assert script.get_heads() == ["0001"]
-    assert [r.revision for r in script.walk_revisions()] == ["0001"]
+    assert script.get_heads() == ["0002"]
+    assert [r.revision for r in script.walk_revisions()] == ["0002", "0001"]
 
 
 def test_an_unknown_revision_is_a_clear_error(url: str) -> None:
