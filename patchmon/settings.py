@@ -84,6 +84,28 @@ class Settings(BaseSettings):
         8081, ge=1, le=65535, description="Loopback port of the viser live view (behind /view/)."
     )
 
+    keep_gb: float = Field(
+        20.0,
+        ge=0,
+        allow_inf_nan=False,
+        description="Retention: recordings under data_dir may use this many GB; the oldest "
+        "deletable ones go first (0: no size limit).",
+    )
+    keep_days: float = Field(
+        30.0,
+        ge=0,
+        allow_inf_nan=False,
+        description="Retention: deletable recordings older than this many days go (0: no age "
+        "limit). Labelled sessions and those with interventions are always kept.",
+    )
+    min_free_mb: float = Field(
+        500.0,
+        ge=0,
+        allow_inf_nan=False,
+        description="Free space (MB) the data_dir's disk must keep: below it retention runs and, "
+        "if that is not enough, the live cell holds instead of starting a session.",
+    )
+
     @model_validator(mode="after")
     def _default_database_url(self) -> Settings:
         """An unset ``database_url`` is the SQLite file ``<data_dir>/patchmon.db``."""
