@@ -32,7 +32,8 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
-from backend.api.auth import CurrentUser, RateLimiter
+from backend.api.auth import CurrentUser, LoginThrottle
+from backend.api.headers import SecurityHeaders
 from backend.api.models import Health
 from backend.api.routes import auth as auth_routes
 from backend.api.routes import data as data_routes
@@ -41,6 +42,7 @@ from backend.api.routes.deps import MaybeLiveDep, StoreDep
 from backend.api.routes.pages import STATIC, pages_router
 from backend.data.migrate import upgrade
 from backend.data.store import ConflictError, NotFoundError, Store
+from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.errors import PatchmonError
 from patchmon.settings import Settings
 
@@ -155,12 +157,15 @@ def create_app(
     live: Any = None,
     view_proxy: APIRouter | None = None,
     static_dir: Path | None = None,
+    clock: Clock = SYSTEM_CLOCK,
 ) -> FastAPI:
     """The dashboard app over ``store`` (not migrated yet: the app does it at start).
 
     ``live``: the LiveService (``backend.runtime.live``; None: the live routes answer 503);
     ``view_proxy``: the ``/view/`` router, included as given; ``static_dir``: the pages'
-    folder (default ``frontend/static/`` of the repository)."""
+    folder (default ``frontend/static/`` of the repository); ``clock``: what the login throttle
+    times its waits on. Every HTTP response gets the security headers of
+    :mod:`backend.api.headers`."""
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
@@ -178,7 +183,8 @@ def create_app(
     app.state.settings = settings
     app.state.store = store
     app.state.live = live
-    app.state.login_limiter = RateLimiter()
+    app.state.login_limiter = LoginThrottle(clock=clock)
+    app.add_middleware(SecurityHeaders)
     _install_error_handlers(app)
     app.include_router(_meta_router(app))
     app.include_router(auth_routes.router)

@@ -6,7 +6,11 @@
   expiry (setting ``session_ttl_s``) and the login's CSRF token.
 - CSRF (double submit): a mutating request (POST/PUT/PATCH/DELETE) authenticated by the cookie
   must carry the login's CSRF token in ``X-CSRF-Token``; otherwise 403.
-- Login attempts are rate limited per client address and per username (:class:`RateLimiter`).
+- Failed logins are throttled per (client address, username) with a growing wait, and capped
+  per address across usernames (:class:`LoginThrottle`); failures from elsewhere never lock an
+  account out.
+- The cookie is ``Secure`` over HTTPS and whenever the app is not bound to loopback
+  (:func:`cookie_secure`).
 - Route dependencies: :data:`CurrentUser` (any logged-in role), :data:`OperatorUser`,
   :data:`AdminUser` (401 when anonymous, 403 when the role is too weak) and :data:`Login` (the
   login session itself); :func:`user_from_connection` checks the cookie of a plain HTTP request
@@ -20,12 +24,12 @@ store (the store imports the password functions from here).
 from __future__ import annotations
 
 import hashlib
+import ipaddress
 import math
 import secrets
 import threading
-import time
 from collections import deque
-from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, Response, status
@@ -34,6 +38,7 @@ from starlette.requests import HTTPConnection
 
 from backend.data.db import ROLES
 from backend.data.security import MIN_PASSWORD, hash_password, verify_password
+from patchmon.clock import SYSTEM_CLOCK, Clock
 
 COOKIE = "patchmon_session"
 """The login cookie's name."""
@@ -63,54 +68,124 @@ def role_at_least(role: str, minimum: str) -> bool:
     return role in ROLES and ROLES.index(role) >= ROLES.index(minimum)
 
 
-# --------------------------------------------------------------------------- rate limit
+# --------------------------------------------------------------------------- login throttle
 
 
-class RateLimiter:
-    """Failed logins per key in a sliding window: after ``max_failures`` within ``window_s``
-    the key is blocked until its oldest failure leaves the window. Thread-safe, in memory (one
-    process; a restart forgets)."""
+@dataclass
+class _Pair:
+    """One (address, account)'s run of failures."""
 
-    def __init__(self, max_failures: int = 5, window_s: float = 60.0) -> None:
-        self.max_failures = max_failures
-        self.window_s = window_s
-        self._failures: dict[str, deque[float]] = {}
+    failures: int = 0
+    last: float = 0.0
+    until: float = 0.0
+
+
+class LoginThrottle:
+    """Failed logins, throttled per (address, account) with backoff and capped per address.
+
+    - (address, account): the first ``free_failures`` - 1 failures cost nothing; from the
+      ``free_failures``-th on, each failure makes that pair wait ``base_s * 2**k`` seconds
+      (k = 0, 1, 2, ...; at most ``max_wait_s``). A successful login clears the pair; a pair
+      with no failure for ``forget_s`` is forgotten.
+    - address: more than ``address_failures`` failures within ``address_window_s`` on any
+      accounts (one address spraying names) block that address until the oldest leaves the
+      window.
+
+    An account is never locked as such: failures from other addresses never delay a login
+    from this one. In memory (one ``serve`` process; a restart forgets, the audit log keeps
+    every failure), thread-safe, timed on ``clock`` (a test passes a SimulatedClock); at most
+    ``max_pairs`` pairs are kept, the stalest dropped first.
+    """
+
+    def __init__(
+        self,
+        *,
+        clock: Clock = SYSTEM_CLOCK,
+        free_failures: int = 5,
+        base_s: float = 5.0,
+        max_wait_s: float = 300.0,
+        forget_s: float = 3600.0,
+        address_failures: int = 20,
+        address_window_s: float = 600.0,
+        max_pairs: int = 10_000,
+    ) -> None:
+        if free_failures < 1 or address_failures < 1 or base_s <= 0 or max_wait_s < base_s:
+            raise ValueError(
+                "LoginThrottle needs free_failures, address_failures >= 1 and "
+                "0 < base_s <= max_wait_s"
+            )
+        self.clock = clock
+        self.free_failures = free_failures
+        self.base_s = base_s
+        self.max_wait_s = max_wait_s
+        self.forget_s = forget_s
+        self.address_failures = address_failures
+        self.address_window_s = address_window_s
+        self.max_pairs = max_pairs
+        self._pairs: dict[tuple[str, str], _Pair] = {}
+        self._addresses: dict[str, deque[float]] = {}
         self._lock = threading.Lock()
 
-    def _recent(self, key: str, now: float) -> deque[float]:
-        times = self._failures.setdefault(key, deque())
-        while times and times[0] <= now - self.window_s:
+    @staticmethod
+    def _key(address: str, username: str) -> tuple[str, str]:
+        return address, username.strip().lower()
+
+    def _recent(self, address: str, now: float) -> deque[float]:
+        times = self._addresses.get(address)
+        if times is None:
+            return deque()
+        while times and times[0] <= now - self.address_window_s:
             times.popleft()
+        if not times:
+            del self._addresses[address]
         return times
 
-    def retry_after(self, keys: Iterable[str], now: float | None = None) -> float | None:
-        """Seconds until the most blocked of ``keys`` may try again (None: none is blocked)."""
-        now = time.monotonic() if now is None else now
+    def retry_after(self, address: str, username: str) -> float | None:
+        """Seconds until ``username`` may try again from ``address`` (None: now)."""
+        now = self.clock.monotonic()
         waits = []
         with self._lock:
-            for key in keys:
-                times = self._recent(key, now)
-                if len(times) >= self.max_failures:
-                    waits.append(times[-self.max_failures] + self.window_s - now)
+            pair = self._pairs.get(self._key(address, username))
+            if pair is not None and pair.until > now:
+                waits.append(pair.until - now)
+            times = self._recent(address, now)
+            if len(times) >= self.address_failures:
+                waits.append(times[-self.address_failures] + self.address_window_s - now)
         return max(waits) if waits else None
 
-    def fail(self, keys: Iterable[str], now: float | None = None) -> None:
-        """Count one failed attempt against each of ``keys``."""
-        now = time.monotonic() if now is None else now
+    def failed(self, address: str, username: str) -> None:
+        """Count one failed login of ``username`` from ``address``."""
+        now = self.clock.monotonic()
         with self._lock:
-            for key in keys:
-                self._recent(key, now).append(now)
+            key = self._key(address, username)
+            pair = self._pairs.get(key)
+            if pair is None or now - pair.last > self.forget_s:
+                pair = self._pairs[key] = _Pair()
+            pair.failures += 1
+            pair.last = now
+            k = pair.failures - self.free_failures
+            if k >= 0:
+                pair.until = now + min(self.max_wait_s, self.base_s * 2.0 ** min(k, 64))
+            self._recent(address, now)
+            self._addresses.setdefault(address, deque()).append(now)
+            if len(self._pairs) > self.max_pairs:
+                self._prune(now)
 
-    def clear(self, keys: Iterable[str]) -> None:
-        """Forget the failures of ``keys`` (after a successful login)."""
+    def succeeded(self, address: str, username: str) -> None:
+        """A successful login: forget that pair's failures (not the address's)."""
         with self._lock:
-            for key in keys:
-                self._failures.pop(key, None)
+            self._pairs.pop(self._key(address, username), None)
 
-
-def limiter_keys(client: str, username: str) -> tuple[str, str]:
-    """The rate limiter's keys of one attempt: its client address and its username."""
-    return f"client:{client}", f"user:{username.strip().lower()}"
+    def _prune(self, now: float) -> None:
+        for key in [k for k, p in self._pairs.items() if now - p.last > self.forget_s]:
+            del self._pairs[key]
+        excess = len(self._pairs) - self.max_pairs
+        if excess > 0:
+            stalest = sorted(self._pairs, key=lambda k: self._pairs[k].last)[:excess]
+            for key in stalest:
+                del self._pairs[key]
+        for address in list(self._addresses):
+            self._recent(address, now)
 
 
 def too_many(retry_after: float) -> HTTPException:
@@ -126,6 +201,29 @@ def too_many(retry_after: float) -> HTTPException:
 # --------------------------------------------------------------------------- cookies
 
 
+def is_loopback(host: str) -> bool:
+    """Whether the bind address ``host`` is this machine only (127.0.0.0/8, ::1, localhost)."""
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def cookie_secure(request: Request) -> bool:
+    """Whether the login cookie gets ``Secure``: with the setting ``secure_cookies``, over
+    HTTPS (as uvicorn sees the request: its own TLS, or ``X-Forwarded-Proto: https`` from a
+    trusted proxy), and whenever the app is bound to a non-loopback address (browsers then
+    send the cookie back only over HTTPS)."""
+    settings = request.app.state.settings
+    return (
+        bool(settings.secure_cookies)
+        or request.url.scheme == "https"
+        or not is_loopback(str(settings.host))
+    )
+
+
 def set_login_cookie(response: Response, token: str, *, ttl_s: int, secure: bool) -> None:
     """Put the login token in the ``patchmon_session`` cookie (HttpOnly, SameSite=Strict)."""
     response.set_cookie(
@@ -139,7 +237,8 @@ def clear_login_cookie(response: Response, *, secure: bool) -> None:
 
 
 def client_address(conn: HTTPConnection) -> str:
-    """The peer's address (the direct peer: a proxy in front must be trusted to rate limit)."""
+    """The client's address as uvicorn reports it: the direct peer, or the ``X-Forwarded-For``
+    client when ``serve --proxy-headers`` trusts the proxy it came through."""
     return conn.client.host if conn.client else "unknown"
 
 
@@ -216,11 +315,13 @@ __all__ = [
     "AdminUser",
     "CurrentUser",
     "Login",
+    "LoginThrottle",
     "OperatorUser",
-    "RateLimiter",
     "hash_password",
     "new_csrf_token",
     "new_token",
+    "cookie_secure",
+    "is_loopback",
     "role_at_least",
     "token_digest",
     "user_from_connection",

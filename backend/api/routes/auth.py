@@ -13,7 +13,7 @@ from backend.api.auth import (
     Login,
     clear_login_cookie,
     client_address,
-    limiter_keys,
+    cookie_secure,
     new_csrf_token,
     new_token,
     set_login_cookie,
@@ -52,7 +52,30 @@ def _public(user: dict[str, Any]) -> dict[str, Any]:
     return {k: user[k] for k in ("id", "username", "role")}
 
 
-@router.post("/auth/login", response_model=LoginResult)
+_TOO_MANY = {
+    429: {
+        "description": "Too many failed logins of this name from this address, or from this "
+        "address on any names: wait ``Retry-After`` seconds.",
+        "headers": {
+            "Retry-After": {
+                "description": "Seconds until this name may try again from this address.",
+                "schema": {"type": "integer", "minimum": 1},
+            }
+        },
+        "content": {
+            "application/json": {
+                "schema": {
+                    "type": "object",
+                    "properties": {"detail": {"type": "string"}},
+                    "required": ["detail"],
+                }
+            }
+        },
+    }
+}
+
+
+@router.post("/auth/login", response_model=LoginResult, responses=_TOO_MANY)
 def login(
     body: LoginBody,
     request: Request,
@@ -62,19 +85,19 @@ def login(
     limiter: LimiterDep,
 ) -> dict[str, Any]:
     """Log in: sets the ``patchmon_session`` cookie; returns the user and the CSRF token to
-    send as ``X-CSRF-Token`` on every mutating request. 401 for a wrong name or password, 429
-    (``Retry-After``) after too many failures from this address or for this name."""
+    send as ``X-CSRF-Token`` on every mutating request. 401 for a wrong name or password; 429
+    (``Retry-After``, the password not checked) while this name waits after repeated failures
+    from this address, or while this address has failed on too many names."""
     client = client_address(request)
-    keys = limiter_keys(client, body.username)
-    wait = limiter.retry_after(keys)
+    wait = limiter.retry_after(client, body.username)
     if wait is not None:
         raise too_many(wait)
     user = store.authenticate(username=body.username, password=body.password)
     if user is None:
-        limiter.fail(keys)
+        limiter.failed(client, body.username)
         store.login_failed(username=body.username, client=client)
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "wrong username or password")
-    limiter.clear(keys)
+    limiter.succeeded(client, body.username)
     token, csrf = new_token(), new_csrf_token()
     store.create_login(
         user_id=user["id"],
@@ -83,17 +106,15 @@ def login(
         client=client,
         ttl_s=settings.session_ttl_s,
     )
-    set_login_cookie(response, token, ttl_s=settings.session_ttl_s, secure=settings.secure_cookies)
+    set_login_cookie(response, token, ttl_s=settings.session_ttl_s, secure=cookie_secure(request))
     return {"user": _public(user), "csrf_token": csrf}
 
 
 @router.post("/auth/logout", response_model=Ok)
-def logout(
-    login: Login, request: Request, response: Response, store: StoreDep, settings: SettingsDep
-) -> dict[str, bool]:
+def logout(login: Login, request: Request, response: Response, store: StoreDep) -> dict[str, bool]:
     """End this login and clear its cookie."""
     store.delete_login(token_sha256=token_digest(request.cookies[COOKIE]), by=login["user"]["id"])
-    clear_login_cookie(response, secure=settings.secure_cookies)
+    clear_login_cookie(response, secure=cookie_secure(request))
     return {"ok": True}
 
 

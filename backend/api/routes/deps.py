@@ -1,5 +1,5 @@
 """Dependencies shared by the routes, as ``Annotated`` aliases: the store, the settings, the
-login rate limiter and the live service of the app (``app.state``, set by
+login throttle and the live service of the app (``app.state``, set by
 :func:`backend.api.app.create_app`)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from typing import Annotated, Any, Protocol
 
 from fastapi import Depends, HTTPException, Request, status
 
-from backend.api.auth import RateLimiter
+from backend.api.auth import LoginThrottle
 from backend.data.store import Store
 from patchmon.settings import Settings
 
@@ -39,8 +39,8 @@ def get_settings_of_app(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_login_limiter(request: Request) -> RateLimiter:
-    """The app's limiter of failed logins."""
+def get_login_limiter(request: Request) -> LoginThrottle:
+    """The app's throttle of failed logins."""
     return request.app.state.login_limiter
 
 
@@ -58,6 +58,6 @@ def get_live(live: Annotated[LiveControl | None, Depends(get_live_or_none)]) -> 
 
 StoreDep = Annotated[Store, Depends(get_store)]
 SettingsDep = Annotated[Settings, Depends(get_settings_of_app)]
-LimiterDep = Annotated[RateLimiter, Depends(get_login_limiter)]
+LimiterDep = Annotated[LoginThrottle, Depends(get_login_limiter)]
 MaybeLiveDep = Annotated[LiveControl | None, Depends(get_live_or_none)]
 LiveDep = Annotated[LiveControl, Depends(get_live)]

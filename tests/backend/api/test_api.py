@@ -64,7 +64,7 @@ def test_a_wrong_password_is_401_and_audited(dash) -> None:
     assert dash.store.list_audit()[0]["action"] == "auth.login_failed"
 
 
-def test_login_is_rate_limited_per_username_and_per_address(dash, h) -> None:
+def test_login_is_throttled_per_username_and_address(dash, h) -> None:
     c = dash.anonymous
     for _ in range(5):
         assert c.post("/api/auth/login", json={"username": "olga", "password": "x"}).status_code
@@ -72,9 +72,9 @@ def test_login_is_rate_limited_per_username_and_per_address(dash, h) -> None:
     assert r.status_code == 429, r.text
     assert 1 <= int(r.headers["Retry-After"]) <= 60
     assert "too many failed logins" in r.json()["detail"]
-    # the same address is blocked for another name too (5 failures from it)
+    # another name from the same address is not held back by olga's failures
     r = c.post("/api/auth/login", json={"username": "vera", "password": h.passwords["vera"]})
-    assert r.status_code == 429
+    assert r.status_code == 200
 
 
 def test_malformed_json_and_bad_bodies_are_422(dash, h) -> None:

@@ -1,6 +1,6 @@
 """Who may do what (docs/dashboard.md, "Roles" and "Auth"): anonymous users and viewers cannot
 approve, relabel or inject, and their refused requests change nothing; CSRF; expiry; what is
-stored of passwords and login tokens; the cookie check of websockets; the login rate limiter.
+stored of passwords and login tokens; the cookie check of websockets; the login throttle.
 
 The live routes are served by ``RecordingLive`` (tests/backend/conftest.py), which stands in
 for the LiveService (tested in tests/backend/runtime/) and records every call it gets.
@@ -17,8 +17,9 @@ from fastapi import APIRouter, WebSocket
 from sqlalchemy import text, update
 from starlette.websockets import WebSocketDisconnect
 
-from backend.api.auth import COOKIE, CSRF_HEADER, RateLimiter, user_from_connection
+from backend.api.auth import COOKIE, CSRF_HEADER, LoginThrottle, user_from_connection
 from backend.data.db import LoginSession
+from patchmon.clock import SimulatedClock
 
 
 def _mutations(sid: int, iid: int, label_id: int) -> list[tuple[str, str, dict | None]]:
@@ -184,18 +185,41 @@ def test_user_from_connection_checks_the_cookie_of_a_websocket(dash_factory, h) 
         assert conn.receive_text() == "vera"
 
 
-def test_the_rate_limiter_counts_failures_per_key_in_a_window() -> None:
-    limiter = RateLimiter(max_failures=3, window_s=60)
-    keys = ("client:1.2.3.4", "user:olga")
-    for t in (0.0, 10.0):
-        limiter.fail(keys, now=t)
-    assert limiter.retry_after(keys, now=11.0) is None
-    limiter.fail(keys, now=20.0)
-    assert limiter.retry_after(keys, now=21.0) == pytest.approx(39.0)
-    assert limiter.retry_after(["client:1.2.3.4", "user:vera"], now=21.0) == pytest.approx(39.0)
-    assert limiter.retry_after(["client:5.6.7.8", "user:vera"], now=21.0) is None
-    assert limiter.retry_after(keys, now=60.5) is None  # the first failure left the window
-    limiter.fail(keys, now=61.0)
-    assert limiter.retry_after(keys, now=61.0) == pytest.approx(9.0)
-    limiter.clear(keys)
-    assert limiter.retry_after(keys, now=61.0) is None
+def test_the_throttle_backs_off_per_address_and_name_and_caps_an_address() -> None:
+    clock = SimulatedClock()
+    t = LoginThrottle(clock=clock, free_failures=3, base_s=5, max_wait_s=30, address_failures=7)
+    for _ in range(2):
+        t.failed("1.2.3.4", "olga")
+    assert t.retry_after("1.2.3.4", "olga") is None  # 2 failures cost nothing
+    t.failed("1.2.3.4", "Olga ")  # the same name
+    assert t.retry_after("1.2.3.4", "olga") == pytest.approx(5.0)
+    assert t.retry_after("5.6.7.8", "olga") is None  # another address: not delayed
+    assert t.retry_after("1.2.3.4", "vera") is None  # another name: not delayed
+    clock.advance(5.0)
+    assert t.retry_after("1.2.3.4", "olga") is None
+    waits = []
+    for _ in range(3):  # each further failure doubles the wait: 10, 20, then the 30 s cap
+        t.failed("1.2.3.4", "olga")
+        waits.append(t.retry_after("1.2.3.4", "olga"))
+    assert waits == [pytest.approx(10.0), pytest.approx(20.0), pytest.approx(30.0)]
+    t.succeeded("1.2.3.4", "olga")  # a good login clears the pair
+    assert t.retry_after("1.2.3.4", "olga") is None
+    t.failed("1.2.3.4", "vera")  # its 7th failure in 10 min: the address sprays names
+    assert t.retry_after("1.2.3.4", "zoe") == pytest.approx(600.0 - 5.0)
+    assert t.retry_after("5.6.7.8", "zoe") is None
+    clock.advance(600.0 - 5.0)
+    assert t.retry_after("1.2.3.4", "zoe") is None
+
+
+def test_the_throttle_forgets_old_failures_and_keeps_a_bounded_table() -> None:
+    clock = SimulatedClock()
+    t = LoginThrottle(clock=clock, free_failures=2, forget_s=100, max_pairs=3)
+    t.failed("a", "olga")
+    clock.advance(101)
+    t.failed("a", "olga")  # the first one was forgotten: this is the first again
+    assert t.retry_after("a", "olga") is None
+    for name in ("p", "q", "r", "s"):
+        t.failed("b", name)
+    assert len(t._pairs) <= 3
+    with pytest.raises(ValueError, match="free_failures"):
+        LoginThrottle(free_failures=0)
