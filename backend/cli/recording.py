@@ -1,5 +1,6 @@
 """``patchmon recording info FILE.mcap``: what a session recording holds, and whether it is
-intact (exit code 1 where it is damaged)."""
+intact (exit code 1 where it is damaged). ``patchmon recording recover FILE...``: give a killed
+session's recording its summary back (:func:`patchmon.recording.recover`)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from backend.cli._common import console, open_recording
+from backend.cli._common import console, existing_file, open_recording
 
 rec_app = typer.Typer(no_args_is_help=True, help="Session recordings (MCAP).")
 
@@ -47,3 +48,18 @@ def recording_info(path: Annotated[Path, typer.Argument(help="An .mcap recording
     console.print(t)
     if reader.error is not None:
         raise typer.Exit(1)
+
+
+@rec_app.command("recover")
+def recording_recover(
+    paths: Annotated[list[Path], typer.Argument(help="MCAP files a killed process left.")],
+) -> None:
+    """Rewrite each file as a complete MCAP file with everything intact in it (the torn tail
+    dropped), in place and atomically; an intact file is left as it is."""
+    from patchmon.recording import check_mcap, recover
+
+    for path in paths:  # every file checked before any is rewritten
+        existing_file("recording", path, "an .mcap recording")
+        check_mcap(path)
+    for path in paths:
+        console.print(recover(path).describe(), highlight=False, soft_wrap=True)

@@ -23,10 +23,15 @@ file yields every frame that lies intact before the damage and then reports a
 :class:`RecordingError` naming the file and the byte offset; a frame whose messages are not all
 there is dropped, never yielded half-filled.
 
+A live recording (a plain writer) finishes its chunk and flushes the file to the OS every
+:data:`FLUSH_EVERY_S` of session time, so a killed process loses at most that much; the file it
+leaves has no summary, and :func:`recover` rewrites it as a complete file (every intact chunk
+kept, the torn tail and a half-written last frame dropped), reporting what it kept.
+
 The implementation lives in private modules by concern — ``_schemas`` (format constants,
 topics, schemas), ``_codec`` (JSON encoding), ``_messages`` (signals and decisions as JSON),
-``_errors``, ``_writer``, ``_reader`` — and the public names are re-exported here; import them
-from ``patchmon.recording``.
+``_errors``, ``_writer``, ``_reader``, ``_recover`` — and the public names are re-exported here;
+import them from ``patchmon.recording``.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from __future__ import annotations
 from patchmon.recording._errors import RecordingError
 from patchmon.recording._messages import decision_json, signal_from_json, signal_json
 from patchmon.recording._reader import RecordedFrame, RecordingReader
+from patchmon.recording._recover import RecoveryReport, check_mcap, recover
 from patchmon.recording._schemas import (
     CELL_METADATA,
     EPISODE_METADATA,
@@ -49,11 +55,12 @@ from patchmon.recording._schemas import (
     TOPIC_TRUTH,
     TRUTH_SCHEMA,
 )
-from patchmon.recording._writer import RecordingWriter
+from patchmon.recording._writer import FLUSH_EVERY_S, RecordingWriter
 
 __all__ = [
     "CELL_METADATA",
     "EPISODE_METADATA",
+    "FLUSH_EVERY_S",
     "FORMAT_VERSION",
     "HEADER_SCHEMA",
     "IMAGE_FORMATS",
@@ -66,10 +73,13 @@ __all__ = [
     "RecordingError",
     "RecordingReader",
     "RecordingWriter",
+    "RecoveryReport",
     "TOPIC_FRAME",
     "TOPIC_TRUTH",
     "TRUTH_SCHEMA",
+    "check_mcap",
     "decision_json",
+    "recover",
     "signal_from_json",
     "signal_json",
 ]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -47,6 +48,12 @@ from patchmon.recording._schemas import (
 
 logger = logging.getLogger("patchmon.recording")
 
+FLUSH_EVERY_S = 0.5
+"""A live recording's durability bound: a plain writer finishes its chunk and hands the file to
+the OS once a frame comes this much session time after the last flush (a ``kill -9`` loses at
+most this much plus one frame)."""
+_BY_MODE: Any = object()
+
 
 # --------------------------------------------------------------------------- writer
 
@@ -64,9 +71,15 @@ class RecordingWriter:
     """Writes one session to an MCAP file; use as a context manager (or call :meth:`close`).
 
     ``image_format``: ``"jpeg"`` (``jpeg_quality``) or ``"png"`` (lossless). ``start_time_ns``:
-    the wall-clock time of ``t = 0`` (default: now). ``chunk_size``: bytes per MCAP chunk (a
-    crash loses at most the chunk being filled). Frames come in increasing ``seq``; a frame's
-    extras (:meth:`write_json`) after it and before the next one (or ahead, for a later seq).
+    the wall-clock time of ``t = 0`` (default: now). ``chunk_size``: most bytes per MCAP chunk.
+    Frames come in increasing ``seq``; a frame's extras (:meth:`write_json`) after it and before
+    the next one (or ahead, for a later seq).
+
+    ``flush_every_s``: before a frame whose ``t`` is this much session time past the last flush,
+    the chunk being filled is finished and the file flushed to the OS (``fsync``: and to the
+    disk), so a killed process leaves every earlier frame on disk; :func:`recover` then gives the
+    file its summary. None: chunks are written when full. Default: :data:`FLUSH_EVERY_S` for a
+    plain writer, None for an atomic one.
 
     ``atomic=True`` (a finished artefact): written to ``<path>.part`` and renamed by
     :meth:`close`; an exception or :meth:`discard` removes the ``.part`` and leaves ``path`` as
@@ -85,6 +98,8 @@ class RecordingWriter:
         start_time_ns: int | None = None,
         chunk_size: int = 1 << 20,
         atomic: bool = False,
+        flush_every_s: float | None = _BY_MODE,
+        fsync: bool = False,
     ) -> None:
         if image_format not in IMAGE_FORMATS:
             raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
@@ -101,7 +116,16 @@ class RecordingWriter:
         self.start_time_ns = time.time_ns() if start_time_ns is None else int(start_time_ns)
         if self.start_time_ns < 0:
             raise ValueError(f"start_time_ns must be >= 0, got {self.start_time_ns}")
+        if flush_every_s is _BY_MODE:
+            flush_every_s = None if self.atomic else FLUSH_EVERY_S
+        if flush_every_s is not None and not (math.isfinite(flush_every_s) and flush_every_s >= 0):
+            raise ValueError(f"flush_every_s must be a finite time ≥ 0 s, got {flush_every_s}")
+        self.flush_every_s = flush_every_s
+        self.fsync = bool(fsync)
+        self._flushed_t: float | None = None
         self.frames_written = 0
+        self.frames_flushed = 0
+        """Frames handed to the OS (all of them once the file is closed)."""
         self._closed = False
         self._last_seq: int | None = None
         self._extra_seq: dict[str, int] = {}
@@ -129,6 +153,7 @@ class RecordingWriter:
                     "image_format": image_format,
                 },
             )
+            self._file.flush()
         except (OSError, McapError) as exc:
             self._file.close()
             if self.atomic:
@@ -160,6 +185,7 @@ class RecordingWriter:
         t = float(frame.t)
         log_time = self._log_time(t)
         where = f"{self.path}: frame {seq}"
+        self._maybe_flush(t)
 
         messages: list[tuple[str, str, bytes]] = []
         cameras: list[str] = []
@@ -264,6 +290,18 @@ class RecordingWriter:
         self._emit(topic, schema_name, data, self._log_time(float(t)), seq)
         self._extra_seq[topic] = seq
 
+    def flush(self) -> None:
+        """Finish the chunk being filled and hand everything written so far to the OS (and to
+        the disk with ``fsync``): a killed process keeps it."""
+        self._check_open()
+        try:
+            self._mcap.flush()
+            if self.fsync:
+                os.fsync(self._file.fileno())
+        except (OSError, McapError) as exc:
+            raise RecordingError(self.path, f"cannot flush the recording: {exc}") from exc
+        self.frames_flushed = self.frames_written
+
     def close(self) -> None:
         """Finish the file (summary and index) and close it. Safe to call more than once."""
         if self._closed:
@@ -277,6 +315,7 @@ class RecordingWriter:
                 self._write_path.unlink(missing_ok=True)
             raise RecordingError(self.path, f"cannot finish the recording: {exc}") from exc
         self._file.close()
+        self.frames_flushed = self.frames_written
         if self.atomic:
             try:
                 self._write_path.replace(self.path)
@@ -300,6 +339,18 @@ class RecordingWriter:
     def _check_open(self) -> None:
         if self._closed:
             raise RecordingError(self.path, "the recording is closed; open a new RecordingWriter")
+
+    def _maybe_flush(self, t: float) -> None:
+        """Flush before the frame at ``t`` when the last flush is ``flush_every_s`` behind (the
+        previous frame and its extras are then complete on disk)."""
+        every = self.flush_every_s
+        if every is None:
+            return
+        if self._flushed_t is None or t < self._flushed_t:
+            self._flushed_t = t
+        elif t - self._flushed_t >= every and self.frames_written:
+            self.flush()
+            self._flushed_t = t
 
     def _check_seq(self, seq: int) -> None:
         if not 0 <= seq < _MAX_SEQ:
