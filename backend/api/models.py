@@ -98,6 +98,10 @@ class RunSession(_Out):
     monitor: str
     checkpoint: str | None
     recording: str | None
+    recording_pruned: str | None = Field(
+        description="Why retention deleted the recording (None: not pruned)."
+    )
+    recording_pruned_at: Timestamp | None
     outcome: JSONObject | None
     episode: JSONObject
     pid: int

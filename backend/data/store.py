@@ -58,6 +58,8 @@ TRANSITIONS: dict[str, frozenset[str]] = {
 }
 """Which intervention statuses may follow which (denied, done, cancelled are final)."""
 LABEL_FIELDS = ("arm", "t0", "t1", "cls", "note")
+FLAGGED_EVENTS = ("trigger", "approval")
+"""Event kinds that make a session worth keeping longer (retention deletes these last)."""
 
 
 class NotFoundError(PatchmonError, LookupError):
@@ -398,6 +400,8 @@ class Store:
             "monitor": r.monitor,
             "checkpoint": r.checkpoint,
             "recording": r.recording,
+            "recording_pruned": r.recording_pruned,
+            "recording_pruned_at": _iso(r.recording_pruned_at),
             "outcome": r.outcome,
             "episode": r.episode,
             "pid": r.pid,
@@ -481,6 +485,60 @@ class Store:
         """One session by id."""
         with self._read() as s:
             return self._session(self._get(s, RunSession, session_id, "session"))
+
+    def retention_candidates(self) -> list[dict]:
+        """Ended sessions whose recording is still there to delete, oldest first, each with
+        what retention weighs: ``labels`` and ``interventions`` (rows) and ``flagged`` (events of
+        kind trigger or approval). A running session is never one."""
+        labels = (
+            select(func.count(Label.id)).where(Label.session_id == RunSession.id).scalar_subquery()
+        )
+        ivs = (
+            select(func.count(Intervention.id))
+            .where(Intervention.session_id == RunSession.id)
+            .scalar_subquery()
+        )
+        flagged = (
+            select(func.count(Event.id))
+            .where(Event.session_id == RunSession.id, Event.kind.in_(FLAGGED_EVENTS))
+            .scalar_subquery()
+        )
+        with self._read() as s:
+            rows = s.execute(
+                select(RunSession, labels, ivs, flagged)
+                .where(
+                    RunSession.status != "running",
+                    RunSession.recording.is_not(None),
+                    RunSession.recording_pruned_at.is_(None),
+                )
+                .order_by(RunSession.started_at, RunSession.id)
+            ).all()
+            return [
+                {**self._session(r), "labels": n_lab, "interventions": n_iv, "flagged": n_fl}
+                for r, n_lab, n_iv, n_fl in rows
+            ]
+
+    def mark_recording_pruned(self, session_id: int, *, reason: str, detail: dict) -> dict:
+        """Record that a session's recording file was deleted (``reason``: why, kept on the
+        row; ``detail``: the audit row's, e.g. its size); audited as ``recording.prune`` by the
+        system. :class:`ConflictError` for a running session or one already pruned."""
+        with self._tx() as s:
+            row = self._get(s, RunSession, session_id, "session")
+            if row.status == "running":
+                raise ConflictError(f"session {session_id} is running; its recording stays")
+            if row.recording_pruned_at is not None:
+                raise ConflictError(f"the recording of session {session_id} is pruned already")
+            row.recording_pruned_at = utcnow()
+            row.recording_pruned = reason[:255]
+            self._audit(
+                s,
+                None,
+                "recording.prune",
+                f"session:{session_id}",
+                {"recording": row.recording, "reason": reason, **detail},
+            )
+            s.flush()
+            return self._session(row)
 
     def add_events(self, session_id: int, events: list[dict]) -> None:
         """Append events (each ``{"t", "arm", "kind", "data"}``) to a session, all or none."""
