@@ -2,8 +2,8 @@
 
 Tables: ``users``, ``login_sessions`` (hashed login tokens), ``sessions`` (one row per live
 episode: :class:`RunSession`), ``events``, ``interventions``, ``labels`` and ``audit_log``.
-The schema is written by the Alembic versions in ``migrations/`` (``backend.data.migrate``), never by
-``create_all``; ``tests/backend/data/test_migrations.py`` checks that both agree.
+The schema is written by the Alembic versions in ``migrations/`` (``backend.data.migrate``),
+never by ``create_all``; ``tests/backend/data/test_migrations.py`` checks that both agree.
 
 Times are timezone-aware UTC (:class:`UTCDateTime`); ``t``, ``t0`` and ``t1`` are seconds on the
 session clock. The models use portable types only (``JSON``, ``DateTime(timezone=True)``, strings
@@ -35,7 +35,7 @@ from sqlalchemy import (
     create_engine,
     event,
 )
-from sqlalchemy.engine import Dialect, make_url
+from sqlalchemy.engine import URL, Dialect, make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 from patchmon.errors import ConfigError
@@ -233,12 +233,14 @@ class AuditLog(Base):
 # --------------------------------------------------------------------------- engine
 
 
-def make_engine(url: str) -> Engine:
-    """An engine for ``url``. For SQLite files: the parent folder is created, and every
-    connection runs in WAL mode with foreign keys on and a busy timeout; transactions begin
-    with ``BEGIN IMMEDIATE`` when the connection's execution option ``sqlite_immediate`` is set
-    (the store's writes), so a read-then-write never fails with 'database is locked' because
-    another writer committed in between."""
+DIALECTS = ("sqlite", "postgresql")
+"""Databases the models are written for (portable types only; the SQLite specifics below)."""
+SQLITE_HEADER = b"SQLite format 3\x00"
+"""The first 16 bytes of every non-empty SQLite database file."""
+
+
+def parse_url(url: str) -> URL:
+    """``url`` parsed, of a supported dialect (else a :class:`ConfigError` saying what to give)."""
     try:
         parsed = make_url(url)
     except Exception as exc:  # sqlalchemy.exc.ArgumentError; keep the message, not the type
@@ -246,11 +248,62 @@ def make_engine(url: str) -> Engine:
             f"database_url {url!r} is not a SQLAlchemy URL ({exc}); "
             "give e.g. sqlite:///data/patchmon.db (PATCHMON_DATABASE_URL)"
         ) from None
-    if parsed.get_backend_name() != "sqlite":
-        return create_engine(url, pool_pre_ping=True)
+    backend = parsed.get_backend_name()
+    if backend not in DIALECTS:
+        raise ConfigError(
+            f"database_url {parsed.render_as_string()!r}: the dialect {backend!r} is not "
+            f"supported ({', '.join(DIALECTS)}); give e.g. sqlite:///data/patchmon.db"
+        )
+    return parsed
+
+
+def sqlite_file(url: str | URL) -> Path | None:
+    """The file of a SQLite URL (None: another dialect, an in-memory database or a ``file:``
+    URI, which SQLite resolves itself)."""
+    parsed = parse_url(url) if isinstance(url, str) else url
     database = parsed.database or ""
-    if database and database != ":memory:" and not database.startswith("file:"):
-        Path(database).parent.mkdir(parents=True, exist_ok=True)
+    if parsed.get_backend_name() != "sqlite" or database in ("", ":memory:"):
+        return None
+    return None if database.startswith("file:") else Path(database)
+
+
+def check_sqlite_file(path: Path) -> None:
+    """Refuse a path that is a folder, or a file that is not a SQLite database (an empty file or
+    no file is fine: SQLite makes a database of it)."""
+    if path.is_dir():
+        raise ConfigError(f"the database path {path} is a folder; give a file (sqlite:///FILE)")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(SQLITE_HEADER))
+    except FileNotFoundError:
+        return
+    if head and head != SQLITE_HEADER:
+        raise ConfigError(
+            f"{path} is not a SQLite database (its first bytes are not SQLite's header); "
+            "move it away or give another database URL (--url, PATCHMON_DATABASE_URL)"
+        )
+
+
+def make_engine(url: str) -> Engine:
+    """An engine for ``url``. For SQLite files: the file is checked to be a database (or new),
+    the parent folder is created, and every connection runs in WAL mode with foreign keys on
+    and a busy timeout; transactions begin with ``BEGIN IMMEDIATE`` when the connection's
+    execution option ``sqlite_immediate`` is set (the store's writes), so a read-then-write
+    never fails with 'database is locked' because another writer committed in between. A URL
+    of an unknown dialect or a driver that is not installed is a :class:`ConfigError`."""
+    parsed = parse_url(url)
+    if parsed.get_backend_name() != "sqlite":
+        try:
+            return create_engine(url, pool_pre_ping=True)
+        except ImportError as exc:
+            raise ConfigError(
+                f"database_url {parsed.render_as_string()!r}: its driver is not installed "
+                f"({exc}); install it, or give e.g. sqlite:///data/patchmon.db"
+            ) from None
+    path = sqlite_file(parsed)
+    if path is not None:
+        check_sqlite_file(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
     engine = create_engine(url, connect_args={"check_same_thread": False})
 
     @event.listens_for(engine, "connect")
@@ -271,6 +324,7 @@ def make_engine(url: str) -> Engine:
 
 
 __all__ = [
+    "DIALECTS",
     "INTERVENTION_STATUSES",
     "LABEL_CLASSES",
     "ROLES",
@@ -283,6 +337,9 @@ __all__ = [
     "LoginSession",
     "RunSession",
     "User",
+    "check_sqlite_file",
     "make_engine",
+    "parse_url",
+    "sqlite_file",
     "utcnow",
 ]
