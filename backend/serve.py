@@ -149,7 +149,7 @@ def build_server(
         async def authorize(conn) -> bool:
             return await user_from_connection(conn) is not None
 
-        proxy = make_view_router(port, authorize)
+        proxy = make_view_router(port, authorize, upstream_headers=lv.upstream_headers)
     app = create_app(settings=settings, store=store, live=live, view_proxy=proxy)
     return Server(app, store, live, lv, password, settings)
 

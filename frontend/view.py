@@ -1,40 +1,56 @@
 """The live view (docs/dashboard.md, "The live view"): a viser scene fed by live snapshots.
 
 :class:`LiveView` runs a viser server on a loopback port (setting ``PATCHMON_VISER_PORT``,
-default 8081); the app reaches it only through the authenticated proxy at ``/view/``
-(:mod:`backend.api.view_proxy`). The executor thread hands it each tick's
-:class:`~patchmon.contracts.LiveSnapshot` with :meth:`LiveView.update` (cheap: it keeps the newest,
-the ρ history and any trigger edge); a publisher thread pushes the newest snapshot to viser at
-most ``image_hz`` times a second, in one atomic batch per publish:
+default 8081) that answers nothing without the view's key: every HTTP request and websocket
+upgrade must carry the header ``X-Patchmon-View-Key`` with a random secret made at each
+:meth:`LiveView.start` (403 and no byte of the client or the scene otherwise). Only the app's
+authenticated proxy at ``/view/`` (:mod:`backend.api.view_proxy`) knows it
+(:meth:`LiveView.upstream_headers`). viser has no hook for this: while viser binds, the view
+wraps the ``process_request`` that viser hands to ``websockets.asyncio.server.serve``, then
+proves the check is in place (an unkeyed request is refused, a keyed one served) or raises
+:class:`LiveViewError`. Built for viser :data:`VISER_VERSION` (checked at start).
+
+The executor thread hands it each tick's :class:`~patchmon.contracts.LiveSnapshot` with
+:meth:`LiveView.update` (cheap: it keeps the newest, the ρ history and any trigger edge); a
+publisher thread pushes the newest snapshot to viser at most ``image_hz`` times a second:
 
 - 3D: both arms from the project URDF's primitives (one node per link, posed by Pinocchio FK),
   the table and the known objects (``snapshot.objects``), each arm's active-chunk TCP path,
   each arm's evidence box on the table;
-- panel: the frame's time and wall time (``Frame wall time``, seconds since the epoch, for
-  latency measurements in a browser), the top view with the overlays (checkboxes P / X / K;
-  :func:`patchmon.overlay.compose_top`), both wrist views, per arm its router mode, trigger and
-  latch state and a live ρ_t plot with its threshold;
+- shared panel (the same for every client, display only — the server ignores any client's
+  attempt to change it): the frame's time and wall time (``Frame wall time``, seconds since the
+  epoch, for latency measurements in a browser), both wrist views, per arm its router mode,
+  trigger and latch state and a live ρ_t plot with its threshold;
+- per-client panel ("Top view", built for each browser when it connects): the top view with
+  the overlays of that client's checkboxes P / X / K (:func:`patchmon.overlay.compose_top`,
+  composed once per distinct layer set per publish); what a client ticks changes only its view;
 - a notification to every connected client when an arm's trigger rises.
 
-Images travel as JPEG (``jpeg_quality``) at the bounded rate; several clients can watch at once
-(viser broadcasts every node and panel update). The rate is kept on the view's ``clock``
+Nothing in the view changes the cell: operators do that through the API. Images travel as JPEG
+(``jpeg_quality``) at the bounded rate. The rate is kept on the view's ``clock``
 (:data:`~patchmon.clock.SYSTEM_CLOCK` unless a test passes a simulated one).
 """
 
 from __future__ import annotations
 
+import contextlib
+import hmac
+import http.client
+import inspect
 import ipaddress
 import logging
 import math
+import secrets
 import threading
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import viser
 import viser.uplot as vup
+import websockets.asyncio.server as ws_server
 
 from frontend._scene import SceneNodes
 from patchmon.cell import CellConfig
@@ -45,6 +61,10 @@ from patchmon.overlay import ARM_COLORS, LAYERS, compose_top
 
 log = logging.getLogger(__name__)
 
+VISER_VERSION = "1.1.1"
+"""The viser release the key check and the display-only fields were built against."""
+KEY_HEADER = "X-Patchmon-View-Key"
+"""The request header that must carry the view's key (only the /view/ proxy sends it)."""
 RHO_WINDOW_S = 30.0
 """Seconds of ρ history each plot shows."""
 RHO_MAX_POINTS = 2000
@@ -57,6 +77,10 @@ MODE_TITLES = {
     "peer_robot_int": "peer robot",
     "human_int": "human",
 }
+# panel order (top-level entries of viser's panel; shared and per-client entries interleave)
+_ORDER = {"status": 1.0, "frame_t": 2.0, "frame_wall": 3.0, "top": 4.0, "left": 5.0, "right": 6.0}
+
+_serve_lock = threading.Lock()
 
 
 class LiveViewError(PatchmonError, RuntimeError):
@@ -69,6 +93,16 @@ class _Trigger:
     t: float
     rho: float
     reason: str
+
+
+@dataclass
+class _Panel:
+    """One client's own controls: its layer checkboxes and its top image."""
+
+    boxes: dict[str, Any]
+    top: Any
+    layers: frozenset[str] = LAYERS
+    stale: bool = True  # its top image does not show its layers yet
 
 
 def _is_loopback(host: str) -> bool:
@@ -84,14 +118,74 @@ def _fmt(v: float, digits: int = 3) -> str:
     return "–" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
 
 
+def _keyed(key: bytes, inner: Any) -> Any:
+    """A ``process_request`` that refuses (403) any request without ``key`` in
+    :data:`KEY_HEADER`, then hands the rest to viser's own (``inner``, may be None)."""
+
+    async def process_request(connection: Any, request: Any) -> Any:
+        given = request.headers.get(KEY_HEADER, "").encode("utf-8", "replace")
+        if not hmac.compare_digest(given, key):
+            return connection.respond(403, "the live view is reached through the app's /view/\n")
+        if inner is None:
+            return None
+        out = inner(connection, request)
+        return await out if inspect.isawaitable(out) else out
+
+    return process_request
+
+
+@contextlib.contextmanager
+def _viser_keyed(key: str) -> Iterator[list[str]]:
+    """While open, every viser server that binds gets the key check; yields the list of the
+    hosts it was installed for (empty: viser no longer calls ``serve`` as it did)."""
+    installed: list[str] = []
+    with _serve_lock:
+        original = ws_server.serve
+
+        def serve(handler: Any, *args: Any, **kwargs: Any) -> Any:
+            if getattr(handler, "__module__", "").startswith("viser."):
+                kwargs["process_request"] = _keyed(key.encode(), kwargs.get("process_request"))
+                installed.append(str(args[0] if args else kwargs.get("host")))
+            return original(handler, *args, **kwargs)
+
+        ws_server.serve = serve  # type: ignore[assignment]
+        try:
+            yield installed
+        finally:
+            ws_server.serve = original  # type: ignore[assignment]
+
+
+def _status_of(host: str, port: int, headers: Mapping[str, str]) -> int:
+    conn = http.client.HTTPConnection(host, port, timeout=10)
+    try:
+        conn.request("GET", "/", headers=dict(headers))
+        resp = conn.getresponse()
+        resp.read()
+        return int(resp.status)
+    finally:
+        conn.close()
+
+
+def _display_only(gui: Any, handle: Any) -> None:
+    """Make a shared input field display only: viser then ignores a client's update of it
+    (which it would otherwise apply and pass on to every other client)."""
+    registry = getattr(gui, "_gui_input_handle_from_uuid", None)
+    uuid = getattr(getattr(handle, "_impl", None), "uuid", None)
+    if not isinstance(registry, dict) or registry.pop(uuid, None) is not handle:
+        raise LiveViewError(
+            f"viser {viser.__version__}'s GUI internals differ from {VISER_VERSION}'s: the "
+            "shared fields could not be made display only (pin viser to the tested version)"
+        )
+
+
 class LiveView:
     """The viser live view of one cell (see the module docstring).
 
     ``host`` must be a loopback address (the view is reachable only through the app's
-    authenticated ``/view/`` proxy); ``port`` 0 picks a free port (tests), read it back from
-    :attr:`port`. ``image_hz`` bounds the publish rate (images, poses, plots);
-    ``jpeg_quality`` is the images' JPEG quality (1–100); ``clock`` keeps the publish rate and
-    stamps ``last_publish_wall``.
+    authenticated ``/view/`` proxy, which sends :meth:`upstream_headers`); ``port`` 0 picks a
+    free port (tests), read it back from :attr:`port`. ``image_hz`` bounds the publish rate
+    (images, poses, plots); ``jpeg_quality`` is the images' JPEG quality (1–100); ``clock`` keeps
+    the publish rate and stamps ``last_publish_wall``.
     """
 
     def __init__(
@@ -127,21 +221,23 @@ class LiveView:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._latest: LiveSnapshot | None = None
-        self._dirty = False
         self._rho: dict[str, deque[tuple[float, float, float]]] = {
             a: deque(maxlen=RHO_MAX_POINTS) for a in ARMS
         }
         self._last_sig_key: dict[str, tuple[int, float]] = {}
         self._last_y: dict[str, bool] = {}
         self._triggers: list[_Trigger] = []
-        self._layers: set[str] = set(LAYERS)
+        self._panels: dict[int, _Panel] = {}
 
+        self._key: str | None = None
         self._server: viser.ViserServer | None = None
         self._thread: threading.Thread | None = None
         self._scene: SceneNodes | None = None
         self._gui: dict[str, Any] = {}
         self._n_updates = 0
         self._n_published = 0
+        self._n_panel_redraws = 0
+        self._n_composes = 0
         self._n_notifications = 0
         self._last_publish_wall: float | None = None
         self._last_frame_wall: float | None = None
@@ -160,32 +256,69 @@ class LiveView:
     def running(self) -> bool:
         return self._server is not None
 
+    def upstream_headers(self) -> dict[str, str]:
+        """The headers the proxy adds to every request and upgrade it forwards to viser (the
+        key of this start; empty while the view is not running)."""
+        key = self._key
+        return {KEY_HEADER: key} if key is not None and self._server is not None else {}
+
     def start(self) -> None:
-        """Start viser and the publisher thread (idempotent)."""
+        """Start viser (keyed, see the module docstring) and the publisher thread
+        (idempotent). :class:`LiveViewError` if the port is taken or the key check could not
+        be installed."""
         if self._server is not None:
             return
-        server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
-        bound = int(server.get_port())
-        if self.requested_port and bound != self.requested_port:
-            # viser quietly moves on to the next free port; the proxy would not find it there
-            server.stop()
+        if viser.__version__ != VISER_VERSION:
             raise LiveViewError(
-                f"viser port {self.requested_port} on {self.host} is in use; free it or set "
-                f"PATCHMON_VISER_PORT to another port"
+                f"the live view was built for viser {VISER_VERSION}, found {viser.__version__}: "
+                f"its key check wraps viser internals; install viser=={VISER_VERSION}"
             )
-        self._server = server
+        key = secrets.token_urlsafe(32)
+        with _viser_keyed(key) as installed:
+            server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
+        bound = int(server.get_port())
         try:
+            if self.requested_port and bound != self.requested_port:
+                # viser quietly moves on to the next free port; the proxy would not find it there
+                raise LiveViewError(
+                    f"viser port {self.requested_port} on {self.host} is in use; free it or set "
+                    f"PATCHMON_VISER_PORT to another port"
+                )
+            self._check_keyed(bound, key, installed)
+            self._key = key
+            self._server = server
             self._build_gui(server)
             self._scene = SceneNodes(server, self.cell, self.colors)
             self._set_camera(server)
+            server.on_client_connect(self._on_connect)
+            server.on_client_disconnect(self._on_disconnect)
         except Exception:
             server.stop()
             self._server = None
+            self._key = None
             raise
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
         self._thread.start()
-        log.info("live view (viser) on http://%s:%d", self.host, bound)
+        log.info("live view (viser, keyed) on %s:%d", self.host, bound)
+
+    def _check_keyed(self, port: int, key: str, installed: list[str]) -> None:
+        """Prove the key check is in place: unkeyed → 403, keyed → viser's page."""
+        if not installed:
+            raise LiveViewError(
+                f"viser {viser.__version__} did not bind through websockets.asyncio.server.serve:"
+                " the live view's key check could not be installed; not serving it unprotected"
+            )
+        try:
+            refused = _status_of(self.host, port, {})
+            served = _status_of(self.host, port, {KEY_HEADER: key})
+        except OSError as exc:
+            raise LiveViewError(f"the live view's self-check on port {port} failed: {exc}") from exc
+        if refused != 403 or served != 200:
+            raise LiveViewError(
+                f"viser on port {port} answered {refused} without the key and {served} with it "
+                "(expected 403 and 200): the key check is not in place; not serving the view"
+            )
 
     def stop(self) -> None:
         """Stop the publisher and the viser server (idempotent)."""
@@ -197,6 +330,9 @@ class LiveView:
         if self._server is not None:
             self._server.stop()
             self._server = None
+        self._key = None
+        with self._lock:
+            self._panels.clear()
 
     def __enter__(self) -> LiveView:
         self.start()
@@ -231,9 +367,11 @@ class LiveView:
     def stats(self) -> dict[str, Any]:
         """Counters for tests and latency measurements: ``frames_published``,
         ``last_publish_wall`` (the clock's ``time()`` at the last publish), ``last_frame_wall`` (the
-        published snapshot's ``wall``), ``last_seq``, ``clients``, ``updates`` (snapshots
-        handed in), ``nodes_created`` (3D nodes created so far), ``notifications``,
-        ``publish_errors``, ``port``."""
+        published snapshot's ``wall``), ``last_seq``, ``clients``, ``panels`` (clients with their
+        own top view), ``panel_redraws`` (top views redrawn for a toggle, between frames),
+        ``top_composes`` (top images composed so far: one per distinct layer set per publish),
+        ``updates`` (snapshots handed in), ``nodes_created`` (3D nodes created so far),
+        ``notifications``, ``publish_errors``, ``port``."""
         server = self._server
         with self._lock:
             return {
@@ -242,6 +380,9 @@ class LiveView:
                 "last_frame_wall": self._last_frame_wall,
                 "last_seq": self._last_seq,
                 "clients": len(server.get_clients()) if server is not None else 0,
+                "panels": len(self._panels),
+                "panel_redraws": self._n_panel_redraws,
+                "top_composes": self._n_composes,
                 "updates": self._n_updates,
                 "nodes_created": self._scene.created if self._scene is not None else 0,
                 "notifications": self._n_notifications,
@@ -258,26 +399,17 @@ class LiveView:
         server.initial_camera.up = (0.0, 0.0, 1.0)
 
     def _build_gui(self, server: viser.ViserServer) -> None:
+        """The shared, display-only panel (the per-client part: :meth:`_on_connect`)."""
         gui = server.gui
         gui.set_panel_label("patchmon · live")
         g = self._gui
-        g["status"] = gui.add_markdown("**waiting for the first frame…**")
-        g["frame_t"] = gui.add_text("Frame t (s)", initial_value="", disabled=True)
-        g["frame_wall"] = gui.add_text("Frame wall time", initial_value="", disabled=True)
-        with gui.add_folder("Top view"):
-            for layer in ("P", "X", "K"):
-                box = gui.add_checkbox(LAYER_TITLES[layer], initial_value=layer in self._layers)
-                box.on_update(lambda _e, layer=layer, box=box: self._set_layer(layer, box.value))
-                g[f"layer_{layer}"] = box
-            blank = np.zeros(
-                (self.cell.top.intrinsics.height, self.cell.top.intrinsics.width, 3), np.uint8
-            )
-            g["top"] = gui.add_image(
-                blank, label="top", format="jpeg", jpeg_quality=self.jpeg_quality
-            )
+        g["status"] = gui.add_markdown("**waiting for the first frame…**", order=_ORDER["status"])
+        for name, label in (("frame_t", "Frame t (s)"), ("frame_wall", "Frame wall time")):
+            g[name] = gui.add_text(label, initial_value="", disabled=True, order=_ORDER[name])
+            _display_only(gui, g[name])
         for arm in ARMS:
             color = "#{:02x}{:02x}{:02x}".format(*self.colors[arm])
-            with gui.add_folder(f"{arm.capitalize()} arm"):
+            with gui.add_folder(f"{arm.capitalize()} arm", order=_ORDER[arm]):
                 g[f"arm_{arm}"] = gui.add_markdown(f"**{arm}** – no signal yet")
                 g[f"plot_{arm}"] = gui.add_uplot(
                     data=(np.zeros(1), np.zeros(1), np.full(1, np.nan)),
@@ -298,13 +430,37 @@ class LiveView:
                     jpeg_quality=self.jpeg_quality,
                 )
 
-    def _set_layer(self, layer: str, on: bool) -> None:
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        """Build a new client's own panel: its layer checkboxes and its top image."""
+        gui = client.gui
+        intr = self.cell.top.intrinsics
+        boxes: dict[str, Any] = {}
+        with gui.add_folder("Top view", order=_ORDER["top"]):
+            for layer in ("P", "X", "K"):
+                boxes[layer] = gui.add_checkbox(LAYER_TITLES[layer], initial_value=True)
+            top = gui.add_image(
+                np.zeros((intr.height, intr.width, 3), np.uint8),
+                label="top",
+                format="jpeg",
+                jpeg_quality=self.jpeg_quality,
+            )
+        panel = _Panel(boxes=boxes, top=top)
+        for layer, box in boxes.items():
+            box.on_update(lambda _e, p=panel, la=layer, b=box: self._set_layer(p, la, b.value))
         with self._lock:
-            if on:
-                self._layers.add(layer)
-            else:
-                self._layers.discard(layer)
-            self._dirty = True  # redraw the top view even if no new frame comes
+            if self._server is None:
+                return
+            self._panels[int(client.client_id)] = panel
+        self._wake.set()
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            self._panels.pop(int(client.client_id), None)
+
+    def _set_layer(self, panel: _Panel, layer: str, on: bool) -> None:
+        with self._lock:
+            panel.layers = panel.layers | {layer} if on else panel.layers - {layer}
+            panel.stale = True  # redraw this client's top view even if no new frame comes
         self._wake.set()
 
     # ------------------------------------------------------------------ publisher
@@ -322,42 +478,65 @@ class LiveView:
                 return
             self._wake.clear()
             with self._lock:
-                snap, dirty = self._latest, self._dirty
-                self._dirty = False
-                layers = set(self._layers)
+                snap = self._latest
+                if snap is None:
+                    continue
+                fresh = snap is not drawn or bool(self._triggers)
+                panels = [(p, p.layers) for p in self._panels.values() if fresh or p.stale]
+                for p, _ in panels:
+                    p.stale = False
                 triggers, self._triggers = self._triggers, []
-                history = {a: list(h) for a, h in self._rho.items()}
-            if snap is None or (snap is drawn and not dirty and not triggers):
+                history = {a: list(h) for a, h in self._rho.items()} if fresh else {}
+            if not fresh and not panels:
                 continue
             last = clock.monotonic()
             try:
-                self._publish(snap, layers, history, triggers)
+                if fresh:
+                    self._publish(snap, panels, history, triggers)
+                else:
+                    self._draw_tops(snap, panels)
+                    with self._lock:
+                        self._n_panel_redraws += len(panels)
             except Exception:  # one bad snapshot must not end the view
                 self._publish_errors += 1
                 log.exception("the live view could not publish frame %s", snap.seq)
                 continue
             drawn = snap
 
+    def _draw_tops(self, snap: LiveSnapshot, panels: list[tuple[_Panel, frozenset[str]]]) -> None:
+        """Each client's top view with its own layers, composed once per distinct layer set."""
+        if snap.frame.top is None or not panels:
+            return
+        composed: dict[frozenset[str], np.ndarray] = {}
+        for panel, layers in panels:
+            img = composed.get(layers)
+            if img is None:
+                img = composed[layers] = compose_top(
+                    snap.frame.top, snap.signals, layers, self.colors
+                )
+                with self._lock:
+                    self._n_composes += 1
+            try:
+                panel.top.image = img
+            except Exception:  # a client that just left
+                log.debug("could not update a viser client's top view", exc_info=True)
+
     def _publish(
         self,
         snap: LiveSnapshot,
-        layers: set[str],
+        panels: list[tuple[_Panel, frozenset[str]]],
         history: Mapping[str, list[tuple[float, float, float]]],
         triggers: list[_Trigger],
     ) -> None:
         server, scene, g = self._server, self._scene, self._gui
         assert server is not None and scene is not None
         frame = snap.frame
-        top = None
-        if frame.top is not None:
-            top = compose_top(frame.top, snap.signals, layers, self.colors)
         with server.atomic():
             scene.update_arms(frame)
             scene.update_objects(tuple(snap.objects))
             scene.update_paths(frame, snap.tcp_paths)
             scene.update_evidence(snap.signals)
-            if top is not None:
-                g["top"].image = top
+            self._draw_tops(snap, panels)
             for arm in ARMS:
                 wrist = frame.wrist.get(arm)
                 if wrist is not None:

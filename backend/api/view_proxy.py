@@ -1,10 +1,20 @@
 """The authenticated reverse proxy in front of the viser live view (docs/dashboard.md).
 
-viser listens on loopback only (``127.0.0.1:<viser_port>``); browsers reach it through the
-app under ``/view/``. Every HTTP request and every websocket upgrade is checked with the
-``authorize`` callback first (the app passes its login-cookie check): HTTP requests without it
-get 401; a websocket upgrade without it is refused before it is accepted (an HTTP 401 denial
-response where the server supports it — uvicorn does —, otherwise a 403 handshake failure).
+viser listens on loopback only (``127.0.0.1:<viser_port>``) and answers only requests that
+carry the live view's key (:meth:`frontend.view.LiveView.upstream_headers`); browsers reach it
+through the app under ``/view/``, and the proxy adds the key to what it forwards. Every HTTP
+request and every websocket upgrade is checked with the ``authorize`` callback first (the app
+passes its login-cookie check): HTTP requests without it get 401; a websocket upgrade without
+it is refused before it is accepted (an HTTP 401 denial response where the server supports
+it — uvicorn does —, otherwise a 403 handshake failure).
+
+A websocket upgrade whose ``Origin`` header is present and is not the app's own origin (the
+scheme, host and port the request came to: its ``Host`` header, ``https`` for a ``wss``
+request) nor in ``allowed_origins`` is refused with 403 (:func:`origin_allowed`): a page of
+another site cannot open the view with a logged-in user's cookie. Clients that send no
+``Origin`` (scripts, not browsers) are judged by the login alone. Behind a TLS-terminating
+proxy, let the app trust its forwarded headers (so the request's scheme is ``https``) or name
+the public origin in ``allowed_origins``.
 
 How viser's client finds its websocket: the page takes its own URL, swaps ``http`` for ``ws``,
 drops the query and one trailing slash (``getDefaultServerFromUrl`` in the client's
@@ -21,7 +31,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterable, Mapping
+from urllib.parse import urlsplit
 
 import httpx
 import websockets
@@ -48,20 +59,66 @@ _FORWARD_RESPONSE_HEADERS = (
     "last-modified",
 )
 _UNAUTHORIZED = {"detail": "not logged in"}
+_FOREIGN_ORIGIN = {"detail": "websocket from another origin refused"}
+_DEFAULT_PORTS = {"http": 80, "https": 443}
 
 
-def make_view_router(upstream_port: int, authorize: Authorize, prefix: str = "/view") -> APIRouter:
+def _origin_key(url: str) -> tuple[str, str, int] | None:
+    """``(scheme, host, port)`` of an origin or URL, ports defaulted; None if it is not one."""
+    try:
+        parts = urlsplit(url.strip())
+        scheme = parts.scheme.lower()
+        host = (parts.hostname or "").lower()
+        port = parts.port or _DEFAULT_PORTS.get(scheme)
+    except ValueError:
+        return None
+    if scheme not in _DEFAULT_PORTS or not host or port is None:
+        return None
+    return scheme, host, port
+
+
+def origin_allowed(conn: HTTPConnection, allowed: Iterable[str] = ()) -> bool:
+    """Whether a websocket upgrade may proceed by its ``Origin``: absent (not a browser), the
+    app's own origin (scheme of the request, ``wss`` → ``https``, and its ``Host`` header), or
+    one of ``allowed`` (``scheme://host[:port]``)."""
+    origin = conn.headers.get("origin")
+    if origin is None:
+        return True
+    key = _origin_key(origin)
+    if key is None:  # "null" (sandboxed or file pages) and anything unparsable
+        return False
+    scheme = "https" if conn.url.scheme in ("https", "wss") else "http"
+    host = conn.headers.get("host", "")
+    own = _origin_key(f"{scheme}://{host}") if host else None
+    return key == own or key in {_origin_key(a) for a in allowed}
+
+
+def make_view_router(
+    upstream_port: int,
+    authorize: Authorize,
+    prefix: str = "/view",
+    *,
+    upstream_headers: Callable[[], Mapping[str, str]] = dict,
+    allowed_origins: Iterable[str] = (),
+) -> APIRouter:
     """Routes that proxy viser (``http://127.0.0.1:{upstream_port}``) under ``prefix``.
 
     ``authorize(conn)`` decides every request and upgrade (a :class:`~starlette.requests.Request`
     or :class:`~starlette.websockets.WebSocket`); the app's is the login-cookie check of
-    ``backend/api/auth.py``. ``GET {prefix}`` → 307 to ``{prefix}/``; ``GET {prefix}/{path}`` →
-    viser's static file ``/{path}`` (index.html for ``{prefix}/``); websocket ``{prefix}``
-    (and below) ↔ viser's websocket. Viser unreachable: HTTP 502, websocket closed 1011.
+    ``backend/api/auth.py``. ``upstream_headers()`` gives the headers added to every forwarded
+    request and upgrade (the live view's key). ``allowed_origins``: origins besides the app's
+    own whose pages may open the websocket (see :func:`origin_allowed`). ``GET {prefix}`` → 307
+    to ``{prefix}/``; ``GET {prefix}/{path}`` → viser's static file ``/{path}`` (index.html for
+    ``{prefix}/``); websocket ``{prefix}`` (and below) ↔ viser's websocket. Viser unreachable:
+    HTTP 502, websocket closed 1011.
     """
     prefix = "/" + prefix.strip("/")
     if prefix == "/":
         raise ValueError("the view proxy needs a non-root prefix such as '/view'")
+    allowed = tuple(allowed_origins)
+    for origin in allowed:
+        if _origin_key(origin) is None:
+            raise ValueError(f"allowed origin {origin!r} is not scheme://host[:port] (http/https)")
     upstream_http = f"http://{UPSTREAM_HOST}:{int(upstream_port)}"
     upstream_ws = f"ws://{UPSTREAM_HOST}:{int(upstream_port)}/"
     router = APIRouter()
@@ -78,6 +135,7 @@ def make_view_router(upstream_port: int, authorize: Authorize, prefix: str = "/v
         if not await authorize(request):
             return JSONResponse(_UNAUTHORIZED, status_code=401)
         headers = {k: v for k in _FORWARD_REQUEST_HEADERS if (v := request.headers.get(k))}
+        headers.update(upstream_headers())
         try:
             async with httpx.AsyncClient(timeout=HTTP_TIMEOUT_S) as client:
                 req = client.build_request(
@@ -98,6 +156,13 @@ def make_view_router(upstream_port: int, authorize: Authorize, prefix: str = "/v
         return Response(content=body, status_code=resp.status_code, headers=out)
 
     async def view_ws(websocket: WebSocket) -> None:
+        if not origin_allowed(websocket, allowed):
+            log.warning(
+                "live view proxy: refused a websocket from origin %r",
+                websocket.headers.get("origin"),
+            )
+            await websocket.send_denial_response(JSONResponse(_FOREIGN_ORIGIN, status_code=403))
+            return
         if not await authorize(websocket):
             # refused before accept: HTTP 401 where the server can send a denial response
             # (uvicorn), a 403 handshake failure otherwise
@@ -108,6 +173,7 @@ def make_view_router(upstream_port: int, authorize: Authorize, prefix: str = "/v
             upstream = await ws_connect(
                 upstream_ws,
                 subprotocols=offered or None,  # type: ignore[arg-type]
+                additional_headers=dict(upstream_headers()),
                 max_size=WS_MAX_MESSAGE,
                 compression=None,
                 open_timeout=HTTP_TIMEOUT_S,
@@ -167,4 +233,4 @@ async def _relay(browser: WebSocket, upstream: websockets.ClientConnection) -> N
             await browser.close(code=code if code != 1006 else 1011)
 
 
-__all__ = ["make_view_router"]
+__all__ = ["make_view_router", "origin_allowed"]
