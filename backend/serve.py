@@ -7,6 +7,7 @@ only through ``/view/``). Everything lives under the settings' ``data_dir``.
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import socket
 from dataclasses import dataclass, replace
@@ -44,6 +45,82 @@ class Server:
                     self.view.stop()
             finally:
                 self.store.close()
+
+
+def forwarded_allow_ips(proxy_headers: bool, allow_ips: str | None) -> str | None:
+    """The addresses whose ``X-Forwarded-For`` / ``X-Forwarded-Proto`` uvicorn trusts: None
+    without ``proxy_headers`` (the peer's own address counts, whatever it sends), else
+    ``allow_ips`` (comma-separated addresses or networks, ``*`` for any; default
+    ``127.0.0.1``, a proxy on this machine). A malformed entry is a ConfigError naming it."""
+    if not proxy_headers:
+        if allow_ips:
+            raise ConfigError(
+                "--forwarded-allow-ips names the proxy to trust; it needs --proxy-headers"
+            )
+        return None
+    entries = [e.strip() for e in (allow_ips or "127.0.0.1").split(",") if e.strip()]
+    if not entries:
+        raise ConfigError("--forwarded-allow-ips is empty; name the proxy's address (or '*')")
+    for entry in entries:
+        if entry == "*":
+            continue
+        try:
+            ipaddress.ip_network(entry, strict=False)
+        except ValueError:
+            raise ConfigError(
+                f"--forwarded-allow-ips: {entry!r} is not an IP address or network "
+                "(e.g. 127.0.0.1,10.0.0.0/8, or '*')"
+            ) from None
+    return ",".join(entries)
+
+
+def uvicorn_config(
+    app: Any,
+    *,
+    host: str,
+    port: int,
+    proxy_headers: bool = False,
+    allow_ips: str | None = None,
+) -> Any:
+    """uvicorn's configuration of the dashboard: forwarded headers trusted only with
+    ``proxy_headers`` and only from ``allow_ips`` (:func:`forwarded_allow_ips`; uvicorn's own
+    default would trust them from 127.0.0.1, so a local process could pick the client address
+    the login throttle counts)."""
+    import uvicorn
+
+    trusted = forwarded_allow_ips(proxy_headers, allow_ips)
+    return uvicorn.Config(
+        app,
+        host=host,
+        port=port,
+        log_level="warning",
+        proxy_headers=trusted is not None,
+        forwarded_allow_ips=trusted,
+    )
+
+
+def transport_warnings(host: str, port: int, trusted: str | None) -> list[str]:
+    """What ``serve`` says at start about how browsers reach it: plain HTTP on a non-loopback
+    address (the Secure login cookie would not come back), and which proxy it trusts."""
+    from backend.api.auth import is_loopback
+
+    out = []
+    if trusted is not None:
+        out.append(f"trusting X-Forwarded-For / X-Forwarded-Proto from {trusted} only")
+        if "*" in trusted.split(","):
+            out.append(
+                "warning: --forwarded-allow-ips '*' trusts forwarded headers from any client: "
+                "anyone can choose the address the login throttle counts; name the proxy"
+            )
+    elif not is_loopback(host):
+        out.append(
+            f"warning: serving plain HTTP on {host}:{port}, reachable from the network. The "
+            "login cookie is Secure off loopback, so browsers send it back only over HTTPS: "
+            f"a login at http://{host}:{port}/ will not hold, and passwords would cross the "
+            "network in clear. Put a TLS proxy in front (serve on 127.0.0.1 with "
+            "--proxy-headers; docs/dashboard.md, Security)."
+        )
+    return out
 
 
 def _port_free(host: str, port: int) -> bool:
@@ -168,14 +245,19 @@ def serve(
     echo=print,
     policy: str = "scripted",
     policies: Any = None,
+    proxy_headers: bool = False,
+    allow_ips: str | None = None,
 ) -> None:
-    """Run the dashboard until Ctrl-C."""
+    """Run the dashboard until Ctrl-C. ``proxy_headers``/``allow_ips``: trust a proxy's
+    forwarded headers (:func:`uvicorn_config`)."""
     import uvicorn
 
     host = host or settings.host
     port = int(port or settings.port)
+    trusted = forwarded_allow_ips(proxy_headers, allow_ips)
     if not _port_free(host, port):
         raise ConfigError(f"port {port} on {host} is in use; pass --port or set PATCHMON_PORT")
+    settings = settings.model_copy(update={"host": host, "port": port})  # the app's bind address
     srv = build_server(
         settings,
         driver=driver,
@@ -198,14 +280,26 @@ def serve(
             )
         else:
             echo("log in with your patchmon account (`patchmon users add NAME` creates one)")
-        if host not in ("127.0.0.1", "localhost", "::1"):
-            echo(f"warning: serving on {host}, reachable from the network; use HTTPS in front")
+        for line in transport_warnings(host, port, trusted):
+            echo(line)
         if autostart:
             srv.live.start()
         echo("Ctrl-C stops it.")
-        uvicorn.run(srv.app, host=host, port=port, log_level="warning")
+        config = uvicorn_config(
+            srv.app, host=host, port=port, proxy_headers=proxy_headers, allow_ips=allow_ips
+        )
+        uvicorn.Server(config).run()
     finally:
         srv.close()
 
 
-__all__ = ["DRIVERS", "Server", "build_server", "live_source", "serve"]
+__all__ = [
+    "DRIVERS",
+    "Server",
+    "build_server",
+    "forwarded_allow_ips",
+    "live_source",
+    "serve",
+    "transport_warnings",
+    "uvicorn_config",
+]

@@ -72,12 +72,31 @@ def serve_cmd(
     autostart: Annotated[
         bool, typer.Option(help="Start the live cell's loop at once (sim, replay or rig).")
     ] = True,
+    proxy_headers: Annotated[
+        bool,
+        typer.Option(
+            "--proxy-headers",
+            help="Behind a reverse proxy (TLS): take the client's address and https from its "
+            "X-Forwarded-For / X-Forwarded-Proto, from --forwarded-allow-ips only. Off: those "
+            "headers are ignored.",
+        ),
+    ] = False,
+    forwarded_allow_ips: Annotated[
+        str | None,
+        typer.Option(
+            "--forwarded-allow-ips",
+            help="With --proxy-headers: the proxy's addresses or networks, comma-separated "
+            "(default 127.0.0.1: a proxy on this machine).",
+        ),
+    ] = None,
 ) -> None:
     """The operator dashboard: the REST app, the live cell (executor, monitor, router) and the
     live 3D / image view, in one process, until Ctrl-C. Data (database, recordings) go to
     PATCHMON_DATA_DIR (default ./data)."""
+    from backend.serve import forwarded_allow_ips as check_proxy
     from backend.serve import serve
 
+    check_proxy(proxy_headers, forwarded_allow_ips)  # a bad proxy option before any work
     set_threads(threads)
     if ckpt is not None:
         check_ckpt(ckpt)
@@ -112,6 +131,8 @@ def serve_cmd(
         echo=console.print,
         policy=policy,
         policies=factory,
+        proxy_headers=proxy_headers,
+        allow_ips=forwarded_allow_ips,
     )
 
 
@@ -152,6 +173,8 @@ def demo(
             ckpt=None,
             threads=threads,
             autostart=True,
+            proxy_headers=False,
+            forwarded_allow_ips=None,
         )
         return
     force = force or out.absolute() == DEMO_OUT.absolute()
