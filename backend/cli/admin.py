@@ -3,8 +3,9 @@
     patchmon db upgrade [--url URL] [--rev REV]   apply the migrations (default: the newest)
     patchmon db downgrade REV [--url URL]         go back to REV (``base``: no tables)
     patchmon db current [--url URL]               the database's revision
-    patchmon users add NAME --role operator       a new account (password prompted, or
-                                                  ``--password-stdin``: the first stdin line)
+    patchmon users add NAME --role operator       a new account (password prompted on a
+                                                  terminal; else, or with ``--password-stdin``,
+                                                  the first line of stdin)
     patchmon users list                           every account
     patchmon users set-role NAME ROLE             change a role
 
@@ -40,10 +41,18 @@ def _url(url: str | None) -> str:
 
 
 def _migrated_store(url: str):
-    """A store on a database that is at the newest revision (else a clear error)."""
+    """A store on a database that is at the newest revision (else a clear error, and nothing
+    created)."""
+    from backend.data.db import sqlite_file
     from backend.data.migrate import current, head
     from backend.data.store import Store
 
+    path = sqlite_file(url)
+    if path is not None and not path.exists():
+        raise ConfigError(
+            f"no database at {path} (revision none); run `patchmon db upgrade` first, or give "
+            "the database's --url"
+        )
     have, want = current(url), head()
     if have != want:
         raise ConfigError(
@@ -91,12 +100,19 @@ def db_current(url: UrlOpt = None) -> None:
 
 
 def _read_password(from_stdin: bool) -> str:
-    if from_stdin:
-        password = sys.stdin.readline().rstrip("\r\n")
-        if not password:
-            raise ConfigError("--password-stdin read an empty line; pipe the password in")
-        return password
-    return typer.prompt("Password", hide_input=True, confirmation_prompt=True)
+    """Prompted for twice on a terminal; otherwise (a pipe, a script) the first stdin line."""
+    if not from_stdin and sys.stdin is not None and sys.stdin.isatty():
+        return typer.prompt("Password", hide_input=True, confirmation_prompt=True)
+    line = sys.stdin.readline() if sys.stdin is not None else ""
+    if not line:
+        raise ConfigError(
+            "no password on stdin (read from it when it is no terminal); pipe it in, e.g. "
+            "`printf '%s\\n' \"$PASSWORD\" | patchmon users add NAME --password-stdin`"
+        )
+    password = line.rstrip("\r\n")
+    if not password:
+        raise ConfigError("the password on stdin is an empty line; pipe the password in")
+    return password
 
 
 @users_app.command("add")
@@ -104,11 +120,16 @@ def users_add(
     name: Annotated[str, typer.Argument(help="The login name.")],
     role: Annotated[str, typer.Option(help="viewer, operator or admin.")] = "viewer",
     password_stdin: Annotated[
-        bool, typer.Option("--password-stdin", help="Read the password from the first stdin line.")
+        bool,
+        typer.Option(
+            "--password-stdin",
+            help="Read the password from the first stdin line (also when stdin is no terminal).",
+        ),
     ] = False,
     url: UrlOpt = None,
 ) -> None:
-    """Add an account (the password is prompted for, twice, unless --password-stdin)."""
+    """Add an account (the password is prompted for twice on a terminal; from a pipe, or with
+    --password-stdin, it is the first line of stdin)."""
     from backend.data.db import ROLES
 
     one_of("--role", role, ROLES)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from backend.data.migrate import current, upgrade
+from backend.data.migrate import current, head, upgrade
 from backend.data.store import Store
 from tests.backend.cli.test_cli_errors import assert_one_error as one_error
 from tests.backend.cli.test_cli_errors import cli as run_cli
@@ -40,11 +40,12 @@ def with_admin(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_db_upgrade_current_downgrade(capsys, monkeypatch, url: str) -> None:
     code, out, _ = cli(capsys, monkeypatch, "db", "current", "--url", url)
-    assert code == 0 and out.startswith("none (newest: 0001")
+    assert code == 0 and out.startswith(f"none (newest: {head()}")
+    assert not Path(url.removeprefix("sqlite:///")).exists()  # a look creates no database
     code, out, _ = cli(capsys, monkeypatch, "db", "upgrade", "--url", url)
-    assert code == 0 and "at revision 0001" in out and current(url) == "0001"
+    assert code == 0 and f"at revision {head()}" in out and current(url) == head()
     code, out, _ = cli(capsys, monkeypatch, "db", "current", "--url", url)
-    assert (code, out.strip()) == (0, "0001")
+    assert (code, out.strip()) == (0, head())
     code, out, _ = cli(capsys, monkeypatch, "db", "downgrade", "base", "--url", url)
     assert code == 0 and "at revision base" in out and current(url) is None
 
@@ -82,12 +83,14 @@ def test_users_add_list_set_role(capsys, monkeypatch, url: str) -> None:
         store.close()
 
 
-@pytest.mark.filterwarnings("ignore::getpass.GetPassWarning")  # stdin is no terminal here
-def test_users_add_prompts_for_the_password_twice(capsys, monkeypatch, url: str) -> None:
+@pytest.mark.filterwarnings("error")  # no GetPassWarning: a pipe is read, not prompted on
+def test_users_add_reads_a_piped_password_without_a_prompt(capsys, monkeypatch, url: str) -> None:
     cli(capsys, monkeypatch, "db", "upgrade", "--url", url)
-    twice = "vera-pass-1\nvera-pass-1\n"
-    code, _, err = cli(capsys, monkeypatch, "users", "add", "vera", "--url", url, stdin=twice)
+    code, out, err = cli(
+        capsys, monkeypatch, "users", "add", "vera", "--url", url, stdin="vera-pass-1\n"
+    )
     assert code == 0, err
+    assert "Password" not in out + err and err == ""
     store = Store(url)
     try:
         assert store.authenticate(username="vera", password="vera-pass-1")["role"] == "viewer"
@@ -124,7 +127,7 @@ def test_mistakes_are_one_error_line_and_change_nothing(
     one_error(code, err, *needles)
     assert (store.list_users(), store.list_audit()) == (users_before, audit_before)
     store.close()
-    assert path.is_file() and current(url) == "0001"
+    assert path.is_file() and current(url) == head()
 
 
 def test_users_commands_on_an_unmigrated_database_say_what_to_run(
