@@ -9,13 +9,21 @@ clock: a test moves the clock, then waits until the publisher has done all it ca
 
 from __future__ import annotations
 
+import contextlib
 import socket
+import threading
 import time
 from dataclasses import replace
+from typing import Any
 
+import msgspec
 import numpy as np
 import pytest
+import viser
+from viser import _messages as vmsg
+from websockets.sync.client import connect as ws_connect
 
+import frontend.view as view_module
 from backend.runtime.executor import Executor, TickResult
 from drivers.sim.episode import EpisodeConfig, make_policies, policy_phases
 from drivers.sim.sim_cell import SimCell
@@ -23,6 +31,7 @@ from frontend.view import LiveView, LiveViewError
 from monitor import make_monitor
 from patchmon.clock import SimulatedClock
 from patchmon.contracts import ARMS, LiveSnapshot, SceneObject
+from patchmon.overlay import ARM_COLORS, LAYERS, compose_top
 from patchmon.skills import SkillLibrary
 
 N_TICKS = 12
@@ -193,3 +202,162 @@ def test_stop_closes_the_port(cell) -> None:
     view.stop()  # idempotent
     with pytest.raises(OSError):
         socket.create_connection(("127.0.0.1", port), timeout=2).close()
+
+
+# ---------------------------------------------------------------- the key check fails loudly
+
+
+def test_start_refuses_another_viser_version(cell, monkeypatch) -> None:
+    monkeypatch.setattr(viser, "__version__", "9.9.9")
+    with pytest.raises(LiveViewError, match="built for viser 1.1.1"):
+        LiveView(cell, port=0).start()
+
+
+@contextlib.contextmanager
+def _not_installed(key: str):
+    yield []  # as if viser bound without websockets.asyncio.server.serve
+
+
+@contextlib.contextmanager
+def _installed_but_ignored(key: str):
+    yield ["127.0.0.1"]  # claims to be in place, but viser serves unkeyed
+
+
+@pytest.mark.parametrize(
+    ("seam", "message"),
+    [(_not_installed, "could not be installed"), (_installed_but_ignored, "not in place")],
+)
+def test_start_fails_if_the_key_check_is_not_in_place(cell, monkeypatch, seam, message) -> None:
+    """If viser's internals change so that the check is not installed, or is installed but
+    does not refuse, start raises (and leaves no server behind) instead of serving the view
+    to anyone on the machine."""
+    monkeypatch.setattr(view_module, "_viser_keyed", seam)
+    view = LiveView(cell, port=0)
+    with pytest.raises(LiveViewError, match=message):
+        view.start()
+    assert not view.running and view.upstream_headers() == {}
+    assert "live-view" not in {t.name for t in threading.enumerate()}
+
+
+# ---------------------------------------------------------------- per-client view state
+
+
+def _msg(message: Any) -> bytes:
+    """A client → server viser message, as viser's client encodes it (msgpack)."""
+    return msgspec.msgpack.encode(message.as_serializable_dict())
+
+
+CAMERA = _msg(
+    vmsg.ViewerCameraMessage(
+        wxyz=(1.0, 0.0, 0.0, 0.0),
+        position=(0.0, -1.3, 1.0),
+        fov=1.0,
+        near=0.01,
+        far=100.0,
+        image_height=480,
+        image_width=640,
+        look_at=(0.0, 0.0, 0.0),
+        up_direction=(0.0, 0.0, 1.0),
+    )
+)
+
+
+class _Client:
+    """A viser websocket client (as a browser's: the version subprotocol, a first camera
+    message) on the view's port, with the key the proxy would add; drains what it receives."""
+
+    def __init__(self, view: LiveView) -> None:
+        self.ws = ws_connect(
+            f"ws://127.0.0.1:{view.port}/",
+            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            additional_headers=view.upstream_headers(),
+            max_size=None,
+        )
+        self.received = 0
+        self._thread = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
+        self.ws.send(CAMERA)
+
+    def _drain(self) -> None:
+        try:
+            for data in self.ws:
+                self.received += len(data)
+        except Exception:
+            return
+
+    def set(self, handle: Any, **updates: Any) -> None:
+        self.ws.send(_msg(vmsg.GuiUpdateMessage(uuid=handle._impl.uuid, updates=updates)))
+
+    def close(self) -> None:
+        self.ws.close()
+        self._thread.join(5)
+
+
+def _until(pred, what: str, timeout: float = 30.0) -> None:
+    """Wait for viser's own threads to act on a message (an event, not a timing rule)."""
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.01)
+
+
+def test_each_client_has_its_own_layers_and_cannot_change_anothers(
+    cell, snapshots: list[LiveSnapshot]
+) -> None:
+    base = snapshots[-1]
+    corridor = np.zeros((16, 16), np.float32)
+    corridor[6:12, 4:10] = 1.0
+    sig = replace(base.signals["right"], P=corridor)
+    snap = replace(base, signals={**base.signals, "right": sig})
+    everything = compose_top(snap.frame.top, snap.signals, LAYERS, ARM_COLORS)
+    without_p = compose_top(snap.frame.top, snap.signals, LAYERS - {"P"}, ARM_COLORS)
+    assert not np.array_equal(everything, without_p)  # the corridor is drawn in this frame
+    view, clock = _view(cell, 50.0)
+    with view:
+        a, b = _Client(view), _Client(view)
+        try:
+            _until(lambda: view.stats()["panels"] == 2, "both clients' panels")
+            pa, pb = (view._panels[k] for k in sorted(view._panels))
+            view.update(snap)
+            clock.settle(threads=1)
+            st = view.stats()
+            assert st["frames_published"] == 1
+            assert st["top_composes"] == 1  # two clients, the same layers: one compose
+            assert np.array_equal(pa.top.image, everything)
+            assert np.array_equal(pb.top.image, everything)
+
+            # a client tries to untick B's box and to overwrite the shared fields, then
+            # unticks its own corridor box (viser handles a client's messages in order)
+            wall = view._gui["frame_wall"].value
+            a.set(pb.boxes["P"], value=False)
+            a.set(view._gui["frame_wall"], value="1000000000.000000", disabled=False)
+            a.set(pa.boxes["P"], value=False)
+            _until(lambda: "P" not in pa.layers, "A's own toggle")
+            clock.advance(1 / 50)
+            clock.settle()
+            assert pa.layers == LAYERS - {"P"} and pb.layers == LAYERS
+            assert pa.boxes["P"].value is False and pb.boxes["P"].value is True
+            assert view._gui["frame_wall"].value == wall
+            assert view._gui["frame_wall"].disabled is True
+            st = view.stats()
+            assert st["frames_published"] == 1 and st["panel_redraws"] == 1  # A's top only
+            assert st["top_composes"] == 2
+            assert np.array_equal(pa.top.image, without_p)
+            assert np.array_equal(pb.top.image, everything)
+
+            # the next frame: one compose per distinct layer set
+            clock.advance(1 / 50)
+            view.update(replace(snap, seq=snap.seq + 1))
+            clock.settle()
+            st = view.stats()
+            assert st["frames_published"] == 2 and st["top_composes"] == 4
+            assert np.array_equal(pa.top.image, without_p)
+            assert np.array_equal(pb.top.image, everything)
+
+            # a client that leaves takes its panel with it; the other keeps its own
+            b.close()
+            _until(lambda: view.stats()["panels"] == 1, "B's panel removed")
+            assert next(iter(view._panels.values())) is pa
+        finally:
+            a.close()
+            b.close()
