@@ -22,14 +22,17 @@ the monitor runs in the loop) and **realtime** (paced at the cell's rate on the 
 clock, :data:`~patchmon.clock.SYSTEM_CLOCK` unless a test passes a simulated one; the
 monitor runs in its own thread on the newest frame, the control loop never waits for it, and
 the router uses the newest signal — one older than the router's ``max_signal_age_s`` is a
-fail-safe hold).
+fail-safe hold, and so is having none yet: every arm holds, "waiting for the monitor", until
+the monitor's first signals arrive and the router releases them).
 
 Everything the loop sees and decides goes to the session's MCAP recording (when a
 :class:`~patchmon.recording.RecordingWriter` is given): frames and truth as usual, per monitor
 tick ``/monitor/<arm>`` (ρ, y, box, region mask, fail-safe, latch, audit fields, the maps
 quantised to 0–255) and per tick ``/router/<arm>`` (the decision and the events of the tick).
-The writer keeps every frame written so far if the process dies (a live session's writer is
-not atomic), so a crash leaves a readable recording.
+An exception still finishes the file; a live session's writer also hands what it wrote to the
+OS every :data:`~patchmon.recording.FLUSH_EVERY_S` of session time, so a killed process loses
+at most that much plus a tick, and :func:`~patchmon.recording.recover` (run at the dashboard's
+start for a session its dead process left running) gives the file its summary back.
 """
 
 from __future__ import annotations
@@ -67,6 +70,9 @@ from patchmon.skills import HUMAN, SkillLibrary, SkillRun
 from router import RobotState, Router, RouterConfig, RouterEvent
 
 log = logging.getLogger(__name__)
+
+WAITING_FOR_MONITOR = "waiting for the monitor's first signal"
+"""Real-time pacing: the fail-safe reason every arm holds for until the monitor has answered."""
 
 TruthFn = Callable[[Mapping[str, PolicyContext]], FrameTruth | None]
 
@@ -335,6 +341,8 @@ class Executor:
         stale = self._stale(obs.t)
         if signals is not None or policy_failed or stale:
             use = dict(signals) if signals is not None else dict(self.signals)
+            if not use:  # real time: the monitor has not answered yet
+                use = failsafe_frame(frame, WAITING_FOR_MONITOR, monitor=self.monitor.name)
             if signals is not None:
                 self.signals = dict(signals)
             for arm, msg in policy_failed.items():
@@ -375,8 +383,12 @@ class Executor:
         return next(iter(sigs.values())).seq > old.seq
 
     def _stale(self, now: float) -> bool:
+        """Whether the newest signal is too old to act on. In real time no signal yet counts
+        as stale (fail safe); batch mode runs the monitor on the first tick, so it has one."""
+        if not self.signals:
+            return self.config.realtime
         age = self.router.config.max_signal_age_s
-        if age is None or not self.signals:
+        if age is None:
             return False
         t = next(iter(self.signals.values())).t
         return not (math.isfinite(t) and now - t <= age)
@@ -669,5 +681,6 @@ __all__ = [
     "ExecutorError",
     "Fault",
     "TickResult",
+    "WAITING_FOR_MONITOR",
     "router_config",
 ]

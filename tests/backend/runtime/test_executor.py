@@ -25,7 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 
-from backend.runtime.executor import Executor, ExecutorConfig
+from backend.runtime.executor import WAITING_FOR_MONITOR, Executor, ExecutorConfig
 from backend.runtime.session import run_sim_session
 from drivers.sim.episode import EpisodeConfig, make_policies, policy_phases
 from drivers.sim.sim_cell import SimCell
@@ -397,34 +397,51 @@ def test_a_late_tick_does_not_make_the_next_ones_hurry():
 
 
 class GatedMonitor(ScriptedMonitor):
-    """Answers its first frame at once, then works on its second until ``gate`` is set: a
-    monitor far slower than the control loop. ``seqs``: the frames it was given."""
+    """A monitor far slower than the control loop: each of its first ``free`` frames waits
+    until the test lets it answer (:meth:`let`), the next one until ``gate`` is set. ``seqs``:
+    the frames it was given."""
 
-    def __init__(self) -> None:
+    def __init__(self, free: int = 0) -> None:
         super().__init__("left", 99.0, 100.0)
+        self.free = free
         self.gate = threading.Event()
-        self.second = threading.Event()
+        self._turn = threading.Semaphore(0)
+        self._done = threading.Condition()
         self.seqs: list[int] = []
+        self.answered: list[int] = []
+
+    def let(self, seq: int) -> bool:
+        """Let the monitor answer frame ``seq``; True once it has."""
+        self._turn.release()
+        with self._done:
+            return self._done.wait_for(lambda: seq in self.answered, 60)
 
     def _step_frame(self, frame):
         self.seqs.append(frame.seq)
-        if len(self.seqs) >= 2:
-            self.second.set()
+        if len(self.seqs) <= self.free:
+            self._turn.acquire(timeout=60)
+        else:
             self.gate.wait(60)
-        return super()._step_frame(frame)
+        out = super()._step_frame(frame)
+        with self._done:
+            self.answered.append(frame.seq)
+            self._done.notify_all()
+        return out
 
 
 def test_realtime_control_never_waits_for_a_slow_monitor():
-    """Real-time pacing on a simulated clock: the monitor answers frame 0, then is stuck on
-    frame 2 for the rest of the run. The loop keeps its 30 Hz regardless, the router runs on
-    the newest signal, and once that is older than ``max_signal_age_s`` every arm holds."""
+    """Real-time pacing on a simulated clock: the monitor answers frames 0–6 (stride 2), each
+    after its tick, then is stuck on frame 8 for the rest of the run. The loop keeps its 30 Hz
+    regardless; every arm holds until the monitor's first signals release it (three clear
+    ones), runs on the newest signal, and holds again once that is older than
+    ``max_signal_age_s``."""
     cfg, cell, pols = _setup(seconds=5.0, render=False)
     clock = SimulatedClock()
-    mon = GatedMonitor()
+    mon = GatedMonitor(free=4)
 
     def on_tick(res):
-        if res.frame.seq == 2:  # frame 0's signals are out; the monitor now works on frame 2
-            assert mon.second.wait(60), "the monitor thread never took frame 2"
+        if res.frame.seq in (0, 2, 4, 6):
+            assert mon.let(res.frame.seq), f"the monitor never answered frame {res.frame.seq}"
         if res.frame.seq == 59:
             mon.gate.set()
 
@@ -443,16 +460,53 @@ def test_realtime_control_never_waits_for_a_slow_monitor():
         cell.disconnect()
     assert len(res) == 60
     assert clock.monotonic() == pytest.approx(60 / 30.0)  # paced, not at the monitor's pace
-    assert mon.seqs[:2] == [0, 2] and set(mon.seqs[2:]) <= {58}  # only the newest frames
+    assert mon.seqs[:5] == [0, 2, 4, 6, 8] and set(mon.seqs[5:]) <= {58}  # the newest frames
+    assert res[0].decisions["left"].extras.get("failsafe")
+    assert WAITING_FOR_MONITOR in res[0].decisions["left"].reason
+    run = [i for i, r in enumerate(res) if all(r.decisions[a].mode == "run" for a in ARMS)]
+    assert run and run[0] >= 5  # released by the answers to frames 0, 2 and 4
     age = RouterConfig().max_signal_age_s
-    t0 = res[0].frame.t
-    fresh = [r for r in res if r.frame.t - t0 <= age]
-    stale = [r for r in res if r.frame.t - t0 > age]
-    assert len(fresh) > 10 and len(stale) > 10
-    assert all(r.decisions[a].mode == "run" for r in fresh for a in ARMS)
+    newest = 6 / 30.0  # the newest answer's frame time
+    assert run == list(range(run[0], run[-1] + 1)) and len(run) > 10
+    assert res[run[-1]].frame.t - newest <= age < res[run[-1] + 1].frame.t - newest
+    stale = res[run[-1] + 1 :]
+    assert len(stale) > 10
     assert all(r.decisions[a].mode == "hold" for r in stale for a in ARMS)
     d = stale[-1].decisions["left"]
     assert "stale" in d.reason or d.extras.get("failsafe")
+
+
+def test_realtime_arms_hold_until_the_monitor_first_answers():
+    """No signal yet is a fail-safe hold in real time: while the monitor is stuck on its first
+    frame nothing moves and the decision says why; batch mode (the benchmarks') runs the
+    monitor on its first tick and never waits."""
+    cfg, cell, pols = _setup(seconds=5.0, render=False)
+    clock = SimulatedClock()
+    mon = GatedMonitor(free=0)
+    try:
+        ex = _executor(cell, pols, mon, config=ExecutorConfig(realtime=True), clock=clock)
+        q0 = {a: cell.read().arms[a].q.copy() for a in ARMS}
+        res = ex.run(30)
+    finally:
+        mon.gate.set()
+        cell.disconnect()
+    assert mon.seqs == [0]  # stuck on frame 0 the whole second
+    for r in res:
+        for a in ARMS:
+            d = r.decisions[a]
+            assert d.mode == "hold" and d.extras.get("failsafe"), (r.frame.seq, d)
+            assert WAITING_FOR_MONITOR in d.reason
+            np.testing.assert_allclose(r.actions[a], q0[a], atol=1e-9)
+    assert [(e.arm, e.from_mode, e.to_mode, e.failsafe) for e in ex.events] == [
+        (a, "run", "hold", True) for a in ARMS
+    ]
+
+    cfg, cell, pols = _setup(seconds=1.0, render=False)
+    try:
+        batch = _executor(cell, pols, ScriptedMonitor("left", 99.0, 100.0)).run(5)
+    finally:
+        cell.disconnect()
+    assert all(r.decisions[a].mode == "run" for r in batch for a in ARMS)
 
 
 # ----------------------------------------------------------------------------- the three modes
