@@ -50,6 +50,22 @@ DEFAULT_CKPT = _default_ckpt()
 TASKS = ("towel", "cup_rack")
 """The simulated tasks, each with a learned policy (``drivers.sim.tasks.TASK_ARM``)."""
 
+# Bounds of the numeric options, shown in --help: a typo (a negative count, 1e9 seconds, NaN)
+# is refused before any work starts.
+SEED_MAX = 2**32 - 1
+"""Seeds are 0 … 2³²−1: numpy's generators refuse a negative seed, and 32 bits is what every
+seeded library here takes."""
+MAX_SECONDS = 600.0
+"""The longest simulated episode (sim seconds; the study's episodes are 13–30 s)."""
+MAX_EPISODES = 10_000
+"""The most episodes one benchmark runs."""
+MAX_COUNT = 1_000
+"""The most episodes of one kind in a dataset (each split's seeds stay in their own block)."""
+MAX_THREADS = 256
+MAX_WORKERS = 256
+MAX_WAIT_S = 3600.0
+"""The longest wait an option sets (an approval, an answer's latency)."""
+
 # --------------------------------------------------------------------------- options
 
 OutMcapOpt = Annotated[Path, typer.Option("--out", "-o", help="Output .mcap file.")]
@@ -59,9 +75,16 @@ DataOpt = Annotated[
 ForceOpt = Annotated[bool, typer.Option("--force", help="Replace an existing output.")]
 TaskOpt = Annotated[str, typer.Option(help="towel | cup_rack | both")]
 ScenarioOpt = Annotated[str, typer.Option(help="C1 | C2 | C3 | C4 | rack")]
-SecondsOpt = Annotated[float, typer.Option(help="Episode length (sim seconds).")]
-LongestOpt = Annotated[float, typer.Option(help="Longest episode (sim seconds).")]
-SeedOpt = Annotated[int, typer.Option(help="Randomises objects, appearance and the disturbance.")]
+SecondsOpt = Annotated[
+    float, typer.Option(min=0.0, max=MAX_SECONDS, help="Episode length (sim seconds).")
+]
+LongestOpt = Annotated[
+    float, typer.Option(min=0.0, max=MAX_SECONDS, help="Longest episode (sim seconds).")
+]
+SeedOpt = Annotated[
+    int,
+    typer.Option(min=0, max=SEED_MAX, help="Randomises objects, appearance and the disturbance."),
+]
 TargetArmOpt = Annotated[str | None, typer.Option(help="C3/C4: left | right (default: by seed).")]
 VariantOpt = Annotated[
     str | None, typer.Option(help="Obstacle variant (hand, towel, box, foam, clutter...).")
@@ -81,7 +104,10 @@ CheckpointsOpt = Annotated[
     ),
 ]
 ThreadsOpt = Annotated[
-    int, typer.Option(min=1, help="Torch threads (PATCHMON_THREADS; 1 on a busy machine).")
+    int,
+    typer.Option(
+        min=1, max=MAX_THREADS, help="Torch threads (PATCHMON_THREADS; 1 on a busy machine)."
+    ),
 ]
 MonitorOpt = Annotated[str, typer.Option(help="patch, none, or a fitted baseline.")]
 MonitorCkptOpt = Annotated[
@@ -92,7 +118,9 @@ PatchCkptOpt = Annotated[
 ]
 ApproveAfterOpt = Annotated[
     float,
-    typer.Option(min=0.0, help="Auto-approve a human intervention after this many seconds."),
+    typer.Option(
+        min=0.0, max=MAX_WAIT_S, help="Auto-approve a human intervention after this many seconds."
+    ),
 ]
 BeliefFillOpt = Annotated[
     str, typer.Option(help="PATCH's belief fill (eq. 6): memory | prediction (the paper's).")

@@ -20,6 +20,11 @@ from rich.table import Table
 
 from backend.cli._common import (
     DATA,
+    MAX_EPISODES,
+    MAX_SECONDS,
+    MAX_THREADS,
+    MAX_WORKERS,
+    SEED_MAX,
     SETTINGS,
     TASKS,
     ApproveAfterOpt,
@@ -56,10 +61,14 @@ bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (print figures)."
 @bench_app.command("sim")
 def bench_sim(
     episodes: Annotated[
-        int, typer.Option(min=1, help="Clean episodes for the policy success rate.")
+        int,
+        typer.Option(min=1, max=MAX_EPISODES, help="Clean episodes for the policy success rate."),
     ] = 30,
-    seconds: Annotated[float, typer.Option(help="Length of the speed-test episode.")] = 10.0,
-    seed: Annotated[int, typer.Option(help="First seed.")] = 0,
+    seconds: Annotated[
+        float,
+        typer.Option(min=0.0, max=MAX_SECONDS, help="Length of the speed-test episode."),
+    ] = 10.0,
+    seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="First seed.")] = 0,
     policy: Annotated[
         str, typer.Option(help="scripted | learned (the ACT-style policies, beside the experts)")
     ] = "scripted",
@@ -71,14 +80,19 @@ def bench_sim(
     ensemble: Annotated[
         float | None,
         typer.Option(
-            min=0, help="--policy learned: temporal-ensembling weight decay (default ACT's 0.01)."
+            min=0.0,
+            max=10.0,
+            help="--policy learned: temporal-ensembling weight decay (default ACT's 0.01).",
         ),
     ] = None,
     no_ensemble: Annotated[
         bool, typer.Option("--no-ensemble", help="--policy learned: play each chunk as planned.")
     ] = False,
     threads: Annotated[
-        int, typer.Option(min=1, help="--policy learned: torch threads (1 on a busy machine).")
+        int,
+        typer.Option(
+            min=1, max=MAX_THREADS, help="--policy learned: torch threads (1 on a busy machine)."
+        ),
     ] = SETTINGS.threads,
 ) -> None:
     """Frame-generation speed (all three cameras) and the scripted policies' clean success;
@@ -244,7 +258,9 @@ def bench_sim_learned(
 
 @bench_app.command("calibration")
 def bench_calibration(
-    views: Annotated[int, typer.Option(min=6, help="Board views per fit (the tests use 12).")] = 16,
+    views: Annotated[
+        int, typer.Option(min=6, max=200, help="Board views per fit (the tests use 12).")
+    ] = 16,
     out: Annotated[Path, typer.Option("--out", "-o", help="The figures as JSON.")] = Path(
         "out/bench_calibration.json"
     ),
@@ -269,13 +285,16 @@ def bench_calibration(
 
 @bench_app.command("speed")
 def bench_speed(
-    frames: Annotated[int, typer.Option(min=6, help="Monitor ticks to time (after warm-up).")] = 40,
+    frames: Annotated[
+        int,
+        typer.Option(min=6, max=MAX_EPISODES, help="Monitor ticks to time (after warm-up)."),
+    ] = 40,
     ckpt: PatchCkptOpt = None,
     fiper: Annotated[
         Path | None,
         typer.Option(help="A fitted FIPER-style checkpoint (default: fitted on the bench frames)."),
     ] = None,
-    rounds: Annotated[int, typer.Option(min=1, help="Interleaved timing rounds.")] = 3,
+    rounds: Annotated[int, typer.Option(min=1, max=100, help="Interleaved timing rounds.")] = 3,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
     components: Annotated[
         bool,
@@ -329,7 +348,7 @@ def bench_dashboard(
         "out/bench_dashboard"
     ),
     minutes: Annotated[
-        float, typer.Option(min=0.1, help="Whole run, split over the phases.")
+        float, typer.Option(min=0.1, max=1440.0, help="Whole run, split over the phases.")
     ] = 10.0,
     clients: Annotated[str, typer.Option(help="Browser clients per phase, e.g. 1,3.")] = "1,3",
     monitor: MonitorOpt = "patch",
@@ -421,12 +440,18 @@ def bench_offline(
         str, typer.Option(help="Comma-separated method keys (default: all Table 1 rows).")
     ] = "",
     n_per_subset: Annotated[
-        int, typer.Option(min=1, help="Windows per (task, class) subset.")
+        int, typer.Option(min=1, max=MAX_EPISODES, help="Windows per (task, class) subset.")
     ] = 50,
-    epochs: Annotated[int, typer.Option(min=1, help="Latent-dynamics training epochs.")] = 2,
+    epochs: Annotated[
+        int, typer.Option(min=1, max=1000, help="Latent-dynamics training epochs.")
+    ] = 2,
     workers: Annotated[
         int,
-        typer.Option(min=1, help="Processes for features, fitting, scoring (PATCHMON_WORKERS)."),
+        typer.Option(
+            min=1,
+            max=MAX_WORKERS,
+            help="Processes for features, fitting, scoring (PATCHMON_WORKERS).",
+        ),
     ] = SETTINGS.workers,
     refit: Annotated[
         bool, typer.Option(help="Re-train PATCH models even if OUT has them.")
@@ -507,7 +532,12 @@ def bench_closed_loop(
         Path, typer.Option("--out", "-o", help="Output folder: table2.md|csv, episodes, models.")
     ],
     episodes: Annotated[
-        int, typer.Option(min=1, help="Disturbed episodes per monitor (plus N//4 C3 and C2).")
+        int,
+        typer.Option(
+            min=1,
+            max=100,  # the disturbed, C3 and C2 seeds of a split are 100 apart
+            help="Disturbed episodes per monitor (plus N//4 C3 and C2).",
+        ),
     ] = 20,
     monitors: Annotated[
         str, typer.Option(help="Comma-separated: patch, fiper, rnd-a, none.")
@@ -516,10 +546,14 @@ def bench_closed_loop(
         Path | None,
         typer.Option("--data", help="Dataset to fit the baselines on (if OUT/models has none)."),
     ] = None,
-    seconds: Annotated[float, typer.Option(min=5.0, help="Longest episode (sim seconds).")] = 30.0,
+    seconds: Annotated[
+        float, typer.Option(min=5.0, max=MAX_SECONDS, help="Longest episode (sim seconds).")
+    ] = 30.0,
     approve_after: ApproveAfterOpt = 1.0,
     ckpt: PatchCkptOpt = None,
-    workers: Annotated[int, typer.Option(min=1, help="Parallel sessions.")] = SETTINGS.workers,
+    workers: Annotated[
+        int, typer.Option(min=1, max=MAX_WORKERS, help="Parallel sessions.")
+    ] = SETTINGS.workers,
     record: Annotated[
         bool, typer.Option(help="Record one PATCH session per disturbance kind (MCAP).")
     ] = True,
@@ -528,6 +562,7 @@ def bench_closed_loop(
         int,
         typer.Option(
             min=0,
+            max=(SEED_MAX - 500_300) // 1000,  # its seeds, 500 000 + 1000 × N + i, in 32 bits
             help="Episode split: 0 = the study split (seeds 500000+, the committed Table 2); "
             "1, 2, ... are development splits (seeds 500000 + 1000*N) to tune on.",
         ),
@@ -535,7 +570,10 @@ def bench_closed_loop(
     policy: PolicyOpt = "scripted",
     checkpoints: CheckpointsOpt = None,
     threads: Annotated[
-        int, typer.Option(min=1, help="Torch threads per session process (1 with 2 workers).")
+        int,
+        typer.Option(
+            min=1, max=MAX_THREADS, help="Torch threads per session process (1 with 2 workers)."
+        ),
     ] = 1,
     force: ForceOpt = False,
 ) -> None:

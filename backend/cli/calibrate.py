@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -56,10 +57,19 @@ calibrate_app = typer.Typer(
 )
 
 BoardOpt = Annotated[str, typer.Option("--board", help=f"Board kind: {' | '.join(BOARD_KINDS)}.")]
-ColsOpt = Annotated[int, typer.Option("--cols", min=3, help="Squares across (not inner corners).")]
-RowsOpt = Annotated[int, typer.Option("--rows", min=3, help="Squares down (not inner corners).")]
-SquareOpt = Annotated[float, typer.Option("--square-mm", min=0.1, help="Square size (mm).")]
-MarkerOpt = Annotated[float | None, typer.Option("--marker-mm", help="ChArUco marker size (mm).")]
+ColsOpt = Annotated[
+    int, typer.Option("--cols", min=3, max=100, help="Squares across (not inner corners).")
+]
+RowsOpt = Annotated[
+    int, typer.Option("--rows", min=3, max=100, help="Squares down (not inner corners).")
+]
+SquareOpt = Annotated[
+    float, typer.Option("--square-mm", min=0.1, max=1000.0, help="Square size (mm).")
+]
+MarkerOpt = Annotated[
+    float | None,
+    typer.Option("--marker-mm", min=0.1, max=1000.0, help="ChArUco marker size (mm)."),
+]
 DictOpt = Annotated[
     str, typer.Option("--dict", help="ChArUco ArUco dictionary, e.g. 4X4_50, 5X5_100.")
 ]
@@ -165,7 +175,7 @@ def _floats(text: str, n: int, opt: str) -> list[float]:
         vals = [float(v) for v in text.replace(" ", "").split(",")]
     except ValueError:
         vals = []
-    if len(vals) != n:
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
         raise CalibrationError(f"{opt} takes {n} comma-separated numbers, got {text!r}")
     return vals
 
@@ -175,7 +185,7 @@ def _floats(text: str, n: int, opt: str) -> list[float]:
 def board_cmd(
     out: Annotated[Path, typer.Option("--out", help="PNG file to write.")],
     spec: BoardOptions = BoardOptions(),
-    px_per_square: Annotated[int, typer.Option(min=8, help="Pixels per square.")] = 120,
+    px_per_square: Annotated[int, typer.Option(min=8, max=1000, help="Pixels per square.")] = 120,
     force: ForceOpt = False,
 ) -> None:
     """Write a printable board image (print it at PX-PER-SQUARE pixels per SQUARE-MM)."""

@@ -24,7 +24,7 @@ from typing import Annotated
 
 import typer
 
-from backend.cli._common import CheckpointsOpt
+from backend.cli._common import MAX_THREADS, CheckpointsOpt
 from patchmon.errors import ConfigError
 from patchmon.settings import default_threads
 
@@ -44,11 +44,15 @@ def serve_cmd(
     host: Annotated[
         str, typer.Option("--host", help="Address to listen on (loopback by default).")
     ] = "127.0.0.1",
-    port: Annotated[int, typer.Option("--port", help="TCP port (0: any free port).")] = 8080,
+    port: Annotated[
+        int, typer.Option("--port", help="TCP port, 0…65535 (0: any free port).")
+    ] = 8080,
     latency: Annotated[
         float,
         typer.Option(
             "--latency",
+            min=0.0,
+            max=60.0,
             help="Answer each chunk no sooner than this (s; a stand-in for inference time).",
         ),
     ] = 0.0,
@@ -64,7 +68,10 @@ def serve_cmd(
     threads: Annotated[
         int,
         typer.Option(
-            "--threads", min=0, help="--policy learned: torch threads (0: PATCHMON_THREADS)."
+            "--threads",
+            min=0,
+            max=MAX_THREADS,
+            help="--policy learned: torch threads (0: PATCHMON_THREADS).",
         ),
     ] = 0,
 ) -> None:
@@ -72,8 +79,6 @@ def serve_cmd(
     ones too) over LeRobot's async-inference protocol."""
     if not 0 <= port <= 65535:
         raise ConfigError(f"--port must be 0…65535, got {port}")
-    if not latency >= 0:
-        raise ConfigError(f"--latency must be ≥ 0 s, got {latency}")
     from backend.runtime.policy_kinds import policy_factory
     from policies.lerobot.sim_server import serve  # the simulator loads only for this command
 

@@ -14,6 +14,10 @@ from rich.table import Table
 
 from backend.cli._common import (
     DATA,
+    MAX_COUNT,
+    MAX_THREADS,
+    MAX_WORKERS,
+    SEED_MAX,
     SETTINGS,
     ApproveAfterOpt,
     BeliefFillOpt,
@@ -48,6 +52,10 @@ from patchmon.errors import ConfigError
 from patchmon.outputs import atomic_output, check_output, check_resumable_dir
 
 sim_app = typer.Typer(no_args_is_help=True, help="The simulated two-Piper cell.")
+
+DATASET_SEED_MAX = (SEED_MAX - 700_000) // 10_000
+"""An episode's seed is its split's base (≤ 600 000) + 10 000 × the dataset seed + its index
+(``drivers.sim.dataset``): this keeps every one a 32-bit seed."""
 
 
 def _print_result(result, out: Path | None = None) -> None:
@@ -205,35 +213,55 @@ def sim_dataset(
     out: Annotated[
         Path, typer.Option("--out", "-o", help="Dataset folder (PATCHMON_DATA_DIR/sim).")
     ] = DATA,
-    train: Annotated[int, typer.Option(min=0, help="D_train episodes (clean rollouts).")] = 16,
-    clean: Annotated[int, typer.Option(min=0, help="D_clean episodes (baseline calibration).")] = 6,
-    eval_per_class: Annotated[
-        int, typer.Option(min=0, help="Eval episodes per class (and per target arm for C3/C4).")
+    train: Annotated[
+        int, typer.Option(min=0, max=MAX_COUNT, help="D_train episodes (clean rollouts).")
+    ] = 16,
+    clean: Annotated[
+        int, typer.Option(min=0, max=MAX_COUNT, help="D_clean episodes (baseline calibration).")
     ] = 6,
-    rack: Annotated[int, typer.Option(min=0, help="Eval rack-knocked-down episodes.")] = 4,
+    eval_per_class: Annotated[
+        int,
+        typer.Option(
+            min=0, max=MAX_COUNT, help="Eval episodes per class (and per target arm for C3/C4)."
+        ),
+    ] = 6,
+    rack: Annotated[
+        int, typer.Option(min=0, max=MAX_COUNT, help="Eval rack-knocked-down episodes.")
+    ] = 4,
     unseen_per_class: Annotated[
-        int, typer.Option(min=0, help="Unseen-appearance episodes per class/arm.")
+        int, typer.Option(min=0, max=MAX_COUNT, help="Unseen-appearance episodes per class/arm.")
     ] = 3,
-    unseen_rack: Annotated[int, typer.Option(min=0, help="Unseen-appearance rack episodes.")] = 2,
+    unseen_rack: Annotated[
+        int, typer.Option(min=0, max=MAX_COUNT, help="Unseen-appearance rack episodes.")
+    ] = 2,
     seconds: SecondsOpt = 13.0,
     stress: Annotated[
         int,
         typer.Option(
             min=0,
+            max=MAX_COUNT,
             help="Stress-split episodes per case (drifted top camera, near misses, new "
             "obstacle shapes and colours); 0: none.",
         ),
     ] = 0,
-    seed: Annotated[int, typer.Option(help="Dataset seed (offsets every episode seed).")] = 0,
+    seed: Annotated[
+        int,
+        typer.Option(
+            min=0, max=DATASET_SEED_MAX, help="Dataset seed (offsets every episode seed)."
+        ),
+    ] = 0,
     workers: Annotated[
-        int, typer.Option(min=1, help="Parallel episode processes (PATCHMON_WORKERS).")
+        int,
+        typer.Option(min=1, max=MAX_WORKERS, help="Parallel episode processes (PATCHMON_WORKERS)."),
     ] = SETTINGS.workers,
     image_format: ImageFormatOpt = "jpeg",
     policy: PolicyOpt = "scripted",
     checkpoints: CheckpointsOpt = None,
     threads: Annotated[
         int,
-        typer.Option(min=1, help="--policy learned: torch threads per episode process."),
+        typer.Option(
+            min=1, max=MAX_THREADS, help="--policy learned: torch threads per episode process."
+        ),
     ] = 1,
     fresh: Annotated[bool, typer.Option(help="Rebuild episodes already on disk.")] = False,
     force: Annotated[

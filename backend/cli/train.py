@@ -25,6 +25,7 @@ from rich.table import Table
 
 from backend.cli._common import (
     DATA,
+    SEED_MAX,
     SETTINGS,
     TASKS,
     DataOpt,
@@ -43,24 +44,43 @@ from patchmon.outputs import check_output
 train_app = typer.Typer()
 """Mounted without a name: its commands are top-level ones."""
 
+MAX_STEPS = 1_000_000
+MAX_EPOCHS = 1_000
+MAX_BATCH = 4_096
+
 
 @train_app.command("train-policy")
 def train_policy_cmd(
     task: Annotated[str, typer.Option("--task", help="towel | cup_rack")],
     data: DataOpt,
     out: Annotated[Path, typer.Option("--out", "-o", help="The policy checkpoint (.pt).")],
-    steps: Annotated[int, typer.Option(min=1, help="Optimizer steps in all.")] = 4000,
-    batch_size: Annotated[int, typer.Option(min=1, help="Samples per step.")] = 64,
-    lr: Annotated[float, typer.Option(help="Peak learning rate (AdamW).")] = 3e-4,
-    beta: Annotated[float, typer.Option(help="KL weight of the CVAE (ACT: 10).")] = 10.0,
+    steps: Annotated[
+        int, typer.Option(min=1, max=MAX_STEPS, help="Optimizer steps in all.")
+    ] = 4000,
+    batch_size: Annotated[int, typer.Option(min=1, max=MAX_BATCH, help="Samples per step.")] = 64,
+    lr: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="Peak learning rate (AdamW, > 0).")
+    ] = 3e-4,
+    beta: Annotated[
+        float, typer.Option(min=0.0, max=1000.0, help="KL weight of the CVAE (ACT: 10).")
+    ] = 10.0,
     every: Annotated[
-        int, typer.Option(min=1, help="Use every N-th demo frame as a sample (features cached).")
+        int,
+        typer.Option(
+            min=1, max=1000, help="Use every N-th demo frame as a sample (features cached)."
+        ),
     ] = 2,
-    val_fraction: Annotated[float, typer.Option(help="Episodes held out for validation.")] = 0.1,
+    val_fraction: Annotated[
+        float, typer.Option(min=0.0, max=0.5, help="Episodes held out for validation.")
+    ] = 0.1,
     eval_every: Annotated[
-        int, typer.Option(min=1, help="Steps between validation + checkpoint writes.")
+        int,
+        typer.Option(min=1, max=MAX_STEPS, help="Steps between validation + checkpoint writes."),
     ] = 250,
-    seed: Annotated[int, typer.Option(help="Random seed of the initialisation and batches.")] = 0,
+    seed: Annotated[
+        int,
+        typer.Option(min=0, max=SEED_MAX, help="Random seed of the initialisation and batches."),
+    ] = 0,
     threads: ThreadsOpt = SETTINGS.threads,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue from --out's training state.")
@@ -141,20 +161,22 @@ def train(
     ] = "light",
     encoder: Annotated[str, typer.Option(help="effnet | effnet-shallow | dinov3")] = "effnet",
     encoder_weights: Annotated[Path | None, typer.Option(help="DINOv3 weights folder.")] = None,
-    epochs: Annotated[int, typer.Option(min=1)] = 8,
-    batch_size: Annotated[int, typer.Option(min=1)] = 32,
-    lr: Annotated[float, typer.Option(help="Learning rate (> 0).")] = 1e-3,
+    epochs: Annotated[int, typer.Option(min=1, max=MAX_EPOCHS)] = 8,
+    batch_size: Annotated[int, typer.Option(min=1, max=MAX_BATCH)] = 32,
+    lr: Annotated[float, typer.Option(min=0.0, max=1.0, help="Learning rate (> 0).")] = 1e-3,
     stride: Annotated[
         int,
-        typer.Option(min=1, help="Monitor every k-th camera frame (PATCHMON_MONITOR_STRIDE)."),
+        typer.Option(
+            min=1, max=30, help="Monitor every k-th camera frame (PATCHMON_MONITOR_STRIDE)."
+        ),
     ] = SETTINGS.monitor_stride,
-    seed: Annotated[int, typer.Option()] = 0,
+    seed: Annotated[int, typer.Option(min=0, max=SEED_MAX)] = 0,
     resume: Annotated[bool, typer.Option(help="Continue an interrupted run.")] = False,
     max_episodes: Annotated[
-        int | None, typer.Option(min=1, help="Use at most N training episodes.")
+        int | None, typer.Option(min=1, max=1_000_000, help="Use at most N training episodes.")
     ] = None,
     log_sigma_min: Annotated[
-        float, typer.Option(help="Floor of log σ (sensor-noise level).")
+        float, typer.Option(min=-20.0, max=5.0, help="Floor of log σ (sensor-noise level).")
     ] = -2.5,
     cache_dir: Annotated[
         Path | None,
@@ -168,6 +190,8 @@ def train(
         float | None,
         typer.Option(
             "--effort-gate",
+            min=0.0,
+            max=1000.0,
             help="Keep this stall / contact gate (N·m) instead of the one fitted from "
             "D_train's largest effort (the checkpoint notes both).",
         ),

@@ -103,7 +103,7 @@ def no_train_dataset(tmp_path: Path) -> Path:
         (["sim", "dataset", "--out", "OUT/ds", "--train", "-1"], ["--train", "0"]),
         (["sim", "dataset", "--out", "OUT/ds", "--unseen-rack", "-3"], ["--unseen-rack"]),
         (["sim", "record", "--out", "OUT/e.mcap", "--seconds", "0.01"], ["too short", "30 Hz"]),
-        (["sim", "record", "--out", "OUT/e.mcap", "--seconds", "nan"], ["too short"]),
+        (["sim", "record", "--out", "OUT/e.mcap", "--seconds", "nan"], ["--seconds"]),
         (["sim", "record", "--out", "OUT/e.mcap", "--target-arm", "up"], ["left, right"]),
         (["sim", "record", "--out", "OUT/e.mcap", "--scenario", "C9"], ["scenario", "C4"]),
         (["bench", "sim", "--seconds", "0"], ["too short"]),
