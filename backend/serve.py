@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+import signal
 import socket
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -231,6 +232,10 @@ def build_server(
     return Server(app, store, live, lv, password, settings)
 
 
+def _terminated(signum: int, frame: Any) -> None:
+    raise SystemExit(0)
+
+
 def serve(
     settings: Settings,
     *,
@@ -248,9 +253,14 @@ def serve(
     proxy_headers: bool = False,
     allow_ips: str | None = None,
 ) -> None:
-    """Run the dashboard until Ctrl-C. ``proxy_headers``/``allow_ips``: trust a proxy's
-    forwarded headers (:func:`uvicorn_config`)."""
+    """Run the dashboard until Ctrl-C or ``SIGTERM`` (a service manager's stop): both end the
+    running session cleanly (``ended``, its recording finished) before the process exits.
+    ``proxy_headers``/``allow_ips``: trust a proxy's forwarded headers (:func:`uvicorn_config`)."""
     import uvicorn
+
+    # uvicorn handles SIGTERM while it serves, then raises it again once it has shut down; with
+    # the default handler that would end the process before the session and recording close
+    signal.signal(signal.SIGTERM, _terminated)
 
     host = host or settings.host
     port = int(port or settings.port)

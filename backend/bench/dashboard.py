@@ -25,20 +25,14 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import re
-import signal
-import socket
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-import httpx
-
 from backend.bench.chromium import CHROMIUM_ARGS, chromium_executable
+from backend.bench.served import Served, WireClient, cookie_header, proc_sample
 from patchmon.errors import ConfigError
 
 # in the page: watch every text input; each time the one holding the frame's wall time changes,
@@ -62,9 +56,6 @@ WATCH_JS = """
 """
 
 
-WALL_RE = re.compile(rb"1[0-9]{9}\.[0-9]{6}")
-
-
 class _BrowserClient:
     """A headless Chromium page on ``/view/`` that notes every change of the frame wall time."""
 
@@ -82,74 +73,6 @@ class _BrowserClient:
                 "() => { const l = window.__lat; window.__lat = []; return l; }"
             )
         ]
-
-
-class _WireClient:
-    """A client that speaks viser's websocket through the authenticated proxy and renders
-    nothing: it finds the frame wall time in each message batch it receives (the value travels
-    as text inside viser's msgpack), so it measures the server and the transport alone."""
-
-    def __init__(self, url: str, cookie: str) -> None:
-        import threading
-
-        import viser
-        from websockets.sync.client import connect
-
-        self.points: list[tuple[float, float]] = []
-        self._ws = connect(
-            url,
-            additional_headers={"Cookie": cookie},
-            subprotocols=[f"viser-v{viser.__version__}"],
-            max_size=None,
-        )
-        self._stop = False
-        self._last = b""
-        self._thread = threading.Thread(target=self._loop, daemon=True)
-        self._thread.start()
-
-    def _loop(self) -> None:
-        while not self._stop:
-            try:
-                msg = self._ws.recv(timeout=1.0)
-            except TimeoutError:
-                continue
-            except Exception:
-                return
-            now = time.time()
-            if isinstance(msg, str):
-                msg = msg.encode()
-            found = WALL_RE.findall(msg)
-            if found and found[-1] != self._last:
-                self._last = found[-1]
-                self.points.append((now, float(found[-1])))
-
-    def take(self) -> list[tuple[float, float]]:
-        pts, self.points = self.points, []
-        return pts
-
-    def close(self) -> None:
-        self._stop = True
-        self._ws.close()
-        self._thread.join(5)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _proc_sample(pid: int) -> tuple[float, int]:
-    """(CPU seconds used so far, resident bytes) of a process, from /proc."""
-    stat = Path(f"/proc/{pid}/stat").read_text()
-    fields = stat[stat.rindex(")") + 2 :].split()
-    ticks = os.sysconf("SC_CLK_TCK")
-    cpu = (int(fields[11]) + int(fields[12])) / ticks
-    rss = 0
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            rss = int(line.split()[1]) * 1024
-    return cpu, rss
 
 
 def _pct(xs: list[float], q: float) -> float | None:
@@ -201,49 +124,20 @@ def run(
     out.mkdir(parents=True, exist_ok=True)
     data = Path(tempfile.mkdtemp(prefix="patchmon-bench-dash-"))
     launcher = (_niced(exe, data) if nice else exe) if exe else None
-    port, viser = _free_port(), _free_port()
-    base = f"http://127.0.0.1:{port}"
-    log = out / "serve.log"
-    env = {
-        **os.environ,
-        "PATCHMON_DATA_DIR": str(data),
-        "PATCHMON_VISER_PORT": str(viser),
-        "PATCHMON_THREADS": str(threads),
-        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-    }
-    cmd = [sys.executable, "-c", "from backend.cli import main; main()", "serve"]
-    proc = subprocess.Popen(
-        [*cmd, "--port", str(port), "--monitor", monitor],
-        env=env,
-        stdout=log.open("w"),
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
+    served = Served(data, out / "serve.log", monitor=monitor, threads=threads)
+    base, port = served.base, served.port
     phases: list[dict[str, Any]] = []
     samples: list[dict[str, float]] = []
     try:
-        t0 = time.monotonic()
-        while True:
-            try:
-                if httpx.get(f"{base}/api/health", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None or time.monotonic() - t0 > 300:
-                raise ConfigError(f"the server did not start; see {log}")
-            time.sleep(0.5)
-        m = re.search(r"'admin' with password (\S+)", log.read_text())
-        if m is None:
-            raise ConfigError(f"no first-run password in {log}")
-        api = httpx.Client(base_url=base, timeout=10)
-        r = api.post("/api/auth/login", json={"username": "admin", "password": m.group(1)})
-        r.raise_for_status()
+        served.start()
+        proc = served.proc
+        api = served.login()
         cookies = [
             {"name": k, "value": v, "domain": "127.0.0.1", "path": "/"}
             for k, v in api.cookies.items()
         ]
         phase_s = 60.0 * minutes / len(clients)
-        cpu0, _ = _proc_sample(proc.pid)
+        cpu0, _ = proc_sample(proc.pid)
         w0 = time.monotonic()
         with contextlib.ExitStack() as stack:
             browser = None
@@ -257,8 +151,7 @@ def run(
                     if browser is not None:
                         watchers.append(_BrowserClient(browser, base, cookies, viewport))
                     else:
-                        jar = "; ".join(f"{k}={v}" for k, v in api.cookies.items())
-                        w = _WireClient(f"ws://127.0.0.1:{port}/view", jar)
+                        w = WireClient(f"ws://127.0.0.1:{port}/view", cookie_header(api))
                         stack.callback(w.close)
                         watchers.append(w)
                 for w in watchers:
@@ -269,7 +162,7 @@ def run(
                 last = (cpu0, w0)
                 while time.monotonic() - start < phase_s:
                     time.sleep(5.0)
-                    cpu, rss = _proc_sample(proc.pid)
+                    cpu, rss = proc_sample(proc.pid)
                     now = time.monotonic()
                     st = api.get("/api/live").json()
                     live.append(st)
@@ -310,11 +203,7 @@ def run(
                     }
                 )
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
+        served.stop()
     result = {
         "minutes": minutes,
         "monitor": monitor,

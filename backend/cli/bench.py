@@ -4,6 +4,7 @@ patchmon bench sim [--policy learned]     frame generation speed, the policies' 
 patchmon bench calibration                calibration accuracy against the simulator's truth
 patchmon bench speed [--json]             PATCH's and FIPER-style's per-tick milliseconds
 patchmon bench dashboard                  a served dashboard watched by headless Chromium
+patchmon bench soak --minutes N           a served dashboard worked, killed, restarted, audited
 patchmon bench offline --out DIR          Table 1 (docs/benchmark.md)
 patchmon bench closed-loop --out DIR      Table 2 (docs/benchmark.md)
 """
@@ -417,6 +418,72 @@ def bench_dashboard(
         )
     console.print(t)
     console.print(f"wrote {out / 'dashboard.json'}")
+
+
+# --------------------------------------------------------------------------- soak
+
+
+@bench_app.command("soak")
+def bench_soak(
+    minutes: Annotated[
+        float, typer.Option(min=1.0, max=1440.0, help="How long the server is worked.")
+    ] = 60.0,
+    out: Annotated[Path, typer.Option(help="Folder for soak.json and the server log.")] = Path(
+        "out/bench_soak"
+    ),
+    kill_every: Annotated[
+        float, typer.Option(min=30.0, max=86400.0, help="Seconds between kill -9 and restart.")
+    ] = 360.0,
+    inject_every: Annotated[
+        float, typer.Option(min=5.0, max=3600.0, help="Seconds between injected disturbances.")
+    ] = 45.0,
+    monitor: MonitorOpt = "patch",
+    threads: ThreadsOpt = 1,
+) -> None:
+    """Sessions back to back on a real `patchmon serve` (injects, approvals, an operator and a
+    viewer client, periodic kill -9 and restart); memory, open files, DB size, recordings, and
+    every session accounted for. Exit 1 when something is not."""
+    from backend.bench.soak import SoakConfig, run
+
+    cfg = SoakConfig(
+        minutes=minutes,
+        kill_every_s=kill_every,
+        inject_every_s=inject_every,
+        monitor=monitor,
+        threads=threads,
+    )
+    res = run(cfg, out, echo=console.print)
+    t = Table(title=f"soak, {res['minutes_run']:g} min, {res['kills']} kill -9")
+    for col in ("since (min)", "startup s", "RSS MB first→last (max)", "open files first→last"):
+        t.add_column(col)
+    for lf in res["lifetimes"]:
+        t.add_row(
+            f"{lf['start_min']:.1f}",
+            f"{lf['startup_s']:.0f}",
+            f"{lf['rss_mb_first']:.0f}→{lf['rss_mb_last']:.0f} ({lf['rss_mb_max']:.0f})",
+            f"{lf['open_files_first']}→{lf['open_files_last']}",
+        )
+    console.print(t)
+    loss = res["kill_loss_s_max"]
+    console.print(
+        f"sessions {res['sessions']} {res['by_status']}, events {res['events']} "
+        f"(triggers {res['triggers']}), interventions {res['interventions']} "
+        f"({res['decided_by_client']} decided by the operator), injects {res['injects']}, "
+        f"recorded frames {res['recorded_frames']}, pruned recordings {res['pruned_recordings']}"
+    )
+    console.print(
+        f"kill -9: {res['kills']}, recording lost at a kill ≤ "
+        f"{'–' if loss is None else f'{loss:.3f}'} s (bound {cfg.loss_bound_s} s); "
+        f"DB {res['db_mb_end']} MB, recordings {res['recordings_end']} "
+        f"({res['recordings_mb_end']} MB); requests {res['requests']}, HTTP 5xx "
+        f"{res['http_5xx']}; view {res['view_messages']} messages ({res['view_mb']} MB, "
+        f"{res['view_connects']} connects); loop {res['loop_hz_median']:.1f} Hz median"
+    )
+    for p in res["problems"]:
+        console.print(f"[red]problem:[/red] {p}")
+    console.print(f"wrote {out / 'soak.json'}")
+    if res["problems"]:
+        raise typer.Exit(1)
 
 
 # --------------------------------------------------------------------------- offline
