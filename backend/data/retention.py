@@ -21,11 +21,12 @@ import contextlib
 import datetime as dt
 import errno
 import logging
+import math
 import os
 import shutil
 import sqlite3
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -83,7 +84,8 @@ def is_disk_full(exc: BaseException | None) -> bool:
 
 
 def _mb(n: float) -> str:
-    return f"{n / MB:.1f} MB"
+    """Megabytes to one decimal, rounded down (so 'free' never reads as enough when it is not)."""
+    return f"{math.floor(n / MB * 10) / 10:.1f} MB"
 
 
 def _gb(n: float) -> str:
@@ -209,14 +211,17 @@ class Retention:
             items.append(_Item(c["id"], path, size, age, bool(c["flagged"])))
         return items, kept
 
-    def run(self, *, why: str = "scheduled") -> list[dict[str, Any]]:
-        """Delete what the limits ask for; the deleted ``{session_id, bytes, reason}``."""
+    def run(self, *, why: str = "scheduled", spare: Iterable[int] = ()) -> list[dict[str, Any]]:
+        """Delete what the limits ask for, never the sessions in ``spare``; the deleted
+        ``{session_id, bytes, reason}``."""
         with self._lock:
-            return self._run(why)
+            return self._run(why, set(spare))
 
-    def _run(self, why: str) -> list[dict[str, Any]]:
+    def _run(self, why: str, spare: set[int]) -> list[dict[str, Any]]:
         lim = self.limits
         items, kept = self._items()
+        kept += sum(it.session_id in spare for it in items)
+        items = [it for it in items if it.session_id not in spare]
         used = self.used()
         free = self.free()
         doomed: dict[int, str] = {}
@@ -294,7 +299,8 @@ class Retention:
             return ""
         return (
             "; ".join(parts)
-            + f": nothing left to delete ({kept} labelled or intervened session(s) are kept; "
+            + f": nothing left to delete ({kept} labelled, intervened or disk-full session(s) are "
+            "kept; "
             "free space or raise the limit)"
         )
 

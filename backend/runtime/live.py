@@ -9,6 +9,14 @@ InterventionDesk`); nothing is written to the database at frame rate. The newest
 published by a :class:`~backend.runtime.status.StatusBoard` to the live view and
 ``GET /api/live``.
 
+Storage: with a :class:`~backend.data.retention.Retention`, old recordings are pruned after each
+session, and the data dir's free space is checked before a session begins and every
+``disk_check_s`` of session time while it records. When the disk is low and pruning does not
+free enough — or a write fails with ENOSPC — the running session ends (outcome ``end:
+disk_full``, its MCAP readable as far as written) and no new one begins: the cell holds, the
+status says ``holding: disk full (...)`` under ``storage.hold``, and sessions resume once the
+space is back.
+
 An operator acts through it: :meth:`inject` ends the running session and starts the next with a
 disturbance (a source that takes disturbances: the sim); :meth:`approve` / :meth:`deny` decide a
 pending human intervention; :meth:`reconnect` clears a rig arm's latched fault. Every operator
@@ -26,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from backend.data.retention import Retention, is_disk_full
 from backend.runtime.desk import InterventionDesk, user_id, user_name
 from backend.runtime.executor import Executor, ExecutorConfig, TickResult
 from backend.runtime.session import MonitorFactory, build_monitor, run_session
@@ -69,6 +78,10 @@ class LiveConfig:
     """Wall seconds between sessions."""
     max_episodes: int | None = None
     """Stop after this many sessions (None: until stopped)."""
+    disk_check_s: float = 1.0
+    """Session seconds between free-space checks while a session records."""
+    disk_recheck_s: float = 10.0
+    """Wall seconds between free-space checks while the cell holds for a full disk."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, SessionSource):
@@ -98,7 +111,8 @@ class LiveService:
     tools); ``data_dir``: where ``sessions/<name>.mcap`` go; ``monitor_factory``: builds each
     session's monitor from its cell and policies (tests use a ground-truth stand-in; None:
     ``config.monitor`` by name, built once); ``clock``: the wall time of snapshots and the
-    pause between sessions."""
+    pause between sessions; ``retention``: the data dir's storage limits (None: no pruning and
+    no free-space checks)."""
 
     def __init__(
         self,
@@ -108,6 +122,7 @@ class LiveService:
         *,
         monitor_factory: MonitorFactory | None = None,
         clock: Clock = SYSTEM_CLOCK,
+        retention: Retention | None = None,
     ) -> None:
         self.store = store
         self.clock = clock
@@ -125,6 +140,12 @@ class LiveService:
         self._monitor = None
         self._error = ""
         self._episodes = 0
+        self.retention = retention
+        self._hold = ""
+        self._disk_full_at: float | None = None
+        self._unended: list[tuple[int, str, dict]] = []
+        self._spare: set[int] = set()
+        """Sessions a full disk ended: retention keeps their recordings while the disk is low."""
 
     @property
     def source(self) -> SessionSource:
@@ -251,7 +272,13 @@ class LiveService:
             "driver": self.config.driver,
             "arm_faults": self._arm_faults(),
             "sensor_problems": dict(self.board.problems) if self.running else {},
+            "storage": self._storage(),
         }
+
+    def _storage(self) -> dict[str, Any] | None:
+        if self.retention is None:
+            return None
+        return {**self.retention.status(), "hold": self._hold if self.running else ""}
 
     def _arm_faults(self) -> dict[str, str | None]:
         """A rig's latched arm faults (watchdog, e-stop, bus errors); reconnect clears them."""
@@ -270,6 +297,8 @@ class LiveService:
         try:
             cap = self.config.max_episodes
             while not self._stop.is_set() and (cap is None or self._episodes < cap):
+                if not self._wait_for_space():
+                    break
                 with self._lock:  # an injected plan and its restart are taken together
                     self._restart.clear()
                     session = self.source.open()
@@ -285,6 +314,72 @@ class LiveService:
             self._error = f"the live loop stopped: {exc}"
         finally:
             self._executor = None
+            self._hold = ""
+
+    # ------------------------------------------------------------------ storage
+    def _disk_low(self) -> str | None:
+        """None when the data dir has the free space it needs (pruning first if it has not),
+        else what is wrong."""
+        ret = self.retention
+        if ret is None:
+            return None
+        if ret.low_space() is None:
+            return None
+        ret.run(why="disk low", spare=self._spare)
+        return ret.low_space()
+
+    def _wait_for_space(self) -> bool:
+        """Hold until the data dir has room for a session; False when stopped meanwhile."""
+        self._end_unended()
+        if self.retention is None:
+            return True
+        while True:
+            self._end_unended()
+            recent = self._disk_full_at is not None and (
+                self.clock.monotonic() - self._disk_full_at < self.config.disk_recheck_s
+            )
+            why = None if recent else self._disk_low()
+            if not recent and why is None and not self._unended:
+                if self._hold:
+                    log.warning("disk space is back; the live cell resumes")
+                self._hold = ""
+                self._disk_full_at = None
+                self._spare.clear()
+                return True
+            if why is not None:  # else: a write just failed, or a session waits to be ended
+                hold = f"holding: disk full ({why})"
+                if hold != self._hold:
+                    log.warning("%s; no session starts until there is room", hold)
+                self._hold = hold
+            if self.clock.wait(self._stop, self.config.disk_recheck_s):
+                return False
+
+    def _end_unended(self) -> None:
+        """End in the database the sessions a full disk kept it from ending."""
+        while self._unended and self.store is not None:
+            sid, status, outcome = self._unended[0]
+            try:
+                self.store.end_session(sid, status=status, outcome=outcome)
+            except Exception as exc:
+                if not is_disk_full(exc):
+                    raise
+                return
+            self._unended.pop(0)
+
+    def _disk_full(self, why: str | None = None) -> None:
+        """The disk is full (``why``: the free-space check's words; None: a write failed):
+        hold until the next check finds room."""
+        ret = self.retention
+        if ret is None:
+            return
+        if why is None:
+            why = ret.low_space() or (
+                f"a write failed with no space left; {ret.free() / 1e6:.1f} MB free under "
+                f"{ret.data_dir}"
+            )
+        self._disk_full_at = self.clock.monotonic()
+        self._hold = f"holding: disk full ({why})"
+        log.warning("%s; the session ends and none starts until there is room", self._hold)
 
     def _build_monitor(self, session: Session):
         if self.monitor_factory is not None:
@@ -330,11 +425,19 @@ class LiveService:
                     self._executor = ex
                     self.desk.begin(sid, ex)
 
+            next_check = [0.0]
+
             def stop(res: TickResult) -> str | None:
                 if self._stop.is_set():
                     return "stopped"
                 if self._restart.is_set():
                     return "injected"
+                if rec is not None and self.retention is not None and res.frame.t >= next_check[0]:
+                    next_check[0] = res.frame.t + self.config.disk_check_s
+                    why = self._disk_low()
+                    if why is not None:
+                        self._disk_full(why)
+                        return "disk_full"
                 return None
 
             res = run_session(
@@ -355,12 +458,23 @@ class LiveService:
                 "cell_seconds": self.board.t,
                 "faults": len(res.faults),
             }
+            if res.end == "disk_full":
+                outcome["disk"] = self._hold.removeprefix("holding: ")
+                if sid is not None:
+                    self._spare.add(sid)
         except Exception as exc:
             status = "ended_abnormally"
-            outcome = {"end": "error", "error": str(exc)}
-            self._error = f"episode failed: {exc}"
-            log.exception("live episode failed")
-            if not isinstance(exc, PatchmonError | OSError):
+            if is_disk_full(exc):  # a write found the disk full: end, keep what was written
+                self._disk_full()
+                outcome = {"end": "disk_full", "error": str(exc)}
+                if sid is not None:
+                    self._spare.add(sid)
+                log.warning("live episode ended: the disk is full (%s)", exc)
+            else:
+                outcome = {"end": "error", "error": str(exc)}
+                self._error = f"episode failed: {exc}"
+                log.exception("live episode failed")
+            if not isinstance(exc, PatchmonError | OSError) and not is_disk_full(exc):
                 raise
         finally:
             with self._lock:
@@ -370,7 +484,18 @@ class LiveService:
                 outcome["interventions"] = n
             session.close()
             if self.store is not None and sid is not None:
-                self.store.end_session(sid, status=status, outcome=outcome)
+                try:
+                    self.store.end_session(sid, status=status, outcome=outcome)
+                except Exception as exc:  # the database's disk is full too: end it later
+                    if not is_disk_full(exc):
+                        raise
+                    self._disk_full()
+                    self._unended.append((sid, status, outcome))
+            if self.retention is not None:
+                try:
+                    self.retention.run(why="session ended", spare=self._spare)
+                except Exception:  # pruning is housekeeping; the cell goes on
+                    log.exception("retention after session %s failed", sid)
 
     # ------------------------------------------------------------------ per tick
     def _on_tick(self, res: TickResult) -> None:

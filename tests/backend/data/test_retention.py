@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import datetime as dt
 import errno
+import math
 import os
 import sqlite3
 import time
@@ -170,8 +171,9 @@ def test_size_limit_deletes_oldest_uneventful_first_then_triggered(world):
     ret.limits = StorageLimits(keep_gb=0.5 * size / GB, keep_days=0, min_free_mb=0)
     assert ret.run() == []
     assert s["e_label"][1].exists()
-    assert "over the" in ret.warning and "1 labelled or intervened session(s) are kept" in (
-        ret.warning
+    assert (
+        "over the" in ret.warning
+        and "1 labelled, intervened or disk-full session(s) are kept" in (ret.warning)
     )
 
 
@@ -197,7 +199,8 @@ def test_low_disk_deletes_until_enough_is_free(world):
         disk_usage=disk,
     )
     assert ret.low_space() == (
-        f"{(need - int(1.5 * size)) / MB:.1f} MB free under {w.data}, need 100.0 MB"
+        f"{math.floor((need - int(1.5 * size)) / MB * 10) / 10:.1f} MB free under {w.data}, "
+        "need 100.0 MB"
     )
     pruned = ret.run(why="disk low")
     assert [p["session_id"] for p in pruned] == [s["a"][0], s["b"][0]]
