@@ -172,6 +172,15 @@ def live_source(
     return src
 
 
+def preflight_monitor(monitor: str, checkpoint: Path | None) -> None:
+    """Load the monitor the cell will run through its real loader, so an unknown monitor or a
+    missing, damaged or wrong-kind checkpoint is one clear error before anything is created or
+    bound (not when the first session starts)."""
+    from backend.runtime.session import build_monitor
+
+    build_monitor(monitor, checkpoint=checkpoint)
+
+
 def build_server(
     settings: Settings,
     *,
@@ -190,6 +199,7 @@ def build_server(
     from backend.api.app import create_app
     from backend.api.auth import user_from_connection
     from backend.data.migrate import upgrade
+    from backend.data.retention import Retention, StorageLimits
     from backend.data.store import Store
     from backend.runtime.live import LiveConfig, LiveService
 
@@ -198,6 +208,7 @@ def build_server(
             driver, cell_path=cell_path, recordings=recordings, policy=policy, policies=policies
         )
         source.preflight()  # a rig: its cell file and CAN interfaces, before anything moves
+        preflight_monitor(monitor, checkpoint)
         live_config = LiveConfig(source=source, monitor=monitor, checkpoint=checkpoint)
     data = Path(settings.data_dir)
     data.mkdir(parents=True, exist_ok=True)
@@ -206,7 +217,9 @@ def build_server(
     store = Store(url)
     password = store.ensure_admin()
     cfg = live_config
-    live = LiveService(store, data, cfg)
+    retention = Retention(store, data, StorageLimits.from_settings(settings))
+    retention.run(why="startup")
+    live = LiveService(store, data, cfg, retention=retention)
     lv = None
     proxy = None
     if view:
@@ -309,6 +322,7 @@ __all__ = [
     "build_server",
     "forwarded_allow_ips",
     "live_source",
+    "preflight_monitor",
     "serve",
     "transport_warnings",
     "uvicorn_config",
