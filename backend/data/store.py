@@ -19,6 +19,7 @@ The store does not migrate: run :func:`backend.data.migrate.upgrade` first (the 
 from __future__ import annotations
 
 import datetime as dt
+import logging
 import os
 import re
 import secrets
@@ -48,6 +49,8 @@ from backend.data.db import (
     utcnow,
 )
 from patchmon.errors import ConfigError, PatchmonError
+
+log = logging.getLogger(__name__)
 
 USERNAME = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")
 ADMIN_NAME = "admin"
@@ -454,13 +457,17 @@ class Store:
 
         A session's process is gone when its pid is not running, or runs a process that started
         after the session did (the pid was reused, e.g. after a reboot or in a new container).
-        Sessions of other hosts are left alone (their processes cannot be checked from here)."""
+        Sessions of other hosts are left alone (their processes cannot be checked from here).
+
+        Each marked session's recording is then recovered (:func:`patchmon.recording.recover`:
+        the dead writer left it without a summary) and what it kept goes into the session's
+        ``outcome["recovered"]``."""
         host = socket.gethostname()
         with self._tx() as s:
             rows = s.scalars(
                 select(RunSession).where(RunSession.status == "running", RunSession.host == host)
             ).all()
-            marked = 0
+            marked: list[tuple[int, str | None]] = []
             for row in rows:
                 started = process_started_at(row.pid)
                 if started is not None and started <= row.started_at.timestamp() + 1.0:
@@ -468,10 +475,32 @@ class Store:
                 row.status = "ended_abnormally"
                 row.ended_at = utcnow()
                 row.outcome = {**(row.outcome or {}), "reason": "process gone (abandoned)"}
-                marked += 1
+                marked.append((row.id, row.recording))
             if marked:
-                self._audit(s, None, "session.abandoned", "sessions", {"count": marked})
-            return marked
+                self._audit(s, None, "session.abandoned", "sessions", {"count": len(marked)})
+        for session_id, recording in marked:
+            if recording:
+                self._recover_recording(session_id, Path(recording))
+        return len(marked)
+
+    def _recover_recording(self, session_id: int, path: Path) -> None:
+        """Recover an abandoned session's recording; what it kept into its outcome."""
+        from patchmon.recording import RecordingError, recover
+
+        if not path.is_file():
+            kept: dict[str, Any] = {"error": f"{path} is missing"}
+        else:
+            try:
+                report = recover(path)
+                kept = {k: v for k, v in report.as_dict().items() if k != "path"}
+                log.warning("session %d: %s", session_id, report.describe())
+            except RecordingError as exc:
+                kept = {"error": str(exc)}
+        if "error" in kept:
+            log.warning("session %d: its recording cannot be recovered: %s", session_id, kept)
+        with self._tx() as s:
+            row = self._get(s, RunSession, session_id, "session")
+            row.outcome = {**(row.outcome or {}), "recovered": kept}
 
     def list_sessions(self, *, limit: int = 50, offset: int = 0) -> list[dict]:
         """Sessions, newest first."""

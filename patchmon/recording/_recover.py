@@ -148,6 +148,9 @@ def _records(f: IO[bytes], size: int) -> Iterator[tuple[int, McapRecord, list[Mc
         except StopIteration:
             raise _Torn(f.tell(), "the file ends without a footer") from None
         except Exception as exc:  # noqa: BLE001 (torn or corrupt bytes surface as any error)
+            if start >= size:
+                cause = "the file ends without its footer (the writer never finished)"
+                raise _Torn(start, cause) from None
             if f.tell() >= size:
                 raise _Torn(start, "the last record was cut short") from None
             raise _Torn(start, f"corrupt record ({type(exc).__name__}: {exc})") from None
