@@ -8,9 +8,10 @@ Every response gets ``X-Content-Type-Options: nosniff``, ``Referrer-Policy: no-r
   the ``/view/`` iframe from the app, nothing may frame them (``frame-ancestors 'none'``,
   ``X-Frame-Options: DENY``);
 - ``/view/*`` (viser's client, through the proxy): its single-file page decodes itself with an
-  inline script and WebAssembly and injects its bundle inline, so inline scripts/styles and
-  ``wasm-unsafe-eval`` are allowed there; only the app's own pages may frame it
-  (``frame-ancestors 'self'``, ``X-Frame-Options: SAMEORIGIN``: the ``/live`` page embeds it);
+  inline script and WebAssembly, injects its bundle inline, and the bundle evaluates a string
+  as code, so inline scripts/styles, ``unsafe-eval`` and ``wasm-unsafe-eval`` are allowed
+  there (a logged-in user's frame of the app's own page); only the app's own pages may frame
+  it (``frame-ancestors 'self'``, ``X-Frame-Options: SAMEORIGIN``: ``/live`` embeds it);
 - ``/api/docs`` (Swagger UI): its inline start script and its assets from the jsDelivr CDN;
 - everything else (the JSON API): ``default-src 'none'; frame-ancestors 'none'``.
 
@@ -27,7 +28,7 @@ PAGE_CSP = (
     "frame-ancestors 'none'; base-uri 'none'; form-action 'self'; object-src 'none'"
 )
 VIEW_CSP = (
-    "default-src 'self'; script-src 'self' 'unsafe-inline' 'wasm-unsafe-eval'; "
+    "default-src 'self'; script-src 'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval'; "
     "style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; font-src 'self' data:; "
     "connect-src 'self' data: blob:; worker-src 'self' blob:; media-src 'self' data: blob:; "
     "frame-ancestors 'self'; base-uri 'none'; form-action 'none'; object-src 'none'"
