@@ -256,6 +256,33 @@ __all__ = [
     "LatchCounts",
     "LiveStatus",
     "LoginResult",
+class StoragePruned(_Out):
+    """The newest retention run that deleted recordings."""
+
+    at: Timestamp
+    session_ids: list[int]
+    freed_mb: float
+    why: str = Field(description="What ran it: startup, session ended, disk low.")
+
+
+class StorageStatus(_Out):
+    """The data dir's storage (``backend.data.retention``): free space, the recordings' size,
+    the limits, the newest pruning, and why the cell holds on a full disk."""
+
+    data_dir: str
+    free_mb: float | None = Field(description="Free MB on the data dir's disk (last check).")
+    recordings_mb: float | None = Field(description="MB of the recordings under sessions/.")
+    keep_gb: float = Field(description="Retention's size limit (0: none).")
+    keep_days: float = Field(description="Retention's age limit (0: none).")
+    min_free_mb: float = Field(description="Free space a session needs to begin and go on.")
+    last_pruned: StoragePruned | None
+    warning: str = Field(description="A limit still exceeded with only kept sessions left.")
+    hold: str = Field(
+        description="'holding: disk full (X MB free under DIR, need Y MB)' while no session "
+        "may begin; empty otherwise."
+    )
+
+
     "Me",
     "Ok",
     "PendingIntervention",
@@ -264,3 +291,46 @@ __all__ = [
     "Timeline",
     "UserPublic",
 ]
+    storage: StorageStatus | None = Field(
+        None, description="The data dir's storage; None: the service has no storage limits."
+    )
+
+
+# --------------------------------------------------------------------------- errors
+
+
+class FieldError(_Out):
+    """One invalid part of a request."""
+
+    loc: list[str | int] = Field(description="Where: path, query or body, then the field.")
+    msg: str
+    type: str = Field(description="The kind of error (pydantic's error type).")
+
+
+class Error(_Out):
+    """The body of every error answer (4xx)."""
+
+    detail: str = Field(description="What was wrong and what to do.")
+    errors: list[FieldError] | None = Field(
+        None,
+        description="On a 422 for a request that breaks its schema: each invalid part (absent "
+        "when the server's own rule refused it, e.g. an unknown scenario).",
+    )
+
+
+ERRORS: dict[int, str] = {
+    400: "A body that cannot be parsed, or a value the server refuses (the detail says which).",
+    401: "Not logged in, or the login expired: log in (POST /api/auth/login).",
+    403: "The role is too weak, or a mutating request lacks the login's X-CSRF-Token.",
+    404: "No such id, or what it names is gone.",
+    409: "It conflicts with the stored state (a name taken, the last admin, not pending).",
+    422: "A path, query or body that breaks the documented rules; ``errors`` names each part.",
+    503: "No live cell in this process.",
+}
+
+
+def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """The OpenAPI ``responses`` of a route's error answers (each an :class:`Error`)."""
+    return {code: {"model": Error, "description": ERRORS[code]} for code in codes}
+    "StoragePruned",
+    "StorageStatus",

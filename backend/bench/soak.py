@@ -341,6 +341,8 @@ def audit(data: Path, log: _Log, kills: list[_Kill], loss_bound_s: float) -> dic
                     f"killed session {sid}: recording ends at t={last} s, the operator saw "
                     f"t={k.t_seen:.3f} s — {loss:.3f} s lost (bound {loss_bound_s} s)"
                 )
+        if "recovered" not in (json.loads(s.get("outcome") or "null") or {}):
+            problems.append(f"killed session {sid}: the restart did not recover its recording")
         if k.trigger_seen and not triggers.get(sid):
             problems.append(f"killed session {sid}: the trigger the operator saw is not stored")
     problems += unreadable

@@ -437,6 +437,12 @@ def bench_soak(
     inject_every: Annotated[
         float, typer.Option(min=5.0, max=3600.0, help="Seconds between injected disturbances.")
     ] = 45.0,
+    keep_gb: Annotated[
+        float,
+        typer.Option(
+            min=0.01, max=1e4, help="The server's retention size limit (PATCHMON_KEEP_GB), GB."
+        ),
+    ] = 0.2,
     monitor: MonitorOpt = "patch",
     threads: ThreadsOpt = 1,
 ) -> None:
@@ -451,6 +457,7 @@ def bench_soak(
         inject_every_s=inject_every,
         monitor=monitor,
         threads=threads,
+        settings={"PATCHMON_KEEP_GB": str(keep_gb)},
     )
     res = run(cfg, out, echo=console.print)
     t = Table(title=f"soak, {res['minutes_run']:g} min, {res['kills']} kill -9")

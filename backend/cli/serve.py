@@ -31,7 +31,7 @@ from backend.cli.replay import replay_cmd
 from backend.cli.sim import Episode, sim_record
 from patchmon.errors import ConfigError
 from patchmon.outputs import check_output
-from patchmon.settings import get_settings
+from patchmon.settings import get_settings, load_settings
 
 DEMO_OUT = Path("out/demo.mcap")
 
@@ -72,6 +72,33 @@ def serve_cmd(
     autostart: Annotated[
         bool, typer.Option(help="Start the live cell's loop at once (sim, replay or rig).")
     ] = True,
+    keep_gb: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0,
+            max=1e6,
+            help="Retention: recordings may use this many GB; the oldest unlabelled ones go "
+            "first (0: no size limit; default PATCHMON_KEEP_GB, 20).",
+        ),
+    ] = None,
+    keep_days: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0,
+            max=36500.0,
+            help="Retention: unlabelled recordings older than this go (0: no age limit; default "
+            "PATCHMON_KEEP_DAYS, 30). Labelled sessions and those with interventions are kept.",
+        ),
+    ] = None,
+    min_free_mb: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0,
+            max=1e7,
+            help="Free MB the data dir's disk must keep; below it the cell holds instead of "
+            "starting a session (default PATCHMON_MIN_FREE_MB, 500).",
+        ),
+    ] = None,
     proxy_headers: Annotated[
         bool,
         typer.Option(
@@ -118,8 +145,10 @@ def serve_cmd(
             "are its [policy.<arm>] servers)"
         )
     factory = acting_policies(policy, checkpoints, threads)
+    limits = {"keep_gb": keep_gb, "keep_days": keep_days, "min_free_mb": min_free_mb}
+    limits = {k: v for k, v in limits.items() if v is not None}
     serve(
-        get_settings(),
+        load_settings(**limits) if limits else get_settings(),
         host=host,
         port=port,
         driver=one_of("--driver", driver, ("sim", "replay", "piper")),
@@ -173,6 +202,9 @@ def demo(
             ckpt=None,
             threads=threads,
             autostart=True,
+            keep_gb=None,
+            keep_days=None,
+            min_free_mb=None,
             proxy_headers=False,
             forwarded_allow_ips=None,
         )

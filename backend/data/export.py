@@ -79,6 +79,8 @@ def export_dataset(store, out_dir: Path | str, session_ids: list[int] | None = N
         try:
             if not rec:
                 raise RecordingError(Path(str(rec)), "the session has no recording")
+            if s.get("recording_pruned"):
+                raise RecordingError(Path(str(rec)), f"recording pruned ({s['recording_pruned']})")
             reader = RecordingReader(rec)
         except RecordingError as exc:
             if explicit:

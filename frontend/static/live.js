@@ -265,8 +265,34 @@ function render(s) {
   $("sensor-problems").hidden = problems.length === 0;
   $("sensor-problems").textContent = problems.join("\n");
 
+  renderStorage(s.storage);
+
   updateBanner(s);
   view.pollCount += 1;
+}
+
+/** The data dir's storage; a full disk's hold (no session may start) in the panel's top line. */
+function renderStorage(st) {
+  const hold = st?.hold ?? "";
+  $("storage-hold").textContent = hold;
+  $("storage-hold").hidden = !hold;
+  $("storage-warning").textContent = st?.warning ? `storage: ${st.warning}` : "";
+  $("storage-warning").hidden = !st?.warning;
+  if (!st) {
+    $("live-storage").textContent = "–";
+    return;
+  }
+  const mb = (x) => (typeof x === "number" ? (x >= 1000 ? `${(x / 1000).toFixed(1)} GB` : `${x.toFixed(0)} MB`) : "?");
+  const limits = [st.keep_gb ? `${st.keep_gb} GB` : null, st.keep_days ? `${st.keep_days} d` : null]
+    .filter(Boolean)
+    .join(" / ");
+  const pruned = st.last_pruned
+    ? ` · pruned ${st.last_pruned.session_ids.length} (${mb(st.last_pruned.freed_mb)}) ${fmtTime(st.last_pruned.at)}`
+    : "";
+  $("live-storage").textContent =
+    `${mb(st.free_mb)} free · recordings ${mb(st.recordings_mb)}` +
+    (limits ? ` · keep ${limits}` : "") +
+    pruned;
 }
 
 function renderPending(list) {

@@ -59,10 +59,17 @@ class ExportBody(BaseModel):
 
 def _recording(store: Any, settings: Settings, session_id: int) -> Path:
     """The recording file of a session (relative paths: from the working folder, else from
-    ``data_dir``); 404 when it has none or the file is gone."""
+    ``data_dir``); 404 when it has none, retention pruned it or the file is gone."""
     session = store.get_session(session_id)
     if not session["recording"]:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"session {session_id} has no recording")
+    if session.get("recording_pruned"):
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND,
+            f"the recording of session {session_id} was pruned at "
+            f"{session['recording_pruned_at']} ({session['recording_pruned']}); its events and "
+            "labels are kept",
+        )
     path = Path(session["recording"])
     if not path.is_absolute() and not path.exists():
         path = settings.data_dir / path

@@ -97,6 +97,7 @@ def test_it_finds_each_kind_of_loss(tmp_path: Path, recording) -> None:
     assert f"intervention {iid}: decided approved, stored pending" in text
     assert "1 injections made, 0 audited" in text
     assert "HTTP 5xx" in text
+    assert f"killed session {killed}: the restart did not recover its recording" in text
 
 
 def test_a_killed_session_within_the_bound_passes(tmp_path: Path, recording) -> None:
@@ -104,7 +105,7 @@ def test_a_killed_session_within_the_bound_passes(tmp_path: Path, recording) -> 
     data, store = _data(tmp_path)
     rec = shutil.copy(src, data / "sessions" / "k.mcap")
     sid = _session(store, Path(rec))
-    store.end_session(sid, status="ended_abnormally")
+    store.end_session(sid, status="ended_abnormally", outcome={"recovered": {"frames": 30}})
     log = _Log()
     kills = [_Kill(at_s=1.0, session_id=sid, t_seen=last + 0.2, seq_seen=None, trigger_seen=None)]
     found = audit(data, log, kills, 0.6)
