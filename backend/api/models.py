@@ -221,41 +221,6 @@ class LastTrigger(_Out):
     session_id: int | None
 
 
-class LiveStatus(_Out):
-    """``LiveService.status()``: the live cell, its arms and what waits for an operator."""
-
-    running: bool
-    session_id: int | None
-    t: float | None = Field(description="Session time of the newest tick (s).")
-    seq: int | None
-    episode: JSONObject
-    episodes: int
-    arms: dict[str, ArmStatus]
-    pending: list[PendingIntervention]
-    last_trigger: LastTrigger | None
-    monitor: str
-    loop_hz: float
-    monitor_hz: float
-    error: str
-    ticks: int
-    driver: str
-    arm_faults: dict[str, str | None]
-    sensor_problems: dict[str, str]
-
-
-__all__ = [
-    "Account",
-    "ArmStatus",
-    "AuditEntry",
-    "ExportResult",
-    "Health",
-    "HealthLive",
-    "InterventionPublic",
-    "LabelPublic",
-    "LastTrigger",
-    "LatchCounts",
-    "LiveStatus",
-    "LoginResult",
 class StoragePruned(_Out):
     """The newest retention run that deleted recordings."""
 
@@ -283,54 +248,51 @@ class StorageStatus(_Out):
     )
 
 
-    "Me",
-    "Ok",
-    "PendingIntervention",
-    "RunSession",
-    "SessionEvent",
-    "Timeline",
-    "UserPublic",
-]
+class LiveStatus(_Out):
+    """``LiveService.status()``: the live cell, its arms and what waits for an operator."""
+
+    running: bool
+    session_id: int | None
+    t: float | None = Field(description="Session time of the newest tick (s).")
+    seq: int | None
+    episode: JSONObject
+    episodes: int
+    arms: dict[str, ArmStatus]
+    pending: list[PendingIntervention]
+    last_trigger: LastTrigger | None
+    monitor: str
+    loop_hz: float
+    monitor_hz: float
+    error: str
+    ticks: int
+    driver: str
+    arm_faults: dict[str, str | None]
+    sensor_problems: dict[str, str]
     storage: StorageStatus | None = Field(
         None, description="The data dir's storage; None: the service has no storage limits."
     )
 
 
-# --------------------------------------------------------------------------- errors
-
-
-class FieldError(_Out):
-    """One invalid part of a request."""
-
-    loc: list[str | int] = Field(description="Where: path, query or body, then the field.")
-    msg: str
-    type: str = Field(description="The kind of error (pydantic's error type).")
-
-
-class Error(_Out):
-    """The body of every error answer (4xx)."""
-
-    detail: str = Field(description="What was wrong and what to do.")
-    errors: list[FieldError] | None = Field(
-        None,
-        description="On a 422 for a request that breaks its schema: each invalid part (absent "
-        "when the server's own rule refused it, e.g. an unknown scenario).",
-    )
-
-
-ERRORS: dict[int, str] = {
-    400: "A body that cannot be parsed, or a value the server refuses (the detail says which).",
-    401: "Not logged in, or the login expired: log in (POST /api/auth/login).",
-    403: "The role is too weak, or a mutating request lacks the login's X-CSRF-Token.",
-    404: "No such id, or what it names is gone.",
-    409: "It conflicts with the stored state (a name taken, the last admin, not pending).",
-    422: "A path, query or body that breaks the documented rules; ``errors`` names each part.",
-    503: "No live cell in this process.",
-}
-
-
-def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
-    """The OpenAPI ``responses`` of a route's error answers (each an :class:`Error`)."""
-    return {code: {"model": Error, "description": ERRORS[code]} for code in codes}
+__all__ = [
+    "Account",
+    "ArmStatus",
+    "AuditEntry",
+    "ExportResult",
+    "Health",
+    "HealthLive",
+    "InterventionPublic",
+    "LabelPublic",
+    "LastTrigger",
+    "LatchCounts",
+    "LiveStatus",
+    "LoginResult",
+    "Me",
+    "Ok",
+    "PendingIntervention",
+    "RunSession",
+    "SessionEvent",
     "StoragePruned",
     "StorageStatus",
+    "Timeline",
+    "UserPublic",
+]
