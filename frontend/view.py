@@ -459,7 +459,7 @@ class LiveView:
 
     def _set_layer(self, panel: _Panel, layer: str, on: bool) -> None:
         with self._lock:
-            panel.layers = panel.layers | {layer} if on else panel.layers - {layer}
+            panel.layers = (panel.layers | {layer}) if on else (panel.layers - {layer})
             panel.stale = True  # redraw this client's top view even if no new frame comes
         self._wake.set()
 
