@@ -108,7 +108,7 @@ def _timeline(key: tuple[str, int, int]) -> dict[str, Any]:
 
 def _kind(e: dict[str, Any]) -> str:
     if e.get("from_mode") == "run" and e.get("to_mode") != "run":
-        return "trigger"
+        return "failsafe" if e.get("failsafe") else "trigger"
     if e.get("to_mode") == "run":
         return "resume"
     return "decision"

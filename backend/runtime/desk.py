@@ -135,7 +135,9 @@ class InterventionDesk:
         sid = self.session_id
         evs: list[dict[str, Any]] = []
         for e in res.events:
-            if e.to_mode != "run" and e.from_mode == "run":
+            if e.to_mode != "run" and e.from_mode == "run" and e.failsafe:
+                kind = "failsafe"  # held because the monitor could not decide: not a detection
+            elif e.to_mode != "run" and e.from_mode == "run":
                 kind = "trigger"
                 self.last_trigger = {"arm": e.arm, "t": e.t, "session_id": sid}
             elif e.to_mode == "run":

@@ -13,6 +13,7 @@ export const MODE_COLORS = {
 };
 export const EVENT_COLORS = {
   trigger: "#ef5d5d",
+  failsafe: "#c98bff",
   decision: "#5aa9ff",
   release: "#3fbf7f",
   resume: "#9ff0c4",

@@ -118,7 +118,8 @@ def test_a_killed_live_session_keeps_its_events_and_recording(db_url, tmp_path):
         in_db = [
             (e["t"], e["arm"], e["data"]["to"])
             for e in store.list_events(sid)
-            if e["kind"] in ("trigger", "decision", "resume") and e["t"] <= kept["t_end"]
+            if e["kind"] in ("trigger", "failsafe", "decision", "resume")
+            and e["t"] <= kept["t_end"]
         ]
     finally:
         store.close()
