@@ -8,10 +8,12 @@ At start (the app's lifespan) the database is migrated to the newest version, se
 ``running`` by a dead process are marked ``ended_abnormally``, and on a database without users
 an ``admin`` account is created whose random password is printed once on stderr.
 
-Errors are always JSON ``{"detail": "..."}``: 401 not logged in, 403 wrong role or CSRF token,
-404 unknown id, 409 a conflict with the stored state, 422 a bad body or query, 429 too many
-logins, 503 no live cell, and 400 for any other :class:`~patchmon.errors.PatchmonError`
-(its message; never a traceback). OpenAPI docs for logged-in users at ``/api/docs``.
+Errors are always JSON ``{"detail": "..."}`` (:class:`~backend.api.models.Error`; a request
+that fails validation adds ``errors``, one ``{loc, msg, type}`` per invalid part): 401 not
+logged in, 403 wrong role or CSRF token, 404 unknown id, 409 a conflict with the stored state,
+422 a path, query or body that breaks the documented rules, 429 too many logins, 503 no live
+cell, and 400 for any other :class:`~patchmon.errors.PatchmonError` (its message; never a
+traceback). The OpenAPI lists each route's errors; docs for logged-in users at ``/api/docs``.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from backend.api.auth import CurrentUser, LoginThrottle
 from backend.api.headers import SecurityHeaders
@@ -83,8 +86,15 @@ def _validation_detail(exc: RequestValidationError) -> str:
 
 
 def _install_error_handlers(app: FastAPI) -> None:
-    def reply(code: int, detail: str) -> JSONResponse:
-        return JSONResponse({"detail": detail}, status_code=code)
+    def reply(code: int, detail: str, headers: dict[str, str] | None = None) -> Response:
+        if code < 200 or code in (204, 304):  # no body allowed
+            return Response(status_code=code, headers=headers)
+        return JSONResponse({"detail": detail}, status_code=code, headers=headers)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(_: Request, exc: StarletteHTTPException) -> Response:
+        detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        return reply(exc.status_code, detail, exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def bad_request(_: Request, exc: RequestValidationError) -> JSONResponse:

@@ -6,13 +6,16 @@ the keys the store (``backend.data.store``), the review and export modules and
 ``LiveService.status()`` produce: a key the source adds but a model lacks is refused
 (``extra="forbid"``, a 500 the API tests catch) rather than silently dropped. Times are the
 store's ISO-8601 UTC strings, kept as strings so the bytes on the wire do not change.
+
+Also here: the bounded request types every route shares (:data:`Id`, :data:`Offset`), the one
+error body (:class:`Error`) and :func:`error_responses`, which documents a route's errors.
 """
 
 from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
 
 from backend.data.db import INTERVENTION_STATUSES, LABEL_CLASSES, ROLES, SESSION_STATUSES
 from patchmon.contracts import DECISION_MODES
@@ -25,6 +28,12 @@ Mode = Literal[DECISION_MODES]  # type: ignore[valid-type]
 Timestamp = Annotated[str, Field(description="ISO-8601, UTC.")]
 Box = Annotated[list[float], Field(description="Image box [x0, y0, x1, y1] (px).")]
 JSONObject = dict[str, Any]
+
+MAX_ID = 2**53 - 1
+"""The largest row id, offset or count the API takes: the largest integer a browser's JSON keeps
+exact (``Number.MAX_SAFE_INTEGER``), far inside SQLite's 64-bit integers."""
+Id = Annotated[int, Field(ge=1, le=MAX_ID, description=f"A row id (1 .. {MAX_ID}).")]
+Offset = Annotated[int, Field(ge=0, le=MAX_ID, description="How many rows to skip.")]
 
 
 class _Out(BaseModel):
@@ -117,6 +126,32 @@ class SessionEvent(_Out):
     created_at: Timestamp
 
 
+def _point(shape: Any, n: int, types: list[str], what: str) -> Any:
+    """A timeline point, a fixed-length array validated as the tuple ``shape``. Its schema
+    spells the items as one union of ``types`` rather than per-position ``prefixItems``, which
+    schemathesis 4.32's response-schema checks cannot read; ``what`` names each position."""
+    return Annotated[
+        shape,
+        WithJsonSchema(
+            {
+                "type": "array",
+                "minItems": n,
+                "maxItems": n,
+                "items": {"type": types},
+                "description": what,
+            }
+        ),
+    ]
+
+
+RhoPoint = _point(tuple[float, float | None], 2, ["number", "null"], "[t (s), rho or null]")
+YPoint = _point(tuple[float, bool], 2, ["number", "boolean"], "[t (s), y]")
+ModePoint = _point(tuple[float, str | None], 2, ["number", "string", "null"], "[t (s), mode]")
+TruthPoint = _point(
+    tuple[float, bool, bool], 3, ["number", "boolean"], "[t (s), present, in_corridor]"
+)
+
+
 class Timeline(_Out):
     """A recorded session's signals over time (points are ``[t, value...]``)."""
 
@@ -125,10 +160,10 @@ class Timeline(_Out):
     n_frames: int
     rate_hz: float
     threshold: dict[str, float | None]
-    rho: dict[str, list[tuple[float, float | None]]]
-    y: dict[str, list[tuple[float, bool]]]
-    modes: dict[str, list[tuple[float, str | None]]] = Field(description="Changes of mode.")
-    truth: dict[str, list[tuple[float, bool, bool]]] = Field(
+    rho: dict[str, list[RhoPoint]]
+    y: dict[str, list[YPoint]]
+    modes: dict[str, list[ModePoint]] = Field(description="Changes of mode.")
+    truth: dict[str, list[TruthPoint]] = Field(
         description="Changes of (present, in_corridor); empty off the simulator."
     )
     events: list[JSONObject]
@@ -273,13 +308,56 @@ class LiveStatus(_Out):
     )
 
 
+# --------------------------------------------------------------------------- errors
+
+
+class FieldError(_Out):
+    """One invalid part of a request."""
+
+    loc: list[str | int] = Field(description="Where: path, query or body, then the field.")
+    msg: str
+    type: str = Field(description="The kind of error (pydantic's error type).")
+
+
+class Error(_Out):
+    """The body of every error answer (4xx)."""
+
+    detail: str = Field(description="What was wrong and what to do.")
+    errors: list[FieldError] | None = Field(
+        None,
+        description="On a 422 for a request that breaks its schema: each invalid part (absent "
+        "when the server's own rule refused it, e.g. an unknown scenario).",
+    )
+
+
+ERRORS: dict[int, str] = {
+    400: "A body that cannot be parsed, or a value the server refuses (the detail says which).",
+    401: "Not logged in, or the login expired: log in (POST /api/auth/login).",
+    403: "The role is too weak, or a mutating request lacks the login's X-CSRF-Token.",
+    404: "No such id, or what it names is gone.",
+    409: "It conflicts with the stored state (a name taken, the last admin, not pending).",
+    422: "A path, query or body that breaks the documented rules; ``errors`` names each part.",
+    503: "No live cell in this process.",
+}
+
+
+def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """The OpenAPI ``responses`` of a route's error answers (each an :class:`Error`)."""
+    return {code: {"model": Error, "description": ERRORS[code]} for code in codes}
+
+
 __all__ = [
+    "ERRORS",
+    "MAX_ID",
     "Account",
     "ArmStatus",
     "AuditEntry",
+    "Error",
     "ExportResult",
+    "FieldError",
     "Health",
     "HealthLive",
+    "Id",
     "InterventionPublic",
     "LabelPublic",
     "LastTrigger",
@@ -287,6 +365,7 @@ __all__ = [
     "LiveStatus",
     "LoginResult",
     "Me",
+    "Offset",
     "Ok",
     "PendingIntervention",
     "RunSession",
@@ -295,4 +374,5 @@ __all__ = [
     "StorageStatus",
     "Timeline",
     "UserPublic",
+    "error_responses",
 ]

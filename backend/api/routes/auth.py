@@ -20,9 +20,20 @@ from backend.api.auth import (
     token_digest,
     too_many,
 )
-from backend.api.models import Account, AuditEntry, LoginResult, Me, Ok
+from backend.api.models import (
+    Account,
+    AuditEntry,
+    Id,
+    LoginResult,
+    Me,
+    Offset,
+    Ok,
+    error_responses,
+)
 from backend.api.routes.deps import LimiterDep, SettingsDep, StoreDep
 from backend.data.db import ROLES
+from backend.data.security import MIN_PASSWORD
+from backend.data.store import USERNAME
 
 router = APIRouter(prefix="/api", tags=["auth"])
 
@@ -35,17 +46,22 @@ class LoginBody(BaseModel):
     password: str = Field(min_length=1, max_length=1024)
 
 
+Password = Annotated[
+    str, Field(min_length=MIN_PASSWORD, max_length=1024, description="At least 8 characters.")
+]
+
+
 class NewUser(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    username: str = Field(min_length=1, max_length=64)
-    password: str = Field(min_length=1, max_length=1024)
+    username: str = Field(pattern=USERNAME.pattern, description="1-64 letters, digits and . _ - @")
+    password: Password
     role: Role
 
 
 class UserChange(BaseModel):
     model_config = ConfigDict(extra="forbid")
     role: Role | None = None
-    password: str | None = Field(None, min_length=1, max_length=1024)
+    password: Password | None = None
 
 
 def _public(user: dict[str, Any]) -> dict[str, Any]:
@@ -75,7 +91,11 @@ _TOO_MANY = {
 }
 
 
-@router.post("/auth/login", response_model=LoginResult, responses=_TOO_MANY)
+@router.post(
+    "/auth/login",
+    response_model=LoginResult,
+    responses={**_TOO_MANY, **error_responses(400, 401, 422)},
+)
 def login(
     body: LoginBody,
     request: Request,
@@ -110,7 +130,7 @@ def login(
     return {"user": _public(user), "csrf_token": csrf}
 
 
-@router.post("/auth/logout", response_model=Ok)
+@router.post("/auth/logout", response_model=Ok, responses=error_responses(401, 403))
 def logout(login: Login, request: Request, response: Response, store: StoreDep) -> dict[str, bool]:
     """End this login and clear its cookie."""
     store.delete_login(token_sha256=token_digest(request.cookies[COOKIE]), by=login["user"]["id"])
@@ -118,7 +138,7 @@ def logout(login: Login, request: Request, response: Response, store: StoreDep) 
     return {"ok": True}
 
 
-@router.get("/auth/me", response_model=Me)
+@router.get("/auth/me", response_model=Me, responses=error_responses(401))
 def me(login: Login) -> dict[str, Any]:
     """The logged-in user and the login's CSRF token (for a page reload)."""
     return {
@@ -128,13 +148,21 @@ def me(login: Login) -> dict[str, Any]:
     }
 
 
-@router.get("/users", tags=["users"], response_model=list[Account])
+@router.get(
+    "/users", tags=["users"], response_model=list[Account], responses=error_responses(401, 403)
+)
 def list_users(_: AdminUser, store: StoreDep) -> list[dict[str, Any]]:
     """All accounts."""
     return store.list_users()
 
 
-@router.post("/users", tags=["users"], status_code=status.HTTP_201_CREATED, response_model=Account)
+@router.post(
+    "/users",
+    tags=["users"],
+    status_code=status.HTTP_201_CREATED,
+    response_model=Account,
+    responses=error_responses(400, 401, 403, 409, 422),
+)
 def create_user(body: NewUser, admin: AdminUser, store: StoreDep) -> dict[str, Any]:
     """A new account (409 when the name is taken)."""
     return store.create_user(
@@ -142,28 +170,41 @@ def create_user(body: NewUser, admin: AdminUser, store: StoreDep) -> dict[str, A
     )
 
 
-@router.patch("/users/{user_id}", tags=["users"], response_model=Account)
-def update_user(
-    user_id: int, body: UserChange, admin: AdminUser, store: StoreDep
-) -> dict[str, Any]:
+@router.patch(
+    "/users/{user_id}",
+    tags=["users"],
+    response_model=Account,
+    responses=error_responses(400, 401, 403, 404, 409, 422),
+)
+def update_user(user_id: Id, body: UserChange, admin: AdminUser, store: StoreDep) -> dict[str, Any]:
     """Change a role and/or a password (a new password ends that user's logins; 409 when it
     would leave no admin)."""
     return store.update_user(user_id, by=admin["id"], role=body.role, password=body.password)
 
 
-@router.delete("/users/{user_id}", tags=["users"], response_model=Account)
-def delete_user(user_id: int, admin: AdminUser, store: StoreDep) -> dict[str, Any]:
+@router.delete(
+    "/users/{user_id}",
+    tags=["users"],
+    response_model=Account,
+    responses=error_responses(401, 403, 404, 409, 422),
+)
+def delete_user(user_id: Id, admin: AdminUser, store: StoreDep) -> dict[str, Any]:
     """Disable an account: it can no longer log in, its logins end, and what it did keeps its
     name (labels, decisions, audit). 409 for the last admin."""
     return store.disable_user(user_id, by=admin["id"])
 
 
-@router.get("/audit", tags=["users"], response_model=list[AuditEntry])
+@router.get(
+    "/audit",
+    tags=["users"],
+    response_model=list[AuditEntry],
+    responses=error_responses(401, 403, 422),
+)
 def audit_log(
     _: AdminUser,
     store: StoreDep,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Offset = 0,
 ) -> list[dict[str, Any]]:
     """The audit log, newest first: who did what, when."""
     return store.list_audit(limit=limit, offset=offset)

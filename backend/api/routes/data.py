@@ -12,27 +12,50 @@ from fastapi import APIRouter, HTTPException, Query, Response, status
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from backend.api.auth import CurrentUser, OperatorUser
-from backend.api.models import ExportResult, LabelPublic, RunSession, SessionEvent, Timeline
+from backend.api.models import (
+    ExportResult,
+    Id,
+    LabelPublic,
+    Offset,
+    RunSession,
+    SessionEvent,
+    Timeline,
+    error_responses,
+)
 from backend.api.routes.deps import SettingsDep, StoreDep
 from backend.data import review
 from backend.data.db import LABEL_CLASSES
 from backend.data.export import export_dataset
 from patchmon.contracts import ARMS
+from patchmon.errors import ConfigError
 from patchmon.settings import Settings
 
 router = APIRouter(prefix="/api")
 
 Arm = Literal[ARMS]  # type: ignore[valid-type]
 LabelClass = Literal[LABEL_CLASSES]  # type: ignore[valid-type]
-Seconds = Field(ge=0, allow_inf_nan=False)
+MAX_SECONDS = 1e9
+Seconds = Annotated[
+    float, Field(ge=0, le=MAX_SECONDS, allow_inf_nan=False, description="Session time (s).")
+]
+LAYERS_PATTERN = "^ *([PXK] *)?(, *([PXK] *)?)*$"
+"""``layers`` of a frame: the letters of ``review.LAYERS``, comma separated (empty: none)."""
+
+READ = error_responses(401, 422)
+READ_ONE = error_responses(401, 404, 422)
+RECORDED = error_responses(400, 401, 404, 422)
+WRITE = error_responses(400, 401, 403, 404, 422)
+DELETE = error_responses(401, 403, 404, 422)
 
 
 class NewLabel(BaseModel):
+    """A label of ``[t0, t1]`` of one arm; ``t1`` must not be before ``t0`` (else 422)."""
+
     model_config = ConfigDict(extra="forbid")
-    session_id: int
+    session_id: Id
     arm: Arm
-    t0: float = Seconds
-    t1: float = Seconds
+    t0: Seconds
+    t1: Seconds = Field(description="Session time (s); not before t0.")
     cls: LabelClass
     note: str = Field("", max_length=2000)
 
@@ -44,17 +67,27 @@ class NewLabel(BaseModel):
 
 
 class LabelChange(BaseModel):
+    """The fields to change; the span after the change must have ``t1 >= t0`` (else 422)."""
+
     model_config = ConfigDict(extra="forbid")
     arm: Arm | None = None
-    t0: float | None = Field(None, ge=0, allow_inf_nan=False)
-    t1: float | None = Field(None, ge=0, allow_inf_nan=False)
+    t0: Seconds | None = None
+    t1: Seconds | None = None
     cls: LabelClass | None = None
     note: str | None = Field(None, max_length=2000)
+
+    @model_validator(mode="after")
+    def _span(self) -> LabelChange:
+        if self.t0 is not None and self.t1 is not None and self.t1 < self.t0:
+            raise ValueError(f"t1 ({self.t1:g}) must not be before t0 ({self.t0:g})")
+        return self
 
 
 class ExportBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    session_ids: list[int] | None = Field(None, description="None: every ended session.")
+    session_ids: list[Id] | None = Field(
+        None, min_length=1, max_length=10_000, description="None: every ended session."
+    )
 
 
 def _recording(store: Any, settings: Settings, session_id: int) -> Path:
@@ -81,32 +114,44 @@ def _recording(store: Any, settings: Settings, session_id: int) -> Path:
     return path
 
 
-@router.get("/sessions", tags=["sessions"], response_model=list[RunSession])
+@router.get("/sessions", tags=["sessions"], response_model=list[RunSession], responses=READ)
 def list_sessions(
     _: CurrentUser,
     store: StoreDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Offset = 0,
 ) -> list[dict[str, Any]]:
     """Sessions, newest first."""
     return store.list_sessions(limit=limit, offset=offset)
 
 
-@router.get("/sessions/{session_id}", tags=["sessions"], response_model=RunSession)
-def get_session(session_id: int, _: CurrentUser, store: StoreDep) -> dict[str, Any]:
+@router.get(
+    "/sessions/{session_id}", tags=["sessions"], response_model=RunSession, responses=READ_ONE
+)
+def get_session(session_id: Id, _: CurrentUser, store: StoreDep) -> dict[str, Any]:
     """One session."""
     return store.get_session(session_id)
 
 
-@router.get("/sessions/{session_id}/events", tags=["sessions"], response_model=list[SessionEvent])
-def session_events(session_id: int, _: CurrentUser, store: StoreDep) -> list[dict[str, Any]]:
+@router.get(
+    "/sessions/{session_id}/events",
+    tags=["sessions"],
+    response_model=list[SessionEvent],
+    responses=READ_ONE,
+)
+def session_events(session_id: Id, _: CurrentUser, store: StoreDep) -> list[dict[str, Any]]:
     """A session's events in time order."""
     return store.list_events(session_id)
 
 
-@router.get("/sessions/{session_id}/timeline", tags=["sessions"], response_model=Timeline)
+@router.get(
+    "/sessions/{session_id}/timeline",
+    tags=["sessions"],
+    response_model=Timeline,
+    responses=RECORDED,
+)
 def session_timeline(
-    session_id: int, _: CurrentUser, store: StoreDep, settings: SettingsDep
+    session_id: Id, _: CurrentUser, store: StoreDep, settings: SettingsDep
 ) -> dict[str, Any]:
     """The session's signals over time, from its recording (``backend.data.review.timeline``)."""
     path = _recording(store, settings, session_id)
@@ -117,57 +162,78 @@ def session_timeline(
     "/sessions/{session_id}/frame",
     tags=["sessions"],
     response_class=Response,
-    responses={200: {"content": {"image/jpeg": {}}}},
+    responses={200: {"content": {"image/jpeg": {}}}, **RECORDED},
 )
 def session_frame(
-    session_id: int,
+    session_id: Id,
     _: CurrentUser,
     store: StoreDep,
     settings: SettingsDep,
-    t: Annotated[float, Query(ge=0, allow_inf_nan=False, description="Session time (s).")],
+    t: Annotated[float, Query(ge=0, le=MAX_SECONDS, allow_inf_nan=False)],
     layers: Annotated[
-        str, Query(max_length=64, description="Overlays, comma separated: P,X,K.")
+        str,
+        Query(
+            max_length=64,
+            pattern=LAYERS_PATTERN,
+            description="Overlays, comma separated, of P (corridor), X (external innovation) "
+            "and K (evidence region); empty: none.",
+        ),
     ] = "",
 ) -> Response:
     """The recorded top view at time ``t`` with the overlays (``review.frame_jpeg``)."""
     path = _recording(store, settings, session_id)
     names = [x.strip() for x in layers.split(",") if x.strip()]
-    jpeg = review.frame_jpeg(path, t, names)
+    try:
+        jpeg = review.frame_jpeg(path, t, names)
+    except ValueError as exc:  # a layer or time review refuses
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
     return Response(jpeg, media_type="image/jpeg")
 
 
-@router.get("/labels", tags=["labels"], response_model=list[LabelPublic])
+@router.get("/labels", tags=["labels"], response_model=list[LabelPublic], responses=READ)
 def list_labels(
-    _: CurrentUser, store: StoreDep, session_id: int | None = None
+    _: CurrentUser, store: StoreDep, session_id: Id | None = None
 ) -> list[dict[str, Any]]:
     """Labels (``?session_id=``: of one session)."""
     return store.list_labels(session_id=session_id)
 
 
 @router.post(
-    "/labels", tags=["labels"], status_code=status.HTTP_201_CREATED, response_model=LabelPublic
+    "/labels",
+    tags=["labels"],
+    status_code=status.HTTP_201_CREATED,
+    response_model=LabelPublic,
+    responses=WRITE,
 )
 def create_label(body: NewLabel, user: OperatorUser, store: StoreDep) -> dict[str, Any]:
     """A new label of a time span of one arm (404 for an unknown session)."""
     return store.create_label(by=user["id"], **body.model_dump())
 
 
-@router.patch("/labels/{label_id}", tags=["labels"], response_model=LabelPublic)
+@router.patch("/labels/{label_id}", tags=["labels"], response_model=LabelPublic, responses=WRITE)
 def update_label(
-    label_id: int, body: LabelChange, user: OperatorUser, store: StoreDep
+    label_id: Id, body: LabelChange, user: OperatorUser, store: StoreDep
 ) -> dict[str, Any]:
     """Change some fields of a label (who and when are kept, and the audit log has the
-    values before and after)."""
-    return store.update_label(label_id, by=user["id"], **body.model_dump(exclude_none=True))
+    values before and after); 422 when the changed span would end before it starts."""
+    try:
+        return store.update_label(label_id, by=user["id"], **body.model_dump(exclude_none=True))
+    except ConfigError as exc:  # the span with the label's stored t0 or t1
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
 
 
-@router.delete("/labels/{label_id}", tags=["labels"], response_model=LabelPublic)
-def delete_label(label_id: int, user: OperatorUser, store: StoreDep) -> dict[str, Any]:
+@router.delete("/labels/{label_id}", tags=["labels"], response_model=LabelPublic, responses=DELETE)
+def delete_label(label_id: Id, user: OperatorUser, store: StoreDep) -> dict[str, Any]:
     """Delete a label; returns what it was."""
     return store.delete_label(label_id, by=user["id"])
 
 
-@router.post("/export", tags=["export"], response_model=ExportResult)
+@router.post(
+    "/export",
+    tags=["export"],
+    response_model=ExportResult,
+    responses=error_responses(400, 401, 403, 404, 422),
+)
 def export(
     body: ExportBody, user: OperatorUser, store: StoreDep, settings: SettingsDep
 ) -> dict[str, Any]:

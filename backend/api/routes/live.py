@@ -16,7 +16,7 @@ from fastapi import APIRouter, HTTPException, Query, status
 from pydantic import BaseModel, ConfigDict, Field
 
 from backend.api.auth import CurrentUser, OperatorUser
-from backend.api.models import InterventionPublic, LiveStatus
+from backend.api.models import Id, InterventionPublic, LiveStatus, error_responses
 from backend.api.routes.deps import LiveDep, StoreDep
 from backend.data.db import INTERVENTION_STATUSES
 from patchmon.errors import ConfigError, DriverError
@@ -24,6 +24,11 @@ from patchmon.errors import ConfigError, DriverError
 router = APIRouter(prefix="/api", tags=["live"])
 
 StatusFilter = Literal[INTERVENTION_STATUSES]  # type: ignore[valid-type]
+
+STATUS = error_responses(401, 503)
+CONTROL = error_responses(401, 403, 503)
+ACT = error_responses(400, 401, 403, 409, 422, 503)
+DECIDE = error_responses(401, 403, 404, 409, 422, 503)
 
 
 class InjectBody(BaseModel):
@@ -48,13 +53,13 @@ class DenyBody(BaseModel):
     reason: str = Field("", max_length=1000)
 
 
-@router.get("/live", response_model=LiveStatus)
+@router.get("/live", response_model=LiveStatus, responses=STATUS)
 def live_status(_: CurrentUser, live: LiveDep) -> dict[str, Any]:
     """The LiveService's status (docs/dashboard.md, "Live status")."""
     return live.status()
 
 
-@router.post("/live/start", response_model=LiveStatus)
+@router.post("/live/start", response_model=LiveStatus, responses=CONTROL)
 def live_start(user: OperatorUser, live: LiveDep, store: StoreDep) -> dict[str, Any]:
     """Start the live cell; its status."""
     result = live.start()
@@ -62,7 +67,7 @@ def live_start(user: OperatorUser, live: LiveDep, store: StoreDep) -> dict[str, 
     return result
 
 
-@router.post("/live/stop", response_model=LiveStatus)
+@router.post("/live/stop", response_model=LiveStatus, responses=CONTROL)
 def live_stop(user: OperatorUser, live: LiveDep, store: StoreDep) -> dict[str, Any]:
     """Stop the live cell; its status."""
     result = live.stop()
@@ -70,7 +75,7 @@ def live_stop(user: OperatorUser, live: LiveDep, store: StoreDep) -> dict[str, A
     return result
 
 
-@router.post("/live/inject", response_model=LiveStatus)
+@router.post("/live/inject", response_model=LiveStatus, responses=ACT)
 def live_inject(body: InjectBody, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
     """End the current episode; the next one runs this disturbance scenario. 422 for a
     scenario or arm the cell does not know."""
@@ -81,7 +86,7 @@ def live_inject(body: InjectBody, user: OperatorUser, live: LiveDep) -> dict[str
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
 
 
-@router.post("/live/reconnect", response_model=LiveStatus)
+@router.post("/live/reconnect", response_model=LiveStatus, responses=ACT)
 def live_reconnect(body: ReconnectBody, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
     """Reconnect a real rig's faulted arm (after its watchdog fired or an e-stop): never
     automatic, always an operator's action (audited). 422 off a rig, 409 with no session."""
@@ -95,7 +100,12 @@ def live_reconnect(body: ReconnectBody, user: OperatorUser, live: LiveDep) -> di
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
 
 
-@router.get("/interventions", tags=["interventions"], response_model=list[InterventionPublic])
+@router.get(
+    "/interventions",
+    tags=["interventions"],
+    response_model=list[InterventionPublic],
+    responses=error_responses(401, 422),
+)
 def list_interventions(
     _: CurrentUser,
     store: StoreDep,
@@ -120,8 +130,9 @@ def _decide(call: Any, intervention_id: int) -> dict[str, Any]:
     "/interventions/{intervention_id}/approve",
     tags=["interventions"],
     response_model=InterventionPublic,
+    responses=DECIDE,
 )
-def approve(intervention_id: int, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
+def approve(intervention_id: Id, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
     """Approve a pending human intervention (404 unknown, 409 not pending)."""
     return _decide(lambda: live.approve(intervention_id, user=user), intervention_id)
 
@@ -130,9 +141,10 @@ def approve(intervention_id: int, user: OperatorUser, live: LiveDep) -> dict[str
     "/interventions/{intervention_id}/deny",
     tags=["interventions"],
     response_model=InterventionPublic,
+    responses={**DECIDE, **error_responses(400)},
 )
 def deny(
-    intervention_id: int, user: OperatorUser, live: LiveDep, body: DenyBody | None = None
+    intervention_id: Id, user: OperatorUser, live: LiveDep, body: DenyBody | None = None
 ) -> dict[str, Any]:
     """Deny a pending human intervention, with an optional reason (404 unknown, 409 not
     pending)."""

@@ -128,7 +128,7 @@ def test_admins_manage_users(dash, h) -> None:
     assert admin.patch("/api/users/999", json={"role": "viewer"}).status_code == 404
     assert admin.patch(f"/api/users/{nina['id']}", json={"role": "boss"}).status_code == 422
     r = admin.post("/api/users", json={"username": "x1", "password": "short", "role": "viewer"})
-    assert r.status_code == 400 and "at least 8" in r.json()["detail"]
+    assert r.status_code == 422 and "at least 8" in r.json()["detail"]
     r = admin.delete(f"/api/users/{h.uid('ada')}")
     assert r.status_code == 409 and "last admin" in r.json()["detail"]
     audit = [(a["action"], a["username"]) for a in admin.get("/api/audit").json()]
@@ -267,7 +267,7 @@ def test_label_errors(dash, h) -> None:
         "/api/labels", json={"session_id": sid, "arm": "left", "t0": 1, "t1": 2, "cls": "C1"}
     ).json()
     r = olga.patch(f"/api/labels/{label['id']}", json={"t1": 0.5})  # before the stored t0
-    assert r.status_code == 400 and "need 0 <= t0 <= t1" in r.json()["detail"]
+    assert r.status_code == 422 and "need 0 <= t0 <= t1" in r.json()["detail"]
 
 
 # --------------------------------------------------------------------------- live, interventions
