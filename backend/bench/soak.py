@@ -309,13 +309,32 @@ def audit(data: Path, log: _Log, kills: list[_Kill], loss_bound_s: float) -> dic
     pruned = 0
     unreadable: list[str] = []
     for sid, s in sorted(sessions.items()):
+        outcome = json.loads(s.get("outcome") or "null") or {}
+        k = killed.get(sid)
+        if k is not None:  # what the restart kept, from the database (retention may prune it)
+            kept = outcome.get("recovered") or {}
+            if s["status"] != "ended_abnormally":
+                problems.append(f"killed session {sid} is {s['status']}, not ended_abnormally")
+            if not kept or "error" in kept:
+                problems.append(
+                    f"killed session {sid}: the restart did not recover its recording "
+                    f"({kept.get('error', 'no outcome.recovered')})"
+                )
+            elif k.t_seen is not None:
+                loss = max(0.0, k.t_seen - float(kept.get("t_end") or 0.0))
+                losses.append(loss)
+                if loss > loss_bound_s:
+                    problems.append(
+                        f"killed session {sid}: recording ends at t={kept.get('t_end')} s, the "
+                        f"operator saw t={k.t_seen:.3f} s — {loss:.3f} s lost "
+                        f"(bound {loss_bound_s} s)"
+                    )
         rec = s.get("recording")
         if not rec:
             continue
         path = Path(rec) if Path(rec).is_absolute() else data / rec
         if not path.exists():
-            outcome = json.loads(s.get("outcome") or "null") or {}
-            if any(s.get(k) or outcome.get(k) for k in PRUNED_MARKS):
+            if any(s.get(m) or outcome.get(m) for m in PRUNED_MARKS):
                 pruned += 1
             else:
                 problems.append(f"session {sid}: recording {rec} is missing")
@@ -326,23 +345,13 @@ def audit(data: Path, log: _Log, kills: list[_Kill], loss_bound_s: float) -> dic
             unreadable.append(f"session {sid}: {exc}")
             continue
         frames_total += n
-        k = killed.get(sid)
+        if damage:
+            unreadable.append(f"session {sid}: {damage}")
         if k is None:
-            if damage:
-                unreadable.append(f"session {sid}: {damage}")
             continue
-        if s["status"] != "ended_abnormally":
-            problems.append(f"killed session {sid} is {s['status']}, not ended_abnormally")
-        if k.t_seen is not None:
-            loss = max(0.0, k.t_seen - (last if last is not None else 0.0))
-            losses.append(loss)
-            if loss > loss_bound_s:
-                problems.append(
-                    f"killed session {sid}: recording ends at t={last} s, the operator saw "
-                    f"t={k.t_seen:.3f} s — {loss:.3f} s lost (bound {loss_bound_s} s)"
-                )
-        if "recovered" not in (json.loads(s.get("outcome") or "null") or {}):
-            problems.append(f"killed session {sid}: the restart did not recover its recording")
+        kept_t = (outcome.get("recovered") or {}).get("t_end")
+        if kept_t is not None and last is not None and abs(last - float(kept_t)) > 1e-6:
+            problems.append(f"killed session {sid}: reads to t={last}, recovery said {kept_t}")
         if k.trigger_seen and not triggers.get(sid):
             problems.append(f"killed session {sid}: the trigger the operator saw is not stored")
     problems += unreadable

@@ -72,7 +72,12 @@ def test_it_finds_each_kind_of_loss(tmp_path: Path, recording) -> None:
     torn = data / "sessions" / "killed.mcap"
     shutil.copy(src, torn)
     killed = _session(store, torn)
-    store.end_session(killed, status="ended_abnormally")
+    store.end_session(killed, status="ended_abnormally")  # and no outcome.recovered
+    # a killed session whose recording retention pruned: its loss is read from the outcome
+    pruned = _session(store, data / "sessions" / "pruned.mcap")
+    kept = {"frames": 9, "t_start": 0.0, "t_end": 0.3}
+    store.end_session(pruned, status="ended_abnormally", outcome={"recovered": kept})
+    store.mark_recording_pruned(pruned, reason="size limit", detail={})
     # a session still running, one whose recording vanished, one the database never had
     running = _session(store, None)
     gone = _session(store, data / "sessions" / "gone.mcap")
@@ -85,19 +90,23 @@ def test_it_finds_each_kind_of_loss(tmp_path: Path, recording) -> None:
     log.decisions = {iid: "approved"}  # the operator approved it; the database says pending
     log.injects = [{"scenario": "C4", "arm": "left"}]  # never audited
     log.errors_5xx = ["GET /api/sessions → 500"]
-    kills = [_Kill(at_s=60.0, session_id=killed, t_seen=last + 2.0, seq_seen=None, trigger_seen={})]
+    kills = [
+        _Kill(at_s=60.0, session_id=killed, t_seen=last + 2.0, seq_seen=None, trigger_seen={}),
+        _Kill(at_s=90.0, session_id=pruned, t_seen=1.3, seq_seen=None, trigger_seen=None),
+    ]
     found = audit(data, log, kills, 0.6)
     store.close()
     text = "\n".join(found["problems"])
     assert "1 session(s) left running" in text
     assert "[999]" in text
     assert f"session {gone}: recording" in text and "missing" in text
-    assert f"killed session {killed}" in text and "lost" in text
-    assert found["kill_loss_s_max"] == pytest.approx(2.0, abs=0.05)
+    assert f"killed session {pruned}: recording ends at t=0.3 s" in text and "1.000 s lost" in text
+    assert found["kill_loss_s"] == [pytest.approx(1.0)] and found["pruned_recordings"] == 1
     assert f"intervention {iid}: decided approved, stored pending" in text
     assert "1 injections made, 0 audited" in text
     assert "HTTP 5xx" in text
     assert f"killed session {killed}: the restart did not recover its recording" in text
+    assert f"session {pruned}: recording" not in text  # pruned, and the database says so
 
 
 def test_a_killed_session_within_the_bound_passes(tmp_path: Path, recording) -> None:
@@ -105,7 +114,8 @@ def test_a_killed_session_within_the_bound_passes(tmp_path: Path, recording) -> 
     data, store = _data(tmp_path)
     rec = shutil.copy(src, data / "sessions" / "k.mcap")
     sid = _session(store, Path(rec))
-    store.end_session(sid, status="ended_abnormally", outcome={"recovered": {"frames": 30}})
+    kept = {"frames": 30, "t_start": 0.0, "t_end": last}
+    store.end_session(sid, status="ended_abnormally", outcome={"recovered": kept})
     log = _Log()
     kills = [_Kill(at_s=1.0, session_id=sid, t_seen=last + 0.2, seq_seen=None, trigger_seen=None)]
     found = audit(data, log, kills, 0.6)
