@@ -106,7 +106,7 @@ def test_it_finds_each_kind_of_loss(tmp_path: Path, recording) -> None:
     assert "1 injections made, 0 audited" in text
     assert "HTTP 5xx" in text
     assert f"killed session {killed}: the restart did not recover its recording" in text
-    assert f"session {pruned}: recording" not in text  # pruned, and the database says so
+    assert "pruned.mcap is missing" not in text  # the database says it was pruned
 
 
 def test_a_killed_session_within_the_bound_passes(tmp_path: Path, recording) -> None:
