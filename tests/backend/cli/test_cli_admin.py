@@ -5,7 +5,10 @@ is one ``error:`` line with exit code 2 that changes nothing."""
 from __future__ import annotations
 
 import io
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -92,6 +95,56 @@ def test_users_add_reads_a_piped_password_without_a_prompt(capsys, monkeypatch, 
     assert code == 0, err
     assert "Password" not in out + err and err == ""
     store = Store(url)
+    try:
+        assert store.authenticate(username="vera", password="vera-pass-1")["role"] == "viewer"
+    finally:
+        store.close()
+
+
+def _read_until(fd: int, token: bytes, seen: bytearray) -> bool:
+    """Read the terminal's output into ``seen`` until ``token`` shows (or it closes; a two-
+    minute guard against a hang, not a timing rule)."""
+    import select
+
+    for _ in range(120):
+        if token in seen:
+            return True
+        if select.select([fd], [], [], 1.0)[0]:
+            try:
+                seen += os.read(fd, 4096)
+            except OSError:  # the process closed its end
+                return token in seen
+    return token in seen
+
+
+def test_users_add_on_a_terminal_prompts_for_the_password_twice(tmp_path: Path) -> None:
+    """The real process on a pseudo-terminal: both prompts, no echo of the password."""
+    import pty
+
+    db = tmp_path / "tty.db"
+    upgrade(f"sqlite:///{db}")
+    master, slave = pty.openpty()
+    cmd = [sys.executable, "-m", "backend.cli", "users", "add", "vera", "--url", f"sqlite:///{db}"]
+    env = dict(os.environ, MUJOCO_GL="egl")
+    proc = subprocess.Popen(
+        cmd, stdin=slave, stdout=slave, stderr=slave, start_new_session=True, env=env
+    )
+    os.close(slave)
+    seen = bytearray()
+    try:
+        # getpass writes the prompt's last space once echo is off (input before it is flushed)
+        assert _read_until(master, b"Password: ", seen), bytes(seen)
+        os.write(master, b"vera-pass-1\n")
+        assert _read_until(master, b"Repeat for confirmation: ", seen), bytes(seen)
+        os.write(master, b"vera-pass-1\n")
+        assert _read_until(master, b"added vera", seen), bytes(seen)
+        assert proc.wait(timeout=120) == 0
+    finally:
+        proc.kill()
+        proc.wait()
+        os.close(master)
+    assert b"vera-pass-1" not in seen and b"Warning" not in seen
+    store = Store(f"sqlite:///{db}")
     try:
         assert store.authenticate(username="vera", password="vera-pass-1")["role"] == "viewer"
     finally:
