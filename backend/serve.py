@@ -217,6 +217,11 @@ def build_server(
     store = Store(url)
     password = store.ensure_admin()
     cfg = live_config
+    # a dead process's sessions closed (and their recordings recovered) before retention looks:
+    # it never prunes a session that still counts as running
+    abandoned = store.mark_abandoned()
+    if abandoned:
+        log.warning("%d session(s) of a dead process marked ended_abnormally", abandoned)
     retention = Retention(store, data, StorageLimits.from_settings(settings))
     retention.run(why="startup")
     live = LiveService(store, data, cfg, retention=retention)
