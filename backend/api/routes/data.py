@@ -5,11 +5,12 @@ rows come from the store, the timeline and the frames from the session's recordi
 from __future__ import annotations
 
 import datetime as dt
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from backend.api.auth import CurrentUser, OperatorUser
 from backend.api.models import (
@@ -38,8 +39,19 @@ MAX_SECONDS = 1e9
 Seconds = Annotated[
     float, Field(ge=0, le=MAX_SECONDS, allow_inf_nan=False, description="Session time (s).")
 ]
-LAYERS_PATTERN = "^ *([PXK] *)?(, *([PXK] *)?)*$"
-"""``layers`` of a frame: the letters of ``review.LAYERS``, comma separated (empty: none)."""
+_LETTERS = "".join(review.LAYERS)
+LAYERS_PATTERN = f"^ *([{_LETTERS}] *)?(, *([{_LETTERS}] *)?)*$"
+"""``layers`` of a frame: letters of ``review.LAYERS``, comma separated (empty: none)."""
+
+
+def _layers(layers: str) -> str:
+    if re.fullmatch(LAYERS_PATTERN, layers) is None:
+        raise ValueError(
+            f"layers {layers!r} is not valid; give some of {', '.join(review.LAYERS)}, "
+            "comma separated (e.g. P,X), or nothing"
+        )
+    return layers
+
 
 READ = error_responses(401, 422)
 READ_ONE = error_responses(401, 404, 422)
@@ -174,10 +186,11 @@ def session_frame(
         str,
         Query(
             max_length=64,
-            pattern=LAYERS_PATTERN,
+            json_schema_extra={"pattern": LAYERS_PATTERN},
             description="Overlays, comma separated, of P (corridor), X (external innovation) "
             "and K (evidence region); empty: none.",
         ),
+        AfterValidator(_layers),
     ] = "",
 ) -> Response:
     """The recorded top view at time ``t`` with the overlays (``review.frame_jpeg``)."""
