@@ -26,7 +26,8 @@ from typing import Any
 import pytest
 import schemathesis
 from fastapi.testclient import TestClient
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck
+from hypothesis import settings as hypothesis_settings
 from schemathesis.checks import not_a_server_error
 from schemathesis.config import SchemathesisConfig
 from schemathesis.specs.openapi.checks import (
@@ -100,7 +101,7 @@ def _uid(store: Store, name: str) -> int:
 
 @pytest.fixture
 def api(store: Store, settings: Settings, live: Any, tmp_path: Path) -> Any:
-    """The app over this test's copy of the database, with a ``login()`` of a fresh admin."""
+    """The app over this test's copy of the database, with ``login(name)``: a fresh admin's."""
     inject = live.inject
 
     def inject_any_seed(scenario: str, arm: Any, variant: Any, *, user: dict, **_: Any) -> Any:
@@ -110,17 +111,17 @@ def api(store: Store, settings: Settings, live: Any, tmp_path: Path) -> Any:
     # the stand-in has no reconnect: an idle simulated cell's own answers it (422, not a rig)
     live.reconnect = LiveService(None, tmp_path / "idle", LiveConfig()).reconnect
     app = create_app(settings=settings, store=store, live=live)
-    ada = _uid(store, "ada")
 
-    def login() -> dict[str, Any]:
-        """A fresh login of ``ada``, set back to an enabled admin: its cookie and header."""
+    def login(name: str = "ada") -> dict[str, Any]:
+        """A fresh login of ``name``, set back to an enabled admin: its cookie and header."""
+        uid = _uid(store, name)
         with store.engine.begin() as conn:
             conn.execute(
-                text("UPDATE users SET disabled = 0, role = 'admin' WHERE id = :id"), {"id": ada}
+                text("UPDATE users SET disabled = 0, role = 'admin' WHERE id = :id"), {"id": uid}
             )
         token, csrf = new_token(), new_csrf_token()
         store.create_login(
-            user_id=ada,
+            user_id=uid,
             token_sha256=token_digest(token),
             csrf_token=csrf,
             client="schemathesis",
@@ -140,8 +141,12 @@ def test_the_fuzzed_schema_is_the_served_one(api: Any) -> None:
     assert r.status_code == 200 and r.json() == OPENAPI
 
 
+# One explicit parameter: pytest 9.2 builds a schemathesis item's node id from its
+# parametrization alone, so without one every operation had the same id and pytest-xdist
+# (`make test`) ran only one of them.
 @schema.parametrize()
-@settings(suppress_health_check=[HealthCheck.function_scoped_fixture])  # one app per operation
-def test_every_operation_answers_as_documented(case: Any, api: Any) -> None:
-    auth = api.state.test_login()
+@pytest.mark.parametrize("account", ["ada"])
+@hypothesis_settings(suppress_health_check=[HealthCheck.function_scoped_fixture])  # an app each
+def test_every_operation_answers_as_documented(case: Any, api: Any, account: str) -> None:
+    auth = api.state.test_login(account)
     case.call_and_validate(app=api, headers=auth["headers"], cookies=auth["cookies"], checks=CHECKS)
