@@ -54,7 +54,15 @@ CHECKS = [
 ]
 CONFIG = {
     "seed": 20240601,
-    "generation": {"mode": "all", "max-examples": 12, "deterministic": True, "database": "none"},
+    # now and then an integer past SQLite's 64-bit INTEGER: a 422, never a query
+    "dictionaries": {"edges": {"values": [2**63, 2**64, -(2**63) - 1]}},
+    "generation": {
+        "mode": "all",
+        "max-examples": 12,
+        "deterministic": True,
+        "database": "none",
+        "dictionaries": {"integer": {"dictionary": "edges", "probability": 0.25}},
+    },
     "phases": {"stateful": {"enabled": False}},
 }
 OPENAPI = create_app(settings=Settings(), store=None).openapi()  # what /api/openapi.json serves
