@@ -36,7 +36,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from backend.api.auth import CurrentUser, LoginThrottle
-from backend.api.headers import SecurityHeaders
+from backend.api.headers import SecurityHeaders, headers_for
 from backend.api.models import Health
 from backend.api.routes import auth as auth_routes
 from backend.api.routes import data as data_routes
@@ -120,7 +120,10 @@ def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def bug(request: Request, exc: Exception) -> JSONResponse:
         log.error("unhandled error in %s %s", request.method, request.url.path, exc_info=exc)
-        return reply(status.HTTP_500_INTERNAL_SERVER_ERROR, "internal error; see the server log")
+        # answered by Starlette's outermost middleware, outside SecurityHeaders: add them here
+        headers = headers_for(request.url.path)
+        detail = "internal error; see the server log"
+        return reply(status.HTTP_500_INTERNAL_SERVER_ERROR, detail, headers)
 
 
 def _meta_router(app: FastAPI) -> APIRouter:

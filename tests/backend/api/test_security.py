@@ -141,6 +141,22 @@ def test_every_page_and_api_answer_carries_the_security_headers(dash_factory, h)
     assert "https://cdn.jsdelivr.net" in docs.headers["content-security-policy"]
 
 
+def test_an_internal_error_carries_the_security_headers_too(dash_factory) -> None:
+    d = dash_factory()
+    boom = APIRouter()
+
+    @boom.get("/api/boom")
+    def _boom() -> None:
+        raise RuntimeError("a bug")
+
+    d.app.include_router(boom)
+    r = TestClient(d.app, raise_server_exceptions=False).get("/api/boom")
+    assert r.status_code == 500 and r.json() == {"detail": "internal error; see the server log"}
+    assert r.headers["content-security-policy"] == "default-src 'none'; frame-ancestors 'none'"
+    assert r.headers["x-frame-options"] == "DENY"
+    assert r.headers["x-content-type-options"] == "nosniff"
+
+
 # --------------------------------------------------------------------------- Secure cookie
 
 
