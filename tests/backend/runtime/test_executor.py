@@ -25,6 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 
+from backend.runtime.desk import InterventionDesk
 from backend.runtime.executor import WAITING_FOR_MONITOR, Executor, ExecutorConfig
 from backend.runtime.session import run_sim_session
 from drivers.sim.episode import EpisodeConfig, make_policies, policy_phases
@@ -476,10 +477,11 @@ def test_realtime_control_never_waits_for_a_slow_monitor():
     assert "stale" in d.reason or d.extras.get("failsafe")
 
 
-def test_realtime_arms_hold_until_the_monitor_first_answers():
+def test_realtime_arms_hold_until_the_monitor_first_answers(empty_store):
     """No signal yet is a fail-safe hold in real time: while the monitor is stuck on its first
-    frame nothing moves and the decision says why; batch mode (the benchmarks') runs the
-    monitor on its first tick and never waits."""
+    frame nothing moves and the decision says why, and the database stores the holds as kind
+    failsafe (not a trigger, not the dashboard's last trigger); batch mode (the benchmarks')
+    runs the monitor on its first tick and never waits."""
     cfg, cell, pols = _setup(seconds=5.0, render=False)
     clock = SimulatedClock()
     mon = GatedMonitor(free=0)
@@ -500,6 +502,23 @@ def test_realtime_arms_hold_until_the_monitor_first_answers():
     assert [(e.arm, e.from_mode, e.to_mode, e.failsafe) for e in ex.events] == [
         (a, "run", "hold", True) for a in ARMS
     ]
+    sid = empty_store.begin_session(
+        cell="sim",
+        driver="sim",
+        monitor="gated",
+        checkpoint=None,
+        recording=None,
+        episode={},
+        pid=os.getpid(),
+    )
+    desk = InterventionDesk(empty_store, now=lambda: 0.0)
+    desk.begin(sid, ex)
+    for r in res:
+        desk.record(r)
+    assert [(e["arm"], e["kind"]) for e in empty_store.list_events(sid)] == [
+        (a, "failsafe") for a in ARMS
+    ]
+    assert desk.last_trigger is None
 
     cfg, cell, pols = _setup(seconds=1.0, render=False)
     try:
