@@ -12,6 +12,7 @@ whole process group (a crash: nothing is flushed or closed), :meth:`Served.stop`
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 import re
@@ -110,6 +111,7 @@ class Served:
             start_new_session=True,
         )
         self.starts += 1
+        atexit.register(self._reap, self.proc)
         while True:
             try:
                 if httpx.get(f"{self.base}/api/health", timeout=2).status_code == 200:
@@ -117,6 +119,7 @@ class Served:
             except httpx.HTTPError:
                 pass
             if self.proc.poll() is not None or time.monotonic() - t0 > timeout_s:
+                self.kill()  # never leave a half-started server behind
                 raise ConfigError(f"the server did not start; see {self.log}")
             time.sleep(0.5)
         if self.password is None:
@@ -137,6 +140,14 @@ class Served:
         r.raise_for_status()
         api.headers["X-CSRF-Token"] = r.json()["csrf_token"]
         return api
+
+    @staticmethod
+    def _reap(proc: subprocess.Popen) -> None:
+        """At the benchmark's exit (also after an error in it): a server still running is
+        killed with its process group."""
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
 
     def kill(self) -> None:
         """``SIGKILL`` to the server's process group (a crash), and reap it."""
