@@ -23,6 +23,7 @@ from backend.api.auth import (
 from backend.api.models import (
     Account,
     AuditEntry,
+    Error,
     Id,
     LoginResult,
     Me,
@@ -70,21 +71,13 @@ def _public(user: dict[str, Any]) -> dict[str, Any]:
 
 _TOO_MANY = {
     429: {
+        "model": Error,
         "description": "Too many failed logins of this name from this address, or from this "
         "address on any names: wait ``Retry-After`` seconds.",
         "headers": {
             "Retry-After": {
                 "description": "Seconds until this name may try again from this address.",
                 "schema": {"type": "integer", "minimum": 1},
-            }
-        },
-        "content": {
-            "application/json": {
-                "schema": {
-                    "type": "object",
-                    "properties": {"detail": {"type": "string"}},
-                    "required": ["detail"],
-                }
             }
         },
     }

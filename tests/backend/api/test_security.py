@@ -91,7 +91,8 @@ def test_one_address_cannot_spray_names(dash_clock, h, clock) -> None:
 def test_the_openapi_documents_the_429(dash) -> None:
     spec = dash.app.openapi()["paths"][LOGIN]["post"]["responses"]
     assert "Retry-After" in spec["429"]["headers"]
-    assert spec["429"]["content"]["application/json"]["schema"]["required"] == ["detail"]
+    schema = spec["429"]["content"]["application/json"]["schema"]
+    assert schema == {"$ref": "#/components/schemas/Error"}  # the one error body
 
 
 # --------------------------------------------------------------------------- headers
