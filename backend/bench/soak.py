@@ -44,6 +44,7 @@ from typing import Any
 import httpx
 
 from backend.bench.served import Served, WireClient, cookie_header, open_files, proc_sample
+from backend.data.store import TRANSITIONS
 from patchmon.errors import ConfigError
 
 SCENARIOS = (("C4", "left"), ("C1", "right"), ("C2", "left"), ("C3", "right"), ("rack", None))
@@ -356,8 +357,8 @@ def audit(data: Path, log: _Log, kills: list[_Kill], loss_bound_s: float) -> dic
             problems.append(f"killed session {sid}: the trigger the operator saw is not stored")
     problems += unreadable
     stored = {int(r["id"]): r["status"] for r in db.execute("SELECT id, status FROM interventions")}
-    for iid, st in sorted(log.decisions.items()):
-        if stored.get(iid) != st:
+    for iid, st in sorted(log.decisions.items()):  # what the decision may have become since
+        if stored.get(iid) != st and stored.get(iid) not in TRANSITIONS.get(st, ()):
             problems.append(f"intervention {iid}: decided {st}, stored {stored.get(iid)}")
     q = "SELECT COUNT(*) FROM audit_log WHERE action = 'inject'"
     n_inject_audit = db.execute(q).fetchone()[0]

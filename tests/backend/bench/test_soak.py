@@ -87,7 +87,13 @@ def test_it_finds_each_kind_of_loss(tmp_path: Path, recording) -> None:
     )
     log = _Log()
     log.sessions_seen = {killed, running, gone, 999}
-    log.decisions = {iid: "approved"}  # the operator approved it; the database says pending
+    done = store.open_intervention(
+        session_id=killed, arm="right", t=0.6, mode="human_int", box=None, data={}
+    )
+    store.close_intervention(done, status="approved", user_id=None, reason="")
+    store.close_intervention(done, status="done", user_id=None, reason="evidence cleared")
+    # the operator approved both; one is still pending in the database, one has since finished
+    log.decisions = {iid: "approved", done: "approved"}
     log.injects = [{"scenario": "C4", "arm": "left"}]  # never audited
     log.errors_5xx = ["GET /api/sessions → 500"]
     kills = [
@@ -103,6 +109,7 @@ def test_it_finds_each_kind_of_loss(tmp_path: Path, recording) -> None:
     assert f"killed session {pruned}: recording ends at t=0.3 s" in text and "1.000 s lost" in text
     assert found["kill_loss_s"] == [pytest.approx(1.0)] and found["pruned_recordings"] == 1
     assert f"intervention {iid}: decided approved, stored pending" in text
+    assert f"intervention {done}:" not in text  # approved, then done: the lifecycle
     assert "1 injections made, 0 audited" in text
     assert "HTTP 5xx" in text
     assert f"killed session {killed}: the restart did not recover its recording" in text
