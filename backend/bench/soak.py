@@ -501,6 +501,7 @@ def run(cfg: SoakConfig, out: Path, echo: Callable[[str], None] = print) -> dict
         "view_mb": round(log.view_bytes / 2**20, 1),
         "view_connects": log.view_connects,
         "kills_detail": [asdict(k) for k in kills],
+        "decisions": {str(k): v for k, v in sorted(log.decisions.items())},
         "lifetimes": lives,
         "db_mb_end": round(_db_bytes(data) / 2**20, 2),
         "recordings_end": n_rec,
