@@ -357,6 +357,15 @@ def audit(data: Path, log: _Log, kills: list[_Kill], loss_bound_s: float) -> dic
             problems.append(f"killed session {sid}: the trigger the operator saw is not stored")
     problems += unreadable
     stored = {int(r["id"]): r["status"] for r in db.execute("SELECT id, status FROM interventions")}
+    left_open = [
+        int(r["id"])
+        for r in db.execute(
+            "SELECT i.id FROM interventions i JOIN sessions s ON s.id = i.session_id "
+            "WHERE s.status != 'running' AND i.status IN ('pending', 'approved')"
+        )
+    ]
+    if left_open:
+        problems.append(f"interventions left open in ended sessions: {left_open}")
     for iid, st in sorted(log.decisions.items()):  # what the decision may have become since
         if stored.get(iid) != st and stored.get(iid) not in TRANSITIONS.get(st, ()):
             problems.append(f"intervention {iid}: decided {st}, stored {stored.get(iid)}")

@@ -478,6 +478,26 @@ class Store:
                 marked.append((row.id, row.recording))
             if marked:
                 self._audit(s, None, "session.abandoned", "sessions", {"count": len(marked)})
+                # what the dead process left open can no longer happen: cancelled, audited
+                open_ivs = s.scalars(
+                    select(Intervention).where(
+                        Intervention.session_id.in_([sid for sid, _ in marked]),
+                        Intervention.status.in_(("pending", "approved")),
+                    )
+                ).all()
+                for iv in open_ivs:
+                    before = iv.status
+                    if before == "pending":
+                        iv.decided_at = utcnow()
+                    iv.status = "cancelled"
+                    iv.reason = "the session's process died"
+                    self._audit(
+                        s,
+                        None,
+                        "intervention.cancelled",
+                        f"intervention:{iv.id}",
+                        {"from": before, "reason": iv.reason, "session_id": iv.session_id},
+                    )
         for session_id, recording in marked:
             if recording:
                 self._recover_recording(session_id, Path(recording))

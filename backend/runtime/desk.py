@@ -58,13 +58,16 @@ class InterventionDesk:
             self._open.clear()
 
     def end(self) -> int:
-        """Cancel what is still pending; the number of interventions the session opened."""
+        """Cancel what is still open (pending, or approved and not yet done: the episode ended
+        under it); the number of interventions the session opened."""
         with self._lock:
             self._executor = None
             for iid in list(self._open.values()):
-                if self._status_of.get(iid) == "pending":
+                st = self._status_of.get(iid)
+                if st in ("pending", "approved"):
                     self._status_of[iid] = "cancelled"
-                    self._close(iid, "cancelled", None, "the episode ended")
+                    why = "the episode ended" + (" while it ran" if st == "approved" else "")
+                    self._close(iid, "cancelled", None, why)
             self._open.clear()
             return len(self._this_session)
 

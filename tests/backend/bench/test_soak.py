@@ -110,6 +110,7 @@ def test_it_finds_each_kind_of_loss(tmp_path: Path, recording) -> None:
     assert found["kill_loss_s"] == [pytest.approx(1.0)] and found["pruned_recordings"] == 1
     assert f"intervention {iid}: decided approved, stored pending" in text
     assert f"intervention {done}:" not in text  # approved, then done: the lifecycle
+    assert f"interventions left open in ended sessions: [{iid}]" in text
     assert "1 injections made, 0 audited" in text
     assert "HTTP 5xx" in text
     assert f"killed session {killed}: the restart did not recover its recording" in text

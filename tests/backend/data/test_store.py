@@ -218,6 +218,31 @@ def test_mark_abandoned_ends_sessions_whose_process_is_gone(store: Store, h) -> 
     assert store.list_audit()[0]["action"] == "session.abandoned"
 
 
+def test_mark_abandoned_cancels_what_the_dead_process_left_open(store: Store, h) -> None:
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    gone, mine = _session_of(store, dead.pid), h.session()
+    kw = {"arm": "left", "t": 1.0, "mode": "human_int", "box": None, "data": {}}
+    pending = store.open_intervention(session_id=gone, **kw)
+    approved = store.open_intervention(session_id=gone, **kw)
+    store.close_intervention(approved, status="approved", user_id=None)
+    denied = store.open_intervention(session_id=gone, **kw)
+    store.close_intervention(denied, status="denied", user_id=None)
+    alive = store.open_intervention(session_id=mine, **kw)
+    assert store.mark_abandoned() == 1
+    status = {i: store.get_intervention(i)["status"] for i in (pending, approved, denied, alive)}
+    assert status == {
+        pending: "cancelled",
+        approved: "cancelled",
+        denied: "denied",
+        alive: "pending",
+    }
+    assert store.get_intervention(pending)["reason"] == "the session's process died"
+    assert store.list_interventions(status="pending") == [store.get_intervention(alive)]
+    cancelled = [a for a in store.list_audit() if a["action"] == "intervention.cancelled"]
+    assert len(cancelled) == 2
+
+
 def test_process_started_at_knows_this_process() -> None:
     started = process_started_at(os.getpid())
     assert started is not None

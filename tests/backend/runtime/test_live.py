@@ -149,6 +149,23 @@ def test_an_operator_approves_the_human_intervention(store, operator, tmp_path):
     assert any(a["action"] == "intervention.approved" for a in store.list_audit())
 
 
+def test_an_episode_that_ends_under_an_approved_intervention_closes_it(store, operator, tmp_path):
+    """Stopped right after the approval (the simulated human still at work, or just done):
+    the intervention ends cancelled or done, never left approved in an ended session."""
+    svc = _truth_service(store, tmp_path)
+    svc.start()
+    try:
+        iid = _wait(lambda: svc.status()["pending"], timeout=90)[0]["id"]
+        assert svc.approve(iid, user=operator)["status"] == "approved"
+    finally:
+        svc.stop()
+    row = store.get_intervention(iid)
+    assert row["status"] in ("cancelled", "done"), row
+    if row["status"] == "cancelled":
+        assert row["reason"] == "the episode ended while it ran"
+    assert store.list_interventions(status="approved") == []
+
+
 def test_a_denied_intervention_keeps_the_arm_held(store, operator, tmp_path):
     svc = _truth_service(store, tmp_path, seconds=12.0)
     svc.start()
