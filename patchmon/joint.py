@@ -41,7 +41,7 @@ import numpy.typing as npt
 
 from patchmon.contracts import ARMS, JOINT_DIM, ArmState, ImageArray, PolicyContext
 from patchmon.errors import ConfigError
-from patchmon.policy import PolicyError
+from patchmon.policy import ObservesCell, PolicyError
 
 JOINT_UNITS = ("rad", "deg")
 GRIPPER_UNITS = ("m", "mm")
@@ -82,14 +82,8 @@ class JointLayout:
     cameras: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        names = tuple(str(n) for n in self.names)
+        names = _check_names(self.names)
         object.__setattr__(self, "names", names)
-        if not names or len(set(names)) != len(names):
-            dup = sorted({n for n in names if names.count(n) > 1})
-            raise ConfigError(
-                "the policy's state names must be non-empty and unique"
-                + (f"; repeated: {', '.join(dup)}" if dup else "")
-            )
         if self.joint_unit not in JOINT_UNITS:
             raise ConfigError(f"joint_unit must be one of {JOINT_UNITS}, got {self.joint_unit!r}")
         if self.gripper_unit not in GRIPPER_UNITS:
@@ -160,7 +154,7 @@ class JointLayout:
         """A ``bi_*`` policy: each arm's values found by name (``<arm>_<motor>.pos``, any
         order in ``names``; default :func:`bimanual_names`). Cameras default to the cell's own
         names (``top``, ``wrist_left``, ``wrist_right``)."""
-        names = tuple(names) if names is not None else bimanual_names(arms)
+        names = _check_names(names) if names is not None else bimanual_names(arms)
         parts = {arm: ArmPart(arm, find_arm(names, arm)) for arm in arms}
         cams = (
             dict(cameras)
@@ -206,7 +200,9 @@ class JointLayout:
                         raise ConfigError(f"arms.{arm} names {missing}, not in state_names")
                     idx = [names.index(i) for i in idx]
                 parts[arm] = ArmPart(arm, tuple(idx))
-            return cls(names, parts, cameras=dict(cams or {}), **units)
+            if cams is None:
+                cams = {"top": "top", **{f"wrist_{a}": f"wrist_{a}" for a in parts}}
+            return cls(names, parts, cameras=dict(cams), **units)
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from None
         except (TypeError, ValueError) as exc:
@@ -285,6 +281,17 @@ class JointLayout:
         }
 
 
+def _check_names(names: Sequence[str]) -> tuple[str, ...]:
+    names = tuple(str(n) for n in names)
+    if not names or len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise ConfigError(
+            "the policy's state names must be non-empty and unique"
+            + (f"; repeated: {', '.join(dup)}" if dup else "")
+        )
+    return names
+
+
 def find_arm(names: Sequence[str], arm: str) -> tuple[int, ...]:
     """The indices of ``arm``'s 7 values among ``names`` by LeRobot's naming
     (``<arm>_<motor>.pos``, a few spellings of the gripper and joints accepted)."""
@@ -327,14 +334,6 @@ class JointPlanner(Protocol):
     ) -> dict[str, npt.NDArray[np.float64]]: ...
 
     def reset(self) -> None: ...
-
-
-@runtime_checkable
-class ObservesCell(Protocol):
-    """A policy that is handed the whole observation of a tick (every arm's state, every
-    camera) before any arm is stepped (``patchmon.policy.observe_images`` calls it)."""
-
-    def observe_cell(self, obs: Any) -> None: ...
 
 
 class JointPolicy:

@@ -64,11 +64,22 @@ class ObservesImages(Protocol):
     def observe(self, images: Mapping[str, ImageArray | None]) -> None: ...
 
 
+@runtime_checkable
+class ObservesCell(Protocol):
+    """A policy that is handed the whole observation of a tick (every arm's state, every
+    camera) before any arm is stepped: one policy driving several arms (``patchmon.joint``)."""
+
+    def observe_cell(self, obs: Any) -> None: ...
+
+
 def observe_images(policies: Mapping[str, ChunkPolicy], obs: Any) -> None:
-    """Hand each policy that sees the cameras its arm's images of this tick (``obs``: the
-    driver's observation, with ``top`` and ``wrist[arm]``)."""
+    """Before the tick's steps: hand a policy that observes the cell the whole observation
+    (``obs``: the driver's, with ``top``, ``wrist[arm]`` and ``arms[arm]``), and any other
+    policy that sees the cameras its arm's images."""
     for arm, pol in policies.items():
-        if isinstance(pol, ObservesImages):
+        if isinstance(pol, ObservesCell):
+            pol.observe_cell(obs)
+        elif isinstance(pol, ObservesImages):
             pol.observe({"top": obs.top, "wrist": obs.wrist.get(arm)})
 
 
