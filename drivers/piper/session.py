@@ -32,6 +32,12 @@ FOREVER = 10**12
 """A rig session's tick limit: until the operator stops it."""
 
 
+def _server(policy: Any) -> str | None:
+    """The policy server an arm's policy talks to (one arm's, or a joint policy's view's)."""
+    planner = getattr(getattr(policy, "hub", None), "planner", None)
+    return getattr(policy, "address", None) or getattr(planner, "address", None)
+
+
 @register_source("piper")
 @dataclass
 class PiperSource(SessionSource):
@@ -75,7 +81,9 @@ class PiperSource(SessionSource):
             policies = dict(self.policies(obs.arms)) if self.policies is not None else {}
             for arm in ARMS:
                 if arm not in policies:
-                    log.warning("%s arm: no [policy.%s] in %s; held still", arm, arm, path)
+                    log.warning(
+                        "%s arm: no [policy.%s] or [policy.both] in %s; held still", arm, arm, path
+                    )
                     hold = HoldPolicy(arm, obs.arms[arm].q, policy_id="hold")
                     hold.reset(obs.arms[arm])
                     policies[arm] = hold
@@ -93,7 +101,7 @@ class PiperSource(SessionSource):
                 "rig": str(path),
                 "scenario": None,
                 "channels": dict(cell.channels),
-                "policies": {a: getattr(p, "address", None) for a, p in policies.items()},
+                "policies": {a: _server(p) for a, p in policies.items()},
             },
             meta={"source": "piper", "cell_file": str(path)},
             clock=cell.clock,

@@ -1,4 +1,5 @@
-"""A rig's remote policies from its cell TOML: one ``[policy.<arm>]`` table per arm.
+"""A rig's remote policies from its cell TOML: one ``[policy.<arm>]`` table per arm, or one
+``[policy.both]`` table for one policy that drives both arms (a LeRobot ``bi_*`` policy).
 
 ::
 
@@ -10,8 +11,16 @@
     timeout_s = 0.5
     cameras = { top = "top", wrist = "wrist" }
 
-Every key but ``server`` is a :class:`~policies.lerobot.client.RemotePolicyOptions` field. An arm
-without a table has no policy: the executor holds it where it stands (monitored, never moved).
+    [policy.both]                      # instead of [policy.left] / [policy.right]
+    server = "gpu-box.lab:8080"
+    pretrained_name_or_path = "/models/bi_piper_act"
+    state_names = ["left_joint_1.pos", ..., "right_gripper.pos"]   # default: LeRobot's bi_* names
+    joint_unit = "rad"                 # or "deg"; gripper_unit = "m" or "mm"
+    cameras = { top = "top", wrist_left = "wrist_left", wrist_right = "wrist_right" }
+
+Every key but ``server`` is a :class:`~policies.lerobot.client.RemotePolicyOptions` field; each
+table's layout (names, arms, units, cameras) is checked when the file is read. An arm without a
+policy is held where it stands by the executor (monitored, never moved).
 """
 
 from __future__ import annotations
@@ -25,20 +34,27 @@ from typing import Any
 from patchmon.cell import read_cell_toml
 from patchmon.contracts import ARMS, ArmState
 from patchmon.errors import ConfigError
-from policies.lerobot.client import RemotePolicy, RemotePolicyOptions
+from patchmon.joint import JointLayout
+from patchmon.policy import ChunkPolicy
+from policies.lerobot.client import RemotePolicy, RemotePolicyOptions, remote_joint_policy
 
 _OPTION_KEYS = tuple(f.name for f in dataclasses.fields(RemotePolicyOptions))
 POLICY_KEYS = ("server", *_OPTION_KEYS)
-"""The keys a ``[policy.<arm>]`` table may hold."""
+"""The keys a ``[policy.<arm>]`` or ``[policy.both]`` table may hold."""
+BOTH = "both"
+"""The table of one policy driving both arms."""
 
 
 @dataclasses.dataclass(frozen=True)
 class RemotePolicySpec:
-    """Where one arm's chunks come from: the server's ``host:port`` and the options."""
+    """Where a policy's chunks come from: the server's ``host:port``, the options and the
+    layout. ``arm``: the arm of a ``[policy.<arm>]`` table, or ``both`` (``layout.arms`` says
+    which arms it drives)."""
 
     arm: str
     server: str
     options: RemotePolicyOptions
+    layout: JointLayout
 
 
 def remote_policies_from_mapping(
@@ -48,11 +64,11 @@ def remote_policies_from_mapping(
     tables = raw.get("policy", {})
     if not isinstance(tables, Mapping):
         raise ConfigError(f"{where}: [policy] must hold one table per arm ([policy.left] ...)")
-    unknown_arms = sorted(set(tables) - set(ARMS))
+    unknown_arms = sorted(set(tables) - {*ARMS, BOTH})
     if unknown_arms:
         raise ConfigError(
             f"{where}: [policy.{unknown_arms[0]}] names no arm of the cell; "
-            f"the arms are {', '.join(ARMS)}"
+            f"the arms are {', '.join(ARMS)} ([policy.{BOTH}] for one policy driving both)"
         )
     out: dict[str, RemotePolicySpec] = {}
     for arm, table in tables.items():
@@ -71,15 +87,21 @@ def remote_policies_from_mapping(
         if not isinstance(server, str) or ":" not in server:
             raise ConfigError(f"{here}: server must be 'host:port' of the policy server")
         opts = {k: v for k, v in table.items() if k != "server"}
-        if "state_names" in opts:
-            opts["state_names"] = tuple(opts["state_names"])
         try:
             options = RemotePolicyOptions(**opts)
+            layout = options.layout(None if arm == BOTH else arm)
         except TypeError as exc:
             raise ConfigError(f"{here}: {exc}") from None
         except ConfigError as exc:
             raise ConfigError(f"{here}: {exc}") from None
-        out[arm] = RemotePolicySpec(arm, server, options)
+        out[arm] = RemotePolicySpec(arm, server, options, layout)
+    if BOTH in out:
+        twice = [a for a in out[BOTH].layout.arms if a in out]
+        if twice:
+            raise ConfigError(
+                f"{where}: the {twice[0]} arm has both a [policy.{twice[0]}] table and "
+                f"[policy.{BOTH}]; give each arm one policy"
+            )
     return out
 
 
@@ -93,8 +115,10 @@ def remote_policies_from_cell_toml(path: Path | str) -> dict[str, RemotePolicySp
 @dataclasses.dataclass
 class RigPolicies:
     """A rig's policies from its cell TOML (the piper session source's ``policies``): called
-    with the arms' start states, one :class:`~policies.lerobot.RemotePolicy` per arm with a
-    ``[policy.<arm>]`` table, reset. The tables are checked when this is made."""
+    with the arms' start states, one chunk policy per arm that has one, reset — a
+    :class:`~policies.lerobot.RemotePolicy` per ``[policy.<arm>]`` table, and the per-arm
+    views of one joint policy (:func:`~policies.lerobot.client.remote_joint_policy`) for
+    ``[policy.both]``. The tables are checked when this is made."""
 
     cell_file: Path
 
@@ -102,24 +126,43 @@ class RigPolicies:
         self.cell_file = Path(self.cell_file)
         self.specs = remote_policies_from_cell_toml(self.cell_file)
 
-    def __call__(self, states: Mapping[str, ArmState]) -> dict[str, RemotePolicy]:
-        out: dict[str, RemotePolicy] = {}
-        try:
-            for arm, spec in self.specs.items():
+    def __call__(self, states: Mapping[str, ArmState]) -> dict[str, ChunkPolicy]:
+        return build_policies(self.specs, states)
+
+
+def build_policies(
+    specs: Mapping[str, RemotePolicySpec], states: Mapping[str, ArmState]
+) -> dict[str, ChunkPolicy]:
+    """The chunk policies of ``specs`` (one per driven arm), reset at ``states``; on any
+    failure (a feature mismatch is a ConfigError) the ones made so far are closed."""
+    out: dict[str, ChunkPolicy] = {}
+    hubs = []
+    try:
+        for arm, spec in specs.items():
+            if arm == BOTH:
+                hub = remote_joint_policy(spec.server, spec.options, spec.layout)
+                hubs.append(hub)
+                hub.reset({a: states[a] for a in hub.views})
+                out.update(hub.views)
+            else:
                 pol = RemotePolicy(arm, spec.server, spec.options)
                 out[arm] = pol
                 pol.reset(states[arm])
-        except BaseException:
-            for pol in out.values():
-                pol.close()
-            raise
-        return out
+    except BaseException:
+        for hub in hubs:
+            hub.close()
+        for pol in out.values():
+            pol.close()
+        raise
+    return out
 
 
 __all__ = [
+    "BOTH",
     "POLICY_KEYS",
     "RemotePolicySpec",
     "RigPolicies",
+    "build_policies",
     "remote_policies_from_cell_toml",
     "remote_policies_from_mapping",
 ]
