@@ -10,6 +10,7 @@
     patchmon db ... | users ...               the dashboard's database, accounts    admin.py
     patchmon policy serve                     policies over LeRobot's gRPC          policy.py
     patchmon calibrate board|intrinsics|...   cameras, arm bases into the cell      calibrate.py
+    patchmon dataset import-|export-lerobot   LeRobot datasets in and out           dataset.py
 
 Options, checks and progress bars the commands share are in ``_common``. Errors are reported as
 one clear line on stderr (``error: ...``, exit code 2), never a bare traceback: every
@@ -38,7 +39,18 @@ from rich.markup import escape  # noqa: E402
 # typer (>= 0.2x) vendors click: its usage errors are these classes, not the `click` package's
 from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError  # noqa: E402
 
-from backend.cli import admin, bench, calibrate, policy, recording, replay, serve, sim, train  # noqa: E402
+from backend.cli import (  # noqa: E402
+    admin,
+    bench,
+    calibrate,
+    dataset,
+    policy,
+    recording,
+    replay,
+    serve,
+    sim,
+    train,
+)
 from backend.cli._common import SETTINGS_ERROR, err  # noqa: E402
 from patchmon.errors import PatchmonError  # noqa: E402
 
@@ -57,6 +69,7 @@ app.add_typer(admin.db_app, name="db")
 app.add_typer(admin.users_app, name="users")
 app.add_typer(policy.policy_app, name="policy")
 app.add_typer(calibrate.calibrate_app, name="calibrate")
+app.add_typer(dataset.dataset_app, name="dataset")
 
 
 @app.callback()

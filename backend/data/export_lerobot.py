@@ -1,0 +1,88 @@
+"""Export of the dashboard's sessions as a LeRobotDataset v3.0 folder.
+
+Each ended session with a readable recording becomes one episode of
+:func:`patchmon.lerobot_dataset.export_lerobot` (frames, state, the actions the executor sent,
+each approved human intervention marked per frame in ``intervention.human`` and as segments in
+the episode's metadata row). The episode row also carries the session's id, monitor, start
+time and its stored interventions (``patchmon/interventions``: id, arm, t, status, who decided),
+so a corrective demonstration can be traced to the operator who approved it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from backend.data.export import ExportError
+from patchmon.lerobot_dataset import export_lerobot
+from patchmon.lerobot_dataset._export import Progress
+from patchmon.recording import RecordingError, RecordingReader
+
+
+def _extra(store, s: dict[str, Any]) -> dict[str, Any]:
+    ivs = [
+        {k: iv.get(k) for k in ("id", "arm", "t", "mode", "status", "decided_by_name")}
+        for iv in store.list_interventions()
+        if iv["session_id"] == s["id"]
+    ]
+    return {
+        "session_id": int(s["id"]),
+        "monitor": str(s.get("monitor") or ""),
+        "started_at": str(s.get("started_at") or ""),
+        "interventions": json.dumps(ivs),
+    }
+
+
+def export_sessions_lerobot(
+    store,
+    out: Path | str,
+    session_ids: list[int] | None = None,
+    *,
+    vcodec: str = "h264",
+    force: bool = False,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Write the LeRobot folder ``out`` from sessions (``session_ids`` None: every ended session
+    with a readable recording). A session still running, or without a readable recording, is
+    refused (:class:`ExportError`) when asked for by id and skipped otherwise."""
+    explicit = session_ids is not None
+    sessions = (
+        [store.get_session(int(i)) for i in dict.fromkeys(session_ids or [])]
+        if explicit
+        else list(reversed(store.list_sessions(limit=100_000)))
+    )
+    items = []
+    fps = None
+    for s in sessions:
+        if s["status"] == "running":
+            if explicit:
+                raise ExportError(f"session {s['id']} is still running; stop it first")
+            continue
+        rec = s.get("recording")
+        try:
+            if not rec:
+                raise RecordingError(Path(str(rec)), "the session has no recording")
+            if s.get("recording_pruned"):
+                raise RecordingError(Path(str(rec)), f"recording pruned ({s['recording_pruned']})")
+            reader = RecordingReader(rec)
+            if reader.n_frames == 0:
+                raise RecordingError(Path(rec), "holds no frame")
+        except RecordingError as exc:
+            if explicit:
+                raise ExportError(f"session {s['id']}: {exc}") from exc
+            continue
+        fps = fps or reader.cell.rate_hz
+        items.append((Path(rec), _extra(store, s)))
+    if not items:
+        raise ExportError(
+            "nothing to export: no ended session with a recording"
+            if not explicit
+            else "nothing to export: no session given"
+        )
+    return export_lerobot(
+        items, out, fps=fps or 30.0, vcodec=vcodec, force=force, progress=progress
+    )
+
+
+__all__ = ["export_sessions_lerobot"]
