@@ -354,9 +354,10 @@ def test_a_server_that_is_not_there_is_a_hold_not_a_crash():
 
 def test_sim_server_refuses_other_policy_types(sim_server):
     _, port, _ = sim_server
-    pol = RemotePolicy("left", f"127.0.0.1:{port}", RemotePolicyOptions(cameras={}))
+    opts = RemotePolicyOptions(policy_type="smolvla", cameras={})
+    pol = RemotePolicy("left", f"127.0.0.1:{port}", opts)
     pol.reset(ArmState(np.zeros(7), np.zeros(7), 0.0))
-    with pytest.raises(RemotePolicyError, match="serves policy_type 'patchmon_sim' only"):
+    with pytest.raises(RemotePolicyError, match="serves policy_type 'act' .* 'patchmon_sim'"):
         pol.step(ArmState(np.zeros(7), np.zeros(7), 0.0))
     pol.close()
 
