@@ -1,0 +1,362 @@
+"""The monitoring proxy on real parts: real gRPC on loopback, the stand-in LeRobot client
+(tests/policies/lerobot_client.py) driving the simulated cell as a bimanual LeRobot robot
+(drivers/sim/lerobot_robot.py), the proxy with the shipped PATCH checkpoint in the executor,
+and an upstream LeRobot-protocol server whose 14-value chunks are the episode's scripted
+experts. A C4 box on the right arm's target: PATCH triggers, the router holds the right arm
+only; every chunk the client gets carries the right arm's hold position and the left arm's
+values unchanged. Plus the proxy's parts alone: the layout learnt from the instructions, the
+rewrite of a held arm in the policy's units, and the fail-safe when the monitor is too slow
+(on a simulated clock)."""
+
+from __future__ import annotations
+
+import os
+import threading
+from concurrent import futures
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import grpc
+import numpy as np
+import pytest
+import torch
+
+from patchmon.clock import SimulatedClock
+from patchmon.contracts import ARMS, ArmState
+from patchmon.errors import ConfigError
+from patchmon.joint import JointLayout
+from policies.lerobot import services_pb2 as pb
+from policies.lerobot import services_pb2_grpc as pb_grpc
+from policies.lerobot.proxy import (
+    Exchange,
+    ProxySettings,
+    layout_from_instructions,
+    wait_time_ms,
+)
+from policies.lerobot.wire import (
+    RemotePolicyConfig,
+    TimedAction,
+    TimedObservation,
+    dumps,
+    join,
+    loads,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _features(layout: JointLayout, shape=(8, 8, 3)) -> dict:
+    out = {
+        "observation.state": {
+            "dtype": "float32",
+            "shape": (layout.dim,),
+            "names": list(layout.names),
+        }
+    }
+    for key in layout.cameras.values():
+        out[f"observation.images.{key}"] = {
+            "dtype": "image",
+            "shape": shape,
+            "names": ["h", "w", "c"],
+        }
+    return out
+
+
+def _config(layout: JointLayout) -> RemotePolicyConfig:
+    return RemotePolicyConfig("act", "/tmp/act", _features(layout), 20)
+
+
+# ----------------------------------------------------------------------------- the parts
+
+
+def test_the_layout_is_learnt_from_the_clients_instructions():
+    bi = JointLayout.bimanual()
+    lay = layout_from_instructions(_config(bi), None)
+    assert lay.names == bi.names and lay.parts["right"].indices == tuple(range(7, 14))
+    assert lay.cameras == {"top": "top", "wrist_left": "wrist_left", "wrist_right": "wrist_right"}
+    one = JointLayout.single("left")
+    with pytest.raises(ConfigError, match="drives both arms; .* name no arm by its prefix"):
+        layout_from_instructions(_config(one), None)
+    cfg = _config(bi)
+    del cfg.lerobot_features["observation.images.wrist_right"]
+    with pytest.raises(ConfigError, match=r"camera key\(s\) \['wrist_right'\]"):
+        layout_from_instructions(cfg, None)
+    with pytest.raises(ConfigError, match="no observation.state names"):
+        layout_from_instructions(RemotePolicyConfig("act", "x", {}, 20), None)
+    given = JointLayout.bimanual(
+        cameras={"top": "top", "wrist_left": "wrist_left", "wrist_right": "wrist_right"}
+    )
+    assert layout_from_instructions(_config(bi), given) is given
+    renamed = JointLayout.from_mapping({"state_names": list(bi.names[7:] + bi.names[:7])})
+    with pytest.raises(ConfigError, match="cell file's policy layout names"):
+        layout_from_instructions(_config(bi), renamed)
+
+
+def _obs(layout: JointLayout, qs: dict, t: int) -> TimedObservation:
+    raw = layout.raw_state(qs)
+    for key in layout.cameras.values():
+        raw[key] = np.zeros((8, 8, 3), np.uint8)
+    return TimedObservation(1.0, t, raw)
+
+
+def _chunk(t0: int, rows: np.ndarray) -> list[TimedAction]:
+    return [
+        TimedAction(1.0 + i / 30, t0 + i, torch.tensor(r, dtype=torch.float32))
+        for i, r in enumerate(rows)
+    ]
+
+
+def test_a_held_arm_gets_its_hold_position_in_the_policys_units():
+    """A policy in degrees and millimetres with the arms' values interleaved: the held arm's
+    entries of every action become where it was when first held; the other arm's are the
+    server's, bit for bit; the hold position stays while the arm holds."""
+    bi = JointLayout.bimanual()
+    names = [n for pair in zip(bi.names[:7], bi.names[7:], strict=True) for n in pair]
+    lay = JointLayout.from_mapping(
+        {"state_names": names, "joint_unit": "deg", "gripper_unit": "mm"}
+    )
+    ex = Exchange(ProxySettings(layout=lay))
+    ex.instruct(RemotePolicyConfig("act", "x", _features(lay), 5))
+    q = {"left": np.full(7, 0.1), "right": np.linspace(-0.5, 0.5, 7)}
+    q["right"][6] = 0.03
+    ex.observed(_obs(lay, q, 10))
+    rows = np.random.default_rng(0).normal(size=(5, 14)) * 30
+    pair = ex.pair(_chunk(10, rows))
+    assert np.allclose(pair.states["right"], q["right"]) and pair.rows["left"].shape == (5, 7)
+    ex.decide(pair, {"left": False, "right": True})
+    out = ex.answer(pair)
+    got = torch.stack([a.action for a in out]).numpy()
+    right = list(lay.parts["right"].indices)
+    left = list(lay.parts["left"].indices)
+    want = np.concatenate([np.degrees(q["right"][:6]), [30.0]])
+    assert np.allclose(got[:, right], want, atol=1e-4)
+    assert np.array_equal(got[:, left], rows[:, left].astype(np.float32))
+    assert [a.timestep for a in out] == list(range(10, 15))
+    # the next chunk: the arm moved on in the observation, the hold position did not
+    q2 = {"left": q["left"], "right": q["right"] + 0.2}
+    ex.observed(_obs(lay, q2, 11))
+    p2 = ex.pair(_chunk(11, rows))
+    ex.decide(p2, {"left": False, "right": True})
+    got2 = torch.stack([a.action for a in ex.answer(p2)]).numpy()
+    assert np.allclose(got2[:, right], want, atol=1e-4)
+    # running again: the server's values pass unchanged
+    ex.observed(_obs(lay, q2, 12))
+    p3 = ex.pair(_chunk(12, rows))
+    ex.decide(p3, {"left": False, "right": False})
+    assert ex.answer(p3) == p3.actions
+
+
+def test_a_chunk_without_its_observation_or_of_the_wrong_size_is_refused():
+    bi = JointLayout.bimanual()
+    ex = Exchange(ProxySettings())
+    ex.instruct(_config(bi))
+    from policies.lerobot.wire import RemotePolicyError
+
+    with pytest.raises(
+        RemotePolicyError, match="timestep 4, an observation the proxy has not seen"
+    ):
+        ex.pair(_chunk(4, np.zeros((3, 14))))
+    ex.observed(_obs(bi, {a: np.zeros(7) for a in ARMS}, 4))
+    with pytest.raises(RemotePolicyError, match="action 0 has 7 values"):
+        ex.pair(_chunk(4, np.zeros((3, 7))))
+
+
+def test_a_monitor_that_cannot_decide_in_time_holds_both_arms():
+    """The decision's deadline is on the proxy's clock: past ``decide_timeout_s`` the chunk is
+    answered with both arms at their hold positions, and the session skips it."""
+    clock = SimulatedClock()
+    bi = JointLayout.bimanual()
+    ex = Exchange(ProxySettings(decide_timeout_s=0.5), clock=clock)
+    ex.instruct(_config(bi))
+    q = {"left": np.full(7, 0.2), "right": np.full(7, -0.2)}
+    ex.observed(_obs(bi, q, 0))
+    pair = ex.pair(_chunk(0, np.ones((4, 14))))
+    out: list = []
+    th = threading.Thread(target=lambda: out.append(ex.submit(pair)))
+    th.start()
+    clock.advance(0.4)
+    th.join(0.2)
+    assert th.is_alive()  # 0.4 s: still waiting
+    clock.advance(0.2)
+    th.join(5)
+    assert out == [{"left": True, "right": True}] and ex.timeouts == 1
+    got = torch.stack([a.action for a in ex.answer(pair)]).numpy()
+    assert np.allclose(got, np.concatenate([q["left"], q["right"]]), atol=1e-6)
+    assert ex.next_pair(0.0) is None  # answered already: never a tick
+    assert wait_time_ms(ex.waits)["max_ms"] == pytest.approx(600, abs=1)
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+class ExpertUpstream(pb_grpc.AsyncInferenceServicer):
+    """A LeRobot-protocol policy server whose bimanual chunks are the episode's scripted
+    experts (their world is the episode's start, not stepped): each observation steps both
+    experts once with the observed states; the answer is the rest of their chunks."""
+
+    def __init__(self, episode, horizon: int = 100) -> None:
+        from drivers.sim.sim_cell import SimCell
+
+        self.cell = SimCell(episode)
+        self.cell.connect()
+        self.experts = {a: self.cell.expert(a, n_samples=0) for a in ARMS}
+        self.layout = JointLayout.bimanual()
+        self.horizon = horizon
+        self.obs: TimedObservation | None = None
+        self.chunks: dict[int, np.ndarray] = {}
+        self.lock = threading.Lock()
+
+    def Ready(self, request, context):  # noqa: N802
+        return pb.Empty()
+
+    def SendPolicyInstructions(self, request, context):  # noqa: N802
+        cfg = loads(request.data)
+        assert isinstance(cfg, RemotePolicyConfig)
+        return pb.Empty()
+
+    def SendObservations(self, request_iterator, context):  # noqa: N802
+        with self.lock:
+            self.obs = loads(join(request_iterator))
+        return pb.Empty()
+
+    def GetActions(self, request, context):  # noqa: N802
+        with self.lock:
+            obs, self.obs = self.obs, None
+        if obs is None:
+            return pb.Empty()
+        qs = self.layout.state_from_raw(obs.observation)
+        rows = {}
+        for a in ARMS:
+            ctx = self.experts[a].step(ArmState(qs[a], np.zeros(7), 0.0))
+            rows[a] = ctx.chunk[ctx.chunk_step :][: self.horizon]
+        n = min(len(r) for r in rows.values())
+        full = self.layout.to_policy({a: r[:n] for a, r in rows.items()}).astype(np.float32)
+        self.chunks[obs.timestep] = full
+        return pb.Actions(data=dumps(_chunk(obs.timestep, full)))
+
+    def close(self) -> None:
+        self.cell.disconnect()
+
+
+def upstream_server(episode):
+    servicer = ExpertUpstream(episode)
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    pb_grpc.add_AsyncInferenceServicer_to_server(servicer, server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    return server, port, servicer
+
+
+def c4_episode(seconds: float = 6.0):
+    from drivers.sim.episode import EpisodeConfig
+
+    return EpisodeConfig(
+        task="both", scenario="C4", variant="box", target_arm="right", seed=4, seconds=seconds
+    )
+
+
+def c4_robot(episode):
+    """The stand-in bimanual robot, its C4 disturbance planned on the experts' paths."""
+    from drivers.sim.lerobot_robot import SimLeRobot
+
+    robot = SimLeRobot(episode)
+    robot.connect()
+    robot.cell.prepare_scenario(dict.fromkeys(ARMS))
+    return robot
+
+
+@pytest.fixture
+def proxied(tmp_path):
+    """upstream (experts) ← proxy (ProxySource, a session under PATCH, recorded) ← client."""
+    from backend.runtime.executor import ExecutorConfig
+    from backend.runtime.session import run_session
+    from monitor import make_monitor
+    from policies.lerobot.proxy_source import ProxySource
+    from tests.policies.lerobot_client import LeRobotClient
+
+    ep = c4_episode()
+    server, port, up = upstream_server(ep)
+    src = ProxySource(
+        ProxySettings(listen="127.0.0.1:0", upstream=f"127.0.0.1:{port}", decide_timeout_s=60.0)
+    )
+    address = src.address
+    robot = c4_robot(ep)
+    client = LeRobotClient(
+        robot, address, actions_per_chunk=100, chunk_size_threshold=1.0, aggregate="latest_only"
+    )
+    result: dict = {}
+    stop = threading.Event()
+    record = tmp_path / "proxy.mcap"
+
+    def run():
+        with src.open() as session:
+            result["session"] = session
+            result["res"] = run_session(
+                session,
+                make_monitor("patch"),
+                executor=ExecutorConfig(),
+                record=record,
+                stop=lambda tick: "stopped" if stop.is_set() else None,
+            )
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    client.start()
+    yield client, up, robot, src, result, stop, th, record
+    stop.set()
+    src.close()
+    th.join(30)
+    client.stop()
+    server.stop(0)
+    up.close()
+
+
+def test_a_bimanual_policy_through_the_proxy_holds_only_the_blocked_arm(proxied):
+    from patchmon.recording import RecordingReader
+
+    client, up, robot, src, result, stop, th, record = proxied
+    lay = JointLayout.bimanual()
+    right = list(lay.parts["right"].indices)
+    left = list(lay.parts["left"].indices)
+    held_at = None
+    checked_held = checked_running = 0
+    for step in range(150):
+        client.step()
+        t0 = max(client.latest_action, 0)
+        raw = up.chunks.get(t0)
+        if raw is None or not client.queue:
+            continue
+        got = torch.stack([a.action for a in client.queue]).numpy()
+        want = raw[[a.timestep - t0 for a in client.queue]]
+        assert np.array_equal(got[:, left], want[:, left]), step  # the left arm: unchanged
+        if np.array_equal(got[:, right], want[:, right]):
+            checked_running += 1
+            continue
+        # the right arm held: every row is one hold position, where the arm was
+        assert np.allclose(got[:, right], got[0, right]), step
+        if held_at is None:
+            held_at = step
+            hold = got[0, right].copy()
+        assert np.allclose(got[0, right], hold)
+        checked_held += 1
+    assert held_at is not None, "PATCH never held the right arm"
+    assert checked_held >= 10 and checked_running >= 60, (checked_held, checked_running)
+    # the robot's right arm stays near its hold position once the queue ran out
+    q = robot.cell.arm_states()["right"].q
+    assert np.allclose(q[:6], hold[:6], atol=0.05), (q, hold)
+    ex = src.exchange
+    assert ex.timeouts == 0 and len(ex.waits) >= 140
+    stop.set()
+    client.step()  # one more chunk lets the session's loop see the stop
+    th.join(60)
+    res = result["res"]
+    tr = [(e.from_mode, e.to_mode) for e in res.events if e.arm == "right"]
+    assert tr[:1] == [("run", "hold")], tr
+    assert not [e for e in res.events if e.arm == "left"], "the left arm never held"
+    rec = RecordingReader(record)
+    assert rec.meta["source"] == "lerobot-proxy"
+    frames = list(rec.frames(images=False))
+    assert len(frames) == res.n_ticks >= 140
+    modes = [rf.extras["/router/right"]["decision"]["mode"] for rf in frames]
+    assert "hold" in modes or "human_int" in modes
