@@ -133,6 +133,9 @@ class LeRobotClient:
         opts = [
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
             ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+            # its own connection, as a RobotClient in its own process has (gRPC would share
+            # one between the channels of a process, and a server keys sessions by connection)
+            ("grpc.use_local_subchannel_pool", 1),
         ]
         self.channel = grpc.insecure_channel(server, options=opts)
         self.stub = pb_grpc.AsyncInferenceStub(self.channel)
