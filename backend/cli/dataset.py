@@ -82,7 +82,8 @@ def import_lerobot_cmd(
     )
     console.print(
         f"{res['path']}: {res['n_episodes']} episodes, {res['n_frames']} frames, "
-        f"splits {res['splits']}"
+        f"splits {res['splits']}",
+        soft_wrap=True,
     )
 
 
@@ -140,5 +141,6 @@ def export_lerobot_cmd(
             store.close()
     console.print(
         f"{res['path']}: {res['n_episodes']} episodes, {res['n_frames']} frames, "
-        f"{res['n_segments']} human-intervention segments"
+        f"{res['n_segments']} human-intervention segments",
+        soft_wrap=True,
     )
