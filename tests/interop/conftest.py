@@ -239,11 +239,45 @@ def _wait_ready(server: PolicyServerProcess, timeout_s: float) -> None:
                 return
             except grpc.FutureTimeoutError:
                 if time.monotonic() > deadline:
-                    server.stop()
                     raise RuntimeError(
                         f"lerobot's PolicyServer did not listen on {server.address} within "
                         f"{timeout_s:.0f} s; its log:\n{server.log()[-4000:]}"
                     ) from None
+
+
+def launch_policy_server(
+    log_path: Path,
+    *,
+    fps: int = 30,
+    inference_latency: float = 0.0,
+    obs_queue_timeout: float = 2.0,
+    python: str = sys.executable,
+) -> PolicyServerProcess:
+    """Start ``python -m lerobot.async_inference.policy_server`` on a free loopback port (its
+    output to ``log_path``) and return once it listens; the caller stops it."""
+    port = free_port()
+    args = [
+        python,
+        "-m",
+        "lerobot.async_inference.policy_server",
+        "--host=127.0.0.1",
+        f"--port={port}",
+        f"--fps={fps}",
+        f"--inference_latency={inference_latency}",
+        f"--obs_queue_timeout={obs_queue_timeout}",
+    ]
+    env = dict(os.environ, PYTHONUNBUFFERED="1", CUDA_VISIBLE_DEVICES="")
+    with log_path.open("wb") as log:
+        proc = subprocess.Popen(
+            args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+        )
+    server = PolicyServerProcess("127.0.0.1", port, log_path, proc, args)
+    try:
+        _wait_ready(server, SERVER_START_TIMEOUT_S)
+    except BaseException:
+        server.stop()
+        raise
+    return server
 
 
 @pytest.fixture
@@ -255,29 +289,10 @@ def start_policy_server(
     the test ends."""
     started: list[PolicyServerProcess] = []
 
-    def start(
-        *, fps: int = 30, inference_latency: float = 0.0, obs_queue_timeout: float = 2.0
-    ) -> PolicyServerProcess:
-        port = free_port()
-        args = [
-            sys.executable,
-            "-m",
-            "lerobot.async_inference.policy_server",
-            "--host=127.0.0.1",
-            f"--port={port}",
-            f"--fps={fps}",
-            f"--inference_latency={inference_latency}",
-            f"--obs_queue_timeout={obs_queue_timeout}",
-        ]
+    def start(**kwargs: Any) -> PolicyServerProcess:
         log_path = tmp_path_factory.mktemp("policy_server") / "server.log"
-        env = dict(os.environ, PYTHONUNBUFFERED="1", CUDA_VISIBLE_DEVICES="")
-        with log_path.open("wb") as log:
-            proc = subprocess.Popen(
-                args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
-            )
-        server = PolicyServerProcess("127.0.0.1", port, log_path, proc, args)
+        server = launch_policy_server(log_path, **kwargs)
         started.append(server)
-        _wait_ready(server, SERVER_START_TIMEOUT_S)
         return server
 
     yield start
