@@ -33,6 +33,7 @@ from patchmon.errors import DatasetError
 from patchmon.joint import JointLayout
 from patchmon.lerobot_dataset._writer import LeRobotWriter
 from patchmon.outputs import atomic_output
+from patchmon.recording import RecordingReader
 
 HUMAN = "intervention.human"
 CAMERAS = ("top", "wrist_left", "wrist_right")
@@ -55,8 +56,6 @@ class ExportEpisode:
     meta: dict[str, Any] = field(default_factory=dict)
 
     def frames(self) -> Iterator[dict[str, npt.NDArray[np.uint8]]]:
-        from patchmon.recording import RecordingReader
-
         r = RecordingReader(self.path)
         for rf in r.frames():
             f = rf.frame
@@ -73,8 +72,6 @@ def _human(dec: dict[str, Any] | None) -> bool:
 
 def recording_episode(path: Path | str, layout: JointLayout | None = None) -> ExportEpisode:
     """Read a recording (without decoding its images) into an :class:`ExportEpisode`."""
-    from patchmon.recording import RecordingReader
-
     layout = layout or JointLayout.bimanual()
     path = Path(path)
     r = RecordingReader(path)

@@ -36,6 +36,7 @@ from patchmon.joint import JointLayout
 from patchmon.lerobot_dataset._format import IMAGE_PREFIX, split_ranges
 from patchmon.lerobot_dataset._reader import LeRobotEpisode, LeRobotReader
 from patchmon.outputs import atomic_output
+from patchmon.recording import RecordingWriter
 
 log = logging.getLogger("patchmon.lerobot_dataset")
 
@@ -298,8 +299,6 @@ def _write_episode(
     pid: str,
     image_format: str,
 ) -> int:
-    from patchmon.recording import RecordingWriter
-
     ch = {a: chunks(act[a], horizon) for a in layout.parts}
     streams = {ours: reader.frames(ep, key) for ours, key in cams.items()}
     ts = ep.arrays["timestamp"]
