@@ -281,3 +281,56 @@ def test_an_existing_output_needs_force(imported, cell, tmp_path):
     assert not (out / "keep").exists() and Dataset.open(out).splits() == {"train": 1}
     with pytest.raises(OutputExistsError):
         export_lerobot(Dataset.open(imported).paths("train"), out)
+
+
+def _as_v21(src: Path, dst: Path) -> None:
+    """LeRobot's v2.1 layout of a v3.0 dataset: one parquet and one mp4 per episode,
+    ``meta/episodes.jsonl`` and ``meta/tasks.jsonl``."""
+    from patchmon.lerobot_dataset._video import VideoEncoder
+
+    reader = LeRobotReader(src)
+    info = json.loads((src / "meta/info.json").read_text())
+    info["codebase_version"] = "v2.1"
+    info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+    info["video_path"] = (
+        "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    )
+    (dst / "meta").mkdir(parents=True)
+    (dst / "meta/info.json").write_text(json.dumps(info))
+    table = pq.read_table(next((src / "data").glob("chunk-*/*.parquet")))
+    eps, tasks = [], reader.info.tasks()
+    for em in reader.episodes_meta:
+        ep = reader.episode(em)
+        rows = table.slice(em.rows[0], em.rows[1] - em.rows[0])
+        p = dst / f"data/chunk-000/episode_{em.index:06d}.parquet"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(rows, p)
+        for key in reader.info.camera_keys():
+            v = dst / f"videos/chunk-000/{key}/episode_{em.index:06d}.mp4"
+            v.parent.mkdir(parents=True, exist_ok=True)
+            enc = VideoEncoder(v, reader.fps)
+            for img in reader.frames(ep, key):
+                enc.write(img)
+            enc.close()
+        eps.append({"episode_index": em.index, "tasks": list(em.tasks), "length": em.length})
+    (dst / "meta/episodes.jsonl").write_text("\n".join(json.dumps(e) for e in eps) + "\n")
+    (dst / "meta/tasks.jsonl").write_text(
+        "\n".join(json.dumps({"task_index": i, "task": t}) for i, t in tasks.items()) + "\n"
+    )
+
+
+def test_a_v21_dataset_imports_like_its_v30_original(cell, tmp_path):
+    v21 = tmp_path / "v21"
+    _as_v21(FIX / "v3_h264", v21)
+    a, b = tmp_path / "a", tmp_path / "b"
+    import_lerobot(FIX / "v3_h264", a, cell, resize=True)
+    res = import_lerobot(v21, b, cell, resize=True)
+    assert res["n_episodes"] == 2 and Dataset.open(b).manifest["lerobot"]["codebase_version"] == (
+        "v2.1"
+    )
+    for p, q in zip(Dataset.open(a).paths("train"), Dataset.open(b).paths("train"), strict=True):
+        ra, rb = RecordingReader(p), RecordingReader(q)
+        assert ra.meta["episode"]["task"] == rb.meta["episode"]["task"]
+        for x, y in zip(ra.frames(), rb.frames(), strict=True):
+            np.testing.assert_array_equal(x.frame.arms["right"].q, y.frame.arms["right"].q)
+            assert np.abs(x.frame.top.astype(float) - y.frame.top).mean() < 4.0
