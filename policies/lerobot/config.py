@@ -157,9 +157,47 @@ def build_policies(
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class RemoteCellPolicies:
+    """A simulated episode's policies served remotely: a
+    :class:`~drivers.sim.episode.PolicyFactory` whose policies come from the cell-file-like
+    ``table`` (``{"both": {...}}`` or ``{"left": {...}, "right": {...}}``, the keys of
+    ``[policy.*]``), reset at the cell's start states; an arm without a policy holds at home.
+    ``kind``: what the server runs (``learned`` for ``patchmon policy serve``'s ACT-style
+    policies), so the episode's config and recording say who acted."""
+
+    table: Mapping[str, Any]
+    kind: str = "learned"
+
+    def specs(self) -> dict[str, RemotePolicySpec]:
+        return remote_policies_from_mapping({"policy": dict(self.table)}, where="the policies")
+
+    def __call__(self, cell, *, replan_every: int = 10, n_samples: int = 4) -> dict:
+        from patchmon.policy import HoldPolicy
+
+        states = cell.arm_states()
+        out = build_policies(self.specs(), states)
+        for arm in ARMS:
+            if arm not in out:
+                out[arm] = HoldPolicy(arm, cell.cell.arms[arm].home_q)
+                out[arm].reset(states[arm])
+        return out
+
+    def describe(self) -> dict:
+        return {
+            "remote": {
+                arm: {"server": s.server, "policy_type": s.options.policy_type,
+                      "pretrained_name_or_path": s.options.pretrained_name_or_path,
+                      "arms": list(s.layout.arms)}
+                for arm, s in self.specs().items()
+            }
+        }  # fmt: skip
+
+
 __all__ = [
     "BOTH",
     "POLICY_KEYS",
+    "RemoteCellPolicies",
     "RemotePolicySpec",
     "RigPolicies",
     "build_policies",
