@@ -35,7 +35,7 @@ from patchmon.cell import read_cell_toml
 from patchmon.contracts import ARMS, ArmState
 from patchmon.errors import ConfigError
 from patchmon.joint import JointLayout
-from patchmon.policy import ChunkPolicy
+from patchmon.policy import ChunkPolicy, HoldPolicy
 from policies.lerobot.client import RemotePolicy, RemotePolicyOptions, remote_joint_policy
 
 _OPTION_KEYS = tuple(f.name for f in dataclasses.fields(RemotePolicyOptions))
@@ -173,8 +173,6 @@ class RemoteCellPolicies:
         return remote_policies_from_mapping({"policy": dict(self.table)}, where="the policies")
 
     def __call__(self, cell, *, replan_every: int = 10, n_samples: int = 4) -> dict:
-        from patchmon.policy import HoldPolicy
-
         states = cell.arm_states()
         out = build_policies(self.specs(), states)
         for arm in ARMS:
