@@ -17,12 +17,18 @@ Values are joints in rad and the gripper opening in m (patchmon's units, the lay
 file's resolution. The world advances only in :meth:`SimLeRobot.send_action`: each call is one
 control period (1/30 s of sim time), so a client that sends an action per tick drives the sim in
 lockstep; :meth:`get_observation` without a send in between reports the same instant.
+
+The world lives on one thread of its own (MuJoCo's EGL contexts belong to the thread that made
+them current), so the robot may be called from any thread — LeRobot's ``RobotClient`` connects
+it in one thread and reads and commands it from its control-loop thread.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -31,6 +37,8 @@ from drivers.sim.sim_cell import SimCell
 from patchmon.contracts import ARMS
 from patchmon.errors import ConfigError, NotConnectedError
 from patchmon.joint import JointLayout
+
+T = TypeVar("T")
 
 
 class SimLeRobot:
@@ -64,6 +72,7 @@ class SimLeRobot:
         self.id = id or ("bimanual" if arm is None else arm)
         self.cell = SimCell(episode)
         self._hold: dict[str, np.ndarray] = {}
+        self._worker: ThreadPoolExecutor | None = None
         self.actions_sent = 0
         """Actions applied since :meth:`connect` (one control period each)."""
         unknown = [c for c in layout.cameras if self._camera(c) is None]
@@ -111,16 +120,27 @@ class SimLeRobot:
     def configure(self) -> None:
         """Nothing to configure in the simulator."""
 
+    def _on_worker(self, fn: Callable[[], T]) -> T:
+        assert self._worker is not None
+        return self._worker.submit(fn).result()
+
     def connect(self, calibrate: bool = True) -> None:
         """Build the episode's world (same seed, same world); a second call starts over."""
-        if self.cell.is_connected:
-            self.cell.disconnect()
-        self.cell.connect()
-        self._hold = {a: s.q.copy() for a, s in self.cell.arm_states().items()}
+        self.disconnect()
+        self._worker = ThreadPoolExecutor(1, thread_name_prefix="sim-lerobot")
+        self._on_worker(self.cell.connect)
+        self._hold = {a: s.q.copy() for a, s in self._on_worker(self.cell.arm_states).items()}
         self.actions_sent = 0
 
     def disconnect(self) -> None:
-        self.cell.disconnect()
+        """Release the world (its renderers on the thread that made them); safe to repeat."""
+        worker, self._worker = self._worker, None
+        if worker is None:
+            return
+        try:
+            worker.submit(self.cell.disconnect).result()
+        finally:
+            worker.shutdown(wait=True)
 
     def __enter__(self) -> SimLeRobot:
         self.connect()
@@ -130,7 +150,7 @@ class SimLeRobot:
         self.disconnect()
 
     def _require(self, what: str) -> None:
-        if not self.cell.is_connected:
+        if self._worker is None or not self.cell.is_connected:
             raise NotConnectedError(f"{self} is not connected: call connect() before {what}")
 
     def __str__(self) -> str:
@@ -140,12 +160,17 @@ class SimLeRobot:
     def get_observation(self) -> dict[str, Any]:
         """The raw observation now: ``{value name: float, camera key: (H, W, 3) uint8}``."""
         self._require("get_observation()")
-        obs = self.cell.read()
+        obs = self._on_worker(self.cell.read)
         out: dict[str, Any] = self.layout.raw_state({a: obs.arms[a].q for a in self.layout.arms})
         for ours, key in self.layout.cameras.items():
             img = obs.top if ours == "top" else obs.wrist[ours.removeprefix("wrist_")]
             out[key] = np.ascontiguousarray(img)
         return out
+
+    def joint_positions(self) -> dict[str, np.ndarray]:
+        """Both arms' q now (7 each, rad and m), the held arm of a one-arm robot too."""
+        self._require("joint_positions()")
+        return {a: st.q.copy() for a, st in self._on_worker(self.cell.arm_states).items()}
 
     def send_action(self, action: dict[str, Any]) -> dict[str, float]:
         """Command the joint targets ``{value name: float}`` (every name of
@@ -164,7 +189,8 @@ class SimLeRobot:
             qs = self.layout.state_from_raw(action)
         except ConfigError as exc:
             raise ConfigError(f"send_action: {exc}".replace("observation", "action")) from None
-        self.cell.send({a: qs.get(a, self._hold.get(a)) for a in ARMS})
+        targets = {a: qs.get(a, self._hold.get(a)) for a in ARMS}
+        self._on_worker(lambda: self.cell.send(targets))
         self.actions_sent += 1
         return {n: float(action[n]) for n in self.layout.names}
 

@@ -81,6 +81,8 @@ from patchmon.joint import (
     bimanual_names,
 )
 from patchmon.policy import ChunkPolicy
+from policies.act.policy import ACTPolicy, FeatureCache, load_checkpoint
+from policies.act.sim import default_checkpoint
 from policies.lerobot import services_pb2 as pb
 from policies.lerobot import services_pb2_grpc as pb_grpc
 from policies.lerobot.client import CLIENT_METADATA, EVENTS_KEY, SIM_POLICY_TYPE
@@ -230,8 +232,6 @@ class ActPolicySpec:
     def parse(cls, uri: str, folder: Path | str | None = None) -> ActPolicySpec:
         """Parse a ``patchmon-act:`` URI or a checkpoint file / folder path; task checkpoints
         come from ``folder`` (default the shipped ones)."""
-        from policies.act.sim import default_checkpoint
-
         uri = str(uri or "")
         forms = (
             f"'{ACT_URI_SCHEME}:<task>' (task {' | '.join(sorted(TASK_ARM))}), "
@@ -386,8 +386,6 @@ class ActPolicies:
 
     def load(self, path: Path) -> tuple[Any, Any]:
         """(checkpoint, its encoder); a missing or damaged file is a CheckpointError."""
-        from policies.act.policy import load_checkpoint
-
         with self._lock:
             key = path.resolve()
             if key not in self._ckpts:
@@ -421,8 +419,6 @@ class _ActSession:
 def _act_session(cfg: RemotePolicyConfig, act: ActPolicies, rate_hz: float) -> _ActSession:
     """A standard session from the client's instructions (ConfigError / CheckpointError naming
     what does not fit)."""
-    from policies.act.policy import ACTPolicy, FeatureCache
-
     spec = ActPolicySpec.parse(str(cfg.pretrained_name_or_path or ""), act.folder)
     features = cfg.lerobot_features
     names = _names(features)

@@ -52,7 +52,7 @@ def _client(address: str, arm: str | None, uri: str, **kw) -> LeRobotClient:
 
 
 def _q(robot: SimLeRobot) -> dict[str, np.ndarray]:
-    return {a: robot.cell.arm_states()[a].q.copy() for a in ("left", "right")}
+    return robot.joint_positions()
 
 
 def _refusal(address: str, client: LeRobotClient) -> str:
