@@ -20,9 +20,10 @@ from patchmon.settings import Settings
 
 log = logging.getLogger(__name__)
 
-DRIVERS = ("sim", "replay", "piper")
-"""Cells ``serve`` drives: the simulated cell, recordings played back, or a real rig of two
-Pipers (``--driver piper --cell CELL.toml``, docs/hardware.md)."""
+DRIVERS = ("sim", "replay", "piper", "lerobot-proxy")
+"""Cells ``serve`` drives: the simulated cell, recordings played back, a real rig of two
+Pipers (``--driver piper --cell CELL.toml``, docs/hardware.md), or the LeRobot client passing
+through the monitoring proxy (``patchmon proxy --dashboard``)."""
 
 
 @dataclass
@@ -39,6 +40,10 @@ class Server:
     def close(self) -> None:
         try:
             if self.live is not None:
+                closer = getattr(self.live.source, "close", None)
+                if closer is not None:  # a source with a server of its own (the proxy)
+                    self.live.stop(timeout=0)  # asks the loop to end after this tick ...
+                    closer()  # ... and wakes it if it waits for its client
                 self.live.stop()
         finally:
             try:
@@ -141,15 +146,22 @@ def live_source(
     recordings: tuple[Path, ...] = (),
     policy: str = "scripted",
     policies: Any = None,
+    proxy: Any = None,
 ):
     """The session source ``serve`` drives, from its options (each checked with one clear
-    message): the simulated cell, recordings played back, or a rig's cell file and its remote
-    policies."""
+    message): the simulated cell, recordings played back, a rig's cell file and its remote
+    policies, or the monitoring proxy (``proxy``: its
+    :class:`~policies.lerobot.proxy.ProxySettings`)."""
     from drivers.session import make_source
 
     if driver not in DRIVERS:
         raise ConfigError(f"driver {driver!r} cannot be served; choose one of {DRIVERS}")
-    if cell_path is not None and driver != "piper":
+    if driver == "lerobot-proxy":
+        from policies.lerobot.proxy import ProxySettings
+        from policies.lerobot.proxy_source import KIND
+
+        return make_source(KIND, settings=proxy or ProxySettings(), cell_file=cell_path)
+    if cell_path is not None and driver not in ("piper", "lerobot-proxy"):
         raise ConfigError(
             "--cell is for a real rig (--driver piper); the simulated cell uses its shipped "
             "cell file and replay the cell inside each recording"
@@ -193,6 +205,7 @@ def build_server(
     recordings: tuple[Path, ...] = (),
     policy: str = "scripted",
     policies: Any = None,
+    proxy: Any = None,
 ) -> Server:
     """Migrate the database, create the first admin if there is none, and build the app, the
     live service and the view (nothing runs yet: :func:`serve` starts them)."""
@@ -205,7 +218,12 @@ def build_server(
 
     if live_config is None:
         source = live_source(
-            driver, cell_path=cell_path, recordings=recordings, policy=policy, policies=policies
+            driver,
+            cell_path=cell_path,
+            recordings=recordings,
+            policy=policy,
+            policies=policies,
+            proxy=proxy,
         )
         source.preflight()  # a rig: its cell file and CAN interfaces, before anything moves
         preflight_monitor(monitor, checkpoint)
@@ -270,6 +288,7 @@ def serve(
     policies: Any = None,
     proxy_headers: bool = False,
     allow_ips: str | None = None,
+    proxy: Any = None,
 ) -> None:
     """Run the dashboard until Ctrl-C or ``SIGTERM`` (a service manager's stop): both end the
     running session cleanly (``ended``, its recording finished) before the process exits.
@@ -295,6 +314,7 @@ def serve(
         recordings=recordings,
         policy=policy,
         policies=policies,
+        proxy=proxy,
     )
     try:
         if srv.view is not None:

@@ -9,6 +9,7 @@
     patchmon bench sim|speed|offline|...      the benchmarks                        bench.py
     patchmon db ... | users ...               the dashboard's database, accounts    admin.py
     patchmon policy serve                     policies over LeRobot's gRPC          policy.py
+    patchmon proxy --upstream HOST:PORT       monitor a LeRobot client's policy     proxy.py
     patchmon calibrate board|intrinsics|...   cameras, arm bases into the cell      calibrate.py
     patchmon dataset import-|export-lerobot   LeRobot datasets in and out           dataset.py
 
@@ -45,6 +46,7 @@ from backend.cli import (  # noqa: E402
     calibrate,
     dataset,
     policy,
+    proxy,
     recording,
     replay,
     serve,
@@ -68,6 +70,7 @@ app.add_typer(bench.bench_app, name="bench")
 app.add_typer(admin.db_app, name="db")
 app.add_typer(admin.users_app, name="users")
 app.add_typer(policy.policy_app, name="policy")
+app.add_typer(proxy.proxy_app)  # proxy
 app.add_typer(calibrate.calibrate_app, name="calibrate")
 app.add_typer(dataset.dataset_app, name="dataset")
 

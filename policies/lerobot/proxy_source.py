@@ -7,11 +7,13 @@ it is stopped; every chunk is one executor tick (:class:`~policies.lerobot.proxy
 the arms' policies are the views of one :class:`~patchmon.joint.JointPolicy` over the proxied
 chunks, and the recovery-skill library is empty: a triggered arm holds, then asks for a human.
 
-**Approval.** There is no simulated human behind a proxy: an operator's approval means "a
-person is clearing the region". The arm keeps holding (its hold position in every chunk)
-until the monitor reports the region clear for the router's release window; then it resumes
-from its current state (the next chunk re-plans both arms) and the intervention is done. A
-denial holds until the region is clear, without asking again.
+**Approval.** There is no simulated human behind a proxy: an operator's approval means "the
+region is cleared (or a person is clearing it), resume when the monitor agrees". The
+approved intervention is done at once (:class:`OperatorClears`, the library's one skill); the
+arm keeps holding (its hold position in every chunk) until the monitor reports the region
+clear for the router's release window, then resumes from its current state (the next chunk's
+values pass unchanged). The monitor still decides: an approval while the evidence stays holds
+the arm. A denial holds until the region is clear, without asking again.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARMS, JOINT_DIM, ArmState
 from patchmon.errors import ConfigError
 from patchmon.joint import JointLayout, JointPolicy
+from patchmon.skills import HUMAN, SkillLibrary, Target
 from policies.lerobot.proxy import (
     Exchange,
     ProxyCell,
@@ -41,6 +44,33 @@ from policies.lerobot.proxy import (
 FOREVER = 10**12
 """A proxy session runs until it is stopped."""
 KIND = "lerobot-proxy"
+
+
+class _Cleared:
+    """The operator's approval as a finished human run: ok, nothing left to do."""
+
+    skill = "operator"
+    actor = HUMAN
+    done = True
+    ok = True
+    reason = ""
+
+    def step(self, state: ArmState | None) -> None:
+        return None
+
+
+class OperatorClears:
+    """The human intervention behind a proxy: approving it is the operator's word that the
+    region is (being) cleared; the run is finished at once and the monitor decides release."""
+
+    name = "operator"
+    mode = "human_int"
+
+    def can_clear(self, actor: str, target: Target) -> bool:
+        return actor == HUMAN
+
+    def start(self, actor: str, target: Target, state: ArmState | None) -> _Cleared:
+        return _Cleared()
 
 
 def layout_from_cell_file(path: Path | str) -> JointLayout | None:
@@ -125,6 +155,7 @@ class ProxySource(SessionSource):
             name=f"proxy-{self._sessions}",
             max_ticks=FOREVER,
             ends_when_done=False,
+            library=SkillLibrary([OperatorClears()]),
             episode={
                 "driver": KIND,
                 "scenario": None,
@@ -158,4 +189,11 @@ def proxy_source(
     )
 
 
-__all__ = ["FOREVER", "KIND", "ProxySource", "layout_from_cell_file", "proxy_source"]
+__all__ = [
+    "FOREVER",
+    "KIND",
+    "OperatorClears",
+    "ProxySource",
+    "layout_from_cell_file",
+    "proxy_source",
+]

@@ -1,0 +1,154 @@
+"""``patchmon proxy``: the monitoring proxy between a LeRobot ``RobotClient`` and its
+``PolicyServer`` (:mod:`policies.lerobot.proxy`).
+
+    patchmon proxy --listen 127.0.0.1:8090 --upstream GPU:8080 [--cell CELL.toml]
+                   [--monitor patch] [--ckpt FILE] [--record OUT.mcap] [--force]
+                   [--decide-timeout 2.0] [--dashboard [--port 8000]]
+
+The client is pointed at ``--listen`` instead of the server; every call goes on to
+``--upstream``. Without ``--dashboard`` one session runs in this process (recorded with
+``--record``) until Ctrl-C, and the latency the proxy added per chunk is printed at the end;
+with ``--dashboard`` the proxy is the dashboard's live cell (``patchmon serve`` with the driver
+``lerobot-proxy``): the session is live there, with approvals, and recorded in the data folder.
+docs/hardware.md, "Monitoring proxy".
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from backend.cli._common import MonitorCkptOpt, MonitorOpt, PortOpt, check_ckpt, console
+from patchmon.errors import ConfigError
+from patchmon.outputs import check_output
+from patchmon.settings import get_settings
+
+proxy_app = typer.Typer()
+"""Mounted without a name: ``proxy`` is a top-level command."""
+
+
+@proxy_app.command("proxy")
+def proxy_cmd(
+    upstream: Annotated[
+        str, typer.Option(help="The LeRobot PolicyServer's host:port (where the client pointed).")
+    ],
+    listen: Annotated[
+        str, typer.Option(help="Where the RobotClient connects instead (host:port).")
+    ] = "127.0.0.1:8090",
+    cell: Annotated[
+        Path | None,
+        typer.Option(
+            help="The robot's CELL.toml (cameras, arms; an optional [policy.layout] table names "
+            "the policy's values). Default: the shipped simulated cell."
+        ),
+    ] = None,
+    monitor: MonitorOpt = "patch",
+    ckpt: MonitorCkptOpt = None,
+    record: Annotated[
+        Path | None, typer.Option(help="Record the session to this .mcap (without --dashboard).")
+    ] = None,
+    force: Annotated[bool, typer.Option(help="Replace an existing --record file.")] = False,
+    decide_timeout: Annotated[
+        float,
+        typer.Option(
+            help="Seconds a chunk waits for the monitor's decision; later, every arm holds."
+        ),
+    ] = 2.0,
+    dashboard: Annotated[
+        bool, typer.Option(help="Serve the proxied session in the dashboard (patchmon serve).")
+    ] = False,
+    port: PortOpt = None,
+) -> None:
+    """A monitoring proxy: a stock LeRobot RobotClient talks to it as to its policy server;
+    patchmon forwards every call upstream, runs PATCH and the router on the observations and
+    chunks passing through, and answers with a held arm's hold position."""
+    from policies.lerobot.proxy import ProxySettings
+
+    settings = ProxySettings(listen=listen, upstream=upstream, decide_timeout_s=decide_timeout)
+    if cell is not None and not cell.is_file():
+        raise ConfigError(f"the cell file {cell} does not exist (--cell CELL.toml)")
+    if ckpt is not None:
+        check_ckpt(ckpt)
+    if dashboard:
+        if record is not None:
+            raise ConfigError("--record is for the proxy alone; the dashboard records sessions")
+        from backend.serve import serve
+
+        serve(
+            get_settings(),
+            port=port,
+            driver="lerobot-proxy",
+            cell_path=cell,
+            monitor=monitor,
+            checkpoint=ckpt,
+            echo=console.print,
+            proxy=settings,
+        )
+        return
+    if port is not None:
+        raise ConfigError("--port is the dashboard's; give it with --dashboard")
+    if record is not None:
+        check_output(record, force=force)
+    run_proxy(settings, cell=cell, monitor=monitor, checkpoint=ckpt, record=record)
+
+
+def run_proxy(
+    settings,
+    *,
+    cell: Path | None,
+    monitor: str,
+    checkpoint: Path | None,
+    record: Path | None,
+    stop: threading.Event | None = None,
+) -> dict:
+    """One proxied session in this process until ``stop`` (Ctrl-C / SIGTERM); returns what it
+    ran (ticks, router events, the decision waits in ms)."""
+    from backend.runtime.session import build_monitor, run_session
+    from policies.lerobot.proxy import wait_time_ms
+    from policies.lerobot.proxy_source import ProxySource
+
+    stop = stop or threading.Event()
+    src = ProxySource(settings, cell_file=cell)
+    src.preflight()
+    mon = build_monitor(monitor, checkpoint=checkpoint, cell=src.cell_config())
+    address = src.address
+    console.print(
+        f"patchmon proxy: a RobotClient connects to {address}; forwarding to "
+        f"{settings.upstream}. Ctrl-C stops it."
+    )
+
+    def _stop(*_: object) -> None:
+        stop.set()
+        src.close()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            session = src.open()
+        except Exception:
+            if stop.is_set():
+                return {"ticks": 0, "events": 0, "wait": wait_time_ms([])}
+            raise
+        with session:
+            res = run_session(
+                session, mon, record=record, stop=lambda _t: "stopped" if stop.is_set() else None
+            )
+        ex = src.exchange
+        wait = wait_time_ms(ex.waits if ex is not None else [])
+        console.print(
+            f"{res.n_ticks} chunks; router events: {len(res.events)}; the monitor's decision "
+            f"added {wait['median_ms']:.1f} ms per chunk (median; p95 {wait['p95_ms']:.1f}, "
+            f"max {wait['max_ms']:.1f})" + (f"; recorded to {record}" if record else "")
+        )
+        return {"ticks": res.n_ticks, "events": len(res.events), "wait": wait}
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        src.close()
+
+
+__all__ = ["proxy_app", "run_proxy"]
