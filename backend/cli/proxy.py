@@ -1,7 +1,7 @@
 """``patchmon proxy``: the monitoring proxy between a LeRobot ``RobotClient`` and its
 ``PolicyServer`` (:mod:`policies.lerobot.proxy`).
 
-    patchmon proxy --listen 127.0.0.1:8090 --upstream GPU:8080 [--cell CELL.toml]
+    patchmon proxy [--listen 127.0.0.1:8090] [--upstream 127.0.0.1:8080] [--cell CELL.toml]
                    [--monitor patch] [--ckpt FILE] [--record OUT.mcap] [--force]
                    [--decide-timeout 2.0] [--dashboard [--port 8000]]
 
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import signal
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -35,7 +36,7 @@ proxy_app = typer.Typer()
 def proxy_cmd(
     upstream: Annotated[
         str, typer.Option(help="The LeRobot PolicyServer's host:port (where the client pointed).")
-    ],
+    ] = "127.0.0.1:8080",
     listen: Annotated[
         str, typer.Option(help="Where the RobotClient connects instead (host:port).")
     ] = "127.0.0.1:8090",
@@ -55,7 +56,9 @@ def proxy_cmd(
     decide_timeout: Annotated[
         float,
         typer.Option(
-            help="Seconds a chunk waits for the monitor's decision; later, every arm holds."
+            min=0.01,
+            max=600.0,
+            help="Seconds a chunk waits for the monitor's decision; later, every arm holds.",
         ),
     ] = 2.0,
     dashboard: Annotated[
@@ -104,9 +107,11 @@ def run_proxy(
     checkpoint: Path | None,
     record: Path | None,
     stop: threading.Event | None = None,
+    on_listen: Callable[[str], None] | None = None,
 ) -> dict:
     """One proxied session in this process until ``stop`` (Ctrl-C / SIGTERM); returns what it
-    ran (ticks, router events, the decision waits in ms)."""
+    ran (ticks, router events, the decision waits in ms). ``on_listen(address)``: called once
+    the proxy listens (the port it bound)."""
     from backend.runtime.session import build_monitor, run_session
     from policies.lerobot.proxy import wait_time_ms
     from policies.lerobot.proxy_source import ProxySource
@@ -116,6 +121,8 @@ def run_proxy(
     src.preflight()
     mon = build_monitor(monitor, checkpoint=checkpoint, cell=src.cell_config())
     address = src.address
+    if on_listen is not None:
+        on_listen(address)
     console.print(
         f"patchmon proxy: a RobotClient connects to {address}; forwarding to "
         f"{settings.upstream}. Ctrl-C stops it."
@@ -125,7 +132,8 @@ def run_proxy(
         stop.set()
         src.close()
 
-    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    main = threading.current_thread() is threading.main_thread()
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
     try:
         try:
             session = src.open()

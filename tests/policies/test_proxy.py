@@ -360,3 +360,71 @@ def test_a_bimanual_policy_through_the_proxy_holds_only_the_blocked_arm(proxied)
     assert len(frames) == res.n_ticks >= 140
     modes = [rf.extras["/router/right"]["decision"]["mode"] for rf in frames]
     assert "hold" in modes or "human_int" in modes
+
+
+def test_patchmon_proxy_refuses_bad_options_in_one_line(capsys, tmp_path):
+    from tests.backend.cli.test_cli_errors import assert_one_error, cli
+
+    code, _, err = cli(capsys, "proxy", "--upstream", "gpu-box")
+    assert_one_error(code, err, "--upstream must be host:port", "gpu-box")
+    code, _, err = cli(capsys, "proxy", "--listen", "127.0.0.1:99999")
+    assert_one_error(code, err, "--listen must be host:port")
+    code, _, err = cli(capsys, "proxy", "--cell", tmp_path / "none.toml")
+    assert_one_error(code, err, "none.toml does not exist")
+    (tmp_path / "x.mcap").write_bytes(b"")
+    code, _, err = cli(capsys, "proxy", "--record", tmp_path / "x.mcap")
+    assert_one_error(code, err, "x.mcap")
+    code, _, err = cli(capsys, "proxy", "--port", "8000")
+    assert_one_error(code, err, "--port is the dashboard's")
+
+
+def test_the_proxy_command_runs_one_recorded_session_and_reports_the_added_latency(tmp_path):
+    """``patchmon proxy``'s session (``run_proxy``) with a client that goes through it: every
+    chunk reaches the client, the recording opens, the decision waits are counted."""
+    from backend.cli.proxy import run_proxy
+    from drivers.sim.episode import EpisodeConfig
+    from patchmon.recording import RecordingReader
+    from tests.policies.lerobot_client import LeRobotClient
+
+    ep = EpisodeConfig(task="both", scenario="C1", seed=2, seconds=2.0)
+    server, port, up = upstream_server(ep)
+    settings = ProxySettings(
+        listen="127.0.0.1:0", upstream=f"127.0.0.1:{port}", decide_timeout_s=60
+    )
+    stop = threading.Event()
+    out: dict = {}
+    record = tmp_path / "run.mcap"
+    listening: list[str] = []
+    th = threading.Thread(
+        target=lambda: out.update(
+            run_proxy(
+                settings, cell=None, monitor="none", checkpoint=None, record=record, stop=stop,
+                on_listen=listening.append,
+            )
+        ),
+        daemon=True,
+    )  # fmt: skip
+    th.start()
+    try:
+        for _ in range(400):
+            if listening:
+                break
+            threading.Event().wait(0.05)
+        from drivers.sim.lerobot_robot import SimLeRobot
+
+        robot = SimLeRobot(ep)
+        client = LeRobotClient(robot, listening[0], actions_per_chunk=30, chunk_size_threshold=1.0)
+        client.start()
+        assert client.run(12) >= 11
+        stop.set()
+        client.step()
+        th.join(60)
+    finally:
+        stop.set()
+    assert not th.is_alive()
+    assert out["ticks"] >= 12 and out["wait"]["n"] >= 12 and out["wait"]["median_ms"] > 0
+    frames = list(RecordingReader(record).frames(images=False))
+    assert len(frames) == out["ticks"]
+    client.stop()
+    server.stop(0)
+    up.close()
