@@ -6,12 +6,13 @@ STAMP  := $(VENV)/.installed-stamp
 # MuJoCo renders offscreen through EGL; its default (GLFW) needs a display.
 export MUJOCO_GL ?= egl
 
-.PHONY: setup browser demo test lint bench clean
+.PHONY: setup browser demo test lint bench clean interop interop-setup
 
-$(STAMP): pyproject.toml
+# constraints.txt: the exact versions CI runs (pyproject.toml holds ranges).
+$(STAMP): pyproject.toml constraints.txt
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (set PYTHON=...)"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[dev]'
+	$(BIN)/pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -43,5 +44,33 @@ lint: setup
 bench: setup
 	$(BIN)/patchmon bench sim
 
+# `make interop` (not part of `make test`): the checks against the real lerobot 0.6.1
+# (tests/interop/), in .venv-interop on Python 3.12 beside lerobot[async,dataset]. The first run
+# downloads lerobot's torch from PyPI: a CUDA build, several GB (about 6 GB installed).
+# PYTHON312 picks the interpreter: python3.12 on PATH, else pyenv's newest 3.12.
+INTEROP        := .venv-interop
+INTEROP_STAMP  := $(INTEROP)/.installed-stamp
+ifeq ($(origin PYTHON312), undefined)
+PYTHON312 := $(shell for p in python3.12 $(HOME)/.pyenv/versions/3.12*/bin/python; do \
+               $$p -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null \
+               && { echo $$p; break; }; done)
+endif
+
+$(INTEROP_STAMP): pyproject.toml constraints-interop.txt
+	@[ -n "$(PYTHON312)" ] || { echo "make interop needs Python 3.12 (lerobot 0.6 requires it):" \
+	  "none found as python3.12 or ~/.pyenv/versions/3.12*; install it (e.g. pyenv install" \
+	  "3.12) or set PYTHON312=/path/to/python3.12"; exit 1; }
+	test -x $(INTEROP)/bin/python || $(PYTHON312) -m venv $(INTEROP)
+	echo '*' > $(INTEROP)/.gitignore
+	@echo "installing lerobot 0.6.1 and patchmon into $(INTEROP) (downloads a CUDA torch, several GB)"
+	$(INTEROP)/bin/pip install --quiet --disable-pip-version-check -c constraints-interop.txt \
+	  'lerobot[async,dataset]==0.6.1' -e . pytest
+	touch $@
+
+interop-setup: $(INTEROP_STAMP)
+
+interop: interop-setup
+	$(INTEROP)/bin/python -m pytest -q -p no:cacheprovider -rs tests/interop
+
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(INTEROP) build *.egg-info .pytest_cache .ruff_cache
