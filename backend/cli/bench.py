@@ -340,6 +340,32 @@ def bench_speed(
         console.print(line, soft_wrap=True)
 
 
+# --------------------------------------------------------------------------- proxy
+
+
+@bench_app.command("proxy")
+def bench_proxy(
+    steps: Annotated[
+        int, typer.Option(min=10, max=MAX_EPISODES, help="Chunks per run (one per step).")
+    ] = 90,
+    monitor: MonitorOpt = "patch",
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
+    threads: ThreadsOpt = SETTINGS.threads,
+) -> None:
+    """Latency the monitoring proxy adds per chunk: a LeRobot-protocol client's observation +
+    chunk round trip straight to a policy server and through `patchmon proxy` (the monitor's
+    session deciding every chunk), on loopback with the simulated cell."""
+    from backend.bench.proxy import run, table
+
+    set_threads(threads)
+    res = run(steps=steps, monitor=monitor)
+    if as_json:
+        typer.echo(json.dumps(res))
+        return
+    for line in table(res):
+        console.print(line, soft_wrap=True)
+
+
 # --------------------------------------------------------------------------- dashboard
 
 

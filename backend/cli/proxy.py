@@ -121,11 +121,14 @@ def run_proxy(
     src.preflight()
     mon = build_monitor(monitor, checkpoint=checkpoint, cell=src.cell_config())
     address = src.address
+    assert src.server is not None and src.exchange is not None
+    servicer, ex = src.server.servicer, src.exchange
     if on_listen is not None:
         on_listen(address)
     console.print(
         f"patchmon proxy: a RobotClient connects to {address}; forwarding to "
-        f"{settings.upstream}. Ctrl-C stops it."
+        f"{settings.upstream}. Ctrl-C stops it.",
+        soft_wrap=True,
     )
 
     def _stop(*_: object) -> None:
@@ -139,20 +142,30 @@ def run_proxy(
             session = src.open()
         except Exception:
             if stop.is_set():
-                return {"ticks": 0, "events": 0, "wait": wait_time_ms([])}
+                return {"chunks": 0, "timeouts": 0, "ticks": 0, "events": 0}
             raise
         with session:
             res = run_session(
                 session, mon, record=record, stop=lambda _t: "stopped" if stop.is_set() else None
             )
-        ex = src.exchange
-        wait = wait_time_ms(ex.waits if ex is not None else [])
+        wait = wait_time_ms(ex.waits)
+        added = wait_time_ms(servicer.overhead)
         console.print(
-            f"{res.n_ticks} chunks; router events: {len(res.events)}; the monitor's decision "
-            f"added {wait['median_ms']:.1f} ms per chunk (median; p95 {wait['p95_ms']:.1f}, "
-            f"max {wait['max_ms']:.1f})" + (f"; recorded to {record}" if record else "")
+            f"{servicer.chunks} chunks ({ex.timeouts} answered fail-safe, too late); "
+            f"{res.n_ticks} ticks; router events: {len(res.events)}; added per chunk: "
+            f"{added['median_ms']:.1f} ms median, {added['p95_ms']:.1f} ms p95, "
+            f"{added['max_ms']:.1f} ms max (of which waiting for the monitor's decision: "
+            f"{wait['median_ms']:.1f} ms median)" + (f"; recorded to {record}" if record else ""),
+            soft_wrap=True,
         )
-        return {"ticks": res.n_ticks, "events": len(res.events), "wait": wait}
+        return {
+            "chunks": servicer.chunks,
+            "timeouts": ex.timeouts,
+            "ticks": res.n_ticks,
+            "events": len(res.events),
+            "wait": wait,
+            "added": added,
+        }
     finally:
         for s, h in old.items():
             signal.signal(s, h)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import OrderedDict, deque
 from collections.abc import Mapping
 from concurrent import futures
@@ -164,6 +165,9 @@ class Pair:
     """One chunk with the observation it was predicted from, on its way through the session."""
 
     timestep: int
+    seq: int
+    """The session's tick number: ``timestep`` after the client's earlier runs (a client that
+    connects again starts its timesteps at 0; the session's time goes on)."""
     obs: TimedObservation
     states: dict[str, npt.NDArray[np.float64]]
     """Each arm's q (7,) at the observation, in our units."""
@@ -198,6 +202,8 @@ class Exchange:
         self._hold_q: dict[str, npt.NDArray[np.float64]] = {}
         self.generation = 0
         """Counts the client's ``Ready`` calls (a new client run)."""
+        self._offset = 0
+        self._last_seq = -1
         self.waits: list[float] = []
         """Seconds each answered chunk waited for its decision (the latency the proxy adds)."""
         self.timeouts = 0
@@ -208,6 +214,7 @@ class Exchange:
         with self._cv:
             self._observations.clear()
             self.generation += 1
+            self._offset = self._last_seq + 1
 
     def instruct(self, cfg: RemotePolicyConfig) -> JointLayout:
         layout = layout_from_instructions(cfg, self.settings.layout)
@@ -247,8 +254,12 @@ class Exchange:
             if isinstance(img, torch.Tensor):
                 img = img.detach().cpu().numpy()
             images[ours] = np.asarray(img) if isinstance(img, np.ndarray) else None
+        with self._cv:
+            seq = max(self._offset + t0, self._last_seq)
+            self._last_seq = seq
         return Pair(
             timestep=t0,
+            seq=seq,
             obs=obs,
             states=states,
             images=images,
@@ -360,6 +371,9 @@ class ProxyServicer(pb_grpc.AsyncInferenceServicer):
         self.stub = pb_grpc.AsyncInferenceStub(self.channel)
         self.chunks = 0
         """Chunks answered to the client."""
+        self.overhead: list[float] = []
+        """Per answered chunk: seconds the proxy's ``GetActions`` took beyond the upstream's
+        (reading, pairing, the wait for the decision, rewriting, pickling)."""
 
     def _forward(self, call, request, context, what: str):
         try:
@@ -419,14 +433,17 @@ class ProxyServicer(pb_grpc.AsyncInferenceServicer):
         reply = self._forward(self.stub.GetActions, request, context, "GetActions")
         if not reply.data:
             return reply  # the server had nothing to predict on
+        t_up = time.perf_counter()
         try:
             pair = self.exchange.pair(loads(reply.data, what="the server's chunk"))
         except PolicyError as exc:
             log.error("patchmon proxy: %s; the chunk is not passed on", exc)
             return pb.Empty()
         self.exchange.submit(pair)
+        out = pb.Actions(data=dumps(self.exchange.answer(pair)))
         self.chunks += 1
-        return pb.Actions(data=dumps(self.exchange.answer(pair)))
+        self.overhead.append(time.perf_counter() - t_up)
+        return out
 
     def close(self) -> None:
         self.channel.close()
@@ -475,7 +492,8 @@ class ProxyCellConfig(DriverConfig):
 
 class ProxyCell(Cell):
     """The cell a LeRobot client drives, seen through the proxy: :meth:`read` returns the next
-    chunk's observation (``seq`` = its timestep, ``t`` = timestep / the cell's rate),
+    chunk's observation (``seq`` = its timestep, continued across the client's reconnects,
+    ``t`` = seq / the cell's rate),
     :meth:`send` records the executor's decision for that chunk (which arms hold; the values
     themselves are the chunk's, or the hold position). ``arm_paused``: whether the executor
     holds an arm now (the arm's policy view is paused)."""
@@ -524,8 +542,8 @@ class ProxyCell(Cell):
         }
         problems = {cam: "the client sent no image" for cam, img in p.images.items() if img is None}
         return Observation(
-            seq=int(p.timestep),
-            t=p.timestep / rate,
+            seq=int(p.seq),
+            t=p.seq / rate,
             top=p.images.get("top"),
             wrist={a: p.images.get(f"wrist_{a}") for a in ARMS},
             arms=arms,

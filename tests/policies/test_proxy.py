@@ -12,22 +12,19 @@ from __future__ import annotations
 
 import os
 import threading
-from concurrent import futures
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import grpc
 import numpy as np
 import pytest
 import torch
 
+from backend.bench.proxy import upstream_server
 from patchmon.clock import SimulatedClock
-from patchmon.contracts import ARMS, ArmState
+from patchmon.contracts import ARMS
 from patchmon.errors import ConfigError
 from patchmon.joint import JointLayout
-from policies.lerobot import services_pb2 as pb
-from policies.lerobot import services_pb2_grpc as pb_grpc
 from policies.lerobot.proxy import (
     Exchange,
     ProxySettings,
@@ -38,9 +35,6 @@ from policies.lerobot.wire import (
     RemotePolicyConfig,
     TimedAction,
     TimedObservation,
-    dumps,
-    join,
-    loads,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -145,6 +139,11 @@ def test_a_held_arm_gets_its_hold_position_in_the_policys_units():
     p3 = ex.pair(_chunk(12, rows))
     ex.decide(p3, {"left": False, "right": False})
     assert ex.answer(p3) == p3.actions
+    # the client connects again: its timesteps start at 0, the session's ticks go on
+    ex.ready()
+    ex.observed(_obs(lay, q2, 0))
+    p4 = ex.pair(_chunk(0, rows))
+    assert (p4.timestep, p4.seq) == (0, 13) and [p.seq for p in (pair, p2, p3)] == [10, 11, 12]
 
 
 def test_a_chunk_without_its_observation_or_of_the_wrong_size_is_refused():
@@ -188,64 +187,6 @@ def test_a_monitor_that_cannot_decide_in_time_holds_both_arms():
 
 
 # ----------------------------------------------------------------------------- end to end
-
-
-class ExpertUpstream(pb_grpc.AsyncInferenceServicer):
-    """A LeRobot-protocol policy server whose bimanual chunks are the episode's scripted
-    experts (their world is the episode's start, not stepped): each observation steps both
-    experts once with the observed states; the answer is the rest of their chunks."""
-
-    def __init__(self, episode, horizon: int = 100) -> None:
-        from drivers.sim.sim_cell import SimCell
-
-        self.cell = SimCell(episode)
-        self.cell.connect()
-        self.experts = {a: self.cell.expert(a, n_samples=0) for a in ARMS}
-        self.layout = JointLayout.bimanual()
-        self.horizon = horizon
-        self.obs: TimedObservation | None = None
-        self.chunks: dict[int, np.ndarray] = {}
-        self.lock = threading.Lock()
-
-    def Ready(self, request, context):  # noqa: N802
-        return pb.Empty()
-
-    def SendPolicyInstructions(self, request, context):  # noqa: N802
-        cfg = loads(request.data)
-        assert isinstance(cfg, RemotePolicyConfig)
-        return pb.Empty()
-
-    def SendObservations(self, request_iterator, context):  # noqa: N802
-        with self.lock:
-            self.obs = loads(join(request_iterator))
-        return pb.Empty()
-
-    def GetActions(self, request, context):  # noqa: N802
-        with self.lock:
-            obs, self.obs = self.obs, None
-        if obs is None:
-            return pb.Empty()
-        qs = self.layout.state_from_raw(obs.observation)
-        rows = {}
-        for a in ARMS:
-            ctx = self.experts[a].step(ArmState(qs[a], np.zeros(7), 0.0))
-            rows[a] = ctx.chunk[ctx.chunk_step :][: self.horizon]
-        n = min(len(r) for r in rows.values())
-        full = self.layout.to_policy({a: r[:n] for a, r in rows.items()}).astype(np.float32)
-        self.chunks[obs.timestep] = full
-        return pb.Actions(data=dumps(_chunk(obs.timestep, full)))
-
-    def close(self) -> None:
-        self.cell.disconnect()
-
-
-def upstream_server(episode):
-    servicer = ExpertUpstream(episode)
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
-    pb_grpc.add_AsyncInferenceServicer_to_server(servicer, server)
-    port = server.add_insecure_port("127.0.0.1:0")
-    server.start()
-    return server, port, servicer
 
 
 def c4_episode(seconds: float = 6.0):
@@ -424,7 +365,21 @@ def test_the_proxy_command_runs_one_recorded_session_and_reports_the_added_laten
     assert not th.is_alive()
     assert out["ticks"] >= 12 and out["wait"]["n"] >= 12 and out["wait"]["median_ms"] > 0
     frames = list(RecordingReader(record).frames(images=False))
-    assert len(frames) == out["ticks"]
+    assert len(frames) == out["chunks"] - out["timeouts"] == out["ticks"]
     client.stop()
     server.stop(0)
     up.close()
+
+
+def test_the_proxy_bench_measures_both_ways():
+    """``patchmon bench proxy``'s run, tiny: every step of both runs got its chunk, and the
+    proxy's own time per chunk includes the wait for the decision."""
+    from backend.bench.proxy import run, table
+
+    res = run(steps=12, monitor="none")
+    assert res["direct"]["actions"] == res["proxy"]["actions"] == 12
+    assert res["proxy"]["n"] == res["direct"]["n"] == 11 and res["late"] == 0
+    assert res["proxy_own"]["n"] >= 11
+    assert res["proxy_own"]["median_ms"] >= res["decision_wait"]["median_ms"] > 0
+    lines = table(res)
+    assert lines[0].startswith("proxy bench: 12 chunks") and "added" in lines[3]
