@@ -199,6 +199,7 @@ BUILTIN_SOURCES: dict[str, str] = {
     "sim": "drivers.sim.session",
     "replay": "drivers.replay.session",
     "piper": "drivers.piper.session",
+    "lerobot-proxy": "policies.lerobot.proxy_source",
 }
 """The module that registers each built-in source; imported on first use, so naming one loads
 only that driver's dependencies (``replay`` never loads MuJoCo)."""

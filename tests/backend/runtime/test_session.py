@@ -34,11 +34,11 @@ SECONDS = 2.0
 
 
 def test_every_driver_has_a_registered_source():
-    assert known_sources() == ["piper", "replay", "sim"]
+    assert known_sources() == ["lerobot-proxy", "piper", "replay", "sim"]
     for kind in known_sources():
         cls = source_class(kind)
         assert issubclass(cls, SessionSource) and cls.kind == kind
-    with pytest.raises(ConfigError, match="choose one of: piper, replay, sim"):
+    with pytest.raises(ConfigError, match="choose one of: lerobot-proxy, piper, replay, sim"):
         source_class("ros")
     with pytest.raises(ConfigError, match="no setting"):
         make_source("replay", path="x.mcap")
