@@ -508,6 +508,10 @@ class ProxyCell(Cell):
         self.current: Pair | None = None
         self._pending: Pair | None = None
         self._decided: Pair | None = None
+        self.current_seq = -1
+        self._floor = 0
+        """The least seq of the next chunk: after a tick without one (the executor's hold
+        tick took the next instant), a chunk of the same timestep must not go back in time."""
 
     def wait_first(self, stop: threading.Event | None = None) -> Pair:
         """Block until the client's first chunk arrives (the session starts with it)."""
@@ -531,19 +535,23 @@ class ProxyCell(Cell):
         if p is None:
             p = self.exchange.next_pair(self.exchange.settings.idle_s)
         if p is None:
+            if self.current is not None:
+                self._floor = max(self._floor, self.current_seq + 1)
             raise DriverError(
                 f"no chunk from the LeRobot client for {self.exchange.settings.idle_s:.1f} s "
                 "(client stopped, or the policy server does not answer)"
             )
         self.current = p
+        self.current_seq = max(int(p.seq), self._floor)
+        self._floor = self.current_seq
         rate = float(self.cell.rate_hz)
         arms = {
             a: ArmState(np.asarray(p.states[a], np.float64), np.zeros(JOINT_DIM), 0.0) for a in ARMS
         }
         problems = {cam: "the client sent no image" for cam, img in p.images.items() if img is None}
         return Observation(
-            seq=int(p.seq),
-            t=p.seq / rate,
+            seq=self.current_seq,
+            t=self.current_seq / rate,
             top=p.images.get("top"),
             wrist={a: p.images.get(f"wrist_{a}") for a in ARMS},
             arms=arms,

@@ -186,6 +186,43 @@ def test_a_monitor_that_cannot_decide_in_time_holds_both_arms():
     assert wait_time_ms(ex.waits)["max_ms"] == pytest.approx(600, abs=1)
 
 
+def test_a_tick_without_a_chunk_holds_and_the_session_time_never_goes_back():
+    """No chunk within ``idle_s``: the cell's read fails (the executor holds both arms on
+    that tick, at the next instant); a chunk of the same timestep after it is a later tick."""
+    from drivers.base import Observation
+    from patchmon.cell import load_cell
+    from patchmon.errors import DriverError
+    from policies.lerobot.proxy import ProxyCell, ProxyCellConfig
+
+    bi = JointLayout.bimanual()
+    ex = Exchange(ProxySettings(idle_s=0.05))
+    ex.instruct(_config(bi))
+    cell = ProxyCell(ProxyCellConfig(cell=load_cell()), ex)
+    cell.connect()
+    q = {a: np.zeros(7) for a in ARMS}
+
+    def feed(t: int) -> threading.Thread:
+        ex.observed(_obs(bi, q, t))
+        th = threading.Thread(target=ex.submit, args=(ex.pair(_chunk(t, np.zeros((3, 14)))),))
+        th.start()
+        return th
+
+    th = feed(5)
+    first = cell.read()
+    assert isinstance(first, Observation) and (first.seq, first.t) == (5, 5 / 30)
+    cell.send(q)
+    th.join(5)
+    assert not th.is_alive()  # decided: the chunk went back to the client
+    with pytest.raises(DriverError, match="no chunk from the LeRobot client"):
+        cell.read()
+    th = feed(5)  # the client is still at timestep 5
+    again = cell.read()
+    assert again.seq == 6 and again.t > first.t
+    cell.send(q)
+    th.join(5)
+    cell.disconnect()
+
+
 # ----------------------------------------------------------------------------- end to end
 
 
@@ -253,6 +290,7 @@ def proxied(tmp_path):
     up.close()
 
 
+@pytest.mark.slow
 def test_a_bimanual_policy_through_the_proxy_holds_only_the_blocked_arm(proxied):
     from patchmon.recording import RecordingReader
 

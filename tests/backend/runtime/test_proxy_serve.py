@@ -76,6 +76,7 @@ def served(settings):
     up.close()
 
 
+@pytest.mark.slow
 def test_a_proxied_session_is_live_in_the_dashboard_with_approval_and_resume(served):
     srv, client, up, robot = served
     olga = _login(srv.store, srv.app, "olga")
