@@ -97,7 +97,8 @@ def export_lerobot_cmd(
         str | None, typer.Option(help="Database URL (default: the setting database_url).")
     ] = None,
     session: Annotated[
-        list[int] | None, typer.Option(help="Session id (repeat; default: every ended one).")
+        list[int] | None,
+        typer.Option(min=1, max=2**53 - 1, help="Session id (repeat; default: every ended one)."),
     ] = None,
     vcodec: Annotated[str, typer.Option(help="h264 | av1")] = "h264",
     force: ForceOpt = False,
