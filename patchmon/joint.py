@@ -32,8 +32,10 @@ from __future__ import annotations
 
 import math
 import re
+import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -50,6 +52,8 @@ MOTORS = ("joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6", "gri
 DEFAULT_STATE_NAMES = tuple(f"{m}.pos" for m in MOTORS)
 """A one-arm robot's state names (LeRobot's ``<motor>.pos`` style)."""
 _SCALE = {"rad": 1.0, "deg": 180.0 / math.pi, "m": 1.0, "mm": 1000.0}
+LAYOUT_KEYS = ("state_names", "arms", "joint_unit", "gripper_unit", "cameras")
+"""The layout keys of a cell file's policy table (:meth:`JointLayout.from_mapping`)."""
 
 
 def bimanual_names(arms: Sequence[str] = ARMS) -> tuple[str, ...]:
@@ -314,6 +318,55 @@ def find_arm(names: Sequence[str], arm: str) -> tuple[int, ...]:
     return tuple(found)
 
 
+def layout_from_cell(
+    cell: Path | str | Mapping[str, Any],
+    *,
+    names: Sequence[str] | None = None,
+    where: str | None = None,
+) -> JointLayout | None:
+    """The layout of the policy that drives both arms, from the cell file's ``[policy.both]``
+    table — the table a remote-policy client reads (docs/hardware.md) — or None when the file
+    has none.
+
+    ``cell``: the cell TOML's path, or its parsed tables. Only the table's :data:`LAYOUT_KEYS`
+    are read (its server and client options are the client's business). ``state_names``
+    default to ``names`` (a dataset's or a client's own), else LeRobot's ``bi_*`` names.
+    ``where`` names the file in errors (default: its path)."""
+    if isinstance(cell, Mapping):
+        raw, src = cell, where or "the cell file"
+    else:
+        path = Path(cell)
+        src = where or str(path)
+        try:
+            raw = tomllib.loads(path.read_text())
+        except OSError as exc:
+            raise ConfigError(f"cannot read the cell file {path}: {exc}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path} is not valid TOML: {exc}") from exc
+    tables = raw.get("policy")
+    if tables is None:
+        return None
+    if not isinstance(tables, Mapping):
+        raise ConfigError(f"{src}: [policy] must hold one table per policy ([policy.both] ...)")
+    table = tables.get("both")
+    if table is None:
+        return None
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{src}: [policy.both] must be a table")
+    here = f"{src}: [policy.both]"
+    lay = {k: table[k] for k in LAYOUT_KEYS if k in table}
+    given = lay.get("state_names")
+    if given is not None and (
+        isinstance(given, str)
+        or not isinstance(given, Sequence)
+        or not all(isinstance(n, str) for n in given)
+    ):
+        raise ConfigError(f"{here}: state_names must be a list of names, got {given!r}")
+    if given is None and names is not None:
+        lay["state_names"] = list(names)
+    return JointLayout.from_mapping(lay, where=here)
+
+
 # ----------------------------------------------------------------------------- the hub
 
 
@@ -536,6 +589,7 @@ __all__ = [
     "DEFAULT_STATE_NAMES",
     "GRIPPER_UNITS",
     "JOINT_UNITS",
+    "LAYOUT_KEYS",
     "MOTORS",
     "ArmPart",
     "ArmView",
@@ -545,4 +599,5 @@ __all__ = [
     "ObservesCell",
     "bimanual_names",
     "find_arm",
+    "layout_from_cell",
 ]

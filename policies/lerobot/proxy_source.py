@@ -26,11 +26,10 @@ from typing import Any
 import numpy as np
 
 from drivers.session import Session, SessionSource, register_source
-from patchmon.cell import DEFAULT_CELL, CellConfig, load_cell, read_cell_toml
+from patchmon.cell import DEFAULT_CELL, CellConfig, load_cell
 from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARMS, JOINT_DIM, ArmState
-from patchmon.errors import ConfigError
-from patchmon.joint import JointLayout, JointPolicy
+from patchmon.joint import JointPolicy, layout_from_cell
 from patchmon.skills import HUMAN, SkillLibrary, Target
 from policies.lerobot.proxy import (
     Exchange,
@@ -73,28 +72,14 @@ class OperatorClears:
         return _Cleared()
 
 
-def layout_from_cell_file(path: Path | str) -> JointLayout | None:
-    """The policy layout of a cell file's ``[policy.layout]`` table (or a ``[policy]`` table
-    that holds ``state_names``), None when it has none (the proxy learns it from the client)."""
-    raw = read_cell_toml(path, error=ConfigError)
-    table = raw.get("policy")
-    if not isinstance(table, dict):
-        return None
-    lay = table.get("layout", table if "state_names" in table else None)
-    if lay is None:
-        return None
-    if not isinstance(lay, dict):
-        raise ConfigError(f"{path}: [policy.layout] must be a table")
-    return JointLayout.from_mapping(lay, where=f"{path}: [policy.layout]")
-
-
 @register_source(KIND)
 @dataclass
 class ProxySource(SessionSource):
     """Sessions of LeRobot clients passing through the proxy (see the module docstring).
     ``settings``: where it listens and forwards to; ``cell_file``: the client's robot (its
-    cameras and arms; the shipped simulated cell by default); ``clock``: what the proxy's
-    deadlines are measured on."""
+    cameras and arms, and the policy's layout from its ``[policy.both]`` table if it has one;
+    the shipped simulated cell by default); ``clock``: what the proxy's deadlines are
+    measured on."""
 
     settings: ProxySettings = field(default_factory=ProxySettings)
     cell_file: Path | None = None
@@ -118,7 +103,7 @@ class ProxySource(SessionSource):
     def preflight(self) -> None:
         self.cell_config()
         if self.cell_file is not None and self.settings.layout is None:
-            lay = layout_from_cell_file(self.cell_file)
+            lay = layout_from_cell(self.cell_file)
             if lay is not None:
                 self.settings = replace(self.settings, layout=lay)
 
@@ -194,6 +179,5 @@ __all__ = [
     "KIND",
     "OperatorClears",
     "ProxySource",
-    "layout_from_cell_file",
     "proxy_source",
 ]
