@@ -89,7 +89,9 @@ def rig(tmp_path):
     text += (
         "\n[capture]\nloop_video = true\ntolerance_s = 0.5\n\n"
         '[piper]\ninterface = "virtual"\nwatchdog_s = 1.5\n'
-        "connect_timeout_s = 5.0\n\n[policy.left]\n"
+        # the connect (and an operator's reconnect) waits on the wall clock for the emulated
+        # motors to report enabled: room for a loaded machine (5 s timed out once in 4 runs)
+        "connect_timeout_s = 15.0\n\n[policy.left]\n"
         f'server = "127.0.0.1:{port}"\npolicy_type = "{SIM_POLICY_TYPE}"\n'
         f'pretrained_name_or_path = "{sim_policy_uri(EPISODE, "left")}"\n'
         "timeout_s = 3.0\nconnect_timeout_s = 10.0\ncameras = {}\n"
