@@ -348,6 +348,12 @@ def layout_from_cell(
         return None
     if not isinstance(tables, Mapping):
         raise ConfigError(f"{src}: [policy] must hold one table per policy ([policy.both] ...)")
+    unknown = sorted(set(tables) - {*ARMS, "both"})
+    if unknown:
+        raise ConfigError(
+            f"{src}: [policy.{unknown[0]}] names no arm of the cell; the arms are "
+            f"{', '.join(ARMS)} ([policy.both] for one policy driving both)"
+        )
     table = tables.get("both")
     if table is None:
         return None

@@ -30,7 +30,7 @@ def import_lerobot_cmd(
     out: Annotated[Path, typer.Option("--out", "-o", help="The patchmon dataset to write.")],
     cell: Annotated[
         Path | None,
-        typer.Option(help="Cell TOML (cameras, and its [lerobot] layout table if any)."),
+        typer.Option(help="Cell TOML (cameras, and the layout keys of its [policy.both] if any)."),
     ] = None,
     split: Annotated[
         str | None,

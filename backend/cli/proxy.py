@@ -43,8 +43,8 @@ def proxy_cmd(
     cell: Annotated[
         Path | None,
         typer.Option(
-            help="The robot's CELL.toml (cameras, arms; an optional [policy.layout] table names "
-            "the policy's values). Default: the shipped simulated cell."
+            help="The robot's CELL.toml (cameras, arms; the layout keys of an optional "
+            "[policy.both] table name the policy's values). Default: the shipped simulated cell."
         ),
     ] = None,
     monitor: MonitorOpt = "patch",

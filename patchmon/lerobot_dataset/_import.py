@@ -4,7 +4,8 @@ Each LeRobot episode becomes one MCAP recording (:mod:`patchmon.recording`) of t
 :mod:`patchmon.dataset`. Per row:
 
 - the arms' states from ``observation.state`` through a :class:`~patchmon.joint.JointLayout`
-  (the cell file's ``[lerobot]`` table, else the ``bi_*`` names by prefix), in rad / m;
+  (the layout keys of the cell file's ``[policy.both]`` table, else the ``bi_*`` names by
+  prefix), in rad / m;
 - the efforts from ``observation.effort`` (the state's layout, ``.effort`` for ``.pos``) and
   the grippers' squeeze from ``observation.gripper_effort`` (``<arm>_gripper.effort``) where
   the dataset has them, else zeros (the recording's metadata says which);
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import math
-import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -32,7 +32,7 @@ from patchmon.cell import CellConfig
 from patchmon.contracts import ARMS, ArmState, Frame, PolicyContext
 from patchmon.dataset import MANIFEST_VERSION, write_manifest
 from patchmon.errors import ConfigError, DatasetError
-from patchmon.joint import JointLayout
+from patchmon.joint import JointLayout, layout_from_cell
 from patchmon.lerobot_dataset._format import IMAGE_PREFIX, split_ranges
 from patchmon.lerobot_dataset._reader import LeRobotEpisode, LeRobotReader
 from patchmon.outputs import atomic_output
@@ -54,19 +54,16 @@ CHUNK_NOTE = (
 Progress = Callable[[str, int, int], None]
 
 
-def layout_from_cell_file(path: Path | str | None, names: list[str] | None) -> JointLayout:
-    """The layout of a dataset's state vector: the cell file's ``[lerobot]`` table
-    (:meth:`JointLayout.from_mapping`; ``state_names`` default to the dataset's) if it has one,
-    else the ``bi_*`` names by prefix."""
-    table: dict[str, Any] = {}
+def _dataset_layout(path: Path | str | None, names: list[str] | None) -> JointLayout:
+    """The layout of a dataset's state vector: the layout keys of the cell file's
+    ``[policy.both]`` table (:func:`~patchmon.joint.layout_from_cell`; ``state_names`` default
+    to the dataset's) if it has one, else the dataset's names (``bi_*`` by prefix)."""
     if path is not None:
-        try:
-            table = dict(tomllib.loads(Path(path).read_text()).get("lerobot") or {})
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError(f"cannot read the cell file {path}: {exc}") from exc
-    if names is not None and "state_names" not in table:
-        table["state_names"] = list(names)
-    return JointLayout.from_mapping(table, where=f"{path or 'the dataset'} [lerobot]")
+        layout = layout_from_cell(path, names=names)
+        if layout is not None:
+            return layout
+    table = {"state_names": list(names)} if names is not None else {}
+    return JointLayout.from_mapping(table, where="the dataset")
 
 
 def _parts(layout: JointLayout, names: list[str] | None, key: str, suffix: str) -> dict:
@@ -167,12 +164,12 @@ def import_lerobot(
         raise ConfigError(f"horizon must be a whole number ≥ 1, got {horizon!r}")
     reader = LeRobotReader(src)
     info = reader.info
-    layout = layout_from_cell_file(cell_file, info.names(STATE))
+    layout = _dataset_layout(cell_file, info.names(STATE))
     if set(layout.parts) != set(ARMS):
         raise DatasetError(
             f"the dataset's state drives the {', '.join(layout.parts)} arm(s); the cell has "
             f"{', '.join(ARMS)}: a patchmon recording holds every arm (name each arm's values "
-            "in the cell file's [lerobot] table)"
+            "in the cell file's [policy.both] table)"
         )
     if abs(info.fps - cell.rate_hz) > 1e-6:
         log.warning("the dataset runs at %s fps, the cell at %s Hz", info.fps, cell.rate_hz)
@@ -185,7 +182,7 @@ def import_lerobot(
         if full not in keys:
             raise DatasetError(
                 f"the dataset has no camera {full!r} for the cell's {ours!r}; it has "
-                f"{', '.join(keys) or 'none'} — map them in the cell file's [lerobot] table: "
+                f"{', '.join(keys) or 'none'} — map them in the cell file's [policy.both] table: "
                 'cameras = { top = "<key>", wrist_left = "<key>", ... }'
             )
         cams[ours] = full

@@ -6,8 +6,8 @@ service); the proxy forwards every call to the real server and reads what passes
 - ``Ready`` and ``SendPolicyInstructions`` are forwarded; the instructions'
   ``RemotePolicyConfig`` names the state values (``lerobot_features["observation.state"]
   ["names"]``), from which the policy's :class:`~patchmon.joint.JointLayout` is learnt (``bi_*``
-  names by their ``left_`` / ``right_`` prefix, or the cell file's layout table), and its camera
-  keys are checked against the layout's;
+  names by their ``left_`` / ``right_`` prefix, or the layout keys of the cell file's
+  ``[policy.both]`` table), and its camera keys are checked against the layout's;
 - ``SendObservations``: the pieces are joined, read with the restricted unpickler
   (:func:`policies.lerobot.wire.loads`), forwarded upstream as the same bytes, and kept by
   timestep;
@@ -78,7 +78,7 @@ class ProxySettings:
     deadline of each forwarded call (the server's ``GetActions`` blocks up to its
     ``obs_queue_timeout``); ``idle_s``: how long the session waits for the next chunk before
     a tick holds both arms (no client, or a client that stopped); ``layout``: the policy's
-    layout from the cell file (None: learnt from the instructions)."""
+    layout from the cell file's ``[policy.both]`` table (None: learnt from the instructions)."""
 
     listen: str = "127.0.0.1:8090"
     upstream: str = "127.0.0.1:8080"
@@ -126,8 +126,8 @@ def layout_from_instructions(cfg: RemotePolicyConfig, given: JointLayout | None)
     if given is not None:
         if tuple(given.names) != names:
             raise ConfigError(
-                f"the cell file's policy layout names {list(given.names)[:4]}…, the client sends "
-                f"{list(names)[:4]}…; make the cell file's state_names the robot's"
+                f"the cell file's [policy.both] layout names {list(given.names)[:4]}…, the "
+                f"client sends {list(names)[:4]}…; make the cell file's state_names the robot's"
             )
         layout = given
     else:
@@ -137,7 +137,7 @@ def layout_from_instructions(cfg: RemotePolicyConfig, given: JointLayout | None)
                 f"the proxy monitors a policy that drives both arms; the client's state names "
                 f"({', '.join(names[:3])}…) name {', '.join(found) or 'no arm'} by its prefix "
                 f"({' / '.join(f'{a}_' for a in ARMS)}); name each arm's values in the cell "
-                "file's [policy.layout] table"
+                "file's [policy.both] table"
             )
         layout = JointLayout.from_mapping({"state_names": list(names)}, where="the client")
     missing_arms = [a for a in ARMS if a not in layout.parts]
@@ -152,7 +152,7 @@ def layout_from_instructions(cfg: RemotePolicyConfig, given: JointLayout | None)
         if missing:
             raise ConfigError(
                 f"the layout expects camera key(s) {missing}; the client sends "
-                f"{sorted(keys)}; name them in the cell file's policy cameras table"
+                f"{sorted(keys)}; name them in the cameras of the cell file's [policy.both] table"
             )
     return layout
 

@@ -4,12 +4,15 @@ plays one joint planner's chunks as one chunk policy per arm (what holding one a
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from drivers.base import Observation
+from patchmon.cell import DEFAULT_CELL, load_cell
 from patchmon.contracts import ARMS, ArmState
+from patchmon.dataset import Dataset
 from patchmon.errors import ConfigError
 from patchmon.joint import (
     ArmPart,
@@ -19,8 +22,15 @@ from patchmon.joint import (
     ObservesCell,
     bimanual_names,
     find_arm,
+    layout_from_cell,
 )
+from patchmon.lerobot_dataset import import_lerobot
 from patchmon.policy import ChunkPolicy, PolicyError, observe_images
+from patchmon.recording import RecordingReader
+from policies.lerobot.config import remote_policies_from_cell_toml
+from policies.lerobot.proxy_source import ProxySource
+
+LEROBOT_FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot"
 
 # ----------------------------------------------------------------------------- layouts
 
@@ -176,6 +186,90 @@ def test_vectors_and_observations_of_the_wrong_size_are_named():
     with pytest.raises(ConfigError, match="drives no arm"):
         JointLayout(("a",), {})
     assert JointLayout(tuple(bimanual_names()), {"left": ArmPart("left", tuple(range(7)))}).dim
+
+
+# ----------------------------------------------------------------------------- the cell file
+
+BI = list(bimanual_names())
+SWAPPED = f"""
+[policy.both]
+server = "127.0.0.1:8080"
+pretrained_name_or_path = "/models/bi_act"
+timeout_s = 2.0
+state_names = {BI!r}
+arms = {{ left = {BI[7:]!r}, right = {BI[:7]!r} }}
+joint_unit = "deg"
+gripper_unit = "mm"
+cameras = {{ top = "top", wrist_left = "wrist_right", wrist_right = "wrist_left" }}
+"""
+"""A [policy.both] table whose every layout key differs from the defaults (the arms and the
+wrist cameras swapped, degrees and millimetres), beside the client's own options."""
+
+
+def _cell_file(tmp_path: Path, extra: str) -> Path:
+    path = tmp_path / "cell.toml"
+    path.write_text(DEFAULT_CELL.read_text() + "\n" + extra)
+    return path
+
+
+def test_one_policy_both_table_gives_the_client_the_proxy_and_the_import_one_layout(tmp_path):
+    cf = _cell_file(tmp_path, SWAPPED)
+    client = remote_policies_from_cell_toml(cf)["both"].layout
+    assert client.parts["left"].indices == tuple(range(7, 14))
+    assert (client.joint_unit, client.gripper_unit) == ("deg", "mm")
+    assert client.cameras["wrist_left"] == "wrist_right"
+    proxy = ProxySource(cell_file=cf)
+    proxy.preflight()
+    assert proxy.settings.layout == client
+    out = tmp_path / "imported"
+    import_lerobot(
+        LEROBOT_FIXTURES / "v3_images", out, load_cell(cf), cell_file=cf, resize=True, horizon=2
+    )
+    (rec,) = Dataset.open(out).paths("train")
+    assert RecordingReader(rec).meta["layout"] == client.describe()
+    assert layout_from_cell(cf) == client
+
+
+def test_the_layout_of_a_cell_file_reads_only_policy_both_and_its_layout_keys(tmp_path):
+    assert layout_from_cell({}) is None
+    assert layout_from_cell({"policy": {"left": {"server": "h:1"}}}) is None
+    assert layout_from_cell(DEFAULT_CELL) is None
+    units = {"server": "h:1", "replan_every": 5, "joint_unit": "deg"}
+    lay = layout_from_cell({"policy": {"both": units}})
+    assert lay == JointLayout.bimanual(joint_unit="deg")
+    mine = BI[7:] + BI[:7]
+    assert layout_from_cell({"policy": {"both": {}}}, names=mine).names == tuple(mine)
+    given = {"policy": {"both": {"state_names": BI}}}
+    assert layout_from_cell(given, names=mine).names == tuple(BI)
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("policy = 3\n", r"\[policy\] must hold one table per policy"),
+        ("[policy]\nboth = 3\n", r"\[policy.both\] must be a table"),
+        ("[policy.layout]\narms = {}\n", r"\[policy.layout\] names no arm of the cell"),
+        ('[policy.both]\nstate_names = "left_joint_1.pos"\n', "state_names must be a list"),
+        ('[policy.both]\njoint_unit = "grad"\n', r"\[policy.both\]: joint_unit must be"),
+        ("[policy.both\n", "is not valid TOML"),
+    ],
+    ids=[
+        "policy-not-tables",
+        "both-not-a-table",
+        "no-such-table",
+        "names-a-string",
+        "bad-unit",
+        "not-toml",
+    ],
+)
+def test_a_bad_policy_both_table_is_a_config_error_naming_the_file(tmp_path, text, match):
+    cf = tmp_path / "cell.toml"
+    cf.write_text(text)
+    with pytest.raises(ConfigError, match=match) as err:
+        layout_from_cell(cf)
+    assert str(cf) in str(err.value)
+    with pytest.raises(ConfigError, match="cannot read the cell file"):
+        layout_from_cell(tmp_path / "missing.toml")
 
 
 # ----------------------------------------------------------------------------- the hub

@@ -263,10 +263,12 @@ def test_a_camera_the_dataset_lacks_is_named(cell, tmp_path):
     cf = tmp_path / "cell.toml"
     cf.write_text(
         Path(cell.source).read_text()
-        + '\n[lerobot]\ncameras = { top = "front", wrist_left = "wrist_left", '
+        + '\n[policy.both]\ncameras = { top = "front", wrist_left = "wrist_left", '
         'wrist_right = "wrist_right" }\n'
     )
-    with pytest.raises(DatasetError, match="no camera 'observation.images.front'.*has"):
+    with pytest.raises(
+        DatasetError, match=r"no camera 'observation.images.front'.*has.*\[policy.both\]"
+    ):
         import_lerobot(d, tmp_path / "out", cell, cell_file=cf)
 
 

@@ -21,16 +21,18 @@ import pytest
 import torch
 
 from backend.bench.proxy import upstream_server
+from patchmon.cell import DEFAULT_CELL
 from patchmon.clock import SimulatedClock
 from patchmon.contracts import ARMS
 from patchmon.errors import ConfigError
-from patchmon.joint import JointLayout
+from patchmon.joint import JointLayout, bimanual_names
 from policies.lerobot.proxy import (
     Exchange,
     ProxySettings,
     layout_from_instructions,
     wait_time_ms,
 )
+from policies.lerobot.proxy_source import ProxySource
 from policies.lerobot.wire import (
     RemotePolicyConfig,
     TimedAction,
@@ -83,8 +85,30 @@ def test_the_layout_is_learnt_from_the_clients_instructions():
     )
     assert layout_from_instructions(_config(bi), given) is given
     renamed = JointLayout.from_mapping({"state_names": list(bi.names[7:] + bi.names[:7])})
-    with pytest.raises(ConfigError, match="cell file's policy layout names"):
+    with pytest.raises(ConfigError, match=r"cell file's \[policy.both\] layout names"):
         layout_from_instructions(_config(bi), renamed)
+
+
+def test_the_cell_files_policy_both_table_is_the_proxys_layout(tmp_path):
+    both = """
+[policy.both]
+server = "gpu-box:8080"
+joint_unit = "deg"
+cameras = { top = "front", wrist_left = "lw", wrist_right = "rw" }
+"""
+    cf = tmp_path / "cell.toml"
+    cf.write_text(DEFAULT_CELL.read_text() + both)
+    source = ProxySource(cell_file=cf)
+    source.preflight()
+    lay = source.settings.layout
+    assert lay is not None and lay.joint_unit == "deg" and lay.names == bimanual_names()
+    assert lay.cameras == {"top": "front", "wrist_left": "lw", "wrist_right": "rw"}
+    assert layout_from_instructions(_config(lay), lay) is lay
+    with pytest.raises(ConfigError, match=r"\['front', 'lw', 'rw'\].*\[policy.both\]"):
+        layout_from_instructions(_config(JointLayout.bimanual()), lay)
+    cf.write_text(DEFAULT_CELL.read_text() + '\n[policy.layout]\njoint_unit = "deg"\n')
+    with pytest.raises(ConfigError, match=r"\[policy.layout\] names no arm of the cell"):
+        ProxySource(cell_file=cf).preflight()
 
 
 def _obs(layout: JointLayout, qs: dict, t: int) -> TimedObservation:
