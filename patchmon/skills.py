@@ -11,7 +11,9 @@ the arm's next joint target (like a policy); a human run moves the world itself 
 
 Implementations live beside the driver that can execute them (``drivers.sim.skills`` for the
 simulated cell: scripted, using the simulator's object poses, and they move the obstacle
-physically). The router and the executor only see this interface.
+physically). :class:`OperatorClears` is the one skill every driver can run: the human
+intervention of a cell with no simulated human, where an approval is the operator's word. The
+router and the executor only see this interface.
 """
 
 from __future__ import annotations
@@ -125,9 +127,39 @@ class SkillLibrary:
         return None
 
 
+class _OperatorCleared:
+    """An approval as a finished human run: ok, nothing left for the executor to step."""
+
+    skill = "operator"
+    actor = HUMAN
+    done = True
+    ok = True
+    reason = ""
+
+    def step(self, state: ArmState | None) -> None:
+        return None
+
+
+class OperatorClears:
+    """The human intervention where no simulated human exists (a rig, the LeRobot proxy):
+    approving it is the operator's word that the region is (being) cleared. Its run is finished
+    at once; the arm then holds until the monitor reports the region clear for the router's
+    release window and resumes — the monitor, not the approval, decides release."""
+
+    name = "operator"
+    mode = "human_int"
+
+    def can_clear(self, actor: str, target: Target) -> bool:
+        return actor == HUMAN
+
+    def start(self, actor: str, target: Target, state: ArmState | None) -> SkillRun:
+        return _OperatorCleared()
+
+
 __all__ = [
     "HUMAN",
     "SKILL_MODES",
+    "OperatorClears",
     "RecoverySkill",
     "SkillLibrary",
     "SkillMode",

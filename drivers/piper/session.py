@@ -1,7 +1,9 @@
 """The real rig's session source: two Pipers over CAN and their cameras, from a cell file.
 
 One session runs until an operator stops it; nothing is simulated (no ground truth, no scripted
-skills: the router's only recovery is an approved human). Each arm's policy comes from
+skills: the router's only recovery is an approved human, :class:`~patchmon.skills.OperatorClears`
+— approving is the operator's word that the region is (being) cleared; the arm holds until the
+monitor reports it clear, then resumes). Each arm's policy comes from
 ``policies`` (the backend passes the cell file's remote policies,
 ``policies.lerobot.RigPolicies``); an arm without one is held where it stands.
 """
@@ -22,6 +24,7 @@ from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARMS, ArmState
 from patchmon.errors import ConfigError
 from patchmon.policy import ChunkPolicy, HoldPolicy
+from patchmon.skills import OperatorClears, SkillLibrary
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +100,7 @@ class PiperSource(SessionSource):
             name=f"rig-{cell.cell.name}",
             max_ticks=FOREVER,
             ends_when_done=False,
+            library=SkillLibrary([OperatorClears()]),
             episode={
                 "rig": str(path),
                 "scenario": None,

@@ -5,11 +5,12 @@ The source owns the proxy's gRPC server (started at the first :meth:`ProxySource
 for the sessions after it). Each session starts with the client's first chunk and runs until
 it is stopped; every chunk is one executor tick (:class:`~policies.lerobot.proxy.ProxyCell`),
 the arms' policies are the views of one :class:`~patchmon.joint.JointPolicy` over the proxied
-chunks, and the recovery-skill library is empty: a triggered arm holds, then asks for a human.
+chunks, and the recovery-skill library holds only the human: a triggered arm holds, then asks
+for one.
 
 **Approval.** There is no simulated human behind a proxy: an operator's approval means "the
 region is cleared (or a person is clearing it), resume when the monitor agrees". The
-approved intervention is done at once (:class:`OperatorClears`, the library's one skill); the
+approved intervention is done at once (:class:`~patchmon.skills.OperatorClears`, as on a rig); the
 arm keeps holding (its hold position in every chunk) until the monitor reports the region
 clear for the router's release window, then resumes from its current state (the next chunk's
 values pass unchanged). The monitor still decides: an approval while the evidence stays holds
@@ -30,7 +31,7 @@ from patchmon.cell import DEFAULT_CELL, CellConfig, load_cell
 from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARMS, JOINT_DIM, ArmState
 from patchmon.joint import JointPolicy, layout_from_cell
-from patchmon.skills import HUMAN, SkillLibrary, Target
+from patchmon.skills import OperatorClears, SkillLibrary
 from policies.lerobot.proxy import (
     Exchange,
     ProxyCell,
@@ -43,33 +44,6 @@ from policies.lerobot.proxy import (
 FOREVER = 10**12
 """A proxy session runs until it is stopped."""
 KIND = "lerobot-proxy"
-
-
-class _Cleared:
-    """The operator's approval as a finished human run: ok, nothing left to do."""
-
-    skill = "operator"
-    actor = HUMAN
-    done = True
-    ok = True
-    reason = ""
-
-    def step(self, state: ArmState | None) -> None:
-        return None
-
-
-class OperatorClears:
-    """The human intervention behind a proxy: approving it is the operator's word that the
-    region is (being) cleared; the run is finished at once and the monitor decides release."""
-
-    name = "operator"
-    mode = "human_int"
-
-    def can_clear(self, actor: str, target: Target) -> bool:
-        return actor == HUMAN
-
-    def start(self, actor: str, target: Target, state: ArmState | None) -> _Cleared:
-        return _Cleared()
 
 
 @register_source(KIND)
@@ -177,7 +151,6 @@ def proxy_source(
 __all__ = [
     "FOREVER",
     "KIND",
-    "OperatorClears",
     "ProxySource",
     "proxy_source",
 ]
