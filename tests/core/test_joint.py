@@ -248,7 +248,7 @@ def test_the_layout_of_a_cell_file_reads_only_policy_both_and_its_layout_keys(tm
     [
         ("policy = 3\n", r"\[policy\] must hold one table per policy"),
         ("[policy]\nboth = 3\n", r"\[policy.both\] must be a table"),
-        ("[policy.layout]\narms = {}\n", r"\[policy.layout\] names no arm of the cell"),
+        ("[policy.middle]\narms = {}\n", r"\[policy.middle\] names no arm of the cell"),
         ('[policy.both]\nstate_names = "left_joint_1.pos"\n', "state_names must be a list"),
         ('[policy.both]\njoint_unit = "grad"\n', r"\[policy.both\]: joint_unit must be"),
         ("[policy.both\n", "is not valid TOML"),

@@ -106,8 +106,8 @@ cameras = { top = "front", wrist_left = "lw", wrist_right = "rw" }
     assert layout_from_instructions(_config(lay), lay) is lay
     with pytest.raises(ConfigError, match=r"\['front', 'lw', 'rw'\].*\[policy.both\]"):
         layout_from_instructions(_config(JointLayout.bimanual()), lay)
-    cf.write_text(DEFAULT_CELL.read_text() + '\n[policy.layout]\njoint_unit = "deg"\n')
-    with pytest.raises(ConfigError, match=r"\[policy.layout\] names no arm of the cell"):
+    cf.write_text(DEFAULT_CELL.read_text() + '\n[policy.middle]\njoint_unit = "deg"\n')
+    with pytest.raises(ConfigError, match=r"\[policy.middle\] names no arm of the cell"):
         ProxySource(cell_file=cf).preflight()
 
 
