@@ -18,6 +18,11 @@ file's resolution. The world advances only in :meth:`SimLeRobot.send_action`: ea
 control period (1/30 s of sim time), so a client that sends an action per tick drives the sim in
 lockstep; :meth:`get_observation` without a send in between reports the same instant.
 
+The episode's disturbance happens as in any simulated episode: the world plans it once, before
+the first action moves it (where :func:`drivers.sim.episode.run_episode` plans it, after the
+first observation), on the nominal paths of the arms' scripted experts — the client's policy is
+remote, so its plans cannot be read — and plays it out in sim time from then on.
+
 The world lives on one thread of its own (MuJoCo's EGL contexts belong to the thread that made
 them current), so the robot may be called from any thread — LeRobot's ``RobotClient`` connects
 it in one thread and reads and commands it from its control-loop thread.
@@ -172,6 +177,12 @@ class SimLeRobot:
         self._require("joint_positions()")
         return {a: st.q.copy() for a, st in self._on_worker(self.cell.arm_states).items()}
 
+    def _step(self, targets: dict[str, np.ndarray]) -> None:
+        """One control period on the world's thread; the first one plans the disturbance."""
+        if not self.cell.scenario_ready:
+            self.cell.prepare_scenario(dict.fromkeys(ARMS))
+        self.cell.send(targets)
+
     def send_action(self, action: dict[str, Any]) -> dict[str, float]:
         """Command the joint targets ``{value name: float}`` (every name of
         :attr:`action_features`) and let one control period pass; returns the action sent.
@@ -190,7 +201,7 @@ class SimLeRobot:
         except ConfigError as exc:
             raise ConfigError(f"send_action: {exc}".replace("observation", "action")) from None
         targets = {a: qs.get(a, self._hold.get(a)) for a in ARMS}
-        self._on_worker(lambda: self.cell.send(targets))
+        self._on_worker(lambda: self._step(targets))
         self.actions_sent += 1
         return {n: float(action[n]) for n in self.layout.names}
 

@@ -259,12 +259,11 @@ def c4_episode(seconds: float = 6.0):
 
 
 def c4_robot(episode):
-    """The stand-in bimanual robot, its C4 disturbance planned on the experts' paths."""
+    """The stand-in bimanual robot (it plans its C4 on the experts' paths at its first action)."""
     from drivers.sim.lerobot_robot import SimLeRobot
 
     robot = SimLeRobot(episode)
     robot.connect()
-    robot.cell.prepare_scenario(dict.fromkeys(ARMS))
     return robot
 
 
