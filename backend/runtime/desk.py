@@ -224,7 +224,12 @@ class InterventionDesk:
             elif st == "approved":
                 self._status_of[iid] = "done"
                 try:
-                    self._close(iid, "done", None, f"evidence cleared; arm back to {d.mode}")
+                    self._close(
+                        iid, "done", None,
+                        f"the intervention finished; arm in {d.mode}"
+                        + (" (resumed: evidence cleared)" if d.mode == "run" else
+                           " until the evidence clears"),
+                    )  # fmt: skip
                 except (PatchmonError, ValueError, LookupError) as exc:
                     log.warning("intervention %s could not be marked done: %s", iid, exc)
 
