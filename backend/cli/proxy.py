@@ -110,8 +110,12 @@ def run_proxy(
     on_listen: Callable[[str], None] | None = None,
 ) -> dict:
     """One proxied session in this process until ``stop`` (Ctrl-C / SIGTERM); returns what it
-    ran (ticks, router events, the decision waits in ms). ``on_listen(address)``: called once
-    the proxy listens (the port it bound)."""
+    ran: ``chunks`` answered to the client, of them ``timeouts`` (no decision in time) and
+    ``held_at_close`` (arrived once the session had ended) answered with both arms held, the
+    session's ``ticks`` (one per decided chunk, plus ``idle_ticks``: holds of a tick without a
+    chunk, e.g. the one that ends the session when ``stop`` comes between chunks), router
+    ``events`` and the decision waits in ms. ``on_listen(address)``: called once the proxy
+    listens (the port it bound)."""
     from backend.runtime.session import build_monitor, run_session
     from policies.lerobot.proxy import wait_time_ms
     from policies.lerobot.proxy_source import ProxySource
@@ -130,46 +134,62 @@ def run_proxy(
         f"{settings.upstream}. Ctrl-C stops it.",
         soft_wrap=True,
     )
+    # ``stop`` takes effect at once: closing the exchange wakes a session waiting for a chunk
+    watcher = threading.Thread(
+        target=lambda: stop.wait() and ex.close(), name="patchmon-proxy-stop", daemon=True
+    )
+    watcher.start()
 
     def _stop(*_: object) -> None:
         stop.set()
-        src.close()
 
     main = threading.current_thread() is threading.main_thread()
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    res = None
     try:
         try:
             session = src.open()
         except Exception:
-            if stop.is_set():
-                return {"chunks": 0, "timeouts": 0, "ticks": 0, "events": 0}
-            raise
-        with session:
-            res = run_session(
-                session, mon, record=record, stop=lambda _t: "stopped" if stop.is_set() else None
-            )
-        wait = wait_time_ms(ex.waits)
-        added = wait_time_ms(servicer.overhead)
-        console.print(
-            f"{servicer.chunks} chunks ({ex.timeouts} answered fail-safe, too late); "
-            f"{res.n_ticks} ticks; router events: {len(res.events)}; added per chunk: "
-            f"{added['median_ms']:.1f} ms median, {added['p95_ms']:.1f} ms p95, "
-            f"{added['max_ms']:.1f} ms max (of which waiting for the monitor's decision: "
-            f"{wait['median_ms']:.1f} ms median)" + (f"; recorded to {record}" if record else ""),
-            soft_wrap=True,
-        )
-        return {
-            "chunks": servicer.chunks,
-            "timeouts": ex.timeouts,
-            "ticks": res.n_ticks,
-            "events": len(res.events),
-            "wait": wait,
-            "added": added,
-        }
+            if not stop.is_set():
+                raise
+        else:
+            with session:
+                res = run_session(
+                    session,
+                    mon,
+                    record=record,
+                    stop=lambda _t: "stopped" if stop.is_set() else None,
+                )
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        src.close()
+        stop.set()
+        src.close()  # every call in progress has ended: the counts below are final
+        watcher.join(5.0)
+    ticks = res.n_ticks if res is not None else 0
+    idle = sum(f.kind == "driver" for f in res.faults) if res is not None else 0
+    events = len(res.events) if res is not None else 0
+    wait = wait_time_ms(ex.waits)
+    added = wait_time_ms(servicer.overhead)
+    console.print(
+        f"{servicer.chunks} chunks ({ex.timeouts} answered fail-safe, too late; "
+        f"{ex.held_at_close} after the session ended); {ticks} ticks ({idle} without a chunk); "
+        f"router events: {events}; added per chunk: "
+        f"{added['median_ms']:.1f} ms median, {added['p95_ms']:.1f} ms p95, "
+        f"{added['max_ms']:.1f} ms max (of which waiting for the monitor's decision: "
+        f"{wait['median_ms']:.1f} ms median)" + (f"; recorded to {record}" if record else ""),
+        soft_wrap=True,
+    )
+    return {
+        "chunks": servicer.chunks,
+        "timeouts": ex.timeouts,
+        "held_at_close": ex.held_at_close,
+        "ticks": ticks,
+        "idle_ticks": idle,
+        "events": events,
+        "wait": wait,
+        "added": added,
+    }
 
 
 __all__ = ["proxy_app", "run_proxy"]

@@ -208,6 +208,8 @@ class Exchange:
         """Seconds each answered chunk waited for its decision (the latency the proxy adds)."""
         self.timeouts = 0
         """Chunks answered fail-safe (no decision in ``decide_timeout_s``)."""
+        self.held_at_close = 0
+        """Chunks answered fail-safe because the proxy closed before a session decided them."""
 
     # ------------------------------------------------------------------ the gRPC side
     def ready(self) -> None:
@@ -272,15 +274,17 @@ class Exchange:
         """Queue ``pair`` for the session and wait for its decision (at most
         ``decide_timeout_s``); no decision in time holds every arm."""
         with self._cv:
-            self._queue.append(pair)
-            self._cv.notify_all()
+            if self._closed:  # no session will decide it
+                self._fail_safe(pair)
+                self.held_at_close += 1
+            else:
+                self._queue.append(pair)
+                self._cv.notify_all()
         if not self.clock.wait(pair.decided, self.settings.decide_timeout_s):
             with self._cv:
                 if pair.held is None:  # too late: the session skips it and every arm holds
                     self.timeouts += 1
-                    with_q = {a: self._hold_q.get(a, pair.states[a]) for a in ARMS}
-                    pair.hold_q = with_q
-                    pair.held = dict.fromkeys(ARMS, True)
+                    self._fail_safe(pair)
                     log.warning(
                         "the monitor did not decide chunk %d within %.2f s; holding both arms",
                         pair.timestep,
@@ -340,9 +344,27 @@ class Exchange:
                 pair.held = {a: bool(held.get(a)) for a in ARMS}
         pair.decided.set()
 
+    def _fail_safe(self, pair: Pair) -> None:
+        """Answer ``pair`` with every arm at its hold position (the caller holds the lock)."""
+        pair.hold_q = {a: self._hold_q.get(a, pair.states[a]) for a in ARMS}
+        pair.held = dict.fromkeys(ARMS, True)
+        pair.decided.set()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
     def close(self) -> None:
+        """No more sessions: the session waiting for a chunk wakes (its read fails), and every
+        chunk still waiting for a decision, or arriving later, is answered at once with both
+        arms held (the client is not kept waiting for ``decide_timeout_s``)."""
         with self._cv:
             self._closed = True
+            while self._queue:
+                p = self._queue.popleft()
+                if p.held is None:
+                    self._fail_safe(p)
+                    self.held_at_close += 1
             self._cv.notify_all()
 
 
@@ -455,8 +477,9 @@ class ProxyServer:
     def __init__(self, exchange: Exchange, *, workers: int = 8) -> None:
         self.exchange = exchange
         self.servicer = ProxyServicer(exchange)
+        self._pool = futures.ThreadPoolExecutor(max_workers=workers)
         self.server = grpc.server(
-            futures.ThreadPoolExecutor(max_workers=workers),
+            self._pool,
             options=[
                 ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
                 ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
@@ -475,9 +498,13 @@ class ProxyServer:
         return self
 
     def stop(self) -> None:
+        """Close the exchange, stop taking calls, and wait for the calls in progress to end
+        (closing the upstream channel ends those still forwarding): afterwards the servicer's
+        and the exchange's counts are final."""
         self.exchange.close()
         self.server.stop(0.5).wait()
         self.servicer.close()
+        self._pool.shutdown(wait=True)
 
 
 # ----------------------------------------------------------------------------- the cell
@@ -520,7 +547,7 @@ class ProxyCell(Cell):
             if p is not None:
                 self._pending = p
                 return p
-            if self.exchange._closed or (stop is not None and stop.is_set()):
+            if self.exchange.closed or (stop is not None and stop.is_set()):
                 raise DriverError("the proxy closed before a LeRobot client sent a chunk")
 
     def _connect(self) -> None:
@@ -537,6 +564,8 @@ class ProxyCell(Cell):
         if p is None:
             if self.current is not None:
                 self._floor = max(self._floor, self.current_seq + 1)
+            if self.exchange.closed:
+                raise DriverError("the proxy closed; no more chunks for this session")
             raise DriverError(
                 f"no chunk from the LeRobot client for {self.exchange.settings.idle_s:.1f} s "
                 "(client stopped, or the policy server does not answer)"
