@@ -210,6 +210,39 @@ def test_a_monitor_that_cannot_decide_in_time_holds_both_arms():
     assert wait_time_ms(ex.waits)["max_ms"] == pytest.approx(600, abs=1)
 
 
+def test_a_closed_proxy_answers_every_waiting_and_later_chunk_with_both_arms_held():
+    """Once the proxy closes no session decides a chunk: the one waiting in the queue and one
+    that comes after are answered at once (the simulated clock never moves, so neither waited
+    for ``decide_timeout_s``) with both arms at their hold positions, and no session gets them."""
+    clock = SimulatedClock()
+    bi = JointLayout.bimanual()
+    ex = Exchange(ProxySettings(decide_timeout_s=60.0), clock=clock)
+    ex.instruct(_config(bi))
+    q = {"left": np.full(7, 0.3), "right": np.full(7, -0.1)}
+    ex.observed(_obs(bi, q, 0))
+    ex.observed(_obs(bi, q, 1))
+    waiting = ex.pair(_chunk(0, np.ones((4, 14))))
+    out: list = []
+    th = threading.Thread(target=lambda: out.append(ex.submit(waiting)))
+    th.start()
+    for _ in range(500):  # bounded: until the chunk waits in the queue
+        with ex._cv:
+            if ex._queue:
+                break
+        threading.Event().wait(0.01)
+    ex.close()
+    th.join(5)
+    assert not th.is_alive() and out == [{"left": True, "right": True}]
+    later = ex.pair(_chunk(1, np.ones((4, 14))))
+    assert ex.submit(later) == {"left": True, "right": True}
+    assert (ex.held_at_close, ex.timeouts) == (2, 0) and clock.monotonic() == 0.0
+    want = np.concatenate([q["left"], q["right"]])
+    for p in (waiting, later):
+        got = torch.stack([a.action for a in ex.answer(p)]).numpy()
+        assert np.allclose(got, want, atol=1e-6)
+    assert ex.next_pair(1.0) is None  # closed: the session gets neither
+
+
 def test_a_tick_without_a_chunk_holds_and_the_session_time_never_goes_back():
     """No chunk within ``idle_s``: the cell's read fails (the executor holds both arms on
     that tick, at the next instant); a chunk of the same timestep after it is a later tick."""
@@ -279,16 +312,22 @@ def proxied(tmp_path):
     ep = c4_episode()
     server, port, up = upstream_server(ep)
     src = ProxySource(
-        ProxySettings(listen="127.0.0.1:0", upstream=f"127.0.0.1:{port}", decide_timeout_s=60.0)
+        ProxySettings(
+            listen="127.0.0.1:0", upstream=f"127.0.0.1:{port}", decide_timeout_s=60.0, idle_s=60.0
+        )
     )
     address = src.address
     robot = c4_robot(ep)
     client = LeRobotClient(
         robot, address, actions_per_chunk=100, chunk_size_threshold=1.0, aggregate="latest_only"
     )
-    result: dict = {}
+    result: dict = {"checked": 0}
     stop = threading.Event()
     record = tmp_path / "proxy.mcap"
+
+    def check(tick) -> str | None:
+        result["checked"] += 1  # ticks whose stop check is done
+        return "stopped" if stop.is_set() else None
 
     def run():
         with src.open() as session:
@@ -298,7 +337,7 @@ def proxied(tmp_path):
                 make_monitor("patch"),
                 executor=ExecutorConfig(),
                 record=record,
-                stop=lambda tick: "stopped" if stop.is_set() else None,
+                stop=check,
             )
 
     th = threading.Thread(target=run, daemon=True)
@@ -349,10 +388,19 @@ def test_a_bimanual_policy_through_the_proxy_holds_only_the_blocked_arm(proxied)
     assert np.allclose(q[:6], hold[:6], atol=0.05), (q, hold)
     ex = src.exchange
     assert ex.timeouts == 0 and len(ex.waits) >= 140
+    # the client has its answer before the session's loop checks the stop of that tick: wait
+    # for the check, so the stop is seen at the next chunk's tick and not at this one
+    for _ in range(3000):
+        if result["checked"] == client.chunks_received:
+            break
+        threading.Event().wait(0.01)
+    assert result["checked"] == client.chunks_received
     stop.set()
-    client.step()  # one more chunk lets the session's loop see the stop
+    client.step()  # one more chunk: its tick sees the stop
     th.join(60)
+    assert not th.is_alive()
     res = result["res"]
+    assert res.end == "stopped" and res.n_ticks == client.chunks_received
     tr = [(e.from_mode, e.to_mode) for e in res.events if e.arm == "right"]
     assert tr[:1] == [("run", "hold")], tr
     assert not [e for e in res.events if e.arm == "left"], "the left arm never held"
@@ -391,7 +439,7 @@ def test_the_proxy_command_runs_one_recorded_session_and_reports_the_added_laten
     ep = EpisodeConfig(task="both", scenario="C1", seed=2, seconds=2.0)
     server, port, up = upstream_server(ep)
     settings = ProxySettings(
-        listen="127.0.0.1:0", upstream=f"127.0.0.1:{port}", decide_timeout_s=60
+        listen="127.0.0.1:0", upstream=f"127.0.0.1:{port}", decide_timeout_s=60, idle_s=60
     )
     stop = threading.Event()
     out: dict = {}
@@ -418,15 +466,20 @@ def test_the_proxy_command_runs_one_recorded_session_and_reports_the_added_laten
         client = LeRobotClient(robot, listening[0], actions_per_chunk=30, chunk_size_threshold=1.0)
         client.start()
         assert client.run(12) >= 11
-        stop.set()
-        client.step()
+        stop.set()  # between chunks: the session ends without waiting for another
         th.join(60)
     finally:
         stop.set()
     assert not th.is_alive()
-    assert out["ticks"] >= 12 and out["wait"]["n"] >= 12 and out["wait"]["median_ms"] > 0
+    assert client.chunks_received == out["chunks"] == 12 and out["wait"]["n"] == 12
+    assert out["wait"]["median_ms"] > 0 and out["timeouts"] == out["held_at_close"] == 0
+    # every chunk answered is one tick and one recorded frame; the session may also end with
+    # one hold tick without a chunk (stop came while it waited for one), which has no frame
+    assert out["idle_ticks"] <= 1
     frames = list(RecordingReader(record).frames(images=False))
-    assert len(frames) == out["chunks"] - out["timeouts"] == out["ticks"]
+    assert [f.frame.seq for f in frames] == list(range(12))
+    assert len(frames) == out["chunks"] - out["timeouts"] - out["held_at_close"]
+    assert len(frames) == out["ticks"] - out["idle_ticks"]
     client.stop()
     server.stop(0)
     up.close()

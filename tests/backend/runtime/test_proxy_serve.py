@@ -121,8 +121,11 @@ def test_a_proxied_session_is_live_in_the_dashboard_with_approval_and_resume(ser
     ivs = olga.get("/api/interventions").json()
     assert [(i["arm"], i["status"]) for i in ivs] == [("right", "done")], ivs
     sid = st["session_id"]
+    # as the server's close does: the loop ends after this tick, and closing the proxy wakes a
+    # session waiting for its client (a client step here could come after the loop has seen
+    # the stop at the tick before, and then no session would decide its chunk)
     srv.live.stop(timeout=0)
-    client.step()  # the tick that sees the stop
+    srv.live.source.close()
     assert srv.live.join(30)
     session = srv.store.get_session(sid)
     assert session["driver"] == "lerobot-proxy" and session["status"] != "running", session
