@@ -43,7 +43,7 @@ import numpy.typing as npt
 
 from patchmon.contracts import ARMS, JOINT_DIM, ArmState, ImageArray, PolicyContext
 from patchmon.errors import ConfigError
-from patchmon.policy import ObservesCell, PolicyError
+from patchmon.policy import ObservesCell, PolicyError, current_context
 
 JOINT_UNITS = ("rad", "deg")
 GRIPPER_UNITS = ("m", "mm")
@@ -562,19 +562,11 @@ class ArmView:
         self.replan = True
 
     def context(self) -> PolicyContext:
-        if self._ctx is None:
-            if self._q0 is None:
-                raise PolicyError(
-                    f"policy {self.policy_id!r} ({self.arm} arm) has no chunk yet: reset and "
-                    "step it once before context()"
-                )
-            return PolicyContext(
-                self.policy_id, np.tile(self._q0, (self.hub.replan_every, 1)), 0,
-                paused=self._paused,
-            )  # fmt: skip
-        c = self._ctx
-        if c.paused != self._paused:
-            c = PolicyContext(c.policy_id, c.chunk, c.chunk_step, c.samples, self._paused)
+        c = current_context(
+            self._ctx, policy_id=self.policy_id, arm=self.arm, q0=self._q0,
+            paused=self._paused, rows=self.hub.replan_every,
+        )  # fmt: skip
+        if self._ctx is not None:
             self._ctx = c
         return c
 

@@ -83,6 +83,30 @@ def observe_images(policies: Mapping[str, ChunkPolicy], obs: Any) -> None:
             pol.observe({"top": obs.top, "wrist": obs.wrist.get(arm)})
 
 
+def current_context(
+    ctx: PolicyContext | None,
+    *,
+    policy_id: str,
+    arm: str,
+    q0: np.ndarray | None,
+    paused: bool,
+    rows: int,
+) -> PolicyContext:
+    """A chunk policy's :meth:`ChunkPolicy.context` from its last context ``ctx``: that one with
+    the ``paused`` flag of now, or — before its first chunk came (reset, but the first step
+    failed) — ``rows`` rows of the state it was reset at (``q0``). Neither: a PolicyError."""
+    if ctx is None:
+        if q0 is None:
+            raise PolicyError(
+                f"policy {policy_id!r} ({arm} arm) has no chunk yet: reset(state) and "
+                "step(state) it once before context()"
+            )
+        return PolicyContext(policy_id, np.tile(q0, (rows, 1)), 0, paused=paused)
+    if ctx.paused != paused:
+        return PolicyContext(ctx.policy_id, ctx.chunk, ctx.chunk_step, ctx.samples, paused)
+    return ctx
+
+
 class HoldPolicy:
     """Keeps an arm where it is: a constant chunk at a fixed configuration.
 

@@ -55,7 +55,7 @@ import numpy.typing as npt
 from patchmon.contracts import ARMS, CHUNK_HORIZON, ArmState, ImageArray, PolicyContext
 from patchmon.errors import ConfigError
 from patchmon.joint import DEFAULT_STATE_NAMES, JointLayout, JointPolicy
-from patchmon.policy import PolicyError
+from patchmon.policy import PolicyError, current_context
 from policies.lerobot import services_pb2 as pb
 from policies.lerobot import services_pb2_grpc as pb_grpc
 from policies.lerobot.wire import (
@@ -622,19 +622,11 @@ class RemotePolicy:
     def context(self) -> PolicyContext:
         """The current context without advancing. Before the first chunk came (reset, but the
         first step failed): a constant chunk at the state the policy was reset at."""
-        if self._ctx is None:
-            if self._q0 is None:
-                raise PolicyError(
-                    f"remote policy {self.policy_id!r} ({self.arm} arm) has no chunk yet: "
-                    "reset(state) and step(state) it once before context()"
-                )
-            return PolicyContext(
-                self.policy_id, np.tile(self._q0, (self.options.replan_every, 1)), 0,
-                paused=self._paused,
-            )  # fmt: skip
-        c = self._ctx
-        if c.paused != self._paused:
-            c = PolicyContext(c.policy_id, c.chunk, c.chunk_step, c.samples, self._paused)
+        c = current_context(
+            self._ctx, policy_id=self.policy_id, arm=self.arm, q0=self._q0,
+            paused=self._paused, rows=self.options.replan_every,
+        )  # fmt: skip
+        if self._ctx is not None:
             self._ctx = c
         return c
 
