@@ -18,50 +18,23 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from lerobot.robots.config import RobotConfig
 
-from drivers.sim.episode import EpisodeConfig
-from drivers.sim.lerobot_robot import SimLeRobot
+from tests.interop.conftest import free_port
+from tests.interop.robot_clients import (
+    RUN_ACTIONS,
+    PatchmonSimConfig,
+    robot_client_fixture,
+    run_client,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
-RUN_ACTIONS = 90
-"""Actions each run waits for (3 s of the cell at 30 Hz)."""
+robot_client = pytest.fixture(robot_client_fixture, name="robot_client")
 RUN_DEADLINE_S = 240.0
 PROXY_START_TIMEOUT_S = 180.0
-
-
-@RobotConfig.register_subclass("patchmon_sim_proxy")
-@dataclass(kw_only=True)
-class ProxySimConfig(RobotConfig):
-    """The stand-in bimanual robot (``--robot.type=patchmon_sim_proxy``)."""
-
-    scenario: str = "C1"
-    seed: int = 1
-
-
-@pytest.fixture
-def robot_client(monkeypatch, tmp_path):
-    monkeypatch.chdir(tmp_path)  # lerobot's loggers write logs/ into the working directory
-    from lerobot.async_inference import robot_client as rc
-
-    built: list[SimLeRobot] = []
-    original = rc.make_robot_from_config
-
-    def make(config):
-        if not isinstance(config, ProxySimConfig):
-            return original(config)
-        robot = SimLeRobot(EpisodeConfig(task="both", scenario=config.scenario, seed=config.seed))
-        built.append(robot)
-        return robot
-
-    monkeypatch.setattr(rc, "make_robot_from_config", make)
-    return rc, built
 
 
 class _TimedStub:
@@ -83,64 +56,33 @@ class _TimedStub:
 
 
 def _run(rc, built, address: str, act_path: Path) -> dict:
-    """One RobotClient run as lerobot's ``async_client`` runs it, until RUN_ACTIONS actions."""
+    """One RobotClient run against ``address`` until RUN_ACTIONS actions; with the number of
+    chunks it received."""
     from lerobot.async_inference.configs import RobotClientConfig
 
     cfg = RobotClientConfig(
         policy_type="act",
         pretrained_name_or_path=str(act_path),
-        robot=ProxySimConfig(),
+        robot=PatchmonSimConfig(),
         actions_per_chunk=10,
         server_address=address,
         chunk_size_threshold=0.5,
         aggregate_fn_name="weighted_average",
         fps=30,
     )
-    client = rc.RobotClient(cfg)
-    timed = _TimedStub(client.stub)
-    client.stub = timed
-    robot = built[-1]
-    q0 = robot.joint_positions()
-    if not client.start():
-        client.stop()
-        return {"started": False}
-    receiver = threading.Thread(target=client.receive_actions, daemon=True)
-    control = threading.Thread(target=client.control_loop, kwargs={"task": ""}, daemon=True)
-    receiver.start()
-    control.start()
-    t0 = time.monotonic()
-    first = None
-    while robot.actions_sent < RUN_ACTIONS and time.monotonic() - t0 < RUN_DEADLINE_S:
-        if first is None and robot.actions_sent:
-            first = (time.monotonic(), robot.actions_sent)
-        time.sleep(0.05)
-    t1, n = time.monotonic(), robot.actions_sent
-    q1 = robot.joint_positions()
-    client.shutdown_event.set()
-    control.join(timeout=30)
-    receiver.join(timeout=30)
-    client.stop()
-    return {
-        "started": True,
-        "actions": n,
-        "chunks": len(timed.round_trips),
-        "rate": (n - first[1]) / (t1 - first[0]) if first and t1 > first[0] else 0.0,
-        "moved": {a: float(abs(q1[a] - q0[a]).max()) for a in q0},
-    }
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    stubs: list[_TimedStub] = []
+    out = run_client(
+        rc, built, cfg, deadline_s=RUN_DEADLINE_S,
+        wrap_stub=lambda stub: stubs.append(_TimedStub(stub)) or stubs[-1],
+    )  # fmt: skip
+    out["chunks"] = len(stubs[-1].round_trips) if stubs else 0
+    return out
 
 
 def _start_proxy(upstream: str, record: Path, log: Path):
     import grpc
 
-    port = _free_port()
+    port = free_port()
     env = {
         **os.environ,
         "MUJOCO_GL": "egl",

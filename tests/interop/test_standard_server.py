@@ -15,43 +15,24 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
-import threading
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from lerobot.robots.config import RobotConfig
 
-from drivers.sim.episode import EpisodeConfig
-from drivers.sim.lerobot_robot import SimLeRobot
+from tests.interop.conftest import free_port
+from tests.interop.robot_clients import (
+    RUN_ACTIONS,
+    PatchmonSimConfig,
+    robot_client_fixture,
+    run_client,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
+robot_client = pytest.fixture(robot_client_fixture, name="robot_client")
 SERVER_START_TIMEOUT_S = 120.0
-RUN_ACTIONS = 90
-"""Actions each run waits for (3 s of the cell at 30 Hz)."""
 RUN_DEADLINE_S = 180.0
-
-
-@RobotConfig.register_subclass("patchmon_sim")
-@dataclass(kw_only=True)
-class PatchmonSimConfig(RobotConfig):
-    """The stand-in robot as lerobot configures robots (``--robot.type=patchmon_sim``)."""
-
-    arm: str | None = None
-    """None: bimanual (``bi_*`` names); ``left`` / ``right``: one arm."""
-    task: str = "both"
-    scenario: str = "C1"
-    seed: int = 1
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +40,7 @@ def patchmon_server():
     """``patchmon policy serve`` in a subprocess of this Python (patchmon beside lerobot)."""
     import grpc
 
-    port = _free_port()
+    port = free_port()
     env = {
         **os.environ,
         "MUJOCO_GL": "egl",
@@ -85,30 +66,8 @@ def patchmon_server():
     assert proc.returncode == 0, err[-3000:]
 
 
-@pytest.fixture
-def robot_client(monkeypatch, tmp_path):
-    """lerobot's RobotClient module, building a SimLeRobot for PatchmonSimConfig."""
-    monkeypatch.chdir(tmp_path)  # lerobot's loggers write logs/ into the working directory
-    from lerobot.async_inference import robot_client as rc
-
-    built: list[SimLeRobot] = []
-    original = rc.make_robot_from_config
-
-    def make(config):
-        if not isinstance(config, PatchmonSimConfig):
-            return original(config)
-        ep = EpisodeConfig(task=config.task, scenario=config.scenario, seed=config.seed)
-        robot = SimLeRobot(ep, arm=config.arm, id=config.id)
-        built.append(robot)
-        return robot
-
-    monkeypatch.setattr(rc, "make_robot_from_config", make)
-    return rc, built
-
-
 def _run(rc, built, address: str, robot_cfg: PatchmonSimConfig, uri: str, **kw) -> dict:
-    """One RobotClient run as lerobot's ``async_client`` runs it, until RUN_ACTIONS actions were
-    executed; returns what it did."""
+    """One RobotClient run against ``address`` until RUN_ACTIONS actions were executed."""
     from lerobot.async_inference.configs import RobotClientConfig
 
     cfg = RobotClientConfig(
@@ -121,31 +80,7 @@ def _run(rc, built, address: str, robot_cfg: PatchmonSimConfig, uri: str, **kw) 
         aggregate_fn_name=kw.get("aggregate", "weighted_average"),
         fps=30,
     )
-    client = rc.RobotClient(cfg)
-    robot = built[-1]
-    q0 = robot.joint_positions()
-    if not client.start():
-        client.stop()
-        return {"started": False}
-    receiver = threading.Thread(target=client.receive_actions, daemon=True)
-    control = threading.Thread(target=client.control_loop, kwargs={"task": ""}, daemon=True)
-    receiver.start()
-    control.start()
-    t0 = time.monotonic()
-    first = None
-    while robot.actions_sent < RUN_ACTIONS and time.monotonic() - t0 < RUN_DEADLINE_S:
-        if first is None and robot.actions_sent:
-            first = (time.monotonic(), robot.actions_sent)
-        time.sleep(0.05)
-    t1, n = time.monotonic(), robot.actions_sent
-    q1 = robot.joint_positions()
-    client.shutdown_event.set()
-    control.join(timeout=30)
-    receiver.join(timeout=30)
-    client.stop()
-    rate = (n - first[1]) / (t1 - first[0]) if first and t1 > first[0] else 0.0
-    moved = {a: float(abs(q1[a] - q0[a]).max()) for a in q0}
-    return {"started": True, "actions": n, "rate": rate, "moved": moved}
+    return run_client(rc, built, cfg, deadline_s=RUN_DEADLINE_S)
 
 
 def test_the_real_robot_client_runs_a_bimanual_act_on_patchmon_policy_serve(
