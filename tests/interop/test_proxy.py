@@ -129,16 +129,18 @@ def test_the_real_robot_client_runs_through_patchmon_proxy_to_the_real_policy_se
     assert proxied["moved"]["left"] > 1e-3 and proxied["moved"]["right"] > 1e-3, proxied
     assert proc.returncode == 0, text[-3000:]
     m = re.search(
-        r"(\d+) chunks \((\d+) answered fail-safe, too late\); \d+ ticks; router events: \d+; "
+        r"(\d+) chunks \((\d+) answered fail-safe, too late; (\d+) after the session ended\); "
+        r"(\d+) ticks \((\d+) without a chunk\); router events: \d+; "
         r"added per chunk: ([\d.]+) ms median, ([\d.]+) ms p95",
         text,
     )
     assert m, text[-3000:]
-    chunks, late = int(m.group(1)), int(m.group(2))
-    median, p95 = float(m.group(3)), float(m.group(4))
+    chunks, late, at_close, ticks, idle = (int(m.group(i)) for i in range(1, 6))
+    median, p95 = float(m.group(6)), float(m.group(7))
     assert chunks >= proxied["chunks"] > 0
     frames = list(RecordingReader(record).frames(images=False))
-    assert len(frames) == chunks - late  # a chunk answered too late is no tick
+    # a tick per decided chunk (one answered too late, or after the end, is no tick)
+    assert len(frames) == chunks - late - at_close == ticks - idle
     interop_figure(
         "real RobotClient -> patchmon proxy -> real PolicyServer (tiny bimanual ACT): actions "
         "executed",
