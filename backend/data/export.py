@@ -51,6 +51,33 @@ def _config(session: dict[str, Any], labels: list[dict[str, Any]]) -> dict[str, 
     return {**episode, "from_labels": False, "mixed_labels": True}
 
 
+def session_recording(
+    s: dict[str, Any], *, explicit: bool, nonempty: bool = False
+) -> RecordingReader | None:
+    """The recording of session ``s`` (a store row) to export, or None to skip it: a running
+    session, one without a (readable, unpruned; with ``nonempty``, non-empty) recording. A
+    session the user named (``explicit``) that cannot be exported is an :class:`ExportError`
+    saying why."""
+    if s["status"] == "running":
+        if explicit:
+            raise ExportError(f"session {s['id']} is still running; stop it first")
+        return None
+    rec = s.get("recording")
+    try:
+        if not rec:
+            raise RecordingError(Path(str(rec)), "the session has no recording")
+        if s.get("recording_pruned"):
+            raise RecordingError(Path(str(rec)), f"recording pruned ({s['recording_pruned']})")
+        reader = RecordingReader(rec)
+        if nonempty and reader.n_frames == 0:
+            raise RecordingError(Path(rec), "holds no frame")
+    except RecordingError as exc:
+        if explicit:
+            raise ExportError(f"session {s['id']}: {exc}") from exc
+        return None
+    return reader
+
+
 def export_dataset(store, out_dir: Path | str, session_ids: list[int] | None = None) -> dict:
     """Write the dataset folder ``out_dir``; ``{path, n_episodes, n_windows, splits}``.
 
@@ -71,20 +98,8 @@ def export_dataset(store, out_dir: Path | str, session_ids: list[int] | None = N
         ]
     chosen: list[tuple[dict, list[dict], RecordingReader]] = []
     for s in sessions:
-        if s["status"] == "running":
-            if explicit:
-                raise ExportError(f"session {s['id']} is still running; stop it first")
-            continue
-        rec = s.get("recording")
-        try:
-            if not rec:
-                raise RecordingError(Path(str(rec)), "the session has no recording")
-            if s.get("recording_pruned"):
-                raise RecordingError(Path(str(rec)), f"recording pruned ({s['recording_pruned']})")
-            reader = RecordingReader(rec)
-        except RecordingError as exc:
-            if explicit:
-                raise ExportError(f"session {s['id']}: {exc}") from exc
+        reader = session_recording(s, explicit=explicit)
+        if reader is None:
             continue
         chosen.append((s, store.list_labels(session_id=s["id"]), reader))
     if not chosen:

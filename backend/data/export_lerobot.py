@@ -14,10 +14,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from backend.data.export import ExportError
+from backend.data.export import ExportError, session_recording
 from patchmon.lerobot_dataset import export_lerobot
 from patchmon.lerobot_dataset._export import Progress
-from patchmon.recording import RecordingError, RecordingReader
 
 
 def _extra(store, s: dict[str, Any]) -> dict[str, Any]:
@@ -55,23 +54,10 @@ def export_sessions_lerobot(
     items = []
     fps = None
     for s in sessions:
-        if s["status"] == "running":
-            if explicit:
-                raise ExportError(f"session {s['id']} is still running; stop it first")
+        reader = session_recording(s, explicit=explicit, nonempty=True)
+        if reader is None:
             continue
-        rec = s.get("recording")
-        try:
-            if not rec:
-                raise RecordingError(Path(str(rec)), "the session has no recording")
-            if s.get("recording_pruned"):
-                raise RecordingError(Path(str(rec)), f"recording pruned ({s['recording_pruned']})")
-            reader = RecordingReader(rec)
-            if reader.n_frames == 0:
-                raise RecordingError(Path(rec), "holds no frame")
-        except RecordingError as exc:
-            if explicit:
-                raise ExportError(f"session {s['id']}: {exc}") from exc
-            continue
+        rec = s["recording"]
         fps = fps or reader.cell.rate_hz
         items.append((Path(rec), _extra(store, s)))
     if not items:
