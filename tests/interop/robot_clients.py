@@ -8,7 +8,8 @@ is a registered ``RobotConfig`` subclass. This module registers :class:`Patchmon
 derived from the config's module path, which a test module cannot offer). Everything else —
 the handshake, its feature mapping, the observation and action threads, the queue aggregation,
 ``send_action`` — is lerobot's code as shipped. :func:`run_client` runs one client as lerobot's
-``async_client`` does, until it executed a number of actions.
+``async_client`` does, until it executed a number of actions; :func:`reference_chunk` is what
+lerobot's own server pipeline computes for an observation (to compare patchmon's chunks with).
 """
 
 from __future__ import annotations
@@ -103,4 +104,48 @@ def run_client(
     return {"started": True, "actions": n, "rate": rate, "moved": moved}
 
 
-__all__ = ["RUN_ACTIONS", "PatchmonSimConfig", "robot_client_fixture", "run_client"]
+def random_images(hw: tuple[int, int], seed: int, cams: tuple[str, ...]) -> dict:
+    """One random (H, W, 3) uint8 image per camera name."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    h, w = hw
+    return {c: rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for c in cams}
+
+
+def reference_chunk(act, raw: dict, actions_per_chunk: int):
+    """What lerobot's PolicyServer computes for the raw observation ``raw`` with the tiny ACT
+    ``act`` (its ``_predict_action_chunk``): the chunk's rows (n, D) float64."""
+    import numpy as np
+    import torch
+    from lerobot.async_inference.helpers import raw_observation_to_observation
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    policy = ACTPolicy.from_pretrained(str(act.path))
+    cpu = {"device": "cpu"}
+    pre, post = make_pre_post_processors(
+        policy.config,
+        pretrained_path=str(act.path),
+        preprocessor_overrides={
+            "device_processor": cpu,
+            "rename_observations_processor": {"rename_map": {}},
+        },
+        postprocessor_overrides={"device_processor": cpu},
+    )
+    image_features = {k: v for k, v in policy.config.input_features.items() if "image" in k}
+    obs = raw_observation_to_observation(raw, act.lerobot_features(), image_features)
+    with torch.no_grad():
+        chunk = policy.predict_action_chunk(pre(obs))[:, :actions_per_chunk, :]
+        rows = [post(chunk[:, i, :]) for i in range(chunk.shape[1])]
+    return torch.stack(rows, dim=1).squeeze(0).numpy().astype(np.float64)
+
+
+__all__ = [
+    "RUN_ACTIONS",
+    "PatchmonSimConfig",
+    "random_images",
+    "reference_chunk",
+    "robot_client_fixture",
+    "run_client",
+]

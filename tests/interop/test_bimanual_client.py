@@ -25,42 +25,14 @@ from policies.lerobot.client import (
     RemotePolicyOptions,
     remote_joint_policy,
 )
+from tests.interop.robot_clients import random_images, reference_chunk
 
 REPLAN_EVERY = 5
 TICKS = 11
 
 
 def _images(hw: tuple[int, int], seed: int) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    h, w = hw
-    cams = ("top", "wrist_left", "wrist_right")
-    return {c: rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for c in cams}
-
-
-def _reference_chunk(act, raw: dict, actions_per_chunk: int) -> np.ndarray:
-    """What lerobot's PolicyServer computes for ``raw`` (its ``_predict_action_chunk``)."""
-    import torch
-    from lerobot.async_inference.helpers import raw_observation_to_observation
-    from lerobot.policies.act.modeling_act import ACTPolicy
-    from lerobot.policies.factory import make_pre_post_processors
-
-    policy = ACTPolicy.from_pretrained(str(act.path))
-    cpu = {"device": "cpu"}
-    pre, post = make_pre_post_processors(
-        policy.config,
-        pretrained_path=str(act.path),
-        preprocessor_overrides={
-            "device_processor": cpu,
-            "rename_observations_processor": {"rename_map": {}},
-        },
-        postprocessor_overrides={"device_processor": cpu},
-    )
-    image_features = {k: v for k, v in policy.config.input_features.items() if "image" in k}
-    obs = raw_observation_to_observation(raw, act.lerobot_features(), image_features)
-    with torch.no_grad():
-        chunk = policy.predict_action_chunk(pre(obs))[:, :actions_per_chunk, :]
-        rows = [post(chunk[:, i, :]) for i in range(chunk.shape[1])]
-    return torch.stack(rows, dim=1).squeeze(0).numpy().astype(np.float64)
+    return random_images(hw, seed, ("top", "wrist_left", "wrist_right"))
 
 
 def _options(act, **kw) -> RemotePolicyOptions:
@@ -120,7 +92,7 @@ def test_one_remote_policy_drives_both_arms_with_the_real_servers_chunks(
             for n, v in zip(act.state_names, np.concatenate([qs["left"], qs["right"]]), strict=True)
         }
         raw.update(imgs)
-        want = _reference_chunk(act, raw, act.chunk_size)
+        want = reference_chunk(act, raw, act.chunk_size)
         assert want.shape == (act.chunk_size, 14)
         for arm, chunk in chunks.items():
             part = want[:, :7] if arm == "left" else want[:, 7:]

@@ -14,41 +14,14 @@ import numpy as np
 
 from patchmon.contracts import ArmState
 from policies.lerobot.client import RemotePolicy, RemotePolicyOptions
+from tests.interop.robot_clients import random_images, reference_chunk
 
 REPLAN_EVERY = 5
 TICKS = 12
 
 
 def _images(hw: tuple[int, int], seed: int) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    h, w = hw
-    return {c: rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for c in ("top", "wrist")}
-
-
-def _reference_chunk(act, raw: dict, actions_per_chunk: int) -> np.ndarray:
-    """What lerobot's PolicyServer computes for ``raw`` (its ``_predict_action_chunk``)."""
-    import torch
-    from lerobot.async_inference.helpers import raw_observation_to_observation
-    from lerobot.policies.act.modeling_act import ACTPolicy
-    from lerobot.policies.factory import make_pre_post_processors
-
-    policy = ACTPolicy.from_pretrained(str(act.path))
-    cpu = {"device": "cpu"}
-    pre, post = make_pre_post_processors(
-        policy.config,
-        pretrained_path=str(act.path),
-        preprocessor_overrides={
-            "device_processor": cpu,
-            "rename_observations_processor": {"rename_map": {}},
-        },
-        postprocessor_overrides={"device_processor": cpu},
-    )
-    image_features = {k: v for k, v in policy.config.input_features.items() if "image" in k}
-    obs = raw_observation_to_observation(raw, act.lerobot_features(), image_features)
-    with torch.no_grad():
-        chunk = policy.predict_action_chunk(pre(obs))[:, :actions_per_chunk, :]
-        rows = [post(chunk[:, i, :]) for i in range(chunk.shape[1])]
-    return torch.stack(rows, dim=1).squeeze(0).numpy().astype(np.float64)
+    return random_images(hw, seed, ("top", "wrist"))
 
 
 def test_one_arm_remote_policy_plays_the_real_servers_chunks(
@@ -95,7 +68,7 @@ def test_one_arm_remote_policy_plays_the_real_servers_chunks(
         assert np.all(np.isfinite(chunk))
         raw = {name: float(v) for name, v in zip(act.state_names, q_sent, strict=True)}
         raw.update(imgs)
-        want = _reference_chunk(act, raw, act.chunk_size)
+        want = reference_chunk(act, raw, act.chunk_size)
         np.testing.assert_allclose(chunk, want, rtol=1e-4, atol=1e-5)
     # a different observation gives a different chunk: the server did not answer a constant
     assert not np.allclose(played[0], played[1])
