@@ -25,7 +25,7 @@ from drivers.base import Cell
 from patchmon.cell import CellConfig
 from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import FrameTruth, PolicyContext, SceneObject
-from patchmon.errors import ConfigError
+from patchmon.errors import ConfigError, PatchmonError
 from patchmon.policy import ChunkPolicy
 from patchmon.skills import SkillLibrary
 
@@ -156,6 +156,11 @@ def close_policies(policies: Mapping[str, Any]) -> None:
 # --------------------------------------------------------------------------- sources
 
 
+class SourceClosed(PatchmonError):
+    """Raised by :meth:`SessionSource.open` of a source that was closed while it waited for
+    its next session (the proxy, stopped before a client came): no more sessions, no fault."""
+
+
 class SessionSource(ABC):
     """Opens the sessions of one driver kind, one after another (the live service opens the
     next when one ends). Subclasses are dataclasses registered with :func:`register_source`."""
@@ -264,6 +269,7 @@ __all__ = [
     "ReportsSuccess",
     "Session",
     "SessionSource",
+    "SourceClosed",
     "TakesDisturbances",
     "close_policies",
     "known_sources",

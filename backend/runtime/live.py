@@ -39,7 +39,7 @@ from backend.runtime.desk import InterventionDesk, user_id, user_name
 from backend.runtime.executor import Executor, ExecutorConfig, TickResult
 from backend.runtime.session import MonitorFactory, build_monitor, run_session
 from backend.runtime.status import StatusBoard
-from drivers.session import Session, SessionSource, TakesDisturbances
+from drivers.session import Session, SessionSource, SourceClosed, TakesDisturbances
 from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARMS, LiveSnapshot, SceneObject
 from patchmon.errors import ConfigError, PatchmonError
@@ -309,6 +309,8 @@ class LiveService:
                 pause = self.config.pause_s if not self._restart.is_set() else 0.0
                 if self.clock.wait(self._stop, pause):
                     break
+        except SourceClosed as exc:  # closed while it waited for a session: a normal end
+            log.info("the live loop ended: %s", exc)
         except Exception as exc:  # the loop cannot go on: say so in the status
             log.exception("the live loop stopped")
             self._error = f"the live loop stopped: {exc}"

@@ -26,10 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from drivers.session import Session, SessionSource, register_source
+from drivers.session import Session, SessionSource, SourceClosed, register_source
 from patchmon.cell import DEFAULT_CELL, CellConfig, load_cell
 from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import ARMS, JOINT_DIM, ArmState
+from patchmon.errors import DriverError
 from patchmon.joint import JointPolicy, layout_from_cell
 from patchmon.skills import OperatorClears, SkillLibrary
 from policies.lerobot.proxy import (
@@ -98,7 +99,13 @@ class ProxySource(SessionSource):
         exchange = server.exchange
         cell = ProxyCell(ProxyCellConfig(cell=self.cell_config()), exchange)
         cell.connect()
-        first = cell.wait_first(self.stop)
+        try:
+            first = cell.wait_first(self.stop)
+        except DriverError as exc:
+            cell.disconnect()
+            if self.stop.is_set() or exchange.closed:
+                raise SourceClosed(str(exc)) from None
+            raise
         cfg = exchange.instructions
         policy_id = str(getattr(cfg, "policy_type", None) or "lerobot")
         hub = JointPolicy(ProxyPlanner(cell, policy_id), replan_every=1)

@@ -260,3 +260,28 @@ def test_the_pause_between_sessions_and_the_snapshots_run_on_the_services_clock(
     clock.advance(3600.0)
     assert svc.join(120)
     assert [s["status"] for s in store.list_sessions()] == ["ended", "ended"]
+
+
+def test_a_source_closed_while_it_waits_ends_the_loop_without_an_error(store, tmp_path):
+    """A source closed before its next session came (the proxy stopped before a client
+    connected) ends the live loop as a normal end: no error in the status, no traceback."""
+    from drivers.session import SessionSource, SourceClosed
+    from patchmon.cell import load_cell
+
+    class _Closed(SessionSource):
+        def open(self):
+            raise SourceClosed("the proxy closed before a LeRobot client sent a chunk")
+
+        def cell_config(self):
+            return load_cell()
+
+    class _Broken(_Closed):
+        def open(self):
+            raise RuntimeError("the source broke")
+
+    for source, error in ((_Closed(), ""), (_Broken(), "the live loop stopped: the source broke")):
+        live = LiveService(store, tmp_path / type(source).__name__, LiveConfig(source=source))
+        live.start()
+        live._thread.join(30)
+        assert not live.running
+        assert live.status()["error"] == error
