@@ -995,6 +995,9 @@ def fit_patch(
     resume: bool = False,
     progress: bool = True,
     threads: int | None = None,
+    init_from: Path | str | None = None,
+    on_progress: Callable[[str, int, int, str], None] | None = None,
+    cancelled: Callable[[], bool] | None = None,
     **changes: Any,
 ) -> tuple[PatchMonitor, dict]:
     """Fit PATCH on D_train, no labels: F_θ per arm (:func:`~monitor.training.train_dynamics`),
@@ -1009,7 +1012,9 @@ def fit_patch(
     ``config.stride``), with ``changes`` to its fields (``epochs=2``, ``dynamics="paper"``).
     ``effort_gate`` (N·m): keep this gate instead of the fitted one (both are noted in the
     checkpoint's ``extra``). ``cache_dir``: the latent cache (default under the dataset);
-    ``threads``: torch threads for the fit."""
+    ``threads``: torch threads for the fit. ``init_from``: a PATCH checkpoint whose per-arm F_θ
+    weights the fit starts from (fine-tuning; its F_θ shape and encoder must be this fit's).
+    ``on_progress`` and ``cancelled``: :func:`~monitor.training.train_dynamics`'s."""
     cfg = config or PatchConfig()
     tc = (training or TrainingConfig(stride=cfg.stride)).with_changes(**changes)
     if effort_gate is not None and not (math.isfinite(effort_gate) and effort_gate > 0):
@@ -1021,7 +1026,16 @@ def fit_patch(
     work.mkdir(parents=True, exist_ok=True)
     weights = Path(cfg.encoder_weights) if cfg.encoder_weights else None
     models, calibration, arms = {}, {}, {}
+    parent = read_blob(Path(init_from)) if init_from is not None else None
+    if parent is not None and parent.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{init_from} is not a PATCH checkpoint to fine-tune from")
     for arm in ARMS:
+        init = None
+        if parent is not None:
+            try:
+                init = {**parent["models"][arm], "encoder": parent["encoder"]}
+            except (KeyError, TypeError):
+                raise CheckpointError(f"{init_from} has no F_θ for arm {arm!r}") from None
         s = train_dynamics(
             ds.root,
             work / f"dynamics.{arm}.pt",
@@ -1033,6 +1047,9 @@ def fit_patch(
             cache_dir=cache_dir,
             progress=progress,
             threads=threads,
+            init_state=init,
+            on_progress=on_progress,
+            cancelled=cancelled,
         )
         models[arm], _ = load_dynamics(work / f"dynamics.{arm}.pt", arm)
         eta, s_eta = calibrate(s.train_residuals, s.val_residuals, percentile=cfg.percentile)
@@ -1059,6 +1076,8 @@ def fit_patch(
         "wall_seconds": time.perf_counter() - t0,
         "effort_max": effort,
     }
+    if init_from is not None:
+        summary["init_from"] = str(init_from)
     cfg = replace(cfg, stride=tc.stride, rate_hz=ds.cell.rate_hz / tc.stride).fitted(effort)
     extra: dict[str, Any] = {"train_summary": summary}
     if effort_gate is not None:

@@ -32,7 +32,7 @@ import logging
 import os
 import shutil
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -60,6 +60,16 @@ _ARRAYS = ("z_top", "z_wrist", "q", "tau", "action", "chunk_step", "policy_id", 
 
 class TrainingError(PatchmonError, RuntimeError):
     """Training could not start or continue (no data, a checkpoint that does not match...)."""
+
+
+class TrainingCancelled(PatchmonError):
+    """The caller's ``cancelled()`` said stop: training ended at a batch (or an encoded batch of
+    frames); the checkpoint of the last finished epoch stays, so ``resume`` continues it."""
+
+
+ProgressFn = Callable[[str, int, int, str], None]
+"""``(stage, done, total, message)``: where a fit is (``encode`` in frames, ``train <arm>`` in
+batches over all epochs)."""
 
 
 DYNAMICS_PRESETS = {"light": DynamicsConfig.light, "paper": DynamicsConfig.paper}
@@ -187,6 +197,9 @@ class LatentCache:
         self.frames_encoded = 0
         self.hits = 0
         self.misses = 0
+        self.on_frames: Callable[[int], None] | None = None
+        """Called with the number of monitor ticks of each encoded batch (a caller's progress;
+        it may raise to stop: nothing of a half-encoded recording is kept)."""
 
     def key(self, path: Path | str) -> str:
         p = Path(path).resolve()
@@ -257,6 +270,8 @@ class LatentCache:
             z_top.append(zt)
             z_wrist.append(zw)
             bar.update(len(pending))
+            if self.on_frames is not None:
+                self.on_frames(len(pending))
             pending.clear()
 
         bar = tqdm(total=total, desc=path.name, unit="fr", leave=False, disable=not self.progress)
@@ -580,9 +595,20 @@ def train_dynamics(
     cache_dir: Path | None = None,
     progress: bool = True,
     threads: int | None = None,
+    init_state: dict[str, Any] | None = None,
+    on_progress: ProgressFn | None = None,
+    cancelled: Callable[[], bool] | None = None,
 ) -> TrainSummary:
     """Fit F_θ for one arm on the ``train`` split of the dataset at ``train_dir``, as
     ``training`` says (default :class:`TrainingConfig`).
+
+    ``init_state`` (fine-tuning): start from these weights instead of a seeded initialisation,
+    ``{"config": DynamicsConfig dict, "state_dict": ..., "encoder": EncoderSpec dict}`` (a PATCH
+    checkpoint's ``models[arm]`` plus its ``encoder``); its normalisation statistics are kept
+    (the weights are relative to them). Its config must equal ``training.dynamics`` and its
+    encoder this run's, else a :class:`TrainingError`. ``on_progress`` (:data:`ProgressFn`) is
+    told each encoded batch and each training batch; ``cancelled()`` is asked at each of them
+    and True raises :class:`TrainingCancelled` (the last finished epoch's checkpoint stays).
 
     Episodes are split into train/validation by a seeded permutation (``val_fraction`` of the
     episodes, at least one when there are two or more). Each epoch shuffles the training
@@ -624,7 +650,12 @@ def train_dynamics(
         cache = LatentCache(
             cache_dir or train_dir / ".latent_cache", encoder, stride=stride, progress=progress
         )
-        entries = cache.entries([train_dir / p for p in train_eps + val_eps])
+        if on_progress is not None or cancelled is not None:
+            entries = _entries_reported(
+                cache, [train_dir / p for p in train_eps + val_eps], on_progress, cancelled
+            )
+        else:
+            entries = cache.entries([train_dir / p for p in train_eps + val_eps])
         n_tr = len(train_eps)
         kw = {"n_states": cfg.n_states, "n_actions": cfg.n_actions}
         train_s = build_samples(entries[:n_tr], arm, cfg.L, **kw)
@@ -652,9 +683,11 @@ def train_dynamics(
             "train_episodes": train_eps,
             "val_episodes": val_eps,
         }
+        if init_state is not None:
+            identity["init_digest"] = _check_init(init_state, cfg, spec)
         if resume and out.exists():
             ckpt = torch.load(out, map_location="cpu", weights_only=True)
-            for k, v in identity.items():
+            for k, v in {"init_digest": None, **identity}.items():
                 if ckpt.get(k) != v:
                     raise TrainingError(
                         f"cannot resume from {out}: its {k} ({_short(ckpt.get(k))}) differs "
@@ -672,7 +705,10 @@ def train_dynamics(
         else:
             if out.exists():
                 log.info("%s exists; starting afresh (pass resume=True to continue it)", out)
-            model.set_normalization(*train_s.normalization_data())
+            if init_state is not None:
+                model.load_state_dict(init_state["state_dict"])
+            else:
+                model.set_normalization(*train_s.normalization_data())
             initial_val = mean_nll(model, val_s) if len(val_s) else None
 
         def checkpoint(epoch: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -696,11 +732,11 @@ def train_dynamics(
             return ckpt
 
         model.train()
+        n_batches = -(-len(train_s) // batch_size)
         for epoch in range(start_epoch, epochs):
             t0 = time.perf_counter()
             order = np.random.default_rng([seed, epoch]).permutation(len(train_s))
             total, count = 0.0, 0
-            n_batches = -(-len(order) // batch_size)
             bar = tqdm(
                 total=n_batches,
                 desc=f"{arm} epoch {epoch + 1}/{epochs}",
@@ -708,6 +744,12 @@ def train_dynamics(
                 disable=not progress,
             )
             for i in range(0, len(order), batch_size):
+                if cancelled is not None and cancelled():
+                    bar.close()
+                    raise TrainingCancelled(
+                        f"{arm}: training cancelled in epoch {epoch + 1}/{epochs}; the checkpoint "
+                        f"{out} holds {epoch} finished epoch(s)"
+                    )
                 rows = order[i : i + batch_size]
                 b = train_s.batch(rows)
                 mu, log_sigma = _forward(model, b)
@@ -719,6 +761,13 @@ def train_dynamics(
                 count += len(rows)
                 bar.update(1)
                 bar.set_postfix(nll=f"{total / count:.4f}")
+                if on_progress is not None:
+                    on_progress(
+                        f"train {arm}",
+                        epoch * n_batches + i // batch_size + 1,
+                        epochs * n_batches,
+                        f"epoch {epoch + 1}/{epochs}, NLL {total / count:.4f}",
+                    )
             bar.close()
             train_time = time.perf_counter() - t0
             val = mean_nll(model, val_s)
@@ -788,6 +837,78 @@ def train_dynamics(
         return summary
 
 
+def _entries_reported(
+    cache: LatentCache,
+    paths: Sequence[Path],
+    on_progress: ProgressFn | None,
+    cancelled: Callable[[], bool] | None,
+) -> list[CacheEntry]:
+    """:meth:`LatentCache.entries` telling ``on_progress`` each encoded batch (in monitor ticks
+    of all ``paths``) and stopping when ``cancelled()`` says so."""
+    totals = [-(-RecordingReader(p).n_frames // cache.stride) for p in paths]
+    done = 0
+
+    def check() -> None:
+        if cancelled is not None and cancelled():
+            raise TrainingCancelled(f"encoding cancelled after {done} of {sum(totals)} frames")
+
+    def frames(n: int) -> None:
+        nonlocal done
+        done += n
+        if on_progress is not None:
+            on_progress("encode", done, sum(totals), f"{Path(p).name}")
+        check()
+
+    out = []
+    cache.on_frames = frames
+    try:
+        for p, n in zip(paths, totals, strict=True):
+            check()
+            before = cache.misses
+            out.append(cache.get(p))
+            if cache.misses == before:  # a cache hit: its ticks count as done at once
+                frames(n)
+    finally:
+        cache.on_frames = None
+    return out
+
+
+def _state_digest(state_dict: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(state_dict):
+        h.update(k.encode())
+        h.update(state_dict[k].detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:20]
+
+
+def _check_init(init_state: dict[str, Any], cfg: DynamicsConfig, spec: EncoderSpec) -> str:
+    """Refuse an ``init_state`` of another F_θ shape or encoder; its weights' digest."""
+    try:
+        parent = DynamicsConfig.from_dict(init_state["config"])
+        weights = init_state["state_dict"]
+    except (KeyError, TypeError) as exc:
+        raise TrainingError(
+            f"the weights to start from lack {exc}; not a PATCH arm model"
+        ) from None
+    if parent != cfg:
+        diff = {
+            k: (v, cfg.to_dict().get(k))
+            for k, v in parent.to_dict().items()
+            if cfg.to_dict().get(k) != v
+        }
+        raise TrainingError(
+            "cannot fine-tune: the parent's F_θ has another shape than this run's (parent, this "
+            f"run: {_short(diff)}); train with the parent's dynamics config or from scratch"
+        )
+    enc = init_state.get("encoder")
+    if enc is not None and EncoderSpec.from_dict(enc).digest() != spec.digest():
+        raise TrainingError(
+            f"cannot fine-tune: the parent was trained on {enc.get('name')!r} latents "
+            f"({_short(enc)}), this run encodes with {spec.name!r} ({_short(spec.to_dict())})"
+        )
+    return _state_digest(weights)
+
+
 @contextlib.contextmanager
 def _torch_threads(n: int | None) -> Iterator[None]:
     """Run with ``n`` torch intra-op threads (None: leave as is), restoring the count after."""
@@ -824,7 +945,9 @@ __all__ = [
     "DYNAMICS_PRESETS",
     "CacheEntry",
     "LatentCache",
+    "ProgressFn",
     "TrainSummary",
+    "TrainingCancelled",
     "TrainingConfig",
     "TrainingError",
     "WindowSamples",

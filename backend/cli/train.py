@@ -196,6 +196,14 @@ def train(
             "D_train's largest effort (the checkpoint notes both).",
         ),
     ] = None,
+    init_from: Annotated[
+        Path | None,
+        typer.Option(
+            "--init-from",
+            help="Fine-tune: start F_θ from this PATCH checkpoint's weights (same --dynamics "
+            "and --encoder; usually fewer --epochs and a lower --lr).",
+        ),
+    ] = None,
     threads: ThreadsOpt = SETTINGS.threads,
     force: ForceOpt = False,
 ) -> None:
@@ -216,6 +224,8 @@ def train(
     if encoder_weights is not None and not encoder_weights.is_dir():
         raise ConfigError(f"--encoder-weights {encoder_weights} is not a folder")
     train_dataset(data)
+    if init_from is not None and not init_from.is_file():
+        raise ConfigError(f"--init-from {init_from} is not a file (a PATCH checkpoint)")
     check_output(out, force=force)
     set_threads(threads)
     from monitor.patch import PatchConfig, fit_patch
@@ -242,6 +252,7 @@ def train(
         cache_dir=cache_dir,
         threads=threads,
         effort_gate=effort_gate,
+        init_from=init_from,
     )
     t = Table(title=f"PATCH checkpoint → {out}")
     for col in ("arm", "windows (train/val)", "val NLL first → last", "η", "s_η"):
