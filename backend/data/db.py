@@ -1,7 +1,10 @@
 """The dashboard's ORM models (SQLAlchemy 2.x) and the engine factory.
 
 Tables: ``users``, ``login_sessions`` (hashed login tokens), ``sessions`` (one row per live
-episode: :class:`RunSession`), ``events``, ``interventions``, ``labels`` and ``audit_log``.
+episode: :class:`RunSession`), ``events``, ``interventions``, ``labels``, ``audit_log``, and the
+monitor's life cycle: ``monitor_versions`` (every checkpoint the cell can run),
+``monitor_promotions`` (which one runs, since when) and ``jobs`` (recalibrate, retrain,
+compare: background work with its progress).
 The schema is written by the Alembic versions in ``migrations/`` (``backend.data.migrate``),
 never by ``create_all``; ``tests/backend/data/test_migrations.py`` checks that both agree.
 
@@ -47,6 +50,13 @@ ROLES = ("viewer", "operator", "admin")
 SESSION_STATUSES = ("running", "ended", "ended_abnormally")
 INTERVENTION_STATUSES = ("pending", "approved", "denied", "done", "cancelled")
 LABEL_CLASSES = ("C1", "C2", "C3", "C4")
+FALSE_ALARM_CLASSES = ("C1", "C2", "C3")
+"""Classes a false-alarm label may have: what was there when the monitor triggered for nothing."""
+VERSION_KINDS = ("shipped", "imported", "calibrated", "trained")
+"""Where a monitor version came from: the package's checkpoint, a file someone gave, a
+recalibration from labels, a retraining."""
+JOB_KINDS = ("calibrate", "train", "compare")
+JOB_STATUSES = ("queued", "running", "done", "failed", "cancelled")
 BUSY_TIMEOUT_MS = 5000
 """How long a SQLite connection waits for another writer before 'database is locked'."""
 
@@ -154,6 +164,10 @@ class RunSession(Base):
     episode: Mapped[dict[str, Any]] = mapped_column(default=dict)
     pid: Mapped[int] = mapped_column(Integer)
     host: Mapped[str] = mapped_column(String(255))
+    monitor_version_id: Mapped[int | None] = mapped_column(
+        ForeignKey("monitor_versions.id", ondelete="SET NULL"), index=True
+    )
+    """The monitor version that ran it (None: an unregistered monitor, or before versions)."""
 
 
 class Event(Base):
@@ -200,6 +214,7 @@ class Label(Base):
     __table_args__ = (
         _one_of("cls", LABEL_CLASSES, "cls"),
         CheckConstraint("t1 >= t0", name="span"),
+        CheckConstraint("NOT false_alarm OR cls <> 'C4'", name="false_alarm_cls"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -211,6 +226,8 @@ class Label(Base):
     t1: Mapped[float] = mapped_column(Float)
     cls: Mapped[str] = mapped_column(String(4))
     note: Mapped[str] = mapped_column(Text, default="")
+    false_alarm: Mapped[bool] = mapped_column(Boolean, default=False)
+    """The monitor triggered in this span and nothing needed a person (class C1–C3 only)."""
     created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     updated_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
@@ -230,6 +247,72 @@ class AuditLog(Base):
     action: Mapped[str] = mapped_column(String(64))
     target: Mapped[str] = mapped_column(String(255))
     detail: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class MonitorVersion(Base):
+    """A checkpoint the cell can run: its file's SHA-256, where it came from (``parent_id``,
+    ``kind``), what it was fitted or calibrated on (``data``) and its figures (``metrics``)."""
+
+    __tablename__ = "monitor_versions"
+    __table_args__ = (_one_of("kind", VERSION_KINDS, "kind"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    path: Mapped[str] = mapped_column(String(1024))
+    monitor: Mapped[str] = mapped_column(String(64), default="patch")
+    parent_id: Mapped[int | None] = mapped_column(
+        ForeignKey("monitor_versions.id", ondelete="SET NULL")
+    )
+    kind: Mapped[str] = mapped_column(String(16))
+    note: Mapped[str] = mapped_column(Text, default="")
+    data: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class MonitorPromotion(Base):
+    """One promotion: from ``at`` the cell ``cell`` (None: every cell) runs ``version_id``.
+    The newest row of a cell is what it runs; a rollback is a promotion of the one before."""
+
+    __tablename__ = "monitor_promotions"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    version_id: Mapped[int] = mapped_column(
+        ForeignKey("monitor_versions.id", ondelete="CASCADE"), index=True
+    )
+    cell: Mapped[str | None] = mapped_column(String(128))
+    at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+    by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    reason: Mapped[str] = mapped_column(Text, default="")
+    rollback: Mapped[bool] = mapped_column(Boolean, default=False)
+
+
+class Job(Base):
+    """Background work on the monitor (recalibrate, retrain, compare), run in its own process:
+    its parameters, the estimate shown before it started, its progress and its result."""
+
+    __tablename__ = "jobs"
+    __table_args__ = (
+        _one_of("kind", JOB_KINDS, "kind"),
+        _one_of("status", JOB_STATUSES, "status"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    params: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    estimate: Mapped[dict[str, Any] | None] = mapped_column()
+    progress: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    result: Mapped[dict[str, Any] | None] = mapped_column()
+    error: Mapped[str] = mapped_column(Text, default="")
+    work_dir: Mapped[str | None] = mapped_column(String(1024))
+    pid: Mapped[int | None] = mapped_column(Integer)
+    host: Mapped[str | None] = mapped_column(String(255))
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    started_at: Mapped[dt.datetime | None] = mapped_column()
+    ended_at: Mapped[dt.datetime | None] = mapped_column()
 
 
 # --------------------------------------------------------------------------- engine
@@ -349,7 +432,14 @@ def make_engine(url: str) -> Engine:
 
 __all__ = [
     "DIALECTS",
+    "FALSE_ALARM_CLASSES",
     "INTERVENTION_STATUSES",
+    "JOB_KINDS",
+    "JOB_STATUSES",
+    "VERSION_KINDS",
+    "Job",
+    "MonitorPromotion",
+    "MonitorVersion",
     "POSTGRES_DRIVER",
     "LABEL_CLASSES",
     "ROLES",

@@ -37,6 +37,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from backend.data.db import (
+    FALSE_ALARM_CLASSES,
     INTERVENTION_STATUSES,
     LABEL_CLASSES,
     ROLES,
@@ -51,6 +52,7 @@ from backend.data.db import (
     utcnow,
 )
 from backend.data.security import MIN_PASSWORD, hash_password, verify_password
+from backend.data.store_monitors import MonitorStoreMixin
 from patchmon.errors import ConfigError, PatchmonError
 
 log = logging.getLogger(__name__)
@@ -63,7 +65,7 @@ TRANSITIONS: dict[str, frozenset[str]] = {
     "approved": frozenset({"done", "cancelled"}),
 }
 """Which intervention statuses may follow which (denied, done, cancelled are final)."""
-LABEL_FIELDS = ("arm", "t0", "t1", "cls", "note")
+LABEL_FIELDS = ("arm", "t0", "t1", "cls", "note", "false_alarm")
 FLAGGED_EVENTS = ("trigger", "approval")
 """Event kinds that make a session worth keeping longer (retention deletes these last)."""
 PG_INTEGER = (-(2**31), 2**31 - 1)
@@ -107,6 +109,16 @@ def _check_span(t0: float, t1: float) -> None:
         raise ConfigError(f"label span t0={t0:g} .. t1={t1:g} is not valid; need 0 <= t0 <= t1")
 
 
+def _check_false_alarm(cls: str, false_alarm: Any) -> None:
+    if not isinstance(false_alarm, bool):
+        raise ConfigError(f"false_alarm must be true or false, got {false_alarm!r}")
+    if false_alarm and cls not in FALSE_ALARM_CLASSES:
+        raise ConfigError(
+            f"a false alarm is a label of class {', '.join(FALSE_ALARM_CLASSES)} (what was there "
+            f"when the monitor triggered for nothing), not {cls}"
+        )
+
+
 def _boot_time() -> float | None:
     """The machine's boot time (epoch seconds) from ``/proc/stat``; None off Linux."""
     try:
@@ -142,7 +154,7 @@ def process_started_at(pid: int) -> float | None:
     return 0.0
 
 
-class Store:
+class Store(MonitorStoreMixin):
     """The database of one dashboard (``url``: a SQLAlchemy URL, the setting ``database_url``)."""
 
     def __init__(self, url: str) -> None:
@@ -436,6 +448,7 @@ class Store:
             "episode": r.episode,
             "pid": r.pid,
             "host": r.host,
+            "monitor_version_id": r.monitor_version_id,
         }
 
     def begin_session(
@@ -448,8 +461,10 @@ class Store:
         recording: str | None,
         episode: dict,
         pid: int,
+        monitor_version_id: int | None = None,
     ) -> int:
-        """A new ``running`` session on this host; its id."""
+        """A new ``running`` session on this host (run by the monitor version
+        ``monitor_version_id`` when it is a registered one); its id."""
         with self._tx() as s:
             row = RunSession(
                 cell=cell,
@@ -461,6 +476,7 @@ class Store:
                 pid=pid,
                 host=socket.gethostname(),
                 status="running",
+                monitor_version_id=monitor_version_id,
             )
             s.add(row)
             s.flush()
@@ -762,6 +778,7 @@ class Store:
             "t1": r.t1,
             "cls": r.cls,
             "note": r.note,
+            "false_alarm": bool(r.false_alarm),
             "created_by": r.created_by,
             "created_by_name": names.get(r.created_by),
             "created_at": _iso(r.created_at),
@@ -798,10 +815,13 @@ class Store:
         t1: float,
         cls: str,
         note: str = "",
+        false_alarm: bool = False,
     ) -> dict:
-        """A new label of ``[t0, t1]`` of ``arm`` in a session, by user ``by``."""
+        """A new label of ``[t0, t1]`` of ``arm`` in a session, by user ``by``
+        (``false_alarm``: the monitor triggered there and nothing needed a person)."""
         _choice("label class", cls, LABEL_CLASSES)
         _check_span(t0, t1)
+        _check_false_alarm(cls, false_alarm)
         with self._tx() as s:
             self._get(s, RunSession, session_id, "session")
             now = utcnow()
@@ -812,6 +832,7 @@ class Store:
                 t1=t1,
                 cls=cls,
                 note=note,
+                false_alarm=bool(false_alarm),
                 created_by=by,
                 created_at=now,
                 updated_by=by,
@@ -824,8 +845,8 @@ class Store:
             return self._label(row, self._names(s, [by]))
 
     def update_label(self, label_id: int, *, by: int | None, **changes: Any) -> dict:
-        """Change some of a label's ``arm``, ``t0``, ``t1``, ``cls``, ``note`` (audited with the
-        values before and after)."""
+        """Change some of a label's ``arm``, ``t0``, ``t1``, ``cls``, ``note``, ``false_alarm``
+        (audited with the values before and after)."""
         unknown = sorted(set(changes) - set(LABEL_FIELDS))
         if unknown:
             raise ConfigError(f"labels have no field {unknown}; change {', '.join(LABEL_FIELDS)}")
@@ -834,6 +855,9 @@ class Store:
         with self._tx() as s:
             row = self._get(s, Label, label_id, "label", lock=True)
             _check_span(changes.get("t0", row.t0), changes.get("t1", row.t1))
+            _check_false_alarm(
+                changes.get("cls", row.cls), changes.get("false_alarm", row.false_alarm)
+            )
             diff = {k: [getattr(row, k), v] for k, v in changes.items() if getattr(row, k) != v}
             for k, v in changes.items():
                 setattr(row, k, v)

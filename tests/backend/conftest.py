@@ -31,6 +31,9 @@ TABLES = (
     "interventions",
     "labels",
     "audit_log",
+    "monitor_versions",
+    "monitor_promotions",
+    "jobs",
 )
 
 
