@@ -115,6 +115,9 @@ class RunSession(_Out):
     episode: JSONObject
     pid: int
     host: str
+    monitor_version_id: int | None = Field(
+        None, description="The monitor version that ran it (None: not a registered one)."
+    )
 
 
 class SessionEvent(_Out):
@@ -327,6 +330,10 @@ class LiveStatus(_Out):
     )
     last_trigger: LastTrigger | None
     monitor: str
+    monitor_version_id: int | None = Field(
+        None,
+        description="The monitor version the cell runs (GET /api/monitors; None: unregistered).",
+    )
     loop_hz: float
     monitor_hz: float
     realtime_ratio: float | None = Field(

@@ -17,6 +17,15 @@ disk_full``, its MCAP readable as far as written) and no new one begins: the cel
 status says ``holding: disk full (...)`` under ``storage.hold``, and sessions resume once the
 space is back.
 
+Monitor versions: with a store and the PATCH monitor, the cell runs the store's *active*
+version (``Store.active_version(cell)``, the newest promotion) and looks again at every episode
+boundary, so a version an admin promotes runs from the next session on; every session row names
+the version that ran it (``monitor_version_id``). On a store where nothing was promoted yet the
+configured checkpoint (default: the shipped one) is registered and promoted; an explicit
+``checkpoint`` (``patchmon serve --checkpoint``) is registered and promoted for this cell at
+start. A promoted version that cannot be loaded leaves the cell on the version it ran (the
+status's ``error`` says why), or holds the cell when it has none.
+
 An operator acts through it: :meth:`inject` ends the running session and starts the next with a
 disturbance (a source that takes disturbances: the sim); :meth:`approve` / :meth:`deny` decide a
 pending human intervention; :meth:`reconnect` clears a rig arm's latched fault. Every operator
@@ -138,6 +147,9 @@ class LiveService:
         self._session: Session | None = None
         self._executor: Executor | None = None
         self._monitor = None
+        self._version: dict[str, Any] | None = None
+        """The monitor version the loaded monitor is (None: not a registered one)."""
+        self._versions_ready = False
         self._error = ""
         self._episodes = 0
         self.retention = retention
@@ -277,6 +289,7 @@ class LiveService:
             "resolved": self.desk.resolved(),
             "last_trigger": self.desk.last_trigger,
             "monitor": self._monitor.name if self._monitor is not None else self.config.monitor,
+            "monitor_version_id": self._version["id"] if self._version is not None else None,
             "loop_hz": round(self.board.loop_hz, 2),
             "monitor_hz": round(self.board.monitor_hz, 2),
             "realtime_ratio": round(ratio, 3) if ratio is not None else None,
@@ -401,6 +414,8 @@ class LiveService:
     def _build_monitor(self, session: Session):
         if self.monitor_factory is not None:
             self._monitor = self.monitor_factory(session.cell, session.policies)
+        elif self.store is not None and self.config.monitor == "patch":
+            self._follow_version(session)
         elif self._monitor is None:
             self._monitor = build_monitor(
                 self.config.monitor,
@@ -409,6 +424,67 @@ class LiveService:
                 belief_fill=self.config.belief_fill,
             )
         return self._monitor
+
+    def _ensure_version(self, cell: str) -> None:
+        """At the first session: register the configured checkpoint, and promote it when it was
+        given explicitly (for this cell) or when nothing was ever promoted (for every cell)."""
+        from backend.data.store_monitors import file_sha256
+        from monitor import DEFAULT_CHECKPOINT
+
+        path = Path(self.config.checkpoint or DEFAULT_CHECKPOINT)
+        shipped = path.resolve() == DEFAULT_CHECKPOINT or (
+            path.is_file() and file_sha256(path) == file_sha256(DEFAULT_CHECKPOINT)
+        )
+        version = self.store.register_version(
+            path=path,
+            kind="shipped" if shipped else "imported",
+            note="the checkpoint shipped for the simulated cell" if shipped else "",
+        )
+        active = self.store.active_version(cell)
+        if self.config.checkpoint is not None and (active is None or active["id"] != version["id"]):
+            self.store.promote_version(
+                version["id"], by=None, cell=cell, reason=f"patchmon serve --checkpoint {path}"
+            )
+        elif active is None:
+            self.store.promote_version(version["id"], by=None, reason="first start")
+        self._versions_ready = True
+
+    def _follow_version(self, session: Session) -> None:
+        """Load the cell's active monitor version if it is not the one loaded (an episode
+        boundary: the only place the monitor changes)."""
+        cell = session.cell.cell.name
+        if not self._versions_ready:
+            self._ensure_version(cell)
+        active = self.store.active_version(cell)
+        if active is None or (self._version is not None and active["id"] == self._version["id"]):
+            return
+        try:
+            monitor = build_monitor(
+                active["monitor"],
+                checkpoint=active["path"],
+                cell=session.cell.cell,
+                belief_fill=self.config.belief_fill,
+            )
+        except (PatchmonError, OSError) as exc:
+            kept = self._version["id"] if self._version is not None else None
+            self._error = f"monitor version {active['id']} cannot be loaded ({exc}); " + (
+                f"the cell runs version {kept}" if kept is not None else "the cell holds"
+            )
+            log.error("%s", self._error)
+            if self._monitor is None:
+                raise
+            return
+        before = self._version["id"] if self._version is not None else None
+        self._monitor, self._version = monitor, active
+        if self._error.startswith("monitor version"):
+            self._error = ""
+        if before is not None:
+            log.info("monitor version %s -> %s from this episode on", before, active["id"])
+
+    def _checkpoint_of(self, monitor) -> str:
+        if self.monitor_factory is None and self._version is not None:
+            return str(self._version["path"])
+        return str(self.config.checkpoint or _default_ckpt(monitor.name))
 
     def _recording_path(self, session: Session) -> Path | None:
         if not self.config.record:
@@ -431,10 +507,11 @@ class LiveService:
                     cell=session.cell.cell.name,
                     driver=self.config.driver,
                     monitor=monitor.name,
-                    checkpoint=str(self.config.checkpoint or _default_ckpt(monitor.name)),
+                    checkpoint=self._checkpoint_of(monitor),
                     recording=str(rec) if rec is not None else None,
                     episode=session.episode,
                     pid=os.getpid(),
+                    monitor_version_id=self._version["id"] if self._version else None,
                 )
 
             def on_start(ex: Executor) -> None:
