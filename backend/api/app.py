@@ -12,8 +12,9 @@ Errors are always JSON ``{"detail": "..."}`` (:class:`~backend.api.models.Error`
 that fails validation adds ``errors``, one ``{loc, msg, type}`` per invalid part): 401 not
 logged in, 403 wrong role or CSRF token, 404 unknown id, 409 a conflict with the stored state,
 422 a path, query or body that breaks the documented rules, 429 too many logins, 503 no live
-cell, and 400 for any other :class:`~patchmon.errors.PatchmonError` (its message; never a
-traceback). The OpenAPI lists each route's errors; docs for logged-in users at ``/api/docs``.
+cell or no job runner, and 400 for any other :class:`~patchmon.errors.PatchmonError` (its
+message; never a traceback). The OpenAPI lists each route's errors; docs for logged-in users
+at ``/api/docs``.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from backend.api.models import Health
 from backend.api.routes import auth as auth_routes
 from backend.api.routes import data as data_routes
 from backend.api.routes import live as live_routes
+from backend.api.routes import monitors as monitor_routes
 from backend.api.routes.deps import MaybeLiveDep, StoreDep
 from backend.api.routes.pages import STATIC, pages_router
 from backend.data.migrate import upgrade
@@ -168,6 +170,7 @@ def create_app(
     settings: Settings,
     store: Store,
     live: Any = None,
+    jobs: Any = None,
     view_proxy: APIRouter | None = None,
     static_dir: Path | None = None,
     clock: Clock = SYSTEM_CLOCK,
@@ -175,6 +178,7 @@ def create_app(
     """The dashboard app over ``store`` (not migrated yet: the app does it at start).
 
     ``live``: the LiveService (``backend.runtime.live``; None: the live routes answer 503);
+    ``jobs``: the JobRunner (``backend.runtime.jobs``; None: the job routes answer 503);
     ``view_proxy``: the ``/view/`` router, included as given; ``static_dir``: the pages'
     folder (default ``frontend/static/`` of the repository); ``clock``: what the login throttle
     times its waits on. Every HTTP response gets the security headers of
@@ -196,6 +200,7 @@ def create_app(
     app.state.settings = settings
     app.state.store = store
     app.state.live = live
+    app.state.jobs = jobs
     app.state.login_limiter = LoginThrottle(clock=clock)
     app.add_middleware(SecurityHeaders)
     _install_error_handlers(app)
@@ -203,6 +208,7 @@ def create_app(
     app.include_router(auth_routes.router)
     app.include_router(live_routes.router)
     app.include_router(data_routes.router)
+    app.include_router(monitor_routes.router)
     if view_proxy is not None:
         app.include_router(view_proxy)
     pages = STATIC if static_dir is None else static_dir

@@ -17,7 +17,15 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
 
-from backend.data.db import INTERVENTION_STATUSES, LABEL_CLASSES, ROLES, SESSION_STATUSES
+from backend.data.db import (
+    INTERVENTION_STATUSES,
+    JOB_KINDS,
+    JOB_STATUSES,
+    LABEL_CLASSES,
+    ROLES,
+    SESSION_STATUSES,
+    VERSION_KINDS,
+)
 from patchmon.contracts import DECISION_MODES
 
 Role = Literal[ROLES]  # type: ignore[valid-type]
@@ -183,6 +191,9 @@ class LabelPublic(_Out):
     t1: float
     cls: LabelClass
     note: str
+    false_alarm: bool = Field(
+        False, description="The monitor triggered here and nothing needed a person (C1-C3)."
+    )
     created_by: int | None
     created_by_name: str | None
     created_at: Timestamp
@@ -356,6 +367,92 @@ class LiveStatus(_Out):
     )
 
 
+# --------------------------------------------------------------------------- monitors, jobs
+
+MonitorKind = Literal[VERSION_KINDS]  # type: ignore[valid-type]
+JobKind = Literal[JOB_KINDS]  # type: ignore[valid-type]
+JobStatus = Literal[JOB_STATUSES]  # type: ignore[valid-type]
+
+
+class MonitorVersion(_Out):
+    """A checkpoint the cell can run (``Store.register_version``)."""
+
+    id: int
+    sha256: str
+    path: str
+    monitor: str
+    parent_id: int | None = Field(description="The version it was calibrated or trained from.")
+    kind: MonitorKind
+    note: str
+    data: JSONObject = Field(description="What it was fitted or calibrated on.")
+    metrics: JSONObject = Field(
+        description="Its figures: ``calibration`` (a recalibration's report), ``train`` (a "
+        "training summary), ``compare`` (compare results by the other version's id)."
+    )
+    created_by: int | None
+    created_by_name: str | None
+    created_at: Timestamp
+    active: bool = Field(description="The version the live cell runs (or runs next episode).")
+
+
+class Promotion(_Out):
+    """One promotion or rollback of a monitor version (newest first)."""
+
+    id: int
+    version_id: int
+    cell: str | None = Field(description="The cell it applies to (None: every cell).")
+    at: Timestamp
+    by: int | None
+    by_name: str | None
+    reason: str
+    rollback: bool
+
+
+class JobProgress(_Out):
+    """Where a job stands (empty before it starts)."""
+
+    stage: str = Field("", description="What it does now, in words.")
+    done: float | None = None
+    total: float | None = None
+    message: str = ""
+    eta_s: float | None = Field(None, description="Seconds left, estimated (None: unknown).")
+
+
+class Job(_Out):
+    """A background job (``backend.runtime.jobs.JobRunner``)."""
+
+    id: int
+    kind: JobKind
+    status: JobStatus
+    params: JSONObject
+    estimate: JSONObject | None
+    progress: JobProgress | None
+    result: JSONObject | None = Field(
+        description="When done: ``version_id`` of a new version, or a compare's report."
+    )
+    error: str | None
+    work_dir: str | None
+    pid: int | None
+    host: str | None
+    created_by: int | None
+    created_by_name: str | None
+    created_at: Timestamp
+    started_at: Timestamp | None
+    ended_at: Timestamp | None
+
+
+class JobEstimate(_Out):
+    """What a job would take before it starts (``JobRunner.estimate``): its size and time in
+    a few numbers, and the runner's whole estimate in ``detail``."""
+
+    kind: JobKind
+    frames: int | None = Field(description="Recorded frames it reads (None: not known).")
+    windows: int | None = Field(description="Windows it fits or scores (per arm).")
+    sessions: int | None = Field(description="Sessions or episodes it reads.")
+    seconds: float | None = Field(description="Its expected wall time on this server (s).")
+    detail: JSONObject
+
+
 # --------------------------------------------------------------------------- errors
 
 
@@ -407,15 +504,20 @@ __all__ = [
     "HealthLive",
     "Id",
     "InterventionPublic",
+    "Job",
+    "JobEstimate",
+    "JobProgress",
     "LabelPublic",
     "LastTrigger",
     "LatchCounts",
     "LiveStatus",
     "LoginResult",
     "Me",
+    "MonitorVersion",
     "Offset",
     "Ok",
     "PendingIntervention",
+    "Promotion",
     "ResolvedIntervention",
     "RunSession",
     "SessionEvent",

@@ -26,7 +26,7 @@ from backend.api.models import (
 )
 from backend.api.routes.deps import SettingsDep, StoreDep
 from backend.data import review
-from backend.data.db import LABEL_CLASSES
+from backend.data.db import FALSE_ALARM_CLASSES, LABEL_CLASSES
 from backend.data.export import export_dataset
 from patchmon.contracts import ARMS
 from patchmon.errors import ConfigError
@@ -68,6 +68,14 @@ WRITE = error_responses(400, 401, 403, 404, 422)
 DELETE = error_responses(401, 403, 404, 422)
 
 
+def _false_alarm_class(cls: str, false_alarm: bool) -> None:
+    if false_alarm and cls not in FALSE_ALARM_CLASSES:
+        raise ValueError(
+            f"a false alarm is a window where nothing needed a person; class {cls} is not one "
+            f"(choose {', '.join(FALSE_ALARM_CLASSES)}, or untick false alarm)"
+        )
+
+
 class NewLabel(BaseModel):
     """A label of ``[t0, t1]`` of one arm; ``t1`` must not be before ``t0`` (else 422)."""
 
@@ -78,11 +86,17 @@ class NewLabel(BaseModel):
     t1: Seconds = Field(description="Session time (s); not before t0.")
     cls: LabelClass
     note: str = Field("", max_length=2000)
+    false_alarm: bool = Field(
+        False,
+        description="The monitor triggered here and nothing needed a person (C1, C2 or C3 "
+        "only; with C4 a 422).",
+    )
 
     @model_validator(mode="after")
     def _span(self) -> NewLabel:
         if self.t1 < self.t0:
             raise ValueError(f"t1 ({self.t1:g}) must not be before t0 ({self.t0:g})")
+        _false_alarm_class(self.cls, self.false_alarm)
         return self
 
 
@@ -95,11 +109,16 @@ class LabelChange(BaseModel):
     t1: Seconds | None = None
     cls: LabelClass | None = None
     note: str | None = Field(None, max_length=2000)
+    false_alarm: bool | None = Field(
+        None, description="C1, C2 or C3 only (with the label's class after the change)."
+    )
 
     @model_validator(mode="after")
     def _span(self) -> LabelChange:
         if self.t0 is not None and self.t1 is not None and self.t1 < self.t0:
             raise ValueError(f"t1 ({self.t1:g}) must not be before t0 ({self.t0:g})")
+        if self.cls is not None:
+            _false_alarm_class(self.cls, bool(self.false_alarm))
         return self
 
 
@@ -243,8 +262,12 @@ def list_labels(
     responses=WRITE,
 )
 def create_label(body: NewLabel, user: OperatorUser, store: StoreDep) -> dict[str, Any]:
-    """A new label of a time span of one arm (404 for an unknown session)."""
-    return store.create_label(by=user["id"], **body.model_dump())
+    """A new label of a time span of one arm (404 for an unknown session; 422 for a false
+    alarm of class C4)."""
+    try:
+        return store.create_label(by=user["id"], **body.model_dump())
+    except ConfigError as exc:  # a rule the store keeps (the class of a false alarm)
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
 
 
 @router.patch("/labels/{label_id}", tags=["labels"], response_model=LabelPublic, responses=WRITE)
@@ -252,7 +275,8 @@ def update_label(
     label_id: Id, body: LabelChange, user: OperatorUser, store: StoreDep
 ) -> dict[str, Any]:
     """Change some fields of a label (who and when are kept, and the audit log has the
-    values before and after); 422 when the changed span would end before it starts."""
+    values before and after); 422 when the changed span would end before it starts, or the
+    label would be a false alarm of class C4."""
     try:
         return store.update_label(label_id, by=user["id"], **body.model_dump(exclude_none=True))
     except ConfigError as exc:  # the span with the label's stored t0 or t1

@@ -1,6 +1,6 @@
-"""The static pages (``frontend/static/``): ``/`` → ``/live``; ``/login`` for anyone; ``/live``
-and ``/review`` for a logged-in user (others are sent to ``/login?next=...``); ``/static/*``
-(the pages' scripts and styles, public so the login page can load them)."""
+"""The static pages (``frontend/static/``): ``/`` → ``/live``; ``/login`` for anyone; ``/live``,
+``/review`` and ``/monitors`` for a logged-in user (others are sent to ``/login?next=...``);
+``/static/*`` (the pages' scripts and styles, public so the login page can load them)."""
 
 from __future__ import annotations
 
@@ -47,5 +47,9 @@ def pages_router(static_dir: Path) -> APIRouter:
     @router.get("/review")
     async def review_page(request: Request) -> Response:
         return await logged_in_page(request, "review")
+
+    @router.get("/monitors")
+    async def monitors_page(request: Request) -> Response:
+        return await logged_in_page(request, "monitors")
 
     return router
