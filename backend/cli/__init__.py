@@ -6,6 +6,7 @@
     patchmon recording info FILE.mcap         what a recording holds, intact?       recording.py
     patchmon train | train-policy             fit PATCH | a learned policy          train.py
     patchmon replay FILE.mcap                 PATCH over a recording                replay.py
+    patchmon score --checkpoint CKPT          a monitor on the operator's labels    score.py
     patchmon bench sim|speed|offline|...      the benchmarks                        bench.py
     patchmon db ... | users ...               the dashboard's database, accounts    admin.py
     patchmon policy serve                     policies over LeRobot's gRPC          policy.py
@@ -49,6 +50,7 @@ from backend.cli import (  # noqa: E402
     proxy,
     recording,
     replay,
+    score,
     serve,
     sim,
     train,
@@ -63,6 +65,7 @@ app = typer.Typer(
 )
 app.add_typer(train.train_app)  # train-policy, train
 app.add_typer(replay.replay_app)  # replay
+app.add_typer(score.score_app)  # score
 app.add_typer(serve.serve_app)  # serve, demo
 app.add_typer(sim.sim_app, name="sim")
 app.add_typer(recording.rec_app, name="recording")
