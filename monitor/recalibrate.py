@@ -51,11 +51,12 @@ from patchmon.recording import RecordingError, RecordingReader
 
 log = logging.getLogger(__name__)
 
-SOURCES = ("clean_session", "false_alarm")
-"""The span sources the report counts windows by (others are counted under their own name)."""
+FALSE_ALARM = "false_alarm"
+"""The source of a span an operator marked a false alarm. Every other source (``clean_session``,
+``C1``) is a clean session: its residuals refit η and s_η; every source gives ρ_on windows."""
 
-RESIDUAL_SOURCES = frozenset({"clean_session"})
-"""The span sources whose residuals refit η and s_η (every source gives ρ_on windows)."""
+SOURCES = ("clean_session", FALSE_ALARM)
+"""The span sources the report always counts windows by (others under their own name)."""
 
 HOLD_GATES = frozenset(
     {"occluded", "occluded-count", "occluded-contact", "uncertain", "contact-hold"}
@@ -80,8 +81,8 @@ class RecalibrationCancelled(PatchmonError, RuntimeError):
 @dataclass(frozen=True)
 class CleanSpan:
     """A stretch of one arm in a recording that an operator called clean: ``t0 ≤ t < t1``
-    on the recording's session clock (s). ``source``: ``clean_session`` (a C1 label) or
-    ``false_alarm`` (a trigger where nothing needed a person)."""
+    on the recording's session clock (s). ``source``: ``false_alarm`` (a trigger where nothing
+    needed a person) or a clean session's label (``clean_session``, ``C1``)."""
 
     recording: Path
     arm: str
@@ -224,9 +225,7 @@ def _replay(
         reader = RecordingReader(path)
     except RecordingError as exc:
         raise RecalibrationError(f"cannot read the recording of a span: {exc}") from exc
-    by_arm = {
-        arm: [s for s in spans if s.arm == arm and s.source in RESIDUAL_SOURCES] for arm in ARMS
-    }
+    by_arm = {arm: [s for s in spans if s.arm == arm and s.source != FALSE_ALARM] for arm in ARMS}
     traces = {arm: _Trace() for arm in ARMS}
     monitor.reset()
     try:
@@ -584,6 +583,7 @@ def recalibrate(
 
 
 __all__ = [
+    "FALSE_ALARM",
     "HOLD_GATES",
     "SOURCES",
     "CleanSpan",

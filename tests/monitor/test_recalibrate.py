@@ -119,7 +119,7 @@ def recording(tmp_path_factory) -> Path:
 def _spans(rec: Path) -> list[CleanSpan]:
     return [
         CleanSpan(rec, "left", 0.0, 2.3, "clean_session", session_id=1),
-        CleanSpan(rec, "right", 0.0, 2.3, "clean_session", session_id=1),
+        CleanSpan(rec, "right", 0.0, 2.3, "C1", session_id=1),  # a C1 label: a clean session
         CleanSpan(rec, "left", 2.3, 5.0, "false_alarm", session_id=1, label_id=7),
     ]
 
@@ -172,7 +172,7 @@ def test_recalibration_removes_the_false_alarm_and_reports_it(recalibrated, chec
         assert new.calibration[arm].eta == a["eta_after"]
         assert new.calibration[arm].s_eta == a["s_eta_after"]
     fa = [w for w in rep["windows"] if w["source"] == "false_alarm"]
-    assert rep["windows_by_source"] == {"clean_session": 14, "false_alarm": len(fa)}
+    assert rep["windows_by_source"] == {"clean_session": 7, "false_alarm": len(fa), "C1": 7}
     assert rep["n_windows"] == len(rep["windows"]) == rep["conformal"]["n"]
     # the checkpoint false-alarms on the span; the recalibrated monitor does not
     assert rep["false_alarms_before"] >= 1 and any(w["false_alarm_before"] for w in fa)
