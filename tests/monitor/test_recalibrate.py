@@ -269,3 +269,13 @@ def test_bad_input_is_a_clear_error(recording, checkpoint, tmp_path):
 def test_spans_with_no_whole_window_are_an_error(recording, checkpoint):
     with pytest.raises(RecalibrationError, match="no window of 400 monitor ticks"):
         recalibrate(checkpoint, _spans(recording), window_ticks=400)
+
+
+def test_a_failsafe_tick_holds_the_count_without_counting():
+    cfg = LatchConfig(rho_on=0.2, rho_off=0.08, n_on=5, n_off=3)
+    gates = [""] * 3 + ["failsafe"] * 2 + [""] * 2
+    rho = [0.5] * 3 + [0.0] * 2 + [0.5] * 2
+    r = _per_tick(rho, cfg, gates)
+    assert r[4] == 0.0 and r[5] == 0.0  # three and four counting ticks: no rise yet
+    assert r[6] == 0.5  # the fifth, across the fail-safe ticks
+    assert _per_tick(rho, cfg)[6] == 0.0  # as ρ = 0 ticks they would reset the count
