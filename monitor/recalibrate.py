@@ -19,8 +19,10 @@ allow without retraining:
 
 The promise: for a new clean window exchangeable with the calibration windows, the latch rises
 in it with probability at most α. Windows of one session are not independent (a scene that
-looks odd looks odd for a while), so the promise holds as far as the windows are exchangeable;
-the report also measures the real latch on the calibration windows before and after.
+looks odd looks odd for a while), so the promise holds as far as the windows are exchangeable.
+The score reads ρ_t and the latch's holds as the replay with the checkpoint's latch produced
+them (the latch feeds back into the belief, so another ρ_on can change later ticks' ρ_t); the
+report therefore also measures the real latch on the calibration windows before and after.
 
 When the windows are too few for α (the conformal rank exceeds their number), η and s_η are
 still refit and ρ_on keeps the checkpoint's value; the report says so and how many windows α
