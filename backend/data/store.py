@@ -52,8 +52,9 @@ from backend.data.db import (
     utcnow,
 )
 from backend.data.security import MIN_PASSWORD, hash_password, verify_password
+from backend.data.store_errors import ConflictError, NotFoundError
 from backend.data.store_monitors import MonitorStoreMixin
-from patchmon.errors import ConfigError, PatchmonError
+from patchmon.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -71,14 +72,6 @@ FLAGGED_EVENTS = ("trigger", "approval")
 PG_INTEGER = (-(2**31), 2**31 - 1)
 """PostgreSQL's ``integer``, the id columns' type there: an id outside it names no row (and
 PostgreSQL would refuse to compare it)."""
-
-
-class NotFoundError(PatchmonError, LookupError):
-    """An id that is not in the database (the API answers 404)."""
-
-
-class ConflictError(PatchmonError, ValueError):
-    """The database's state forbids the change (the API answers 409)."""
 
 
 def _iso(value: dt.datetime | None) -> str | None:

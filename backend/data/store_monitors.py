@@ -28,6 +28,7 @@ from backend.data.db import (
     MonitorVersion,
     utcnow,
 )
+from backend.data.store_errors import ConflictError
 from patchmon.errors import ConfigError
 
 JOB_FIELDS = (
@@ -241,8 +242,6 @@ class MonitorStoreMixin:
     def rollback_version(self, *, by: int | None, cell: str | None = None) -> dict:
         """Run again the version that ran before the current one (a :class:`ConflictError`
         when there is none). Returns the version now active."""
-        from backend.data.store import ConflictError
-
         with self._read() as s:
             q = select(MonitorPromotion).order_by(
                 MonitorPromotion.at.desc(), MonitorPromotion.id.desc()
@@ -374,8 +373,6 @@ class MonitorStoreMixin:
     def claim_job(self, job_id: int, *, pid: int) -> dict:
         """Mark a queued (or cancelled / failed: a resume) job ``running`` in process ``pid`` on
         this host; a :class:`ConflictError` when it runs or ran to the end already."""
-        from backend.data.store import ConflictError
-
         with self._tx() as s:
             row = self._get(s, Job, job_id, "job", lock=True)
             if row.status not in CLAIMABLE:
