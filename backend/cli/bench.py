@@ -7,6 +7,7 @@ patchmon bench dashboard                  a served dashboard watched by headless
 patchmon bench soak --minutes N           a served dashboard worked, killed, restarted, audited
 patchmon bench offline --out DIR          Table 1 (docs/benchmark.md)
 patchmon bench closed-loop --out DIR      Table 2 (docs/benchmark.md)
+patchmon bench feedback --out DIR         labels → recalibrate, retrain, compare, promote
 """
 
 from __future__ import annotations
@@ -716,3 +717,60 @@ def bench_closed_loop(
     res = with_stage_bars(run_closed_loop, out, cfg)
     console.print(format_table(res["table"]))
     console.print(f"{len(res['results'])} sessions in {res['wall_s'] / 60:.1f} min → {out}")
+
+
+# --------------------------------------------------------------------------- feedback
+
+
+@bench_app.command("feedback")
+def bench_feedback(
+    out: Annotated[
+        Path,
+        typer.Option("--out", "-o", help="A new folder: the database, sessions, versions, table."),
+    ],
+    sessions: Annotated[
+        int, typer.Option(min=2, max=MAX_EPISODES, help="Sessions recorded (both halves).")
+    ] = 12,
+    base_data: Annotated[
+        Path, typer.Option("--base-data", help="Dataset whose train split retraining starts from.")
+    ] = DATA,
+    alpha: Annotated[
+        float, typer.Option(min=0.001, max=0.5, help="Recalibration's false-alarm level α.")
+    ] = 0.05,
+    epochs: Annotated[
+        int | None,
+        typer.Option(min=1, max=200, help="Retraining epochs (default: the mode's, 3 or 8)."),
+    ] = None,
+    mode: Annotated[str, typer.Option(help="Retraining: finetune | scratch.")] = "finetune",
+    seconds: Annotated[
+        float, typer.Option(min=2.0, max=MAX_SECONDS, help="Longest session (sim seconds).")
+    ] = 13.0,
+    seed: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            max=(SEED_MAX - 800_000) // 1000 - 1,
+            help="Episode split: 0 = the reported run (seeds 800000+); 1, 2, ... development.",
+        ),
+    ] = 0,
+    force: ForceOpt = False,
+) -> None:
+    """The feedback loop on the simulated cell: sessions under the unseen appearance, labelled
+    from the truth (a calibration and a held-out half), recalibrated and retrained by the
+    dashboard's jobs, compared on the held-out half, the better version promoted and run."""
+    from backend.bench.feedback import FeedbackConfig, format_table, run_feedback
+
+    one_of("--mode", mode, ("finetune", "scratch"))
+    train_dataset(base_data, (), "scripted")
+    cfg = FeedbackConfig(
+        sessions=sessions,
+        seconds=seconds,
+        base_data=base_data,
+        alpha=alpha,
+        epochs=epochs,
+        mode=mode,
+        seed=seed,
+    )
+    res = with_stage_bars(run_feedback, out, cfg, force)
+    console.print(format_table(res))
+    console.print(f"{sessions + 1} sessions, the loop in {res['wall_s'] / 60:.1f} min → {out}")
