@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from monitor.features import TickTruth
+from monitor.recalibrate import CleanSpan
 from patchmon.contracts import ARMS, EVENT_CLASSES
 from patchmon.errors import PatchmonError
 from patchmon.recording import RecordingError, RecordingReader
@@ -334,12 +335,11 @@ def labelled_sessions(
     return LabelledSet(used, skipped, stride)
 
 
-def clean_spans(store, session_ids: Sequence[int] | None = None) -> list:
-    """Every C1 label span and every false-alarm label span of the ended sessions with a
-    recording (of ``session_ids`` only), as :class:`monitor.recalibrate.CleanSpan` with the
-    recording, session and label; ``source`` is ``"C1"`` or ``"false_alarm"``."""
-    from monitor.recalibrate import CleanSpan
-
+def clean_spans(store, session_ids: Sequence[int] | None = None) -> list[CleanSpan]:
+    """Every C1 label span and every false-alarm label span (of some length) of the ended
+    sessions with a recording (of ``session_ids`` only), as
+    :class:`monitor.recalibrate.CleanSpan` with the recording, session and label; ``source``
+    is ``"C1"`` or ``"false_alarm"`` (a C1 label marked a false alarm is a false alarm)."""
     sessions, _ = _candidates(store, session_ids)
     ok = {s["id"]: s for s in sessions if _unreadable(s) is None}
     out = []
@@ -348,8 +348,8 @@ def clean_spans(store, session_ids: Sequence[int] | None = None) -> list:
         if s is None:
             continue
         fa = bool(lab.get("false_alarm", False))
-        if not fa and lab["cls"] != "C1":
-            continue
+        if (not fa and lab["cls"] != "C1") or lab["t1"] <= lab["t0"]:
+            continue  # a span of no length holds no window
         out.append(
             CleanSpan(
                 recording=Path(s["recording"]),

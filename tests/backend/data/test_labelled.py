@@ -14,6 +14,7 @@ from backend.data.labelled import (
     LabelError,
     WindowRules,
     approved_human,
+    clean_spans,
     labelled_sessions,
     labels_to_ticks,
     most_severe,
@@ -22,6 +23,7 @@ from backend.data.store import NotFoundError
 from drivers.sim.dataset import record_episode
 from drivers.sim.episode import EpisodeConfig
 from monitor.features import TickTruth
+from monitor.recalibrate import CleanSpan
 from patchmon.recording import RecordingReader
 
 STRIDE = 2
@@ -181,3 +183,25 @@ def test_sessions_that_cannot_be_scored_are_skipped_with_why(store, recording, t
         labelled_sessions(store, [ok, 10_000])
     with pytest.raises(LabelError, match="stride"):
         labelled_sessions(store, stride=0)
+
+
+def test_clean_spans_are_the_c1_and_false_alarm_labels(store, recording, tmp_path):
+    a = _session(store, recording)
+    b = _session(store, recording)
+    running = _session(store, recording, end=False)
+    c1 = _label(store, a, "left", 0.0, 2.0, "C1")
+    _label(store, a, "left", 2.0, 2.0, "C1")  # no length: no window
+    _label(store, a, "right", 0.5, 1.5, "C4")
+    fa = _label(store, b, "right", 1.0, 1.8, "C2", false_alarm=True)
+    fa1 = _label(store, b, "left", 0.2, 0.9, "C1", false_alarm=True)
+    _label(store, running, "left", 0.0, 1.0, "C1")
+
+    spans = clean_spans(store)
+    got = {(s.session_id, s.label_id): s for s in spans}
+    assert set(got) == {(a, c1["id"]), (b, fa["id"]), (b, fa1["id"])}
+    s = got[(a, c1["id"])]
+    assert (s.recording, s.arm, s.t0, s.t1, s.source) == (recording, "left", 0.0, 2.0, "C1")
+    assert got[(b, fa["id"])].source == "false_alarm" and got[(b, fa["id"])].arm == "right"
+    assert got[(b, fa1["id"])].source == "false_alarm"
+    assert all(isinstance(x, CleanSpan) for x in spans)
+    assert {x.session_id for x in clean_spans(store, [b])} == {b}
