@@ -13,6 +13,7 @@
     patchmon proxy --upstream HOST:PORT       monitor a LeRobot client's policy     proxy.py
     patchmon calibrate board|intrinsics|...   cameras, arm bases into the cell      calibrate.py
     patchmon dataset import-|export-lerobot   LeRobot datasets in and out           dataset.py
+    patchmon monitor ...                      monitor versions and their jobs       monitor.py
 
 Options, checks and progress bars the commands share are in ``_common``. Errors are reported as
 one clear line on stderr (``error: ...``, exit code 2), never a bare traceback: every
@@ -46,6 +47,7 @@ from backend.cli import (  # noqa: E402
     bench,
     calibrate,
     dataset,
+    monitor,
     policy,
     proxy,
     recording,
@@ -76,6 +78,7 @@ app.add_typer(policy.policy_app, name="policy")
 app.add_typer(proxy.proxy_app)  # proxy
 app.add_typer(calibrate.calibrate_app, name="calibrate")
 app.add_typer(dataset.dataset_app, name="dataset")
+app.add_typer(monitor.monitor_app, name="monitor")
 
 
 @app.callback()

@@ -147,7 +147,7 @@ def _training(parent: Any, mode: str, epochs: int | None, lr: float | None) -> A
     )
 
 
-def _measure(encoder: Any, first: Path, cfg: Any, batch_size: int, threads: int) -> dict:
+def measure_rates(encoder: Any, first: Path, cfg: Any, batch_size: int, threads: int) -> dict:
     """Seconds per monitor tick to encode (the top view and both wrists of a real frame of
     ``first``) and per training window of F_θ (Adam steps on a batch), timed here."""
     import torch
@@ -261,7 +261,7 @@ def estimate(
     n_train = sum(windows[p] for p in train_eps)
     n_val = sum(windows[p] for p in val_eps)
     to_encode = sum(ticks[p] for p in paths if missing[p])
-    rates = _measure(encoder, train_dir / paths[0], cfg, tc.batch_size, threads)
+    rates = measure_rates(encoder, train_dir / paths[0], cfg, tc.batch_size, threads)
     arms = len(mon.models)
     encode_s = to_encode * rates["encode_s_per_tick"]
     train_s = (
@@ -285,11 +285,8 @@ def estimate(
         "val_windows_per_arm": n_val,
         "cache_bytes_new": to_encode * per_tick,
         "cache_bytes_total": sum(ticks.values()) * per_tick,
-        "seconds": {
-            "encode": round(encode_s, 2),
-            "train": round(train_s, 2),
-            "total": round(encode_s + train_s, 2),
-        },
+        "seconds": round(encode_s + train_s, 2),
+        "seconds_by_stage": {"encode": round(encode_s, 2), "train": round(train_s, 2)},
         "measured": {
             **{k: float(f"{v:.3g}") for k, v in rates.items()},
             "threads": threads,
@@ -368,6 +365,7 @@ __all__ = [
     "DEFAULT_LR",
     "MODES",
     "estimate",
+    "measure_rates",
     "retrain",
     "train_set",
 ]

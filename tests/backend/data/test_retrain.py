@@ -131,12 +131,9 @@ def test_estimate_counts_the_data_and_measures_the_time(
     assert est["cache_bytes_new"] > new_ticks * 3 * 128 * 16 * 16 * 2
     assert est["cache_bytes_total"] > est["cache_bytes_new"]
     assert est["epochs"] == 1 and est["lr"] == 3e-4 and est["stride"] == STRIDE
-    s = est["seconds"]
-    assert (
-        s["encode"] > 0
-        and s["train"] > 0
-        and s["total"] == pytest.approx(s["encode"] + s["train"], abs=0.02)
-    )
+    s = est["seconds_by_stage"]
+    assert s["encode"] > 0 and s["train"] > 0
+    assert est["seconds"] == pytest.approx(s["encode"] + s["train"], abs=0.02)
     assert est["measured"]["encode_s_per_tick"] > 0 and est["measured"]["train_s_per_window"] > 0
     assert "timed on this machine" in est["measured"]["how"]
 
@@ -159,7 +156,7 @@ def test_estimate_counts_the_data_and_measures_the_time(
     assert {st for st, *_ in seen} == {"encode", "train left", "train right"}
     # the cache now holds every episode: nothing left to encode
     again = estimate(d, parent=parent, epochs=1, cache_dir=cache_dir)
-    assert again["frames_to_encode"] == 0 and again["seconds"]["encode"] == 0
+    assert again["frames_to_encode"] == 0 and again["seconds_by_stage"]["encode"] == 0
     # the checkpoint keeps the parent's settings and gate, and says how it was made
     saved = PatchMonitor.from_checkpoint(tmp_path / "child.pt")
     p = PatchMonitor.from_checkpoint(parent)
