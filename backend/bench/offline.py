@@ -18,7 +18,9 @@ One run, from a dataset built by ``patchmon sim dataset``:
 4. **Score**: every method runs causally over every episode of a split, from its first tick;
    windows are drawn by the protocol's rules (:mod:`backend.bench.windows`), balanced
    8 × ``n_per_subset`` for each of the ten seeds — the same windows for every method — and
-   summarised as mean ± std (:mod:`backend.bench.metrics`).
+   summarised as mean ± std (:mod:`backend.bench.metrics`). With ``truth="labels"`` the
+   scored splits' per-tick truth comes from the dataset's ``labels.json`` (a dashboard export)
+   instead of the recordings' simulator truth, so a rig's recordings can be scored.
 
 Outputs: ``OUT/table1.md`` / ``table1.csv`` (split ``eval``), ``OUT/table1_unseen.md`` /
 ``.csv``, ``OUT/table1[_unseen]_variants.md`` (trigger rate per class, task and obstacle
@@ -56,6 +58,7 @@ from backend.bench.metrics import (
 )
 from backend.bench.speed import reference_ms
 from backend.bench.windows import SEEDS, candidate_windows, decisions, sample_balanced
+from backend.data.labelled import LabelError, labels_to_ticks
 from monitor.base import Monitor, run_features_together
 from monitor.baselines import BASELINES, RNDConfig
 from monitor.dynamics import DynamicsConfig
@@ -156,6 +159,9 @@ class OfflineConfig:
     cache_dir: Path | None = None
     baseline_epochs: int | None = None
     """Override the RND epochs of the baselines (tests use 1)."""
+    truth: str = "sim"
+    """Where the scored splits' per-tick truth comes from: ``sim`` (the recordings' simulator
+    truth) or ``labels`` (the dataset's ``labels.json``, an export of the dashboard's labels)."""
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -445,6 +451,8 @@ def run_offline(
     unknown = set(cfg.methods) - set(METHODS)
     if unknown:
         raise DatasetError(f"unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
+    if cfg.truth not in TRUTHS:
+        raise DatasetError(f"truth must be one of {TRUTHS}, got {cfg.truth!r}")
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     data_dir, out_dir = Path(data_dir), Path(out_dir)
@@ -456,6 +464,7 @@ def run_offline(
     for s in ("train", *cfg.splits):
         if not split_eps[s]:
             raise DatasetError(f"{data_dir} has no episode in split {s!r}")
+    labels = dataset_labels(data_dir, manifest) if cfg.truth == "labels" else None
     needs_clean = any(METHODS[m][1] for m in cfg.methods)
     if needs_clean and not split_eps["clean"]:
         raise DatasetError(f"{data_dir} has no D_clean episode; the clean-calibrated rows need one")
@@ -557,6 +566,8 @@ def run_offline(
                 guards[key].check(m.operating_point())
             timings[f"score_{split}"] = time.perf_counter() - t1
             meta = _split_meta(eps)
+            if labels is not None:
+                truth = label_truth(eps, data_dir, labels, stride)
             results[split] = _tables(split, truth, meta, ys, scores, cfg, out_dir)
             t1 = time.perf_counter()
         if trace_job is not None:
@@ -688,7 +699,8 @@ def _table_name(split: str) -> str:
 
 
 def _tables(split, truth, meta, ys, scores, cfg: OfflineConfig, out_dir: Path) -> dict:
-    cands = candidate_windows(truth, meta)
+    # with label truth an arm's class is its labels' (the ticks'), not the manifest's scenario
+    cands = candidate_windows(truth, meta if cfg.truth == "sim" else None)
     wdir = out_dir / "windows"
     wdir.mkdir(parents=True, exist_ok=True)
     per_seed: dict[str, list] = {k: [] for k in ys}
@@ -749,6 +761,12 @@ def _tables(split, truth, meta, ys, scores, cfg: OfflineConfig, out_dir: Path) -
     table = format_table(main)
     if len(abl) > 1:
         table += "\n**Component ablations**\n\n" + format_table(abl)
+    if cfg.truth == "labels":
+        n_cands = sum(len(v) for v in cands.values())
+        table += (
+            f"\nWindows from labels: {n_cands} candidate windows from the labels.json of "
+            f"{len(truth)} labelled episodes, {cfg.n_per_subset} drawn per subset and seed.\n"
+        )
     name = _table_name(split)
     (out_dir / f"{name}.md").write_text(table)
     order = (*MAIN_BLOCK, *ABLATION_BLOCK, *per_variant)  # rows outside both blocks last
@@ -759,6 +777,7 @@ def _tables(split, truth, meta, ys, scores, cfg: OfflineConfig, out_dir: Path) -
     first = reports[cfg.seeds[0]]
     return {
         "table": table,
+        "truth": cfg.truth,
         "n_episodes": len(truth),
         "candidates": {f"{t}/{c}": len(v) for (t, c), v in cands.items()},
         "flagged": {
@@ -768,12 +787,73 @@ def _tables(split, truth, meta, ys, scores, cfg: OfflineConfig, out_dir: Path) -
     }
 
 
+TRUTHS = ("sim", "labels")
+"""Where the scored splits' per-tick truth comes from (:attr:`OfflineConfig.truth`)."""
+
+
+def dataset_labels(data_dir: Path, manifest: dict) -> dict[str, list[dict]]:
+    """The labels of a dataset folder's ``labels.json`` (the dashboard export's ``{"windows":
+    [{episode_id, arm, t0, t1, cls, ...}]}``), by episode id of the manifest."""
+    path = Path(data_dir) / "labels.json"
+    try:
+        windows = json.loads(path.read_text())["windows"]
+    except FileNotFoundError:
+        raise DatasetError(
+            f"{data_dir} has no labels.json; --truth labels scores a dataset exported from "
+            "the dashboard's labels (or give --truth sim)"
+        ) from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise DatasetError(f"{path} is not a labels file ({exc})") from exc
+    known = {e["episode_id"] for e in manifest.get("episodes", [])}
+    out: dict[str, list[dict]] = {}
+    for w in windows:
+        try:
+            eid = w["episode_id"]
+            lab = {"arm": w["arm"], "t0": float(w["t0"]), "t1": float(w["t1"]), "cls": w["cls"]}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DatasetError(
+                f"{path}: a label without episode_id, arm, t0, t1, cls ({exc})"
+            ) from exc
+        if eid not in known:
+            raise DatasetError(f"{path}: a label of episode {eid!r}, which the manifest lacks")
+        if lab["arm"] not in ARMS:
+            raise DatasetError(f"{path}: a label of arm {lab['arm']!r}; arms are {ARMS}")
+        out.setdefault(eid, []).append(lab)
+    return out
+
+
+def label_truth(
+    eps: list[dict], data_dir: Path, labels: dict[str, list[dict]], stride: int
+) -> dict[str, dict[str, list]]:
+    """Per-tick truth of a split's labelled episodes from their labels
+    (:func:`backend.data.labelled.labels_to_ticks` at the recordings' monitor ticks); an arm
+    or episode without labels is left out."""
+    out: dict[str, dict[str, list]] = {}
+    for e in eps:
+        mine = labels.get(e["episode_id"])
+        if not mine:
+            continue
+        reader = RecordingReader(Path(data_dir) / e["path"])
+        times = [rf.frame.t for rf in reader.frames(every=stride, images=False)]
+        arms = {}
+        for arm in ARMS:
+            try:
+                cls, ticks = labels_to_ticks([x for x in mine if x["arm"] == arm], times)
+            except LabelError as exc:
+                raise DatasetError(f"episode {e['episode_id']}: {exc}") from exc
+            if cls is not None:
+                arms[arm] = ticks
+        if arms:
+            out[e["episode_id"]] = arms
+    return out
+
+
 def _split_meta(eps: list[dict]) -> dict[str, dict]:
     """What the tables group one split's episodes by, by episode id."""
     return {
         e["episode_id"]: {
-            "scenario": e["config"]["scenario"],
-            "target_arm": e["config"]["target_arm"],
+            "scenario": e["config"].get("scenario"),
+            "target_arm": e["config"].get("target_arm"),
             "contact_peak_n": (e.get("scenario") or {}).get("contact_peak_n"),
             "variant": (e.get("scenario") or {}).get("variant") or "none",
         }
@@ -840,10 +920,13 @@ __all__ = [
     "ABLATION_BLOCK",
     "MAIN_BLOCK",
     "METHODS",
+    "TRUTHS",
     "OfflineConfig",
     "PATCH_ROWS",
     "PatchRecipe",
+    "dataset_labels",
     "fit_patch_models",
+    "label_truth",
     "persistence_calibration",
     "pick_trace_episode",
     "run_offline",

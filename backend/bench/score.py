@@ -141,7 +141,8 @@ def labels_from_truth(recording: Path | str, stride: int = MONITOR_STRIDE) -> li
     disturbed arm one C2 label per maximal run of present, out-of-corridor ticks; an
     unclassified arm gets none. Spans end half-way between ticks, so no rounding moves a
     boundary. A C2 arm's in-corridor ticks have no label that keeps the arm C2: they are left
-    unlabelled (read back as absent, which keeps those ticks out of C2 windows as before)."""
+    unlabelled (read back as absent: the same C2 windows are excluded, but where such ticks
+    come first the C2 warm-up counts from the first out-of-corridor tick)."""
     truth = _read_truth(recording, stride)
     times = truth.times
     out: list[dict] = []
@@ -349,7 +350,8 @@ def score_sessions(
             raise LabelError(f"the labelled set was read at stride {lset.stride}, not {stride}")
         if session_ids is not None:
             keep = {int(i) for i in session_ids}
-            lset = LabelledSet([s for s in lset.sessions if s.session_id in keep], lset.skipped)
+            kept = [s for s in lset.sessions if s.session_id in keep]
+            lset = LabelledSet(kept, lset.skipped, lset.stride)
     else:
         lset = labelled_sessions(store_or_labelled, session_ids, stride=stride)
     require_sessions(lset)

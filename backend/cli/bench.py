@@ -565,6 +565,13 @@ def bench_offline(
             "another kind is refused."
         ),
     ] = "scripted",
+    truth: Annotated[
+        str,
+        typer.Option(
+            help="Per-tick truth of the scored splits: sim (the recordings') | labels (the "
+            "folder's labels.json, a dashboard export)."
+        ),
+    ] = "sim",
     threads: ThreadsOpt = SETTINGS.threads,
     force: Annotated[
         bool,
@@ -581,7 +588,7 @@ def bench_offline(
 
     Any other non-empty folder needs --force.
     """
-    from backend.bench.offline import METHODS, OfflineConfig, run_offline
+    from backend.bench.offline import METHODS, TRUTHS, OfflineConfig, run_offline
 
     keys = names(methods) or tuple(METHODS)
     bad = sorted(set(keys) - set(METHODS))
@@ -591,6 +598,7 @@ def bench_offline(
     if not split_names:
         raise ConfigError("--splits is empty; give e.g. eval,unseen")
     one_of("--policy", policy, ("scripted", "learned"))
+    one_of("--truth", truth, TRUTHS)
     train_dataset(data, split_names, policy)
     _run_folder(out, "benchmark folder", ("models", "windows", "table1*", "evidence_trace*"), force)
     set_threads(threads)
@@ -602,6 +610,7 @@ def bench_offline(
         workers=workers,
         refit=refit,
         trace=trace,
+        truth=truth,
     )
     res = with_stage_bars(run_offline, data, out, cfg)
     for split, table in res["tables"].items():

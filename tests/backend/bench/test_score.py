@@ -7,12 +7,15 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from backend.bench.metrics import class_rates
+from backend.bench.offline import OfflineConfig, dataset_labels, label_truth, run_offline
 from backend.bench.score import (
     compare_reports,
     label_windows,
@@ -24,8 +27,11 @@ from backend.data.labelled import LabelError, labelled_sessions, labels_to_ticks
 from drivers.sim.dataset import record_episode
 from drivers.sim.episode import EpisodeConfig
 from monitor import DEFAULT_CHECKPOINT, make_monitor
+from monitor.dynamics import DynamicsConfig
 from monitor.replay import replay
+from patchmon.cell import load_cell
 from patchmon.contracts import ARMS, InterventionSignal
+from patchmon.errors import DatasetError
 from patchmon.recording import RecordingReader
 from tests.backend.cli.test_cli_errors import assert_one_error, cli
 from tests.stand_in import FrameOnlyMonitor
@@ -295,3 +301,85 @@ def test_patchmon_score_without_labels(capsys, db_url, store, recordings):
     _store_session(store, recordings["C1"])
     code, _, err = cli(capsys, "score", "--checkpoint", DEFAULT_CHECKPOINT, "--url", db_url)
     assert_one_error(code, err, "no labelled session")
+
+
+# --------------------------------------------------------------------------- bench offline
+
+
+@pytest.fixture(scope="module")
+def labelled_dataset(tmp_path_factory, recordings) -> Path:
+    """A dataset folder like the dashboard's export: two short C1 train episodes, the module's
+    C4 and C1 recordings as eval, and a labels.json written from the eval episodes' truth."""
+    root = tmp_path_factory.mktemp("offline_labels")
+    entries, windows = [], []
+    for seed in (11, 12):
+        cfg = EpisodeConfig(scenario="C1", seed=seed, seconds=2.5)
+        rel = f"train/C1_{seed}.mcap"
+        record_episode(cfg, root / rel)
+        entries.append({"path": rel, "split": "train", "episode_id": rel, "config": asdict(cfg)})
+    for name in ("C4", "C1"):
+        rel = f"eval/{name}.mcap"
+        (root / "eval").mkdir(exist_ok=True)
+        shutil.copyfile(recordings[name], root / rel)
+        ep = RecordingReader(root / rel).meta["episode"]
+        entries.append({"path": rel, "split": "eval", "episode_id": rel, "config": ep})
+        windows += [{"episode_id": rel, **lab} for lab in labels_from_truth(root / rel, STRIDE)]
+    manifest = {"version": 1, "created": "test", "seed": 0, "cell": load_cell().to_dict()}
+    (root / "manifest.json").write_text(json.dumps({**manifest, "episodes": entries}))
+    (root / "labels.json").write_text(json.dumps({"windows": windows}))
+    return root
+
+
+def test_bench_offline_on_labels_written_from_the_truth_gives_the_truth_table(
+    labelled_dataset, tmp_path
+):
+    out = tmp_path / "out"
+    base = dict(
+        splits=("eval",),
+        methods=("patch",),
+        seeds=(0, 1),
+        n_per_subset=4,
+        epochs=1,
+        dynamics=DynamicsConfig.light(hidden=16, n_res=1),
+        workers=1,
+        trace=False,
+    )
+    sim = run_offline(labelled_dataset, out, OfflineConfig(**base))
+    labels = run_offline(labelled_dataset, out, OfflineConfig(**base, truth="labels"))
+    a, b = sim["splits"]["eval"], labels["splits"]["eval"]
+    assert (a["truth"], b["truth"]) == ("sim", "labels")
+    assert b["candidates"] == a["candidates"] and b["n_episodes"] == a["n_episodes"] == 2
+    assert b["candidates"]["towel/C4"] > 0 and b["candidates"]["cup_rack/C2"] > 0
+    assert json.dumps(b["summary"]) == json.dumps(a["summary"])  # NaN where a class is absent
+    table = labels["tables"]["eval"]
+    assert table.startswith(sim["tables"]["eval"])
+    n = sum(a["candidates"].values())
+    assert f"Windows from labels: {n} candidate windows" in table and "2 labelled episodes" in table
+    assert "Windows from labels" not in sim["tables"]["eval"]
+    assert (out / "windows" / "eval_patch.csv").is_file()
+
+
+def test_label_files_that_cannot_be_used_are_clear_errors(labelled_dataset, tmp_path):
+    manifest = json.loads((labelled_dataset / "manifest.json").read_text())
+    with pytest.raises(DatasetError, match="no labels.json"):
+        dataset_labels(tmp_path, manifest)
+    (tmp_path / "labels.json").write_text(json.dumps({"windows": [{"episode_id": "x"}]}))
+    with pytest.raises(DatasetError, match="without episode_id, arm"):
+        dataset_labels(tmp_path, manifest)
+    lab = {"episode_id": "eval/none", "arm": "left", "t0": 0, "t1": 1, "cls": "C1"}
+    (tmp_path / "labels.json").write_text(json.dumps({"windows": [lab]}))
+    with pytest.raises(DatasetError, match="manifest lacks"):
+        dataset_labels(tmp_path, manifest)
+    got = dataset_labels(labelled_dataset, manifest)
+    assert set(got) == {"eval/C4.mcap", "eval/C1.mcap"}
+    # the truth of the labelled episodes only, read from their labels at the monitor's ticks
+    eps = [e for e in manifest["episodes"] if e["split"] == "eval"]
+    only_c4 = {"eval/C4.mcap": got["eval/C4.mcap"]}
+    truth = label_truth(eps, labelled_dataset, only_c4, STRIDE)
+    assert list(truth) == ["eval/C4.mcap"]
+    assert truth["eval/C4.mcap"] == ticks_from_recording(labelled_dataset / "eval/C4.mcap", STRIDE)
+
+
+def test_bench_offline_truth_option_is_checked(capsys, tmp_path):
+    code, _, err = cli(capsys, "bench", "offline", "--out", tmp_path / "o", "--truth", "gt")
+    assert_one_error(code, err, "--truth")
