@@ -13,6 +13,7 @@ import logging
 import signal
 import socket
 import sys
+import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,10 @@ from patchmon.errors import ConfigError
 from patchmon.settings import Settings
 
 log = logging.getLogger(__name__)
+
+JOB_POLL_S = 2.0
+"""How often the server starts queued monitor jobs and reaps ended ones (the job routes
+also do, on every read)."""
 
 DRIVERS = ("sim", "replay", "piper", "lerobot-proxy")
 """Cells ``serve`` drives: the simulated cell, recordings played back, a real rig of two
@@ -38,9 +43,34 @@ class Server:
     view: Any
     admin_password: str | None
     settings: Settings
+    jobs: Any = None
+    _poller: Any = None
+
+    def poll_jobs(self, every_s: float = JOB_POLL_S) -> None:
+        """Start the thread that starts queued jobs and reaps ended ones every ``every_s``."""
+        if self.jobs is None or self._poller is not None:
+            return
+        stop = threading.Event()
+
+        def loop() -> None:
+            while not stop.wait(every_s):
+                try:
+                    self.jobs.poll()
+                except Exception:  # the next round tries again; the routes poll too
+                    log.exception("polling the monitor jobs failed")
+
+        thread = threading.Thread(target=loop, name="patchmon-jobs", daemon=True)
+        self._poller = (stop, thread)
+        thread.start()
 
     def close(self) -> None:
         try:
+            if self._poller is not None:
+                stop, thread = self._poller
+                stop.set()
+                thread.join(timeout=5)
+            if self.jobs is not None:  # a running job goes on in its own process
+                self.jobs.close()
             if self.live is not None:
                 closer = getattr(self.live.source, "close", None)
                 if closer is not None:  # a source with a server of its own (the proxy)
@@ -216,6 +246,7 @@ def build_server(
     from backend.data.migrate import upgrade
     from backend.data.retention import Retention, StorageLimits
     from backend.data.store import Store
+    from backend.runtime.jobs import JobRunner
     from backend.runtime.live import LiveConfig, LiveService
 
     if live_config is None:
@@ -244,6 +275,8 @@ def build_server(
         log.warning("%d session(s) of a dead process marked ended_abnormally", abandoned)
     retention = Retention(store, data, StorageLimits.from_settings(settings))
     retention.run(why="startup")
+    jobs = JobRunner(store, data, db_url=url)
+    jobs.recover()  # a running job whose process is gone: failed (an admin resumes it)
     live = LiveService(store, data, cfg, retention=retention)
     lv = None
     proxy = None
@@ -253,6 +286,7 @@ def build_server(
 
         port = int(settings.viser_port)
         if not _port_free("127.0.0.1", port):
+            jobs.close()
             store.close()
             raise ConfigError(
                 f"the live view's port {port} on 127.0.0.1 is in use; set PATCHMON_VISER_PORT "
@@ -266,8 +300,8 @@ def build_server(
             return await user_from_connection(conn) is not None
 
         proxy = make_view_router(port, authorize, upstream_headers=lv.upstream_headers)
-    app = create_app(settings=settings, store=store, live=live, view_proxy=proxy)
-    return Server(app, store, live, lv, password, settings)
+    app = create_app(settings=settings, store=store, live=live, jobs=jobs, view_proxy=proxy)
+    return Server(app, store, live, lv, password, settings, jobs)
 
 
 def _terminated(signum: int, frame: Any) -> None:
@@ -335,6 +369,7 @@ def serve(
     try:
         if srv.view is not None:
             srv.view.start()
+        srv.poll_jobs()
         url = f"http://{host}:{port}/"
         echo(f"patchmon dashboard: {url}  (data in {Path(settings.data_dir).absolute()})")
         if srv.admin_password:

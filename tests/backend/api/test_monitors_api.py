@@ -154,3 +154,127 @@ def test_without_a_job_runner_the_job_routes_are_503(dash) -> None:
     r = ada.post("/api/jobs", json={"kind": "calibrate", "params": {}})
     assert r.status_code == 503 and r.json() == {"detail": "no job runner in this process"}
     assert dash.store.list_jobs() == []
+
+
+@pytest.fixture
+def runner(store, settings):
+    """The real job runner, whose job processes are ``/bin/false`` (they exit 1 at once):
+    the routes' side of the runner without the monitor's work."""
+    from backend.runtime.jobs import JobRunner
+
+    r = JobRunner(store, settings.data_dir, db_url=store.url, python="/bin/false")
+    yield r
+    r.close()
+
+
+@pytest.fixture
+def jdash(dash_factory, runner):
+    return dash_factory(jobs=runner)
+
+
+def test_a_job_is_estimated_submitted_failed_resumed_and_cancelled(jdash, h, runner, versions):
+    shipped, other = versions
+    ada, vera = jdash.client("ada"), jdash.client("vera")
+    body = {"kind": "compare", "params": {"candidate_id": other["id"]}}
+
+    r = ada.post("/api/jobs/estimate", json=body)
+    assert r.status_code == 200, r.text
+    est = r.json()
+    assert (est["kind"], est["frames"], est["sessions"]) == ("compare", 0, 0)
+    assert est["detail"]["kind"] == "compare"
+    assert jdash.store.list_jobs() == []  # an estimate starts nothing
+
+    r = ada.post("/api/jobs", json=body)
+    assert r.status_code == 201, r.text
+    job = r.json()
+    assert (job["kind"], job["status"], job["created_by_name"]) == ("compare", "queued", "ada")
+    assert job["params"]["candidate_id"] == other["id"] and job["estimate"]["frames"] == 0
+    runner.process(job["id"]).wait(timeout=30)
+    listed = vera.get("/api/jobs").json()  # the read reaps the ended process
+    assert [j["id"] for j in listed] == [job["id"]]
+    assert listed[0]["status"] == "failed" and "exited with code 1" in listed[0]["error"]
+    assert vera.get(f"/api/jobs/{job['id']}").json()["status"] == "failed"
+
+    r = ada.post(f"/api/jobs/{job['id']}/resume")
+    assert r.status_code == 200 and r.json()["status"] == "queued", r.text
+    r = ada.post(f"/api/jobs/{job['id']}/cancel")  # queued: cancelled at once
+    assert r.status_code == 200 and r.json()["status"] == "cancelled", r.text
+    r = ada.post(f"/api/jobs/{job['id']}/cancel")
+    assert r.status_code == 409 and "nothing to cancel" in r.json()["detail"]
+    runner.process(job["id"]).wait(timeout=30)
+
+    audit = [a for a in jdash.store.list_audit() if a["target"] == f"job:{job['id']}"]
+    assert [a["action"] for a in audit] == ["job.cancel", "job.resume", "job.create"]
+    assert {a["username"] for a in audit} == {"ada"}
+
+
+def test_only_an_admin_starts_or_stops_jobs(jdash, h, versions) -> None:
+    _, other = versions
+    body = {"kind": "compare", "params": {"candidate_id": other["id"]}}
+    job = jdash.store.create_job(kind="compare", params=body["params"], by=None)
+    for name in ("vera", "olga"):
+        c = jdash.client(name)
+        assert c.post("/api/jobs/estimate", json=body).status_code == 403
+        assert c.post("/api/jobs", json=body).status_code == 403
+        assert c.post(f"/api/jobs/{job['id']}/cancel").status_code == 403
+        assert c.post(f"/api/jobs/{job['id']}/resume").status_code == 403
+        assert c.get("/api/jobs").status_code == 200
+    assert [j["id"] for j in jdash.store.list_jobs()] == [job["id"]]
+
+
+def test_bad_job_requests_are_422_or_404_and_start_nothing(jdash, h, versions) -> None:
+    ada = jdash.client("ada")
+    r = ada.post("/api/jobs", json={"kind": "bake", "params": {}})
+    assert r.status_code == 422 and "kind" in r.json()["detail"]
+    r = ada.post("/api/jobs", json={"kind": "compare", "params": {"candidate_id": 999}})
+    assert r.status_code == 422, r.text
+    r = ada.post("/api/jobs/estimate", json={"kind": "calibrate", "params": {"colour": "red"}})
+    assert r.status_code == 422 and "colour" in r.json()["detail"], r.text
+    assert jdash.store.list_jobs() == []
+    assert ada.get("/api/jobs/999").status_code == 404
+    assert ada.post("/api/jobs/999/cancel").status_code == 404
+    assert ada.post("/api/jobs/999/resume").status_code == 404
+    done = jdash.store.create_job(kind="compare", params={}, by=None)
+    jdash.store.update_job(done["id"], status="done")
+    r = ada.post(f"/api/jobs/{done['id']}/resume")
+    assert r.status_code == 409 and "only a cancelled or failed job resumes" in r.json()["detail"]
+    assert not [a for a in jdash.store.list_audit() if a["action"] == "job.resume"]
+
+
+@pytest.mark.sqlite_only
+def test_serve_builds_a_job_runner_that_recovers_a_dead_job(tmp_path: Path) -> None:
+    """``build_server`` gives the app a JobRunner over its store and data folder; at start a
+    job left running by a dead process is marked failed, so an admin can resume it."""
+    import subprocess
+
+    from backend.data.migrate import upgrade
+    from backend.data.store import Store
+    from backend.runtime.jobs import JobRunner
+    from backend.runtime.live import LiveConfig, default_source
+    from backend.serve import build_server
+    from patchmon.settings import load_settings
+
+    data = tmp_path / "data"
+    data.mkdir()
+    url = f"sqlite:///{data / 'patchmon.db'}"
+    upgrade(url)
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    store = Store(url)
+    job = store.create_job(kind="compare", params={}, by=None)
+    store.claim_job(job["id"], pid=dead.pid)
+    store.close()
+    settings = load_settings(data_dir=data, database_url=url)
+    srv = build_server(
+        settings, live_config=LiveConfig(source=default_source(), monitor="none"), view=False
+    )
+    try:
+        assert isinstance(srv.app.state.jobs, JobRunner) and srv.jobs is srv.app.state.jobs
+        assert (srv.jobs.data_dir, srv.jobs.db_url) == (data, url)
+        row = srv.store.get_job(job["id"])
+        srv.poll_jobs(every_s=0.05)  # the server's timer runs beside the routes' polls
+        assert srv._poller[1].is_alive()
+    finally:
+        srv.close()
+    assert row["status"] == "failed" and "interrupted" in row["error"]
+    assert not srv._poller[1].is_alive()
