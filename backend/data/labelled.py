@@ -9,10 +9,12 @@ or C4 label covers it; a label ``[t0, t1]`` covers a tick at session time ``t`` 
 ``t0 <= t <= t1``. An arm without labels is excluded. On a simulated recording
 :func:`backend.bench.score.labels_from_truth` writes the labels that give back its truth.
 
-The windows of a set of sessions (:meth:`LabelledSet.windows`) come from three sources:
+The windows of a set of sessions come from three sources (the first added by
+:func:`backend.bench.score.label_windows`, which holds the benchmark's window rules; the
+others are :meth:`LabelledSet.event_windows`):
 
 - ``label``: the benchmark's candidate windows over the label truth, the same rules as on
-  simulator truth (:func:`backend.bench.score.label_windows`);
+  simulator truth;
 - ``intervention``: an approved human intervention (approved, done, or approved and then
   cancelled when its episode ended) is a C4 window of its arm: the ``window_ticks`` ticks that
   end at the last tick at or before the request;
