@@ -21,6 +21,7 @@ import {
 } from "/static/app.js";
 import {
   eventWords,
+  falseAlarmSpan,
   fmtSessionTime,
   fmtSessionTimeExact,
   fmtWallSpan,
@@ -386,7 +387,12 @@ function renderEvents() {
       h("td", { class: "mono", title: fmtSessionTimeExact(e.t) }, fmtSessionTime(e.t, 2)),
       h("td", {}, e.arm ?? "–"),
       h("td", { style: `color:${EVENT_COLORS[e.kind] ?? "inherit"}`, title: e.kind }, words[i].kind),
-      h("td", { title: words[i].title, testid: `event-text-${e.id ?? i}` }, words[i].text),
+      h(
+        "td",
+        { title: words[i].title, testid: `event-text-${e.id ?? i}` },
+        words[i].text,
+        e.kind === "trigger" && e.arm && can("operator") ? falseAlarmButton(e, i) : null,
+      ),
     ),
   );
   host.replaceChildren(
@@ -396,6 +402,36 @@ function renderEvents() {
       h("thead", {}, h("tr", {}, h("th", {}, "time"), h("th", {}, "arm"), h("th", {}, "what"), h("th", {}, ""))),
       h("tbody", {}, rows),
     ),
+  );
+}
+
+/** "false alarm?" on a trigger: the label form pre-filled around it, the box ticked. */
+function falseAlarmButton(e, i) {
+  return h(
+    "button",
+    {
+      type: "button",
+      class: "link small",
+      testid: `event-fa-${e.id ?? i}`,
+      title: "Label this trigger a false alarm: the monitor triggered and nothing needed a person",
+      onclick: (ev) => {
+        ev.stopPropagation();
+        const span = falseAlarmSpan(st.events, i, st.tl ?? {});
+        cancelEdit();
+        $("label-t0").value = span.t0.toFixed(2);
+        $("label-t1").value = span.t1.toFixed(2);
+        $("label-arm").value = span.arm;
+        if (!["C1", "C2", "C3"].includes($("label-cls").value)) $("label-cls").value = "C1";
+        syncFalseAlarm();
+        $("label-false-alarm").checked = true;
+        syncSelection();
+        recheckProblems();
+        seek(e.t);
+        $("label-form").scrollIntoView({ block: "nearest" });
+        $("label-cls").focus();
+      },
+    },
+    "false alarm?",
   );
 }
 
@@ -452,7 +488,7 @@ function labelItem(lab) {
     {
       class: `label-item${st.editing === lab.id ? " editing" : ""}`,
       testid: `label-${lab.id}`,
-      dataset: { cls: lab.cls, arm: lab.arm },
+      dataset: { cls: lab.cls, arm: lab.arm, falseAlarm: String(!!lab.false_alarm) },
       onclick: () => {
         timeline.setSelection({ t0: lab.t0, t1: lab.t1, arm: lab.arm });
         seek(lab.t0);
@@ -463,6 +499,18 @@ function labelItem(lab) {
       { class: "line1" },
       h("span", { class: "badge", testid: `label-cls-${lab.id}` }, lab.cls),
       h("span", { testid: `label-arm-${lab.id}` }, `${lab.arm} arm`),
+      lab.false_alarm
+        ? h(
+            "span",
+            {
+              class: "badge rv-fa-badge",
+              testid: `label-fa-${lab.id}`,
+              title: "the monitor triggered and nothing needed a person",
+              style: "border-color:var(--warn);color:#ffe1a0",
+            },
+            "false alarm",
+          )
+        : null,
       h(
         "span",
         {
@@ -505,6 +553,8 @@ function startEdit(lab) {
   $("label-cls").value = lab.cls;
   $("label-arm").value = lab.arm;
   $("label-note").value = lab.note ?? "";
+  syncFalseAlarm();
+  $("label-false-alarm").checked = !!lab.false_alarm;
   $("label-form-title").textContent = `Edit label #${lab.id}`;
   $("label-submit").textContent = "Save label";
   $("label-cancel").hidden = false;
@@ -522,7 +572,20 @@ function cancelEdit() {
 /** The form as a new session starts it: nothing chosen (the operator picks class and arm). */
 function resetLabelForm() {
   for (const id of ["label-t0", "label-t1", "label-cls", "label-arm", "label-note"]) $(id).value = "";
+  $("label-false-alarm").checked = false;
+  syncFalseAlarm();
   showProblems([]);
+}
+
+/** A false alarm is a window where nothing needed a person: not for C4 (the box off there). */
+function syncFalseAlarm() {
+  const box = $("label-false-alarm");
+  const c4 = $("label-cls").value === "C4";
+  box.disabled = c4;
+  if (c4) box.checked = false;
+  $("label-false-alarm-field").title = c4
+    ? "not for C4: a blocking object needed a person"
+    : "the monitor triggered and nothing needed a person";
 }
 
 /** The form's problems under it (and its fields marked), or none. */
@@ -564,6 +627,7 @@ function setupLabelForm() {
   for (const el of [t0, t1, $("label-arm"), $("label-cls")]) {
     el.addEventListener("change", recheckProblems);
   }
+  $("label-cls").addEventListener("change", syncFalseAlarm);
   $("label-cancel").addEventListener("click", () => {
     cancelEdit();
     renderLabels();
@@ -581,6 +645,7 @@ function setupLabelForm() {
       t1: Number.parseFloat(values.t1),
       cls: values.cls,
       note: $("label-note").value.trim(),
+      false_alarm: values.cls !== "C4" && $("label-false-alarm").checked,
     };
     await withButton($("label-submit"), async () => {
       if (st.editing != null) {
@@ -589,12 +654,15 @@ function setupLabelForm() {
         cancelEdit();
         $("label-cls").value = "";
         $("label-arm").value = "";
+        $("label-false-alarm").checked = false;
       } else {
         const lab = await api("/api/labels", { method: "POST", body: { session_id: st.id, ...body } });
-        showNotice(`Label #${lab.id} added (${lab.cls}, ${lab.arm} arm).`);
+        const fa = lab.false_alarm ? ", false alarm" : "";
+        showNotice(`Label #${lab.id} added (${lab.cls}, ${lab.arm} arm${fa}).`);
         $("label-note").value = "";
         $("label-cls").value = "";
         $("label-arm").value = "";
+        $("label-false-alarm").checked = false;
       }
       await reloadLabels();
     });
@@ -681,7 +749,11 @@ async function main() {
 
   await loadSessions(true);
   const m = /session=(\d+)/.exec(location.hash);
-  if (m) await selectSession(Number(m[1]));
+  const t = /[&#]t=([0-9.]+)/.exec(location.hash);
+  if (m) {
+    await selectSession(Number(m[1]));
+    if (t && st.id === Number(m[1])) seek(Number(t[1]));
+  }
 }
 
 // ------------------------------------------------------------------ layers, keys

@@ -350,3 +350,29 @@ export function eventWords(e) {
   if (d.reason) precise.push(`reason: ${d.reason}`);
   return { kind: EVENT_WORDS[kind] ?? kind, text: text || (EVENT_WORDS[kind] ?? kind), title: precise.join(" · ") };
 }
+
+// ------------------------------------------------------------------ false alarms
+
+/** Seconds before a trigger that a false-alarm window starts. */
+export const FALSE_ALARM_LEAD_S = 0.5;
+/** A false-alarm window's length after its trigger when the events show no release. */
+export const FALSE_ALARM_TAIL_S = 2.0;
+
+/**
+ * The window a "false alarm?" action pre-fills for the trigger `events[i]`: from a little
+ * before it to the arm's next release or resume (else FALSE_ALARM_TAIL_S after it), inside
+ * the recording's [t0, t1]; times to 0.01 s.
+ */
+export function falseAlarmSpan(events, i, range) {
+  const e = events[i];
+  const lo = Number.isFinite(range?.t0) ? range.t0 : 0;
+  const hi = Number.isFinite(range?.t1) ? range.t1 : Number.POSITIVE_INFINITY;
+  const end = events
+    .slice(i + 1)
+    .find((x) => x.arm === e.arm && x.t >= e.t && (x.kind === "release" || x.kind === "resume"));
+  const t0 = Math.max(lo, e.t - FALSE_ALARM_LEAD_S);
+  const t1 = Math.min(hi, end ? end.t : e.t + FALSE_ALARM_TAIL_S);
+  const a = Math.floor(t0 * 100 + 1e-6) / 100;
+  const b = Math.min(hi, Math.ceil(t1 * 100 - 1e-6) / 100);
+  return { arm: e.arm, t0: a, t1: Math.max(a, b) };
+}

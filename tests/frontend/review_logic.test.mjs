@@ -5,6 +5,7 @@ import test from "node:test";
 
 import {
   eventWords,
+  falseAlarmSpan,
   fmtSessionTime,
   fmtSessionTimeExact,
   fmtWallSpan,
@@ -154,4 +155,18 @@ test("a reason becomes one sentence", () => {
   assert.equal(reasonSentence("peer 'right' not free"), "The right arm is not free.");
   assert.equal(reasonSentence("  "), "");
   assert.equal(reasonSentence("Done."), "Done.");
+});
+
+test("a false alarm's window runs from just before the trigger to the arm's release", () => {
+  const events = [
+    { t: 1.0, arm: "left", kind: "trigger" },
+    { t: 1.5, arm: "right", kind: "release" },
+    { t: 2.347, arm: "left", kind: "release" },
+  ];
+  assert.deepEqual(falseAlarmSpan(events, 0, { t0: 0, t1: 6 }), { arm: "left", t0: 0.5, t1: 2.35 });
+  // no release of that arm: a fixed tail, kept inside the recording
+  const lone = [{ t: 5.2, arm: "right", kind: "trigger" }];
+  assert.deepEqual(falseAlarmSpan(lone, 0, { t0: 0, t1: 6 }), { arm: "right", t0: 4.7, t1: 6 });
+  const early = [{ t: 0.2, arm: "right", kind: "trigger" }];
+  assert.deepEqual(falseAlarmSpan(early, 0, { t0: 0.1, t1: 6 }), { arm: "right", t0: 0.1, t1: 2.2 });
 });

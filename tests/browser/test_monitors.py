@@ -1,0 +1,230 @@
+"""The Monitors page and Review's false alarms at 1280×800, on the real server: an admin sees
+the shipped version the live cell registered and runs (active), promotes a second version (the
+shipped checkpoint saved again with a note, so its SHA-256 differs) through the page's confirm,
+sees it active, rolls back and sees the shipped one active again; the audit log has both. On
+Review an operator marks a recorded trigger as a false alarm: the label form is pre-filled
+around the trigger with the box ticked (and the box is off for C4), and the saved label shows
+"false alarm"."""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+
+import httpx
+import pytest
+from playwright.sync_api import expect
+
+pytestmark = pytest.mark.slow
+
+SIZE = {"width": 1280, "height": 800}
+_OPEN_STORES: list = []
+"""Kept open until the process ends (see tests/browser/test_review.py: closing the last
+connection of a second process to the server's SQLite file removes its -wal / -shm)."""
+
+
+def _store(server):
+    from backend.data.store import Store
+
+    if not _OPEN_STORES:
+        _OPEN_STORES.append(Store(f"sqlite:///{server.data_dir / 'patchmon.db'}"))
+    return _OPEN_STORES[0]
+
+
+def _admin_password(server) -> str:
+    m = re.search(r"'admin'\s+with\s+(?:the\s+)?password\s+(\S+)", server.log_path.read_text())
+    assert m, "the first start printed no admin password"
+    return m.group(1).rstrip(").,;")
+
+
+@pytest.fixture(scope="module")
+def shipped(server) -> dict:
+    """The shipped version, as the live cell registers and promotes it at its first session."""
+    store = _store(server)
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        active = store.active_version()
+        if active is not None:
+            assert active["kind"] == "shipped", active
+            return active
+        time.sleep(0.5)
+    pytest.fail(f"the live cell registered no monitor version:\n{server.log_tail()}")
+
+
+@pytest.fixture(scope="module")
+def candidate(server, shipped) -> dict:
+    """The shipped checkpoint saved again with a note in its extra: a loadable version whose
+    SHA-256 differs."""
+    from monitor import DEFAULT_CHECKPOINT
+    from monitor.base import read_blob, save_blob
+
+    blob = read_blob(DEFAULT_CHECKPOINT)
+    blob["extra"] = {**blob.get("extra", {}), "note": "a copy for the monitors page test"}
+    path = server.data_dir / "monitors" / "copy_of_shipped.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_blob(blob, path)
+    version = _store(server).register_version(
+        path=path, kind="imported", parent_id=shipped["id"], note="a copy with a note"
+    )
+    assert version["sha256"] != shipped["sha256"]
+    return version
+
+
+def _problems(page) -> list[str]:
+    """The page's errors, less the login page's own 401 (``/api/auth/me`` before a login)."""
+    return [p for p in page.problems if "status of 401" not in p]
+
+
+def _confirm(page, expected: str) -> None:
+    dialog = page.get_by_test_id("confirm")
+    expect(dialog).to_be_visible()
+    expect(page.get_by_test_id("confirm-text")).to_contain_text(expected)
+    page.get_by_test_id("confirm-ok").click()
+    expect(dialog).to_be_hidden()
+
+
+def _inside(page, testid: str) -> None:
+    el = page.get_by_test_id(testid)
+    expect(el).to_be_visible()
+    box = el.bounding_box()
+    vp = page.viewport_size
+    assert box is not None and box["x"] >= 0 and box["y"] >= 0, (testid, box)
+    assert box["x"] + box["width"] <= vp["width"] + 0.5, (testid, box)
+    assert box["y"] + box["height"] <= vp["height"] + 0.5, (testid, box)
+
+
+def test_an_admin_promotes_a_version_and_rolls_back(page, server, login, shot, candidate, shipped):
+    page.set_viewport_size(SIZE)
+    login(page, "admin", _admin_password(server), next_path="/monitors")
+    s, c = shipped["id"], candidate["id"]
+
+    row = page.get_by_test_id(f"version-{s}")
+    expect(row).to_have_attribute("data-active", "true")
+    expect(page.get_by_test_id(f"version-active-{s}")).to_have_text("active")
+    expect(page.get_by_test_id(f"version-kind-{s}")).to_have_text("shipped")
+    expect(page.get_by_test_id(f"version-{c}")).to_have_attribute("data-active", "false")
+    expect(page.get_by_test_id(f"version-note-{c}")).to_have_text("a copy with a note")
+    expect(page.get_by_test_id("active-summary")).to_contain_text(f"#{s}")
+    for testid in ("versions", "calib-form", "calib-alpha-means", "train-form", "jobs"):
+        _inside(page, testid)
+    expect(page.get_by_test_id("calib-alpha-means")).to_contain_text(
+        "At most 5.0% of clean windows raise a false alarm, in expectation"
+    )
+    # the retrain form offers Start only after its estimate
+    expect(page.get_by_test_id("train-start")).to_be_disabled()
+    text = page.locator("body").inner_text()
+    assert not [ch for ch in text if ord(ch) >= 0x1F000 or 0x2600 <= ord(ch) <= 0x27BF], text
+    shot(page, "monitors_before_promote", "dashboard_monitors_1280x800.png")
+
+    # promote: the confirm says when the cell switches; Cancel changes nothing
+    page.get_by_test_id(f"promote-{c}").click()
+    expect(page.get_by_test_id("confirm-text")).to_contain_text("at its next episode")
+    page.get_by_test_id("confirm-cancel").click()
+    expect(page.get_by_test_id("confirm")).to_be_hidden()
+    expect(page.get_by_test_id(f"version-{s}")).to_have_attribute("data-active", "true")
+    assert _store(server).active_version()["id"] == s
+
+    page.get_by_test_id(f"promote-{c}").click()
+    _confirm(page, f"The cell switches to #{c}")
+    expect(page.get_by_test_id(f"version-{c}")).to_have_attribute("data-active", "true")
+    expect(page.get_by_test_id(f"version-{s}")).to_have_attribute("data-active", "false")
+    expect(page.get_by_test_id(f"promote-{s}")).to_be_visible()
+    assert _store(server).active_version()["id"] == c
+
+    # roll back: the shipped version again
+    expect(page.get_by_test_id("rollback")).to_be_enabled()
+    page.get_by_test_id("rollback").click()
+    _confirm(page, f"back to #{s}")
+    expect(page.get_by_test_id(f"version-{s}")).to_have_attribute("data-active", "true")
+    expect(page.get_by_test_id(f"version-{c}")).to_have_attribute("data-active", "false")
+    assert _store(server).active_version()["id"] == s
+    actions = [a["action"] for a in _store(server).list_audit(limit=20)]
+    assert actions.index("monitor.rollback") < actions.index("monitor.promote"), actions
+    assert not _problems(page), page.problems
+
+
+def test_an_operator_sees_monitors_but_cannot_change_them(page, server, login, shipped):
+    page.set_viewport_size(SIZE)
+    name, password = server.operator
+    login(page, name, password, next_path="/review")
+    page.get_by_test_id("nav-monitors").click()
+    page.wait_for_url("**/monitors")
+    expect(page.get_by_test_id(f"version-{shipped['id']}")).to_be_visible()
+    expect(page.get_by_test_id("rollback")).to_be_hidden()
+    expect(page.get_by_test_id("calib-form")).to_be_hidden()
+    assert page.locator('[data-testid^="promote-"]').count() == 0
+    with httpx.Client(base_url=server.url, timeout=10.0) as c:
+        r = c.post("/api/auth/login", json={"username": name, "password": password})
+        csrf = r.json()["csrf_token"]
+        r = c.post("/api/monitors/rollback", headers={"X-CSRF-Token": csrf})
+        assert r.status_code == 403, r.text
+
+
+@pytest.fixture(scope="module")
+def triggered_session(server) -> dict:
+    """A recorded C4 session (the right arm blocked, seed 7) with the real monitor's trigger,
+    stored with the real store (as tests/browser/test_review.py makes one)."""
+    from backend.runtime.session import run_sim_session
+    from drivers.sim.episode import EpisodeConfig
+    from monitor import make_monitor
+
+    rec = server.data_dir / "sessions" / "monitors-c4-right-box.mcap"
+    rec.parent.mkdir(parents=True, exist_ok=True)
+    episode = {"task": "both", "scenario": "C4", "seed": 7, "target_arm": "right", "variant": "box"}
+    cfg = EpisodeConfig(**episode, seconds=6.0)
+    res = run_sim_session(cfg, make_monitor("patch"), record=rec, stop_when_done=False)
+    (trigger,) = [e for e in res.events if e.arm == "right" and e.from_mode == "run"]
+    store = _store(server)
+    sid = store.begin_session(
+        cell="sim",
+        driver="sim",
+        monitor=res.monitor,
+        checkpoint=None,
+        recording=str(rec),
+        episode=episode,
+        pid=os.getpid(),
+    )
+    store.end_session(sid, status="ended", outcome={"end": res.end, "ticks": res.n_ticks})
+    return {"id": sid, "trigger_t": float(trigger.t)}
+
+
+def test_a_trigger_marked_as_a_false_alarm(page, server, login, shot, triggered_session):
+    page.set_viewport_size(SIZE)
+    sid, t_trig = triggered_session["id"], triggered_session["trigger_t"]
+    name, password = server.operator
+    login(page, name, password, next_path="/review")
+    page.get_by_test_id(f"session-{sid}").click()
+    expect(page.get_by_test_id("timeline-canvas")).to_have_attribute("data-drawn", "true")
+
+    box = page.get_by_test_id("label-false-alarm")
+    expect(box).not_to_be_checked()
+    page.get_by_test_id("label-cls").select_option("C4")
+    expect(box).to_be_disabled()
+    page.get_by_test_id("label-cls").select_option("")
+
+    action = page.locator('[data-testid^="event-fa-"]').first
+    action.scroll_into_view_if_needed()
+    action.click()
+    expect(box).to_be_checked()
+    expect(box).to_be_enabled()
+    expect(page.get_by_test_id("label-arm")).to_have_value("right")
+    expect(page.get_by_test_id("label-cls")).to_have_value("C1")
+    t0 = float(page.get_by_test_id("label-t0").input_value())
+    t1 = float(page.get_by_test_id("label-t1").input_value())
+    assert t0 <= t_trig <= t1 and t1 > t0, (t0, t_trig, t1)
+    expect(page.get_by_test_id("label-false-alarm-hint")).to_have_text(
+        "the monitor triggered and nothing needed a person"
+    )
+
+    page.get_by_test_id("label-submit").click()
+    badge = page.locator('[data-testid^="label-fa-"]').filter(has_text="false alarm")
+    expect(badge).to_have_count(1)
+    label_id = int(badge.get_attribute("data-testid").removeprefix("label-fa-"))
+    item = page.get_by_test_id(f"label-{label_id}")
+    expect(item).to_have_attribute("data-false-alarm", "true")
+    expect(box).not_to_be_checked()  # the form is ready for the next label
+    shot(page, "review_false_alarm")
+    (stored,) = [x for x in _store(server).list_labels(session_id=sid) if x["id"] == label_id]
+    assert (stored["false_alarm"], stored["cls"], stored["arm"]) == (True, "C1", "right")
+    assert not _problems(page), page.problems
