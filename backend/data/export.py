@@ -174,6 +174,7 @@ def _window(lab: dict[str, Any], eid: str) -> dict[str, Any]:
         "t0": lab["t0"],
         "t1": lab["t1"],
         "cls": lab["cls"],
+        "false_alarm": bool(lab.get("false_alarm", False)),
         "note": lab.get("note") or "",
         "created_by": lab.get("created_by_name"),
         "created_at": lab.get("created_at"),
