@@ -41,6 +41,7 @@ from typing import Any
 
 from backend.data.store import ConflictError, Store, process_started_at
 from backend.runtime.monitor_jobs import JobCancelled, check_params, estimate_job, json_ready
+from patchmon.errors import ConfigError, PatchmonError
 
 log = logging.getLogger(__name__)
 
@@ -82,14 +83,20 @@ class JobRunner:
     # ------------------------------------------------------------------ API
 
     def estimate(self, kind: str, params: Mapping[str, Any]) -> dict[str, Any]:
-        """What a job would cost (parameters checked first)."""
+        """What a job would cost (parameters checked first). Its inputs not being usable (a
+        recording unreadable, a dataset broken) is a ``ConfigError`` too."""
         p = check_params(self.store, kind, params)
-        return estimate_job(self.store, kind, p, data_dir=self.data_dir)
+        try:
+            return estimate_job(self.store, kind, p, data_dir=self.data_dir)
+        except ConfigError:
+            raise
+        except PatchmonError as exc:
+            raise ConfigError(f"cannot start a {kind} job: {exc}") from exc
 
     def submit(self, kind: str, params: Mapping[str, Any], *, by: int | None) -> dict[str, Any]:
         """Check, estimate and queue a job, starting it when nothing else runs; its row."""
         p = check_params(self.store, kind, params)
-        est = estimate_job(self.store, kind, p, data_dir=self.data_dir)
+        est = self.estimate(kind, p)
         job = self.store.create_job(kind=kind, params=p, by=by, estimate=json_ready(est))
         work = self.data_dir / "jobs" / str(job["id"])
         work.mkdir(parents=True, exist_ok=True)

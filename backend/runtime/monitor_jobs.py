@@ -109,6 +109,9 @@ def _version(store, params: Mapping[str, Any], key: str, *, required: bool = Fal
         if required:
             raise ConfigError(f"{key} is required: the id of a monitor version")
         active = store.active_version()
+        if active is None:  # promoted for one cell only: the newest promotion of any cell
+            newest = store.list_promotions(limit=1)
+            active = store.get_version(newest[0]["version_id"]) if newest else None
         if active is None:
             raise ConfigError(
                 f"no {key} given and no monitor version is active: promote one first "
