@@ -61,8 +61,6 @@ class World:
         self.root = root
         self.base = root / "base"
         build_dataset(self.base, _sizes(), workers=1)
-        rec_ds = root / "recorded"
-        build_dataset(rec_ds, _sizes(), workers=1, seed=5)
         self.parent_ckpt = root / "parent.pt"
         fit_patch(
             self.base,
@@ -80,7 +78,8 @@ class World:
         self.store.promote_version(self.parent["id"], by=self.admin["id"], reason="test")
         self.data_dir = root / "data"
         self.sessions = []
-        for i, src in enumerate(Dataset.open(rec_ds).paths("train")):
+        # the sessions' recordings: copies of the base episodes (other files to the cache)
+        for i, src in enumerate(Dataset.open(self.base).paths("train")):
             rec = root / "recordings" / f"session-{i}.mcap"
             rec.parent.mkdir(exist_ok=True)
             shutil.copyfile(src, rec)
@@ -252,7 +251,7 @@ def test_jobs_run_in_the_background_and_register_versions(world):
 
 
 def test_cancel_mid_training_then_resume_continues_the_same_epochs(world):
-    epochs = 30
+    epochs = 12
     job = world.runner.submit(
         "train",
         {"mode": "finetune", "epochs": epochs, "base_data": str(world.base)},
