@@ -228,8 +228,9 @@ def estimate(
 ) -> dict[str, Any]:
     """What :func:`retrain` of ``parent`` on ``train_dir`` will cost, before it starts.
 
-    Counts are the data's: monitor ticks (every ``stride``-th frame) of each episode, those of
-    episodes the latent cache lacks, windows per arm (each tick with a full history: ticks less
+    Counts are the data's: recorded frames, monitor ticks (every ``stride``-th frame: each
+    encodes the top view and both wrists) of each episode and those of episodes the latent
+    cache lacks, windows per arm (each tick with a full history: ticks less
     the history span per episode, split into train / validation episodes as the fit splits
     them) and the bytes the cache grows by. Seconds are measured: a few real frames of the first
     episode encoded and a few F_θ Adam steps timed here with ``threads`` torch threads, scaled
@@ -251,10 +252,11 @@ def estimate(
     encoder = make_monitor_encoder(mon.config.encoder, weights=weights)
     cache = LatentCache(cache_dir or train_dir / ".latent_cache", encoder, stride=tc.stride)
     span = max(cfg.L, cfg.n_states - 1, cfg.n_actions - 1)
-    ticks, windows, missing = {}, {}, {}
+    frames, ticks, windows, missing = {}, {}, {}, {}
     for p in paths:
         full = train_dir / p
-        n = -(-_readable(full, f"episode {p}").n_frames // tc.stride)
+        frames[p] = _readable(full, f"episode {p}").n_frames
+        n = -(-frames[p] // tc.stride)
         ticks[p], windows[p] = n, max(0, n - span)
         missing[p] = not (cache.entry_dir(full) / "meta.json").is_file()
     train_eps, val_eps = split_episodes(paths, tc.val_fraction, tc.seed)
@@ -278,8 +280,9 @@ def estimate(
         "stride": tc.stride,
         "episodes": len(paths),
         "episodes_cached": sum(not m for m in missing.values()),
-        "frames": sum(ticks.values()),
-        "frames_to_encode": to_encode,
+        "frames": sum(frames.values()),
+        "ticks": sum(ticks.values()),
+        "ticks_to_encode": to_encode,
         "windows_per_arm": n_train + n_val,
         "train_windows_per_arm": n_train,
         "val_windows_per_arm": n_val,

@@ -123,11 +123,12 @@ def test_estimate_counts_the_data_and_measures_the_time(
     d = tmp_path / "set"
     train_set(base, [(1, sessions[0]), (2, sessions[1])], d)
     est = estimate(d, parent=parent, mode="finetune", epochs=1, cache_dir=cache_dir)
-    ticks = {p: -(-RecordingReader(p).n_frames // STRIDE) for p in Dataset.open(d).paths("train")}
+    n = {p: RecordingReader(p).n_frames for p in Dataset.open(d).paths("train")}
+    ticks = {p: -(-f // STRIDE) for p, f in n.items()}
     new_ticks = sum(ticks[p.resolve()] for p in sessions)
-    assert est["frames"] == sum(ticks.values())
+    assert est["frames"] == sum(n.values()) and est["ticks"] == sum(ticks.values())
     assert est["episodes"] == 4 and est["episodes_cached"] == 2  # the parent's fit cached the base
-    assert est["frames_to_encode"] == new_ticks
+    assert est["ticks_to_encode"] == new_ticks
     assert est["cache_bytes_new"] > new_ticks * 3 * 128 * 16 * 16 * 2
     assert est["cache_bytes_total"] > est["cache_bytes_new"]
     assert est["epochs"] == 1 and est["lr"] == 3e-4 and est["stride"] == STRIDE
@@ -156,7 +157,7 @@ def test_estimate_counts_the_data_and_measures_the_time(
     assert {st for st, *_ in seen} == {"encode", "train left", "train right"}
     # the cache now holds every episode: nothing left to encode
     again = estimate(d, parent=parent, epochs=1, cache_dir=cache_dir)
-    assert again["frames_to_encode"] == 0 and again["seconds_by_stage"]["encode"] == 0
+    assert again["ticks_to_encode"] == 0 and again["seconds_by_stage"]["encode"] == 0
     # the checkpoint keeps the parent's settings and gate, and says how it was made
     saved = PatchMonitor.from_checkpoint(tmp_path / "child.pt")
     p = PatchMonitor.from_checkpoint(parent)

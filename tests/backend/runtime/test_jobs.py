@@ -202,7 +202,7 @@ def test_jobs_run_in_the_background_and_register_versions(world):
     assert world.store.get_job(train["id"])["status"] == "queued"  # one job at a time
     assert world.runner.process(cal["id"]) is not None
     assert world.runner.process(train["id"]) is None
-    assert train["estimate"]["frames_to_encode"] == est["frames_to_encode"]
+    assert train["estimate"]["ticks_to_encode"] == est["ticks_to_encode"] > 0
 
     cal = world.wait(cal["id"])
     assert cal["status"] == "done", world.log(cal)
