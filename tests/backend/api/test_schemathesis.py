@@ -41,6 +41,7 @@ from sqlalchemy import text
 from backend.api.app import create_app
 from backend.api.auth import COOKIE, CSRF_HEADER, new_csrf_token, new_token, token_digest
 from backend.data.store import Store
+from backend.runtime.jobs import JobRunner
 from backend.runtime.live import LiveConfig, LiveService
 from drivers.sim.session import SimSource
 from patchmon.settings import Settings
@@ -118,7 +119,9 @@ def api(store: Store, settings: Settings, live: Any, tmp_path: Path) -> Any:
     live.inject = inject_any_seed
     # the stand-in has no reconnect: an idle simulated cell's own answers it (422, not a rig)
     live.reconnect = LiveService(None, tmp_path / "idle", LiveConfig()).reconnect
-    app = create_app(settings=settings, store=store, live=live)
+    # the real job runner; its job processes are /bin/false (a submitted job fails at once)
+    jobs = JobRunner(store, settings.data_dir, db_url=store.url, python="/bin/false")
+    app = create_app(settings=settings, store=store, live=live, jobs=jobs)
 
     def login(name: str = "ada") -> dict[str, Any]:
         """A fresh login of ``name``, set back to an enabled admin: its cookie and header."""
