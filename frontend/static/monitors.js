@@ -77,7 +77,7 @@ function dataSummary(data) {
   if (typeof data.alpha === "number") parts.push(`α = ${data.alpha}`);
   if (data.mode) parts.push(data.mode === "scratch" ? "from scratch" : "fine-tuned");
   if (typeof data.epochs === "number") parts.push(`${data.epochs} epochs`);
-  if (data.base_data) parts.push(`with ${data.base_data}`);
+  if (data.base_data) parts.push(`with ${String(data.base_data).split("/").filter(Boolean).pop()}`);
   if (data.dataset && typeof data.dataset === "string") parts.push(data.dataset);
   return [parts.join(" · ") || "see hover", JSON.stringify(data, null, 1)];
 }
@@ -109,8 +109,12 @@ function figures(metrics) {
   }
   const tr = metrics.train;
   if (tr && typeof tr === "object") {
-    const loss = tr.val_loss ?? tr.loss ?? tr.final_loss;
-    if (typeof loss === "number") parts.push(`loss ${num(loss, 4)}`);
+    const nll = Object.values(tr.arms ?? {}).filter((a) => typeof a?.val_nll_after === "number");
+    if (nll.length) {
+      const fmt = (k) => nll.map((a) => num(a[k], 3)).join(" / ");
+      parts.push(`validation NLL ${fmt("val_nll_before")} to ${fmt("val_nll_after")}`);
+    }
+    if (typeof tr.wall_seconds === "number") parts.push(`trained in ${fmtSeconds(tr.wall_seconds)}`);
   }
   return [parts.join(" · ") || "see hover", JSON.stringify(metrics, null, 1)];
 }
@@ -392,12 +396,19 @@ function jobTitle(j) {
 
 function jobItem(j) {
   const pr = j.progress ?? {};
-  const frac = pr.total > 0 ? Math.max(0, Math.min(1, (pr.done ?? 0) / pr.total)) : null;
+  const done = j.status === "done";
+  const frac = done ? 1 : pr.total > 0 ? Math.max(0, Math.min(1, (pr.done ?? 0) / pr.total)) : null;
   const running = j.status === "running" || j.status === "queued";
   const line = [];
-  if (pr.stage) line.push(pr.stage);
-  if (pr.total > 0) line.push(`${pr.done ?? 0}/${pr.total}`);
-  if (running && typeof pr.eta_s === "number") line.push(`about ${fmtSeconds(pr.eta_s)} left`);
+  if (done) {
+    const took = (Date.parse(j.ended_at) - Date.parse(j.started_at)) / 1000;
+    if (Number.isFinite(took)) line.push(`took ${fmtSeconds(took)}`);
+  } else {
+    if (pr.stage) line.push(pr.stage);
+    if (pr.total > 0) line.push(`${pr.done ?? 0}/${pr.total}`);
+    if (running && typeof pr.eta_s === "number") line.push(`about ${fmtSeconds(pr.eta_s)} left`);
+    if (running && pr.message) line.push(pr.message);
+  }
   const actions = h("span", { class: "row mo-job-actions" });
   if (can("admin") && running) {
     actions.append(h("button", { type: "button", class: "small", testid: `job-cancel-${j.id}`, onclick: (ev) => jobAction(j, "cancel", ev.currentTarget) }, "Cancel"));
@@ -588,6 +599,13 @@ const COLUMNS = [
   ["TPR_C4", "detects C4", "true-positive rate on blocking objects (C4)"],
   ["BalAcc", "balanced accuracy", "(TNR + TPR_C4) / 2"],
 ];
+/** Where a scored window's truth came from, in words. */
+const SOURCE_WORDS = {
+  label: "labels",
+  intervention: "interventions",
+  false_alarm: "false-alarm labels",
+  clean_session: "clean sessions",
+};
 const GROUPS = [
   ["false_alarm_removed", "False alarms that go away", "good"],
   ["false_alarm_added", "False alarms added", "bad"],
@@ -661,7 +679,11 @@ function metricTable(name, t, testid) {
     h("tr", {}, h("td", { title: `${k}: ${hint}` }, word), h("td", { class: "mono", testid: `${testid}-${k}` }, pct(rates[k]))),
   );
   const countText = (obj) =>
-    obj && typeof obj === "object" ? Object.entries(obj).map(([k, v]) => `${k} ${v}`).join(" · ") : typeof obj === "number" ? String(obj) : "–";
+    obj && typeof obj === "object"
+      ? Object.entries(obj)
+          .map(([k, v]) => `${SOURCE_WORDS[k] ?? k} ${v}`)
+          .join(" · ")
+      : "–";
   return h(
     "div",
     { class: "mo-cmp-table", testid },
@@ -679,13 +701,24 @@ function diffRow(group, item, i) {
   const link = `/review#session=${item.session_id}&t=${t.toFixed(2)}`;
   return h(
     "a",
-    { class: "mo-diff", href: link, testid: `diff-${group}-${i}`, dataset: { session: String(item.session_id), arm: item.arm ?? "" }, title: "Open in Review at this time" },
+    {
+      class: "mo-diff",
+      href: link,
+      testid: `diff-${group}-${i}`,
+      dataset: { session: String(item.session_id), arm: item.arm ?? "" },
+      title: [
+        "Open in Review at this time",
+        typeof item.current_max_rho === "number" ? `highest ρ: active ${num(item.current_max_rho)}, candidate ${num(item.candidate_max_rho)}` : "",
+      ]
+        .filter(Boolean)
+        .join("\n"),
+    },
     h("img", { src: `/api/sessions/${item.session_id}/frame?${q}`, alt: `session ${item.session_id} at ${fmtSessionTime(t, 1)}`, loading: "lazy", width: 96, height: 72 }),
     h("span", { class: "small" },
       h("strong", {}, `#${item.session_id}`), ` ${item.arm ?? ""} arm · ${item.cls ?? ""}`,
       h("br"),
       h("span", { class: "mono" }, `${fmtSessionTime(Number(item.t0), 1).replace(/ s$/, "")}–${fmtSessionTime(Number(item.t1), 1)}`),
-      item.source ? h("span", { class: "muted" }, ` · ${item.source}`) : null,
+      item.source ? h("span", { class: "muted" }, ` · from ${SOURCE_WORDS[item.source] ?? item.source}`) : null,
     ),
   );
 }

@@ -115,7 +115,7 @@ def test_an_admin_promotes_a_version_and_rolls_back(page, server, login, shot, c
     expect(page.get_by_test_id("train-start")).to_be_disabled()
     text = page.locator("body").inner_text()
     assert not [ch for ch in text if ord(ch) >= 0x1F000 or 0x2600 <= ord(ch) <= 0x27BF], text
-    shot(page, "monitors_before_promote", "dashboard_monitors_1280x800.png")
+    shot(page, "monitors_before_promote")
 
     # promote: the confirm says when the cell switches; Cancel changes nothing
     page.get_by_test_id(f"promote-{c}").click()
@@ -227,4 +227,42 @@ def test_a_trigger_marked_as_a_false_alarm(page, server, login, shot, triggered_
     shot(page, "review_false_alarm")
     (stored,) = [x for x in _store(server).list_labels(session_id=sid) if x["id"] == label_id]
     assert (stored["false_alarm"], stored["cls"], stored["arm"]) == (True, "C1", "right")
+    assert not _problems(page), page.problems
+
+
+def test_an_admin_compares_a_version_with_the_active_one(
+    page, server, login, shot, candidate, shipped, triggered_session
+):
+    """A compare job run from the page on the labelled session (the false alarm marked
+    above, or a label made here): its progress in the jobs list, then both tables with their
+    window counts and the four groups of changed windows (none: the candidate is the shipped
+    checkpoint with a note, so it scores the same)."""
+    store = _store(server)
+    sid = triggered_session["id"]
+    if not store.list_labels(session_id=sid):
+        store.create_label(by=None, session_id=sid, arm="right", t0=0.5, t1=2.0, cls="C1")
+    page.set_viewport_size(SIZE)
+    login(page, "admin", _admin_password(server), next_path="/monitors")
+    c = candidate["id"]
+    page.get_by_test_id(f"compare-{c}").click()
+    expect(page.get_by_test_id("compare-title")).to_have_text(
+        f"Compare #{c} with the active #{shipped['id']}"
+    )
+    page.get_by_test_id("compare-start").click()
+    job = page.locator('[data-testid^="job-"][data-kind="compare"]').first
+    expect(job).to_be_visible()
+    expect(job).to_have_attribute("data-status", "done", timeout=600_000)
+    expect(page.get_by_test_id("compare-current")).to_be_visible()
+    for side in ("current", "candidate"):
+        table = page.get_by_test_id(f"compare-{side}")
+        expect(table).to_contain_text("windows: C1")
+        expect(table).to_contain_text("from: label")
+        assert re.fullmatch(r"\d+\.\d%", page.get_by_test_id(f"compare-{side}-FPR_C1").inner_text())
+    for group in ("false_alarm_removed", "false_alarm_added", "detection_lost", "detection_gained"):
+        expect(page.get_by_test_id(f"compare-count-{group}")).to_have_text("0")
+    shot(page, "monitors_compare", "dashboard_monitors_1280x800.png")
+    page.set_viewport_size({"width": 1920, "height": 1080})  # the desktop: all of it in view
+    for testid in ("versions", "compare-current", "compare-candidate", "calib-form", "jobs"):
+        _inside(page, testid)
+    shot(page, "monitors_compare_1920x1080")
     assert not _problems(page), page.problems
