@@ -137,6 +137,7 @@ def test_hooks_change_nothing_and_cancel_then_resume_visits_the_same_epochs(
         **RUN,
     )
     assert hooked.train_nll == plain.train_nll and hooked.val_nll == plain.val_nll
+    assert "init_digest" not in torch.load(plain.checkpoint, weights_only=True)  # as before
     stages = {s for s, *_ in seen}
     assert stages == {"encode", "train left"}
     enc = [(d, t) for s, d, t, _ in seen if s == "encode"]

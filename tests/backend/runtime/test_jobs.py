@@ -291,6 +291,30 @@ def test_cancel_mid_training_then_resume_continues_the_same_epochs(world):
         world.runner.resume(job["id"], by=None)
 
 
+def test_a_failing_job_ends_failed_with_one_line_and_its_traceback_in_the_log(world):
+    """A job whose parent checkpoint has gone since it was queued: the row says why in one
+    line, the traceback is in job.log, the process exits 1."""
+    gone = world.root / "gone.pt"
+    shutil.copyfile(world.parent_ckpt, gone)
+    with gone.open("ab") as f:
+        f.write(b"another file")  # another SHA-256: another version
+    v = world.store.register_version(path=gone, kind="imported")
+    gone.unlink()
+    job = world.store.create_job(kind="train", params={"version_id": v["id"]}, by=None)
+    deadline = time.monotonic() + TIMEOUT_S
+    while world.runner.process(job["id"]) is None:  # the previous job's process may be exiting
+        assert time.monotonic() < deadline
+        world.runner.poll()
+        time.sleep(0.05)
+    proc = world.runner.process(job["id"])
+    job = world.wait(job["id"])
+    assert proc.wait(timeout=TIMEOUT_S) == 1
+    assert job["status"] == "failed" and job["ended_at"]
+    assert job["error"].startswith("CheckpointError: ") and str(gone) in job["error"]
+    assert "\n" not in job["error"] and "Traceback" not in job["error"]
+    assert "Traceback (most recent call last)" in world.log(job)
+
+
 def test_a_queued_job_is_cancelled_at_once(world):
     blocker = world.store.create_job(kind="train", params={}, by=None)
     world.store.update_job(blocker["id"], status="running", pid=os.getpid())  # "running" here
