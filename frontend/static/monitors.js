@@ -99,6 +99,13 @@ function figures(metrics) {
   const conf = cal ? (cal.conformal ?? conformalOf(cal)) : null;
   if (conf && typeof conf.expected_rate === "number") {
     parts.push(`expected false alarms ${pct(conf.expected_rate)}`);
+  } else if (cal) {
+    parts.push(`no guarantee at α = ${cal.alpha ?? conf?.alpha ?? "?"} (${cal.n_windows ?? "?"} clean windows)`);
+  }
+  if (cal && typeof cal.false_alarm_rate_after === "number") {
+    parts.push(
+      `false alarms on its windows ${pct(cal.false_alarm_rate_before)} to ${pct(cal.false_alarm_rate_after)}`,
+    );
   }
   const cmp = latestCompare(metrics);
   const mine = cmp?.candidate?.rates ?? cmp?.candidate ?? null;
@@ -359,7 +366,7 @@ function showCalibration(v) {
   const bySource = cal.windows_by_source
     ? Object.entries(cal.windows_by_source)
         .filter(([, n]) => n)
-        .map(([k, n]) => `${n} ${k.replace(/_/g, " ")}`)
+        .map(([k, n]) => `${n} from ${SOURCE_WORDS[k] ?? k.replace(/_/g, " ")}`)
         .join(", ")
     : "";
   parts.push(

@@ -266,3 +266,44 @@ def test_an_admin_compares_a_version_with_the_active_one(
         _inside(page, testid)
     shot(page, "monitors_compare_1920x1080")
     assert not _problems(page), page.problems
+
+
+def test_an_admin_recalibrates_from_labels_and_reads_the_report(
+    page, server, login, shot, shipped, triggered_session
+):
+    """A recalibration job started from the page on the labelled session runs to its end in
+    the jobs list, links to the new version (recalibrated from labels, made from the shipped
+    one), and that version's report shows η and s_η before and after and the guarantee."""
+    store = _store(server)
+    sid = triggered_session["id"]
+    if not store.list_labels(session_id=sid):
+        store.create_label(by=None, session_id=sid, arm="right", t0=0.5, t1=2.0, cls="C1")
+    page.set_viewport_size(SIZE)
+    login(page, "admin", _admin_password(server), next_path="/monitors")
+    expect(page.get_by_test_id("calib-version")).to_have_value(str(shipped["id"]))
+    page.get_by_test_id("calib-alpha").fill("0.1")
+    expect(page.get_by_test_id("calib-alpha-means")).to_contain_text("At most 10.0% of clean")
+    page.get_by_test_id("calib-sessions").fill(str(sid))
+    page.get_by_test_id("calib-submit").click()
+    job = page.locator('[data-testid^="job-"][data-kind="calibrate"]').first
+    expect(job).to_be_visible()
+    job_id = int(job.get_attribute("data-testid").removeprefix("job-"))
+    expect(job).to_have_attribute("data-status", re.compile("done|failed"), timeout=600_000)
+    row = store.get_job(job_id)
+    assert row["status"] == "done", row["error"]
+    assert row["params"]["alpha"] == 0.1 and row["params"]["session_ids"] == [sid]
+    vid = row["result"]["version_id"]
+    page.get_by_test_id(f"job-version-{job_id}").click()
+    expect(page.get_by_test_id(f"version-kind-{vid}")).to_have_text("recalibrated from labels")
+    expect(page.get_by_test_id(f"version-{vid}")).to_contain_text(f"#{shipped['id']}")
+    expect(page.get_by_test_id(f"version-{vid}")).to_have_attribute("data-active", "false")
+    page.get_by_test_id(f"report-{vid}").click()
+    table = page.get_by_test_id("calibration-table")
+    expect(table).to_contain_text("η (right)")
+    expect(table).to_contain_text("s_η (left)")
+    expect(table).to_contain_text("ρ_on")
+    expect(page.get_by_test_id("calibration-conformal")).to_contain_text("clean windows")
+    guarantee = page.get_by_test_id("calibration-guarantee").inner_text()
+    assert "α = 0.1" in guarantee, guarantee
+    shot(page, "monitors_recalibration_report")
+    assert not _problems(page), page.problems
