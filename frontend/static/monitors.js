@@ -244,7 +244,7 @@ function versionRow(v) {
     h("td", { class: "small", title: figTitle, testid: `version-figures-${v.id}` }, figText),
     h(
       "td",
-      { class: "small", title: fmtWallTimeExact(v.created_at) },
+      { class: "small mo-when", title: fmtWallTimeExact(v.created_at) },
       h("div", {}, v.created_by_name ?? "the system"),
       h("div", { class: "muted" }, fmtWallTime(v.created_at)),
     ),
@@ -329,13 +329,13 @@ function showCalibration(v) {
   $("calibration-title").textContent = `Recalibration report of #${v.id}`;
   const parts = [];
   const arms = cal.arms && typeof cal.arms === "object" ? Object.entries(cal.arms) : [];
-  const row = (sym, hint, before, after, digits = 4) =>
+  const row = (sym, hint, before, after, show = (x) => num(x, 4)) =>
     h(
       "tr",
       {},
       h("td", { title: hint }, sym),
-      h("td", { class: "mono" }, num(before, digits)),
-      h("td", { class: "mono" }, num(after, digits)),
+      h("td", { class: "mono" }, show(before)),
+      h("td", { class: "mono" }, show(after)),
     );
   const rows = [];
   for (const [arm, r] of arms) {
@@ -350,7 +350,7 @@ function showCalibration(v) {
       "the share of the calibration windows where the latch rose",
       cal.false_alarm_rate_before,
       cal.false_alarm_rate_after,
-      3,
+      pct,
     ),
   );
   parts.push(
