@@ -23,9 +23,9 @@
 4. **promote** — the candidate that loses no C4 detection and raises the fewest false alarms
    (fewer than the active version's) is promoted; one more session shows the cell running it.
 
-Seeds: :data:`SEED_BASE` + 1000 × ``seed`` + i for the i-th session (the dataset splits' seeds
-are below it; ``seed`` 0 is the reported run, other values are development runs). The
-exploration that chose the mix used seeds from :data:`DEV_SEED_BASE` only.
+Seeds: :data:`SEED_BASE` + 1000 × ``seed`` + i for the i-th session (above every split of the
+datasets of seeds 0–19). The mix and the choice rule were fixed on an exploration of seeds from
+:data:`DEV_SEED_BASE` on, which no run draws; nothing is tuned on a run's seeds.
 """
 
 from __future__ import annotations
