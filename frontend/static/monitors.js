@@ -581,9 +581,10 @@ function setupForms() {
 /** An estimate (JobEstimate) in words: frames, windows, time; the whole on hover. */
 function estimateWords(est) {
   const what = [];
-  if (est.sessions != null) what.push(`${est.sessions} sessions`);
-  if (est.frames != null) what.push(`${est.frames} frames`);
-  if (est.windows != null) what.push(`${est.windows} windows per arm`);
+  const n = (k, word) => `${k} ${word}${k === 1 ? "" : "s"}`;
+  if (est.sessions != null) what.push(n(est.sessions, "session"));
+  if (est.frames != null) what.push(n(est.frames, "frame"));
+  if (est.windows != null) what.push(`${n(est.windows, "window")} per arm`);
   const lines = [
     h(
       "div",

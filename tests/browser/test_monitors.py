@@ -273,7 +273,8 @@ def test_an_admin_recalibrates_from_labels_and_reads_the_report(
 ):
     """A recalibration job started from the page on the labelled session runs to its end in
     the jobs list, links to the new version (recalibrated from labels, made from the shipped
-    one), and that version's report shows η and s_η before and after and the guarantee."""
+    one), and that version's report shows η and s_η before and after and the guarantee; the
+    retrain form shows its estimate before it offers Start."""
     store = _store(server)
     sid = triggered_session["id"]
     if not store.list_labels(session_id=sid):
@@ -306,4 +307,21 @@ def test_an_admin_recalibrates_from_labels_and_reads_the_report(
     guarantee = page.get_by_test_id("calibration-guarantee").inner_text()
     assert "α = 0.1" in guarantee, guarantee
     shot(page, "monitors_recalibration_report")
+
+    # retraining: the estimate first (measured on the labelled clean session), then Start;
+    # a change of the form asks for a new estimate
+    page.get_by_test_id("train-epochs").fill("2")
+    start = page.get_by_test_id("train-start")
+    expect(start).to_be_disabled()
+    page.get_by_test_id("train-estimate").click()
+    text = page.get_by_test_id("train-estimate-text")
+    expect(text).to_contain_text("frames", timeout=300_000)
+    assert re.search(
+        r"1 session, \d+ frames, \d+ windows per arm; about .+ on this server", text.inner_text()
+    )
+    expect(start).to_be_enabled()
+    page.get_by_test_id("train-mode").select_option("scratch")
+    expect(start).to_be_disabled()
+    expect(page.get_by_test_id("train-estimate-result")).to_be_hidden()
+    assert not store.list_jobs(kind="train")  # an estimate starts nothing
     assert not _problems(page), page.problems
