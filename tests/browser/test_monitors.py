@@ -325,3 +325,48 @@ def test_an_admin_recalibrates_from_labels_and_reads_the_report(
     expect(page.get_by_test_id("train-estimate-result")).to_be_hidden()
     assert not store.list_jobs(kind="train")  # an estimate starts nothing
     assert not _problems(page), page.problems
+
+
+def test_a_comparison_lists_the_windows_that_change_with_their_frames(
+    page, server, login, shipped, triggered_session
+):
+    """A candidate that triggers far less (the shipped checkpoint with ρ_on at 0.95) compared
+    with the active one: the false alarms that go away are listed, each with its recorded
+    frame (loaded) and a link that opens Review on that session at that time."""
+    from monitor import DEFAULT_CHECKPOINT
+    from monitor.base import read_blob, save_blob
+
+    store = _store(server)
+    sid = triggered_session["id"]
+    if not store.list_labels(session_id=sid):
+        store.create_label(by=None, session_id=sid, arm="right", t0=0.5, t1=2.0, cls="C1")
+    blob = read_blob(DEFAULT_CHECKPOINT)
+    blob["config"]["latch"]["rho_on"] = 0.95
+    path = server.data_dir / "monitors" / "deaf.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_blob(blob, path)
+    deaf = store.register_version(path=path, kind="imported", note="rho_on 0.95")
+    page.set_viewport_size(SIZE)
+    login(page, "admin", _admin_password(server), next_path="/monitors")
+    page.get_by_test_id(f"compare-{deaf['id']}").click()
+    page.get_by_test_id("compare-start").click()
+    expect(page.get_by_test_id("compare-current")).to_be_visible(timeout=600_000)
+    removed = page.get_by_test_id("compare-group-false_alarm_removed")
+    n = int(removed.get_attribute("data-n"))
+    assert n > 0, page.get_by_test_id("compare-groups").inner_text()
+    expect(page.get_by_test_id("compare-count-false_alarm_removed")).to_have_text(str(n))
+    expect(page.get_by_test_id("compare-count-detection_gained")).to_have_text("0")
+    first = page.get_by_test_id("diff-false_alarm_removed-0")
+    first.scroll_into_view_if_needed()
+    expect(first).to_have_attribute("data-session", str(sid))
+    img = first.locator("img")
+    page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=img.element_handle())
+    src = img.get_attribute("src")
+    assert re.fullmatch(rf"/api/sessions/{sid}/frame\?t=\d+\.\d{{3}}&layers=P%2CX%2CK", src), src
+    href = first.get_attribute("href")
+    m = re.fullmatch(rf"/review#session={sid}&t=(\d+\.\d+)", href)
+    assert m, href
+    first.click()
+    page.wait_for_url(f"**/review#session={sid}*")
+    expect(page.get_by_test_id("scrub")).to_have_attribute("data-t", f"{float(m.group(1)):.3f}")
+    assert not _problems(page), page.problems
