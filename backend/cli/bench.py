@@ -759,7 +759,7 @@ def bench_feedback(
         typer.Option(
             min=0,
             max=(SEED_MAX - 800_000) // 1000 - 1,
-            help="Episode split: 0 = the reported run (seeds 800000+); 1, 2, ... development.",
+            help="Episode split: session i has the seed 800000 + 1000*SEED + i.",
         ),
     ] = 0,
     force: ForceOpt = False,
