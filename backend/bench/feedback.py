@@ -8,12 +8,12 @@
    (:class:`~backend.runtime.live.LiveService`, as fast as the machine allows, human
    interventions approved after ``approve_after_s``), each a session row with its MCAP
    recording and the monitor version that ran it. The mix (:data:`CYCLE`): clean C1, C2
-   clutter beside the paths and C4 obstructions of each arm (the other arm of a C4 episode is a
-   C2 arm beside the obstacle).
+   clutter beside the paths (near misses, and the unseen look's clutter) and the foam C4 on
+   each arm (the other arm of a C4 episode is a C2 arm beside the obstacle).
 2. **label** — the sessions are split in two halves, each kind of episode run twice in a row: the
    *calibration* half (what recalibration and retraining may see) and the *held-out* half (what
    the table is scored on). Every session is labelled as an operator would in Review, written
-   from the simulator's truth (:func:`backend.data.labelled.labels_from_truth`); on the
+   from the simulator's truth (:func:`backend.bench.score.labels_from_truth`); on the
    calibration half, every run of triggers of a C1 or C2 arm gets a *false alarm* label.
 3. **calibrate, train, compare** — the dashboard's job functions
    (:mod:`backend.runtime.monitor_jobs`): recalibrate the active version on the calibration
