@@ -6,7 +6,9 @@ allow without retraining:
 
 1. **η, s_η per arm** (eq. 4, appendix "Score and Threshold Audit"): the checkpoint's rule on
    the new clean data. η = the ``percentile`` (the checkpoint's, p99.5) of the per-patch
-   residuals e_t inside the arm's clean-session spans, s_η = that percentile − their median.
+   residuals e_t inside the arm's clean-session spans where the robot's own motion explains
+   nothing (S_t < :data:`UNEXPLAINED_S`: the patches where a residual can become evidence),
+   s_η = that percentile − their median.
    Each is never set below the checkpoint's own value: what D_train showed to be normal stays
    normal. False-alarm spans do not enter η: they hold the change that raised the alarm, whose
    residuals are not the normal scene's (p99.5 over them lifts η to that change's level and
@@ -58,6 +60,10 @@ FALSE_ALARM = "false_alarm"
 ``C1``) is a clean session: its residuals refit η and s_η; every source gives ρ_on windows."""
 
 SOURCES = ("clean_session", FALSE_ALARM)
+CLEAN_SOURCES = frozenset({"clean_session", "C1"})
+"""Span sources whose residuals refit η and s_η (a clean scene). Every other source (a false
+alarm; a C2 / C3 label: something beside the path or passing through it, nothing needed a
+person) gives ρ_on windows only: its residuals hold the change itself."""
 """The span sources the report always counts windows by (others under their own name)."""
 
 HOLD_GATES = frozenset(
@@ -69,6 +75,13 @@ contact holds): a tick the replay showed under one of them never breaks a run in
 COUNT_GATES = frozenset({"occluded", "occluded-count", "occluded-contact"})
 """Occluded ticks: the occlusion hold may count them whatever ρ_t is."""
 
+ROUNDS = 3
+"""At most this many replays at raised thresholds (each scores the windows again)."""
+UNEXPLAINED_S = 0.5
+"""η's residuals are the patches whose self-motion support S_t is below this: where a residual
+can become evidence (X = ψ(e)(1 − S)). The robot's own sweep, which S_t explains, holds the
+largest residuals of a replay (its prediction runs from the belief, not from the observed
+latents as in D_train's teacher-forced residuals) and would set η to the arm's motion."""
 Progress = Callable[[str, int, int, str], None]
 
 
@@ -212,6 +225,18 @@ def _inside(t: float, spans: Sequence[CleanSpan]) -> bool:
     return any(s.t0 <= t < s.t1 for s in spans)
 
 
+def _evidence_residuals(sig: Any) -> np.ndarray:
+    """The residuals of one tick that can become corridor evidence: inside the corridor
+    (P_t ≥ 0.5) where the robot's own motion explains nothing (S_t < :data:`UNEXPLAINED_S`)."""
+    e = np.asarray(sig.e, np.float32)
+    keep = np.ones(e.shape, bool)
+    if sig.S is not None:
+        keep &= np.asarray(sig.S) < UNEXPLAINED_S
+    if sig.P is not None:
+        keep &= np.asarray(sig.P) >= 0.5
+    return e[keep].ravel()
+
+
 def _replay(
     path: Path,
     monitor: PatchMonitor,
@@ -227,7 +252,7 @@ def _replay(
         reader = RecordingReader(path)
     except RecordingError as exc:
         raise RecalibrationError(f"cannot read the recording of a span: {exc}") from exc
-    by_arm = {arm: [s for s in spans if s.arm == arm and s.source != FALSE_ALARM] for arm in ARMS}
+    by_arm = {arm: [s for s in spans if s.arm == arm and s.source in CLEAN_SOURCES] for arm in ARMS}
     traces = {arm: _Trace() for arm in ARMS}
     monitor.reset()
     try:
@@ -244,7 +269,7 @@ def _replay(
                 gate = "failsafe" if sig.failsafe else (sig.latch.gated if sig.latch else "")
                 tr.gated.append(gate)
                 if residuals and sig.e is not None and _inside(f.t, by_arm[arm]):
-                    tr.residuals.append(np.asarray(sig.e, np.float32).ravel())
+                    tr.residuals.append(_evidence_residuals(sig))
     except RecordingError as exc:
         raise RecalibrationError(f"cannot read the recording of a span: {exc}") from exc
     if not traces[ARMS[0]].t:
@@ -254,8 +279,13 @@ def _replay(
 
 def _windows(t: np.ndarray, span: CleanSpan, window_ticks: int) -> list[tuple[int, int]]:
     """Non-overlapping windows of ``window_ticks`` consecutive ticks inside the span (a
-    shorter remainder at its end is left out)."""
+    shorter remainder at its end is left out). A false alarm's span shorter than a window (a
+    trigger that released within a second) gives the one window from its first tick on, so
+    the trigger it marks is never left out."""
     idx = np.flatnonzero((t >= span.t0) & (t < span.t1))
+    if span.source == FALSE_ALARM and 0 < len(idx) < window_ticks:
+        i0 = int(idx[0])
+        return [(i0, min(i0 + window_ticks, len(t)))]
     out = []
     for k in range(len(idx) // window_ticks):
         part = idx[k * window_ticks : (k + 1) * window_ticks]
@@ -296,6 +326,49 @@ def _ceil_grid(x: float, step: float = 1e-4) -> float:
     return v if v > x else float(np.nextafter(x, math.inf))
 
 
+def _floor_grid(x: float, step: float = 1e-4) -> float:
+    """The largest multiple of ``step`` at or below ``x`` (a ρ_on the latch still reaches)."""
+    return round(math.floor(x / step) * step, 10)
+
+
+def _span_ticks(tr: _Trace, span: CleanSpan) -> tuple[int, int] | None:
+    t = np.asarray(tr.t)
+    idx = np.flatnonzero((t >= span.t0) & (t < span.t1))
+    return (int(idx[0]), int(idx[-1]) + 1) if idx.size else None
+
+
+def _detected(
+    traces: dict[Path, dict[str, _Trace]],
+    pos_rec: dict[Path, list[CleanSpan]],
+    latch: LatchConfig,
+) -> list[CleanSpan]:
+    """The positive spans whose latch is up at one of their ticks in ``traces``."""
+    out = []
+    for path, spans in pos_rec.items():
+        for sp in spans:
+            tr = traces[path][sp.arm]
+            w = _span_ticks(tr, sp)
+            if w is not None and any(tr.y[w[0] : w[1]]):
+                out.append(sp)
+    return out
+
+
+def _positive_levels(
+    traces: dict[Path, dict[str, _Trace]], spans: Sequence[CleanSpan], latch: LatchConfig
+) -> list[tuple[CleanSpan, float]]:
+    """Per positive span, the largest ρ_on at which the latch could rise in it (its window
+    score over the whole span, the ticks before it counting) under ``traces``' ρ_t."""
+    out = []
+    for sp in spans:
+        tr = traces[sp.recording][sp.arm]
+        w = _span_ticks(tr, sp)
+        if w is None:
+            continue
+        (lv,) = window_scores(tr.rho, [w], latch, tr.gated)
+        out.append((sp, float(lv)))
+    return out
+
+
 def rho_thresholds(conf: ConformalThreshold, latch: LatchConfig) -> tuple[float, float, str]:
     """ρ_on and ρ_off from the conformal threshold of the window scores: ρ_on the smallest
     multiple of 10⁻⁴ strictly above it (the latch rises on ``ρ ≥ ρ_on``) and never below
@@ -331,9 +404,16 @@ def recalibrate(
     stride: int | None = None,
     progress: Progress | None = None,
     cancelled: Callable[[], bool] | None = None,
+    positives: Sequence[CleanSpan] = (),
 ) -> tuple[PatchMonitor, dict[str, Any]]:
     """New thresholds for ``monitor`` from clean ``spans`` (module docstring): returns a new
     PatchMonitor (the same F_θ, the new η, s_η per arm and latch) and a JSON-ready report.
+
+    ``positives``: spans where an operator said something needed a person (C4 labels, approved
+    human interventions). Every one the checkpoint detects is kept detected: an arm's η and
+    s_η stay the checkpoint's where the refit ones would lose one of its detections, and ρ_on
+    is capped below the lowest level at which a kept detection's latch still rises (the report
+    says when the cap binds: the conformal bound at α then does not hold).
 
     ``percentile``: η's percentile (default the checkpoint's ``config.percentile``);
     ``window_ticks``: a window's length in monitor ticks (15 at 15 Hz: 1 s); ``stride``: the
@@ -380,14 +460,23 @@ def recalibrate(
     if missing:
         raise RecalibrationError(f"the monitor has no calibration for arm(s) {missing}")
 
+    positives = list(positives)
+    for s in positives:
+        if not isinstance(s, CleanSpan):
+            raise RecalibrationError(f"positives must be CleanSpan, got {type(s).__name__}")
     by_rec: dict[Path, list[CleanSpan]] = defaultdict(list)
     for s in spans:
         by_rec[s.recording].append(s)
+    pos_rec: dict[Path, list[CleanSpan]] = defaultdict(list)
+    for s in positives:
+        pos_rec[s.recording].append(s)
+        by_rec.setdefault(s.recording, [])
     recordings = sorted(by_rec)
     for path in recordings:
         if not path.is_file():
             raise RecalibrationError(
-                f"the recording of {len(by_rec[path])} span(s) is not there: {path}"
+                f"the recording of {len(by_rec[path]) + len(pos_rec[path])} span(s) is not "
+                f"there: {path}"
             )
     warnings: list[str] = []
 
@@ -478,28 +567,86 @@ def recalibrate(
     latch0 = cfg.latch
     mid_mon = _monitor_with(monitor, calibration, latch0)
     mid = stage("replay-calibrated", mid_mon, residuals=False) if changed else before
-    for path in recordings:
-        for arm in ARMS:
-            mine = [w for w in windows if w["recording"] == str(path) and w["arm"] == arm]
-            if not mine:
-                continue
-            tr = mid[path][arm]
-            sc = window_scores(tr.rho, [w["i"] for w in mine], latch0, tr.gated)
-            for w, v in zip(mine, sc, strict=True):
-                w["score"] = float(v)
-    scores = np.array([w["score"] for w in windows])
+    kept = _detected(before, pos_rec, latch0)
+    levels = _positive_levels(mid, kept, latch0)
+    lost_arms = sorted({p.arm for p, lv in levels if lv < latch0.rho_on})
+    for arm in lost_arms:  # the refit η would lose a detection on this arm: keep the old one
+        old = monitor.calibration[arm]
+        n_lost = sum(1 for p, lv in levels if p.arm == arm and lv < latch0.rho_on)
+        calibration[arm] = Calibration(old.eta, old.s_eta)
+        arms_report[arm].update(
+            eta_after=old.eta,
+            s_eta_after=old.s_eta,
+            eta_kept=True,
+            s_eta_kept=True,
+            reason=f"η and s_η kept: the refit ones (η {arms_report[arm].get('eta_clean', 0):.4g}) "
+            f"would lose {n_lost} of the arm's labelled detections",
+        )
+    if lost_arms:
+        changed = any(
+            (calibration[a].eta, calibration[a].s_eta)
+            != (monitor.calibration[a].eta, monitor.calibration[a].s_eta)
+            for a in ARMS
+        )
+        mid_mon = _monitor_with(monitor, calibration, latch0)
+        mid = stage("replay-calibrated", mid_mon, residuals=False) if changed else before
+        levels = _positive_levels(mid, kept, latch0)
+
+    def score(traces: dict[Path, dict[str, _Trace]], latch: LatchConfig) -> np.ndarray:
+        for path in recordings:
+            for arm in ARMS:
+                mine = [w for w in windows if w["recording"] == str(path) and w["arm"] == arm]
+                if not mine:
+                    continue
+                tr = traces[path][arm]
+                sc = window_scores(tr.rho, [w["i"] for w in mine], latch, tr.gated)
+                for w, v in zip(mine, sc, strict=True):
+                    w["score"] = float(v)
+        return np.array([w["score"] for w in windows])
+
+    # 4. ρ_on by split conformal, never below the checkpoint's; ρ_off at its ratio. The scores
+    # are read from a replay, and the latch feeds back into the belief (another ρ_on changes
+    # later ticks' ρ_t): so the windows are scored again on the replay at the new thresholds,
+    # and ρ_on raised again where they ask, for at most ROUNDS replays.
+    latch_cur, traces, rounds = latch0, mid, []
+    capped = False
+    for _ in range(ROUNDS):
+        scores = score(traces, latch_cur)
+        conf: ConformalThreshold = conformal_threshold(scores, alpha, what="clean window")
+        rho_on, rho_off, rho_reason = rho_thresholds(conf, latch_cur)
+        cap = min((lv for _, lv in _positive_levels(traces, kept, latch_cur)), default=math.inf)
+        if rho_on > latch_cur.rho_on and rho_on > cap:
+            new_on = max(latch_cur.rho_on, _floor_grid(cap))
+            capped = True
+            rho_reason = (
+                f"ρ_on capped at {new_on:.4g} (the conformal threshold asks {rho_on:.4g}) to keep "
+                f"the {len(kept)} labelled detection(s) the checkpoint makes: the bound at α "
+                "does not hold at this ρ_on; the calibration windows' false alarms after are "
+                "measured below"
+            )
+            rho_on, rho_off = new_on, new_on * (latch0.rho_off / latch0.rho_on)
+        latch1 = replace(latch_cur, rho_on=rho_on, rho_off=rho_off)
+        if latch1 == latch_cur:
+            break
+        rounds.append(rho_on)
+        new = _monitor_with(monitor, calibration, latch1)
+        traces = stage("replay-recalibrated", new, residuals=False)
+        latch_cur = latch1
+        if capped:
+            break
+    latch1 = latch_cur
+    rho_on, rho_off = latch1.rho_on, latch1.rho_off
+    if rounds and not capped:
+        rho_reason = ""  # raised (the last round's "kept" speaks of its own start)
+    new = _monitor_with(monitor, calibration, latch1)
+    levels = _positive_levels(traces, kept, latch1)
+    cap = min((lv for _, lv in levels), default=math.inf)
     for w in windows:  # JSON-ready: a window a hold made unbounded scores None (+∞)
         if not math.isfinite(w["score"]):
             w["score"] = None
 
-    # 4. ρ_on by split conformal, never below the checkpoint's; ρ_off at its ratio
-    conf: ConformalThreshold = conformal_threshold(scores, alpha, what="clean window")
-    rho_on, rho_off, rho_reason = rho_thresholds(conf, latch0)
-    latch1 = replace(latch0, rho_on=rho_on, rho_off=rho_off)
-    new = _monitor_with(monitor, calibration, latch1)
-
     # 5. the real latch on the calibration windows, before and after
-    after = stage("replay-recalibrated", new, residuals=False) if latch1 != latch0 else mid
+    after = traces
     by_source: dict[str, int] = defaultdict(int)
     fa_source: dict[str, dict[str, int]] = defaultdict(lambda: {"before": 0, "after": 0})
     fa_before = fa_after = 0
@@ -524,7 +671,13 @@ def recalibrate(
             "eta": {a: calibration[a].eta for a in ARMS},
         },
     }
-    if not conf.finite:
+    pos_after = _detected(after, pos_rec, latch1) if pos_rec else []
+    if capped:
+        guarantee = (
+            f"No guarantee at α = {alpha:g}: {rho_reason}. Of the {n} calibration windows "
+            f"{fa_after} raise a false alarm after (before: {fa_before})."
+        )
+    elif not conf.finite:
         guarantee = (
             f"No guarantee at α = {alpha:g}: {conf.reason}. η and s_η were refit; ρ_on is the "
             "checkpoint's."
@@ -571,11 +724,21 @@ def recalibrate(
         "false_alarm_rate_after": fa_after / n,
         "false_alarms_by_source": dict(fa_source),
         "guarantee": guarantee,
+        "positives": {
+            "spans": len(positives),
+            "detected_before": len(kept),
+            "detected_after": len(pos_after),
+            "lowest_level": None if not math.isfinite(cap) else cap,
+            "capped": capped,
+        },
+        "rounds": rounds,
         "notes": [
             "η and s_η are never set below the checkpoint's: what D_train showed to be normal "
             "stays normal",
             "ρ_on is never set below the checkpoint's: recalibration only removes alarms the "
             "clean data shows",
+            "every labelled detection the checkpoint makes is kept: η and s_η stay an arm's own "
+            "where refitting them would lose one, and ρ_on stays below their lowest rise level",
             "ρ_off keeps the checkpoint's ρ_off/ρ_on ratio",
         ],
         "warnings": warnings,

@@ -337,20 +337,26 @@ def labelled_sessions(
     return LabelledSet(used, skipped, stride)
 
 
-def clean_spans(store, session_ids: Sequence[int] | None = None) -> list[CleanSpan]:
+def clean_spans(
+    store, session_ids: Sequence[int] | None = None, *, passing: bool = False
+) -> list[CleanSpan]:
     """Every C1 label span and every false-alarm label span (of some length) of the ended
     sessions with a recording (of ``session_ids`` only), as
     :class:`monitor.recalibrate.CleanSpan` with the recording, session and label; ``source``
-    is ``"C1"`` or ``"false_alarm"`` (a C1 label marked a false alarm is a false alarm)."""
+    is ``"C1"`` or ``"false_alarm"`` (a C1 label marked a false alarm is a false alarm).
+    ``passing``: the C2 and C3 label spans too (source ``"C2"`` / ``"C3"``: something beside
+    the path or passing through it, and nothing needed a person — a trigger there is a false
+    alarm)."""
     sessions, _ = _candidates(store, session_ids)
     ok = {s["id"]: s for s in sessions if _unreadable(s) is None}
+    wanted = {"C1", "C2", "C3"} if passing else {"C1"}
     out = []
     for lab in store.list_labels():
         s = ok.get(lab["session_id"])
         if s is None:
             continue
         fa = bool(lab.get("false_alarm", False))
-        if (not fa and lab["cls"] != "C1") or lab["t1"] <= lab["t0"]:
+        if (not fa and lab["cls"] not in wanted) or lab["t1"] <= lab["t0"]:
             continue  # a span of no length holds no window
         out.append(
             CleanSpan(
@@ -358,7 +364,7 @@ def clean_spans(store, session_ids: Sequence[int] | None = None) -> list[CleanSp
                 arm=lab["arm"],
                 t0=float(lab["t0"]),
                 t1=float(lab["t1"]),
-                source="false_alarm" if fa else "C1",
+                source="false_alarm" if fa else lab["cls"],
                 session_id=int(s["id"]),
                 label_id=int(lab["id"]),
             )
@@ -366,7 +372,52 @@ def clean_spans(store, session_ids: Sequence[int] | None = None) -> list[CleanSp
     return out
 
 
+INTERVENTION_LEAD_S = 2.0
+"""An approved human intervention's positive span: this long before its request, to it."""
+
+
+def positive_spans(store, session_ids: Sequence[int] | None = None) -> list[CleanSpan]:
+    """Where an operator said something needed a person, as
+    :class:`monitor.recalibrate.CleanSpan` (for recalibration's kept detections): every C4
+    label span (source ``"C4"``) and, on an arm no C4 label covers at its time, every approved
+    human intervention (source ``"intervention"``: the :data:`INTERVENTION_LEAD_S` before its
+    request) of the ended sessions with a recording."""
+    sessions, _ = _candidates(store, session_ids)
+    ok = {s["id"]: s for s in sessions if _unreadable(s) is None}
+    out: list[CleanSpan] = []
+    c4: dict[tuple[int, str], list[tuple[float, float]]] = {}
+    for lab in store.list_labels():
+        s = ok.get(lab["session_id"])
+        if s is None or lab["cls"] != "C4" or lab["t1"] <= lab["t0"]:
+            continue
+        c4.setdefault((s["id"], lab["arm"]), []).append((lab["t0"], lab["t1"]))
+        out.append(
+            CleanSpan(
+                recording=Path(s["recording"]), arm=lab["arm"], t0=float(lab["t0"]),
+                t1=float(lab["t1"]), source="C4", session_id=int(s["id"]),
+                label_id=int(lab["id"]),
+            )
+        )  # fmt: skip
+    for iv in store.list_interventions():
+        s = ok.get(iv["session_id"])
+        if s is None or not approved_human(iv):
+            continue
+        t = float(iv["t"])
+        if any(t0 <= t <= t1 for t0, t1 in c4.get((s["id"], iv["arm"]), [])):
+            continue
+        out.append(
+            CleanSpan(
+                recording=Path(s["recording"]), arm=iv["arm"],
+                t0=max(0.0, t - INTERVENTION_LEAD_S), t1=t + 1e-3, source="intervention",
+                session_id=int(s["id"]),
+            )
+        )  # fmt: skip
+    return out
+
+
 __all__ = [
+    "INTERVENTION_LEAD_S",
+    "positive_spans",
     "LabelError",
     "LabelWindow",
     "LabelledSession",

@@ -44,7 +44,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from backend.data.labelled import clean_spans
+from backend.data.labelled import clean_spans, positive_spans
 from backend.data.retrain import DEFAULT_EPOCHS, MODES, estimate, retrain, train_set
 from patchmon.dataset import Dataset
 from patchmon.errors import ConfigError, DatasetError, PatchmonError
@@ -353,10 +353,11 @@ def estimate_job(store, kind: str, params: Mapping[str, Any], *, data_dir: Path)
 
     if kind == "calibrate":
         version = _version(store, params, "version_id")
-        spans = clean_spans(store, _session_ids(params))
-        recordings = sorted({str(s.recording) for s in spans})
+        spans = clean_spans(store, _session_ids(params), passing=True)
+        positives = positive_spans(store, _session_ids(params))
+        recordings = sorted({str(s.recording) for s in (*spans, *positives)})
         versions = [version]
-        passes = 2  # the checkpoint's replay, then the recalibrated one's where the latch moved
+        passes = 3  # the checkpoint's replay, the refit η's, the recalibrated latch's
         sessions = len({s.session_id for s in spans})
     else:
         versions = [
@@ -437,7 +438,8 @@ def run_calibrate(
 
     params = check_params(store, "calibrate", params)
     parent = _version(store, params, "version_id")
-    spans = clean_spans(store, _session_ids(params))
+    spans = clean_spans(store, _session_ids(params), passing=True)
+    positives = positive_spans(store, _session_ids(params))
     if not spans:
         raise ConfigError(
             "no clean span to recalibrate from: label sessions C1 or mark false alarms in Review"
@@ -452,6 +454,7 @@ def run_calibrate(
             alpha=alpha,
             progress=_guarded(progress, cancelled),
             cancelled=cancelled,
+            positives=positives,
             **kw,
         )
     except RecalibrationCancelled as exc:
@@ -470,6 +473,7 @@ def run_calibrate(
             "spans": {
                 src: sum(s.source == src for s in spans) for src in {s.source for s in spans}
             },
+            "positive_spans": len(positives),
         },
         metrics={"calibration": json_ready(report)},
         note=f"recalibrated from version {parent['id']} on {len(spans)} clean span(s)",
