@@ -630,8 +630,18 @@ def recalibrate(
             break
         rounds.append(rho_on)
         new = _monitor_with(monitor, calibration, latch1)
-        traces = stage("replay-recalibrated", new, residuals=False)
-        latch_cur = latch1
+        tried = stage("replay-recalibrated", new, residuals=False)
+        lost = len(kept) - len(_detected(tried, pos_rec, latch1)) if kept else 0
+        if lost > 0:  # the level bounds a rise from above: the replay is the check
+            capped = True
+            rho_reason = (
+                f"ρ_on held at {latch_cur.rho_on:.4g}: at {rho_on:.4g} (what the windows ask) "
+                f"{lost} of the {len(kept)} labelled detection(s) the checkpoint makes were lost; "
+                "the bound at α does not hold at this ρ_on; the calibration windows' false "
+                "alarms after are measured below"
+            )
+            break
+        traces, latch_cur = tried, latch1
         if capped:
             break
     latch1 = latch_cur

@@ -1,6 +1,7 @@
 """Recalibration from clean spans: the window score against the real Latch, and end to end on a
 real simulated recording with the shipped PATCH checkpoint."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -190,7 +191,14 @@ def test_recalibration_removes_the_false_alarm_and_reports_it(recalibrated, chec
     assert new.models is checkpoint.models and new.encoder is checkpoint.encoder
     assert new.config.latch.n_on == old.n_on and new.config.lam == checkpoint.config.lam
     stages = {c[0] for c in calls}
-    assert stages == {"replay-checkpoint", "replay-calibrated", "replay-recalibrated"}
+    refit = any(
+        (a["eta_after"], a["s_eta_after"]) != (a["eta_before"], a["s_eta_before"])
+        for a in rep["arms"].values()
+    )
+    want = {"replay-checkpoint", "replay-recalibrated"} | (
+        {"replay-calibrated"} if refit else set()
+    )
+    assert stages == want
 
 
 def test_the_recalibrated_monitor_saves_and_loads(recalibrated, tmp_path):
@@ -268,7 +276,17 @@ def test_bad_input_is_a_clear_error(recording, checkpoint, tmp_path):
 
 def test_spans_with_no_whole_window_are_an_error(recording, checkpoint):
     with pytest.raises(RecalibrationError, match="no window of 400 monitor ticks"):
-        recalibrate(checkpoint, _spans(recording), window_ticks=400)
+        clean = [s for s in _spans(recording) if s.source != "false_alarm"]
+        recalibrate(checkpoint, clean, window_ticks=400)
+
+
+def test_a_short_false_alarm_keeps_the_window_of_its_trigger(recording, checkpoint):
+    """A trigger that released within a window still gives its window (from its first tick)."""
+    fa = [s for s in _spans(recording) if s.source == "false_alarm"]
+    short = [dataclasses.replace(fa[0], t1=fa[0].t0 + 0.2)]
+    _, rep = recalibrate(checkpoint, short, window_ticks=5, alpha=0.5)
+    (w,) = rep["windows"]
+    assert w["t0"] >= short[0].t0 and w["t1"] > short[0].t1
 
 
 def test_a_failsafe_tick_holds_the_count_without_counting():
@@ -279,3 +297,18 @@ def test_a_failsafe_tick_holds_the_count_without_counting():
     assert r[4] == 0.0 and r[5] == 0.0  # three and four counting ticks: no rise yet
     assert r[6] == 0.5  # the fifth, across the fail-safe ticks
     assert _per_tick(rho, cfg)[6] == 0.0  # as ρ = 0 ticks they would reset the count
+
+
+def test_a_labelled_detection_is_kept(recording, checkpoint):
+    """The false alarm's span given as a labelled obstruction too: ρ_on may not rise above
+    what keeps it detected, and the report says the bound at α then does not hold."""
+    spans = _spans(recording)
+    fa = next(s for s in spans if s.source == "false_alarm")
+    pos = dataclasses.replace(fa, source="C4")
+    new, rep = recalibrate(checkpoint, spans, window_ticks=5, positives=[pos])
+    p = rep["positives"]
+    assert p["spans"] == 1 and p["detected_before"] == 1 and p["detected_after"] == 1
+    assert p["capped"] and "No guarantee" in rep["guarantee"]
+    assert new.config.latch.rho_on <= p["lowest_level"]
+    with pytest.raises(RecalibrationError, match="positives must be CleanSpan"):
+        recalibrate(checkpoint, spans, positives=[("x",)])
