@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from backend.data.labelled import (
+    INTERVENTION_LEAD_S,
     LabelError,
     WindowRules,
     approved_human,
@@ -18,6 +19,7 @@ from backend.data.labelled import (
     labelled_sessions,
     labels_to_ticks,
     most_severe,
+    positive_spans,
 )
 from backend.data.store import NotFoundError
 from drivers.sim.dataset import record_episode
@@ -205,3 +207,35 @@ def test_clean_spans_are_the_c1_and_false_alarm_labels(store, recording, tmp_pat
     assert got[(b, fa1["id"])].source == "false_alarm"
     assert all(isinstance(x, CleanSpan) for x in spans)
     assert {x.session_id for x in clean_spans(store, [b])} == {b}
+
+
+def test_passing_spans_and_positive_spans(store, recording):
+    """Recalibration's negatives with ``passing`` (C2 / C3 labels too) and its positives: C4
+    labels and the approved interventions no C4 label covers."""
+    sid = _session(store, recording)
+    _label(store, sid, "left", 0.0, 2.0, "C1")
+    c2 = _label(store, sid, "left", 2.0, 3.0, "C2")
+    c4 = _label(store, sid, "right", 1.0, 3.0, "C4")
+    covered = store.open_intervention(
+        session_id=sid, arm="right", t=2.0, mode="human_int", box=None, data={}
+    )
+    store.close_intervention(covered, status="approved", user_id=None)
+    alone = store.open_intervention(
+        session_id=sid, arm="left", t=2.5, mode="human_int", box=None, data={}
+    )
+    store.close_intervention(alone, status="approved", user_id=None)
+    pending = store.open_intervention(
+        session_id=sid, arm="left", t=1.0, mode="human_int", box=None, data={}
+    )
+    assert pending
+    assert {s.source for s in clean_spans(store)} == {"C1"}
+    passing = {(s.label_id, s.source) for s in clean_spans(store, passing=True)}
+    assert (c2["id"], "C2") in passing and all(src != "C4" for _, src in passing)
+    pos = positive_spans(store)
+    assert [(s.source, s.arm, s.label_id) for s in pos] == [
+        ("C4", "right", c4["id"]),
+        ("intervention", "left", None),
+    ]
+    iv = pos[1]
+    assert iv.t0 == pytest.approx(2.5 - INTERVENTION_LEAD_S) and iv.t1 > 2.5
+    assert all(isinstance(x, CleanSpan) and x.recording == recording for x in pos)
