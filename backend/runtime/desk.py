@@ -244,6 +244,16 @@ class InterventionDesk:
                     "skill": d.skill,
                     "status": "pending",
                 }
+        elif d.mode == "human_int" and iid is not None and d.extras.get("approval") == "approved":
+            with self._lock:  # the executor approved it itself (``approve_after_s``)
+                auto = self._status_of.get(iid) == "pending"
+                if auto:
+                    self._status_of[iid] = "approved"
+                    self._decided(iid, arm, "approved", None)
+            if auto:
+                why = "approved automatically (the cell approves after approve_after_s)"
+                self._stamp(iid, self._close(iid, "approved", None, why))
+                self.event(arm, "approval", {"intervention": iid, "approved": True, "by": None})
         elif d.mode != "human_int" and iid is not None:
             with self._lock:
                 self._open.pop(arm, None)

@@ -149,6 +149,22 @@ def test_an_operator_approves_the_human_intervention(store, operator, tmp_path):
     assert any(a["action"] == "intervention.approved" for a in store.list_audit())
 
 
+def test_an_automatic_approval_is_stored_as_an_approval(store, tmp_path):
+    """``approve_after_s`` (the study's and the feedback bench's simulated operator): the
+    executor approves by itself, and the stored intervention says approved, then done — not
+    cancelled as if nobody had decided."""
+    svc = _truth_service(store, tmp_path, approve_after_s=0.5)
+    svc.start()
+    assert svc.join(180)
+    sid = store.list_sessions()[0]["id"]
+    (iv,) = store.list_interventions()
+    assert iv["session_id"] == sid and iv["arm"] == "right"
+    assert iv["status"] == "done" and iv["decided_by"] is None
+    assert iv["decided_at"] is not None
+    kinds = [e["kind"] for e in store.list_events(sid)]
+    assert kinds.index("trigger") < kinds.index("approval")
+
+
 def test_an_episode_that_ends_under_an_approved_intervention_closes_it(store, operator, tmp_path):
     """Stopped right after the approval (the simulated human still at work, or just done):
     the intervention ends cancelled or done, never left approved in an ended session."""
