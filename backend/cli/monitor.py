@@ -53,6 +53,8 @@ def job_runners() -> dict[str, Any]:
     }
 
 
+MAX_ID = 2**31 - 1
+"""The largest row id (PostgreSQL's ``integer``)."""
 UrlOpt = Annotated[
     str | None,
     typer.Option("--url", help="SQLAlchemy database URL (default: the setting database_url)."),
@@ -67,7 +69,9 @@ SessionsOpt = Annotated[
 ]
 FromOpt = Annotated[
     int | None,
-    typer.Option("--from", min=1, help="The version to start from (default: the active one)."),
+    typer.Option(
+        "--from", min=1, max=MAX_ID, help="The version to start from (default: the active one)."
+    ),
 ]
 DataDirOpt = Annotated[
     Path | None, typer.Option("--data-dir", help="Data folder (default the setting data_dir).")
@@ -168,7 +172,7 @@ def monitor_register(
 
 @monitor_app.command("promote")
 def monitor_promote(
-    version_id: Annotated[int, typer.Argument(min=1, help="The version to run.")],
+    version_id: Annotated[int, typer.Argument(min=1, max=MAX_ID, help="The version to run.")],
     url: UrlOpt = None,
     cell: CellOpt = None,
     reason: Annotated[str, typer.Option(help="Why (in the audit log).")] = "",
@@ -323,11 +327,12 @@ def monitor_train(
 
 @monitor_app.command("compare")
 def monitor_compare(
-    candidate: Annotated[int, typer.Argument(min=1, help="The candidate version.")],
+    candidate: Annotated[int, typer.Argument(min=1, max=MAX_ID, help="The candidate version.")],
     url: UrlOpt = None,
     data_dir: DataDirOpt = None,
     against: Annotated[
-        int | None, typer.Option("--against", min=1, help="Default: the active version.")
+        int | None,
+        typer.Option("--against", min=1, max=MAX_ID, help="Default: the active version."),
     ] = None,
     sessions: SessionsOpt = None,
 ) -> None:
