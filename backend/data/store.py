@@ -54,6 +54,7 @@ from backend.data.db import (
 from backend.data.security import MIN_PASSWORD, hash_password, verify_password
 from backend.data.store_errors import ConflictError, NotFoundError
 from backend.data.store_monitors import MonitorStoreMixin
+from backend.data.store_outbox import OutboxStoreMixin
 from patchmon.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -147,7 +148,7 @@ def process_started_at(pid: int) -> float | None:
     return 0.0
 
 
-class Store(MonitorStoreMixin):
+class Store(MonitorStoreMixin, OutboxStoreMixin):
     """The database of one dashboard (``url``: a SQLAlchemy URL, the setting ``database_url``)."""
 
     def __init__(self, url: str) -> None:
