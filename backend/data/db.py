@@ -1,7 +1,9 @@
 """The dashboard's ORM models (SQLAlchemy 2.x) and the engine factory.
 
 Tables: ``users``, ``login_sessions`` (hashed login tokens), ``sessions`` (one row per live
-episode: :class:`RunSession`), ``events``, ``interventions``, ``labels``, ``audit_log``, and the
+episode: :class:`RunSession`), ``events``, ``interventions``, ``labels``, ``audit_log``, the
+fleet's ``cells`` (agents with their hashed tokens; a row an agent uploaded keeps the agent's
+own id as ``origin_id``), and the
 monitor's life cycle: ``monitor_versions`` (every checkpoint the cell can run),
 ``monitor_promotions`` (which one runs, since when) and ``jobs`` (recalibrate, retrain,
 compare: background work with its progress).
@@ -37,6 +39,7 @@ from sqlalchemy import (
     String,
     Text,
     TypeDecorator,
+    UniqueConstraint,
     create_engine,
     event,
 )
@@ -145,7 +148,10 @@ class RunSession(Base):
     """One live episode of the cell (table ``sessions``; "run" to keep it apart from logins)."""
 
     __tablename__ = "sessions"
-    __table_args__ = (_one_of("status", SESSION_STATUSES, "status"),)
+    __table_args__ = (
+        _one_of("status", SESSION_STATUSES, "status"),
+        UniqueConstraint("cell", "origin_id", name="uq_sessions_cell_origin_id"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     started_at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
@@ -168,13 +174,19 @@ class RunSession(Base):
         ForeignKey("monitor_versions.id", ondelete="SET NULL"), index=True
     )
     """The monitor version that ran it (None: an unregistered monitor, or before versions)."""
+    origin_id: Mapped[int | None] = mapped_column(Integer)
+    """The session's id in the store of the cell agent that ran it (None: this process's
+    own cell); unique per ``cell``."""
 
 
 class Event(Base):
     """Something that happened in a session at session time ``t`` (trigger, decision, ...)."""
 
     __tablename__ = "events"
-    __table_args__ = (Index("ix_events_session_id_t", "session_id", "t"),)
+    __table_args__ = (
+        Index("ix_events_session_id_t", "session_id", "t"),
+        UniqueConstraint("session_id", "origin_id", name="uq_events_session_id_origin_id"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     session_id: Mapped[int] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"))
@@ -183,13 +195,18 @@ class Event(Base):
     kind: Mapped[str] = mapped_column(String(32))
     data: Mapped[dict[str, Any]] = mapped_column(default=dict)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    origin_id: Mapped[int | None] = mapped_column(Integer)
+    """The event's id in its cell agent's store (None: this process's own cell)."""
 
 
 class Intervention(Base):
     """A human intervention the router asked for, and what an operator decided."""
 
     __tablename__ = "interventions"
-    __table_args__ = (_one_of("status", INTERVENTION_STATUSES, "status"),)
+    __table_args__ = (
+        _one_of("status", INTERVENTION_STATUSES, "status"),
+        UniqueConstraint("session_id", "origin_id", name="uq_interventions_session_id_origin_id"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     session_id: Mapped[int] = mapped_column(
@@ -205,6 +222,8 @@ class Intervention(Base):
     decided_at: Mapped[dt.datetime | None] = mapped_column()
     reason: Mapped[str] = mapped_column(Text, default="")
     data: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    origin_id: Mapped[int | None] = mapped_column(Integer)
+    """The intervention's id in its cell agent's store (None: this process's own cell)."""
 
 
 class Label(Base):
@@ -313,6 +332,23 @@ class Job(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     started_at: Mapped[dt.datetime | None] = mapped_column()
     ended_at: Mapped[dt.datetime | None] = mapped_column()
+
+
+class Cell(Base):
+    """A cell agent registered with this dashboard (``patchmon admin cell add``): its name,
+    the SHA-256 of its bearer token (None: revoked), when it last synced and what it said of
+    itself (``agent``: the last :class:`backend.runtime.fleet_wire.AgentInfo`)."""
+
+    __tablename__ = "cells"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(64), unique=True)
+    token_sha256: Mapped[str | None] = mapped_column(String(64), unique=True)
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    last_seen_at: Mapped[dt.datetime | None] = mapped_column()
+    agent: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    revoked_at: Mapped[dt.datetime | None] = mapped_column()
 
 
 # --------------------------------------------------------------------------- engine
@@ -446,6 +482,7 @@ __all__ = [
     "SESSION_STATUSES",
     "AuditLog",
     "Base",
+    "Cell",
     "Event",
     "Intervention",
     "Label",

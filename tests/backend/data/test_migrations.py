@@ -19,6 +19,7 @@ from patchmon.errors import ConfigError
 TABLES = {
     "alembic_version",
     "audit_log",
+    "cells",
     "events",
     "interventions",
     "labels",
@@ -58,14 +59,14 @@ def url(empty_url: str) -> str:
 def test_upgrade_downgrade_upgrade(url: str) -> None:
     assert current(url) is None
     upgrade(url)
-    assert current(url) == head() == "0003"
+    assert current(url) == head() == "0004"
     assert _tables(url) == TABLES
     assert _diff(url, Base.metadata) == []
     downgrade(url, "base")
     assert current(url) is None
     assert _tables(url) == {"alembic_version"}
     upgrade(url)
-    assert current(url) == "0003"
+    assert current(url) == "0004"
     assert _diff(url, Base.metadata) == []
 
 
@@ -84,8 +85,8 @@ def test_the_comparison_sees_a_schema_that_differs(url: str) -> None:
 def test_one_linear_history() -> None:
     script = ScriptDirectory.from_config(alembic_config())
     assert Path(script.dir) == MIGRATIONS
-    assert script.get_heads() == ["0003"]
-    assert [r.revision for r in script.walk_revisions()] == ["0003", "0002", "0001"]
+    assert script.get_heads() == ["0004"]
+    assert [r.revision for r in script.walk_revisions()] == ["0004", "0003", "0002", "0001"]
 
 
 def test_an_unknown_revision_is_a_clear_error(url: str) -> None:
