@@ -55,6 +55,7 @@ from backend.data.security import MIN_PASSWORD, hash_password, verify_password
 from backend.data.store_errors import ConflictError, NotFoundError
 from backend.data.store_monitors import MonitorStoreMixin
 from backend.data.store_outbox import OutboxStoreMixin
+from backend.data.store_recordings import RecordingStoreMixin
 from patchmon.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -148,7 +149,7 @@ def process_started_at(pid: int) -> float | None:
     return 0.0
 
 
-class Store(MonitorStoreMixin, OutboxStoreMixin):
+class Store(MonitorStoreMixin, OutboxStoreMixin, RecordingStoreMixin):
     """The database of one dashboard (``url``: a SQLAlchemy URL, the setting ``database_url``)."""
 
     def __init__(self, url: str) -> None:
