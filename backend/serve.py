@@ -225,6 +225,56 @@ def preflight_monitor(monitor: str, checkpoint: Path | None) -> None:
     build_monitor(monitor, checkpoint=checkpoint)
 
 
+def make_live_config(
+    *,
+    driver: str = "sim",
+    cell_path: Path | None = None,
+    monitor: str = "patch",
+    checkpoint: Path | None = None,
+    recordings: tuple[Path, ...] = (),
+    policy: str = "scripted",
+    policies: Any = None,
+    proxy: Any = None,
+) -> Any:
+    """The live cell's :class:`~backend.runtime.live.LiveConfig` from ``serve``'s options (the
+    dashboard's and ``patchmon agent``'s one path): the source (:func:`live_source`), checked
+    (a rig: its cell file and CAN interfaces) and the monitor loaded once, before anything is
+    created or moves."""
+    from backend.runtime.live import LiveConfig
+
+    source = live_source(
+        driver,
+        cell_path=cell_path,
+        recordings=recordings,
+        policy=policy,
+        policies=policies,
+        proxy=proxy,
+    )
+    source.preflight()
+    preflight_monitor(monitor, checkpoint)
+    return LiveConfig(source=source, monitor=monitor, checkpoint=checkpoint)
+
+
+def open_store(settings: Settings) -> tuple[Any, Any]:
+    """The data dir's store, migrated, with a dead process's sessions closed (their recordings
+    recovered) before retention looks — it never prunes a session that still counts as running
+    — and retention run once; ``(store, retention)`` (``serve``'s and ``patchmon agent``'s)."""
+    from backend.data.migrate import upgrade
+    from backend.data.retention import Retention, StorageLimits
+    from backend.data.store import Store
+
+    data = Path(settings.data_dir)
+    data.mkdir(parents=True, exist_ok=True)
+    upgrade(settings.database_url)
+    store = Store(settings.database_url)
+    abandoned = store.mark_abandoned()
+    if abandoned:
+        log.warning("%d session(s) of a dead process marked ended_abnormally", abandoned)
+    retention = Retention(store, data, StorageLimits.from_settings(settings))
+    retention.run(why="startup")
+    return store, retention
+
+
 def build_server(
     settings: Settings,
     *,
@@ -243,38 +293,25 @@ def build_server(
     live service and the view (nothing runs yet: :func:`serve` starts them)."""
     from backend.api.app import create_app
     from backend.api.auth import user_from_connection
-    from backend.data.migrate import upgrade
-    from backend.data.retention import Retention, StorageLimits
-    from backend.data.store import Store
     from backend.runtime.jobs import JobRunner
-    from backend.runtime.live import LiveConfig, LiveService
+    from backend.runtime.live import LiveService
 
-    if live_config is None:
-        source = live_source(
-            driver,
+    cfg = live_config
+    if cfg is None:
+        cfg = make_live_config(
+            driver=driver,
             cell_path=cell_path,
+            monitor=monitor,
+            checkpoint=checkpoint,
             recordings=recordings,
             policy=policy,
             policies=policies,
             proxy=proxy,
         )
-        source.preflight()  # a rig: its cell file and CAN interfaces, before anything moves
-        preflight_monitor(monitor, checkpoint)
-        live_config = LiveConfig(source=source, monitor=monitor, checkpoint=checkpoint)
     data = Path(settings.data_dir)
-    data.mkdir(parents=True, exist_ok=True)
     url = settings.database_url
-    upgrade(url)
-    store = Store(url)
+    store, retention = open_store(settings)
     password = store.ensure_admin()
-    cfg = live_config
-    # a dead process's sessions closed (and their recordings recovered) before retention looks:
-    # it never prunes a session that still counts as running
-    abandoned = store.mark_abandoned()
-    if abandoned:
-        log.warning("%d session(s) of a dead process marked ended_abnormally", abandoned)
-    retention = Retention(store, data, StorageLimits.from_settings(settings))
-    retention.run(why="startup")
     jobs = JobRunner(store, data, db_url=url)
     jobs.recover()  # a running job whose process is gone: failed (an admin resumes it)
     live = LiveService(store, data, cfg, retention=retention)
@@ -398,6 +435,8 @@ __all__ = [
     "build_server",
     "forwarded_allow_ips",
     "live_source",
+    "make_live_config",
+    "open_store",
     "preflight_monitor",
     "serve",
     "transport_warnings",
