@@ -2,6 +2,7 @@
 
     patchmon demo [--headless]                the dashboard (or one scored episode) serve.py
     patchmon serve                            REST app, live cell and live view     serve.py
+    patchmon agent --dashboard URL --name N   one cell on its robot PC, linked      agent.py
     patchmon sim record|session|dataset       episodes, sessions, the dataset       sim.py
     patchmon recording info FILE.mcap         what a recording holds, intact?       recording.py
     patchmon train | train-policy             fit PATCH | a learned policy          train.py
@@ -44,6 +45,7 @@ from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageErro
 
 from backend.cli import (  # noqa: E402
     admin,
+    agent,
     bench,
     calibrate,
     dataset,
@@ -69,6 +71,7 @@ app.add_typer(train.train_app)  # train-policy, train
 app.add_typer(replay.replay_app)  # replay
 app.add_typer(score.score_app)  # score
 app.add_typer(serve.serve_app)  # serve, demo
+app.add_typer(agent.agent_app)  # agent
 app.add_typer(sim.sim_app, name="sim")
 app.add_typer(recording.rec_app, name="recording")
 app.add_typer(bench.bench_app, name="bench")
