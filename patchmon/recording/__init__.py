@@ -39,7 +39,9 @@ The implementation lives in private modules by concern — ``_schemas`` (format 
 topics, schemas), ``_codec`` (JSON encoding), ``_messages`` (signals and decisions as JSON),
 ``_errors``, ``_writer``, ``_reader``, ``_recover``, ``_foxglove`` (the Foxglove scene) — and
 the public names are re-exported here;
-import them from ``patchmon.recording``.
+import them from ``patchmon.recording``. Where a recording lives — a path or an fsspec URL
+(``s3://...``), opened, sized, copied, deleted, cached locally — is the public submodule
+``patchmon.recording.location``; the reader takes either (or an open binary file).
 """
 
 from __future__ import annotations

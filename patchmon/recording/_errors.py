@@ -10,7 +10,7 @@ from patchmon.errors import PatchmonError
 class RecordingError(PatchmonError, RuntimeError):
     """A recording could not be written or read. The message names the file (and the byte
     offset where the damage was found, when known); ``frames_read`` counts the intact frames
-    read before it."""
+    read before it. ``path`` is a :class:`Path`, or the URL of a recording read through fsspec."""
 
     def __init__(
         self,
@@ -20,7 +20,7 @@ class RecordingError(PatchmonError, RuntimeError):
         offset: int | None = None,
         frames_read: int | None = None,
     ) -> None:
-        self.path = Path(path)
+        self.path: Path | str = path if isinstance(path, str) and "://" in path else Path(path)
         self.offset = offset
         self.frames_read = frames_read
         where = f"{self.path}" if offset is None else f"{self.path} at byte {offset}"

@@ -38,6 +38,7 @@ from patchmon.recording._schemas import (
     _joint_topic,
     _policy_topic,
 )
+from patchmon.recording.location import Location, locate, open_recording, size
 
 logger = logging.getLogger("patchmon.recording")
 
@@ -74,15 +75,36 @@ class RecordingReader:
     The constructor reads the metadata (``cell``, ``meta``, ``start_time_ns``) and raises
     :class:`RecordingError` if the file is not a readable patchmon MCAP. :meth:`frames` yields
     the frames in seq order; after it hit damage, ``error`` holds the :class:`RecordingError`.
+
+    ``path``: a local path (read as a plain file), a URL (``file://``, ``s3://``, ...; read
+    through fsspec, :mod:`patchmon.recording.location`) or an open, seekable binary file (read
+    from its start, one iteration at a time; the caller closes it).
     """
 
-    def __init__(self, path: Path | str) -> None:
-        self.path = Path(path)
+    def __init__(self, path: Path | str | IO[bytes]) -> None:
+        self._file: IO[bytes] | None = None
+        self._location: Location | None = None
         self.error: RecordingError | None = None
-        try:
-            self._size = self.path.stat().st_size
-        except OSError as exc:
-            raise RecordingError(self.path, f"cannot open the recording: {exc}") from exc
+        if hasattr(path, "read"):
+            self._file = path  # type: ignore[assignment]
+            name = getattr(path, "name", None)
+            self.path: Path | str = Path(name) if isinstance(name, str) else "<open file>"
+            try:
+                self._size = self._file.seek(0, 2)
+            except (OSError, ValueError) as exc:
+                raise RecordingError(self.path, f"the file is not seekable: {exc}") from exc
+        else:
+            loc = locate(path)  # type: ignore[arg-type]
+            if loc.local is not None:
+                self.path = Path(path) if loc.protocol is None else loc.local  # type: ignore[arg-type]
+                try:
+                    self._size = self.path.stat().st_size
+                except OSError as exc:
+                    raise RecordingError(self.path, f"cannot open the recording: {exc}") from exc
+            else:
+                self._location = loc
+                self.path = loc.ref
+                self._size = size(loc)
         self._record_limit = max(1, min(self._size, _MAX_RECORD))
         metadata = self._read_metadata()
         if CELL_METADATA not in metadata:
@@ -172,6 +194,11 @@ class RecordingReader:
     # ------------------------------------------------------------------ file access
 
     def _open(self) -> IO[bytes]:
+        if self._file is not None:
+            self._file.seek(0)
+            return _Borrowed(self._file)  # type: ignore[return-value]
+        if self._location is not None:
+            return open_recording(self._location)
         try:
             return open(self.path, "rb")  # noqa: SIM115 (the caller closes it)
         except OSError as exc:
@@ -412,6 +439,25 @@ class RecordingReader:
         if flag is None:
             img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         return img
+
+
+class _Borrowed:
+    """A caller's open file, lent to one ``with`` block: closing it leaves it open."""
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._f = f
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._f, name)
+
+    def __enter__(self) -> _Borrowed:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
 
 
 def _header(record: Message, offset: int, index: int) -> dict[str, Any]:
