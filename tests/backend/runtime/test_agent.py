@@ -1,0 +1,351 @@
+"""The cell agent (backend/runtime/agent.py) on real parts: its own SQLite store with real
+session rows, a real LiveService on the simulated cell, and the dashboard's real app served by
+uvicorn in a thread on a real SQLite file.
+
+Timing rules (the backoff schedule, the sync rate) run on a :class:`SimulatedClock`; the
+end-to-end link test waits on what the agent and the dashboard report, never on a fixed sleep.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from backend.runtime.agent import (
+    Agent,
+    AgentConfig,
+    Backoff,
+    DecisionLog,
+    LinkError,
+    encode_view,
+    outbox,
+    plain,
+)
+from backend.runtime.fleet_wire import MAX_EVENTS, VIEW_MAX_BYTES, Ack, Cursor, Decision
+from backend.runtime.live import LiveConfig, LiveService
+from drivers.sim.session import SimSource
+from patchmon.clock import SimulatedClock
+from patchmon.errors import ConfigError
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _config(url: str = "http://127.0.0.1:9", **kw) -> AgentConfig:
+    return AgentConfig(dashboard=url, token="pmcell_test-token", name="cell-a", **kw)
+
+
+def _live(store, tmp_path, **kw) -> LiveService:
+    source = SimSource.of(seed=7, seconds=kw.pop("seconds", 1.0), render=kw.pop("render", False))
+    cfg = LiveConfig(source=source, monitor="none", realtime=False, pause_s=0, **kw)
+    return LiveService(store, tmp_path / "agent", cfg)
+
+
+def _wait(pred, timeout=90.0, step=0.05):
+    t0 = time.monotonic()
+    v = None
+    while time.monotonic() - t0 < timeout:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    raise AssertionError(f"timed out waiting; last: {v!r}")
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"dashboard": "ftp://host"}, "http"),
+        ({"dashboard": "http://"}, "http"),
+        ({"dashboard": "http://h:70000"}, "malformed"),
+        ({"dashboard": "https://u:p@h"}, "credentials"),
+        ({"name": "Cell A"}, "cell name"),
+        ({"name": "-a"}, "cell name"),
+        ({"token": "  "}, "token is empty"),
+        ({"token": "pmcell_a b"}, "spaces"),
+        ({"sync_hz": 0}, "sync_hz"),
+        ({"backoff_min_s": 5.0, "backoff_max_s": 1.0}, "below"),
+        ({"verify": "/nonexistent/ca.pem"}, "CA certificate"),
+    ],
+)
+def test_a_bad_agent_config_is_a_clear_error(kw, match):
+    base = {"dashboard": "https://dash.lab", "token": "pmcell_x", "name": "cell-a"}
+    with pytest.raises(ConfigError, match=match):
+        AgentConfig(**{**base, **kw})
+
+
+def test_the_token_never_shows_in_the_config_repr():
+    cfg = AgentConfig(dashboard="https://dash.lab/", token="pmcell_secret", name="a")
+    assert "pmcell_secret" not in repr(cfg) and cfg.dashboard == "https://dash.lab"
+
+
+# --------------------------------------------------------------------------- backoff
+
+
+def test_backoff_is_exponential_with_full_jitter_and_resets():
+    b = Backoff(0.5, 30.0, random.Random(3))
+    caps, waits = [], []
+    for _ in range(10):
+        waits.append(b.next())
+        caps.append(b.cap())
+    assert caps == [0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 30.0, 30.0, 30.0, 30.0]
+    assert all(0.5 <= w <= c for w, c in zip(waits, caps, strict=True))
+    assert len(set(waits)) == len(waits)  # jittered, not a fixed ladder
+    rng = random.Random(3)
+    assert waits == [rng.uniform(0.5, c) for c in caps]  # the draw is the documented one
+    b.reset()
+    assert b.failures == 0 and b.cap() == 0.5 and b.next() <= 0.5
+
+
+def test_the_link_retries_on_the_backoff_schedule(empty_store, tmp_path):
+    """A dashboard that refuses connections: the agent's attempts follow the seeded backoff on
+    the simulated clock, and its status says disconnected with the reason."""
+    clock = SimulatedClock()
+    live = _live(empty_store, tmp_path)
+    tries: list[float] = []
+
+    class Counting(Agent):
+        def sync_once(self, client):
+            tries.append(clock.monotonic())
+            return super().sync_once(client)
+
+    url = f"http://127.0.0.1:{_free_port()}"
+    agent = Counting(live, empty_store, _config(url), clock=clock, rng=random.Random(11))
+    expected = Backoff(0.5, 30.0, random.Random(11))
+    waits = [expected.next() for _ in range(8)]
+    agent.start()
+    try:
+        step = 0.05
+        while len(tries) <= len(waits):
+            clock.settle(threads=2)
+            clock.advance(step)
+        clock.settle(threads=2)
+        # each try comes its drawn wait after the one before (within one step of the test's)
+        gaps = np.diff(tries[: len(waits) + 1])
+        assert np.allclose(gaps, waits, atol=step + 1e-6), (gaps, waits)
+        assert max(waits) > 5 * min(waits)  # it backs off
+        link = agent.link_status()
+        assert link["connected"] is False and link["failures"] >= 8
+        assert "Connection refused" in link["last_error"] or "ConnectError" in link["last_error"]
+        assert link["state"].startswith("disconnected since ")
+        on_disk = json.loads(agent.status_path.read_text())
+        assert on_disk["link"]["connected"] is False and on_disk["agent"]["name"] == "cell-a"
+    finally:
+        agent.close()
+
+
+def test_an_agent_refuses_to_approve_by_itself(empty_store, tmp_path):
+    live = _live(empty_store, tmp_path, approve_after_s=1.0)
+    with pytest.raises(ConfigError, match="never approves by itself"):
+        Agent(live, empty_store, _config())
+
+
+# --------------------------------------------------------------------------- the outbox
+
+
+def _session_with_rows(store, n_events=3, running=False):
+    sid = store.begin_session(
+        cell="sim", driver="sim", monitor="none", checkpoint=None, recording=None,
+        episode={"seed": 1}, pid=1,
+    )  # fmt: skip
+    store.add_events(sid, [{"t": 0.1 * i, "kind": "trigger", "data": {}} for i in range(n_events)])
+    iid = store.open_intervention(session_id=sid, arm="right", t=0.2, mode="human_int", box=None,
+                                  data={})  # fmt: skip
+    if not running:
+        store.close_intervention(iid, status="cancelled", user_id=None, reason="ended")
+        store.end_session(sid, outcome={"end": "timeout"})
+    return sid, iid
+
+
+def test_the_outbox_sends_what_the_cursor_lacks(empty_store):
+    st = empty_store
+    s1, i1 = _session_with_rows(st)
+    s2, i2 = _session_with_rows(st)
+    s3, i3 = _session_with_rows(st, running=True)
+    # a dashboard that has nothing: everything, ascending
+    sessions, ivs, events = outbox(st, Cursor(), running=s3)
+    assert [s.origin_id for s in sessions] == [s1, s2, s3]
+    assert [s.status for s in sessions] == ["ended", "ended", "running"]
+    assert [i.origin_id for i in ivs] == [i1, i2, i3]
+    assert [i.session_origin_id for i in ivs] == [s1, s2, s3]
+    assert [e.origin_id for e in events] == sorted(e.origin_id for e in events)
+    assert len(events) == 9 and {e.session_origin_id for e in events} == {s1, s2, s3}
+    # a dashboard with everything of s1 and s2: only the running session and what is newer
+    last_ev2 = max(e.origin_id for e in events if e.session_origin_id == s2)
+    cur = Cursor(sessions=s2, events=last_ev2, interventions=i2)
+    sessions, ivs, events = outbox(st, cur, running=s3)
+    assert [s.origin_id for s in sessions] == [s3]
+    assert [i.origin_id for i in ivs] == [i3]
+    assert {e.session_origin_id for e in events} == {s3} and len(events) == 3
+    # up to date, but it still has s3 and i3 open: they are sent again (their status changes)
+    cur = Cursor(sessions=s3, events=max(e.origin_id for e in events), interventions=i3,
+                 open_sessions=[s3], open_interventions=[i3])  # fmt: skip
+    sessions, ivs, events = outbox(st, cur, running=None)
+    assert [s.origin_id for s in sessions] == [s3] and [i.origin_id for i in ivs] == [i3]
+    assert events == []
+    st.close_intervention(i3, status="approved", user_id=None)
+    st.add_events(s3, [{"t": 1.0, "arm": "right", "kind": "approval",
+                        "data": {"intervention": i3, "approved": True, "by": "olga"}}])  # fmt: skip
+    st.end_session(s3, outcome={"end": "stopped"})
+    sessions, ivs, events = outbox(st, cur, running=None)
+    assert sessions[0].status == "ended" and sessions[0].ended_at is not None
+    assert ivs[0].status == "approved" and ivs[0].decided_by == "olga"
+    assert [e.kind for e in events] == ["approval"]
+    # a dashboard that has it all, closed: nothing
+    full = Cursor(sessions=s3, events=events[0].origin_id, interventions=i3)
+    assert outbox(st, full, running=None) == ([], [], [])
+
+
+def test_the_outbox_is_bounded_and_never_passes_a_session_not_sent(empty_store):
+    st = empty_store
+    s1, _ = _session_with_rows(st, n_events=MAX_EVENTS + 20)
+    _, _, events = outbox(st, Cursor(), running=None)
+    assert len(events) == MAX_EVENTS
+    # the dashboard lacks s1 itself but has a higher event id of another session: nothing of s1
+    # is sent as an event before s1 is (the rows it would skip)
+    sessions, ivs, events = outbox(st, Cursor(sessions=0, events=0), running=None)
+    assert sessions and sessions[0].origin_id == s1 and events  # s1 goes in the same sync
+    st2_sid, _ = _session_with_rows(st, n_events=2)
+    sessions, ivs, events = outbox(st, Cursor(sessions=s1, events=10**6), running=None)
+    assert [s.origin_id for s in sessions] == [st2_sid] and events == []
+
+
+def test_plain_makes_numpy_and_nan_json():
+    out = plain({"a": np.float32(1.5), "b": np.arange(3), "c": float("nan"), 4: (1, 2)})
+    assert out == {"a": 1.5, "b": [0, 1, 2], "c": None, "4": [1, 2]}
+    json.dumps(out, allow_nan=False)
+
+
+def test_the_view_frame_fits_its_bound():
+    rng = np.random.default_rng(0)
+    noisy = rng.integers(0, 256, size=(720, 1280, 3), dtype=np.uint8)  # JPEG's worst case
+    jpeg, w, h = encode_view(noisy)
+    assert len(jpeg) <= VIEW_MAX_BYTES and jpeg[:2] == b"\xff\xd8"
+    assert w < 1280 and h < 720 and abs(w / h - 1280 / 720) < 0.05
+    small = np.zeros((240, 320, 3), np.uint8)
+    jpeg, w, h = encode_view(small)
+    assert (w, h) == (320, 240)
+    with pytest.raises(ValueError, match="uint8"):
+        encode_view(np.zeros((10, 10), np.float32))
+
+
+# --------------------------------------------------------------------------- decisions
+
+
+def test_each_decision_is_applied_once_even_across_a_restart(empty_store, tmp_path):
+    live = _live(empty_store, tmp_path, max_episodes=1)
+    agent = Agent(live, empty_store, _config())
+    args = {"scenario": "C4", "arm": "right", "variant": "box", "seed": 5}
+    inject = Decision(uid="a" * 32, kind="inject", by="olga", args=args)
+    try:
+        ack = agent.apply(inject)
+        assert ack is not None and ack.ok, ack
+        assert agent.apply(inject) is None  # the same uid again (poll and sync both carry it)
+        assert agent.live.join(120)
+    finally:
+        live.stop()
+    injects = [a for a in empty_store.list_audit() if a["action"] == "inject"]
+    assert len(injects) == 1
+    bad = agent.apply(Decision(uid="b" * 32, kind="approve", intervention=999, by="olga"))
+    assert bad is not None and not bad.ok and "no intervention 999" in bad.error
+    none = agent.apply(Decision(uid="c" * 32, kind="approve", by="olga"))
+    assert none is not None and not none.ok and "names no intervention" in none.error
+    assert [a.decision for a in agent.decisions.unsent()] == ["a" * 32, "b" * 32, "c" * 32]
+    agent.decisions.sent(["a" * 32])
+    # a restarted agent on the same data dir: applied uids are remembered, unsent acks kept
+    again = Agent(live, empty_store, _config())
+    assert again.apply(inject) is None
+    assert [a.decision for a in again.decisions.unsent()] == ["b" * 32, "c" * 32]
+    assert len([a for a in empty_store.list_audit() if a["action"] == "inject"]) == 1
+
+
+def test_a_damaged_decision_log_starts_a_new_one(tmp_path):
+    path = tmp_path / "agent_decisions.json"
+    path.write_text("{not json")
+    log = DecisionLog(path)
+    assert log.unsent() == []
+    log.add(Ack(decision="u1", ok=True))
+    assert DecisionLog(path).seen("u1")
+
+
+class _BadDashboard:
+    """A real HTTP server (stdlib, in a thread) that answers every request with ``answer``:
+    ``(status, body)``, or ``"hang"`` (no answer for a while)."""
+
+    def __init__(self) -> None:
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        outer = self
+        self.answer: tuple[int, bytes] | str = (200, b"{}")
+        self.auth: list[str] = []
+        self.release = threading.Event()
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_POST(self):  # noqa: N802
+                self.rfile.read(int(self.headers.get("Content-Length", 0)))
+                outer.auth.append(self.headers.get("Authorization", ""))
+                if outer.answer == "hang":
+                    outer.release.wait(10)
+                    return
+                code, body = outer.answer
+                self.send_response(code)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+            def log_message(self, *args):
+                pass
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}"
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.release.set()
+        self.server.shutdown()
+        self.server.server_close()
+
+
+def test_link_errors_say_what_went_wrong(empty_store, tmp_path):
+    """A dashboard that answers badly: each answer is one clear reason, and the token is in
+    the request's header only."""
+    import httpx
+
+    live = _live(empty_store, tmp_path)
+    dash = _BadDashboard()
+    agent = Agent(live, empty_store, _config(dash.url, timeout_s=0.3))
+    client = httpx.Client(base_url=dash.url, timeout=0.3)
+    try:
+        for answer, match in (
+            ((401, b'{"detail": "unknown token"}'),
+             "HTTP 401 unknown token: the dashboard refuses this cell's token"),
+            ((403, b'{"detail": "not your cell"}'), "HTTP 403 not your cell"),
+            ((503, b"<html>busy</html>"), "HTTP 503 <html>busy</html>"),
+            ((200, b"{not json"), "a malformed answer"),
+            ((200, b'{"cursor": {"sessions": -1}, "server_time": 1}'),
+             "a malformed answer .* at cursor.sessions"),
+            ("hang", "no answer within the timeout"),
+        ):  # fmt: skip
+            dash.answer = answer
+            with pytest.raises(LinkError, match=match) as info:
+                agent.sync_once(client)
+            assert info.value.auth == (answer != "hang" and answer[0] in (401, 403))
+            assert "pmcell_test-token" not in str(info.value)
+        assert set(dash.auth) == {"Bearer pmcell_test-token"}
+    finally:
+        client.close()
+        dash.close()
