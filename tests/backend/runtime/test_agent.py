@@ -349,3 +349,160 @@ def test_link_errors_say_what_went_wrong(empty_store, tmp_path):
     finally:
         client.close()
         dash.close()
+
+
+# --------------------------------------------------------------------------- against the dashboard
+
+
+class _Served:
+    """The dashboard's real app (no live cell of its own) under uvicorn in a thread, on the
+    database of ``settings``; :meth:`stop` shuts it down as a restart would."""
+
+    def __init__(self, settings, port: int) -> None:
+        import uvicorn
+
+        from backend.api.app import create_app
+        from backend.data.store import Store
+
+        self.store = Store(settings.database_url)
+        self.app = create_app(settings=settings, store=self.store, live=None)
+        config = uvicorn.Config(
+            self.app, host="127.0.0.1", port=port, log_level="warning",
+            timeout_graceful_shutdown=1,
+        )  # fmt: skip
+        self.server = uvicorn.Server(config)
+        self.url = f"http://127.0.0.1:{port}"
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        _wait(lambda: self.server.started or not self.thread.is_alive(), timeout=30)
+        assert self.server.started, "the dashboard did not start"
+
+    def operator(self, name: str = "olga"):
+        """An httpx client logged in as ``name`` (a login made through the store)."""
+        import httpx
+
+        from backend.api.auth import COOKIE, CSRF_HEADER, new_csrf_token, new_token, token_digest
+
+        uid = next(u["id"] for u in self.store.list_users() if u["username"] == name)
+        token, csrf = new_token(), new_csrf_token()
+        self.store.create_login(user_id=uid, token_sha256=token_digest(token), csrf_token=csrf,
+                                client="test", ttl_s=3600)  # fmt: skip
+        return httpx.Client(base_url=self.url, cookies={COOKIE: token},
+                            headers={CSRF_HEADER: csrf}, timeout=30)  # fmt: skip
+
+    def cell_rows(self, cell: str) -> dict[str, dict[int, str]]:
+        """The dashboard's copy of ``cell``: origin id → status (sessions, interventions) and
+        origin id → kind (events)."""
+        from sqlalchemy import text
+
+        q = {
+            "sessions": "SELECT origin_id, status FROM sessions WHERE cell = :c",
+            "interventions": "SELECT i.origin_id, i.status FROM interventions i "
+            "JOIN sessions s ON s.id = i.session_id WHERE s.cell = :c",
+            "events": "SELECT e.origin_id, e.kind FROM events e "
+            "JOIN sessions s ON s.id = e.session_id WHERE s.cell = :c",
+        }
+        with self.store.engine.connect() as c:
+            return {k: dict(c.execute(text(v), {"c": cell}).all()) for k, v in q.items()}
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(30)
+        assert not self.thread.is_alive(), "the dashboard did not stop"
+        self.store.close()
+
+
+def _local_rows(store) -> dict[str, dict[int, str]]:
+    from sqlalchemy import text
+
+    q = {
+        "sessions": "SELECT id, status FROM sessions",
+        "interventions": "SELECT id, status FROM interventions",
+        "events": "SELECT id, kind FROM events",
+    }
+    with store.engine.connect() as c:
+        return {k: dict(c.execute(text(v)).all()) for k, v in q.items()}
+
+
+def test_an_agent_against_the_real_dashboard(empty_store, settings, tmp_path):
+    """An approval made on the dashboard reaches the agent's arm; with the dashboard down the
+    agent holds the next arm that needs a human and keeps recording, its status file says
+    disconnected; a new dashboard process on the same database gets every row re-sent."""
+    from backend.data.store import Store
+    from backend.runtime.fleet import add_cell
+    from tests.backend.runtime.test_executor import TruthMonitor
+
+    dash_store = Store(settings.database_url)
+    token = add_cell(dash_store, "cell-a", by=None)["token"]
+    dash_store.close()
+    port = _free_port()
+    dash = _Served(settings, port)
+
+    source = SimSource.of(scenario="C4", seed=4, seconds=35.0, render=False)
+    source.modes = ("human_int",)  # no robot-side skill: every trigger asks for a human
+    source.plan_next("C4", "right", "box")
+    cfg = LiveConfig(source=source, realtime=False, pause_s=0)
+    live = LiveService(empty_store, tmp_path / "agent", cfg, monitor_factory=TruthMonitor)
+    config = AgentConfig(dashboard=dash.url, token=token, name="cell-a", sync_hz=5.0,
+                         backoff_min_s=0.2, backoff_max_s=1.0)  # fmt: skip
+    agent = Agent(live, empty_store, config)
+    agent.start()
+    olga = dash.operator()
+    try:
+        _wait(lambda: agent.link_status()["connected"], timeout=30)
+        live.start()
+        # the arm asks for a human: the dashboard lists its copy of the request
+        pending = _wait(
+            lambda: [i for i in olga.get("/api/interventions", params={"status": "pending"})
+                     .json() if i["session_id"] is not None], timeout=120,
+        )  # fmt: skip
+        local = live.status()["pending"]
+        assert len(local) == 1 and local[0]["arm"] == "right"
+        assert live.status()["arms"]["right"]["mode"] == "human_int"
+        r = olga.post(f"/api/interventions/{pending[0]['id']}/approve")
+        assert r.status_code == 200, r.text
+        assert r.json()["status"] == "approved"
+        row = empty_store.get_intervention(local[0]["id"])
+        assert row["status"] in ("approved", "done")
+        approvals = [e for e in empty_store.list_events(row["session_id"], kind="approval")]
+        assert [(e["data"]["by"], e["data"]["approved"]) for e in approvals] == [("olga", True)]
+        first_iid = local[0]["id"]
+
+        # the dashboard goes away
+        dash.stop()
+        _wait(lambda: not agent.link_status()["connected"], timeout=30)
+        n_sessions = len(empty_store.list_sessions())
+        # the cell goes on: a later session asks for a human and nobody can approve it
+        held = _wait(
+            lambda: [p for p in live.status()["pending"] if p["id"] != first_iid], timeout=180
+        )
+        arm = held[0]["arm"]
+        ticks = live.status()["ticks"]
+        _wait(lambda: live.status()["ticks"] > ticks + 60, timeout=120)
+        st = live.status()
+        assert [p["id"] for p in st["pending"]] == [held[0]["id"]]
+        assert st["arms"][arm]["mode"] == "human_int"
+        assert empty_store.get_intervention(held[0]["id"])["status"] == "pending"
+        assert len(empty_store.list_sessions()) > n_sessions  # new sessions, recorded
+        on_disk = _wait(lambda: (lambda d: d if d["pending"] else None)(
+            json.loads(agent.status_path.read_text())), timeout=10)  # fmt: skip
+        assert on_disk["link"]["connected"] is False
+        assert on_disk["link"]["state"].startswith("disconnected since")
+        assert on_disk["arms"][arm]["mode"] == "human_int"
+
+        # a new dashboard process on the same database: the agent re-sends what it lacks
+        dash = _Served(settings, port)
+        _wait(lambda: agent.link_status()["connected"], timeout=60)
+        assert agent.link_status()["failures"] == 0  # the backoff was reset
+        live.stop()
+        assert agent.flush(60), agent.link_status()
+        mine, theirs = _local_rows(empty_store), dash.cell_rows("cell-a")
+        assert mine["events"] and theirs == mine
+        assert theirs["interventions"][first_iid] == "done"
+        assert set(theirs["sessions"].values()) == {"ended"}
+    finally:
+        olga.close()
+        live.stop()
+        agent.close()
+        if dash.thread.is_alive():
+            dash.stop()
