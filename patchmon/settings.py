@@ -105,6 +105,23 @@ class Settings(BaseSettings):
         description="Free space (MB) the data_dir's disk must keep: below it retention runs and, "
         "if that is not enough, the live cell holds instead of starting a session.",
     )
+    recordings_url: str = Field(
+        "",
+        description="Where finished recordings go: a folder path or an fsspec URL (s3://bucket/"
+        "prefix, ...); each is written under data_dir/sessions, then copied to "
+        "<recordings_url>/<cell>/<file> after its session and its row names the copy. Empty: "
+        "recordings stay under data_dir/sessions.",
+    )
+    keep_local_recordings: bool = Field(
+        False, description="Keep the local file of a recording copied to recordings_url."
+    )
+    recordings_cache_gb: float = Field(
+        2.0,
+        ge=0,
+        allow_inf_nan=False,
+        description="Local copies of remote recordings that Review reads (data_dir/cache/"
+        "recordings) may use this many GB; the least recently read go first.",
+    )
 
     @model_validator(mode="after")
     def _default_database_url(self) -> Settings:

@@ -10,7 +10,9 @@ A session nobody labelled C2–C4 whose episode was clean (C1) is ``train``; eve
 ``config`` (scenario and target arm), so the benchmark classes the episode by the operator's
 label, not by what the simulator was told to inject; the per-tick presence its windows need
 comes from the recording's ground truth, which only simulated sessions carry. The folder is
-built under a temporary name and renamed when complete.
+built under a temporary name and renamed when complete. A session's recording may be a local
+file or a URL (``recordings_url``): both are read and copied through
+:mod:`patchmon.recording.location`.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from typing import Any
 
 from patchmon.dataset import MANIFEST_VERSION, write_manifest
 from patchmon.errors import DatasetError
-from patchmon.recording import RecordingError, RecordingReader
+from patchmon.recording import RecordingError, RecordingReader, location
 
 DISTURBED = ("C2", "C3", "C4")
 
@@ -65,12 +67,12 @@ def session_recording(
     rec = s.get("recording")
     try:
         if not rec:
-            raise RecordingError(Path(str(rec)), "the session has no recording")
+            raise RecordingError(str(rec), "the session has no recording")
         if s.get("recording_pruned"):
-            raise RecordingError(Path(str(rec)), f"recording pruned ({s['recording_pruned']})")
+            raise RecordingError(str(rec), f"recording pruned ({s['recording_pruned']})")
         reader = RecordingReader(rec)
         if nonempty and reader.n_frames == 0:
-            raise RecordingError(Path(rec), "holds no frame")
+            raise RecordingError(str(rec), "holds no frame")
     except RecordingError as exc:
         if explicit:
             raise ExportError(f"session {s['id']}: {exc}") from exc
@@ -120,7 +122,7 @@ def export_dataset(store, out_dir: Path | str, session_ids: list[int] | None = N
         for s, labels, reader in chosen:
             eid = f"session-{s['id']}"
             rel = f"recordings/{eid}.mcap"
-            shutil.copyfile(reader.path, tmp / rel)
+            location.copy(reader.path, tmp / rel)  # a local file or a URL, through fsspec
             cfg = _config(s, labels)
             disturbed = any(lab["cls"] in DISTURBED for lab in labels)
             split = "train" if not disturbed and cfg.get("scenario", "C1") == "C1" else "eval"

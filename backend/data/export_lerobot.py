@@ -5,18 +5,22 @@ Each ended session with a readable recording becomes one episode of
 each approved human intervention marked per frame in ``intervention.human`` and as segments in
 the episode's metadata row). The episode row also carries the session's id, monitor, start
 time and its stored interventions (``patchmon/interventions``: id, arm, t, status, who decided),
-so a corrective demonstration can be traced to the operator who approved it.
+so a corrective demonstration can be traced to the operator who approved it. A recording at
+a URL (``recordings_url``) is fetched into a temporary folder beside ``out`` first.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import tempfile
 from pathlib import Path
 from typing import Any
 
 from backend.data.export import ExportError, session_recording
 from patchmon.lerobot_dataset import export_lerobot
 from patchmon.lerobot_dataset._export import Progress
+from patchmon.recording import location
 
 
 def _extra(store, s: dict[str, Any]) -> dict[str, Any]:
@@ -51,24 +55,40 @@ def export_sessions_lerobot(
         if explicit
         else list(reversed(store.list_sessions(limit=100_000)))
     )
-    items = []
+    chosen = []
     fps = None
     for s in sessions:
         reader = session_recording(s, explicit=explicit, nonempty=True)
         if reader is None:
             continue
-        rec = s["recording"]
         fps = fps or reader.cell.rate_hz
-        items.append((Path(rec), _extra(store, s)))
-    if not items:
+        chosen.append((s, reader))
+    if not chosen:
         raise ExportError(
             "nothing to export: no ended session with a recording"
             if not explicit
             else "nothing to export: no session given"
         )
-    return export_lerobot(
-        items, out, fps=fps or 30.0, vcodec=vcodec, force=force, progress=progress
-    )
+    out = Path(out)
+    with contextlib.ExitStack() as stack:
+        fetched: Path | None = None
+        items = []
+        for s, reader in chosen:
+            path = reader.path
+            if not isinstance(path, Path):  # a URL: a local copy under its own name
+                if fetched is None:
+                    out.parent.mkdir(parents=True, exist_ok=True)
+                    fetched = Path(
+                        stack.enter_context(
+                            tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent)
+                        )
+                    )
+                path = fetched / str(s["id"]) / location.locate(path).name
+                location.copy(reader.path, path)
+            items.append((path, _extra(store, s)))
+        return export_lerobot(
+            items, out, fps=fps or 30.0, vcodec=vcodec, force=force, progress=progress
+        )
 
 
 __all__ = ["export_sessions_lerobot"]

@@ -37,7 +37,7 @@ from monitor.features import TickTruth
 from monitor.recalibrate import CleanSpan
 from patchmon.contracts import ARMS, EVENT_CLASSES
 from patchmon.errors import PatchmonError
-from patchmon.recording import RecordingError, RecordingReader
+from patchmon.recording import RecordingError, RecordingReader, location
 from patchmon.settings import DEFAULTS
 
 log = logging.getLogger(__name__)
@@ -157,7 +157,8 @@ class LabelledSession:
     """One ended session's labels read against its recording's monitor ticks."""
 
     session_id: int
-    recording: Path
+    recording: Path | str
+    """A local file, or a URL (``recordings_url``)."""
     tick_times: np.ndarray
     labels: list[dict]
     interventions: list[dict]
@@ -279,9 +280,17 @@ def _unreadable(s: Mapping[str, Any]) -> str | None:
         return "no recording"
     if s.get("recording_pruned"):
         return f"recording pruned ({s['recording_pruned']})"
-    if not Path(rec).is_file():
-        return f"recording {rec} is missing"
+    try:
+        if not location.exists(rec):
+            return f"recording {rec} is missing"
+    except PatchmonError as exc:  # a URL whose fsspec package is not installed
+        return str(exc)
     return None
+
+
+def _ref(recording: str) -> Path | str:
+    """A session's recording for a reader: a :class:`Path`, or the URL as it is."""
+    return location.locate(recording).ref_value()
 
 
 def labelled_sessions(
@@ -328,7 +337,7 @@ def labelled_sessions(
             skipped.append({"session_id": sid, "reason": why})
             log.info("session %s not scored: %s", sid, why)
             continue
-        ls = LabelledSession(sid, Path(s["recording"]), times, labs, ivs)
+        ls = LabelledSession(sid, _ref(s["recording"]), times, labs, ivs)
         for arm in ARMS:
             cls, ticks = labels_to_ticks((lab for lab in labs if lab["arm"] == arm), times)
             if cls is not None:
@@ -360,7 +369,7 @@ def clean_spans(
             continue  # a span of no length holds no window
         out.append(
             CleanSpan(
-                recording=Path(s["recording"]),
+                recording=_ref(s["recording"]),
                 arm=lab["arm"],
                 t0=float(lab["t0"]),
                 t1=float(lab["t1"]),
@@ -393,7 +402,7 @@ def positive_spans(store, session_ids: Sequence[int] | None = None) -> list[Clea
         c4.setdefault((s["id"], lab["arm"]), []).append((lab["t0"], lab["t1"]))
         out.append(
             CleanSpan(
-                recording=Path(s["recording"]), arm=lab["arm"], t0=float(lab["t0"]),
+                recording=_ref(s["recording"]), arm=lab["arm"], t0=float(lab["t0"]),
                 t1=float(lab["t1"]), source="C4", session_id=int(s["id"]),
                 label_id=int(lab["id"]),
             )
@@ -407,7 +416,7 @@ def positive_spans(store, session_ids: Sequence[int] | None = None) -> list[Clea
             continue
         out.append(
             CleanSpan(
-                recording=Path(s["recording"]), arm=iv["arm"],
+                recording=_ref(s["recording"]), arm=iv["arm"],
                 t0=max(0.0, t - INTERVENTION_LEAD_S), t1=t + 1e-3, source="intervention",
                 session_id=int(s["id"]),
             )

@@ -8,7 +8,9 @@ without a trigger or an approval event before those with one; labelled sessions 
 with interventions are never deleted (when only those remain over a limit, :attr:`warning`
 says so). A deleted recording's session row stays, marked pruned with the reason
 (:meth:`~backend.data.store.Store.mark_recording_pruned`, audited). A running session's file,
-and any file outside the data dir, is never touched.
+and any file outside the data dir, is never touched. A recording uploaded to ``recordings_url``
+(:mod:`backend.data.recordings`) uses no local disk: only the age limit deletes it, through
+fsspec; a URL elsewhere is never touched.
 
 Each run is one query and a ``stat`` per candidate file (the live service runs it at start,
 after each session and when the disk is low). Time (the age limit) comes from ``clock`` and free
@@ -32,6 +34,8 @@ from pathlib import Path
 from typing import Any
 
 from patchmon.clock import SYSTEM_CLOCK, Clock
+from patchmon.errors import PatchmonError
+from patchmon.recording import RecordingError, location
 
 log = logging.getLogger(__name__)
 
@@ -95,10 +99,15 @@ def _gb(n: float) -> str:
 @dataclass
 class _Item:
     session_id: int
-    path: Path
+    path: Path | location.Location
     size: int
     age_days: float
     flagged: bool
+
+    @property
+    def remote(self) -> bool:
+        """A recording at ``recordings_url``: the age limit applies, the disk limits do not."""
+        return isinstance(self.path, location.Location)
 
 
 class Retention:
@@ -113,8 +122,14 @@ class Retention:
         *,
         clock: Clock = SYSTEM_CLOCK,
         disk_usage: DiskUsage = shutil.disk_usage,
+        recordings_url: str = "",
     ) -> None:
         self.store = store
+        self.remote_prefix = ""
+        """Remote recordings under this URL (the setting ``recordings_url``, when a URL) are
+        this dashboard's to delete by age; any other URL is never touched."""
+        if recordings_url and location.is_remote(recordings_url):
+            self.remote_prefix = recordings_url.rstrip("/") + "/"
         self.data_dir = Path(data_dir)
         self.limits = limits or StorageLimits()
         self.clock = clock
@@ -177,8 +192,15 @@ class Retention:
         }
 
     # ------------------------------------------------------------------ pruning
-    def _resolve(self, recording: str) -> Path | None:
-        """The file of a session's ``recording`` if it lies under the data dir."""
+    def _resolve(self, recording: str) -> Path | location.Location | None:
+        """The file of a session's ``recording`` if it lies under the data dir (or, a URL,
+        under ``recordings_url``)."""
+        if not recording:
+            return None
+        if location.is_remote(recording):
+            if self.remote_prefix and recording.startswith(self.remote_prefix):
+                return location.locate(recording)
+            return None
         path = Path(recording)
         if not path.is_absolute() and not path.exists():
             path = self.data_dir / path
@@ -203,11 +225,11 @@ class Retention:
                 kept += 1
                 continue
             when = dt.datetime.fromisoformat(c["ended_at"] or c["started_at"])
-            try:
-                size = path.stat().st_size
+            age = (now - when.timestamp()) / 86400.0
+            try:  # a remote one's size is asked for only when it is deleted (one request)
+                size = 0 if isinstance(path, location.Location) else path.stat().st_size
             except FileNotFoundError:
                 continue
-            age = (now - when.timestamp()) / 86400.0
             items.append(_Item(c["id"], path, size, age, bool(c["flagged"])))
         return items, kept
 
@@ -239,7 +261,7 @@ class Retention:
             low = free < need
             if not (over or low):
                 break
-            if it.session_id in doomed:
+            if it.session_id in doomed or it.remote:
                 continue
             doomed[it.session_id] = (
                 f"recordings over the {lim.keep_gb:g} GB limit"
@@ -253,10 +275,15 @@ class Retention:
             if reason is None:
                 continue
             try:
-                it.path.unlink()
+                if isinstance(it.path, location.Location):
+                    with contextlib.suppress(RecordingError):
+                        it.size = location.size(it.path)
+                    location.delete(it.path)
+                else:
+                    it.path.unlink()
             except FileNotFoundError:
                 pass
-            except OSError as exc:
+            except (OSError, PatchmonError) as exc:
                 log.warning("retention could not delete %s: %s", it.path, exc)
                 continue
             detail = {"bytes": it.size, "age_days": round(it.age_days, 3), "run": why}

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from backend.data.recordings import RecordingUploader
 from backend.data.retention import Retention, is_disk_full
 from backend.runtime.desk import InterventionDesk, user_id, user_name
 from backend.runtime.executor import Executor, ExecutorConfig, TickResult
@@ -121,7 +122,8 @@ class LiveService:
     session's monitor from its cell and policies (tests use a ground-truth stand-in; None:
     ``config.monitor`` by name, built once); ``clock``: the wall time of snapshots and the
     pause between sessions; ``retention``: the data dir's storage limits (None: no pruning and
-    no free-space checks)."""
+    no free-space checks); ``recordings``: uploads finished recordings (the setting
+    ``recordings_url``; None: they stay under ``data_dir/sessions``)."""
 
     def __init__(
         self,
@@ -132,8 +134,11 @@ class LiveService:
         monitor_factory: MonitorFactory | None = None,
         clock: Clock = SYSTEM_CLOCK,
         retention: Retention | None = None,
+        recordings: RecordingUploader | None = None,
     ) -> None:
         self.store = store
+        self.recordings = recordings
+        """Copies each ended session's recording to ``recordings_url`` (None: they stay)."""
         self.clock = clock
         self.data_dir = Path(data_dir)
         self.config = config or LiveConfig()
@@ -587,6 +592,8 @@ class LiveService:
                         raise
                     self._disk_full()
                     self._unended.append((sid, status, outcome))
+            if self.recordings is not None:
+                self.recordings.run()  # logs and keeps the local file when a copy fails
             if self.retention is not None:
                 try:
                     self.retention.run(why="session ended", spare=self._spare)

@@ -48,7 +48,7 @@ from backend.data.labelled import clean_spans, positive_spans
 from backend.data.retrain import DEFAULT_EPOCHS, MODES, estimate, retrain, train_set
 from patchmon.dataset import Dataset
 from patchmon.errors import ConfigError, DatasetError, PatchmonError
-from patchmon.recording import RecordingError, RecordingReader
+from patchmon.recording import RecordingError, RecordingReader, location
 
 log = logging.getLogger(__name__)
 
@@ -216,6 +216,14 @@ def json_ready(obj: Any) -> Any:
     return obj
 
 
+def _there(recording: str) -> bool:
+    """Whether a session's recording (a path or a URL) is there to read."""
+    try:
+        return location.exists(recording)
+    except PatchmonError:  # a URL whose fsspec package is not installed: not readable here
+        return False
+
+
 def clean_sessions(store, session_ids: Sequence[int] | None = None) -> list[dict]:
     """The sessions labelled clean (of ``session_ids`` only): ended, with a readable recording,
     at least one label, and every label C1 (a false alarm on a C1 arm is still clean)."""
@@ -232,7 +240,7 @@ def clean_sessions(store, session_ids: Sequence[int] | None = None) -> list[dict
         if not labs or any(lab["cls"] != "C1" for lab in labs) or s["status"] == "running":
             continue
         rec = s.get("recording")
-        if not rec or s.get("recording_pruned") or not Path(rec).is_file():
+        if not rec or s.get("recording_pruned") or not _there(rec):
             continue
         out.append(s)
     return out
@@ -370,7 +378,7 @@ def estimate_job(store, kind: str, params: Mapping[str, Any], *, data_dir: Path)
         recordings = [
             s["recording"]
             for s in rows
-            if s["id"] in labelled and s.get("recording") and Path(s["recording"]).is_file()
+            if s["id"] in labelled and s.get("recording") and _there(s["recording"])
         ]
         passes = 1
         sessions = len(recordings)

@@ -28,8 +28,10 @@ from backend.api.routes.deps import SettingsDep, StoreDep
 from backend.data import review
 from backend.data.db import FALSE_ALARM_CLASSES, LABEL_CLASSES
 from backend.data.export import export_dataset
+from backend.data.recordings import review_file
 from patchmon.contracts import ARMS
 from patchmon.errors import ConfigError
+from patchmon.recording import RecordingError
 from patchmon.settings import Settings
 
 router = APIRouter(prefix="/api")
@@ -131,7 +133,8 @@ class ExportBody(BaseModel):
 
 def _recording(store: Any, settings: Settings, session_id: int) -> Path:
     """The recording file of a session (relative paths: from the working folder, else from
-    ``data_dir``); 404 when it has none, retention pruned it or the file is gone."""
+    ``data_dir``; a URL: its local copy, ``backend.data.recordings.review_file``); 404 when it
+    has none, retention pruned it or the file is gone."""
     session = store.get_session(session_id)
     if not session["recording"]:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"session {session_id} has no recording")
@@ -142,15 +145,13 @@ def _recording(store: Any, settings: Settings, session_id: int) -> Path:
             f"{session['recording_pruned_at']} ({session['recording_pruned']}); its events and "
             "labels are kept",
         )
-    path = Path(session["recording"])
-    if not path.is_absolute() and not path.exists():
-        path = settings.data_dir / path
-    if not path.is_file():
+    try:
+        return review_file(session["recording"], settings)
+    except RecordingError:
         raise HTTPException(
             status.HTTP_404_NOT_FOUND,
             f"the recording of session {session_id} ({session['recording']}) is missing",
-        )
-    return path
+        ) from None
 
 
 @router.get("/sessions", tags=["sessions"], response_model=list[RunSession], responses=READ)
