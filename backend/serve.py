@@ -270,7 +270,9 @@ def open_store(settings: Settings) -> tuple[Any, Any]:
     abandoned = store.mark_abandoned()
     if abandoned:
         log.warning("%d session(s) of a dead process marked ended_abnormally", abandoned)
-    retention = Retention(store, data, StorageLimits.from_settings(settings))
+    retention = Retention(
+        store, data, StorageLimits.from_settings(settings), recordings_url=settings.recordings_url
+    )
     retention.run(why="startup")
     return store, retention
 
@@ -293,6 +295,7 @@ def build_server(
     live service and the view (nothing runs yet: :func:`serve` starts them)."""
     from backend.api.app import create_app
     from backend.api.auth import user_from_connection
+    from backend.data.recordings import RecordingUploader
     from backend.runtime.jobs import JobRunner
     from backend.runtime.live import LiveService
 
@@ -314,7 +317,8 @@ def build_server(
     password = store.ensure_admin()
     jobs = JobRunner(store, data, db_url=url)
     jobs.recover()  # a running job whose process is gone: failed (an admin resumes it)
-    live = LiveService(store, data, cfg, retention=retention)
+    uploads = RecordingUploader.from_settings(store, settings)  # None: recordings_url unset
+    live = LiveService(store, data, cfg, retention=retention, recordings=uploads)
     lv = None
     proxy = None
     if view:
