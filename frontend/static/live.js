@@ -2,6 +2,10 @@
 // precise term in the hover), ρ against the threshold, where the trigger stands and why; a
 // banner when an arm triggers; what waits for a person, with what Approve and Deny will do, and
 // what other operators decided; the pace of the cell; start / stop; the inject form.
+// With cell agents (GET /api/cells lists one), a cell list on top: each cell's health, state
+// and pending count; the selected cell's status, controls and view (an agent cell's view is its
+// newest top-camera JPEG); every cell's pending requests, each naming its cell, Approve
+// disabled (with the reason) while that cell's agent is not connected.
 import {
   ARMS,
   LAYER_HINTS,
@@ -22,6 +26,10 @@ import {
 } from "/static/app.js";
 
 const POLL_MS = 250;
+/** Polls between two reads of the cell list (~1 Hz). */
+const CELLS_EVERY = 4;
+/** An agent cell's view image: read at most this often (the agent sends ≤ 1 frame a second). */
+const VIEW_MS = 700;
 const VARIANTS = {
   C1: [],
   C2: [],
@@ -55,6 +63,38 @@ const view = {
   details: new Map(),
   /** id → what this page's operator was told when their decision came too late */
   late: new Map(),
+  /** ids this page decided (kept out of the list until the server's list drops them too) */
+  decided: new Set(),
+};
+
+/** The local 3D view's iframe, to make anew (after a pause, or back from an agent cell). */
+let viewTemplate = null;
+
+/** The cells of this dashboard (GET /api/cells); off while only a local cell runs. */
+const fleet = {
+  /** GET /api/cells answered with at least one agent cell: the cell list is shown */
+  on: false,
+  /** GET /api/cells is not served here (the page is the single-cell page) */
+  absent: false,
+  cells: [],
+  byName: new Map(),
+  /** the selected cell's name (null: the local cell) */
+  selected: null,
+  /** cell name → its newest status (the selected one's, and those with pending requests) */
+  statuses: new Map(),
+  /** session id → its cell's name (an intervention names its session) */
+  sessionCell: new Map(),
+  /** the newest pending rows of every cell (GET /api/interventions?status=pending) */
+  pending: null,
+  /** polls so far (the cell list is read every CELLS_EVERY-th) */
+  tick: 0,
+  /** the agent view: the cell shown, the object URL shown, the frame's wall and session time */
+  viewName: null,
+  viewUrl: null,
+  viewWall: null,
+  viewT: null,
+  viewKey: null,
+  viewLoop: 0,
 };
 
 const rgb = (arm) => `rgb(${ARM_RGB[arm].join(",")})`;
@@ -219,6 +259,7 @@ function interventionItem(iv) {
     maxlength: 500,
     "aria-label": "Reason for denying (optional)",
   });
+  const offlineId = `offline-${iv.id}`;
   const approve = h(
     "button",
     { type: "button", class: "good", testid: `approve-${iv.arm}`, dataset: { intervention: iv.id } },
@@ -234,17 +275,24 @@ function interventionItem(iv) {
   const el = h(
     "div",
     { class: "intervention", testid: `intervention-${iv.id}`, dataset: { arm: iv.arm } },
+    h("div", { class: "small cell-name", "data-role": "cell", testid: `intervention-cell-${iv.id}`, hidden: true }),
     h("div", { class: "title", "data-role": "title" }),
     h("div", { class: "small muted", "data-role": "why", testid: `pending-why-${iv.arm}` }),
     h("div", { class: "small", "data-role": "approve-means", testid: `approve-means-${iv.arm}` }),
     h("div", { class: "small next", "data-role": "next", testid: `next-step-${iv.arm}` }),
+    h("div", { class: "small offline", "data-role": "offline", id: offlineId, testid: offlineId, hidden: true }),
     h("div", { class: "row actions", dataset: { needs: "operator" } }, approve, deny, reason),
   );
   applyRoles(el);
   return el;
 }
 
-function renderInterventions(list, arms) {
+/**
+ * The pending requests. `armsOf(iv)` gives the arms' status of the cell that asked; with the
+ * cell list on, each request names its cell, and `offlineOf(iv)` says why its cell cannot take a
+ * decision now (Approve and Deny are then disabled, the reason shown beside them).
+ */
+function renderInterventions(list, armsOf, offlineOf = () => "") {
   const host = $("interventions");
   const ids = new Set(list.map((iv) => iv.id));
   for (const [id, el] of view.items) {
@@ -260,7 +308,14 @@ function renderInterventions(list, arms) {
       view.items.set(iv.id, el);
       host.append(el);
     }
-    const a = arms[iv.arm] ?? {};
+    const a = armsOf(iv)[iv.arm] ?? {};
+    const cellLine = el.querySelector('[data-role="cell"]');
+    cellLine.hidden = !fleet.on;
+    if (fleet.on) {
+      const cell = iv.cell ?? "";
+      el.dataset.cell = cell;
+      cellLine.textContent = cell ? `cell ${cell}` : "cell: looking it up…";
+    }
     const t = typeof iv.t === "number" ? ` since t = ${iv.t.toFixed(1)} s` : "";
     const title = el.querySelector('[data-role="title"]');
     title.textContent = `${cap(iv.arm)} arm: waiting for a person${t}`;
@@ -271,9 +326,25 @@ function renderInterventions(list, arms) {
     el.querySelector('[data-role="why"]').textContent = a.why ? `Why: ${a.why}` : "";
     el.querySelector('[data-role="why"]').title = a.reason ? `the router's reason: ${a.reason}` : "";
     el.querySelector('[data-role="approve-means"]').textContent = a.approve_means ?? "";
+    const offline = offlineOf(iv);
+    const line = el.querySelector('[data-role="offline"]');
+    line.textContent = offline;
+    line.hidden = !offline;
+    el.dataset.offline = offline ? "true" : "false";
+    const approve = el.querySelector(`[data-testid="approve-${iv.arm}"]`);
     const deny = el.querySelector(`[data-testid="deny-${iv.arm}"]`);
-    deny.title = a.deny_means ?? "";
-    el.querySelector(`[data-testid="approve-${iv.arm}"]`).title = a.approve_means ?? "";
+    for (const b of [approve, deny]) {
+      if (offline) {
+        b.disabled = true;
+        b.setAttribute("aria-describedby", line.id);
+      } else if (b.dataset.offline === "true") {
+        b.disabled = !can("operator");
+        b.removeAttribute("aria-describedby");
+      }
+      b.dataset.offline = offline ? "true" : "false";
+    }
+    deny.title = offline || (a.deny_means ?? "");
+    approve.title = offline || (a.approve_means ?? "");
     el.querySelector('[data-role="next"]').textContent = a.next_step ? `Next: ${a.next_step}` : "";
   }
   $("pending-count").textContent = String(list.length);
@@ -310,15 +381,21 @@ async function decide(id, verb, button, reason = "") {
   const body = verb === "deny" && reason ? { reason } : verb === "deny" ? {} : undefined;
   if (button) button.disabled = true;
   try {
-    const iv = await api(`/api/interventions/${id}/${verb}`, { method: "POST", body });
     const el = view.items.get(id);
+    const iv = await api(`/api/interventions/${id}/${verb}`, { method: "POST", body });
     if (el) {
       el.remove();
       view.items.delete(id);
+      view.decided.add(id);
     }
-    showNotice(`The ${iv?.arm ?? ""} arm's request ${verb === "approve" ? "approved" : "denied"}.`);
+    const cell = fleet.on && el?.dataset.cell ? ` (cell ${el.dataset.cell})` : "";
+    showNotice(
+      `The ${iv?.arm ?? ""} arm's request ${verb === "approve" ? "approved" : "denied"}${cell}.`,
+    );
   } catch (err) {
-    if (err.status === 409) {
+    if (err.status === 409 && /is not connected/.test(err.message)) {
+      showError(err.message); // the cell's agent is away: nothing was decided
+    } else if (err.status === 409) {
       // someone decided first: show what they decided (from the status), not an error
       view.late.set(id, verb === "approve" ? "approval" : "denial");
       showNotice(err.message);
@@ -404,6 +481,11 @@ function renderStorage(st) {
     pruned;
 }
 
+/** A control's answer: the cell's status (rendered at once), else the next poll shows it. */
+function renderResult(s) {
+  if (s && typeof s === "object" && "arms" in s) render(s);
+}
+
 function setConnection(ok, text) {
   const el = $("conn-status");
   el.textContent = text;
@@ -411,7 +493,8 @@ function setConnection(ok, text) {
   el.dataset.ok = ok ? "true" : "false";
 }
 
-async function pollOnce() {
+/** The single-cell page: the local cell's status and its pending requests. */
+async function pollLocal() {
   const s = await api("/api/live");
   render(s);
   let pending = s.pending;
@@ -425,8 +508,29 @@ async function pollOnce() {
   pending = pending.map((iv) => ({ ...view.details.get(iv.id), ...iv }));
   renderInterventions(
     pending.filter((iv) => (iv.status ?? "pending") === "pending"),
-    s.arms ?? {},
+    () => s.arms ?? {},
   );
+  setConnection(true, s.running ? "live" : "idle");
+}
+
+async function pollOnce() {
+  const tick = fleet.tick++;
+  if (tick % CELLS_EVERY === 0) await pollCells();
+  if (!fleet.on) {
+    await pollLocal();
+    return;
+  }
+  const row = selectedRow() ?? localRow();
+  if (row === null) {
+    renderInterventions([], () => ({}));
+    setConnection(true, "no cell");
+    return;
+  }
+  const s = await api(statusPath(row));
+  fleet.statuses.set(row.name, s);
+  render(s);
+  renderLink(row, s);
+  await pollPending(tick, row);
   setConnection(true, s.running ? "live" : "idle");
 }
 
@@ -444,6 +548,331 @@ async function pollLoop() {
   }
 }
 
+// ------------------------------------------------------------------ cells
+
+const enc = encodeURIComponent;
+const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+
+/** The local cell's row of GET /api/cells (null: this process runs none). */
+function localRow() {
+  return fleet.cells.find((c) => c.kind === "local") ?? null;
+}
+
+/** The selected cell's row (null: the local cell, or none is listed). */
+function selectedRow() {
+  return fleet.selected === null ? null : (fleet.byName.get(fleet.selected) ?? null);
+}
+
+function agentSelected() {
+  return selectedRow()?.kind === "agent";
+}
+
+/** Where a cell's status is (the local cell's: /api/live) and its controls (`verb`). */
+function statusPath(row, verb = "") {
+  if (row?.kind === "agent") return `/api/cells/${enc(row.name)}${verb ? `/${verb}` : ""}`;
+  return verb ? `/api/live/${verb}` : "/api/live";
+}
+
+/** The selected cell's control route. */
+function controlPath(verb) {
+  return statusPath(fleet.on ? (selectedRow() ?? localRow()) : null, verb);
+}
+
+/** Seconds as "12 s ago" / "5 min ago"; past an hour the wall clock of `iso`. */
+function ago(seconds, iso) {
+  if (typeof seconds !== "number" || !Number.isFinite(seconds)) return iso ? `at ${clock(iso)}` : "";
+  if (seconds < 90) return `${Math.max(0, Math.round(seconds))} s ago`;
+  if (seconds < 3600) return `${Math.round(seconds / 60)} min ago`;
+  return iso ? `at ${fmtTime(iso)}` : `${Math.round(seconds / 3600)} h ago`;
+}
+
+function lastSeen(row) {
+  return row?.last_seen ? `last seen ${ago(row.age_s, row.last_seen)}` : "never connected";
+}
+
+/** Why a cell takes no decision now ("" while it can: the local cell, a connected agent). */
+function offlineText(row) {
+  if (!row || row.kind !== "agent" || row.connected) return "";
+  return `${row.name} is not connected (${lastSeen(row)}); its arms stay held.`;
+}
+
+/** GET /api/cells at ~1 Hz: the cell list shows once an agent cell is registered (or when
+ * this process runs no cell of its own). A server without the route keeps the single-cell page. */
+async function pollCells() {
+  if (fleet.absent) return;
+  let rows;
+  try {
+    rows = await api("/api/cells");
+  } catch (err) {
+    if (err.status === 404 && !fleet.on) fleet.absent = true;
+    return; // the status poll reports a lost connection
+  }
+  if (!Array.isArray(rows)) return;
+  const wasOn = fleet.on;
+  fleet.cells = rows;
+  fleet.byName = new Map(rows.map((r) => [r.name, r]));
+  fleet.on = rows.some((r) => r.kind === "agent") || localRow() === null;
+  if (fleet.selected !== null && !fleet.byName.has(fleet.selected)) fleet.selected = null;
+  if (fleet.on && fleet.selected === null && localRow() === null && rows.length) {
+    fleet.selected = rows[0].name;
+  }
+  renderCells();
+  if (fleet.on !== wasOn || fleet.on) setViewFor();
+}
+
+function cellItem(row) {
+  const part = (role, cls, testid) =>
+    h("span", { class: cls, "data-role": role, testid: testid ? `${testid}-${row.name}` : null });
+  const el = h(
+    "button",
+    { type: "button", class: "cell-item", testid: `cell-${row.name}`, dataset: { cell: row.name } },
+    h(
+      "span",
+      { class: "line1" },
+      h("span", { class: "dot", "aria-hidden": "true" }),
+      h("span", { class: "name" }, row.name),
+      part("kind", "badge kind", "cell-kind"),
+      part("health", "health grow", "cell-health"),
+      part("pending", "badge", "cell-pending"),
+    ),
+    part("info", "line2 ellipsis", "cell-info"),
+  );
+  el.addEventListener("click", () => select(row.name));
+  return el;
+}
+
+function renderCells() {
+  $("cells").hidden = !fleet.on;
+  if (!fleet.on) {
+    $("cell-offline").hidden = true;
+    for (const el of document.querySelectorAll("[data-cell-field]")) el.hidden = true;
+    return;
+  }
+  const host = $("cell-list");
+  const chosen = fleet.selected ?? localRow()?.name;
+  const els = new Map([...host.children].map((el) => [el.dataset.cell, el]));
+  for (const [name, el] of els) if (!fleet.byName.has(name)) el.remove();
+  for (const row of fleet.cells) {
+    const el = els.get(row.name) ?? cellItem(row);
+    host.append(el); // in the list's order
+    const part = (role) => el.querySelector(`[data-role="${role}"]`);
+    const agent = row.kind === "agent";
+    const up = !agent || !!row.connected;
+    el.dataset.kind = row.kind;
+    el.dataset.connected = up ? "true" : "false";
+    el.setAttribute("aria-pressed", row.name === chosen ? "true" : "false");
+    part("kind").textContent = agent ? "agent" : "local";
+    part("kind").title = agent
+      ? "Runs on its own robot PC (patchmon agent); its arms' safety stays there"
+      : "Runs in this server's process";
+    part("health").textContent = !agent ? "this server" : up ? "connected" : `disconnected · ${lastSeen(row)}`;
+    part("health").title = agent && row.last_seen ? `last sync ${fmtTime(row.last_seen)}` : "";
+    const n = Number(row.pending ?? 0);
+    part("pending").textContent = `${n} waiting`;
+    part("pending").classList.toggle("pending", n > 0);
+    const info = [
+      row.state ?? (row.running ? "running" : row.running === false ? "stopped" : null),
+      fmtEpisode(row.episode),
+      row.session_id ? `session ${row.session_id}` : null,
+      row.monitor_version_id ? `monitor v${row.monitor_version_id}` : null,
+      row.host ?? row.agent?.host ?? null,
+    ].filter(Boolean);
+    part("info").textContent = info.join(" · ") || "–";
+    part("info").title = part("info").textContent;
+    el.title = `Show ${row.name}${agent ? "" : " (this server's cell)"}`;
+  }
+  $("cells-empty").hidden = fleet.cells.length > 0;
+  const away = fleet.cells.filter((r) => r.kind === "agent" && !r.connected).length;
+  const count = fleet.cells.length;
+  $("cells-summary").textContent =
+    `${count} cell${count === 1 ? "" : "s"}` + (away ? ` · ${away} not connected` : "");
+}
+
+function select(name) {
+  const local = localRow();
+  const next = local && name === local.name ? null : name;
+  if (next === fleet.selected) return;
+  fleet.selected = next;
+  // a fresh start for the newly shown cell: no banner carried over from the other one
+  view.lastY = {};
+  view.lastTriggerKey = undefined;
+  view.banner = null;
+  view.pollCount = 0;
+  $("trigger-banner").hidden = true;
+  renderCells();
+  setViewFor();
+  pollOnce().catch(() => {});
+}
+
+/** The selected cell's link: a disconnected agent's cell says so, and takes no controls. */
+function renderLink(row, s) {
+  const off = offlineText(row);
+  $("cell-offline").textContent = off;
+  $("cell-offline").hidden = !off;
+  $("live-cell").textContent =
+    row.kind === "agent"
+      ? `${row.name} (agent${row.host ?? s?.link?.agent?.host ? ` on ${row.host ?? s.link.agent.host}` : ""}, ${row.connected ? "connected" : lastSeen(row)})`
+      : `${row.name} (this server)`;
+  for (const el of document.querySelectorAll("[data-cell-field]")) el.hidden = false;
+  for (const id of ["live-start", "live-stop", "inject-submit", "reconnect"]) {
+    const b = $(id);
+    if (off) {
+      b.disabled = true;
+      b.dataset.offline = "true";
+    } else if (b.dataset.offline === "true") {
+      b.dataset.offline = "false";
+      if (id === "inject-submit" || id === "reconnect") b.disabled = !can("operator");
+    }
+  }
+}
+
+/** Every cell's pending requests (GET /api/interventions?status=pending, ~2 Hz), each named by
+ * its cell; the asking cells' statuses (why, what Approve does) at ~1 Hz. */
+async function pollPending(tick, shown) {
+  if (tick % 2 === 0 || fleet.pending === null) {
+    const rows = await api("/api/interventions", { query: { status: "pending" } });
+    await nameCells(rows);
+    const ids = new Set(rows.map((r) => r.id));
+    for (const id of view.decided) if (!ids.has(id)) view.decided.delete(id);
+    fleet.pending = rows;
+    if (tick % CELLS_EVERY === 0) {
+      const asking = new Set(rows.map((r) => r.cell).filter((c) => c && c !== shown.name));
+      for (const name of asking) {
+        const row = fleet.byName.get(name);
+        if (!row) continue;
+        try {
+          fleet.statuses.set(name, await api(statusPath(row)));
+        } catch {
+          /* keep its last status */
+        }
+      }
+    }
+  }
+  renderInterventions(
+    fleet.pending.filter((iv) => !view.decided.has(iv.id)),
+    (iv) => fleet.statuses.get(iv.cell)?.arms ?? {},
+    (iv) => offlineText(fleet.byName.get(iv.cell)),
+  );
+}
+
+/** Each row's cell: its own `cell`, else its session's (GET /api/sessions/{id}, kept). */
+async function nameCells(rows) {
+  for (const iv of rows) {
+    if (iv.cell) continue;
+    if (!fleet.sessionCell.has(iv.session_id)) {
+      try {
+        const run = await api(`/api/sessions/${iv.session_id}`);
+        fleet.sessionCell.set(iv.session_id, run.cell);
+      } catch {
+        continue;
+      }
+    }
+    const cell = fleet.sessionCell.get(iv.session_id);
+    // the local cell's sessions carry its cell file's name
+    iv.cell = fleet.byName.has(cell) ? cell : (localRow()?.name ?? cell);
+  }
+}
+
+/** The view for the selected cell: the local cell's 3D view (the iframe), an agent cell's
+ * newest top-camera frame (GET /api/cells/{name}/view.jpg, ≤ 1.4 Hz) with its age. */
+function setViewFor() {
+  const wrap = $("view-wrap");
+  const agent = agentSelected();
+  const none = fleet.on && localRow() === null && !agent;
+  $("cell-view").hidden = !(agent || none);
+  $("view-toggle").hidden = agent || none;
+  if (agent || none) {
+    $("view-frame")?.remove();
+    $("view-paused").hidden = true;
+  } else {
+    const paused = wrap.dataset.paused === "true";
+    if (!paused && !$("view-frame") && viewTemplate) wrap.prepend(viewTemplate.cloneNode(false));
+    $("view-paused").hidden = !paused;
+  }
+  const name = agent ? selectedRow().name : null;
+  if (name === fleet.viewName) return;
+  fleet.viewName = name;
+  fleet.viewWall = null;
+  fleet.viewT = null;
+  fleet.viewKey = null;
+  const img = $("cell-view-img");
+  img.removeAttribute("src");
+  if (fleet.viewUrl) URL.revokeObjectURL(fleet.viewUrl);
+  fleet.viewUrl = null;
+  $("cell-view-age").textContent = none ? "No cell to show." : "no frame yet";
+  fleet.viewLoop += 1;
+  if (name) viewLoop(fleet.viewLoop, name);
+}
+
+async function viewLoop(gen, name) {
+  while (gen === fleet.viewLoop) {
+    const started = performance.now();
+    try {
+      await loadViewFrame(name, gen);
+    } catch {
+      /* the status poll reports a lost connection */
+    }
+    renderViewAge();
+    const period = document.hidden ? 5000 : VIEW_MS;
+    await sleep(Math.max(100, period - (performance.now() - started)));
+  }
+}
+
+async function loadViewFrame(name, gen) {
+  const res = await fetch(`/api/cells/${enc(name)}/view.jpg`, {
+    credentials: "same-origin",
+    cache: "no-cache",
+  });
+  if (gen !== fleet.viewLoop) return;
+  if (res.status === 404) {
+    if (!fleet.viewUrl) $("cell-view-age").textContent = `no frame from ${name} yet`;
+    return;
+  }
+  if (!res.ok) return;
+  const wall = Number.parseFloat(res.headers.get("X-Frame-Wall") ?? "");
+  const t = Number.parseFloat(res.headers.get("X-Frame-Time") ?? "");
+  const blob = await res.blob();
+  if (gen !== fleet.viewLoop) return;
+  const key = Number.isFinite(wall) ? wall : t;
+  if (Number.isFinite(key) && key === fleet.viewKey && fleet.viewUrl) return; // the same frame
+  fleet.viewKey = key;
+  const url = URL.createObjectURL(blob);
+  const img = $("cell-view-img");
+  img.src = url;
+  img.alt = `${name}'s top camera`;
+  if (fleet.viewUrl) URL.revokeObjectURL(fleet.viewUrl);
+  fleet.viewUrl = url;
+  fleet.viewWall = Number.isFinite(wall) ? wall : null;
+  fleet.viewT = Number.isFinite(t) ? t : null;
+  $("cell-view").dataset.wall = fleet.viewWall === null ? "" : String(fleet.viewWall);
+}
+
+/** The view frame's age: from its wall time (``X-Frame-Wall``) when the dashboard gives it,
+ * else estimated from the cell's status (how far its session time is past the frame's, at its
+ * real-time ratio, plus the status's own age at the dashboard). */
+function viewAge() {
+  if (fleet.viewWall !== null) return { age: Math.max(0, Date.now() / 1000 - fleet.viewWall), est: false };
+  const s = fleet.statuses.get(fleet.viewName);
+  if (fleet.viewT === null || typeof s?.t !== "number") return null;
+  const ratio = typeof s.realtime_ratio === "number" && s.realtime_ratio > 0.01 ? s.realtime_ratio : 1;
+  const link = typeof s.link?.age_s === "number" ? s.link.age_s : 0;
+  return { age: Math.max(0, (s.t - fleet.viewT) / ratio + link), est: true };
+}
+
+function renderViewAge() {
+  if (!fleet.viewName || fleet.viewUrl === null) return;
+  const a = viewAge();
+  const t = fleet.viewT === null ? "" : ` (t = ${fleet.viewT.toFixed(1)} s)`;
+  const off = offlineText(fleet.byName.get(fleet.viewName));
+  const old = a === null ? "" : ` ${a.est ? "≈ " : ""}${a.age < 10 ? a.age.toFixed(1) : Math.round(a.age)} s old`;
+  $("cell-view-age").textContent =
+    `${fleet.viewName}: frame${old}${t}` + (off ? " (not connected: the last frame it sent)" : "");
+  $("cell-view-age").title = a?.est
+    ? "estimated from the cell's session time and its real-time ratio"
+    : "the frame's wall time at the cell against this computer's clock";
+  $("cell-view").dataset.age = a === null ? "" : a.age.toFixed(2);
+}
+
 // ------------------------------------------------------------------ controls
 
 /** Pause / show the viser view: a paused view's iframe is removed (no rendering, no websocket)
@@ -453,6 +882,7 @@ function setupViewToggle() {
   const toggle = $("view-toggle");
   const note = $("view-paused");
   const template = $("view-frame").cloneNode(false);
+  viewTemplate = template;
   toggle.addEventListener("click", () => {
     const pause = wrap.dataset.paused !== "true";
     wrap.dataset.paused = pause ? "true" : "false";
@@ -469,7 +899,7 @@ function setupControls() {
   const reconnect = $("reconnect");
   reconnect.addEventListener("click", () =>
     withButton(reconnect, async () => {
-      render(await api("/api/live/reconnect", { method: "POST", body: {} }));
+      renderResult(await api(controlPath("reconnect"), { method: "POST", body: {} }));
       showNotice("Reconnected the faulted arm(s).");
     }),
   );
@@ -479,7 +909,7 @@ function setupControls() {
     b.addEventListener("click", (ev) => {
       ev.preventDefault(); // inside the session line's <summary>: do not toggle the details
       withButton(b, async () => {
-        render(await api(`/api/live/${verb}`, { method: "POST" }));
+        renderResult(await api(controlPath(verb), { method: "POST" }));
       });
     });
   }
@@ -510,8 +940,7 @@ function setupControls() {
     const result = $("inject-result");
     result.hidden = true;
     await withButton($("inject-submit"), async () => {
-      const s = await api("/api/live/inject", { method: "POST", body });
-      render(s);
+      renderResult(await api(controlPath("inject"), { method: "POST", body }));
       const what = [body.scenario, body.arm, body.variant, body.seed !== undefined ? `seed ${body.seed}` : ""]
         .filter(Boolean)
         .join(" · ");
