@@ -54,15 +54,16 @@ def read_token(token_file: Path | None, env: dict[str, str] | None = None) -> st
             raise ConfigError(f"--token-file {path} does not exist") from None
         except (PermissionError, IsADirectoryError, UnicodeDecodeError) as exc:
             raise ConfigError(f"--token-file {path} cannot be read: {exc}") from None
+        token = text.strip()
+        if not token:
+            raise ConfigError(f"--token-file {path} is empty")
         if mode & (stat.S_IRWXG | stat.S_IRWXO):
             err.print(
                 f"[yellow]warning:[/] the token file {path} may be read by its group or others "
                 f"(mode {stat.S_IMODE(mode):03o}); chmod 600 {path}",
                 highlight=False,
+                soft_wrap=True,
             )
-        token = text.strip()
-        if not token:
-            raise ConfigError(f"--token-file {path} is empty")
         return token
     token = (env.get(TOKEN_ENV) or "").strip()
     if not token:
@@ -223,6 +224,7 @@ def run_agent(settings, config, *, max_episodes: int | None = None, **cell) -> N
     :func:`backend.serve.open_store`), start it and its link, and run until the sessions are
     done (``max_episodes``) or Ctrl-C / SIGTERM; then end the session as stopped, give the
     dashboard FLUSH_S to take the last rows, and close."""
+    from backend.data.recordings import RecordingUploader
     from backend.runtime.agent import Agent
     from backend.runtime.live import LiveService
     from backend.serve import make_live_config, open_store
@@ -234,7 +236,8 @@ def run_agent(settings, config, *, max_episodes: int | None = None, **cell) -> N
     live = None
     agent = None
     try:
-        live = LiveService(store, settings.data_dir, cfg, retention=retention)
+        uploads = RecordingUploader.from_settings(store, settings)  # None: recordings_url unset
+        live = LiveService(store, settings.data_dir, cfg, retention=retention, recordings=uploads)
         agent = Agent(live, store, config)
         agent.start()
         live.start()
@@ -262,6 +265,7 @@ def run_agent(settings, config, *, max_episodes: int | None = None, **cell) -> N
                         "[yellow]warning:[/] the dashboard does not have every row yet; the "
                         "next start uploads them",
                         highlight=False,
+                        soft_wrap=True,
                     )
                 agent.close()
         finally:

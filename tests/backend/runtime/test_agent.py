@@ -506,3 +506,81 @@ def test_an_agent_against_the_real_dashboard(empty_store, settings, tmp_path):
         agent.close()
         if dash.thread.is_alive():
             dash.stop()
+
+
+# --------------------------------------------------------------------------- the command line
+
+
+def _cli(capsys, *args, env=None, monkeypatch=None):
+    from backend.cli import main
+
+    if monkeypatch is not None:
+        monkeypatch.delenv("PATCHMON_AGENT_TOKEN", raising=False)
+        for k, v in (env or {}).items():
+            monkeypatch.setenv(k, v)
+    capsys.readouterr()
+    try:
+        main([str(a) for a in args])
+        code = 0
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 1
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_the_agent_command_refuses_bad_input_with_one_line(capsys, monkeypatch, tmp_path):
+    good = tmp_path / "token"
+    good.write_text("pmcell_abc\n")
+    good.chmod(0o600)
+    empty = tmp_path / "empty"
+    empty.write_text("\n")
+    base = ["agent", "--data-dir", tmp_path / "d"]
+    cases = [
+        (["--dashboard", "ftp://x", "--name", "a", "--token-file", good], "http(s) URL"),
+        (["--dashboard", "http://h:99999", "--name", "a", "--token-file", good], "malformed"),
+        (["--dashboard", "http://h", "--name", "A b", "--token-file", good], "cell name"),
+        (["--dashboard", "http://h", "--name", "a"], "no token"),
+        (["--dashboard", "http://h", "--name", "a", "--token-file", tmp_path / "no"],
+         "does not exist"),
+        (["--dashboard", "http://h", "--name", "a", "--token-file", empty], "is empty"),
+        (["--dashboard", "http://h", "--name", "a", "--token-file", good, "--driver", "x"],
+         "--driver"),
+        (["--dashboard", "http://h", "--name", "a", "--token-file", good, "--ca-cert", good],
+         "https"),
+        (["--dashboard", "https://h", "--name", "a", "--token-file", good, "--ca-cert",
+          tmp_path / "ca.pem"], "does not exist"),
+        (["--dashboard", "http://h", "--name", "a", "--token-file", good, "--recording", good],
+         "--driver replay"),
+    ]  # fmt: skip
+    for args, needle in cases:
+        code, _, err = _cli(capsys, *base, *args, monkeypatch=monkeypatch)
+        lines = [x for x in err.splitlines() if x.strip()]
+        assert code == 2 and len(lines) == 1 and lines[0].startswith("error: "), (args, err)
+        assert needle in lines[0], (needle, lines[0])
+        assert "pmcell_abc" not in err
+    assert not (tmp_path / "d").exists()  # nothing was created
+
+
+def test_the_token_file_mode_is_checked(capsys, tmp_path):
+    from backend.cli.agent import read_token
+
+    tf = tmp_path / "token"
+    tf.write_text("pmcell_abc\n")
+    tf.chmod(0o644)
+    capsys.readouterr()
+    assert read_token(tf, env={}) == "pmcell_abc"
+    err = capsys.readouterr().err
+    assert "may be read by its group or others" in err and "chmod 600" in err
+    tf.chmod(0o600)
+    assert read_token(tf, env={}) == "pmcell_abc"
+    assert "warning" not in capsys.readouterr().err
+    assert read_token(None, env={"PATCHMON_AGENT_TOKEN": " pmcell_env "}) == "pmcell_env"
+
+
+def test_the_agent_help_names_every_option(capsys):
+    code, out, _ = _cli(capsys, "agent", "--help")
+    assert code == 0
+    for opt in ("--dashboard", "--name", "--token-file", "--ca-cert", "--driver", "--cell",
+                "--data-dir", "--monitor", "--ckpt", "--max-episodes", "--sync-hz", "--view-hz",
+                "--backoff-max", "PATCHMON_AGENT_TOKEN"):  # fmt: skip
+        assert opt in out, opt
