@@ -21,7 +21,7 @@ import numpy as np
 
 from patchmon.contracts import ARMS, InterventionSignal
 from patchmon.overlay import compose_top, encode_jpeg
-from patchmon.recording import RecordingError, RecordingReader, signal_from_json
+from patchmon.recording import RecordingError, RecordingReader, location, signal_from_json
 
 LAYERS = ("P", "X", "K")
 """The overlay layers a review frame may ask for, in the order errors list them."""
@@ -31,14 +31,23 @@ def _num(x) -> float | None:
     return float(x) if x is not None and math.isfinite(float(x)) else None
 
 
-def _key(path: Path) -> tuple[str, int, int]:
+def _ref(path: Path | str) -> Path | str:
+    """A local recording as a :class:`Path`; a URL as it is (read through fsspec)."""
+    return location.locate(path).ref_value()
+
+
+def _key(path: Path | str) -> tuple[Path | str, int, int | str]:
+    if isinstance(path, str):
+        meta = location.info(path)
+        return (path, int(meta["size"]), str(meta.get("ETag") or meta.get("mtime") or ""))
     st = path.stat()
-    return (str(path), st.st_size, st.st_mtime_ns)
+    return (path, st.st_size, st.st_mtime_ns)
 
 
 def timeline(path: Path | str) -> dict[str, Any]:
-    """The session's timeline (docs/dashboard.md ``GET /api/sessions/{id}/timeline``)."""
-    path = Path(path)
+    """The session's timeline (docs/dashboard.md ``GET /api/sessions/{id}/timeline``); a URL is
+    read through fsspec (a caller that reads one often passes its local copy)."""
+    path = _ref(path)
     try:
         return _timeline(_key(path))
     except FileNotFoundError:
@@ -46,7 +55,7 @@ def timeline(path: Path | str) -> dict[str, Any]:
 
 
 @lru_cache(maxsize=8)
-def _timeline(key: tuple[str, int, int]) -> dict[str, Any]:
+def _timeline(key: tuple[Path | str, int, int | str]) -> dict[str, Any]:
     reader = RecordingReader(key[0])
     rho: dict[str, list] = {a: [] for a in ARMS}
     ys: dict[str, list] = {a: [] for a in ARMS}
@@ -118,12 +127,12 @@ def _kind(e: dict[str, Any]) -> str:
 def frame_at(path: Path | str, t: float) -> tuple[np.ndarray, dict[str, InterventionSignal], float]:
     """The recorded top image nearest ``t`` (s), each arm's newest monitor signal at or before
     it, and the frame's own time."""
-    image, signals, t_frame, _ = _frame(Path(path), t)
+    image, signals, t_frame, _ = _frame(_ref(path), t)
     return image, signals, t_frame
 
 
 def _frame(
-    path: Path, t: float
+    path: Path | str, t: float
 ) -> tuple[np.ndarray, dict[str, InterventionSignal], float, RecordingReader]:
     if not math.isfinite(t):
         raise ValueError(f"t must be a finite time in seconds, got {t}")
@@ -172,7 +181,7 @@ def frame_view(
     image's ``width`` / ``height`` (px) and ``evidence``: per arm with an evidence box at that
     time, ``{"box": [x0, y0, x1, y1] (px), "y": triggered}``."""
     chosen = _chosen(layers)
-    image, signals, t_frame, reader = _frame(Path(path), t)
+    image, signals, t_frame, reader = _frame(_ref(path), t)
     evidence = {
         arm: {"box": [float(v) for v in s.box], "y": bool(s.y)}
         for arm, s in signals.items()

@@ -225,8 +225,9 @@ def _there(recording: str) -> bool:
 
 
 def clean_sessions(store, session_ids: Sequence[int] | None = None) -> list[dict]:
-    """The sessions labelled clean (of ``session_ids`` only): ended, with a readable recording,
-    at least one label, and every label C1 (a false alarm on a C1 arm is still clean)."""
+    """The sessions labelled clean (of ``session_ids`` only): ended, with a readable local
+    recording (not one uploaded to ``recordings_url``), at least one label, and every label C1
+    (a false alarm on a C1 arm is still clean)."""
     labels: dict[int, list[dict]] = {}
     for lab in store.list_labels():
         labels.setdefault(lab["session_id"], []).append(lab)
@@ -240,8 +241,13 @@ def clean_sessions(store, session_ids: Sequence[int] | None = None) -> list[dict
         if not labs or any(lab["cls"] != "C1" for lab in labs) or s["status"] == "running":
             continue
         rec = s.get("recording")
-        if not rec or s.get("recording_pruned") or not _there(rec):
-            continue
+        if (
+            not rec
+            or s.get("recording_pruned")
+            or location.is_remote(rec)
+            or not Path(rec).is_file()
+        ):
+            continue  # a retrain's manifest names local files: an uploaded recording is not one
         out.append(s)
     return out
 

@@ -93,6 +93,8 @@ def test_an_ended_session_is_uploaded_and_read_back_through_fsspec(
     assert jpeg[:2] == b"\xff\xd8" and abs(meta["t"] - 0.5) < 0.02
     assert review.timeline(local)["n_frames"] == 30
     assert review_file(s["recording"], settings) == local  # the second read: the same copy
+    direct, _ = review.frame_view(s["recording"], 0.5, ["P"])  # review itself reads URLs too
+    assert direct == jpeg and review.timeline(s["recording"])["n_frames"] == 30
 
     # both exports read it through fsspec
     store.create_label(by=None, session_id=s["id"], arm="left", t0=0.0, t1=0.9, cls="C1")
