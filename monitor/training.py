@@ -29,6 +29,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import os
 import shutil
 import time
@@ -42,6 +43,15 @@ import numpy.typing as npt
 import torch
 from tqdm.auto import tqdm
 
+from monitor.distributed import (
+    World,
+    all_sum,
+    any_rank,
+    barrier,
+    current_world,
+    from_main,
+    rank_shard,
+)
 from monitor.dynamics import DynamicsConfig, LatentDynamics
 from monitor.encoders import DenseEncoder, EncoderSpec, make_monitor_encoder
 from monitor.equations import innovation
@@ -475,17 +485,23 @@ def _forward(
     return model(b["b_hist"], b["zw_hist"], b["states"], b["actions"])
 
 
+def _on(b: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    """The batch ``b`` on ``device`` (the same tensors where they are already there)."""
+    return {k: v.to(device) for k, v in b.items()}
+
+
 def residuals(model: LatentDynamics, samples: WindowSamples, *, batch_size: int = 64) -> np.ndarray:
     """Per-patch innovation ``e_t`` (eq. 3) of every window: ``(N, h, w)`` float32."""
     g = model.config.grid
     out = np.empty((len(samples), g, g), np.float32)
     was_training = model.training
     model.eval()
+    device = next(model.parameters()).device
     with torch.inference_mode():
         for rows in _batches(len(samples), batch_size):
-            b = samples.batch(rows)
+            b = _on(samples.batch(rows), device)
             mu, log_sigma = _forward(model, b)
-            out[rows] = innovation(b["z"], mu, log_sigma).numpy()
+            out[rows] = innovation(b["z"], mu, log_sigma).cpu().numpy()
     model.train(was_training)
     return out
 
@@ -527,6 +543,11 @@ class TrainSummary:
     """The largest effort measure of this arm (``max_j |τ_j|`` over its 6 joints, N·m) on
     any valid tick of the D_train episodes used (train and validation); NaN if none. What a
     fitted PATCH sets its stall / contact gate from (``PatchConfig.effort_gate_margin``)."""
+    step_losses: list[float] = field(default_factory=list, repr=False)
+    """The training loss of each optimizer step this call ran (the mean NLL of the global
+    batch, over every process when training across processes), in order."""
+    world_size: int = 1
+    """How many processes trained (:mod:`monitor.distributed`)."""
 
     @property
     def train_nll(self) -> list[float]:
@@ -619,7 +640,22 @@ def train_dynamics(
     residuals ``e_t`` of all train and validation windows go to ``<out stem>.residuals.npz``
     (``train``, ``val``: (N, 16, 16)) and into the summary. ``threads``: torch intra-op
     threads for this call (restored after); on a busy 2-core machine 1 is much faster than 2.
+
+    Across processes (called in every rank of a group joined with
+    :func:`monitor.distributed.process_group`, e.g. under ``torchrun``): rank 0 fills the latent
+    cache while the others wait, then each reads it; every global batch of ``batch_size`` rows
+    is split into disjoint per-rank shards (:func:`~monitor.distributed.rank_shard`) and the
+    gradients are all-reduced (DistributedDataParallel), each rank's loss scaled so that the
+    reduced gradient is the one of the whole batch: the loss curve is the 1-process one up to
+    float error. Only rank 0 logs, reports progress and writes ``out`` (each epoch) and the
+    residuals; a resumed run starts every rank from rank 0's checkpoint; a cancel on any rank
+    stops all at the same batch. Another rank writes only its final checkpoint, and only where
+    its ``out`` is not rank 0's (its caller loads the model from there).
     """
+    world = current_world()
+    if not world.main:
+        progress, on_progress = False, None
+    info = log.info if world.main else _quiet
     tc = training or TrainingConfig()
     cfg, stride, seed = tc.dynamics, tc.stride, tc.seed
     epochs, batch_size, lr = tc.epochs, tc.batch_size, tc.lr
@@ -636,7 +672,7 @@ def train_dynamics(
                 f"`patchmon sim dataset --out {train_dir}`"
             )
         train_eps, val_eps = split_episodes(paths, tc.val_fraction, seed)
-        if not val_eps:
+        if not val_eps and world.main:
             log.warning(
                 "no validation episode (%d train episodes); val NLL will be NaN", len(paths)
             )
@@ -650,12 +686,9 @@ def train_dynamics(
         cache = LatentCache(
             cache_dir or train_dir / ".latent_cache", encoder, stride=stride, progress=progress
         )
-        if on_progress is not None or cancelled is not None:
-            entries = _entries_reported(
-                cache, [train_dir / p for p in train_eps + val_eps], on_progress, cancelled
-            )
-        else:
-            entries = cache.entries([train_dir / p for p in train_eps + val_eps])
+        entries = _cached_entries(
+            cache, [train_dir / p for p in train_eps + val_eps], world, on_progress, cancelled
+        )
         n_tr = len(train_eps)
         kw = {"n_states": cfg.n_states, "n_actions": cfg.n_actions}
         train_s = build_samples(entries[:n_tr], arm, cfg.L, **kw)
@@ -669,6 +702,8 @@ def train_dynamics(
         # all numpy randomness goes through seeded Generators (split, per-epoch shuffles)
         torch.manual_seed(seed)
         model = LatentDynamics(cfg)
+        if world.device != "cpu":
+            model = model.to(world.device)
         optimizer = torch.optim.Adam(model.parameters(), lr=lr)
         spec = encoder.spec()
         history: list[dict[str, float]] = []
@@ -685,8 +720,12 @@ def train_dynamics(
         }
         if init_state is not None:
             identity["init_digest"] = _check_init(init_state, cfg, spec)
-        if resume and out.exists():
+        main_out = from_main(str(out.resolve()), world)
+        ckpt = None
+        if world.main and resume and out.exists():
             ckpt = torch.load(out, map_location="cpu", weights_only=True)
+        ckpt = from_main(ckpt, world)
+        if ckpt is not None:
             for k, v in {"init_digest": None, **identity}.items():
                 if ckpt.get(k) != v:
                     raise TrainingError(
@@ -701,17 +740,21 @@ def train_dynamics(
             history = list(ckpt["history"])
             start_epoch = int(ckpt["epoch"])
             initial_val = ckpt.get("initial_val_nll")
-            log.info("resuming %s from epoch %d", out, start_epoch)
+            info("resuming %s from epoch %d", main_out, start_epoch)
         else:
             if out.exists():
-                log.info("%s exists; starting afresh (pass resume=True to continue it)", out)
+                info("%s exists; starting afresh (pass resume=True to continue it)", out)
             if init_state is not None:
                 model.load_state_dict(init_state["state_dict"])
             else:
                 model.set_normalization(*train_s.normalization_data())
             initial_val = mean_nll(model, val_s) if len(val_s) else None
 
-        def checkpoint(epoch: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        def checkpoint(
+            epoch: int, extra: dict[str, Any] | None = None, *, final: bool = False
+        ) -> None:
+            if not world.main and not (final and str(out.resolve()) != main_out):
+                return
             ckpt = {
                 "format": CHECKPOINT_FORMAT,
                 **identity,
@@ -728,10 +771,14 @@ def train_dynamics(
                 "normalization": model.normalization(),
                 **(extra or {}),
             }
+            if world.device != "cpu":
+                ckpt["model"] = {k: v.cpu() for k, v in ckpt["model"].items()}
+                ckpt["optimizer"] = _to_cpu(ckpt["optimizer"])
             _atomic_save(ckpt, out)
-            return ckpt
 
         model.train()
+        net = _parallel(model, world)
+        step_losses: list[float] = []
         n_batches = -(-len(train_s) // batch_size)
         for epoch in range(start_epoch, epochs):
             t0 = time.perf_counter()
@@ -744,20 +791,29 @@ def train_dynamics(
                 disable=not progress,
             )
             for i in range(0, len(order), batch_size):
-                if cancelled is not None and cancelled():
+                stop = cancelled is not None and cancelled()
+                if world.distributed:
+                    stop = any_rank(stop, world)
+                if stop:
                     bar.close()
                     raise TrainingCancelled(
                         f"{arm}: training cancelled in epoch {epoch + 1}/{epochs}; the checkpoint "
                         f"{out} holds {epoch} finished epoch(s)"
                     )
                 rows = order[i : i + batch_size]
-                b = train_s.batch(rows)
-                mu, log_sigma = _forward(model, b)
-                loss = innovation(b["z"], mu, log_sigma).mean()
+                if world.distributed:
+                    loss, part = _shard_loss(net, train_s, rows, world)
+                else:
+                    b = train_s.batch(rows)
+                    mu, log_sigma = _forward(model, b)
+                    loss = innovation(b["z"], mu, log_sigma).mean()
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
-                total += float(loss.detach()) * len(rows)
+                # the global batch's mean NLL (1 process: as it always was)
+                value = all_sum([part], world)[0] if world.distributed else float(loss.detach())
+                step_losses.append(value)
+                total += value * len(rows)
                 count += len(rows)
                 bar.update(1)
                 bar.set_postfix(nll=f"{total / count:.4f}")
@@ -782,7 +838,7 @@ def train_dynamics(
                 }
             )
             h = history[-1]
-            log.info(
+            info(
                 "%s epoch %d/%d: train NLL %.4f, val NLL %.4f (%.1f s)",
                 arm,
                 epoch + 1,
@@ -796,22 +852,24 @@ def train_dynamics(
         r_train = residuals(model, train_s)
         r_val = residuals(model, val_s)
         res_path = residuals_path_for(out)
-        res_path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(
-            res_path,
-            train=r_train,
-            val=r_val,
-            train_index=train_s.index,
-            val_index=val_s.index,
-            train_episodes=np.array(train_eps, dtype=np.str_),
-            val_episodes=np.array(val_eps, dtype=np.str_),
-        )
+        if world.main:
+            res_path.parent.mkdir(parents=True, exist_ok=True)
+            np.savez(
+                res_path,
+                train=r_train,
+                val=r_val,
+                train_index=train_s.index,
+                val_index=val_s.index,
+                train_episodes=np.array(train_eps, dtype=np.str_),
+                val_episodes=np.array(val_eps, dtype=np.str_),
+            )
         quant = {
             f"{name}_p{q}": float(np.percentile(r, q)) if len(r) else float("nan")
             for name, r in (("train", r_train), ("val", r_val))
             for q in (50, 99, 99.5)
         }
-        checkpoint(max(start_epoch, epochs), {"residual_quantiles": quant})
+        checkpoint(max(start_epoch, epochs), {"residual_quantiles": quant}, final=True)
+        barrier(world)  # rank 0's checkpoint is whole before any rank returns
         summary = TrainSummary(
             arm=arm,
             checkpoint=out,
@@ -832,9 +890,89 @@ def train_dynamics(
             train_residuals=r_train,
             val_residuals=r_val,
             effort_max=effort_max(entries, arm),
+            step_losses=step_losses,
+            world_size=world.size,
         )
-        log.info("%s", summary.format())
+        info("%s", summary.format())
         return summary
+
+
+def _quiet(*_args: Any) -> None:
+    """Where a rank other than 0 would log."""
+
+
+def _parallel(model: LatentDynamics, world: World) -> torch.nn.Module:
+    """``model`` for one process; across processes, ``model`` in DistributedDataParallel
+    (which starts every rank from rank 0's weights and all-reduces the gradients). F_θ holds
+    no per-batch statistic (GroupNorm normalises each sample on its own, no BatchNorm, no
+    dropout), so a shard's forward equals the same rows' forward in the whole batch."""
+    if not world.distributed:
+        return model
+    return torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=[world.local_rank] if world.device != "cpu" else None
+    )
+
+
+def _shard_loss(
+    net: torch.nn.Module, samples: WindowSamples, rows: np.ndarray, world: World
+) -> tuple[torch.Tensor, float]:
+    """This rank's loss on its shard of the global batch ``rows``, and the shard's NLL sum
+    divided by the batch's element count (summed over ranks: the batch's mean NLL).
+
+    The loss is that share times the world size:
+    DistributedDataParallel averages the ranks' gradients, so the reduced gradient is the one
+    of the whole batch's mean NLL (eq. 3), also when shards differ in size."""
+    shard = rank_shard(rows, world)
+    b = _on(samples.batch(shard), torch.device(world.device))
+    mu, log_sigma = net(b["b_hist"], b["zw_hist"], b["states"], b["actions"])
+    e = innovation(b["z"], mu, log_sigma)
+    share = e.sum() / (len(rows) * math.prod(e.shape[1:]))
+    return share * world.size, float(share.detach())
+
+
+def _to_cpu(obj: Any) -> Any:
+    """``obj`` (nested dicts / lists of tensors, an optimizer's state) with tensors on CPU."""
+    if isinstance(obj, torch.Tensor):
+        return obj.cpu()
+    if isinstance(obj, dict):
+        return {k: _to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(_to_cpu(v) for v in obj)
+    return obj
+
+
+def _cached_entries(
+    cache: LatentCache,
+    paths: Sequence[Path],
+    world: World,
+    on_progress: ProgressFn | None,
+    cancelled: Callable[[], bool] | None,
+) -> list[CacheEntry]:
+    """The latents of ``paths``. Across processes rank 0 encodes what is missing while the
+    others wait, then they read its cache; an error on rank 0 (a cancel, a broken recording) is
+    raised on every rank."""
+
+    def fill() -> list[CacheEntry]:
+        if on_progress is not None or cancelled is not None:
+            return _entries_reported(cache, paths, on_progress, cancelled)
+        return cache.entries(paths)
+
+    if not world.distributed:
+        return fill()
+    entries: list[CacheEntry] = []
+    error: Exception | None = None
+    if world.main:
+        try:
+            entries = fill()
+        except Exception as exc:  # every rank must hear of it, not wait forever
+            error = exc
+    failure = from_main(None if error is None else (type(error).__name__, str(error)), world)
+    if error is not None:
+        raise error
+    if failure is not None:
+        kind = TrainingCancelled if failure[0] == "TrainingCancelled" else TrainingError
+        raise kind(f"rank 0 could not build the latent cache: {failure[0]}: {failure[1]}")
+    return entries if world.main else cache.entries(paths)
 
 
 def _entries_reported(

@@ -16,6 +16,8 @@ the one and hands it to the other.
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Annotated
@@ -47,6 +49,7 @@ train_app = typer.Typer()
 MAX_STEPS = 1_000_000
 MAX_EPOCHS = 1_000
 MAX_BATCH = 4_096
+MAX_NPROC = 256
 
 
 @train_app.command("train-policy")
@@ -154,6 +157,7 @@ def train_policy_cmd(
 
 @train_app.command("train")
 def train(
+    ctx: typer.Context,
     out: Annotated[Path, typer.Option("--out", "-o", help="PATCH checkpoint to write.")],
     data: DataOpt = DATA,
     dynamics: Annotated[
@@ -205,15 +209,37 @@ def train(
         ),
     ] = None,
     threads: ThreadsOpt = SETTINGS.threads,
+    nproc: Annotated[
+        int,
+        typer.Option(
+            "--nproc",
+            min=1,
+            max=MAX_NPROC,
+            help="Train F_θ in N processes (torchrun, DistributedDataParallel; gloo on CPU, "
+            "NCCL with a GPU per process): --batch-size stays the global batch, --threads is "
+            "per process. 1: one process.",
+        ),
+    ] = 1,
     force: ForceOpt = False,
 ) -> None:
     """Fit PATCH on D_train (no labels): F_θ per arm, then η (p99.5) and s_η; one checkpoint.
     The options' defaults are :class:`monitor.training.TrainingConfig`'s (a test keeps them so).
 
     The wrist views are encoded at the ``PATCHMON_WRIST_SIZE`` setting (256 or 128); the
-    checkpoint keeps that size."""
+    checkpoint keeps that size. With ``--nproc N`` the command starts itself again under
+    ``python -m torch.distributed.run --standalone --nproc_per_node N``; rank 0 writes the
+    checkpoint and prints, as one process would."""
+    from monitor.distributed import env_world
     from monitor.encoders import ENCODERS
     from monitor.training import DYNAMICS_PRESETS
+
+    launched = env_world()  # torchrun's environment: this is one of the N processes
+    if launched is None and nproc > 1:
+        cpus = os.cpu_count() or 1
+        if nproc > cpus:
+            raise ConfigError(
+                f"--nproc {nproc} exceeds this machine's {cpus} CPU(s); use at most {cpus}"
+            )
 
     if not lr > 0:
         raise ConfigError(f"--lr {lr:g} must be positive (e.g. 1e-3)")
@@ -227,7 +253,10 @@ def train(
     if init_from is not None and not init_from.is_file():
         raise ConfigError(f"--init-from {init_from} is not a file (a PATCH checkpoint)")
     check_output(out, force=force)
+    if launched is None and nproc > 1:
+        raise typer.Exit(_torchrun(nproc, ctx))
     set_threads(threads)
+    from monitor.distributed import process_group
     from monitor.patch import PatchConfig, fit_patch
     from monitor.training import TrainingConfig, dynamics_preset
 
@@ -243,17 +272,22 @@ def train(
         max_episodes=max_episodes,
         dynamics=dynamics_preset(dynamics, log_sigma_min=log_sigma_min),
     )
-    _, summary = fit_patch(
-        data,
-        out,
-        config=cfg,
-        training=training,
-        resume=resume,
-        cache_dir=cache_dir,
-        threads=threads,
-        effort_gate=effort_gate,
-        init_from=init_from,
-    )
+    with process_group() as world:
+        # ranks other than 0 train beside rank 0 and keep their copy in a temporary folder
+        _, summary = fit_patch(
+            data,
+            out if world.main else None,
+            config=cfg,
+            training=training,
+            resume=resume,
+            cache_dir=cache_dir,
+            progress=world.main,
+            threads=threads,
+            effort_gate=effort_gate,
+            init_from=init_from,
+        )
+    if not world.main:
+        return
     t = Table(title=f"PATCH checkpoint → {out}")
     for col in ("arm", "windows (train/val)", "val NLL first → last", "η", "s_η"):
         t.add_column(col)
@@ -272,4 +306,39 @@ def train(
             f"{s['s_eta']:.4f}",
         )
     console.print(t)
-    console.print(f"trained in {summary['wall_seconds'] / 60:.1f} min")
+    across = f" in {world.size} processes" if world.distributed else ""
+    console.print(f"trained{across} in {summary['wall_seconds'] / 60:.1f} min")
+
+
+def _torchrun(nproc: int, ctx: typer.Context) -> int:
+    """Run this command with the options it was given in ``nproc`` processes on this machine
+    (torchrun); the exit status of the group."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        f"--nproc_per_node={nproc}",
+        "-m",
+        "backend.cli",
+        *_command_line(ctx),
+    ]
+    return subprocess.run(cmd, check=False).returncode
+
+
+def _command_line(ctx: typer.Context) -> list[str]:
+    """The arguments that give ``ctx``'s command its parsed options again (``--nproc`` left
+    out: torchrun would read it as an abbreviation of its own ``--nproc-per-node``)."""
+    args = ctx.command_path.split()[1:]
+    for param in ctx.command.params:
+        value = ctx.params.get(param.name)
+        if param.param_type_name != "option" or value is None or param.name == "nproc":
+            continue  # torchrun's environment tells the processes that they are N
+        if param.is_flag:
+            if value:
+                args.append(param.opts[0])
+            elif param.secondary_opts:
+                args.append(param.secondary_opts[0])
+        else:
+            args += [param.opts[0], str(value)]
+    return args

@@ -1,0 +1,199 @@
+"""F_θ trained across processes (monitor/distributed.py, the distributed path of
+monitor/training.py): real ``torch.distributed.run`` processes on gloo, one thread each, on a
+tiny real D_train, against the one-process fit of the same seed."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from drivers.sim.dataset import DatasetSizes, build_dataset  # noqa: E402
+from monitor.distributed import World, env_world, rank_shard  # noqa: E402
+from monitor.dynamics import DynamicsConfig  # noqa: E402
+from monitor.training import TrainingConfig, load_dynamics, train_dynamics  # noqa: E402
+from patchmon.errors import ConfigError  # noqa: E402
+
+pytestmark = pytest.mark.xdist_group("distributed_training")
+
+ROOT = Path(__file__).resolve().parents[2]
+# 19 training windows in batches of 8: the last batch (3 rows) splits 2 + 1, unequal shards
+TINY = TrainingConfig(
+    dynamics=DynamicsConfig.light(hidden=32, n_res=1), batch_size=8, lr=3e-3, stride=2, epochs=2
+)
+# Tolerances of the loss curve (NLL, nats, of order 1) and of the weights. Both runs do the
+# same float32 arithmetic on the same rows; only the order of the sums differs (a shard's NLL
+# sum, the gradients' all-reduce). Measured on this config: ≤ 1e-7 on the losses of all steps,
+# ≤ 3e-7 on any weight. What a wrong distributed step does here, measured likewise: the mean of
+# the two unequal shards' means as the loss moves the curve by 3e-3 at the third step; a
+# gradient W times too large (Adam undoes most of it, but not its ε) by 3e-5 at the third.
+# 1e-5 is 100× the float noise and below both.
+LOSS_ATOL = 1e-5
+WEIGHT_ATOL = 1e-5
+
+WORKER = """
+import json, sys
+import torch
+from pathlib import Path
+from monitor import training
+from monitor.distributed import process_group
+from monitor.dynamics import DynamicsConfig
+from monitor.training import TrainingConfig, train_dynamics
+
+data, out, cache, res = (Path(a) for a in sys.argv[1:5])
+tc = TrainingConfig(
+    dynamics=DynamicsConfig.light(hidden=32, n_res=1), batch_size=8, lr=3e-3, stride=2, epochs=2
+)
+seen = []
+batch = training.WindowSamples.batch
+
+def recorded(self, rows):  # the real batch, and which rows this rank drew to train on
+    rows = [int(r) for r in rows]
+    if not torch.is_inference_mode_enabled():  # validation and residuals run in inference
+        seen.append(rows)
+    return batch(self, rows)
+
+training.WindowSamples.batch = recorded
+with process_group() as world:
+    s = train_dynamics(data, out, arm="left", training=tc, cache_dir=cache, progress=False)
+    Path(f"{res}.rank{world.rank}.json").write_text(json.dumps({
+        "world": [world.rank, world.size, world.device], "steps": s.step_losses,
+        "train_nll": s.train_nll, "val_nll": s.val_nll, "rows": seen,
+        "n_train": s.n_train_windows, "summary_world": s.world_size,
+    }))
+"""
+
+
+def torchrun(nproc: int, *args: str | Path, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PATCHMON_THREADS": "1"}
+    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(k, None)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
+    cmd += [f"--nproc_per_node={nproc}", *map(str, args)]
+    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    """Two real 1.5 s C1 recordings of the simulated cell in split 'train' (one validates)."""
+    root = tmp_path_factory.mktemp("dtrain")
+    sizes = DatasetSizes(
+        train=2, clean=0, eval_per_class=0, rack=0, unseen_per_class=0, unseen_rack=0, seconds=1.5
+    )
+    build_dataset(root, sizes, workers=1)
+    return root
+
+
+@pytest.fixture(scope="module")
+def one_process(dataset, tmp_path_factory):
+    """Today's path: one process, one thread, its own latent cache."""
+    d = tmp_path_factory.mktemp("one")
+    return train_dynamics(
+        dataset, d / "left.pt", arm="left", training=TINY, cache_dir=d / "cache",
+        progress=False, threads=1,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def two_processes(dataset, tmp_path_factory):
+    """The same fit in two torchrun processes, from an empty latent cache (rank 0 fills it
+    while rank 1 waits)."""
+    d = tmp_path_factory.mktemp("two")
+    worker = d / "worker.py"
+    worker.write_text(WORKER)
+    done = torchrun(2, worker, dataset, d / "left.pt", d / "cache", d / "result")
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    ranks = [json.loads((d / f"result.rank{r}.json").read_text()) for r in (0, 1)]
+    return d, ranks
+
+
+def test_two_processes_give_the_one_process_loss_curve(one_process, two_processes):
+    _, (r0, r1) = two_processes
+    assert r0["world"] == [0, 2, "cpu"] and r1["world"] == [1, 2, "cpu"]  # gloo on CPU
+    assert r0["summary_world"] == 2 and one_process.world_size == 1
+    n_steps = TINY.epochs * -(-one_process.n_train_windows // TINY.batch_size)
+    assert len(one_process.step_losses) == n_steps == len(r0["steps"])
+    # every rank reports the global batch's loss, and it is the 1-process one
+    np.testing.assert_allclose(r0["steps"], r1["steps"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(r0["steps"], one_process.step_losses, rtol=0, atol=LOSS_ATOL)
+    np.testing.assert_allclose(r0["train_nll"], one_process.train_nll, rtol=0, atol=LOSS_ATOL)
+    np.testing.assert_allclose(r0["val_nll"], one_process.val_nll, rtol=0, atol=LOSS_ATOL)
+    assert one_process.step_losses[-1] < one_process.step_losses[0] - 0.1  # it learns
+
+
+def test_each_rank_trains_on_a_disjoint_shard_of_every_global_batch(one_process, two_processes):
+    """The rows each rank drew: per step, rank 0's and rank 1's shards are disjoint and
+    together the 1-process batch of that step (``numpy.random.default_rng([seed, epoch])``)."""
+    _, (r0, r1) = two_processes
+    n, bs = one_process.n_train_windows, TINY.batch_size
+    steps = len(one_process.step_losses)
+    k = 0
+    for epoch in range(TINY.epochs):
+        order = np.random.default_rng([TINY.seed, epoch]).permutation(n)
+        for i in range(0, n, bs):
+            a, b = r0["rows"][k], r1["rows"][k]
+            assert not set(a) & set(b)
+            assert a + b == order[i : i + bs].tolist()
+            assert abs(len(a) - len(b)) <= 1
+            k += 1
+    assert k == steps
+
+
+def test_the_two_process_checkpoint_loads_near_the_one_process_weights(one_process, two_processes):
+    d, _ = two_processes
+    model2, ck2 = load_dynamics(d / "left.pt", arm="left")
+    model1, ck1 = load_dynamics(one_process.checkpoint, arm="left")
+    assert ck2["epoch"] == ck1["epoch"] == TINY.epochs
+    assert ck2["train_episodes"] == ck1["train_episodes"]
+    s1, s2 = model1.state_dict(), model2.state_dict()
+    assert s1.keys() == s2.keys()
+    for k in s1:
+        torch.testing.assert_close(s2[k], s1[k], rtol=0, atol=WEIGHT_ATOL, msg=k)
+    # only rank 0 wrote: the checkpoint, its residuals, rank 0's cache; no rank-1 leftovers
+    written = sorted(p.name for p in d.iterdir() if p.suffix in (".pt", ".npz", ".part"))
+    assert written == ["left.pt", "left.residuals.npz"]
+    assert len(list((d / "cache").iterdir())) == 2  # both episodes, encoded once
+
+
+def test_rank_shard_splits_a_batch_into_disjoint_contiguous_parts():
+    rows = np.arange(10, 17)  # 7 rows
+    parts = [rank_shard(rows, World(rank=r, size=3)) for r in range(3)]
+    assert [p.tolist() for p in parts] == [[10, 11, 12], [13, 14], [15, 16]]
+    assert rank_shard(rows, World()).tolist() == rows.tolist()
+    assert [len(rank_shard(np.arange(1), World(rank=r, size=2))) for r in (0, 1)] == [1, 0]
+
+
+def test_torchrun_environment_half_set_or_wrong_is_a_clear_error():
+    assert env_world({}) is None
+    full = dict(RANK="1", WORLD_SIZE="2", LOCAL_RANK="1", MASTER_ADDR="h", MASTER_PORT="1")
+    assert env_world(full) == World(rank=1, size=2, local_rank=1)
+    with pytest.raises(ConfigError, match="half set.*MASTER_ADDR, MASTER_PORT missing"):
+        env_world({"RANK": "0", "WORLD_SIZE": "2", "LOCAL_RANK": "0"})
+    with pytest.raises(ConfigError, match="must be integers"):
+        env_world({**full, "RANK": "one"})
+    with pytest.raises(ConfigError, match="do not fit together"):
+        env_world({**full, "RANK": "2"})
+
+
+def test_patchmon_train_nproc_refuses_more_processes_than_cpus(dataset, tmp_path):
+    from backend.cli import app
+
+    runner = CliRunner()
+    cpus = os.cpu_count() or 1
+    out = tmp_path / "p.pt"
+    base = ["train", "--data", str(dataset), "--out", str(out)]
+    r = runner.invoke(app, [*base, "--nproc", str(cpus + 1)])
+    assert r.exit_code != 0 and f"exceeds this machine's {cpus} CPU" in str(r.exception or "")
+    r = runner.invoke(app, [*base, "--nproc", "0"])
+    assert r.exit_code == 2 and "--nproc" in r.output
+    assert not out.exists()
