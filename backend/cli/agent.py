@@ -223,7 +223,8 @@ def run_agent(settings, config, *, max_episodes: int | None = None, **cell) -> N
     """Build the cell as ``serve`` does (:func:`backend.serve.make_live_config`,
     :func:`backend.serve.open_store`), start it and its link, and run until the sessions are
     done (``max_episodes``) or Ctrl-C / SIGTERM; then end the session as stopped, give the
-    dashboard FLUSH_S to take the last rows, and close."""
+    dashboard FLUSH_S to take the last rows, and close. An operator's stop (from the dashboard)
+    leaves the agent running and linked, so a start resumes the cell."""
     from backend.data.recordings import RecordingUploader
     from backend.runtime.agent import Agent
     from backend.runtime.live import LiveService
@@ -249,8 +250,11 @@ def run_agent(settings, config, *, max_episodes: int | None = None, **cell) -> N
         console.print("Ctrl-C stops it.")
         done = threading.Event()
         while not done.wait(0.5):
-            if not live.running:
-                break
+            # an operator's stop leaves the cell stopped and linked (a start resumes it); only
+            # the last of --max-episodes ends the agent
+            if max_episodes is not None and not live.running:
+                if live.status()["episodes"] >= max_episodes:
+                    break
         console.print("the sessions are done; uploading what the dashboard lacks")
     except KeyboardInterrupt:
         console.print("stopping: the running session ends as stopped")
