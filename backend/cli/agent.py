@@ -252,9 +252,9 @@ def run_agent(settings, config, *, max_episodes: int | None = None, **cell) -> N
         while not done.wait(0.5):
             # an operator's stop leaves the cell stopped and linked (a start resumes it); only
             # the last of --max-episodes ends the agent
-            if max_episodes is not None and not live.running:
-                if live.status()["episodes"] >= max_episodes:
-                    break
+            ended = max_episodes is not None and not live.running
+            if ended and live.status()["episodes"] >= max_episodes:
+                break
         console.print("the sessions are done; uploading what the dashboard lacks")
     except KeyboardInterrupt:
         console.print("stopping: the running session ends as stopped")
