@@ -584,3 +584,33 @@ def test_the_agent_help_names_every_option(capsys):
                 "--data-dir", "--monitor", "--ckpt", "--max-episodes", "--sync-hz", "--view-hz",
                 "--backoff-max", "PATCHMON_AGENT_TOKEN"):  # fmt: skip
         assert opt in out, opt
+
+
+def test_a_refused_token_is_retried_at_the_longest_backoff(empty_store, tmp_path):
+    """401 (a wrong or revoked token): the agent keeps trying, every ``backoff_max_s`` (an admin
+    may rotate the token), and says why."""
+    clock = SimulatedClock()
+    dash = _BadDashboard()
+    dash.answer = (401, b'{"detail": "unknown or revoked cell token"}')
+    tries: list[float] = []
+
+    class Counting(Agent):
+        def sync_once(self, client):
+            tries.append(clock.monotonic())
+            return super().sync_once(client)
+
+    cfg = _config(dash.url, backoff_max_s=4.0)
+    agent = Counting(_live(empty_store, tmp_path), empty_store, cfg, clock=clock)
+    agent.start()
+    try:
+        while len(tries) < 4:
+            clock.settle(threads=2)
+            clock.advance(0.25)
+        clock.settle(threads=2)
+        assert np.allclose(np.diff(tries[:4]), 4.0, atol=0.25 + 1e-6), tries
+        link = agent.link_status()
+        assert not link["connected"] and "refuses this cell's token" in link["last_error"]
+        assert link["backoff_s"] == 4.0
+    finally:
+        agent.close()
+        dash.close()
