@@ -327,6 +327,8 @@ class DecisionLog:
             return [Ack.model_validate(self._done[u]) for u in self._unsent[:limit]]
 
     def sent(self, uids: list[str]) -> None:
+        if not uids:
+            return
         with self._lock:
             gone = set(uids)
             self._unsent = [u for u in self._unsent if u not in gone]
