@@ -15,7 +15,6 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-import torch  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from drivers.sim.dataset import DatasetSizes, build_dataset  # noqa: E402
@@ -31,15 +30,32 @@ ROOT = Path(__file__).resolve().parents[2]
 TINY = TrainingConfig(
     dynamics=DynamicsConfig.light(hidden=32, n_res=1), batch_size=8, lr=3e-3, stride=2, epochs=2
 )
-# Tolerances of the loss curve (NLL, nats, of order 1) and of the weights. Both runs do the
-# same float32 arithmetic on the same rows; only the order of the sums differs (a shard's NLL
-# sum, the gradients' all-reduce). Measured on this config: ≤ 1e-7 on the losses of all steps,
-# ≤ 3e-7 on any weight. What a wrong distributed step does here, measured likewise: the mean of
-# the two unequal shards' means as the loss moves the curve by 3e-3 at the third step; a
-# gradient W times too large (Adam undoes most of it, but not its ε) by 3e-5 at the third.
-# 1e-5 is 100× the float noise and below both.
+# Tolerance of the loss curve (NLL, nats, of order 1). Both runs do the same float32
+# arithmetic on the same rows; only the order of the sums differs (a shard's NLL sum, the
+# gradients' all-reduce). Measured on this config: ≤ 1e-7 on the losses of all steps. What a
+# wrong distributed step does here, measured likewise: the mean of the two unequal shards'
+# means as the loss moves the curve by 3e-3 at the third step; a gradient W times too large
+# (Adam undoes most of it, but not its ε) by 3e-5 at the third. 1e-5 is 100× the float noise
+# and below both.
 LOSS_ATOL = 1e-5
-WEIGHT_ATOL = 1e-5
+
+
+def assert_weights_close(one: dict, two: dict, *, lr: float, steps: int) -> None:
+    """The 2-process weights against the 1-process ones. Adam moves every weight by about
+    ``lr`` a step whatever its gradient's size, so a weight whose gradient is float noise
+    (≈ 0) may move either way: such a weight may differ by up to ``lr`` a step (measured: a few
+    in 10⁵ on the ``light`` F_θ, none on the tiny one). Every tensor as a whole stays within
+    1e-3 of its norm, and at most 1 in 10³ of its elements differ by more than 1e-5 (measured:
+    ≤ 3e-7 on the tiny F_θ). Either wrong step above fails it (measured: 9 in 10 weights moved
+    by more than 1e-5, a tensor by 1e-2 of its norm)."""
+    assert one.keys() == two.keys()
+    for k in one:
+        a, b = one[k].double(), two[k].double()
+        d = (a - b).abs()
+        assert float(d.max()) <= lr * steps, k
+        assert float(d.norm()) <= 1e-3 * max(float(a.norm()), 1e-6), k
+        assert float((d > 1e-5).double().mean()) <= 1e-3, k
+
 
 WORKER = """
 import json, sys
@@ -155,10 +171,8 @@ def test_the_two_process_checkpoint_loads_near_the_one_process_weights(one_proce
     model1, ck1 = load_dynamics(one_process.checkpoint, arm="left")
     assert ck2["epoch"] == ck1["epoch"] == TINY.epochs
     assert ck2["train_episodes"] == ck1["train_episodes"]
-    s1, s2 = model1.state_dict(), model2.state_dict()
-    assert s1.keys() == s2.keys()
-    for k in s1:
-        torch.testing.assert_close(s2[k], s1[k], rtol=0, atol=WEIGHT_ATOL, msg=k)
+    steps = len(one_process.step_losses)
+    assert_weights_close(model1.state_dict(), model2.state_dict(), lr=TINY.lr, steps=steps)
     # only rank 0 wrote: the checkpoint, its residuals, rank 0's cache; no rank-1 leftovers
     written = sorted(p.name for p in d.iterdir() if p.suffix in (".pt", ".npz", ".part"))
     assert written == ["left.pt", "left.residuals.npz"]
@@ -197,3 +211,65 @@ def test_patchmon_train_nproc_refuses_more_processes_than_cpus(dataset, tmp_path
     r = runner.invoke(app, [*base, "--nproc", "0"])
     assert r.exit_code == 2 and "--nproc" in r.output
     assert not out.exists()
+
+
+def test_the_relaunched_command_line_parses_to_the_same_options(dataset, tmp_path):
+    """What ``patchmon train --nproc N`` hands torchrun gives the command its options again
+    (``--nproc`` left out: the processes know they are N from torchrun's environment)."""
+    import typer.main
+
+    from backend.cli import app
+    from backend.cli.train import _command_line
+
+    group = typer.main.get_command(app)
+    args = ["--data", str(dataset), "--out", str(tmp_path / "p.pt"), "--resume", "--lr", "3e-4"]
+    args += ["--epochs", "3", "--effort-gate", "4.5", "--nproc", "2", "--force"]
+    root = group.make_context("patchmon", ["train", *args])
+    cmd = group.get_command(root, "train")
+    ctx = cmd.make_context("train", list(args), parent=root)
+    line = _command_line(ctx)
+    assert line[0] == "train" and "--nproc" not in line
+    again = cmd.make_context("train", line[1:], parent=root)
+    assert again.params == {**ctx.params, "nproc": 1}
+
+
+@pytest.mark.slow
+def test_patchmon_train_nproc_2_writes_the_one_process_checkpoint(dataset, two_processes, tmp_path):
+    """``patchmon train --nproc 2`` end to end (relaunched under torchrun; the latents come from
+    the 2-process cache): one PATCH checkpoint, written by rank 0, whose left F_θ is the
+    1-process fit of the same settings within the weight tolerance; nothing else left behind.
+    One step an epoch (19 windows, batch 32: shards of 10 and 9)."""
+    d, _ = two_processes
+    out = tmp_path / "fit" / "patch.pt"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(k, None)
+    cmd = [sys.executable, "-m", "backend.cli", "train", "--data", str(dataset), "--out"]
+    cmd += [str(out), "--epochs", "2", "--cache-dir", str(d / "cache"), "--threads", "1"]
+    done = subprocess.run(
+        [*cmd, "--nproc", "2"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "trained in 2 processes" in done.stdout
+    assert done.stdout.count("PATCH checkpoint") == 1  # rank 0 alone prints
+    assert sorted(p.name for p in out.parent.iterdir()) == ["patch.pt"]  # no work folder left
+    from monitor.base import read_blob
+
+    blob = read_blob(out)
+    one = train_dynamics(
+        dataset,
+        tmp_path / "one" / "left.pt",
+        arm="left",
+        training=TrainingConfig(epochs=2, stride=2),
+        cache_dir=d / "cache",
+        progress=False,
+        threads=1,
+    )
+    assert one.frames_encoded == 0 and len(one.step_losses) == 2
+    hist = blob["extra"]["train_summary"]["arms"]["left"]["history"]
+    np.testing.assert_allclose(
+        [h["train_nll"] for h in hist], one.train_nll, rtol=0, atol=LOSS_ATOL
+    )
+    model1, _ = load_dynamics(one.checkpoint, arm="left")
+    two = blob["models"]["left"]["state_dict"]
+    assert_weights_close(model1.state_dict(), two, lr=1e-3, steps=2)
