@@ -81,11 +81,29 @@ def recorded(self, rows):  # the real batch, and which rows this rank drew to tr
 
 training.WindowSamples.batch = recorded
 with process_group() as world:
-    s = train_dynamics(data, out, arm="left", training=tc, cache_dir=cache, progress=False)
+    kw = dict(arm="left", training=tc, cache_dir=cache, progress=False)
+    s = train_dynamics(data, out, **kw)
+    rows = list(seen)
+    # a cancel that only rank 1 hears, at the first batch of epoch 2; then a resume (every rank
+    # gets the same path: rank 0 alone writes it)
+    cut, asked = out.with_name("cut.pt"), []
+    per_epoch = -(-s.n_train_windows // tc.batch_size)
+    def cancel_on_rank_1():
+        asked.append(1)
+        return world.rank == 1 and len(asked) > per_epoch
+    try:
+        train_dynamics(data, cut, cancelled=cancel_on_rank_1, **kw)
+        stopped = None
+    except training.TrainingCancelled as exc:
+        stopped = str(exc)
+    cut_epoch = torch.load(cut, weights_only=True)["epoch"]
+    again = train_dynamics(data, cut, resume=True, **kw)
     Path(f"{res}.rank{world.rank}.json").write_text(json.dumps({
         "world": [world.rank, world.size, world.device], "steps": s.step_losses,
-        "train_nll": s.train_nll, "val_nll": s.val_nll, "rows": seen,
+        "train_nll": s.train_nll, "val_nll": s.val_nll, "rows": rows,
         "n_train": s.n_train_windows, "summary_world": s.world_size,
+        "stopped": stopped, "cut_epoch": cut_epoch, "resumed_from": again.resumed_from_epoch,
+        "resumed_steps": again.step_losses, "resumed_train_nll": again.train_nll,
     }))
 """
 
@@ -165,6 +183,23 @@ def test_each_rank_trains_on_a_disjoint_shard_of_every_global_batch(one_process,
     assert k == steps
 
 
+def test_a_cancel_on_one_rank_stops_every_rank_and_resume_continues_rank_0s_epoch(
+    one_process, two_processes
+):
+    """Only rank 1's ``cancelled()`` says stop (first batch of epoch 2): both ranks raise at
+    that batch, rank 0's checkpoint holds epoch 1; resuming it on both ranks gives the
+    uninterrupted run's epoch 2, and the 1-process one."""
+    _, ranks = two_processes
+    per_epoch = -(-one_process.n_train_windows // TINY.batch_size)
+    for r in ranks:
+        assert r["stopped"] is not None and "epoch 2/2" in r["stopped"]
+        assert r["cut_epoch"] == 1 and r["resumed_from"] == 1
+        np.testing.assert_allclose(r["resumed_steps"], r["steps"][per_epoch:], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(
+            r["resumed_train_nll"], one_process.train_nll, rtol=0, atol=LOSS_ATOL
+        )
+
+
 def test_the_two_process_checkpoint_loads_near_the_one_process_weights(one_process, two_processes):
     d, _ = two_processes
     model2, ck2 = load_dynamics(d / "left.pt", arm="left")
@@ -175,7 +210,7 @@ def test_the_two_process_checkpoint_loads_near_the_one_process_weights(one_proce
     assert_weights_close(model1.state_dict(), model2.state_dict(), lr=TINY.lr, steps=steps)
     # only rank 0 wrote: the checkpoint, its residuals, rank 0's cache; no rank-1 leftovers
     written = sorted(p.name for p in d.iterdir() if p.suffix in (".pt", ".npz", ".part"))
-    assert written == ["left.pt", "left.residuals.npz"]
+    assert written == ["cut.pt", "cut.residuals.npz", "left.pt", "left.residuals.npz"]
     assert len(list((d / "cache").iterdir())) == 2  # both episodes, encoded once
 
 
