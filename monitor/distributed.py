@@ -93,8 +93,9 @@ def backend_for(world: World) -> str:
 
 
 def current_world() -> World:
-    """The group this process has joined (:func:`process_group`), else one process."""
-    if not (dist.is_available() and dist.is_initialized()):
+    """The group this process has joined (:func:`process_group`), else one process (also for
+    a group of one: the single-process path, on CPU)."""
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
         return World()
     rank, size = dist.get_rank(), dist.get_world_size()
     local = int(os.environ.get("LOCAL_RANK", rank))
