@@ -39,7 +39,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from backend.api.auth import CurrentUser, LoginThrottle
 from backend.api.headers import SecurityHeaders, headers_for
 from backend.api.models import Health
+from backend.api.routes import agent as agent_routes
 from backend.api.routes import auth as auth_routes
+from backend.api.routes import cells as cell_routes
 from backend.api.routes import data as data_routes
 from backend.api.routes import live as live_routes
 from backend.api.routes import monitors as monitor_routes
@@ -47,6 +49,7 @@ from backend.api.routes.deps import MaybeLiveDep, StoreDep
 from backend.api.routes.pages import STATIC, pages_router
 from backend.data.migrate import upgrade
 from backend.data.store import ConflictError, NotFoundError, Store
+from backend.runtime.fleet import Fleet
 from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.errors import PatchmonError
 from patchmon.settings import Settings
@@ -171,6 +174,7 @@ def create_app(
     store: Store,
     live: Any = None,
     jobs: Any = None,
+    fleet: Fleet | None = None,
     view_proxy: APIRouter | None = None,
     static_dir: Path | None = None,
     clock: Clock = SYSTEM_CLOCK,
@@ -179,6 +183,8 @@ def create_app(
 
     ``live``: the LiveService (``backend.runtime.live``; None: the live routes answer 503);
     ``jobs``: the JobRunner (``backend.runtime.jobs``; None: the job routes answer 503);
+    ``fleet``: the cell agents' :class:`~backend.runtime.fleet.Fleet` (None: one over ``store``
+    and ``clock``);
     ``view_proxy``: the ``/view/`` router, included as given; ``static_dir``: the pages'
     folder (default ``frontend/static/`` of the repository); ``clock``: what the login throttle
     times its waits on. Every HTTP response gets the security headers of
@@ -201,6 +207,7 @@ def create_app(
     app.state.store = store
     app.state.live = live
     app.state.jobs = jobs
+    app.state.fleet = fleet if fleet is not None else Fleet(store, clock)
     app.state.login_limiter = LoginThrottle(clock=clock)
     app.add_middleware(SecurityHeaders)
     _install_error_handlers(app)
@@ -209,6 +216,8 @@ def create_app(
     app.include_router(live_routes.router)
     app.include_router(data_routes.router)
     app.include_router(monitor_routes.router)
+    app.include_router(cell_routes.router)
+    app.include_router(agent_routes.router)
     if view_proxy is not None:
         app.include_router(view_proxy)
     pages = STATIC if static_dir is None else static_dir

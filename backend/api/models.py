@@ -367,6 +367,71 @@ class LiveStatus(_Out):
     )
 
 
+# --------------------------------------------------------------------------- cells (the fleet)
+
+CellKind = Literal["local", "agent"]
+
+
+class CellLink(_Out):
+    """How the dashboard sees a cell agent's connection."""
+
+    connected: bool = Field(description="Its last sync is younger than DISCONNECTED_AFTER_S.")
+    last_seen: Timestamp | None = Field(description="Its last sync (None: never).")
+    age_s: float | None = Field(description="Seconds since its last sync (None: none yet).")
+    agent: JSONObject = Field(description="What the agent said of itself (AgentInfo).")
+    agent_link: JSONObject | None = Field(
+        None, description="The agent's own view of the link (its status's ``link``)."
+    )
+
+
+class CellSummary(_Out):
+    """One cell of ``GET /api/cells``: the dashboard's own (``local``) or an agent's."""
+
+    name: str
+    kind: CellKind
+    connected: bool
+    last_seen: Timestamp | None
+    age_s: float | None
+    state: Literal["running", "idle", "error", "disconnected", "revoked"]
+    episode: JSONObject
+    session_id: int | None = Field(description="The running session (the cell's own id).")
+    pending: int = Field(description="Interventions waiting for an operator.")
+    monitor_version_id: int | None
+    driver: str
+    host: str
+    revoked: bool
+
+
+class CellStatus(BaseModel):
+    """A cell's live status (``LiveStatus``'s keys, as the cell sent them) with ``cell``,
+    ``kind`` and, for an agent's cell, ``link``."""
+
+    model_config = ConfigDict(extra="allow")
+    cell: str
+    kind: CellKind
+    link: CellLink | None = None
+
+
+class CellPublic(_Out):
+    """A registered cell agent (its token is never shown again)."""
+
+    id: int
+    name: str
+    created_by: int | None
+    created_at: Timestamp
+    last_seen_at: Timestamp | None
+    agent: JSONObject
+    revoked: bool
+    revoked_at: Timestamp | None
+
+
+class CellToken(_Out):
+    """A cell and its new bearer token, shown this once."""
+
+    cell: CellPublic
+    token: str = Field(description="Give it to the agent (--token-file); only its hash is kept.")
+
+
 # --------------------------------------------------------------------------- monitors, jobs
 
 MonitorKind = Literal[VERSION_KINDS]  # type: ignore[valid-type]
@@ -497,6 +562,11 @@ __all__ = [
     "Account",
     "ArmStatus",
     "AuditEntry",
+    "CellLink",
+    "CellPublic",
+    "CellStatus",
+    "CellSummary",
+    "CellToken",
     "Error",
     "ExportResult",
     "FieldError",

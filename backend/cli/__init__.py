@@ -9,7 +9,7 @@
     patchmon replay FILE.mcap                 PATCH over a recording                replay.py
     patchmon score --checkpoint CKPT          a monitor on the operator's labels    score.py
     patchmon bench sim|speed|offline|...      the benchmarks                        bench.py
-    patchmon db ... | users ...               the dashboard's database, accounts    admin.py
+    patchmon db | users | admin cell ...      database, accounts, cell agents       admin.py
     patchmon policy serve                     policies over LeRobot's gRPC          policy.py
     patchmon proxy --upstream HOST:PORT       monitor a LeRobot client's policy     proxy.py
     patchmon calibrate board|intrinsics|...   cameras, arm bases into the cell      calibrate.py
@@ -77,6 +77,7 @@ app.add_typer(recording.rec_app, name="recording")
 app.add_typer(bench.bench_app, name="bench")
 app.add_typer(admin.db_app, name="db")
 app.add_typer(admin.users_app, name="users")
+app.add_typer(admin.admin_app, name="admin")
 app.add_typer(policy.policy_app, name="policy")
 app.add_typer(proxy.proxy_app)  # proxy
 app.add_typer(calibrate.calibrate_app, name="calibrate")

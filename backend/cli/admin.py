@@ -1,4 +1,5 @@
-"""``patchmon db ...`` and ``patchmon users ...``: the dashboard database from the shell.
+"""``patchmon db ...``, ``patchmon users ...`` and ``patchmon admin cell ...``: the dashboard
+database from the shell.
 
     patchmon db upgrade [--url URL] [--rev REV]   apply the migrations (default: the newest)
     patchmon db downgrade REV [--url URL]         go back to REV (``base``: no tables)
@@ -8,6 +9,10 @@
                                                   the first line of stdin)
     patchmon users list                           every account
     patchmon users set-role NAME ROLE             change a role
+    patchmon admin cell add NAME                  register a cell agent; prints its token once
+    patchmon admin cell list                      the cell agents, last seen, revoked or not
+    patchmon admin cell rotate NAME               a new token (the old one stops working)
+    patchmon admin cell revoke NAME               revoke the token (the agent gets 401)
 
 ``--url`` defaults to the setting ``database_url`` (``PATCHMON_DATABASE_URL``; unset:
 ``sqlite:///<data_dir>/patchmon.db``). Errors are :class:`~patchmon.errors.PatchmonError`\\ s
@@ -29,6 +34,9 @@ from patchmon.settings import get_settings
 
 db_app = typer.Typer(no_args_is_help=True, help="The dashboard database (Alembic migrations).")
 users_app = typer.Typer(no_args_is_help=True, help="Dashboard accounts.")
+admin_app = typer.Typer(no_args_is_help=True, help="Dashboard administration.")
+cell_app = typer.Typer(no_args_is_help=True, help="Cell agents (patchmon agent) and their tokens.")
+admin_app.add_typer(cell_app, name="cell")
 
 UrlOpt = Annotated[
     str | None,
@@ -169,4 +177,72 @@ def users_set_role(
     typer.echo(f"{user['username']} is now {user['role']}")
 
 
-__all__ = ["db_app", "users_app"]
+CellName = Annotated[str, typer.Argument(help="The cell's name (the agent's --name).")]
+
+
+def _print_token(name: str, token: str) -> None:
+    typer.echo(f"cell {name}: its token (shown this once; only its hash is stored):")
+    typer.echo(token)
+    typer.echo(
+        "Give it to the agent in a file only its user can read, e.g.\n"
+        f"  install -m 600 /dev/null {name}.token && echo TOKEN > {name}.token\n"
+        f"  patchmon agent --name {name} --token-file {name}.token --dashboard URL\n"
+        "(or in the environment variable PATCHMON_AGENT_TOKEN)."
+    )
+
+
+@cell_app.command("add")
+def cell_add(name: CellName, url: UrlOpt = None) -> None:
+    """Register a cell agent and print its bearer token once."""
+    from backend.runtime.fleet import add_cell
+
+    store = _migrated_store(_url(url))
+    try:
+        made = add_cell(store, name, by=None)
+    finally:
+        store.close()
+    _print_token(name, made["token"])
+
+
+@cell_app.command("list")
+def cell_list(url: UrlOpt = None) -> None:
+    """List the cell agents: name, last seen, the agent's host, revoked or not."""
+    store = _migrated_store(_url(url))
+    try:
+        cells = store.list_cells()
+    finally:
+        store.close()
+    for c in cells:
+        state = "  revoked" if c["revoked"] else ""
+        host = (c["agent"] or {}).get("host") or "-"
+        seen = c["last_seen_at"] or "never"
+        typer.echo(
+            f"{c['name']:<24} last seen {seen:<34} host {host}  pending {c['pending']}{state}"
+        )
+
+
+@cell_app.command("rotate")
+def cell_rotate(name: CellName, url: UrlOpt = None) -> None:
+    """Give a cell a new token (printed once); the old one stops working."""
+    from backend.runtime.fleet import rotate_cell
+
+    store = _migrated_store(_url(url))
+    try:
+        made = rotate_cell(store, name, by=None)
+    finally:
+        store.close()
+    _print_token(name, made["token"])
+
+
+@cell_app.command("revoke")
+def cell_revoke(name: CellName, url: UrlOpt = None) -> None:
+    """Revoke a cell's token: its agent is refused (401) until `patchmon admin cell rotate`."""
+    store = _migrated_store(_url(url))
+    try:
+        store.revoke_cell(name, by=None)
+    finally:
+        store.close()
+    typer.echo(f"cell {name}: token revoked (its rows stay; `patchmon admin cell rotate {name}`)")
+
+
+__all__ = ["admin_app", "db_app", "users_app"]

@@ -52,6 +52,7 @@ from backend.data.db import (
     utcnow,
 )
 from backend.data.security import MIN_PASSWORD, hash_password, verify_password
+from backend.data.store_cells import CellStoreMixin
 from backend.data.store_errors import ConflictError, NotFoundError
 from backend.data.store_monitors import MonitorStoreMixin
 from backend.data.store_outbox import OutboxStoreMixin
@@ -149,7 +150,7 @@ def process_started_at(pid: int) -> float | None:
     return 0.0
 
 
-class Store(MonitorStoreMixin, OutboxStoreMixin, RecordingStoreMixin):
+class Store(MonitorStoreMixin, OutboxStoreMixin, RecordingStoreMixin, CellStoreMixin):
     """The database of one dashboard (``url``: a SQLAlchemy URL, the setting ``database_url``)."""
 
     def __init__(self, url: str) -> None:
@@ -495,7 +496,8 @@ class Store(MonitorStoreMixin, OutboxStoreMixin, RecordingStoreMixin):
 
         A session's process is gone when its pid is not running, or runs a process that started
         after the session did (the pid was reused, e.g. after a reboot or in a new container).
-        Sessions of other hosts are left alone (their processes cannot be checked from here).
+        Sessions of other hosts are left alone (their processes cannot be checked from here),
+        and so are those a cell agent uploaded (``origin_id``): their agent owns their state.
 
         Each marked session's recording is then recovered (:func:`patchmon.recording.recover`:
         the dead writer left it without a summary) and what it kept goes into the session's
@@ -504,7 +506,11 @@ class Store(MonitorStoreMixin, OutboxStoreMixin, RecordingStoreMixin):
         with self._tx() as s:
             rows = s.scalars(
                 select(RunSession)
-                .where(RunSession.status == "running", RunSession.host == host)
+                .where(
+                    RunSession.status == "running",
+                    RunSession.host == host,
+                    RunSession.origin_id.is_(None),  # an agent's: the agent owns its state
+                )
                 .order_by(RunSession.id)
                 .with_for_update()  # a second caller waits, then finds them ended
             ).all()

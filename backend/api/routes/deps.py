@@ -1,5 +1,5 @@
 """Dependencies shared by the routes, as ``Annotated`` aliases: the store, the settings, the
-login throttle and the live service of the app (``app.state``, set by
+login throttle, the live service and the fleet of cell agents of the app (``app.state``, set by
 :func:`backend.api.app.create_app`)."""
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from fastapi import Depends, HTTPException, Request, status
 
 from backend.api.auth import LoginThrottle
 from backend.data.store import Store
+from backend.runtime.fleet import Fleet
 from patchmon.settings import Settings
 
 
@@ -56,7 +57,13 @@ def get_live(live: Annotated[LiveControl | None, Depends(get_live_or_none)]) -> 
     return live
 
 
+def get_fleet(request: Request) -> Fleet:
+    """The app's fleet of cell agents."""
+    return request.app.state.fleet
+
+
 StoreDep = Annotated[Store, Depends(get_store)]
+FleetDep = Annotated[Fleet, Depends(get_fleet)]
 SettingsDep = Annotated[Settings, Depends(get_settings_of_app)]
 LimiterDep = Annotated[LoginThrottle, Depends(get_login_limiter)]
 MaybeLiveDep = Annotated[LiveControl | None, Depends(get_live_or_none)]

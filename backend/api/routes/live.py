@@ -1,6 +1,8 @@
 """The live cell (status, start, stop, inject, reconnect) and the interventions (list, approve,
 deny), over the live service given to :func:`backend.api.app.create_app` as ``live``
-(:class:`~backend.api.routes.deps.LiveControl`; without one they answer 503).
+(:class:`~backend.api.routes.deps.LiveControl`; without one they answer 503). An intervention
+of a session a cell agent uploaded is decided by that agent's cell
+(:class:`~backend.runtime.fleet.RemoteCell`), the others by the live service.
 
 Errors: a bad scenario, arm or driver 422; no rig session or a failed reconnect 409; an unknown
 intervention 404, one that is not pending 409. Starting and stopping are audited here; the
@@ -17,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from backend.api.auth import CurrentUser, OperatorUser
 from backend.api.models import Id, InterventionPublic, LiveStatus, error_responses
-from backend.api.routes.deps import LiveDep, StoreDep
+from backend.api.routes.deps import FleetDep, LiveControl, LiveDep, MaybeLiveDep, StoreDep
 from backend.data.db import INTERVENTION_STATUSES
 from patchmon.errors import ConfigError, DriverError
 
@@ -115,6 +117,19 @@ def list_interventions(
     return store.list_interventions(status=status_)
 
 
+def _decider(
+    intervention_id: int, live: LiveControl | None, fleet: FleetDep, store: StoreDep
+) -> LiveControl:
+    """Who decides an intervention: the agent's cell that asked (its session came from an
+    agent), else this process's live cell (503 when there is none)."""
+    remote = store.remote_intervention(intervention_id)
+    if remote is not None:
+        return fleet.cell(remote[0])
+    if live is None:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "no live cell in this process")
+    return live
+
+
 def _decide(call: Any, intervention_id: int) -> dict[str, Any]:
     try:
         return call()
@@ -132,9 +147,13 @@ def _decide(call: Any, intervention_id: int) -> dict[str, Any]:
     response_model=InterventionPublic,
     responses=DECIDE,
 )
-def approve(intervention_id: Id, user: OperatorUser, live: LiveDep) -> dict[str, Any]:
-    """Approve a pending human intervention (404 unknown, 409 not pending)."""
-    return _decide(lambda: live.approve(intervention_id, user=user), intervention_id)
+def approve(
+    intervention_id: Id, user: OperatorUser, live: MaybeLiveDep, fleet: FleetDep, store: StoreDep
+) -> dict[str, Any]:
+    """Approve a pending human intervention (404 unknown, 409 not pending); one of an agent's
+    cell is relayed to that cell (409 when it is not connected or does not confirm)."""
+    cell = _decider(intervention_id, live, fleet, store)
+    return _decide(lambda: cell.approve(intervention_id, user=user), intervention_id)
 
 
 @router.post(
@@ -144,9 +163,15 @@ def approve(intervention_id: Id, user: OperatorUser, live: LiveDep) -> dict[str,
     responses={**DECIDE, **error_responses(400)},
 )
 def deny(
-    intervention_id: Id, user: OperatorUser, live: LiveDep, body: DenyBody | None = None
+    intervention_id: Id,
+    user: OperatorUser,
+    live: MaybeLiveDep,
+    fleet: FleetDep,
+    store: StoreDep,
+    body: DenyBody | None = None,
 ) -> dict[str, Any]:
     """Deny a pending human intervention, with an optional reason (404 unknown, 409 not
-    pending)."""
+    pending); one of an agent's cell is relayed to that cell."""
     reason = body.reason if body is not None else ""
-    return _decide(lambda: live.deny(intervention_id, user=user, reason=reason), intervention_id)
+    cell = _decider(intervention_id, live, fleet, store)
+    return _decide(lambda: cell.deny(intervention_id, user=user, reason=reason), intervention_id)
