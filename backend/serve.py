@@ -31,6 +31,8 @@ DRIVERS = ("sim", "replay", "piper", "lerobot-proxy")
 """Cells ``serve`` drives: the simulated cell, recordings played back, a real rig of two
 Pipers (``--driver piper --cell CELL.toml``, docs/hardware.md), or the LeRobot client passing
 through the monitoring proxy (``patchmon proxy --dashboard``)."""
+NO_CELL = "none"
+"""``--driver none``: a dashboard of cell agents only (no local cell, no live view)."""
 
 
 @dataclass
@@ -44,6 +46,7 @@ class Server:
     admin_password: str | None
     settings: Settings
     jobs: Any = None
+    fleet: Any = None
     _poller: Any = None
 
     def poll_jobs(self, every_s: float = JOB_POLL_S) -> None:
@@ -292,15 +295,18 @@ def build_server(
     proxy: Any = None,
 ) -> Server:
     """Migrate the database, create the first admin if there is none, and build the app, the
-    live service and the view (nothing runs yet: :func:`serve` starts them)."""
+    live service, the view and the fleet of cell agents (nothing runs yet: :func:`serve`
+    starts them). ``driver`` :data:`NO_CELL`: no live service and no view, agents only."""
     from backend.api.app import create_app
     from backend.api.auth import user_from_connection
     from backend.data.recordings import RecordingUploader
+    from backend.runtime.fleet import Fleet
     from backend.runtime.jobs import JobRunner
     from backend.runtime.live import LiveService
 
+    no_cell = driver == NO_CELL and live_config is None
     cfg = live_config
-    if cfg is None:
+    if cfg is None and not no_cell:
         cfg = make_live_config(
             driver=driver,
             cell_path=cell_path,
@@ -318,10 +324,13 @@ def build_server(
     jobs = JobRunner(store, data, db_url=url)
     jobs.recover()  # a running job whose process is gone: failed (an admin resumes it)
     uploads = RecordingUploader.from_settings(store, settings)  # None: recordings_url unset
-    live = LiveService(store, data, cfg, retention=retention, recordings=uploads)
+    live = (
+        None if no_cell else LiveService(store, data, cfg, retention=retention, recordings=uploads)
+    )
+    fleet = Fleet(store)
     lv = None
     proxy = None
-    if view:
+    if view and live is not None:
         from backend.api.view_proxy import make_view_router
         from frontend.view import LiveView
 
@@ -341,8 +350,10 @@ def build_server(
             return await user_from_connection(conn) is not None
 
         proxy = make_view_router(port, authorize, upstream_headers=lv.upstream_headers)
-    app = create_app(settings=settings, store=store, live=live, jobs=jobs, view_proxy=proxy)
-    return Server(app, store, live, lv, password, settings, jobs)
+    app = create_app(
+        settings=settings, store=store, live=live, jobs=jobs, fleet=fleet, view_proxy=proxy
+    )
+    return Server(app, store, live, lv, password, settings, jobs, fleet)
 
 
 def _terminated(signum: int, frame: Any) -> None:
@@ -422,7 +433,9 @@ def serve(
             echo("log in with your patchmon account (`patchmon users add NAME` creates one)")
         for line in transport_warnings(host, port, trusted):
             echo(line)
-        if autostart:
+        if srv.live is None:
+            echo("no local cell (--driver none): cell agents only (`patchmon admin cell add`)")
+        elif autostart:
             srv.live.start()
         echo("Ctrl-C stops it.")
         config = uvicorn_config(
@@ -435,6 +448,7 @@ def serve(
 
 __all__ = [
     "DRIVERS",
+    "NO_CELL",
     "Server",
     "build_server",
     "forwarded_allow_ips",

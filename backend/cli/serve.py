@@ -48,8 +48,9 @@ def serve_cmd(
     driver: Annotated[
         str,
         typer.Option(
-            help="sim (the simulated cell), replay (recordings played back) or piper (a real "
-            "rig of two Pipers over CAN: --cell; docs/hardware.md)."
+            help="sim (the simulated cell), replay (recordings played back), piper (a real "
+            "rig of two Pipers over CAN: --cell; docs/hardware.md) or none (no local cell: a "
+            "dashboard of cell agents only, docs/deploy.md)."
         ),
     ] = "sim",
     recording: Annotated[
@@ -139,6 +140,8 @@ def serve_cmd(
             recordings = (open_recording(recording).path,)
     elif driver == "replay":
         raise ConfigError("--driver replay needs --recording FILE.mcap (or a folder of them)")
+    if driver == "none" and (cell is not None or ckpt is not None):
+        raise ConfigError("--cell and --checkpoint are for a local cell; --driver none has none")
     if policy != "scripted" and driver != "sim":
         raise ConfigError(
             "--policy is for --driver sim (a replay plays its recorded policy; a rig's policies "
@@ -151,7 +154,7 @@ def serve_cmd(
         load_settings(**limits) if limits else get_settings(),
         host=host,
         port=port,
-        driver=one_of("--driver", driver, ("sim", "replay", "piper")),
+        driver=one_of("--driver", driver, ("sim", "replay", "piper", "none")),
         cell_path=cell,
         monitor=monitor,
         checkpoint=ckpt,

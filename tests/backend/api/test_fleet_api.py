@@ -479,3 +479,38 @@ def test_one_batch_sent_twice_at_once_is_stored_once(fleet_dash, agent: WireAgen
     rows = h.rows()
     assert len([r for r in rows["sessions"] if r.cell == "cell2"]) == 2
     assert len(rows["interventions"]) == 2 and len(rows["events"]) == 29
+
+
+def test_a_dashboard_of_agents_only_has_no_local_cell(settings, h) -> None:
+    """``patchmon serve --driver none``: the server's own assembly, without a live cell."""
+    from backend.api.auth import COOKIE, CSRF_HEADER, new_csrf_token, token_digest
+    from backend.api.auth import new_token as new_login
+    from backend.serve import build_server
+
+    srv = build_server(settings, driver="none", view=False)
+    try:
+        assert srv.live is None and srv.view is None
+        assert srv.app.state.fleet is srv.fleet
+        with TestClient(srv.app) as c:
+            login, csrf = new_login(), new_csrf_token()
+            srv.store.create_login(
+                user_id=h.uid("ada"),
+                token_sha256=token_digest(login),
+                csrf_token=csrf,
+                client="testclient",
+                ttl_s=600,
+            )
+            c.cookies.set(COOKIE, login)
+            c.headers[CSRF_HEADER] = csrf
+            assert c.get("/api/live").status_code == 503
+            assert c.get("/api/cells").json() == []
+            assert c.post("/api/cells/local/start").status_code == 503
+            token = c.post("/api/cells", json={"name": "cell1"}).json()["token"]
+            agent = WireAgent(srv.app, "cell1", token)
+            agent.sync(sessions=[session(1)], interventions=[intervention(1, 1)])
+            (cell,) = c.get("/api/cells").json()
+            assert (cell["name"], cell["connected"], cell["pending"]) == ("cell1", True, 1)
+            (row,) = srv.store.list_interventions(status="pending")
+            assert srv.store.remote_intervention(row["id"]) == ("cell1", 1)
+    finally:
+        srv.close()
