@@ -113,7 +113,9 @@ def cell_status(
     },
 )
 def cell_view(name: CellName, _: CurrentUser, fleet: FleetDep) -> Response:
-    """An agent cell's newest view frame (its top camera, JPEG; 404 when none came yet)."""
+    """An agent cell's newest view frame (its top camera, JPEG; 404 when none came yet), with
+    ``X-Frame-Time`` (session s), ``X-Frame-Wall`` (unix s when the cell made it) and
+    ``X-Frame-Size`` (``WxH``)."""
     fleet.cell(name)
     frame = fleet.view(name)
     if frame is None:
@@ -121,7 +123,12 @@ def cell_view(name: CellName, _: CurrentUser, fleet: FleetDep) -> Response:
     return Response(
         decode_view(frame),
         media_type="image/jpeg",
-        headers={"Cache-Control": "no-store", "X-Frame-Time": f"{frame.t:.3f}"},
+        headers={
+            "Cache-Control": "no-store",
+            "X-Frame-Time": f"{frame.t:.3f}",
+            "X-Frame-Wall": f"{frame.wall:.3f}",
+            "X-Frame-Size": f"{frame.width}x{frame.height}",
+        },
     )
 
 

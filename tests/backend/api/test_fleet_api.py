@@ -437,6 +437,7 @@ def test_the_newest_view_frame_is_served_as_jpeg(fleet_dash, agent: WireAgent) -
     r = vera.get("/api/cells/cell2/view.jpg")
     assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
     assert r.content == jpeg and Image.open(io.BytesIO(r.content)).size == (32, 24)
+    assert (r.headers["x-frame-time"], r.headers["x-frame-wall"]) == ("1.500", "1700000000.000")
     assert vera.get("/api/cells/nope/view.jpg").status_code == 404
 
 
