@@ -23,11 +23,11 @@ pytestmark = pytest.mark.xdist_group("cli_monitor")
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> dict:
-    """A database with one ended session (a 3 s clean episode, labelled C1 on both arms) and
-    the shipped checkpoint registered and promoted."""
+    """A database with one ended session (a 2 s clean episode, labelled C1 on both arms: two
+    recalibration windows per arm) and the shipped checkpoint registered and promoted."""
     root = tmp_path_factory.mktemp("cli_monitor")
     rec = root / "c1.mcap"
-    record_episode(EpisodeConfig(scenario="C1", seed=3, seconds=3.0), rec)
+    record_episode(EpisodeConfig(scenario="C1", seed=3, seconds=2.0), rec)
     url = f"sqlite:///{root / 'patchmon.db'}"
     upgrade(url)
     store = Store(url)
