@@ -391,9 +391,23 @@ def bench_dashboard(
         bool, typer.Option(help="Run the browsers at nice 19 (they stand in for other machines).")
     ] = True,
     threads: ThreadsOpt = 1,
+    cells: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            max=16,
+            help="Measure a fleet instead: a dashboard alone (--driver none) and this many "
+            "real `patchmon agent` processes with simulated cells (0: the browser benchmark).",
+        ),
+    ] = 0,
 ) -> None:
     """Frame-to-browser latency (p50/p95), image rate per client, control-loop and monitor
-    rates, backend CPU and memory of a real `patchmon serve` watched by headless Chromium."""
+    rates, backend CPU and memory of a real `patchmon serve` watched by headless Chromium.
+    With --cells N: per cell agent, the status age at the dashboard, sync and view-frame rates,
+    the view frames' age, the approval round trip, and each process's CPU and memory."""
+    if cells:
+        _bench_fleet(cells=cells, minutes=minutes, out=out, monitor=monitor, threads=threads)
+        return
     from backend.bench.dashboard import run
 
     try:
@@ -444,6 +458,59 @@ def bench_dashboard(
             f"{ph['rss_mb_first']:.0f}→{ph['rss_mb_last']:.0f}",
         )
     console.print(t)
+    console.print(f"wrote {out / 'dashboard.json'}")
+
+
+def _bench_fleet(*, cells: int, minutes: float, out: Path, monitor: str, threads: int) -> None:
+    from backend.bench.dashboard import run_cells
+
+    res = run_cells(
+        cells=cells, minutes=minutes, out=out, monitor=monitor, threads=threads, echo=console.print
+    )
+
+    def num(x, fmt: str) -> str:
+        return "–" if x is None else format(x, fmt)
+
+    t = Table(
+        title=f"dashboard with {res['cells']} cell agent(s), {res['monitor']} monitor, "
+        f"{res['seconds']:g} s measured"
+    )
+    for col in (
+        "cell",
+        "status age s p50 (p95)",
+        "sync Hz",
+        "view Hz",
+        "view age s p50 (p95)",
+        "approvals",
+        "approve ms p50 (max)",
+        "agent CPU %",
+        "agent RSS MB",
+    ):
+        t.add_column(col)
+    for c in res["per_cell"]:
+        t.add_row(
+            c["cell"],
+            f"{num(c['status_age_s_p50'], '.2f')} ({num(c['status_age_s_p95'], '.2f')})",
+            f"{c['sync_hz']:.2f}",
+            f"{c['view_hz']:.2f}",
+            ("≈ " if c["view_age_estimated"] else "")
+            + f"{num(c['view_age_s_p50'], '.2f')} ({num(c['view_age_s_p95'], '.2f')})",
+            f"{c['approvals']} of {c['injected']} injected",
+            f"{num(c['approve_ms_p50'], '.0f')} ({num(c['approve_ms_max'], '.0f')})",
+            num(c["cpu_pct_mean"], ".0f"),
+            num(c["rss_mb_max"], ".0f"),
+        )
+    console.print(t)
+    if any(c["view_age_estimated"] for c in res["per_cell"]):
+        console.print("≈: the view frames' age estimated from the cells' session time")
+    d = res["dashboard"]
+    console.print(
+        f"dashboard: CPU {num(d['cpu_pct_mean'], '.0f')} % of one core, "
+        f"RSS {num(d['rss_mb_max'], '.0f')} MB"
+    )
+    for c in res["per_cell"]:
+        for e in c["errors"]:
+            console.print(f"[yellow]{c['cell']}:[/] {e}", highlight=False)
     console.print(f"wrote {out / 'dashboard.json'}")
 
 
