@@ -61,12 +61,14 @@ class World:
         self.root = root
         self.base = root / "base"
         build_dataset(self.base, _sizes(), workers=1)
+        self.data_dir = root / "data"
         self.parent_ckpt = root / "parent.pt"
+        # fitted into the jobs' latent cache: a train job encodes only the sessions' recordings
         fit_patch(
             self.base,
             self.parent_ckpt,
             training=TINY,
-            cache_dir=root / "fit-cache",
+            cache_dir=self.data_dir / "latent_cache",
             progress=False,
             threads=1,
         )
@@ -76,7 +78,6 @@ class World:
         self.admin = self.store.create_user(username="ada", password="admin-pass-1", role="admin")
         self.parent = self.store.register_version(path=self.parent_ckpt, kind="imported")
         self.store.promote_version(self.parent["id"], by=self.admin["id"], reason="test")
-        self.data_dir = root / "data"
         self.sessions = []
         # the sessions' recordings: copies of the base episodes (other files to the cache)
         for i, src in enumerate(Dataset.open(self.base).paths("train")):
@@ -196,6 +197,7 @@ def test_jobs_run_in_the_background_and_register_versions(world):
     params = {"mode": "finetune", "epochs": 1, "base_data": str(world.base), "lr": 1e-3}
     est = world.runner.estimate("train", params)
     assert est["sessions"] == 2 and est["episodes"] == 4 and est["seconds"] > 0
+    assert est["episodes_cached"] == 2  # the base episodes, encoded by the parent's fit
     cal = world.runner.submit("calibrate", {"alpha": 0.1}, by=world.admin["id"])
     train = world.runner.submit("train", params, by=world.admin["id"])
     assert world.store.get_job(cal["id"])["status"] in ("queued", "running")
