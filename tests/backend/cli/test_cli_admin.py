@@ -188,3 +188,30 @@ def test_users_commands_on_an_unmigrated_database_say_what_to_run(
 ) -> None:
     code, _, err = cli(capsys, monkeypatch, "users", "list", "--url", url)
     one_error(code, err, "revision none", "patchmon db upgrade")
+
+
+def test_admin_cell_add_prints_the_token_once_and_rotate_revoke_end_it(
+    capsys, monkeypatch, url: str
+) -> None:
+    upgrade(url)
+    code, out, _ = cli(capsys, monkeypatch, "admin", "cell", "add", "bench-2", "--url", url)
+    assert code == 0 and "--token-file" in out
+    token = next(line for line in out.splitlines() if line.startswith("pmcell_"))
+    store = Store(url)
+    try:
+        assert store.cell_by_token(token)["name"] == "bench-2"
+        code, out, _ = cli(capsys, monkeypatch, "admin", "cell", "list", "--url", url)
+        assert code == 0 and "bench-2" in out and "never" in out and token not in out
+        code, out, _ = cli(capsys, monkeypatch, "admin", "cell", "rotate", "bench-2", "--url", url)
+        new = next(line for line in out.splitlines() if line.startswith("pmcell_"))
+        assert new != token and store.cell_by_token(token) is None
+        code, out, _ = cli(capsys, monkeypatch, "admin", "cell", "revoke", "bench-2", "--url", url)
+        assert code == 0 and store.cell_by_token(new) is None
+        code, out, _ = cli(capsys, monkeypatch, "admin", "cell", "list", "--url", url)
+        assert "revoked" in out
+    finally:
+        store.close()
+    code, _, err = cli(capsys, monkeypatch, "admin", "cell", "add", "bench-2", "--url", url)
+    one_error(code, err, "exists; rotate its token")
+    code, _, err = cli(capsys, monkeypatch, "admin", "cell", "add", "Bench 2", "--url", url)
+    one_error(code, err, "is not valid")
