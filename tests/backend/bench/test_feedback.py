@@ -72,8 +72,8 @@ def test_choose_needs_no_lost_detection_and_fewer_false_alarms() -> None:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> dict:
-    """The whole loop at its smallest: two 2.5 s sessions (a clean pair) and the next one, a
-    1-epoch fine-tune on a one-episode base D_train plus the calibration half's session. The
+    """The whole loop at its smallest: two 2 s sessions (a clean pair) and the next one, a
+    1-epoch fine-tune on a one-episode (1.5 s) base D_train plus the calibration half's session. The
     first version is the shipped checkpoint made more sensitive (ρ_on lowered, one frame to
     rise), so its clean arms raise triggers an operator marks as false alarms."""
     root = tmp_path_factory.mktemp("feedback")
@@ -81,10 +81,10 @@ def run(tmp_path_factory) -> dict:
     latch = dataclasses.replace(mon.config.latch, rho_on=1e-6, rho_off=5e-7, n_on=1, patch_on=1e-6)
     sensitive = root / "sensitive.pt"
     mon.with_config(latch=latch).save(sensitive)
-    base = root / "base"  # a D_train of one clean 2.5 s episode (a fit needs 2 episodes)
-    build_dataset(base, DatasetSizes(1, 0, 0, 0, 0, 0, seconds=2.5), workers=1)
+    base = root / "base"  # a D_train of one clean 1.5 s episode (a fit needs 2 episodes)
+    build_dataset(base, DatasetSizes(1, 0, 0, 0, 0, 0, seconds=1.5), workers=1)
     out = root / "out"
-    cfg = FeedbackConfig(sessions=2, seconds=2.5, epochs=1, checkpoint=sensitive, base_data=base)
+    cfg = FeedbackConfig(sessions=2, seconds=2.0, epochs=1, checkpoint=sensitive, base_data=base)
     res = run_feedback(out, cfg)
     store = Store(f"sqlite:///{out / 'patchmon.db'}")
     yield {"res": res, "out": out, "store": store}
