@@ -35,7 +35,7 @@ from sqlalchemy import text
 from backend.runtime.fleet_wire import VIEW_MAX_BYTES
 from tests.pg import pg_server  # noqa: F401 - the fixture
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("fleet_e2e")]
+pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[3]
 SEED = 9
@@ -119,6 +119,7 @@ def _newest_recording(data: Path) -> Path | None:
     return files[-1] if files else None
 
 
+@pytest.mark.xdist_group("browser")  # on the browser tests' worker: never beside them (CPU)
 def test_two_agents_one_dashboard_on_postgresql(pg_server, tmp_path):  # noqa: F811
     from backend.api.auth import COOKIE, CSRF_HEADER, new_csrf_token, new_token, token_digest
     from backend.data.migrate import upgrade
