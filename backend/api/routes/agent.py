@@ -51,7 +51,7 @@ def _cell_of(request: Request, fleet: FleetDep) -> dict[str, Any]:
 
 AgentCell = Annotated[dict[str, Any], Depends(_cell_of)]
 
-AGENT_ERRORS = error_responses(401, 403, 422)
+AGENT_ERRORS = error_responses(400, 401, 403, 422)
 
 
 @router.post(SYNC_PATH, response_model=SyncResponse, responses=AGENT_ERRORS)

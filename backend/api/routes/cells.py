@@ -34,8 +34,8 @@ router = APIRouter(prefix="/api/cells", tags=["cells"])
 CellName = Annotated[str, Path(pattern=CELL_NAME_RE, description="A cell's name.")]
 
 READ = error_responses(401, 404, 422)
-ACT = error_responses(401, 403, 404, 409, 422, 503)
-ADMIN = error_responses(401, 403, 404, 409, 422)
+ACT = error_responses(400, 401, 403, 404, 409, 422, 503)
+ADMIN = error_responses(400, 401, 403, 404, 409, 422)
 
 
 class CellCreate(BaseModel):
