@@ -308,12 +308,13 @@ def test_patchmon_score_without_labels(capsys, db_url, store, recordings):
 
 @pytest.fixture(scope="module")
 def labelled_dataset(tmp_path_factory, recordings) -> Path:
-    """A dataset folder like the dashboard's export: two short C1 train episodes, the module's
-    C4 and C1 recordings as eval, and a labels.json written from the eval episodes' truth."""
+    """A dataset folder like the dashboard's export: two short (1.5 s) C1 train episodes, the
+    module's C4 and C1 recordings as eval, and a labels.json written from the eval episodes'
+    truth."""
     root = tmp_path_factory.mktemp("offline_labels")
     entries, windows = [], []
     for seed in (11, 12):
-        cfg = EpisodeConfig(scenario="C1", seed=seed, seconds=2.5)
+        cfg = EpisodeConfig(scenario="C1", seed=seed, seconds=1.5)
         rel = f"train/C1_{seed}.mcap"
         record_episode(cfg, root / rel)
         entries.append({"path": rel, "split": "train", "episode_id": rel, "config": asdict(cfg)})
