@@ -789,6 +789,7 @@ function setViewFor() {
     if (!paused && !$("view-frame") && viewTemplate) wrap.prepend(viewTemplate.cloneNode(false));
     $("view-paused").hidden = !paused;
   }
+  if (none) $("cell-view-age").textContent = "No cell to show.";
   const name = agent ? selectedRow().name : null;
   if (name === fleet.viewName) return;
   fleet.viewName = name;
@@ -799,7 +800,7 @@ function setViewFor() {
   img.removeAttribute("src");
   if (fleet.viewUrl) URL.revokeObjectURL(fleet.viewUrl);
   fleet.viewUrl = null;
-  $("cell-view-age").textContent = none ? "No cell to show." : "no frame yet";
+  if (!none) $("cell-view-age").textContent = "no frame yet";
   fleet.viewLoop += 1;
   if (name) viewLoop(fleet.viewLoop, name);
 }

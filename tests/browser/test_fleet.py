@@ -30,7 +30,7 @@ import httpx
 import pytest
 from playwright.sync_api import expect
 
-from backend.bench.served import free_port
+from backend.bench.served import Served, free_port
 
 pytestmark = pytest.mark.slow
 
@@ -262,3 +262,42 @@ def test_cell_list_agent_view_approve_and_disconnect(page, server, agent, login,
     expect(page.get_by_test_id("cell-offline")).to_have_text(offline)
     expect(page.get_by_test_id("inject-submit")).to_be_disabled()
     assert not [p for p in page.problems if p.startswith("pageerror")], page.problems
+
+
+@pytest.fixture
+def dashboard_only(tmp_path):
+    """``patchmon serve --driver none`` (a dashboard of cell agents only, none registered)."""
+    served = Served(tmp_path / "data", tmp_path / "serve.log", monitor="none",
+                    args=("--driver", "none"))  # fmt: skip
+    (tmp_path / "data").mkdir()
+    try:
+        served.start()
+        yield served
+    finally:
+        served.stop()
+
+
+def test_a_dashboard_without_cells_says_how_to_add_one(browser, dashboard_only, login):
+    """No local cell and no agent yet: the cell list says how to add one; the page asks no
+    local route (which would answer 503) and raises no error."""
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800}, base_url=dashboard_only.base)
+    try:
+        page = ctx.new_page()
+        problems: list[str] = []
+        page.on("pageerror", lambda e: problems.append(f"pageerror: {e}"))
+        page.on("response", lambda r: r.status >= 400 and problems.append(f"{r.status} {r.url}"))
+        login(page, "admin", dashboard_only.password)
+        view = f"{dashboard_only.base}/view/"
+        expect(page.get_by_test_id("cells")).to_be_visible()
+        expect(page.get_by_test_id("cells-empty")).to_contain_text("patchmon admin cell add NAME")
+        expect(page.get_by_test_id("cells-summary")).to_have_text("0 cells")
+        expect(page.get_by_test_id("conn-status")).to_have_text("no cell")
+        expect(page.get_by_test_id("view-frame")).to_have_count(0)
+        expect(page.get_by_test_id("cell-view-age")).to_have_text("No cell to show.")
+        page.wait_for_timeout(2000)  # a few polls
+        # 401: /api/auth/me before the login; the page's /view/ iframe asks once before the
+        # first poll finds no local cell (404 on a dashboard without one) and removes it
+        unexpected = [p for p in problems if not p.startswith("401 ") and p != f"404 {view}"]
+        assert not unexpected, problems
+    finally:
+        ctx.close()
