@@ -51,7 +51,7 @@ from monitor.equations import LatchConfig
 from monitor.patch import Calibration, PatchMonitor
 from patchmon.contracts import ARMS
 from patchmon.errors import PatchmonError
-from patchmon.recording import RecordingError, RecordingReader
+from patchmon.recording import RecordingError, RecordingReader, location
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +99,8 @@ class CleanSpan:
     on the recording's session clock (s). ``source``: ``false_alarm`` (a trigger where nothing
     needed a person) or a clean session's label (``clean_session``, ``C1``)."""
 
-    recording: Path
+    recording: Path | str
+    """The recording's file, or its URL (read through fsspec)."""
     arm: str
     t0: float
     t1: float
@@ -108,15 +109,25 @@ class CleanSpan:
     label_id: int | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "recording", Path(self.recording))
+        object.__setattr__(self, "recording", location.locate(self.recording).ref_value())
         if self.arm not in ARMS:
             raise RecalibrationError(f"span arm must be one of {ARMS}, got {self.arm!r}")
         if not (math.isfinite(self.t0) and math.isfinite(self.t1) and self.t1 > self.t0):
+            name = location.locate(self.recording).name
             raise RecalibrationError(
-                f"span of {self.recording.name} needs finite t0 < t1, got {self.t0}, {self.t1}"
+                f"span of {name} needs finite t0 < t1, got {self.t0}, {self.t1}"
             )
         if not (isinstance(self.source, str) and self.source):
             raise RecalibrationError(f"span source must be a name, got {self.source!r}")
+
+
+def _exists(path: Path | str) -> bool:
+    """Whether a span's recording is there (a file, or a URL's object; False where the URL's
+    storage cannot be reached or its package is missing)."""
+    try:
+        return location.exists(path)
+    except PatchmonError:
+        return False
 
 
 # --------------------------------------------------------------------------- the window score
@@ -471,9 +482,9 @@ def recalibrate(
     for s in positives:
         pos_rec[s.recording].append(s)
         by_rec.setdefault(s.recording, [])
-    recordings = sorted(by_rec)
+    recordings = sorted(by_rec, key=str)
     for path in recordings:
-        if not path.is_file():
+        if not _exists(path):
             raise RecalibrationError(
                 f"the recording of {len(by_rec[path]) + len(pos_rec[path])} span(s) is not "
                 f"there: {path}"
@@ -486,10 +497,10 @@ def recalibrate(
             if cancelled is not None and cancelled():
                 raise RecalibrationCancelled(f"recalibration cancelled during {name}")
             if progress is not None:
-                progress(name, i, len(recordings), path.name)
+                progress(name, i, len(recordings), location.locate(path).name)
             traces, err = _replay(path, mon, stride, by_rec[path], residuals=residuals)
             if err and name == "replay-checkpoint":
-                warnings.append(f"{path.name}: read up to damage ({err})")
+                warnings.append(f"{location.locate(path).name}: read up to damage ({err})")
             out[path] = traces
         if progress is not None:
             progress(name, len(recordings), len(recordings), "done")
@@ -661,7 +672,7 @@ def recalibrate(
     fa_source: dict[str, dict[str, int]] = defaultdict(lambda: {"before": 0, "after": 0})
     fa_before = fa_after = 0
     for w in windows:
-        path, (i0, i1) = Path(w["recording"]), w.pop("i")
+        path, (i0, i1) = location.locate(w["recording"]).ref_value(), w.pop("i")
         tb, ta = before[path][w["arm"]], after[path][w["arm"]]
         w["false_alarm_before"] = _rises(np.asarray(tb.y), tb.gated, i0, i1)
         w["false_alarm_after"] = _rises(np.asarray(ta.y), ta.gated, i0, i1)

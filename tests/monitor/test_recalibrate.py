@@ -312,3 +312,22 @@ def test_a_labelled_detection_is_kept(recording, checkpoint):
     assert new.config.latch.rho_on <= p["lowest_level"]
     with pytest.raises(RecalibrationError, match="positives must be CleanSpan"):
         recalibrate(checkpoint, spans, positives=[("x",)])
+
+
+def test_a_recording_given_by_url_recalibrates_as_its_file(recording, checkpoint, recalibrated):
+    """Spans of an uploaded recording (a URL read through fsspec; here fsspec's in-process
+    ``memory://`` store) give the same thresholds and windows as the same file by path."""
+    from patchmon.recording import location
+
+    url = "memory://recal-test/c2_near.mcap"
+    location.copy(recording, url)
+    try:
+        spans = [dataclasses.replace(s, recording=url) for s in _spans(recording)]
+        assert all(s.recording == url for s in spans)
+        new, rep = recalibrate(checkpoint, spans, alpha=0.05, window_ticks=5)
+    finally:
+        location.delete(url)
+    by_path, rep_path, _ = recalibrated
+    assert new.config.latch == by_path.config.latch
+    assert [w["score"] for w in rep["windows"]] == [w["score"] for w in rep_path["windows"]]
+    assert {w["recording"] for w in rep["windows"]} == {url}
