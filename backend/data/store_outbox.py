@@ -16,7 +16,7 @@ from typing import Any
 
 from sqlalchemy import func, or_, select
 
-from backend.data.db import Event, Intervention, MonitorVersion, RunSession, User
+from backend.data.db import AuditLog, Event, Intervention, MonitorVersion, RunSession, User
 
 
 def _iso(value: dt.datetime | None) -> str | None:
@@ -170,6 +170,25 @@ class OutboxStoreMixin:
         """The newest event's id (0: none)."""
         with self._read() as s:
             return int(s.scalar(select(func.max(Event.id))) or 0)
+
+    def outbox_moved(self, *, after: int, limit: int) -> list[tuple[int, int]]:
+        """The recordings moved (``recording.move``: uploaded to ``recordings_url``) after
+        audit row ``after``: ``(audit id, session id)``, the first ``limit``, ascending. A
+        session uploaded before its recording moved is sent again so the dashboard names the
+        new place."""
+        with self._read() as s:
+            rows = s.execute(
+                select(AuditLog.id, AuditLog.target)
+                .where(AuditLog.action == "recording.move", AuditLog.id > after)
+                .order_by(AuditLog.id)
+                .limit(limit)
+            ).all()
+        out = []
+        for aid, target in rows:
+            kind, _, sid = str(target).partition(":")
+            if kind == "session" and sid.isdigit():
+                out.append((int(aid), int(sid)))
+        return out
 
 
 __all__ = ["OutboxStoreMixin"]

@@ -226,15 +226,16 @@ class Backoff:
 
 
 def outbox(
-    store, cursor: Cursor, running: int | None
+    store, cursor: Cursor, running: int | None, moved: tuple[int, ...] = ()
 ) -> tuple[list[SessionRow], list[InterventionRow], list[EventRow]]:
     """What one sync uploads for the dashboard's ``cursor`` (``running``: the session running
-    now): sessions after ``cursor.sessions``, those it has as running and the running one;
+    now; ``moved``: sessions whose recording moved since they were sent): sessions after
+    ``cursor.sessions``, those it has as running, the running one and the moved ones;
     interventions after ``cursor.interventions``, those it has open and the running session's;
     events after ``cursor.events``, ascending. Interventions and events stop before the first
     whose session the dashboard neither has nor gets in this sync (it would skip them, and the
     next cursor would pass them)."""
-    named = [*cursor.open_sessions, running]
+    named = [*cursor.open_sessions, running, *moved]
     sessions = [
         SessionRow.model_validate(plain(r))
         for r in store.outbox_sessions(after=cursor.sessions, ids=named, limit=MAX_ROWS)
@@ -401,6 +402,9 @@ class Agent:
         self._threads: list[threading.Thread] = []
         self._clients: list[Any] = []
         self._cursor: Cursor | None = None
+        self._moved_after = 0
+        """The last ``recording.move`` audit row sent (0 at start: every moved session is sent
+        once again, so a dashboard never keeps a recording's old place)."""
         self._since = clock.time()
         self._last_sync: float | None = None
         self._last_error = ""
@@ -447,6 +451,8 @@ class Agent:
         if cursor is None or not self._connected.is_set() or self.decisions.unsent(1):
             return False
         running = self.live.desk.session_id if self.live.running else None
+        if self.store.outbox_moved(after=self._moved_after, limit=1):
+            return False
         return not any(outbox(self.store, cursor, running))
 
     def flush(self, timeout: float) -> bool:
@@ -535,8 +541,14 @@ class Agent:
         """One sync (see the module docstring); raises LinkError."""
         cursor = self._cursor
         running = self.live.desk.session_id if self.live.running else None
+        moves = (
+            []
+            if cursor is None
+            else self.store.outbox_moved(after=self._moved_after, limit=MAX_ROWS // 2)
+        )
+        moved = tuple(sid for _, sid in moves)
         sessions, ivs, events = (
-            ([], [], []) if cursor is None else outbox(self.store, cursor, running)
+            ([], [], []) if cursor is None else outbox(self.store, cursor, running, moved)
         )
         acks = self.decisions.unsent()
         req = SyncRequest(
@@ -553,6 +565,8 @@ class Agent:
         with self._lock:
             self._cursor = resp.cursor
             self._last_sync = self.clock.time()
+            if moves:  # the moved sessions went with this sync
+                self._moved_after = max(aid for aid, _ in moves)
             up = self._uploaded
             up["sessions"] += len(sessions)
             up["interventions"] += len(ivs)

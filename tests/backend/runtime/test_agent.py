@@ -508,6 +508,67 @@ def test_an_agent_against_the_real_dashboard(empty_store, settings, tmp_path):
             dash.stop()
 
 
+def test_a_recording_moved_after_its_session_was_sent_is_sent_again(
+    empty_store, settings, tmp_path
+):
+    """A session uploaded while its recording was local, then moved to ``recordings_url``:
+    the next sync sends it again and the dashboard names the new place; a restarted agent
+    sends every moved session once more (its last-sent move is not kept on disk)."""
+    from backend.data.store import Store
+    from backend.runtime.fleet import add_cell
+
+    dash_store = Store(settings.database_url)
+    token = add_cell(dash_store, "cell-a", by=None)["token"]
+    dash_store.close()
+    dash = _Served(settings, _free_port())
+    live = _live(empty_store, tmp_path)
+    sid, _ = _session_with_rows(empty_store)
+    local = str(tmp_path / "agent" / "sessions" / "s1.mcap")
+    with empty_store.engine.begin() as c:  # the row as a finished session leaves it: local
+        from sqlalchemy import text
+
+        c.execute(text("UPDATE sessions SET recording = :r WHERE id = :i"), {"r": local, "i": sid})
+
+    def dashboard_recording() -> str | None:
+        from sqlalchemy import text
+
+        with dash.store.engine.connect() as c:
+            return c.execute(
+                text("SELECT recording FROM sessions WHERE cell = 'cell-a' AND origin_id = :i"),
+                {"i": sid},
+            ).scalar()
+
+    cfg = AgentConfig(dashboard=dash.url, token=token, name="cell-a")
+    agents = []
+    try:
+        agent = Agent(live, empty_store, cfg)
+        agents.append(agent)
+        client = agent._client(10.0)
+        agent.sync_once(client)  # learns the cursor
+        agent.sync_once(client)  # sends the session
+        assert dashboard_recording() == local
+        url = "memory://fleet-test/cell-a/s1.mcap"
+        empty_store.move_recording(sid, was=local, now=url)
+        assert not agent.drained()
+        agent.sync_once(client)
+        assert dashboard_recording() == url
+        sessions, _, _ = outbox(empty_store, agent._cursor, None, ())
+        assert sessions == []  # nothing else to send: the move went once
+        # a restarted agent sends the moved session once more, and then nothing
+        again = Agent(live, empty_store, cfg)
+        agents.append(again)
+        c2 = again._client(10.0)
+        again.sync_once(c2)
+        assert again.store.outbox_moved(after=again._moved_after, limit=10) != []
+        again.sync_once(c2)
+        assert again.store.outbox_moved(after=again._moved_after, limit=10) == []
+        assert dashboard_recording() == url
+    finally:
+        for a in agents:
+            a.close()
+        dash.stop()
+
+
 # --------------------------------------------------------------------------- the command line
 
 
