@@ -27,6 +27,9 @@ cell's ``GET /api/cells/{name}`` (~4 Hz) and ``view.jpg`` (~2 Hz), and reports p
 
 - status age = how old the dashboard's copy of the agent's status is when an operator reads it
   (``link.age_s``: the dashboard's clock since that sync arrived), p50 / p95;
+- frame → dashboard = the newest frame's wall time at the agent (``link.agent_link.
+  frame_wall``) → the sync that carried it arriving at the dashboard (``link.last_seen``; same
+  machine, same clock), per distinct sync, p50 / p95;
 - sync rate = distinct ``link.last_seen`` values per second (a lower bound above the sample
   rate);
 - view-frame rate = distinct frames per second, and their age when first read = the bench's
@@ -43,6 +46,7 @@ cell's ``GET /api/cells/{name}`` (~4 Hz) and ``view.jpg`` (~2 Hz), and reports p
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
 import json
 import os
 import signal
@@ -302,6 +306,7 @@ class _CellProbe:
         self.name = name
         self.status_age: list[float] = []
         self.syncs: set[str] = set()
+        self.frame_to_dash: list[float] = []
         self.frames: dict[float, float] = {}  # frame wall time -> its age when first read
         self.approvals: list[float] = []
         self.injected = 0
@@ -318,8 +323,13 @@ class _CellProbe:
         link = self.status.get("link") or {}
         if isinstance(link.get("age_s"), (int, float)):
             self.status_age.append(float(link["age_s"]))
-        if link.get("last_seen"):
-            self.syncs.add(str(link["last_seen"]))
+        seen = link.get("last_seen")
+        if seen and str(seen) not in self.syncs:
+            self.syncs.add(str(seen))
+            wall = (link.get("agent_link") or {}).get("frame_wall")
+            if isinstance(wall, (int, float)):
+                got = dt.datetime.fromisoformat(str(seen)).timestamp()
+                self.frame_to_dash.append(max(0.0, got - float(wall)))
 
     def sample_view(self, api) -> None:
         r = api.get(f"/api/cells/{self.name}/view.jpg")
@@ -350,6 +360,8 @@ class _CellProbe:
             "status_age_s_p50": _pct(self.status_age, 0.5),
             "status_age_s_p95": _pct(self.status_age, 0.95),
             "status_samples": len(self.status_age),
+            "frame_to_dashboard_s_p50": _pct(self.frame_to_dash, 0.5),
+            "frame_to_dashboard_s_p95": _pct(self.frame_to_dash, 0.95),
             "sync_hz": len(self.syncs) / seconds,
             "view_hz": len(ages) / seconds,
             "view_age_s_p50": _pct(ages, 0.5),

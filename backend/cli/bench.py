@@ -478,6 +478,7 @@ def _bench_fleet(*, cells: int, minutes: float, out: Path, monitor: str, threads
     for col in (
         "cell",
         "status age s p50 (p95)",
+        "frame → dashboard s p50 (p95)",
         "sync Hz",
         "view Hz",
         "view age s p50 (p95)",
@@ -491,6 +492,8 @@ def _bench_fleet(*, cells: int, minutes: float, out: Path, monitor: str, threads
         t.add_row(
             c["cell"],
             f"{num(c['status_age_s_p50'], '.2f')} ({num(c['status_age_s_p95'], '.2f')})",
+            f"{num(c['frame_to_dashboard_s_p50'], '.2f')} "
+            f"({num(c['frame_to_dashboard_s_p95'], '.2f')})",
             f"{c['sync_hz']:.2f}",
             f"{c['view_hz']:.2f}",
             ("≈ " if c["view_age_estimated"] else "")

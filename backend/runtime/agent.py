@@ -466,6 +466,7 @@ class Agent:
 
     # ------------------------------------------------------------------ status
     def link_status(self) -> dict[str, Any]:
+        snap = self.live.board.current
         with self._lock:
             connected = self._connected.is_set() and not self._stop.is_set()
             since = _iso(self._since)
@@ -479,6 +480,8 @@ class Agent:
                 "last_error": self._last_error,
                 "last_sync": _iso(self._last_sync) if self._last_sync is not None else None,
                 "uploaded": dict(self._uploaded),
+                "frame_wall": snap.wall if snap is not None else None,
+                "sent_wall": self.clock.time(),
             }
 
     def status(self) -> dict[str, Any]:
