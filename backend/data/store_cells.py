@@ -61,6 +61,19 @@ def _when(value: str | None, what: str) -> dt.datetime | None:
     return parsed.replace(tzinfo=dt.UTC) if parsed.tzinfo is None else parsed.astimezone(dt.UTC)
 
 
+def _reset(target: RunSession, row: dict[str, Any]) -> bool:
+    """Whether the agent's session ``row`` is another session than the dashboard's copy with
+    its origin id (a session's start never changes: a different one means the agent's ids
+    began again, from a new store)."""
+    new = _when(row.get("started_at"), "started_at")
+    old = target.started_at
+    if new is None or old is None:
+        return False
+    if old.tzinfo is None:
+        old = old.replace(tzinfo=dt.UTC)
+    return abs((new - old).total_seconds()) > 1.0
+
+
 def _check_name(name: str) -> str:
     if not isinstance(name, str) or not 1 <= len(name) <= 64:
         raise ConfigError(f"cell name {name!r} is not valid; give 1-64 characters")
@@ -289,6 +302,15 @@ class CellStoreMixin:
                 target = RunSession(cell=cell, origin_id=r["origin_id"])
                 s.add(target)
                 existing[r["origin_id"]] = target
+            elif _reset(target, r):
+                raise ConflictError(
+                    f"cell {cell}: its session {r['origin_id']} started at {r.get('started_at')} "
+                    f"on the agent, but the dashboard's session {r['origin_id']} of this cell "
+                    f"started at {_iso(target.started_at)}: the agent's store is not the one "
+                    "this cell's sessions came from (a new or wiped data dir). Nothing of this "
+                    "sync was stored; give the agent a cell of its own (patchmon admin cell add "
+                    "NAME) or its old data dir back"
+                )
             elif _SESSION_RANK[r["status"]] < _SESSION_RANK[target.status]:
                 ids[target.origin_id] = target.id
                 continue  # a stale copy of a session the dashboard has as ended

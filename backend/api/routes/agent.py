@@ -16,6 +16,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
 
 from backend.api.models import error_responses
 from backend.api.routes.deps import FleetDep
+from backend.data.store_errors import ConflictError
 from backend.runtime.fleet_wire import (
     DECISIONS_PATH,
     DECISIONS_WAIT_MAX_S,
@@ -51,7 +52,7 @@ def _cell_of(request: Request, fleet: FleetDep) -> dict[str, Any]:
 
 AgentCell = Annotated[dict[str, Any], Depends(_cell_of)]
 
-AGENT_ERRORS = error_responses(400, 401, 403, 422)
+AGENT_ERRORS = error_responses(400, 401, 403, 409, 422)
 
 
 @router.post(SYNC_PATH, response_model=SyncResponse, responses=AGENT_ERRORS)
@@ -68,6 +69,8 @@ def sync(body: SyncRequest, cell: AgentCell, fleet: FleetDep) -> SyncResponse:
         return fleet.sync(cell["name"], body)
     except ConfigError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
+    except ConflictError as exc:  # the agent's ids began again (a wiped data dir)
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
 
 
 @router.get(DECISIONS_PATH, response_model=DecisionsResponse, responses=error_responses(401, 422))

@@ -515,3 +515,23 @@ def test_a_dashboard_of_agents_only_has_no_local_cell(settings, h) -> None:
             assert srv.store.remote_intervention(row["id"]) == ("cell1", 1)
     finally:
         srv.close()
+
+
+def test_an_agent_whose_ids_began_again_is_refused_and_nothing_is_overwritten(
+    fleet_dash, agent: WireAgent, h
+) -> None:
+    """A session's start never changes: an agent that sends session 1 with another start (its
+    data dir was wiped, its ids began again) gets 409 saying so, and the dashboard keeps its
+    rows as they were — nothing of that sync is stored."""
+    agent.sync()
+    agent.sync(sessions=[session(1, "ended")], events=[event(1, 1)])
+    before = h.rows()
+    reborn = session(1, "running").model_copy(update={"started_at": "2026-12-26T09:00:00+00:00"})
+    r = agent.post(sessions=[reborn], events=[event(2, 1)])
+    assert r.status_code == 409, r.text
+    detail = r.json()["detail"]
+    assert "wiped data dir" in detail and "patchmon admin cell add" in detail
+    assert h.rows() == before
+    # the same session re-sent as it was is still fine
+    same = session(1, "ended")
+    assert agent.sync(sessions=[same]).cursor.sessions == 1
