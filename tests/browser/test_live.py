@@ -106,6 +106,24 @@ def _snapshot(page, *names) -> dict:
     return {n: got[s] for n, s in zip(names, sels, strict=True)}
 
 
+SLOW_NOTES = (
+    "The cell runs at 0.41\u00d7 real time on this computer.\n"
+    "The monitor is 1.3 s behind: arms hold on a stale signal."
+)
+
+
+def _snapshot_with_notes(page, *names) -> dict:
+    """:func:`_snapshot` with the page's two pace notes shown (what a busy computer shows), set
+    and read in one evaluation so no status update comes between."""
+    sels = [_sel(n) for n in names]
+    js = (
+        "([sels, notes]) => { const n = document.querySelector('[data-testid=\"rate-notes\"]');"
+        f" n.textContent = notes; n.hidden = false; return ({SNAPSHOT})(sels); }}"
+    )
+    got = page.evaluate(js, [sels, SLOW_NOTES])
+    return {n: got[s] for n, s in zip(names, sels, strict=True)}
+
+
 def _in_viewport(page, step: str, *names, snap: dict | None = None) -> dict:
     """Each named element (a test id or a CSS selector) is visible and its box lies inside the
     viewport: an operator sees it without scrolling. Returns the snapshot."""
@@ -121,8 +139,28 @@ def _in_viewport(page, step: str, *names, snap: dict | None = None) -> dict:
             and b["x"] + b["width"] <= v["width"] + 0.5
             and b["y"] + b["height"] <= v["height"] + 0.5
         )
-        assert inside, f"{step} at {_size(page)}: {name} is not inside the viewport: {b}"
+        assert inside, (
+            f"{step} at {_size(page)}: {name} is not inside the viewport: {b}\n"
+            + _panel_layout(page)
+        )
     return snap
+
+
+PANEL_LAYOUT = """() => [
+  ...document.querySelectorAll('[data-testid="live-panel"] > *, .arms > .card')]
+  .filter((e) => e.offsetParent !== null)
+  .map((e) => { const b = e.getBoundingClientRect();
+    return `${Math.round(b.y)}+${Math.round(b.height)} ${e.dataset.testid || e.className}: `
+      + e.innerText.replace(/\\s+/g, " ").slice(0, 140); })
+  .join("\\n")"""
+
+
+def _panel_layout(page) -> str:
+    """The panel's shown blocks, top to bottom: y+height, name, text (for a failed layout)."""
+    try:
+        return "the panel:\n" + page.evaluate(PANEL_LAYOUT)
+    except Exception as exc:  # the page went away: the message stays the assertion's own
+        return f"(the panel's layout could not be read: {exc})"
 
 
 def _no_jargon(page, step: str) -> None:
@@ -274,3 +312,7 @@ def _check_pending(page) -> None:
     assert snap[card]["n"] == 1 and snap["pending-count"]["text"] == "1", (at, snap[card])
     hit = JARGON.search(snap["live-panel"]["text"])
     assert hit is None, f"{at}: {hit.group(0)!r} on screen"
+    # on a slow computer the page adds both pace notes (rate_notes): the pending approval must
+    # still be in view (they once sat above the arms and pushed it out of a laptop's window)
+    slow = _snapshot_with_notes(page, *names[:10])
+    _in_viewport(page, "pending on a slow computer", *names[:10], snap=slow)
