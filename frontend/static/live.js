@@ -596,7 +596,8 @@ function offlineText(row) {
   return `${row.name} is not connected (${lastSeen(row)}); its arms stay held.`;
 }
 
-/** GET /api/cells at ~1 Hz: the cell list shows once an agent cell is registered (or when
+/** GET /api/cells at ~1 Hz: the cell list shows once an agent cell is registered, its token
+ * not revoked (or when
  * this process runs no cell of its own). A server without the route keeps the single-cell page. */
 async function pollCells() {
   if (fleet.absent) return;
@@ -608,6 +609,9 @@ async function pollCells() {
     return; // the status poll reports a lost connection
   }
   if (!Array.isArray(rows)) return;
+  // a revoked cell can no longer connect: it is not listed here (`patchmon admin cell list` and
+  // Review still have it and its sessions)
+  rows = rows.filter((r) => !r.revoked);
   const wasOn = fleet.on;
   fleet.cells = rows;
   fleet.byName = new Map(rows.map((r) => [r.name, r]));

@@ -137,6 +137,10 @@ def agent(server, tmp_path):
     finally:
         a.kill()
         print(f"--- agent log ---\n{a.tail()}")
+        # the browser tests share this server: a cell left registered would put the cell list
+        # on every later live page (a revoked one is not listed)
+        with _client(server, "admin", _admin_password(server)) as admin:
+            admin.delete(f"/api/cells/{CELL}/token")
         with _client(server, *server.operator) as op:
             if not op.get("/api/live").json().get("running"):
                 op.post("/api/live/start")
@@ -261,6 +265,13 @@ def test_cell_list_agent_view_approve_and_disconnect(page, server, agent, login,
     )
     expect(page.get_by_test_id("cell-offline")).to_have_text(offline)
     expect(page.get_by_test_id("inject-submit")).to_be_disabled()
+
+    # the admin revokes the gone cell's token: the page is this server's one cell again
+    with _client(server, "admin", _admin_password(server)) as admin:
+        r = admin.delete(f"/api/cells/{CELL}/token")
+        assert r.status_code == 200 and r.json()["revoked"] is True, r.text
+    expect(page.get_by_test_id("cells")).to_be_hidden(timeout=LINK_MS)
+    expect(page.get_by_test_id("cell-offline")).to_be_hidden()
     assert not [p for p in page.problems if p.startswith("pageerror")], page.problems
 
 
