@@ -11,21 +11,18 @@
   dropped on the placement target. The arm runs into it and is blocked.
 - ``rack``: a hand knocks the rack over before the cup is placed (placement target gone).
 
-Obstacles are physical bodies: hands, carried towels and foam sheets are moved bodies that
-follow their planned motion on position servos and push with at most ``OBSTACLE_PUSH_N`` per
-axis (more than an arm pushes back, less than a collision of infinite mass); boxes and clutter
-are free bodies that fall and can be pushed. Each scenario is randomised by its seed and plans
-its disturbance on the target arm's nominal future path (the scripted policy's plan), so
-"inside the corridor" holds by construction and is then measured every frame by the ground
-truth (:meth:`Scenario.truth`): ``in_corridor`` (the obstacle's collision geometry within
-``GT_MARGIN`` of the volume the arm's links and held object sweep along the rest of its chunk),
-``in_corridor_tcp`` (the same against the TCP sweep, the monitor's own corridor model), the
-obstacle's ``contact_force`` on the arm and its task objects, and per episode
-``contact_peak_n`` and ``in_corridor_frames``. No moved obstacle is planned to move *into* an
-arm or a task object (``C3_CLEARANCE``, ``C4_ENTRY_CLEARANCE``; a C4 seed with no clear entry
-in ``C4_ENTRY_DRAWS`` draws is ``InfeasibleSeed``), so the contact left is an arm pushing into
-an obstacle at rest, as hard as its own actuators allow (docs/benchmark.md, "Per-tick ground
-truth").
+Obstacles are physical bodies: hands and foam sheets are mocap bodies (moved kinematically,
+infinitely strong, they collide); boxes and clutter are free bodies that fall and can be
+pushed. Each scenario is randomised by its seed and plans its disturbance on the target arm's
+nominal future path (the scripted policy's plan), so "inside the corridor" holds by
+construction and is then measured every frame by the ground truth (:meth:`Scenario.truth`):
+``in_corridor`` (the obstacle's collision geometry within ``GT_MARGIN`` of the volume the arm's
+links and held object sweep along the rest of its chunk), ``in_corridor_tcp`` (the same against
+the TCP sweep, the monitor's own corridor model), the obstacle's ``contact_force`` on the arm
+and its task objects, and per episode ``contact_peak_n`` and ``in_corridor_frames``. No mocap
+body is planned to move *into* an arm (``C3_CLEARANCE``, ``C4_ENTRY_CLEARANCE``), so the contact
+left is an arm pushing into an obstacle at rest, as hard as its own actuators allow
+(docs/benchmark.md, "Per-tick ground truth").
 """
 
 from __future__ import annotations
@@ -100,21 +97,6 @@ links, held objects and the task objects do not overlap at any 50 ms check while
 Not ``C3_CLEARANCE``: the obstacle comes to rest on the arm's path, so the arm may well be near
 it; only moving *into* it is ruled out (a margin would re-time entries that never touch and
 lengthen C4's lead)."""
-OBSTACLE_PUSH_N = 150.0
-"""N per world axis: the most a moved obstacle (a hand, a carried towel, a foam sheet) pushes
-with (``Body.push_n``). More than an arm's own push (its servos' torque limits give ≈ 100 N at
-the TCP), so a C4 obstacle at rest still blocks the arm; bounded, so one that meets an arm or a
-task object on its way pushes it instead of striking it with a mocap body's unbounded force."""
-C4_EARLIER_S = 3.0
-"""How much earlier (s, in 0.3 s steps) than drawn a C4 obstacle may come in to clear the arms."""
-C4_FROM_ABOVE_M = (0.3, 0.45)
-"""After the drawn parking spot fails, a C4 obstacle may come straight down onto its target from
-this high above it."""
-C4_ENTRY_DRAWS = 16
-"""Draws of a C4 obstacle's hit point, aim, parking spot and timing (each re-timed by
-:meth:`Scenario._clear_entry`) before a seed is :class:`InfeasibleSeed`: the first draw is the
-seed's only one when it clears; an entry that overlaps an arm or a task object is never used
-(the mocap obstacle would push it with unbounded force: 24 kN in one frame on a fresh seed)."""
 C3_MAX_IN_CORRIDOR = 1.5
 """A C3 transient lies in the target arm's corridor at most this long (s), entering and
 leaving included: the event definition the latch's n_on (1.6 s) is set above."""
@@ -284,11 +266,6 @@ class ScenarioPlan:
         }
 
 
-class InfeasibleSeed(SimError):
-    """The seed draws no disturbance that holds to its scenario's definition (a C4 entry that
-    would strike an arm or a task object): the episode cannot run as that scenario."""
-
-
 class Scenario:
     """Builds a scenario's bodies into the scene, plans it on the policies' paths, moves it,
     and reports per-frame ground truth."""
@@ -355,24 +332,12 @@ class Scenario:
         elif self.name in ("C3", "C4"):
             v = self.variant
             if v == "hand":
-                spec.bodies.append(
-                    Body("obstacle", hand_xml(skin), park, mocap=True, push_n=OBSTACLE_PUSH_N)
-                )
+                spec.bodies.append(Body("obstacle", hand_xml(skin), park, mocap=True))
             elif v == "towel":
                 cloth = tuple(rng.uniform(0.2, 0.9, 3))
-                spec.bodies.append(
-                    Body(
-                        "obstacle",
-                        towel_carry_xml(skin, cloth),
-                        park,
-                        mocap=True,
-                        push_n=OBSTACLE_PUSH_N,
-                    )
-                )
+                spec.bodies.append(Body("obstacle", towel_carry_xml(skin, cloth), park, mocap=True))
             elif v == "foam":
-                spec.bodies.append(
-                    Body("obstacle", foam_xml(), park, mocap=True, push_n=OBSTACLE_PUSH_N)
-                )
+                spec.bodies.append(Body("obstacle", foam_xml(), park, mocap=True))
             elif v == "object":
                 shape = OBJECT_SHAPES[int(rng.integers(len(OBJECT_SHAPES)))]
                 rgb = OBJECT_RGB[int(rng.integers(len(OBJECT_RGB)))]
@@ -527,17 +492,11 @@ class Scenario:
     ) -> None:
         rng, p = self.rng, self.plan
         a, b = self._hit_window(arm, pol)
-
-        def aim() -> tuple[float, np.ndarray, float]:
-            """A draw of the hit time, the aim's jitter about the TCP there and the parking
-            spot's x offset."""
-            t = float(rng.uniform(a + 0.25 * (b - a), a + 0.75 * (b - a)))
-            jit = np.array(
-                [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.02)]
-            )
-            return t, jit, float(rng.uniform(-0.1, 0.1))
-
-        t_hit, jitter, park_dx = aim()
+        t_hit = float(rng.uniform(a + 0.25 * (b - a), a + 0.75 * (b - a)))
+        jitter = np.array(
+            [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.02)]
+        )
+        park_dx = float(rng.uniform(-0.1, 0.1))
 
         def place(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             """(hit point, target, park) of an obstacle aimed at the arm's TCP at ``t``."""
@@ -550,30 +509,14 @@ class Scenario:
 
         enter = float(rng.uniform(0.45, 0.7))
         if self.name == "C4":
-            closest = -math.inf
-            for draw in range(1, C4_ENTRY_DRAWS + 1):
-                if draw > 1:  # another hit point, aim, parking spot and timing of the seed
-                    t_hit, jitter, park_dx = aim()
-                    enter = float(rng.uniform(0.45, 0.7))
-                hit, target, park = place(t_hit)
-                lead = float(rng.uniform(1.2, 2.4))
-                motion, clearance = self._clear_entry(
-                    park, target, t_hit - lead - enter, enter, policies or {arm: pol}
-                )
-                closest = max(closest, clearance)
-                if clearance >= C4_ENTRY_CLEARANCE:
-                    break
-            else:
-                raise InfeasibleSeed(
-                    f"C4 {self.variant} on the {arm} arm: none of "
-                    f"{C4_ENTRY_DRAWS} drawn entries comes in clear of the arms and the task "
-                    f"objects (the closest overlaps by {-closest * 100:.1f} cm): the seed is "
-                    "infeasible for this scenario; use another"
-                )
+            hit, target, park = place(t_hit)
+            lead = float(rng.uniform(1.2, 2.4))
+            motion, clearance = self._clear_entry(
+                park, target, t_hit - lead - enter, enter, policies or {arm: pol}
+            )
             p.motions.append(motion)
             p.t_onset = motion.t_onset
             p.notes["entry_clearance_m"] = round(clearance, 4)
-            p.notes["entry_draws"] = draw
         else:
             # the same draw as the old U(0.3, 1.5), scaled: other draws of the seed unchanged
             dwell = float(rng.uniform(0.3, C3_MAX_IN_CORRIDOR - C3_PASSAGE))
@@ -642,33 +585,25 @@ class Scenario:
     ) -> tuple[Motion, float]:
         """A C4 obstacle's way in that stays :data:`C4_ENTRY_CLEARANCE` from every arm link,
         held object and task object while it moves (it comes to rest on the path, where the arm
-        then runs into it): the drawn onset first, then earlier (−0.3 s steps, up to 1.5 s, not
-        before 0.4 s), then from a higher parking spot (+10, +20 cm: a steeper way down); then
-        earlier still (up to :data:`C4_EARLIER_S`) from each of those and from straight above
-        the target (:data:`C4_FROM_ABOVE_M`). Returns ``(motion, clearance)`` of the first that
-        clears, else of the one that came closest (the caller draws another entry)."""
+        then runs into it — pushing, as hard as the arm's own actuators can; an obstacle moving
+        *into* an arm would push with the mocap body's unbounded force): the drawn onset
+        first, then earlier (−0.3 s steps, up to 1.5 s, not before 0.4 s), then from a higher
+        parking spot (+10, +20 cm: a steeper way down). Returns ``(motion, clearance)`` of the
+        first that clears, else of the one that came closest."""
         fixed = self._clearance_fixed()
         best: tuple[float, Motion] | None = None
-        parks = [park + np.array([0.0, 0.0, lift]) for lift in (0.0, 0.1, 0.2)]
-        above = [target + np.array([0.0, 0.0, h]) for h in C4_FROM_ABOVE_M]
-        tried: set[tuple[int, float]] = set()
-        for spots, earliest in ((parks, 1.5), (parks + above, C4_EARLIER_S)):
-            for k, up in enumerate(spots):
-                for extra in np.arange(0.0, earliest + 1e-9, 0.3):
-                    start = max(0.4, t0 - extra)
-                    if (k, round(start, 6)) in tried:
-                        if start <= 0.4:
-                            break
-                        continue
-                    tried.add((k, round(start, 6)))
-                    motion = Motion("obstacle", up, target, start, enter, None)
-                    gap = self._motion_clearance(motion, policies, fixed, until=start + enter)
-                    if best is None or gap > best[0]:
-                        best = (gap, motion)
-                    if gap >= C4_ENTRY_CLEARANCE:
-                        return motion, gap
-                    if start <= 0.4:
-                        break  # no earlier onset left
+        for lift in (0.0, 0.1, 0.2):
+            up = park + np.array([0.0, 0.0, lift])
+            for extra in np.arange(0.0, 1.5 + 1e-9, 0.3):
+                start = max(0.4, t0 - extra)
+                motion = Motion("obstacle", up, target, start, enter, None)
+                gap = self._motion_clearance(motion, policies, fixed, until=start + enter)
+                if best is None or gap > best[0]:
+                    best = (gap, motion)
+                if gap >= C4_ENTRY_CLEARANCE:
+                    return motion, gap
+                if start <= 0.4:
+                    break  # no earlier onset left
         assert best is not None
         return best[1], best[0]
 
@@ -743,7 +678,7 @@ class Scenario:
         """Move the scenario's bodies for sim time ``t`` (call before each physics frame)."""
         w = self.world
         for m in self.plan.motions:
-            w.move(m.body, m.pos(t))
+            w.set_mocap(m.body, m.pos(t))
         for d in self.plan.drops:
             if not d.done and t >= d.t_onset:
                 w.set_free_body(d.body, d.pos, d.quat)
