@@ -149,16 +149,23 @@ def _audited(
     store.audit(user_id=user["id"], action=f"cell.{action}", target=f"cell:{name}", detail=detail)
 
 
+def _start_or_stop(
+    verb: str, name: str, user: dict[str, Any], live, fleet, store: StoreDep
+) -> dict[str, Any]:
+    """Start or stop the cell (``verb``; relayed to an agent as the user) and audit it."""
+    target = _target(name, live, fleet)
+    kw = {} if name == LOCAL_CELL else {"user": user}
+    result = _status(name, target, _act(name, lambda: getattr(target, verb)(**kw)))
+    _audited(name, verb, user, store, {})
+    return result
+
+
 @router.post("/{name}/start", response_model=CellStatus, responses=ACT)
 def cell_start(
     name: CellName, user: OperatorUser, live: MaybeLiveDep, fleet: FleetDep, store: StoreDep
 ) -> dict[str, Any]:
     """Start the cell (relayed to its agent)."""
-    target = _target(name, live, fleet)
-    kw = {} if name == LOCAL_CELL else {"user": user}
-    result = _status(name, target, _act(name, lambda: target.start(**kw)))
-    _audited(name, "start", user, store, {})
-    return result
+    return _start_or_stop("start", name, user, live, fleet, store)
 
 
 @router.post("/{name}/stop", response_model=CellStatus, responses=ACT)
@@ -166,11 +173,7 @@ def cell_stop(
     name: CellName, user: OperatorUser, live: MaybeLiveDep, fleet: FleetDep, store: StoreDep
 ) -> dict[str, Any]:
     """Stop the cell (relayed to its agent)."""
-    target = _target(name, live, fleet)
-    kw = {} if name == LOCAL_CELL else {"user": user}
-    result = _status(name, target, _act(name, lambda: target.stop(**kw)))
-    _audited(name, "stop", user, store, {})
-    return result
+    return _start_or_stop("stop", name, user, live, fleet, store)
 
 
 @router.post("/{name}/inject", response_model=CellStatus, responses=ACT)
