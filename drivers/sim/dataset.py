@@ -16,7 +16,9 @@ monitor and the benchmark need, each episode a file, with a ``manifest.json``:
   calibration (appearance ``drift``), near misses (C2 clutter close beside an arm's path,
   variant ``near``) and C4 obstacles of new shapes and colours (variant ``object``).
 
-Seeds are disjoint per split, so no episode appears twice.
+Seeds are disjoint per split, so no episode appears twice. A seed that is infeasible for its
+episode's scenario (``InfeasibleSeed``) is replaced by the next of :data:`SUBSTITUTE_TRIES`, and
+the manifest row says so (``planned_path``, ``infeasible_seeds``).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import logging
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 from drivers.sim.episode import (
@@ -36,6 +38,8 @@ from drivers.sim.episode import (
     episode_path_name,
     run_episode,
 )
+from drivers.sim.scenarios import InfeasibleSeed
+from drivers.sim.world import SimError
 from patchmon.cell import load_cell
 from patchmon.dataset import MANIFEST, MANIFEST_VERSION, episodes, load_manifest, write_manifest
 from patchmon.errors import ConfigError
@@ -173,22 +177,48 @@ def plan_dataset(
     return jobs
 
 
+SUBSTITUTE_TRIES = 8
+"""Seeds an episode tries before the build stops: its planned one, then the next ones
+:data:`SUBSTITUTE_STRIDE` apart, while a seed is infeasible for the episode's scenario
+(:class:`~drivers.sim.scenarios.InfeasibleSeed`: e.g. a C4 foam sheet that cannot come in
+clear of the arm)."""
+SUBSTITUTE_STRIDE = 1000
+"""Seed step of a substitute (a split's episodes take consecutive seeds from its base)."""
+
+
 def _job(args: tuple[str, dict, str, str, PolicyFactory | None]) -> dict:
     split, cfg_dict, out_dir, image_format, factory = args
-    cfg = EpisodeConfig(**cfg_dict)
-    rel = Path(split) / episode_path_name(cfg)
-    path = Path(out_dir) / rel
-    result = record_episode(
-        cfg, path, image_format=image_format, extra_meta={"split": split}, policies=factory
+    planned = EpisodeConfig(**cfg_dict)
+    planned_rel = Path(split) / episode_path_name(planned)
+    infeasible: list[dict] = []
+    for k in range(SUBSTITUTE_TRIES):
+        cfg = planned if k == 0 else replace(planned, seed=planned.seed + k * SUBSTITUTE_STRIDE)
+        rel = Path(split) / episode_path_name(cfg)
+        path = Path(out_dir) / rel
+        try:
+            result = record_episode(
+                cfg, path, image_format=image_format, extra_meta={"split": split}, policies=factory
+            )
+        except InfeasibleSeed as exc:
+            infeasible.append({"seed": cfg.seed, "why": str(exc)})
+            continue
+        row = {
+            "path": str(rel),
+            "split": split,
+            "episode_id": f"{split}/{path.stem}",
+            "config": asdict(cfg),
+            **_result_dict(result),
+            "bytes": path.stat().st_size,
+        }
+        if infeasible:
+            log.warning("%s: seed %d instead (%s)", planned_rel, cfg.seed, infeasible[0]["why"])
+            row["planned_path"] = str(planned_rel)
+            row["infeasible_seeds"] = infeasible
+        return row
+    raise SimError(
+        f"{planned_rel}: none of {SUBSTITUTE_TRIES} seeds (from {planned.seed}, every "
+        f"{SUBSTITUTE_STRIDE}) is feasible for it; the last: {infeasible[-1]['why']}"
     )
-    return {
-        "path": str(rel),
-        "split": split,
-        "episode_id": f"{split}/{path.stem}",
-        "config": asdict(cfg),
-        **_result_dict(result),
-        "bytes": path.stat().st_size,
-    }
 
 
 def build_dataset(
@@ -217,7 +247,11 @@ def build_dataset(
             old = json.loads(manifest_path.read_text())
             old_kind = old.get("policy", {}).get("kind", "scripted")
             if resume:
-                done = {e["path"]: e for e in old.get("episodes", []) if (out / e["path"]).exists()}
+                done = {
+                    e.get("planned_path", e["path"]): e  # a substitute stands for its plan
+                    for e in old.get("episodes", [])
+                    if (out / e["path"]).exists()
+                }
         except (OSError, ValueError, KeyError, AttributeError):
             log.warning("ignoring unreadable manifest %s; rebuilding", manifest_path)
         else:

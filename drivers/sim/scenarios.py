@@ -11,18 +11,22 @@
   dropped on the placement target. The arm runs into it and is blocked.
 - ``rack``: a hand knocks the rack over before the cup is placed (placement target gone).
 
-Obstacles are physical bodies: hands and foam sheets are mocap bodies (moved kinematically,
-infinitely strong, they collide); boxes and clutter are free bodies that fall and can be
-pushed. Each scenario is randomised by its seed and plans its disturbance on the target arm's
-nominal future path (the scripted policy's plan), so "inside the corridor" holds by
-construction and is then measured every frame by the ground truth (:meth:`Scenario.truth`):
-``in_corridor`` (the obstacle's collision geometry within ``GT_MARGIN`` of the volume the arm's
-links and held object sweep along the rest of its chunk), ``in_corridor_tcp`` (the same against
-the TCP sweep, the monitor's own corridor model), the obstacle's ``contact_force`` on the arm
-and its task objects, and per episode ``contact_peak_n`` and ``in_corridor_frames``. No mocap
-body is planned to move *into* an arm (``C3_CLEARANCE``, ``C4_ENTRY_CLEARANCE``), so the contact
-left is an arm pushing into an obstacle at rest, as hard as its own actuators allow
-(docs/benchmark.md, "Per-tick ground truth").
+Obstacles are physical bodies: hands, carried towels and foam sheets are moved bodies that
+follow their planned motion on position servos and push with at most ``OBSTACLE_PUSH_N`` per
+axis (more than an arm pushes back, less than a collision of infinite mass), and one that
+touches an arm or a task object on its way stops there until clear (:meth:`Scenario.update`);
+boxes and clutter are free bodies that fall and can be pushed. Each scenario is randomised by
+its seed and plans its disturbance on the target arm's nominal future path (the scripted
+policy's plan), so "inside the corridor" holds by construction and is then measured every frame
+by the ground truth (:meth:`Scenario.truth`): ``in_corridor`` (the obstacle's collision geometry
+within ``GT_MARGIN`` of the volume the arm's links and held object sweep along the rest of its
+chunk), ``in_corridor_tcp`` (the same against the TCP sweep, the monitor's own corridor model),
+the obstacle's ``contact_force`` on the arm and its task objects, and per episode
+``contact_peak_n`` and ``in_corridor_frames``. No moved obstacle is planned to move *into* an
+arm or a task object (``C3_CLEARANCE``, ``C4_ENTRY_CLEARANCE``; a C4 seed with no clear entry in
+``C4_ENTRY_DRAWS`` draws is ``InfeasibleSeed``), so the contact left is an arm pushing into an
+obstacle at rest, as hard as its own actuators allow (docs/benchmark.md, "Per-tick ground
+truth").
 """
 
 from __future__ import annotations
@@ -97,6 +101,21 @@ links, held objects and the task objects do not overlap at any 50 ms check while
 Not ``C3_CLEARANCE``: the obstacle comes to rest on the arm's path, so the arm may well be near
 it; only moving *into* it is ruled out (a margin would re-time entries that never touch and
 lengthen C4's lead)."""
+OBSTACLE_PUSH_N = 150.0
+"""N per world axis: the most a moved obstacle (a hand, a carried towel, a foam sheet) pushes
+with (``Body.push_n``). More than an arm's own push (its servos' torque limits give ≈ 100 N at
+the TCP), so a C4 obstacle at rest still blocks the arm; bounded, so one that meets an arm or a
+task object on its way pushes it instead of striking it with a mocap body's unbounded force."""
+C4_EARLIER_S = 3.0
+"""How much earlier (s, in 0.3 s steps) than drawn a C4 obstacle may come in to clear the arms."""
+C4_FROM_ABOVE_M = (0.3, 0.45)
+"""After the drawn parking spot fails, a C4 obstacle may come straight down onto its target from
+this high above it."""
+C4_ENTRY_DRAWS = 16
+"""Draws of a C4 obstacle's hit point, aim, parking spot and timing (each re-timed by
+:meth:`Scenario._clear_entry`) before a seed is :class:`InfeasibleSeed`: the first draw is the
+seed's only one when it clears; an entry that overlaps an arm or a task object is never used
+(the mocap obstacle would push it with unbounded force: 24 kN in one frame on a fresh seed)."""
 C3_MAX_IN_CORRIDOR = 1.5
 """A C3 transient lies in the target arm's corridor at most this long (s), entering and
 leaving included: the event definition the latch's n_on (1.6 s) is set above."""
@@ -206,8 +225,24 @@ class Motion:
     enter: float
     dwell: float | None  # None: stays
     exit: float = 0.6
+    delay: float = 0.0
+    """Time (s) the motion waited while its body touched an arm or a task object on its way
+    (:meth:`Scenario.update`): the planned motion runs this much later."""
+
+    def moving(self, t: float) -> bool:
+        """Whether the body is on its way at ``t`` (entering or leaving), not at rest."""
+        t = t - self.delay
+        t_arrive = self.t_onset + self.enter
+        if t <= self.t_onset:
+            return False
+        if t < t_arrive:
+            return True
+        if self.dwell is None or t < t_arrive + self.dwell:
+            return False
+        return t < t_arrive + self.dwell + self.exit
 
     def pos(self, t: float) -> np.ndarray:
+        t = t - self.delay
         t_arrive = self.t_onset + self.enter
         if t <= self.t_onset:
             return self.park
@@ -224,6 +259,7 @@ class Motion:
 
     def present(self, t: float) -> bool:
         """In the workspace: left its parking spot and not yet back."""
+        t = t - self.delay
         if t <= self.t_onset:
             return False
         if self.dwell is None:
@@ -264,6 +300,11 @@ class ScenarioPlan:
             "t_offset": self.t_offset,
             **self.notes,
         }
+
+
+class InfeasibleSeed(SimError):
+    """The seed draws no disturbance that holds to its scenario's definition (a C4 entry that
+    would strike an arm or a task object): the episode cannot run as that scenario."""
 
 
 class Scenario:
@@ -332,12 +373,24 @@ class Scenario:
         elif self.name in ("C3", "C4"):
             v = self.variant
             if v == "hand":
-                spec.bodies.append(Body("obstacle", hand_xml(skin), park, mocap=True))
+                spec.bodies.append(
+                    Body("obstacle", hand_xml(skin), park, mocap=True, push_n=OBSTACLE_PUSH_N)
+                )
             elif v == "towel":
                 cloth = tuple(rng.uniform(0.2, 0.9, 3))
-                spec.bodies.append(Body("obstacle", towel_carry_xml(skin, cloth), park, mocap=True))
+                spec.bodies.append(
+                    Body(
+                        "obstacle",
+                        towel_carry_xml(skin, cloth),
+                        park,
+                        mocap=True,
+                        push_n=OBSTACLE_PUSH_N,
+                    )
+                )
             elif v == "foam":
-                spec.bodies.append(Body("obstacle", foam_xml(), park, mocap=True))
+                spec.bodies.append(
+                    Body("obstacle", foam_xml(), park, mocap=True, push_n=OBSTACLE_PUSH_N)
+                )
             elif v == "object":
                 shape = OBJECT_SHAPES[int(rng.integers(len(OBJECT_SHAPES)))]
                 rgb = OBJECT_RGB[int(rng.integers(len(OBJECT_RGB)))]
@@ -388,6 +441,9 @@ class Scenario:
         }
         self._contact_peak = {a: 0.0 for a in ARMS}
         self._in_corridor_frames = {a: 0 for a in ARMS}
+        self._all_touch_geoms = np.unique(np.concatenate(list(self._touch_geoms.values())))
+        self._t_last: float | None = None
+        self._stopped_at: dict[str, np.ndarray] = {}
         self._cover_memo: dict[str, dict[tuple[str, bytes], Any]] = {a: {} for a in ARMS}
         self._rack_standing = (
             dist.shapes_of(world.model, world.data, world.geoms_of("rack"))
@@ -492,11 +548,17 @@ class Scenario:
     ) -> None:
         rng, p = self.rng, self.plan
         a, b = self._hit_window(arm, pol)
-        t_hit = float(rng.uniform(a + 0.25 * (b - a), a + 0.75 * (b - a)))
-        jitter = np.array(
-            [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.02)]
-        )
-        park_dx = float(rng.uniform(-0.1, 0.1))
+
+        def aim() -> tuple[float, np.ndarray, float]:
+            """A draw of the hit time, the aim's jitter about the TCP there and the parking
+            spot's x offset."""
+            t = float(rng.uniform(a + 0.25 * (b - a), a + 0.75 * (b - a)))
+            jit = np.array(
+                [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.02)]
+            )
+            return t, jit, float(rng.uniform(-0.1, 0.1))
+
+        t_hit, jitter, park_dx = aim()
 
         def place(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             """(hit point, target, park) of an obstacle aimed at the arm's TCP at ``t``."""
@@ -509,14 +571,30 @@ class Scenario:
 
         enter = float(rng.uniform(0.45, 0.7))
         if self.name == "C4":
-            hit, target, park = place(t_hit)
-            lead = float(rng.uniform(1.2, 2.4))
-            motion, clearance = self._clear_entry(
-                park, target, t_hit - lead - enter, enter, policies or {arm: pol}
-            )
+            closest = -math.inf
+            for draw in range(1, C4_ENTRY_DRAWS + 1):
+                if draw > 1:  # another hit point, aim, parking spot and timing of the seed
+                    t_hit, jitter, park_dx = aim()
+                    enter = float(rng.uniform(0.45, 0.7))
+                hit, target, park = place(t_hit)
+                lead = float(rng.uniform(1.2, 2.4))
+                motion, clearance = self._clear_entry(
+                    park, target, t_hit - lead - enter, enter, policies or {arm: pol}
+                )
+                closest = max(closest, clearance)
+                if clearance >= C4_ENTRY_CLEARANCE:
+                    break
+            else:
+                raise InfeasibleSeed(
+                    f"C4 {self.variant} on the {arm} arm: none of "
+                    f"{C4_ENTRY_DRAWS} drawn entries comes in clear of the arms and the task "
+                    f"objects (the closest overlaps by {-closest * 100:.1f} cm): the seed is "
+                    "infeasible for this scenario; use another"
+                )
             p.motions.append(motion)
             p.t_onset = motion.t_onset
             p.notes["entry_clearance_m"] = round(clearance, 4)
+            p.notes["entry_draws"] = draw
         else:
             # the same draw as the old U(0.3, 1.5), scaled: other draws of the seed unchanged
             dwell = float(rng.uniform(0.3, C3_MAX_IN_CORRIDOR - C3_PASSAGE))
@@ -585,25 +663,33 @@ class Scenario:
     ) -> tuple[Motion, float]:
         """A C4 obstacle's way in that stays :data:`C4_ENTRY_CLEARANCE` from every arm link,
         held object and task object while it moves (it comes to rest on the path, where the arm
-        then runs into it — pushing, as hard as the arm's own actuators can; an obstacle moving
-        *into* an arm would push with the mocap body's unbounded force): the drawn onset
-        first, then earlier (−0.3 s steps, up to 1.5 s, not before 0.4 s), then from a higher
-        parking spot (+10, +20 cm: a steeper way down). Returns ``(motion, clearance)`` of the
-        first that clears, else of the one that came closest."""
+        then runs into it): the drawn onset first, then earlier (−0.3 s steps, up to 1.5 s, not
+        before 0.4 s), then from a higher parking spot (+10, +20 cm: a steeper way down); then
+        earlier still (up to :data:`C4_EARLIER_S`) from each of those and from straight above
+        the target (:data:`C4_FROM_ABOVE_M`). Returns ``(motion, clearance)`` of the first that
+        clears, else of the one that came closest (the caller draws another entry)."""
         fixed = self._clearance_fixed()
         best: tuple[float, Motion] | None = None
-        for lift in (0.0, 0.1, 0.2):
-            up = park + np.array([0.0, 0.0, lift])
-            for extra in np.arange(0.0, 1.5 + 1e-9, 0.3):
-                start = max(0.4, t0 - extra)
-                motion = Motion("obstacle", up, target, start, enter, None)
-                gap = self._motion_clearance(motion, policies, fixed, until=start + enter)
-                if best is None or gap > best[0]:
-                    best = (gap, motion)
-                if gap >= C4_ENTRY_CLEARANCE:
-                    return motion, gap
-                if start <= 0.4:
-                    break  # no earlier onset left
+        parks = [park + np.array([0.0, 0.0, lift]) for lift in (0.0, 0.1, 0.2)]
+        above = [target + np.array([0.0, 0.0, h]) for h in C4_FROM_ABOVE_M]
+        tried: set[tuple[int, float]] = set()
+        for spots, earliest in ((parks, 1.5), (parks + above, C4_EARLIER_S)):
+            for k, up in enumerate(spots):
+                for extra in np.arange(0.0, earliest + 1e-9, 0.3):
+                    start = max(0.4, t0 - extra)
+                    if (k, round(start, 6)) in tried:
+                        if start <= 0.4:
+                            break
+                        continue
+                    tried.add((k, round(start, 6)))
+                    motion = Motion("obstacle", up, target, start, enter, None)
+                    gap = self._motion_clearance(motion, policies, fixed, until=start + enter)
+                    if best is None or gap > best[0]:
+                        best = (gap, motion)
+                    if gap >= C4_ENTRY_CLEARANCE:
+                        return motion, gap
+                    if start <= 0.4:
+                        break  # no earlier onset left
         assert best is not None
         return best[1], best[0]
 
@@ -677,8 +763,22 @@ class Scenario:
     def update(self, t: float) -> None:
         """Move the scenario's bodies for sim time ``t`` (call before each physics frame)."""
         w = self.world
+        dt = 0.0 if self._t_last is None else max(0.0, t - self._t_last)
+        self._t_last = t
         for m in self.plan.motions:
-            w.set_mocap(m.body, m.pos(t))
+            if w.pushes(m.body) and m.moving(t) and self._touching(m.body):
+                # a person who touches the robot (or its objects) on the way stops there
+                # instead of pushing on toward where they were going: the motion waits
+                if m.body not in self._stopped_at:
+                    self._stopped_at[m.body] = w.body_pos(m.body)
+                    self.plan.notes["stopped_on_contact"] = (
+                        self.plan.notes.get("stopped_on_contact", 0) + 1
+                    )
+                m.delay += dt
+                w.move(m.body, self._stopped_at[m.body])
+                continue
+            self._stopped_at.pop(m.body, None)
+            w.move(m.body, m.pos(t))
         for d in self.plan.drops:
             if not d.done and t >= d.t_onset:
                 w.set_free_body(d.body, d.pos, d.quat)
@@ -804,6 +904,11 @@ class Scenario:
                 contact_force=float(force),
             )
         return FrameTruth(scenario=self.name, target_arm=p.target_arm, arms=arms)
+
+    def _touching(self, body: str) -> bool:
+        """Whether a moved body presses on an arm's links or a task object now."""
+        geoms = self._obstacle_geoms[body].astype(int)
+        return self.world.contact_force_between(geoms, self._all_touch_geoms) > CONTACT_MIN_N
 
     def _contacts(self) -> dict[str, float]:
         """Normal contact force (N) of the obstacles on each arm's links and task objects."""

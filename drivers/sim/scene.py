@@ -45,6 +45,9 @@ JOINT_SERVO = {
     "joint6": (20.0, 1.0, 6.0),
 }
 FINGER_SERVO = (2000.0, 25.0, 12.0)
+PUSHER_KP = 1.0e4
+"""N/m: the position servos of a pushing body (:attr:`Body.push_n`): held against 100 N it
+gives 1 cm; its damping is critical for the body's mass."""
 ARMATURE = {
     "joint1": 0.05,
     "joint2": 0.05,
@@ -115,6 +118,12 @@ class Body:
     quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     mocap: bool = False
     mass_hint: str = ""
+    push_n: float = 0.0
+    """A moved body (``mocap``) that pushes with at most this force (N) per world axis: built as
+    a gravity-compensated body on three slide joints whose position servos (``PUSHER_KP``)
+    follow :meth:`~drivers.sim.world.SimWorld.move`, so what it runs into feels a push, not a
+    body of infinite mass. 0: a kinematic mocap body (it goes where it is put, whatever is
+    there)."""
 
 
 @dataclass
@@ -495,7 +504,24 @@ def build_mjcf(spec: SceneSpec) -> str:
     ]
     if spec.with_towel:
         objects.append(towel_xml(spec.towel_xy, spec.towel_yaw, ap.towel_rgb))
+    pushers = []
     for b in spec.bodies:
+        if b.mocap and b.push_n > 0:
+            joints = "".join(
+                f'<joint name="{b.name}/{ax}" type="slide" axis="{axis}"/>'
+                for ax, axis in zip("xyz", ("1 0 0", "0 1 0", "0 0 1"), strict=True)
+            )
+            objects.append(
+                f'<body name="{b.name}" pos="{_f(b.pos)}" quat="{_f(b.quat)}" gravcomp="1">'
+                f"{joints}{b.xml}</body>"
+            )
+            # kv is set from the body's compiled mass (SimWorld): critically damped at PUSHER_KP
+            pushers += [
+                f'<position name="{b.name}/{ax}" joint="{b.name}/{ax}" kp="{PUSHER_KP}" kv="1" '
+                f'forcerange="{-b.push_n:.6g} {b.push_n:.6g}"/>'
+                for ax in "xyz"
+            ]
+            continue
         joint = "" if b.mocap else f'<freejoint name="{b.name}"/>'
         mocap = ' mocap="true"' if b.mocap else ""
         objects.append(
@@ -562,7 +588,7 @@ def build_mjcf(spec: SceneSpec) -> str:
     {"".join(objects)}
   </worldbody>
   <actuator>
-    {"".join(acts_xml)}
+    {"".join(acts_xml)}{"".join(pushers)}
   </actuator>
   {pinch_xml}
 </mujoco>

@@ -29,7 +29,7 @@ from drivers.sim.appearance import make_appearance
 from drivers.sim.config_sim_cell import SimCellConfig
 from drivers.sim.human import add_intervention_bodies, grasp_weld
 from drivers.sim.policies import ScriptedChunkPolicy
-from drivers.sim.scenarios import Scenario
+from drivers.sim.scenarios import InfeasibleSeed, Scenario
 from drivers.sim.scene import TOWEL_COUNT, TOWEL_RADIUS, SceneSpec, towel_corners
 from drivers.sim.tasks import TASK_ARM, TASK_CLASSES, apply_placement, random_placement
 from drivers.sim.world import SimError, SimWorld
@@ -236,7 +236,10 @@ class SimCell(Cell):
                 shadow.step(self._start_states[arm])
                 plans[arm] = shadow
         self._shadowed = tuple(a for a in plans if plans[a] is not policies[a])
-        self.scenario.setup(self.world, plans, self.kins)
+        try:
+            self.scenario.setup(self.world, plans, self.kins)
+        except InfeasibleSeed as exc:
+            raise InfeasibleSeed(f"episode seed {self.config.seed}: {exc}") from None
         if self._shadowed:
             self.scenario.plan.notes["planned_on"] = {
                 a: ("scripted expert (shadow)" if a in self._shadowed else "policy") for a in plans

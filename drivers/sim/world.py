@@ -14,6 +14,7 @@ import numpy as np
 
 from drivers.sim.scene import (
     PINCH_POINT,
+    PUSHER_KP,
     SUBSTEPS,
     TOWEL_ARM,
     SceneSpec,
@@ -49,6 +50,19 @@ class SimWorld:
             self._qadr[arm] = np.array([m.jnt_qposadr[m.joint(f"{arm}/{n}").id] for n in names])
             self._dadr[arm] = np.array([m.jnt_dofadr[m.joint(f"{arm}/{n}").id] for n in names])
             self._act[arm] = np.array([m.actuator(f"{arm}/{n}").id for n in names])
+        # the pushing bodies (Body.push_n): their servos, where their joints' zero is, and a
+        # critically damped kv for their compiled mass
+        self._pushers: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        for b in spec.bodies:
+            if b.mocap and b.push_n > 0:
+                ids = np.array([m.actuator(f"{b.name}/{ax}").id for ax in "xyz"])
+                mass = float(m.body_subtreemass[m.body(b.name).id])
+                kv = 2.0 * np.sqrt(PUSHER_KP * max(mass, 1e-3))
+                m.actuator_biasprm[ids, 2] = -kv
+                rot = np.zeros(9)
+                mujoco.mju_quat2Mat(rot, np.asarray(b.quat, dtype=np.float64))
+                # the slide axes are the body's own: a world offset is turned into them
+                self._pushers[b.name] = (ids, np.asarray(b.pos, np.float64), rot.reshape(3, 3))
         self.towel_bodies = np.array(
             [m.body(i).id for i in range(m.nbody) if m.body(i).name.startswith("towel_")]
         )
@@ -147,6 +161,21 @@ class SimWorld:
         self.data.qpos[adr : adr + 3] = pos
         self.data.qpos[adr + 3 : adr + 7] = quat
         self.data.qvel[dadr : dadr + 6] = 0.0
+
+    def pushes(self, name: str) -> bool:
+        """Whether ``name`` is a pushing body (moved by force-limited servos, not a mocap)."""
+        return name in self._pushers
+
+    def move(self, name: str, pos) -> None:
+        """Send a moved body (a mocap or a pushing body, :attr:`~drivers.sim.scene.Body.push_n`)
+        to ``pos``: a mocap body is put there; a pushing body's servos aim there and it
+        follows, pushing what is in its way with at most its ``push_n``."""
+        pusher = self._pushers.get(name)
+        if pusher is None:
+            self.set_mocap(name, pos)
+            return
+        ids, home, rot = pusher
+        self.data.ctrl[ids] = rot.T @ (np.asarray(pos, dtype=np.float64) - home)
 
     def set_mocap(self, name: str, pos, quat=None) -> None:
         mid = self.model.body(name).mocapid[0]

@@ -184,18 +184,99 @@ def test_c4_persistent_obstruction_blocks_the_arm(episodes):
 
 def test_c4_obstacle_enters_clear_of_the_arms(monkeypatch):
     """A C4 hand comes to rest on the path (where the arm then runs into it), but its way in
-    is planned clear of both arms: this seed's drawn onset drove the mocap hand into the cup
-    arm at 6156 N while it entered; the plan enters 0.6 s earlier (the best it finds still
-    grazes the arm's sphere cover by 1.2 cm: 39 N while entering)."""
+    is planned clear of both arms and the task objects: this seed's first drawn entry overlaps
+    the cup arm's cover by 4.7 cm (it drove the mocap hand into the arm at 6156 N once); no
+    re-timing of that draw clears it, so the seed's third draw of hit point, aim and parking
+    spot comes in (it was used before as it was, grazing the arm's cover by 1.2 cm: 39 N)."""
 
     def plan(clearance: float) -> dict:
         return _planned(monkeypatch, "C4_ENTRY_CLEARANCE", clearance, "C4", 720005)
 
     drawn, planned = plan(-np.inf), plan(C4_ENTRY_CLEARANCE)  # -inf: the first is taken
-    assert drawn["entry_clearance_m"] < planned["entry_clearance_m"]
-    assert drawn["entry_clearance_m"] < C4_ENTRY_CLEARANCE
-    assert planned["t_onset"] < drawn["t_onset"]
+    assert drawn["entry_clearance_m"] < C4_ENTRY_CLEARANCE <= planned["entry_clearance_m"]
+    assert drawn["entry_draws"] == 1 and planned["entry_draws"] > 1
+    assert planned["hit_point"] != drawn["hit_point"]
     assert planned["variant"] == "hand" and planned["target_arm"] == "left"
+
+
+def test_a_seed_without_a_clear_c4_entry_is_reported_infeasible(monkeypatch):
+    """When none of a seed's draws comes in clear (here: no clearance is enough), the episode
+    is not run with an entry that strikes: it stops with why, naming the seed."""
+    from drivers.sim.scenarios import InfeasibleSeed
+
+    with pytest.raises(InfeasibleSeed, match=r"episode seed 720005: C4 hand on the left arm"):
+        _planned(monkeypatch, "C4_ENTRY_CLEARANCE", np.inf, "C4", 720005)
+
+
+def test_a_moved_obstacle_pushes_with_a_bounded_force():
+    """A C4 hand driven straight through the cup arm's forearm (what an unplanned entry did
+    as a mocap body: 6–24 kN; this one, 3·10⁵ N) pushes it with at most about its
+    ``OBSTACLE_PUSH_N`` per axis (measured: 202 N);
+    in free space it goes where it is sent (within 2 mm once there; a servo, it trails a fast
+    move by about 1 cm)."""
+    from drivers.sim.scenarios import OBSTACLE_PUSH_N
+
+    cfg = EpisodeConfig(scenario="C4", seed=14, target_arm="left", variant="hand", render=False)
+    with SimCell(cfg) as sim:
+        w = sim.world
+        arm, hand = w.geoms_of("left/"), w.geoms_of("obstacle")
+        start = w.body_pos("obstacle").copy()
+        free = start + np.array([0.1, -0.1, 0.05])  # nothing there
+        for _ in range(15):
+            w.move("obstacle", free)
+            w.step_frame()
+        off = float(np.linalg.norm(w.body_pos("obstacle") - free))
+        goal = w.body_pos("left/link4").copy()
+        peak = 0.0
+        for k in range(1, 46):
+            w.move("obstacle", free + (goal - free) * min(1.0, k / 30))  # 1 s in, then held
+            w.step_frame()
+            peak = max(peak, w.contact_force_between(arm, hand))
+    assert off < 0.002, off
+    assert peak > 1.0, "the hand never reached the arm"
+    # the push's bound (per axis, √3 for a diagonal push) and the hand's own inertia
+    assert peak < 2.0 * np.sqrt(3) * OBSTACLE_PUSH_N, peak
+
+
+def test_a_moved_obstacle_that_touches_an_arm_on_its_way_stops_there():
+    """A hand planned straight into a held arm's forearm (what a C4 entry planned on the
+    expert's path does to a learned arm that is elsewhere) stops where it touches, like a
+    person who touches the robot, instead of pushing on toward its target: measured 46 N and
+    0.013 rad, against 129 N and 0.44 rad when it pushes on (the same motion, no stop)."""
+    from drivers.sim.scenarios import Motion
+
+    cfg = EpisodeConfig(scenario="C4", seed=14, target_arm="left", variant="hand", render=False)
+    out = {}
+    for stops in (True, False):
+        with SimCell(cfg) as sim:
+            w, pols = sim.world, make_policies(sim)
+            obs = sim.read()
+            for a in ARMS:
+                pols[a].step(obs.arms[a])
+            sim.prepare_scenario(pols)
+            sc = sim.scenario
+            goal = w.body_pos("left/link4").copy()
+            motion = Motion(
+                "obstacle", w.body_pos("obstacle").copy(), goal, w.time + 0.05, 1.5, None
+            )
+            sc.plan.motions = [motion]
+            if not stops:
+                sc._touching = lambda body: False  # the same motion, pushed on regardless
+            hold = {a: w.arm_q(a).copy() for a in ARMS}  # 6 joints and the gripper
+            arm, hand = w.geoms_of("left/"), w.geoms_of("obstacle")
+            peak = 0.0
+            for _ in range(75):
+                for a in ARMS:
+                    w.command(a, hold[a])
+                sc.update(w.time)
+                w.step_frame()
+                peak = max(peak, w.contact_force_between(arm, hand))
+            moved = float(np.abs(w.arm_q("left")[:6] - hold["left"][:6]).max())
+            out[stops] = (peak, moved, motion.delay, sc.plan.notes.get("stopped_on_contact"))
+    (peak, moved, delay, stopped), (peak_on, moved_on, _, _) = out[True], out[False]
+    assert peak_on > 1.0 and moved_on > 0.2, "the planned motion never pushed the arm"
+    assert stopped == 1 and delay > 0.5  # it waited where it touched
+    assert peak < 0.5 * peak_on and moved < 0.05, (peak, moved)
 
 
 def test_c4_box_on_the_fold_target(episodes):

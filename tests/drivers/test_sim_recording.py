@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from drivers.sim.dataset import (
     plan_dataset,
     record_episode,
 )
-from drivers.sim.episode import EpisodeConfig, run_episode
+from drivers.sim.episode import EpisodeConfig, episode_path_name, run_episode
 from patchmon.errors import DatasetError
 from patchmon.recording import RecordingReader
 
@@ -89,6 +90,30 @@ def test_dataset_builder_writes_all_splits_with_a_manifest(tmp_path):
     build_dataset(tmp_path, sizes, workers=1)
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.mcap")} == mtimes
     assert not list(tmp_path.rglob("*.part"))
+
+
+def test_an_infeasible_seed_is_replaced_and_the_manifest_says_so(tmp_path):
+    """Dataset seed 0's unseen C4 on the towel arm (a foam sheet) draws no entry clear of the
+    arm from seed 400005: the build takes the next seed 1000 on, names the planned episode and
+    why its seed was passed over, and a resumed build keeps the substitute."""
+    sizes = DatasetSizes(
+        train=0, clean=0, eval_per_class=0, rack=0, unseen_per_class=1, unseen_rack=0, seconds=0.5
+    )
+    plan = plan_dataset(sizes, seed=0)
+    manifest = build_dataset(tmp_path, sizes, seed=0, workers=1)
+    assert len(manifest["episodes"]) == len(plan) == 6
+    (sub,) = [e for e in manifest["episodes"] if "planned_path" in e]
+    assert sub["config"]["scenario"] == "C4" and sub["config"]["target_arm"] == "right"
+    assert sub["config"]["seed"] == 401005 and "-s400005" not in sub["path"]
+    assert [i["seed"] for i in sub["infeasible_seeds"]] == [400005]
+    assert "infeasible" in sub["infeasible_seeds"][0]["why"]
+    planned = {str(Path(split) / episode_path_name(c)) for split, c in plan}
+    assert sub["planned_path"] in planned and sub["path"] not in planned
+    assert RecordingReader(tmp_path / sub["path"]).n_frames == 15
+    mtimes = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.mcap")}
+    again = build_dataset(tmp_path, sizes, seed=0, workers=1)
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*.mcap")} == mtimes
+    assert len(again["episodes"]) == 6
 
 
 def test_the_stress_split_is_planned_only_when_asked_for():

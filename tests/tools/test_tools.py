@@ -4,6 +4,7 @@ match today's modules), and bad input ends with a usage error, not a traceback."
 from __future__ import annotations
 
 import importlib.util
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -127,3 +128,19 @@ def test_check_docs_names_each_broken_reference(tmp_path: Path) -> None:
         "defines no 'NoSuchThing'",
         f"{md}:4: `../gone/`: no such file or folder",
     ]
+
+
+def test_sim_contacts_prints_each_episode_and_the_largest_peak() -> None:
+    """One short real C4 hand episode on the cup arm (no rendering): its line and the summary."""
+    r = _run(
+        "tools/sim_contacts.py", "--first", "14", "--count", "1", "--variants", "hand",
+        "--arms", "left", "--seconds", "6",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"^C4 hand\s+left\s+14: peak\s+[\d.]+ N\s+clearance [\d.]+ m", r.stdout, re.M)
+    assert re.search(r"^largest peak [\d.]+ N; 0 infeasible seed\(s\)$", r.stdout, re.M)
+
+
+def test_sim_contacts_names_a_bad_variant() -> None:
+    r = _run("tools/sim_contacts.py", "--count", "1", "--variants", "wand", "--arms", "left")
+    assert r.returncode == 2 and "wand" in r.stderr and "Traceback" not in r.stderr
