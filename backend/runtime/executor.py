@@ -9,7 +9,8 @@ Per control tick (the cell's rate, 30 Hz)::
     frame = Frame(obs, contexts) → recorder (+ ground truth beside it, simulator only)
     every ``monitor_stride``-th tick: signals = monitor.step(frame);
               decisions = router.step(signals, robots, library, now=frame.t)
-    apply decisions: pause (hold keeps the arm at its current joint targets, grasp kept),
+    apply decisions: pause (hold keeps the arm at its current joint targets, grasp kept; an
+              arm that lags its targets by more than ``HOLD_LAG_RAD`` stops where it is),
               resume the same policy object without reset, start / stop skill runs
     cell.send(actions)
 
@@ -55,6 +56,7 @@ from patchmon.camera import table_point
 from patchmon.cell import CellConfig
 from patchmon.clock import SYSTEM_CLOCK, Clock
 from patchmon.contracts import (
+    ARM_JOINTS,
     ARMS,
     Decision,
     Frame,
@@ -73,6 +75,11 @@ log = logging.getLogger(__name__)
 
 WAITING_FOR_MONITOR = "waiting for the monitor's first signal"
 """Real-time pacing: the fail-safe reason every arm holds for until the monitor has answered."""
+
+HOLD_LAG_RAD = 0.05
+"""A held arm's joint targets stay within this of where its joints are (rad): an arm that lagged
+its last targets (a fast move, a policy's jump) stops where it is instead of going on to them;
+within it, the targets are kept as sent (they hold the arm up against gravity without droop)."""
 
 TruthFn = Callable[[Mapping[str, PolicyContext]], FrameTruth | None]
 
@@ -151,6 +158,20 @@ def router_config(cell: CellConfig, **overrides: Any) -> RouterConfig:
     return RouterConfig(
         gripper_thresholds={a: cell.arms[a].holding_effort for a in ARMS}, **overrides
     )
+
+
+def _hold_target(last: np.ndarray | None, q) -> np.ndarray:
+    """What a held arm is sent: its last targets, each arm joint within ``HOLD_LAG_RAD`` of
+    where the joint is (the gripper's target as sent: a grasp is kept); its joints where no
+    target was sent yet. Unreadable joints (NaN) leave the last targets as they were."""
+    q = np.asarray(q, np.float64)
+    if last is None:
+        return q.copy()
+    hold = np.array(last, np.float64)
+    n = min(ARM_JOINTS, len(hold), len(q))  # the arm joints; then the gripper
+    if np.all(np.isfinite(q[:n])):
+        hold[:n] = q[:n] + np.clip(hold[:n] - q[:n], -HOLD_LAG_RAD, HOLD_LAG_RAD)
+    return hold
 
 
 def _hold_context(policy_id: str, q: np.ndarray, horizon: int = 100) -> PolicyContext:
@@ -501,9 +522,7 @@ class Executor:
     ) -> np.ndarray:
         d = self.decisions[arm]
         st = obs.arms[arm]
-        hold = self._last_action.get(arm)
-        if hold is None:
-            hold = np.asarray(st.q, np.float64)
+        hold = _hold_target(self._last_action.get(arm), st.q)
         active = self._actor_run(arm, d)
         if active is not None:
             ctx = active.last_ctx

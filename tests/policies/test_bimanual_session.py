@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from backend.runtime.executor import ExecutorConfig
+from backend.runtime.executor import HOLD_LAG_RAD, ExecutorConfig
 from backend.runtime.session import run_sim_session
 from drivers.sim.episode import EpisodeConfig
 from patchmon.joint import ArmView
@@ -76,7 +76,8 @@ def test_one_bimanual_remote_policy_patch_holds_only_the_blocked_arm(server):
     right = [t.frame.policy["right"] for t in after]
     assert all(c.paused for c in right) and len({c.chunk_step for c in right}) == 1
     q_r = np.stack([t.frame.arms["right"].q for t in after])
-    assert np.abs(q_r - q_r[0]).max() < 0.02
+    # (the learned arm may lag its targets when held: it stops where it is, HOLD_LAG_RAD)
+    assert np.abs(q_r - q_r[0]).max() < HOLD_LAG_RAD
     # the left arm plays its rows of the joint chunk on, re-planned on schedule
     left = [t.frame.policy["left"] for t in after]
     assert not any(c.paused for c in left)

@@ -26,7 +26,13 @@ import numpy as np
 import pytest
 
 from backend.runtime.desk import InterventionDesk
-from backend.runtime.executor import WAITING_FOR_MONITOR, Executor, ExecutorConfig
+from backend.runtime.executor import (
+    HOLD_LAG_RAD,
+    WAITING_FOR_MONITOR,
+    Executor,
+    ExecutorConfig,
+    _hold_target,
+)
 from backend.runtime.session import run_sim_session
 from drivers.sim.episode import EpisodeConfig, make_policies, policy_phases
 from drivers.sim.sim_cell import SimCell
@@ -213,6 +219,46 @@ def test_hold_preserves_the_policy_and_resume_continues_it_without_reset():
         assert all(r.decisions["left"].mode == "run" for r in res)  # the other arm works on
     finally:
         cell.disconnect()
+
+
+def test_a_held_arm_that_lags_its_targets_stops_where_it_is():
+    # the arm is sent a 1.2 rad jump of its base joint (a learned policy's jump) and held
+    # two frames later, far short of it: it stops near where it was held (its momentum)
+    # instead of going on to the jump's target (real MuJoCo)
+    cfg, cell, pols = _setup(seconds=3.0)
+    try:
+        obs = cell.read()
+        q0 = np.asarray(obs.arms["right"].q, np.float64)
+        jump = q0.copy()
+        jump[0] += 1.2
+        keep = {"left": obs.arms["left"].q}
+        for _ in range(2):
+            cell.send({**keep, "right": jump})
+            obs = cell.read()
+        q_held = np.asarray(obs.arms["right"].q, np.float64)
+        assert 0.1 < q_held[0] - q0[0] < 0.6  # on its way, well short of the target
+        sent = jump
+        for _ in range(45):
+            sent = _hold_target(sent, obs.arms["right"].q)
+            cell.send({**keep, "right": sent})
+            obs = cell.read()
+        q_end = np.asarray(obs.arms["right"].q, np.float64)
+        assert q_end[0] - q_held[0] < 0.5 * (jump[0] - q_held[0])  # its momentum, not the jump
+        assert abs(sent[0] - q_end[0]) < HOLD_LAG_RAD
+        assert sent[6] == jump[6]  # the gripper's target as sent (a grasp is kept)
+    finally:
+        cell.disconnect()
+
+
+def test_hold_target_keeps_close_targets_and_the_last_ones_when_joints_are_unreadable():
+    last = np.array([0.1, 0.5, -0.5, 0.0, 0.3, 0.0, 0.02])
+    q = last.copy()
+    q[:6] += 0.01  # a held arm's droop under gravity: its targets stay as sent
+    assert np.array_equal(_hold_target(last, q), last)
+    q_nan = q.copy()
+    q_nan[2] = np.nan
+    assert np.array_equal(_hold_target(last, q_nan), last)  # nothing read: nothing changed
+    assert np.array_equal(_hold_target(None, q), q)  # no target sent yet: where it is
 
 
 # ----------------------------------------------------------------------------- recording
