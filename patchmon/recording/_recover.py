@@ -225,16 +225,18 @@ def _note(
     headers: dict[int, tuple[float, set[str]]],
     order: list[int],
 ) -> None:
-    """Track which frames have all their messages (the /frame header lists them)."""
+    """Track which frames have all their messages (the /frame header lists them: its
+    ``topics`` and its Foxglove ``scene``)."""
     if topic == TOPIC_FRAME:
         try:
             header = json.loads(msg.data)
-            seq, t, topics = int(header["seq"]), float(header["t"]), set(header["topics"])
+            seq, t = int(header["seq"]), float(header["t"])
+            topics = set(header["topics"]) | set(header.get("scene", ()))
         except (ValueError, KeyError, TypeError):
             return
         headers[seq] = (t, topics)
         order.append(seq)
-    elif topic is not None and _is_builtin(topic) and msg.sequence in headers:
+    elif topic is not None and msg.sequence in headers:
         headers[msg.sequence][1].discard(topic)
 
 

@@ -64,6 +64,11 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             "policy": {"type": "array", "items": {"type": "string"}},
             "truth": {"type": "boolean"},
             "topics": {"type": "array", "items": {"type": "string"}},
+            "scene": {
+                "type": "array",
+                "items": {"type": "string"},
+                "description": "the frame's Foxglove scene topics, written after its own",
+            },
         },
     },
     JOINT_SCHEMA: {

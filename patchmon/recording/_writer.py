@@ -271,11 +271,12 @@ class RecordingWriter:
             "truth": truth is not None,
             "topics": [topic for topic, _, _ in messages],
         }
+        scene = [] if self._scene is None else self._scene_messages(frame, signals, log_time, seq)
+        if scene:
+            header["scene"] = [topic for topic, _, _ in scene]
         self._emit(TOPIC_FRAME, HEADER_SCHEMA, _dumps(header), log_time, seq)
-        for topic, schema, data in messages:
+        for topic, schema, data in messages + scene:
             self._emit(topic, schema, data, log_time, seq)
-        if self._scene is not None:
-            self._write_scene(frame, signals, log_time, seq)
         self._samples.update(new_samples)
         self._last_seq = seq
         self.frames_written += 1
@@ -380,17 +381,20 @@ class RecordingWriter:
         for topic, data in scene.calibrations(ns):
             self._emit(topic, fx.CALIBRATION_SCHEMA, data, ns, 0)
 
-    def _write_scene(
+    def _scene_messages(
         self,
         frame: Frame,
         signals: Mapping[str, InterventionSignal] | None,
         ns: int,
         seq: int,
-    ) -> None:
+    ) -> list[tuple[str, str, bytes]]:
+        """The frame's Foxglove scene messages (``(topic, schema, data)``), written after its
+        own and listed in its header's ``scene`` (so recovery knows when they are all there)."""
         scene = self._scene
         assert scene is not None
+        out: list[tuple[str, str, bytes]] = []
         try:
-            self._emit(fx.TOPIC_TF, fx.TF_SCHEMA, scene.transforms(frame.arms, ns), ns, seq)
+            out.append((fx.TOPIC_TF, fx.TF_SCHEMA, scene.transforms(frame.arms, ns)))
             for arm in scene.kins:
                 data = scene.scene_update(
                     arm,
@@ -400,7 +404,7 @@ class RecordingWriter:
                     ns,
                     with_signal=signals is not None,
                 )
-                self._emit(fx.scene_topic(arm), fx.SCENE_SCHEMA, data, ns, seq)
+                out.append((fx.scene_topic(arm), fx.SCENE_SCHEMA, data))
             size = None
             if frame.top is not None:
                 size = frame.top.shape[1], frame.top.shape[0]
@@ -409,12 +413,13 @@ class RecordingWriter:
             if signals is not None and size is not None:
                 width, height = size
                 corridor, evidence = scene.annotations(signals, int(width), int(height), ns)
-                self._emit(fx.TOPIC_CORRIDOR, fx.ANNOTATIONS_SCHEMA, corridor, ns, seq)
-                self._emit(fx.TOPIC_EVIDENCE, fx.ANNOTATIONS_SCHEMA, evidence, ns, seq)
+                out.append((fx.TOPIC_CORRIDOR, fx.ANNOTATIONS_SCHEMA, corridor))
+                out.append((fx.TOPIC_EVIDENCE, fx.ANNOTATIONS_SCHEMA, evidence))
         except (ValueError, TypeError, cv2.error) as exc:
             raise RecordingError(
                 self.path, f"frame {seq}: cannot build its Foxglove scene messages: {exc}"
             ) from exc
+        return out
 
     def _check_open(self) -> None:
         if self._closed:

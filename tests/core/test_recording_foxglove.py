@@ -48,7 +48,8 @@ from tests.stand_in import FrameOnlyMonitor
 ROOT = Path(__file__).resolve().parents[2]
 CHECK = ROOT / "tools" / "mcap_check"
 SECONDS = 2.7
-"""The C4 obstacle (seed 9, right arm) enters the right arm's corridor at t ≈ 2.5 s."""
+"""The C4 obstacle (seed 1, right arm: its entry comes at 0.4 s) is in the right arm's corridor
+well before the session's end."""
 
 
 class CorridorTruthMonitor(FrameOnlyMonitor):
@@ -104,7 +105,7 @@ class Session:
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory: pytest.TempPathFactory) -> Session:
-    cfg = EpisodeConfig(task="both", scenario="C4", seed=9, seconds=SECONDS, target_arm="right")
+    cfg = EpisodeConfig(task="both", scenario="C4", seed=1, seconds=SECONDS, target_arm="right")
     cell = SimCell(cfg)
     cell.connect()
     path = tmp_path_factory.mktemp("fox") / "c4.mcap"
@@ -346,16 +347,22 @@ def test_the_reader_and_recovery_pass_the_scene_by(session: Session, tmp_path: P
     assert len(frames) == session.n_frames == reader.n_frames
     extras = {k for f in frames for k in f.extras}
     assert extras == {f"/{kind}/{arm}" for kind in ("monitor", "router") for arm in ARMS}
-    # a session killed mid-way: recovery keeps the scene of every frame it keeps
-    cut = tmp_path / "cut.mcap"
+    # a session killed mid-way: recovery keeps the scene of every frame it keeps, wherever the
+    # cut falls (between a frame's own messages and its scene's too)
     data = session.path.read_bytes()
-    cut.write_bytes(data[: int(len(data) * 0.6)])
-    report = recover(cut)
-    assert report.recovered and 0 < report.frames < session.n_frames
-    msgs = _decoded(cut)
-    kept = {seq for seq, _, _ in msgs["/frame"]}
-    assert {seq for seq, _, _ in msgs["/tf"]} == kept
-    assert len(msgs["/robot_description"]) == 1
+    for k, frac in enumerate((0.31, 0.45, 0.6, 0.6003, 0.74, 0.9)):
+        cut = tmp_path / f"cut{k}.mcap"
+        cut.write_bytes(data[: int(len(data) * frac)])
+        report = recover(cut)
+        assert report.recovered and 0 < report.frames < session.n_frames
+        msgs = _decoded(cut)
+        kept = {seq for seq, _, _ in msgs["/frame"]}
+        assert len(kept) == report.frames
+        assert {seq for seq, _, _ in msgs["/tf"]} == kept, frac
+        for seq, _, header in msgs["/frame"]:  # each kept frame: all of its scene is there
+            for topic in header["scene"]:
+                assert seq in {s for s, _, _ in msgs[topic]}, (frac, seq, topic)
+        assert len(msgs["/robot_description"]) == 1
 
 
 # ----------------------------------------------------------------------------- Foxglove's reader
