@@ -236,6 +236,8 @@ class Executor:
         self.monitor_ticks = 0
         self._runs: dict[int, _ActiveRun] = {}
         self._last_action: dict[str, np.ndarray] = {}
+        self._held: dict[str, np.ndarray] = {}
+        """Each held arm's target, fixed on the hold's first tick."""
         self._pending_since: dict[str, float] = {}
         self._approvals: list[tuple[str, bool, str]] = []
         self._lock = threading.Lock()
@@ -520,9 +522,23 @@ class Executor:
     def _action(
         self, arm: str, obs: Observation, contexts: Mapping[str, PolicyContext]
     ) -> np.ndarray:
+        """The arm's action this tick. A hold's target is fixed on its first tick
+        (:func:`_hold_target`) and sent again while the hold lasts, so it never creeps."""
+        action, holds = self._next_action(arm, obs, contexts)
+        if not holds:
+            self._held.pop(arm, None)
+            return action
+        if arm not in self._held:
+            self._held[arm] = _hold_target(self._last_action.get(arm), obs.arms[arm].q)
+        return self._held[arm]
+
+    def _next_action(
+        self, arm: str, obs: Observation, contexts: Mapping[str, PolicyContext]
+    ) -> tuple[np.ndarray | None, bool]:
+        """``(action, False)``, or ``(None, True)`` where the arm holds."""
         d = self.decisions[arm]
         st = obs.arms[arm]
-        hold = _hold_target(self._last_action.get(arm), st.q)
+        hold = (None, True)
         active = self._actor_run(arm, d)
         if active is not None:
             ctx = active.last_ctx
@@ -533,7 +549,9 @@ class Executor:
                 except Exception as exc:
                     active.failed = f"skill failed: {exc}"
                     return hold
-            return np.asarray(ctx.chunk[ctx.chunk_step], np.float64) if ctx is not None else hold
+            if ctx is None:
+                return hold
+            return np.asarray(ctx.chunk[ctx.chunk_step], np.float64), False
         if d.mode != "run":
             return hold
         pol = self.policies[arm]
@@ -544,7 +562,7 @@ class Executor:
             except Exception:
                 return hold
         row = np.asarray(ctx.chunk[ctx.chunk_step], np.float64)
-        return row if np.all(np.isfinite(row)) else hold
+        return (row, False) if np.all(np.isfinite(row)) else hold
 
     def _driver_fault(self, exc: Exception) -> TickResult:
         msg = f"the driver could not read the cell: {exc}; holding both arms"

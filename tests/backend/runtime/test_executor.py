@@ -237,9 +237,8 @@ def test_a_held_arm_that_lags_its_targets_stops_where_it_is():
             obs = cell.read()
         q_held = np.asarray(obs.arms["right"].q, np.float64)
         assert 0.1 < q_held[0] - q0[0] < 0.6  # on its way, well short of the target
-        sent = jump
+        sent = _hold_target(jump, obs.arms["right"].q)  # fixed on the hold's first tick
         for _ in range(45):
-            sent = _hold_target(sent, obs.arms["right"].q)
             cell.send({**keep, "right": sent})
             obs = cell.read()
         q_end = np.asarray(obs.arms["right"].q, np.float64)
