@@ -242,12 +242,19 @@ def test_two_agents_one_dashboard_on_postgresql(pg_server, tmp_path):  # noqa: F
 
         _wait(lambda: all(local[c].items() <= on_dashboard(c).items() for c in agents), 120,
               "every event of both agents on the dashboard", running)  # fmt: skip
-        for c in agents:  # and every session (cell 2's injected one began with it down)
+
+        def sessions_missing(c):
+            """The agent's sessions the dashboard lacks (one begun a moment ago comes with the
+            next sync: waited for, as the events are)."""
             mine = set(_local(data[c] / "patchmon.db", "SELECT id, status FROM sessions"))
             with store.engine.connect() as conn:
                 q = text("SELECT origin_id FROM sessions WHERE cell = :c")
                 theirs = set(conn.execute(q, {"c": c}).scalars())
-            assert mine <= theirs, (c, mine, theirs)
+            return mine - theirs
+
+        # and every session (cell 2's injected one began with it down)
+        _wait(lambda: not any(sessions_missing(c) for c in agents), 60,
+              "every session of both agents on the dashboard", running)  # fmt: skip
         _wait(lambda: all(c["connected"] for c in http.get("/api/cells").json()
                           if c["name"] in agents), 60, "both cells connected", running)  # fmt: skip
         pending = _wait(lambda: _pending_of(store, "cell2"), 60, "the held request listed", running)
