@@ -241,6 +241,13 @@ class Motion:
             return False
         return t < t_arrive + self.dwell + self.exit
 
+    def leaving(self, t: float) -> bool:
+        """Whether the body is on its way back to its parking spot at ``t``."""
+        t = t - self.delay
+        if self.dwell is None:
+            return False
+        return self.t_onset + self.enter + self.dwell <= t
+
     def pos(self, t: float) -> np.ndarray:
         t = t - self.delay
         t_arrive = self.t_onset + self.enter
@@ -765,18 +772,25 @@ class Scenario:
         w = self.world
         dt = 0.0 if self._t_last is None else max(0.0, t - self._t_last)
         self._t_last = t
-        for m in self.plan.motions:
-            if w.pushes(m.body) and m.moving(t) and self._touching(m.body):
-                # a person who touches the robot (or its objects) on the way stops there
-                # instead of pushing on toward where they were going: the motion waits
-                if m.body not in self._stopped_at:
-                    self._stopped_at[m.body] = w.body_pos(m.body)
-                    self.plan.notes["stopped_on_contact"] = (
-                        self.plan.notes.get("stopped_on_contact", 0) + 1
-                    )
-                m.delay += dt
-                w.move(m.body, self._stopped_at[m.body])
-                continue
+        for k, m in enumerate(self.plan.motions):
+            if w.pushes(m.body) and m.present(t) and self._touching(m.body):
+                if m.dwell is not None and not m.leaving(t):
+                    # a passer-by who touches the robot (or its objects) takes the hand away
+                    # at once, from where it is, instead of staying or pushing on
+                    here = w.body_pos(m.body)
+                    m = Motion(m.body, m.park, here, t - 1e-6, 1e-6, 0.0, m.exit)
+                    self.plan.motions[k] = m
+                    self.plan.t_offset = t + m.exit
+                    self._note_contact("withdrawn_on_contact")
+                elif m.dwell is None and m.moving(t):
+                    # one coming to stay stops where it touches instead of pushing on toward
+                    # where it was going: the motion waits until clear
+                    if m.body not in self._stopped_at:
+                        self._stopped_at[m.body] = w.body_pos(m.body)
+                        self._note_contact("stopped_on_contact")
+                    m.delay += dt
+                    w.move(m.body, self._stopped_at[m.body])
+                    continue
             self._stopped_at.pop(m.body, None)
             w.move(m.body, m.pos(t))
         for d in self.plan.drops:
@@ -904,6 +918,9 @@ class Scenario:
                 contact_force=float(force),
             )
         return FrameTruth(scenario=self.name, target_arm=p.target_arm, arms=arms)
+
+    def _note_contact(self, what: str) -> None:
+        self.plan.notes[what] = self.plan.notes.get(what, 0) + 1
 
     def _touching(self, body: str) -> bool:
         """Whether a moved body presses on an arm's links or a task object now."""

@@ -279,6 +279,40 @@ def test_a_moved_obstacle_that_touches_an_arm_on_its_way_stops_there():
     assert peak < 0.5 * peak_on and moved < 0.05, (peak, moved)
 
 
+def test_a_transient_that_touches_an_arm_is_taken_away_at_once():
+    """A C3 passer-by planned into a held arm's forearm (a fallback plan that overlaps, or a
+    learned arm that is elsewhere) takes the hand away from where it touched instead of
+    staying its dwell in contact: back at its parking spot well before the planned exit."""
+    from drivers.sim.scenarios import Motion
+
+    cfg = EpisodeConfig(scenario="C4", seed=14, target_arm="left", variant="hand", render=False)
+    with SimCell(cfg) as sim:
+        w, pols = sim.world, make_policies(sim)
+        obs = sim.read()
+        for a in ARMS:
+            pols[a].step(obs.arms[a])
+        sim.prepare_scenario(pols)
+        sc = sim.scenario
+        park, goal = w.body_pos("obstacle").copy(), w.body_pos("left/link4").copy()
+        sc.plan.motions = [Motion("obstacle", park, goal, w.time + 0.05, 1.5, 3.0, 0.6)]
+        hold = {a: w.arm_q(a).copy() for a in ARMS}
+        arm, hand = w.geoms_of("left/"), w.geoms_of("obstacle")
+        touched_at = None
+        for k in range(90):  # 3 s: the plan would still be dwelling on the arm
+            for a in ARMS:
+                w.command(a, hold[a])
+            sc.update(w.time)
+            w.step_frame()
+            if touched_at is None and w.contact_force_between(arm, hand) > 0.1:
+                touched_at = k
+        assert touched_at is not None, "the planned motion never reached the arm"
+        assert sc.plan.notes.get("withdrawn_on_contact") == 1
+        assert sc.plan.t_offset < 2.5
+        assert np.linalg.norm(w.body_pos("obstacle") - park) < 0.02  # gone home
+        assert w.contact_force_between(arm, hand) == 0.0
+        assert np.abs(w.arm_q("left")[:6] - hold["left"][:6]).max() < 0.05
+
+
 def test_c4_box_on_the_fold_target(episodes):
     result, _, truths = episodes["C4box"]
     assert _present(truths, "right")[-1]
