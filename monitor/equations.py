@@ -362,7 +362,8 @@ class LatchState:
     not counted), the paper's effort terms; ``"occluded"``, ``"occluded-count"``,
     ``"occluded-contact"`` (the occlusion hold); ``"contact-hold"``; ``"rise-hold"`` (rise
     hysteresis); ``"region"`` (release on the latched region); ``"uncertain"`` (the
-    uncertain-prediction hold).
+    uncertain-prediction hold); ``"departed"`` (the counted event has gone: the frame is not
+    counted).
     """
 
     y: bool
@@ -457,6 +458,7 @@ class Latch:
         covered: bool = False,
         region_x: float | None = None,
         uncertain: bool = False,
+        departed: bool = False,
     ) -> LatchState:
         """Advance one frame. ``R_bar`` (h, w); ``rho`` the score of eq. 7; ``q``, ``tau``
         (7,); ``tau_ref`` optional expected efforts (7,) or (6,). The inputs of the rules
@@ -464,7 +466,11 @@ class Latch:
         occlusion hold); ``covered``, the frame would be active without the self-motion
         discount (the contact hold); ``region_x``, the mean X over K_rise (release on the
         latched region; None: the corridor decides); ``uncertain``, F_θ's σ over the evidence
-        region has grown (the uncertain-prediction hold)."""
+        region has grown (the uncertain-prediction hold); ``departed``, the event the rise is
+        counted on has gone from the view (:func:`event_departed`): the frame is not counted
+        (nor does it reset the count), so what the event leaves behind for a few frames while
+        the belief settles is not counted as its presence; the count resets as usual once the
+        evidence has gone."""
         cfg = self.config
         R_bar = _map("R_bar", R_bar)
         q = np.asarray(q, dtype=np.float64)
@@ -480,7 +486,9 @@ class Latch:
         gated = ""
 
         if not self.y:
-            if active:
+            if departed and self.count_on > 0:
+                gated = "departed"  # neither counted nor reset: what it left is settling
+            elif active:
                 if 1 <= self.high_run <= cfg.transient_frames:
                     gated = "transient"
                 else:

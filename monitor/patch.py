@@ -151,7 +151,8 @@ class PatchConfig:
     settle_kappa: float = 0.375
     """Re-settling while held (0: off): a patch down to κ of its event's change is accepted."""
     settle_rising: bool = True
-    """Re-settling while a rise is counted: once the counted event has gone, it is accepted."""
+    """Re-settling while a rise is counted: once the counted event has gone, it is accepted
+    into the belief, and its afterglow is not counted (nor kept in R̄ or the occlusion hold)."""
     sigma_hides: float = 1.5
     """Uncertain-prediction hold (0: off): σ over the evidence region at this × its low."""
     settle_rest: float = 0.02
@@ -225,6 +226,9 @@ class _ArmState:
     """The last ``settle_rest_ticks + 1`` observations (is the held scene at rest?)."""
     sigma_low: float | None = None
     """The lowest mean σ over the evidence region since the count began."""
+    departed: bool = False
+    """This tick: the event a rise is being counted on has gone (``settle_rising``): the
+    latch does not count the frame."""
     stall_run: int = 0
     """Consecutive monitor frames in high-effort contact (``stall_rollback_s``)."""
     b_past: deque | None = None
@@ -795,6 +799,11 @@ class PatchMonitor(Monitor):
         t3 = time.perf_counter()
         R, rho = corridor_evidence(X, P)
         st.R_bar = ema(st.R_bar, R, cfg.lam)
+        if st.departed and settled is not None:
+            # where the counted event has gone, R̄ follows the evidence that is there now, not
+            # its EMA of the event (nor does the occlusion hold keep the region it left)
+            st.R_bar = np.where(settled, R, st.R_bar)
+            st.region_mem = None
         if cfg.use_latch:
             # the contact hold: would the frame be active without the self-motion discount?
             covered = corridor_evidence(psi_map, P)[1] >= cfg.latch.rho_on
@@ -811,6 +820,7 @@ class PatchMonitor(Monitor):
                 covered=covered,
                 region_x=region_x,
                 uncertain=uncertain,
+                departed=st.departed,
             )
             y, region = ls.y, ls.region
             latch = LatchStatus(
@@ -883,6 +893,7 @@ class PatchMonitor(Monitor):
         if not (cfg.use_belief and cfg.use_latch and cfg.settle_kappa > 0):
             return None
         latch = st.latch
+        st.departed = False
         if st.recent is None:
             st.recent = deque(maxlen=max(1, cfg.settle_rest_ticks) + 1)
         st.recent.append(np.array(z_top, dtype=np.float32))  # a copy: never a reused buffer
@@ -893,8 +904,11 @@ class PatchMonitor(Monitor):
         if not latch.y:
             st.change_event = np.maximum(st.change_event, change)
             if cfg.settle_rising and latch.count_on > 0 and st.region_mem is not None:
-                # the rise side: once the counted event has gone, what it left is context
-                return event_departed(change, st.change_event, cfg.settle_kappa, st.region_mem)
+                # the rise side: once the counted event has gone, what it left is context,
+                # and the latch does not count its afterglow (presence, not afterglow)
+                gone = event_departed(change, st.change_event, cfg.settle_kappa, st.region_mem)
+                st.departed = bool(gone.any())
+                return gone
             return None
         if not paused:
             return None

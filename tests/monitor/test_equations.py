@@ -628,6 +628,28 @@ def test_latch_release_region_waits_for_the_latched_region_to_clear():
     assert not out[-1].y
 
 
+def test_a_departed_event_is_not_counted_and_its_afterglow_does_not_latch():
+    cfg = LatchConfig(rho_on=0.2, rho_off=0.08, n_on=4, n_off=2, patch_on=0.25)
+    R = np.zeros((4, 4))
+    R[1, 1] = R[1, 2] = 1.0
+    q, tau = np.zeros(7), np.zeros(7)
+    latch = Latch(cfg)
+    for _ in range(3):
+        st = latch.update(R, 0.5, q, tau)
+    assert (st.count_on, st.y) == (3, False)
+    # the event has gone, the frames still active (the belief settling): not counted, held
+    for _ in range(5):
+        st = latch.update(R, 0.5, q, tau, departed=True)
+        assert (st.count_on, st.gated, st.y) == (3, "departed", False)
+    st = latch.update(R * 0, 0.0, q, tau)  # the evidence has gone too: the count resets
+    assert (st.count_on, st.y) == (0, False)
+    for _ in range(4):  # a presence of n_on frames still rises
+        st = latch.update(R, 0.5, q, tau)
+    assert st.y
+    # while y is up, departed is the release rules' business, not this one's
+    assert latch.update(R, 0.5, q, tau, departed=True).y
+
+
 def test_an_uncertain_frame_holds_the_count_on_the_rise_side_only():
     cfg = LatchConfig(rho_on=0.2, rho_off=0.08, n_on=3, n_off=2, patch_on=0.25)
     R = np.zeros((4, 4))

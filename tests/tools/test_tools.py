@@ -144,3 +144,16 @@ def test_sim_contacts_prints_each_episode_and_the_largest_peak() -> None:
 def test_sim_contacts_names_a_bad_variant() -> None:
     r = _run("tools/sim_contacts.py", "--count", "1", "--variants", "wand", "--arms", "left")
     assert r.returncode == 2 and "wand" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_sim_transients_refuses_arms_it_does_not_know() -> None:
+    r = _run("tools/sim_transients.py", "--arms", "middle")
+    assert r.returncode == 2 and "arms among" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_sim_transients_names_a_bad_variant() -> None:
+    r = _run(
+        "tools/sim_transients.py", "--count", "1", "--c3", "wand", "--c4", "", "--arms", "left",
+        "--seconds", "1",
+    )  # fmt: skip
+    assert r.returncode == 2 and "wand" in r.stderr and "Traceback" not in r.stderr
