@@ -238,6 +238,31 @@ def test_a_moved_obstacle_pushes_with_a_bounded_force():
     assert peak < 2.0 * np.sqrt(3) * OBSTACLE_PUSH_N, peak
 
 
+def _planned(sim: SimCell):
+    """The cell's scenario planned on its experts' first chunks: ``(world, scenario)``."""
+    pols = make_policies(sim)
+    obs = sim.read()
+    for a in ARMS:
+        pols[a].step(obs.arms[a])
+    sim.prepare_scenario(pols)
+    return sim.world, sim.scenario
+
+
+def _held_steps(sim: SimCell, frames: int):
+    """Step ``frames`` physics frames with both arms held where they are (their targets sent
+    again, the scenario moving its bodies); yields the obstacle's contact force on the cup arm
+    after each."""
+    w, sc = sim.world, sim.scenario
+    hold = {a: w.arm_q(a).copy() for a in ARMS}  # 6 joints and the gripper
+    arm, hand = w.geoms_of("left/"), w.geoms_of("obstacle")
+    for _ in range(frames):
+        for a in ARMS:
+            w.command(a, hold[a])
+        sc.update(w.time)
+        w.step_frame()
+        yield w.contact_force_between(arm, hand)
+
+
 def test_a_moved_obstacle_that_touches_an_arm_on_its_way_stops_there():
     """A hand planned straight into a held arm's forearm (what a C4 entry planned on the
     expert's path does to a learned arm that is elsewhere) stops where it touches, like a
@@ -249,12 +274,7 @@ def test_a_moved_obstacle_that_touches_an_arm_on_its_way_stops_there():
     out = {}
     for stops in (True, False):
         with SimCell(cfg) as sim:
-            w, pols = sim.world, make_policies(sim)
-            obs = sim.read()
-            for a in ARMS:
-                pols[a].step(obs.arms[a])
-            sim.prepare_scenario(pols)
-            sc = sim.scenario
+            w, sc = _planned(sim)
             goal = w.body_pos("left/link4").copy()
             motion = Motion(
                 "obstacle", w.body_pos("obstacle").copy(), goal, w.time + 0.05, 1.5, None
@@ -262,16 +282,9 @@ def test_a_moved_obstacle_that_touches_an_arm_on_its_way_stops_there():
             sc.plan.motions = [motion]
             if not stops:
                 sc._touching = lambda body: False  # the same motion, pushed on regardless
-            hold = {a: w.arm_q(a).copy() for a in ARMS}  # 6 joints and the gripper
-            arm, hand = w.geoms_of("left/"), w.geoms_of("obstacle")
-            peak = 0.0
-            for _ in range(75):
-                for a in ARMS:
-                    w.command(a, hold[a])
-                sc.update(w.time)
-                w.step_frame()
-                peak = max(peak, w.contact_force_between(arm, hand))
-            moved = float(np.abs(w.arm_q("left")[:6] - hold["left"][:6]).max())
+            q0 = w.arm_q("left").copy()
+            peak = max(_held_steps(sim, 75))
+            moved = float(np.abs(w.arm_q("left")[:6] - q0[:6]).max())
             out[stops] = (peak, moved, motion.delay, sc.plan.notes.get("stopped_on_contact"))
     (peak, moved, delay, stopped), (peak_on, moved_on, _, _) = out[True], out[False]
     assert peak_on > 1.0 and moved_on > 0.2, "the planned motion never pushed the arm"
@@ -287,30 +300,18 @@ def test_a_transient_that_touches_an_arm_is_taken_away_at_once():
 
     cfg = EpisodeConfig(scenario="C4", seed=14, target_arm="left", variant="hand", render=False)
     with SimCell(cfg) as sim:
-        w, pols = sim.world, make_policies(sim)
-        obs = sim.read()
-        for a in ARMS:
-            pols[a].step(obs.arms[a])
-        sim.prepare_scenario(pols)
-        sc = sim.scenario
+        w, sc = _planned(sim)
         park, goal = w.body_pos("obstacle").copy(), w.body_pos("left/link4").copy()
         sc.plan.motions = [Motion("obstacle", park, goal, w.time + 0.05, 1.5, 3.0, 0.6)]
-        hold = {a: w.arm_q(a).copy() for a in ARMS}
-        arm, hand = w.geoms_of("left/"), w.geoms_of("obstacle")
-        touched_at = None
-        for k in range(90):  # 3 s: the plan would still be dwelling on the arm
-            for a in ARMS:
-                w.command(a, hold[a])
-            sc.update(w.time)
-            w.step_frame()
-            if touched_at is None and w.contact_force_between(arm, hand) > 0.1:
-                touched_at = k
-        assert touched_at is not None, "the planned motion never reached the arm"
+        q0 = w.arm_q("left").copy()
+        # 3 s: the plan would still be dwelling on the arm
+        forces = list(_held_steps(sim, 90))
+        assert max(forces) > 0.1, "the planned motion never reached the arm"
         assert sc.plan.notes.get("withdrawn_on_contact") == 1
         assert sc.plan.t_offset < 2.5
         assert np.linalg.norm(w.body_pos("obstacle") - park) < 0.02  # gone home
-        assert w.contact_force_between(arm, hand) == 0.0
-        assert np.abs(w.arm_q("left")[:6] - hold["left"][:6]).max() < 0.05
+        assert forces[-1] == 0.0
+        assert np.abs(w.arm_q("left")[:6] - q0[:6]).max() < 0.05
 
 
 def test_c4_box_on_the_fold_target(episodes):
