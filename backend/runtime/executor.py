@@ -79,7 +79,7 @@ WAITING_FOR_MONITOR = "waiting for the monitor's first signal"
 HOLD_LAG_RAD = 0.05
 """A held arm's joint targets stay within this of where its joints are (rad): an arm that lagged
 its last targets (a fast move, a policy's jump) stops where it is instead of going on to them;
-within it, the targets are kept as sent (they hold the arm up against gravity without droop)."""
+within it, the targets are kept as sent (an arm that tracks them is held exactly there)."""
 
 TruthFn = Callable[[Mapping[str, PolicyContext]], FrameTruth | None]
 
