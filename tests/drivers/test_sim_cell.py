@@ -238,7 +238,7 @@ def test_a_moved_obstacle_pushes_with_a_bounded_force():
     assert peak < 2.0 * np.sqrt(3) * OBSTACLE_PUSH_N, peak
 
 
-def _planned(sim: SimCell):
+def _planned_cell(sim: SimCell):
     """The cell's scenario planned on its experts' first chunks: ``(world, scenario)``."""
     pols = make_policies(sim)
     obs = sim.read()
@@ -274,7 +274,7 @@ def test_a_moved_obstacle_that_touches_an_arm_on_its_way_stops_there():
     out = {}
     for stops in (True, False):
         with SimCell(cfg) as sim:
-            w, sc = _planned(sim)
+            w, sc = _planned_cell(sim)
             goal = w.body_pos("left/link4").copy()
             motion = Motion(
                 "obstacle", w.body_pos("obstacle").copy(), goal, w.time + 0.05, 1.5, None
@@ -300,7 +300,7 @@ def test_a_transient_that_touches_an_arm_is_taken_away_at_once():
 
     cfg = EpisodeConfig(scenario="C4", seed=14, target_arm="left", variant="hand", render=False)
     with SimCell(cfg) as sim:
-        w, sc = _planned(sim)
+        w, sc = _planned_cell(sim)
         park, goal = w.body_pos("obstacle").copy(), w.body_pos("left/link4").copy()
         sc.plan.motions = [Motion("obstacle", park, goal, w.time + 0.05, 1.5, 3.0, 0.6)]
         q0 = w.arm_q("left").copy()
