@@ -25,6 +25,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -384,12 +385,33 @@ def pytest_runtest_makereport(item, call):
     return rep
 
 
+SHOT_TIMEOUT_MS = 120_000
+"""For one screenshot: Chromium waits for a new frame, which two pages drawing their 3D scenes in
+software WebGL on a machine with both cores busy can hold up past Playwright's 30 s default (a
+CI run of test_view did)."""
+
+
 def _screenshot(page, name: str, figure: str | None = None) -> Path:
     """Save a screenshot under artifacts/ (and, with PATCHMON_SAVE_FIGURES=1, as
-    docs/figures/<figure>)."""
+    docs/figures/<figure>).
+
+    A screenshot is a record for a person, not one of the test's checks: one that still times
+    out is reported (a warning, and ``<name>.png.txt`` with the error beside where it would
+    be) and the test goes on with its checks. Saving figures for the docs, it fails."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
     path = _artifacts() / f"{name}.png"
-    page.screenshot(path=str(path))
-    if figure and os.environ.get("PATCHMON_SAVE_FIGURES") == "1":
+    saving = bool(figure) and os.environ.get("PATCHMON_SAVE_FIGURES") == "1"
+    try:
+        page.screenshot(path=str(path), timeout=SHOT_TIMEOUT_MS, animations="disabled")
+    except PlaywrightTimeout as err:
+        if saving:
+            raise
+        note = path.with_name(path.name + ".txt")
+        note.write_text(f"no screenshot: {err}\n")
+        warnings.warn(f"screenshot {name} timed out ({SHOT_TIMEOUT_MS} ms); see {note}", stacklevel=2)
+        return note
+    if saving:
         FIGURES.mkdir(parents=True, exist_ok=True)
         shutil.copy(path, FIGURES / figure)
     return path
