@@ -12,6 +12,7 @@ features and fitted models. Never point it at the dataset a result is reported o
     python tools/dev_rows.py --data DEV_DATA --out OUT \
         --row no-rollback='{"stall_rollback_s": 0.0}' \
         --row gate-10='{"latch": {"effort_gate": 10.0}}' [--splits eval,unseen,stress]
+    python tools/dev_rows.py --data DEV_DATA --out OUT --rules     # the rule audit's rows
 """
 
 from __future__ import annotations
@@ -30,6 +31,27 @@ from patchmon.settings import get_settings
 
 _PATCH_FIELDS = {f.name for f in dataclasses.fields(PatchConfig)}
 _LATCH_FIELDS = {f.name for f in dataclasses.fields(LatchConfig)}
+
+
+RULES: dict[str, dict] = {
+    "no-occlusion-hold": {"latch": {"occluded_counts": False}},
+    "no-occlusion-keeps": {"occlusion_keeps": False},
+    "no-settle-held": {"settle_kappa": 0.0},
+    "no-stall-gate": {"stall_gate": False},
+    "no-rise-hold": {"latch": {"rise_hold": False}},
+    "no-release-region": {"latch": {"release_region": False}},
+    "no-latched-keeps": {"latched_keeps": False},
+    "no-settle-rising": {"settle_rising": False},
+    "no-sigma-hides": {"sigma_hides": 0.0},
+    "no-fitted-gate": {"effort_gate_margin": 0.0, "latch": {"effort_gate": 12.0}},
+    "no-stall-rollback": {"stall_rollback_s": 0.0},
+    "no-rise-core-free": {"latch": {"rise_core_free": False}},
+}
+"""The rule audit (issue 39): every rule beyond the paper's equations that a setting switches off
+(docs/benchmark.md, "The monitor's rules beyond the paper"), as the row of PATCH (full) with that
+one rule off. The fitted effort gate's row keeps a fixed gate (12 N·m, the one before it): with
+no gate at all the stall gate and the contact hold would go too. Two rules have no setting and
+no row here: the contact hold and a held arm's body-only S_t."""
 
 
 def parse_row(spec: str) -> tuple[str, dict]:
@@ -75,6 +97,11 @@ def main(argv: list[str] | None = None) -> int:
         metavar="NAME=JSON",
         help="a candidate: PatchConfig changes on top of PATCH (full); repeatable",
     )
+    ap.add_argument(
+        "--rules",
+        action="store_true",
+        help="add the rule audit's rows: PATCH (full) with each rule beyond the paper off",
+    )
     ap.add_argument("--splits", default="eval,unseen", help="comma-separated splits to score")
     ap.add_argument("--workers", type=int, default=2, help="worker processes")
     ap.add_argument("--no-patch", action="store_true", help="score only the candidate rows")
@@ -88,11 +115,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     a = ap.parse_args(argv)
     try:
-        rows = dict(parse_row(s) for s in a.row)
+        specs = list(a.row)
+        if a.rules:
+            specs += [f"{name}={json.dumps(changes)}" for name, changes in RULES.items()]
+        rows = dict(parse_row(s) for s in specs)
     except ValueError as e:
         ap.error(str(e))
     if a.no_patch and not rows:
-        ap.error("--no-patch needs at least one --row")
+        ap.error("--no-patch needs at least one --row (or --rules)")
     if a.wrist_size is not None:  # the scoring and feature processes inherit the environment
         os.environ["PATCHMON_WRIST_SIZE"] = str(a.wrist_size)
         get_settings.cache_clear()

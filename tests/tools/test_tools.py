@@ -53,6 +53,30 @@ def test_dev_rows_builds_a_row_on_patch_full() -> None:
     }
 
 
+def test_the_rule_audit_turns_off_one_rule_per_row() -> None:
+    import dataclasses
+    import json
+
+    from monitor.patch import PatchConfig
+
+    dev_rows = _load("dev_rows")
+    full = dev_rows.off.PATCH_ROWS["patch"][1]
+    defaults = dataclasses.asdict(PatchConfig.from_dict(full))  # PATCH (full)'s settings
+    for name, changes in dev_rows.RULES.items():
+        _, row = dev_rows.parse_row(f"{name}={json.dumps(changes)}")
+        # each named setting is off in its row and on (another value) in PATCH (full)
+        for key, value in changes.items():
+            if key == "latch":
+                for k, v in value.items():
+                    assert row["latch"][k] == v and defaults["latch"][k] != v, (name, k)
+            else:
+                assert row[key] == value and defaults[key] != value, (name, key)
+        # nothing else changes
+        assert {k: v for k, v in row.items() if k not in changes} == {
+            k: v for k, v in full.items() if k not in changes
+        }, name
+
+
 @pytest.mark.parametrize(
     ("spec", "says"),
     [
@@ -157,3 +181,33 @@ def test_sim_transients_names_a_bad_variant() -> None:
         "--seconds", "1",
     )  # fmt: skip
     assert r.returncode == 2 and "wand" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_rule_loop_writes_a_checkpoint_with_its_rule_off(tmp_path: Path) -> None:
+    from backend.bench.closed_loop import DEFAULT_CHECKPOINT
+    from monitor.patch import PatchMonitor
+
+    rule_loop = _load("rule_loop")
+    rules = rule_loop._rules()
+    full = PatchMonitor.from_checkpoint(DEFAULT_CHECKPOINT).config
+    path = rule_loop.row_checkpoint(
+        DEFAULT_CHECKPOINT, rules["no-fitted-gate"], tmp_path / "r" / "patch.pt"
+    )
+    row = PatchMonitor.from_checkpoint(path).config
+    assert (row.effort_gate_margin, row.latch.effort_gate) == (0.0, 12.0)
+    assert full.effort_gate_margin != 0.0
+    # every other setting is the shipped checkpoint's
+    assert row.latch.rise_hold == full.latch.rise_hold and row.lam == full.lam
+    path = rule_loop.row_checkpoint(DEFAULT_CHECKPOINT, rules["no-rise-hold"], tmp_path / "h.pt")
+    row = PatchMonitor.from_checkpoint(path).config
+    assert (row.latch.rise_hold, row.latch.release_region) == (False, full.latch.release_region)
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [(["--seed", "0"], "study split"), (["--seed", "3", "--rules", "no-such"], "no-such")],
+)
+def test_rule_loop_refuses_the_study_split_and_unknown_rules(tmp_path, args, says) -> None:
+    r = _run("tools/rule_loop.py", "--out", str(tmp_path / "o"), *args)
+    assert r.returncode == 2 and says in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
