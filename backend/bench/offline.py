@@ -761,6 +761,9 @@ def _tables(split, truth, meta, ys, scores, cfg: OfflineConfig, out_dir: Path) -
     table = format_table(main)
     if len(abl) > 1:
         table += "\n**Component ablations**\n\n" + format_table(abl)
+    other = rows([k for k in summaries if k not in (*MAIN_BLOCK, *ABLATION_BLOCK)])
+    if other:  # rows of neither block (tools/dev_rows.py's candidates), beside PATCH (full)
+        table += "\n**Other rows**\n\n" + format_table([*rows(("patch",)), *other])
     if cfg.truth == "labels":
         n_cands = sum(len(v) for v in cands.values())
         table += (

@@ -185,18 +185,29 @@ def test_fits_in_a_pool_equal_the_fits_in_one_process(dataset, tmp_path):
     assert "fit_baselines_rho_on" in two["timings_s"]
 
 
-def test_rows_of_one_checkpoint_share_f_theta_bit_for_bit(dataset, tmp_path):
+def test_rows_of_one_checkpoint_share_f_theta_bit_for_bit(dataset, tmp_path, monkeypatch):
     """The scoring processes hand F_θ's outputs between the rows of one checkpoint where their
     inputs are the same bytes (:class:`~monitor.patch.PredictionMemo`): every row's decisions
     and scores equal those of rows that each run F_θ themselves, bit for bit — including the
-    ticks where the rows' beliefs differ and the memo must miss."""
+    ticks where the rows' beliefs differ and the memo must miss. A row of neither block (as
+    tools/dev_rows.py adds) is in the table under "Other rows", beside PATCH (full)."""
     import torch
 
     from backend.bench import offline as off
     from monitor.features import BENCH_ENCODERS
 
     rows = ("ld", "patch", "patch-memory", "patch-no-region")
-    run_offline(dataset, tmp_path / "o", _cfg(methods=rows))
+    monkeypatch.setitem(off.METHODS, "dev-x", ("dev-x", False))
+    monkeypatch.setitem(
+        off.PATCH_ROWS, "dev-x", ("effnet", {**PATCH_ROWS["patch"][1], "lam": 0.5}, "model")
+    )
+    run_offline(dataset, tmp_path / "o", _cfg(methods=(*rows, "dev-x")))
+    other = (tmp_path / "o" / "table1.md").read_text().split("**Other rows**")
+    assert len(other) == 2 and "**Component ablations**" in other[0]
+    assert [ln.split(" | ")[0] for ln in other[1].strip().splitlines()[2:]] == [
+        "| PATCH (full)",
+        "| dev-x",
+    ]
     ckpt = str(tmp_path / "o" / "models" / "patch_effnet.pt")
     recipes = [off.PatchRecipe(k, ckpt, PATCH_ROWS[k][1]) for k in rows]
     store_args = (str(dataset / ".bench_cache"), load_cell().to_dict(), BENCH_ENCODERS, 2)
