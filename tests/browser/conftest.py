@@ -409,7 +409,9 @@ def _screenshot(page, name: str, figure: str | None = None) -> Path:
             raise
         note = path.with_name(path.name + ".txt")
         note.write_text(f"no screenshot: {err}\n")
-        warnings.warn(f"screenshot {name} timed out ({SHOT_TIMEOUT_MS} ms); see {note}", stacklevel=2)
+        warnings.warn(
+            f"screenshot {name} timed out ({SHOT_TIMEOUT_MS} ms); see {note}", stacklevel=2
+        )
         return note
     if saving:
         FIGURES.mkdir(parents=True, exist_ok=True)
