@@ -36,7 +36,7 @@ _LATCH_FIELDS = {f.name for f in dataclasses.fields(LatchConfig)}
 RULES: dict[str, dict] = {
     "no-occlusion-hold": {"latch": {"occluded_counts": False}},
     "no-occlusion-keeps": {"occlusion_keeps": False},
-    "no-settle-held": {"settle_kappa": 0.0},
+    "no-settling": {"settle_kappa": 0.0},
     "no-stall-gate": {"stall_gate": False},
     "no-rise-hold": {"latch": {"rise_hold": False}},
     "no-release-region": {"latch": {"release_region": False}},
@@ -49,7 +49,10 @@ RULES: dict[str, dict] = {
 }
 """The rule audit (issue 39): every rule beyond the paper's equations that a setting switches off
 (docs/benchmark.md, "The monitor's rules beyond the paper"), as the row of PATCH (full) with that
-one rule off. The fitted effort gate's row keeps a fixed gate (12 N·m, the one before it): with
+one rule off. κ = 0 (``no-settling``) switches off both re-settling rules, while held and while a
+rise is counted (``no-settle-rising`` only the second): re-settling while held has no switch of
+its own, and acts only where a policy is held (the closed loop). The fitted effort gate's row
+keeps a fixed gate (12 N·m, the one before it): with
 no gate at all the stall gate and the contact hold would go too. Two rules have no setting and
 no row here: the contact hold and a held arm's body-only S_t."""
 
