@@ -339,8 +339,6 @@ class LatchConfig:
     """Release on the latched region: a release frame also needs X over K_rise < ``rho_off``."""
     rise_hold: bool = True
     """Rise hysteresis: ρ_t in [``rho_off``, ``rho_on``) holds a rise count, not resets it."""
-    rise_core_free: bool = True
-    """Contact-free latched region: K_rise is where the event showed before the contact."""
 
     def __post_init__(self) -> None:
         if not self.rho_off < self.rho_on:
@@ -401,8 +399,8 @@ class Latch:
     K_t is the region frozen at the rise (K_rise) ∪ the region now. ``q`` is validated only.
 
     Beyond the paper (switches in :class:`LatchConfig`, inputs of :meth:`update`): the
-    occlusion hold, the contact hold, rise hysteresis, the uncertain-prediction hold, release
-    on the latched region and the contact-free latched region (docs/benchmark.md).
+    occlusion hold, the contact hold, rise hysteresis, the uncertain-prediction hold and
+    release on the latched region (docs/benchmark.md).
     """
 
     config: LatchConfig = field(default_factory=LatchConfig)
@@ -417,34 +415,6 @@ class Latch:
         self.count_off = 0
         self.high_run = 0
         self.region_rise: BoolArray | None = None
-        self.region_free: BoolArray | None = None
-        self.contact_seen = False
-
-    def _learn_free_region(self, region_now: BoolArray, high: bool) -> None:
-        """The contact-free latched region's bookkeeping, while y is down: the region of the
-        counted frames before the count's first high-effort frame (``count_on == 0`` resets)."""
-        if self.count_on == 0:
-            self.region_free, self.contact_seen = None, False
-            return
-        if high:
-            self.contact_seen = True
-        if self.contact_seen:
-            return
-        if self.region_free is None or self.region_free.shape != region_now.shape:
-            self.region_free = region_now.copy()
-        else:
-            self.region_free |= region_now
-
-    def _rise_region(self, region_now: BoolArray) -> BoolArray:
-        """K_rise: ``region_now`` narrowed to where the event showed while the arm was free
-        (the contact-free latched region), when that keeps enough patches."""
-        free = self.region_free
-        if not self.config.rise_core_free or free is None or free.shape != region_now.shape:
-            return region_now.copy()
-        core = region_now & free
-        if int(core.sum()) < max(1, self.config.min_region_patches):
-            return region_now.copy()
-        return core
 
     def update(
         self,
@@ -514,13 +484,11 @@ class Latch:
                 gated = "rise-hold"
             else:
                 self.count_on = 0
-            self._learn_free_region(region_now, high)
             if self.count_on >= cfg.n_on:
                 self.y = True
                 self.count_on = 0
                 self.count_off = 0
-                self.region_rise = self._rise_region(region_now)
-                self.region_free, self.contact_seen = None, False
+                self.region_rise = region_now.copy()
         else:
             if occluded:
                 gated = "occluded"

@@ -76,6 +76,11 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "patchmon.patch/1"
 
+RETIRED_SETTINGS = ("stall_rollback_s", "latch.rise_core_free")
+"""Settings of rules the rule audit removed (docs/benchmark.md, "The rule audit"; ``latch.``:
+a ``LatchConfig`` field): a checkpoint that still stores one loads, and the setting is
+dropped."""
+
 _LANE: tuple[int, ThreadPoolExecutor] | None = None
 """(pid, the lane worker) of this process."""
 _LANE_LOCK = threading.Lock()
@@ -165,9 +170,6 @@ class PatchConfig:
     """Occlusion hold, belief side: an occluded counted region is not written under S_t."""
     latched_keeps: bool = True
     """Latched region kept: while y is up, K_rise is not written into the belief under S_t."""
-    stall_rollback_s: float = 0.5
-    """Stall rollback (0: off): seconds of the stalled arm's own sweep taken back from its
-    belief."""
     effort_gate_margin: float = 1.25
     """Fitted effort gate: the fit sets ``latch.effort_gate`` to this × D_train's largest
     effort (0: keep the configured gate)."""
@@ -185,7 +187,11 @@ class PatchConfig:
     @staticmethod
     def from_dict(d: dict[str, Any]) -> PatchConfig:
         d = dict(d)
-        d["latch"] = LatchConfig(**d.get("latch", {}))
+        latch = dict(d.get("latch", {}))
+        for name in RETIRED_SETTINGS:  # a checkpoint written before the rule was removed
+            section, _, key = name.rpartition(".")
+            (latch if section == "latch" else d).pop(key, None)
+        d["latch"] = LatchConfig(**latch)
         if d.get("belief_fill", "prediction") not in ("prediction", "memory"):
             raise ConfigError(
                 f"belief_fill must be 'prediction' or 'memory', got {d['belief_fill']!r}"
@@ -194,10 +200,9 @@ class PatchConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ConfigError(f"unknown PATCH settings {unknown}; known: {sorted(known)}")
-        for name, what in (("effort_gate_margin", "a number"), ("stall_rollback_s", "seconds")):
-            v = d.get(name, getattr(PatchConfig, name))
-            if not (isinstance(v, int | float) and v >= 0 and math.isfinite(v)):
-                raise ConfigError(f"{name} must be {what} >= 0, got {v!r}")
+        v = d.get("effort_gate_margin", PatchConfig.effort_gate_margin)
+        if not (isinstance(v, int | float) and v >= 0 and math.isfinite(v)):
+            raise ConfigError(f"effort_gate_margin must be a number >= 0, got {v!r}")
         return PatchConfig(**d)
 
     def fitted(self, effort_max: float) -> PatchConfig:
@@ -229,12 +234,6 @@ class _ArmState:
     departed: bool = False
     """This tick: the event a rise is being counted on has gone (``settle_rising``): the
     latch does not count the frame."""
-    stall_run: int = 0
-    """Consecutive monitor frames in high-effort contact (``stall_rollback_s``)."""
-    b_past: deque | None = None
-    """The last beliefs b_t, long enough to set back ``stall_rollback_s`` before a stall."""
-    s_own: deque | None = None
-    """This arm's own S_t over the same frames, before the stall gate withheld it."""
 
 
 @dataclass
@@ -369,8 +368,6 @@ class PatchMonitor(Monitor):
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
         L = self.dyn_config.L
-        n = self._rollback_ticks()  # beliefs kept for the stall rollback (none when it is off)
-        keep = n + self.config.latch.transient_frames + 2 if n else 0
         self._states = deque(maxlen=self.dyn_config.n_states)
         self._arm = {
             arm: _ArmState(
@@ -378,18 +375,9 @@ class PatchMonitor(Monitor):
                 zw_hist=deque(maxlen=L),
                 actions=deque(maxlen=self.dyn_config.n_actions),
                 latch=Latch(self.config.latch),
-                b_past=deque(maxlen=keep),
-                s_own=deque(maxlen=keep),
             )
             for arm in ARMS
         }
-
-    def _rollback_ticks(self) -> int:
-        """``stall_rollback_s`` in monitor frames (0: the rule is off)."""
-        cfg = self.config
-        if not (cfg.stall_rollback_s > 0 and cfg.use_belief and cfg.stall_gate):
-            return 0
-        return max(1, math.ceil(cfg.stall_rollback_s * cfg.rate_hz - 1e-9))
 
     def fit(self, dataset: Any, clean: Any = None, **options: Any) -> dict:
         """Re-fit F_θ per arm and (η, s_η) on the ``train`` split of ``dataset`` by
@@ -518,32 +506,7 @@ class PatchMonitor(Monitor):
             high = not effort <= gate
             if high:
                 out[arm] = np.zeros_like(S)
-            self._note_stall(arm, S, high)
         return out
-
-    def _note_stall(self, arm: str, S_own: np.ndarray, high: bool) -> None:
-        """Count the arm's high-effort run and, on the frame it becomes sustained contact, set
-        its belief back where its own sweep wrote (``PatchConfig.stall_rollback_s``). Runs
-        before this frame's prediction, so F_θ already predicts from the restored belief."""
-        st = self._arm[arm]
-        n = self._rollback_ticks()
-        if n == 0 or st.s_own is None or st.b_past is None:
-            return
-        st.s_own.append(np.asarray(S_own, np.float32))
-        st.stall_run = st.stall_run + 1 if high else 0
-        if st.stall_run != self.config.latch.transient_frames + 1 or not st.b_past:
-            return
-        # b_past[-1] is b_{t-1}; the run began at t0 = t - run + 1, so b_{t0-1-n} is
-        # b_past[-(run + n)] (the oldest kept where the session is younger than that)
-        back = min(len(st.b_past), st.stall_run + n)
-        ref = st.b_past[-back]
-        swept = np.zeros(self.grid.shape, bool)
-        for S in list(st.s_own)[-min(len(st.s_own), back + 1) :]:
-            swept |= S >= 0.5
-        if not swept.any():
-            return
-        for k, b in enumerate(st.b_hist):
-            st.b_hist[k] = np.where(swept[None], ref, b).astype(np.float32)
 
     def _combined_S(self, S_arm: dict[str, np.ndarray]) -> np.ndarray:
         zero = np.zeros(self.grid.shape, np.float32)
@@ -668,7 +631,7 @@ class PatchMonitor(Monitor):
         """Both arms' combined self-motion support S_t (eq. 4; the peer's motion is self-motion
         too) and each arm's corridor P_t (eq. 5; None: the no-corridor ablation), from the
         extractor's maps. S_t is drawn also where it is not used (the no-self-motion
-        ablation): the stall rollback reads it, as from stored features."""
+        ablation), as from stored features."""
         ex = self.extractor()
         S_arm: dict[str, np.ndarray] = {}
         P_arm: dict[str, np.ndarray | None] = {}
@@ -791,8 +754,6 @@ class PatchMonitor(Monitor):
         else:
             b = z_top
         st.b_hist.append(np.asarray(b, dtype=np.float32))
-        if st.b_past is not None and st.b_past.maxlen:  # the stall rollback is on
-            st.b_past.append(st.b_hist[-1])
 
         if P is None or not cfg.use_corridor:
             P = self.roi.astype(np.float32)

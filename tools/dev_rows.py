@@ -10,7 +10,7 @@ its rows differ from PATCH (full) only by the change. Tables, window CSVs and ``
 features and fitted models. Never point it at the dataset a result is reported on.
 
     python tools/dev_rows.py --data DEV_DATA --out OUT \
-        --row no-rollback='{"stall_rollback_s": 0.0}' \
+        --row lam-05='{"lam": 0.5}' \
         --row gate-10='{"latch": {"effort_gate": 10.0}}' [--splits eval,unseen,stress]
     python tools/dev_rows.py --data DEV_DATA --out OUT --rules     # the rule audit's rows
 """
@@ -44,8 +44,6 @@ RULES: dict[str, dict] = {
     "no-settle-rising": {"settle_rising": False},
     "no-sigma-hides": {"sigma_hides": 0.0},
     "no-fitted-gate": {"effort_gate_margin": 0.0, "latch": {"effort_gate": 12.0}},
-    "no-stall-rollback": {"stall_rollback_s": 0.0},
-    "no-rise-core-free": {"latch": {"rise_core_free": False}},
 }
 """The rule audit (issue 39): every rule beyond the paper's equations that a setting switches off
 (docs/benchmark.md, "The monitor's rules beyond the paper"), as the row of PATCH (full) with that

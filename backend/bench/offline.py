@@ -110,7 +110,7 @@ _NO_PERSIST = {"use_self_motion": False, "use_latch": False, "lam": 0.0}
 # the full monitor's latch and belief rules named in the row, so that the row is PATCH (full)
 # whatever a checkpoint's stored config says of them
 _REGION_RULES = {
-    "latch": {"rise_hold": True, "release_region": True, "rise_core_free": True},
+    "latch": {"rise_hold": True, "release_region": True},
     "latched_keeps": True,
     "settle_rising": True,
     "sigma_hides": 1.5,
@@ -123,22 +123,20 @@ PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
     "patch": ("effnet", dict(_REGION_RULES), "model"),
     "patch-memory": ("effnet", {**_REGION_RULES, "belief_fill": "memory"}, "model"),
     # PATCH without the refinements of the rise (rise hysteresis, re-settling while a rise is
-    # counted, the uncertain-prediction hold, the contact-free latched region), of the release
+    # counted, the uncertain-prediction hold), of the release
     # (release on the latched region, latched region kept) and of the stall (the fitted effort
-    # gate: a fixed 12 N·m; the stall rollback); docs/benchmark.md names each
+    # gate: a fixed 12 N·m); docs/benchmark.md names each
     "patch-no-region": (
         "effnet",
         {
             "latch": {
                 "rise_hold": False,
                 "release_region": False,
-                "rise_core_free": False,
                 "effort_gate": 12.0,
             },
             "latched_keeps": False,
             "settle_rising": False,
             "sigma_hides": 0.0,
-            "stall_rollback_s": 0.0,
         },
         "model",
     ),

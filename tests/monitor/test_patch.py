@@ -19,7 +19,7 @@ from drivers.sim.episode import EpisodeConfig, run_episode
 from monitor.dynamics import DynamicsConfig, LatentDynamics
 from monitor.encoders import make_encoder
 from monitor.equations import LatchConfig
-from monitor.patch import Calibration, PatchConfig, PatchMonitor, PredictionMemo
+from monitor.patch import RETIRED_SETTINGS, Calibration, PatchConfig, PatchMonitor, PredictionMemo
 from patchmon.contracts import ARMS, ArmState, Frame
 from patchmon.errors import ConfigError, FrozenError
 
@@ -590,38 +590,19 @@ def test_a_stalled_arm_does_not_explain_away_what_it_is_stuck_against(cell, enco
     assert not any(run(40.0, stall_gate=False))  # the old behaviour: explained away
 
 
-def test_a_stall_takes_back_what_the_blocked_sweep_wrote_into_the_belief(cell, encoder):
-    """The stall rollback (``stall_rollback_s``): the hand reaches the arm where
-    its chunk is already sweeping (S = 1 over the block before and while it arrives), so
-    eq. 6 writes the hand into the belief under S and, once the stall gate withholds S,
-    nothing is left to see. When the high-effort run becomes sustained contact the arm's
-    belief is set back where its own sweep wrote, the hand is innovation again and y rises
-    and stays up; without the rollback y never rises. The same sweep without a stall (free
-    motion), or with a high-effort transient no longer than ``transient_frames``, changes
-    nothing: y stays down."""
-    latch = LatchConfig(
-        rho_on=0.2, rho_off=0.08, n_on=12, n_off=5, patch_on=0.25, min_region_patches=2,
-        effort_gate=12.0,
-    )  # fmt: skip
-
-    def run(tau_contact, n_free=3, n_stall=40, **cfg):
-        mon = _persistence_monitor(cell, encoder, **cfg).with_config(latch=latch)
-        return _stalled_hand(
-            mon, tau_contact=tau_contact, n_before=10, n_free=n_free, n_stall=n_stall,
-            s_free=1.0, s_stall=1.0,
-        )  # fmt: skip
-
-    ys = run(40.0)
-    assert any(ys) and ys[-1] and all(ys[ys.index(True) :])
-    assert not any(run(40.0, stall_rollback_s=0.0))  # the hand absorbed under S
-    assert not any(run(5.0))  # free motion through the block: self-motion
-    assert not any(run(40.0, n_stall=3) + run(5.0, n_free=0, n_stall=1))  # a transient
-
-
-def test_the_stall_rollback_setting_is_checked():
-    assert PatchConfig.from_dict({"stall_rollback_s": 0.0}).stall_rollback_s == 0.0
-    with pytest.raises(ConfigError, match="stall_rollback_s"):
-        PatchConfig.from_dict({"stall_rollback_s": -1.0})
+def test_a_checkpoint_with_a_removed_rules_setting_loads_without_it():
+    """The stall rollback and the contact-free latched region were removed by the rule audit
+    (docs/benchmark.md): a checkpoint that stores their settings (the shipped one does) loads,
+    the settings dropped; an unknown setting is still an error."""
+    assert {"stall_rollback_s", "latch.rise_core_free"} <= set(RETIRED_SETTINGS)
+    old = {"stall_rollback_s": 0.5, "lam": 0.5, "latch": {"rise_core_free": True, "n_on": 7}}
+    assert PatchConfig.from_dict(old) == PatchConfig.from_dict({"lam": 0.5, "latch": {"n_on": 7}})
+    with pytest.raises(TypeError, match="no_such"):
+        PatchConfig.from_dict({"latch": {"no_such": 1}})
+    with pytest.raises(ConfigError, match="no_such_setting"):
+        PatchConfig.from_dict({"no_such_setting": 1})
+    with pytest.raises(ConfigError, match="effort_gate_margin"):
+        PatchConfig.from_dict({"effort_gate_margin": -1.0})
 
 
 def _block_scene(seed, change=2.0):
@@ -785,10 +766,8 @@ def test_a_partial_latch_change_keeps_the_rest_of_the_checkpoints_latch():
     assert full.config.sigma_hides == 1.5
     before = PatchMonitor.from_checkpoint(ckpt, **PATCH_ROWS["patch-no-region"][1])
     assert not before.config.latch.rise_hold and not before.config.latch.release_region
-    assert full.config.latch.rise_core_free and not before.config.latch.rise_core_free
     assert not before.config.latched_keeps and not before.config.settle_rising
     assert before.config.sigma_hides == 0.0
-    assert full.config.stall_rollback_s == 0.5 and before.config.stall_rollback_s == 0.0
     gate = full.config.latch.effort_gate  # the shipped checkpoint's own (12 N·m, not refitted)
     assert before.config.latch.effort_gate == 12.0
     assert (
@@ -796,7 +775,6 @@ def test_a_partial_latch_change_keeps_the_rest_of_the_checkpoints_latch():
             before.config.latch,
             rise_hold=True,
             release_region=True,
-            rise_core_free=True,
             effort_gate=gate,
         )
         == full.config.latch
@@ -832,14 +810,16 @@ def test_prediction_memo_hits_only_the_same_bytes():
 
 def test_the_shipped_checkpoint_loads_with_the_settings_it_was_saved_with():
     """The checkpoint stores its settings by field name; every field it holds still names a
-    setting, and it loads as exactly this PATCH configuration (the rules beyond the paper all
-    on, the stall / contact gate its stored 12 N·m)."""
+    setting (or one of a removed rule, dropped), and it loads as exactly this PATCH
+    configuration (the rules beyond the paper all on, the stall / contact gate its stored
+    12 N·m)."""
     from monitor import DEFAULT_CHECKPOINT
     from monitor.base import read_blob
 
     stored = read_blob(DEFAULT_CHECKPOINT)["config"]
-    assert set(stored) == set(PatchConfig.__dataclass_fields__)
-    assert set(stored["latch"]) == set(LatchConfig.__dataclass_fields__)
+    assert set(stored) - set(RETIRED_SETTINGS) == set(PatchConfig.__dataclass_fields__)
+    retired = {f"latch.{k}" for k in stored["latch"]} & set(RETIRED_SETTINGS)
+    assert set(stored["latch"]) - {k[6:] for k in retired} == set(LatchConfig.__dataclass_fields__)
     expected = PatchConfig(
         name="patch",
         encoder="effnet",
@@ -849,13 +829,13 @@ def test_the_shipped_checkpoint_loads_with_the_settings_it_was_saved_with():
         latch=LatchConfig(
             rho_on=0.2, rho_off=0.08, n_on=24, n_off=15, patch_on=0.25, min_region_patches=2,
             effort_gate=12.0, transient_frames=3, occluded_counts=True, release_region=True,
-            rise_hold=True, rise_core_free=True,
+            rise_hold=True,
         ),
         corridor_stride=2, blend_steps=5, self_motion_horizon=15, occlusion_s=0.5,
         use_dynamics=True, use_self_motion=True, use_corridor=True, use_belief=True,
         belief_fill="prediction", settle_kappa=0.375, settle_rising=True, sigma_hides=1.5,
         settle_rest=0.02, settle_rest_ticks=8, stall_gate=True, occlusion_keeps=True,
-        latched_keeps=True, stall_rollback_s=0.5, effort_gate_margin=1.25, use_latch=True,
+        latched_keeps=True, effort_gate_margin=1.25, use_latch=True,
         stride=2, rate_hz=15.0,
     )  # fmt: skip
     mon = PatchMonitor.from_checkpoint(DEFAULT_CHECKPOINT)
