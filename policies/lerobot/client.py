@@ -492,16 +492,23 @@ class LeRobotLink:
             )
         except grpc.RpcError as exc:
             raise self._fail("the observation", exc) from None
+
+        def no_chunk() -> RemotePolicyError:
+            return RemotePolicyError(
+                f"policy server {self.address} sent no chunk for step {timestep} within "
+                f"timeout_s={o.timeout_s:g} s; holding {self.who}. {self._hint()}"
+            )
+
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise RemotePolicyError(
-                    f"policy server {self.address} sent no chunk for step {timestep} within "
-                    f"timeout_s={o.timeout_s:g} s; holding {self.who}. {self._hint()}"
-                )
+                raise no_chunk()
             try:
                 reply = self._stub.GetActions(pb.Empty(), timeout=left, metadata=self._meta)
             except grpc.RpcError as exc:
+                # the deadline of the last wait is this step's: the same "no chunk" either way
+                if getattr(exc, "code", lambda: None)() == grpc.StatusCode.DEADLINE_EXCEEDED:
+                    raise no_chunk() from None
                 raise self._fail("GetActions", exc) from None
             if not reply.data:
                 continue  # LeRobot's "no chunk yet" (its observation queue timed out)
