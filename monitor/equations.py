@@ -333,8 +333,6 @@ class LatchConfig:
     """N·m: above it (:func:`effort_measure`) the arm is in high-effort contact."""
     transient_frames: int = 3
     """A high-effort run this short is a contact transient (its active frames not counted)."""
-    occluded_counts: bool = True
-    """Occlusion hold: an occluded frame of a rise being counted counts (off: it holds)."""
     release_region: bool = True
     """Release on the latched region: a release frame also needs X over K_rise < ``rho_off``."""
     rise_hold: bool = True
@@ -357,11 +355,11 @@ class LatchState:
     ``(h, w)``), whether the frame was ``active``, the counters, the ``effort`` measure (N·m)
     and ``gated``, the rule that acted on the frame: ``""`` none; ``"transient"`` (an active
     frame in a contact transient, not counted) and ``"contact"`` (a release frame in contact,
-    not counted), the paper's effort terms; ``"occluded"``, ``"occluded-count"``,
-    ``"occluded-contact"`` (the occlusion hold); ``"contact-hold"``; ``"rise-hold"`` (rise
-    hysteresis); ``"region"`` (release on the latched region); ``"uncertain"`` (the
-    uncertain-prediction hold); ``"departed"`` (the counted event has gone: the frame is not
-    counted).
+    not counted), the paper's effort terms; ``"occluded"`` (neither counted nor
+    reset) and ``"occluded-contact"`` (counted: sustained contact), the occlusion hold;
+    ``"contact-hold"``; ``"rise-hold"`` (rise hysteresis); ``"region"`` (release on the latched
+    region); ``"uncertain"`` (the uncertain-prediction hold); ``"departed"`` (the counted
+    event has gone: the frame is not counted).
     """
 
     y: bool
@@ -465,9 +463,6 @@ class Latch:
                     self.count_on += 1
             elif occluded and high and self.high_run > cfg.transient_frames:
                 gated = "occluded-contact"
-                self.count_on += 1
-            elif occluded and cfg.occluded_counts and self.count_on > 0:
-                gated = "occluded-count"
                 self.count_on += 1
             elif occluded:
                 gated = "occluded"

@@ -76,7 +76,7 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "patchmon.patch/1"
 
-RETIRED_SETTINGS = ("stall_rollback_s", "latch.rise_core_free")
+RETIRED_SETTINGS = ("stall_rollback_s", "latch.rise_core_free", "latch.occluded_counts")
 """Settings of rules the rule audit removed (docs/benchmark.md, "The rule audit"; ``latch.``:
 a ``LatchConfig`` field): a checkpoint that still stores one loads, and the setting is
 dropped."""

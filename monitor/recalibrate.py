@@ -66,14 +66,12 @@ alarm; a C2 / C3 label: something beside the path or passing through it, nothing
 person) gives ρ_on windows only: its residuals hold the change itself."""
 """The span sources the report always counts windows by (others under their own name)."""
 
-HOLD_GATES = frozenset(
-    {"occluded", "occluded-count", "occluded-contact", "uncertain", "contact-hold"}
-)
+HOLD_GATES = frozenset({"occluded", "occluded-contact", "uncertain", "contact-hold"})
 """Latch gates that keep a rise count whatever ρ_t is (the occlusion, uncertain-prediction and
 contact holds): a tick the replay showed under one of them never breaks a run in the score."""
 
-COUNT_GATES = frozenset({"occluded", "occluded-count", "occluded-contact"})
-"""Occluded ticks: the occlusion hold may count them whatever ρ_t is."""
+COUNT_GATES = frozenset({"occluded-contact"})
+"""Occluded ticks in sustained contact: the occlusion hold counts them whatever ρ_t is."""
 
 ROUNDS = 3
 """At most this many replays at raised thresholds (each scores the windows again)."""
@@ -192,11 +190,12 @@ def window_scores(
 
     Derivation from the rise rule. While y is down, the rise count ``count_on`` goes up on an
     *active* tick (ρ_t ≥ ρ_on; one inside a contact transient is only held) and on an occluded
-    tick (the occlusion hold); it is held on a rise-hold tick (ρ_t ≥ ρ_off), on an occluded,
-    uncertain or contact-hold tick and on a transient; on any other tick it is reset. y rises on
+    tick in sustained contact (the occlusion hold); it is held on a rise-hold tick (ρ_t ≥
+    ρ_off), on an occluded, uncertain or contact-hold tick and on a transient; on any other
+    tick it is reset. y rises on
     the tick that brings it to ``n_on``. So a rise at tick t at ρ_on = r needs a run [τ, t] in
     which every tick keeps the count (ρ_u ≥ κ r, κ = ρ_off/ρ_on, or a hold) and ``n_on`` ticks,
-    t among them, may count (ρ_u ≥ r, or occluded). With ``inc(u)`` = ρ_u (+∞ where occluded)
+    t among them, may count (ρ_u ≥ r, or occluded in contact). With ``inc(u)`` = ρ_u (+∞ there)
     and ``keep(u)`` = max(inc(u), ρ_u/κ) (+∞ under a hold):
 
         r(t) = max over τ ≤ t of min(inc(t), min keep[τ..t], the (n_on−1)-th largest inc[τ..t−1])

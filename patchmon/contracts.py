@@ -273,8 +273,9 @@ class LatchStatus:
     ``count_on`` / ``n_on``: counted active frames toward a rise, and how many it needs;
     ``count_off`` / ``n_off``: consecutive release frames toward clearing y, and how many it
     needs (the release window). ``gated``: ``""`` or why this frame was not counted
-    (``"transient"``, ``"contact"``, ``"occluded"``, ``"occluded-contact"``; ``"occluded-count"``:
-    an occluded frame counted toward a rise; ``"contact-hold"``: a rise count held, not reset,
+    (``"transient"``, ``"contact"``, ``"occluded"``: a rise count held, not reset, through a frame
+    the robot's own body hides; ``"occluded-contact"``: such a frame in sustained contact,
+    counted toward a rise; ``"contact-hold"``: a rise count held, not reset,
     through a frame the arm's own body covers during high-effort contact; all of them:
     ``monitor.equations.Latch``).
     A monitor without a latch reports ``n_on = n_off = 1``.

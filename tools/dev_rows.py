@@ -34,7 +34,6 @@ _LATCH_FIELDS = {f.name for f in dataclasses.fields(LatchConfig)}
 
 
 RULES: dict[str, dict] = {
-    "no-occlusion-hold": {"latch": {"occluded_counts": False}},
     "no-occlusion-keeps": {"occlusion_keeps": False},
     "no-settling": {"settle_kappa": 0.0},
     "no-stall-gate": {"stall_gate": False},

@@ -472,7 +472,7 @@ def test_latch_config_validation():
 def test_latch_occlusion_neither_resets_the_rise_nor_counts_as_release():
     from monitor.equations import Latch, LatchConfig
 
-    cfg = LatchConfig(rho_on=0.3, rho_off=0.1, n_on=3, n_off=2, patch_on=0.5, occluded_counts=False)
+    cfg = LatchConfig(rho_on=0.3, rho_off=0.1, n_on=3, n_off=2, patch_on=0.5)
     latch = Latch(cfg)
     hot = np.full((4, 4), 0.9)
     cold = np.zeros((4, 4))
@@ -497,7 +497,7 @@ def test_latch_counts_sustained_contact_inside_the_hidden_region():
 
     cfg = LatchConfig(
         rho_on=0.3, rho_off=0.1, n_on=5, n_off=2, patch_on=0.5, effort_gate=10.0,
-        transient_frames=2, occluded_counts=False,
+        transient_frames=2,
     )  # fmt: skip
     latch = Latch(cfg)
     hot, cold = np.full((4, 4), 0.9), np.zeros((4, 4))
@@ -547,10 +547,10 @@ def test_latch_sustained_contact_holds_a_rise_count_through_dimmed_frames():
     assert all(s.count_on == 0 and s.gated == "" for s in out)
 
 
-def test_latch_counts_occluded_frames_of_a_rise_being_counted():
-    """The occlusion hold with ``occluded_counts`` (the default): once evidence is being counted,
-    a frame on which the robot's own body hides that region counts toward the rise (the
-    robot is at the change and cannot see whether it is still there: fail safe). Occlusion
+def test_latch_never_counts_hidden_frames_without_contact():
+    """The occlusion hold holds a rise count through frames the robot's own body hides but does
+    not count them (the rule audit removed counting them: the count then rose on what the arm's
+    body showed, ρ ≈ 0, long after the change): a rise needs the change seen again. Occlusion
     alone, with nothing counted before, never rises; while y is up it is still no release."""
     from monitor.equations import Latch, LatchConfig
 
@@ -558,10 +558,12 @@ def test_latch_counts_occluded_frames_of_a_rise_being_counted():
     hot, cold = np.full((4, 4), 0.9), np.zeros((4, 4))
     q, tau = np.zeros(7), np.zeros(7)
     latch.update(hot, 0.5, q, tau)
-    s = latch.update(cold, 0.0, q, tau, occluded=True)
-    assert s.gated == "occluded-count" and s.count_on == 2
-    latch.update(cold, 0.0, q, tau, occluded=True)
-    assert latch.update(cold, 0.0, q, tau, occluded=True).y
+    for _ in range(30):  # hidden far longer than n_on: held at 1, never rises
+        s = latch.update(cold, 0.0, q, tau, occluded=True)
+        assert not s.y and s.gated == "occluded" and s.count_on == 1
+    for _ in range(2):
+        assert not latch.update(hot, 0.5, q, tau).y
+    assert latch.update(hot, 0.5, q, tau).y  # the fourth seen frame rises
     for _ in range(4):
         assert latch.update(cold, 0.0, q, tau, occluded=True).y
     latch.reset()

@@ -671,8 +671,6 @@ def test_what_the_robot_covers_while_a_rise_is_counted_is_not_learned(cell, enco
 
     def ys(**cfg):
         mon = _persistence_monitor(cell, encoder, **cfg)  # n_on = 4
-        # occluded frames hold the count here (not count), to see the belief side alone
-        mon = mon.with_config(latch=replace(mon.config.latch, occluded_counts=False))
         return _drive(mon, ticks, P)
 
     assert not any(ys()[:13]) and any(ys()[13:])  # rises once the arm has moved off
@@ -828,8 +826,7 @@ def test_the_shipped_checkpoint_loads_with_the_settings_it_was_saved_with():
         percentile=99.5,
         latch=LatchConfig(
             rho_on=0.2, rho_off=0.08, n_on=24, n_off=15, patch_on=0.25, min_region_patches=2,
-            effort_gate=12.0, transient_frames=3, occluded_counts=True, release_region=True,
-            rise_hold=True,
+            effort_gate=12.0, transient_frames=3, release_region=True, rise_hold=True,
         ),
         corridor_stride=2, blend_steps=5, self_motion_horizon=15, occlusion_s=0.5,
         use_dynamics=True, use_self_motion=True, use_corridor=True, use_belief=True,

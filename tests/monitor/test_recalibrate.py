@@ -27,12 +27,12 @@ Q = np.zeros(7)
 R_BAR = np.ones((4, 4))  # every patch in the region: the region condition never blocks
 
 
-def _run_latch(rho, cfg: LatchConfig, occluded=None) -> tuple[list[bool], list[str]]:
+def _run_latch(rho, cfg: LatchConfig, occluded=None, tau=None) -> tuple[list[bool], list[str]]:
     latch = Latch(cfg)
     ys, gates = [], []
     for i, r in enumerate(rho):
         occ = bool(occluded[i]) if occluded is not None else False
-        s = latch.update(R_BAR, r, Q, Q, occluded=occ)
+        s = latch.update(R_BAR, r, Q, Q if tau is None else tau[i], occluded=occ)
         ys.append(s.y)
         gates.append(s.gated)
     return ys, gates
@@ -90,16 +90,25 @@ def test_a_window_score_counts_the_run_begun_before_it():
     assert _per_tick(rho, cfg)[-1] == pytest.approx(0.25)  # 0.1 / κ, κ = 0.4
 
 
-def test_an_occlusion_hold_counts_whatever_rho_is():
-    """The occlusion hold counts occluded ticks of a rise being counted: the score takes the
-    gates the replay's latch showed and bounds that rise too."""
-    cfg = LatchConfig(rho_on=0.2, rho_off=0.08, n_on=5, n_off=3)
-    rho = [0.0, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
-    occ = [False, False, False, True, True, True, False]
+def test_an_occlusion_hold_counts_sustained_contact_whatever_rho_is():
+    """The occlusion hold counts occluded ticks of a rise being counted in sustained contact
+    (and holds the count through other occluded ticks): the score takes the gates the replay's
+    latch showed and bounds that rise too."""
+    cfg = LatchConfig(rho_on=0.2, rho_off=0.08, n_on=5, n_off=3, effort_gate=10.0,
+                      transient_frames=1)  # fmt: skip
+    rho = [0.0, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    occ = [False, False, False, True, True, True, True, True, False]
+    push = np.r_[0, 15.0, 0, 0, 0, 0, 0]
+    tau = [Q, Q, Q, Q, push, push, push, push, Q]  # a transient's first tick, then contact
+    ys, gates = _run_latch(rho, cfg, occ, tau)
+    assert gates[3] == gates[4] == "occluded" and gates[5] == "occluded-contact"
+    assert ys[7] and not ys[6]
+    assert _per_tick(rho, cfg)[7] == 0.0  # without the gates the rise is not seen
+    assert _per_tick(rho, cfg, gates)[7] >= cfg.rho_on
+    # hidden without contact holds the count but never counts: no rise
     ys, gates = _run_latch(rho, cfg, occ)
-    assert ys[5] and not ys[4] and gates[3] == "occluded-count"
-    assert _per_tick(rho, cfg)[5] == 0.0  # without the gates the rise is not seen
-    assert _per_tick(rho, cfg, gates)[5] >= cfg.rho_on
+    assert not any(ys) and gates[3:8] == ["occluded"] * 5
+    assert _per_tick(rho, cfg, gates)[7] < cfg.rho_on
 
 
 # --------------------------------------------------------------------------- end to end

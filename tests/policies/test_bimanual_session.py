@@ -75,8 +75,15 @@ def test_one_bimanual_remote_policy_patch_holds_only_the_blocked_arm(server):
     # the right arm's chunk is preserved, not advancing; it does not move
     right = [t.frame.policy["right"] for t in after]
     assert all(c.paused for c in right) and len({c.chunk_step for c in right}) == 1
-    q_r = np.stack([t.frame.arms["right"].q for t in after])
-    # (the learned arm may lag its targets when held: it stops where it is, HOLD_LAG_RAD)
+    # it is sent one target all along, within HOLD_LAG_RAD of where it was when held (the
+    # learned arm may lag its targets); the policy may have been swinging it fast when the hand
+    # came into view (its targets then lie far outside the joint limits, which clamp them), so
+    # it comes to rest on that target first and then does not move
+    sent_r = np.stack([t.actions["right"] for t in ticks[first:]])
+    assert np.abs(sent_r - sent_r[0]).max() == 0.0
+    q_held = ticks[first].frame.arms["right"].q
+    assert np.abs(sent_r[0][:6] - q_held[:6]).max() <= HOLD_LAG_RAD + 1e-9
+    q_r = np.stack([t.frame.arms["right"].q for t in after[10:]])  # 0.33 s to come to rest
     assert np.abs(q_r - q_r[0]).max() < HOLD_LAG_RAD
     # the left arm plays its rows of the joint chunk on, re-planned on schedule
     left = [t.frame.policy["left"] for t in after]
