@@ -76,7 +76,12 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "patchmon.patch/1"
 
-RETIRED_SETTINGS = ("stall_rollback_s", "latch.rise_core_free", "latch.occluded_counts")
+RETIRED_SETTINGS = (
+    "stall_rollback_s",
+    "latch.rise_core_free",
+    "latch.occluded_counts",
+    "latched_keeps",
+)
 """Settings of rules the rule audit removed (docs/benchmark.md, "The rule audit"; ``latch.``:
 a ``LatchConfig`` field): a checkpoint that still stores one loads, and the setting is
 dropped."""
@@ -168,8 +173,6 @@ class PatchConfig:
     """Stall gate: an arm above the effort gate explains no change (its S_t withheld)."""
     occlusion_keeps: bool = True
     """Occlusion hold, belief side: an occluded counted region is not written under S_t."""
-    latched_keeps: bool = True
-    """Latched region kept: while y is up, K_rise is not written into the belief under S_t."""
     effort_gate_margin: float = 1.25
     """Fitted effort gate: the fit sets ``latch.effort_gate`` to this × D_train's largest
     effort (0: keep the configured gate)."""
@@ -737,15 +740,15 @@ class PatchMonitor(Monitor):
         if cfg.use_belief:
             fill = mu if cfg.belief_fill == "prediction" else st.b_hist[-1]
             # what the robot shows over the evidence region is not learned under S while a
-            # rise hidden by it is counted (the occlusion hold), nor while the latch is up on
-            # it (latched region kept): it comes back as evidence when the robot moves off
+            # rise hidden by it is counted (the occlusion hold): it comes back as evidence
+            # when the robot moves off
             keep = (
                 cfg.use_latch
                 and ref is not None
-                and (
-                    (occluded and not st.latch.y and st.latch.count_on > 0 and cfg.occlusion_keeps)
-                    or (st.latch.y and cfg.latched_keeps)
-                )
+                and occluded
+                and not st.latch.y
+                and st.latch.count_on > 0
+                and cfg.occlusion_keeps
             )
             S_write = np.where(ref, 0.0, S_use) if keep or uncertain else S_use
             # the uncertain-prediction hold: what it discounts is not learned either (α = 0)

@@ -39,7 +39,6 @@ RULES: dict[str, dict] = {
     "no-stall-gate": {"stall_gate": False},
     "no-rise-hold": {"latch": {"rise_hold": False}},
     "no-release-region": {"latch": {"release_region": False}},
-    "no-latched-keeps": {"latched_keeps": False},
     "no-settle-rising": {"settle_rising": False},
     "no-sigma-hides": {"sigma_hides": 0.0},
     "no-fitted-gate": {"effort_gate_margin": 0.0, "latch": {"effort_gate": 12.0}},

@@ -111,7 +111,6 @@ _NO_PERSIST = {"use_self_motion": False, "use_latch": False, "lam": 0.0}
 # whatever a checkpoint's stored config says of them
 _REGION_RULES = {
     "latch": {"rise_hold": True, "release_region": True},
-    "latched_keeps": True,
     "settle_rising": True,
     "sigma_hides": 1.5,
 }
@@ -124,7 +123,7 @@ PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
     "patch-memory": ("effnet", {**_REGION_RULES, "belief_fill": "memory"}, "model"),
     # PATCH without the refinements of the rise (rise hysteresis, re-settling while a rise is
     # counted, the uncertain-prediction hold), of the release
-    # (release on the latched region, latched region kept) and of the stall (the fitted effort
+    # (release on the latched region) and of the stall (the fitted effort
     # gate: a fixed 12 N·m); docs/benchmark.md names each
     "patch-no-region": (
         "effnet",
@@ -134,7 +133,6 @@ PATCH_ROWS: dict[str, tuple[str, dict, str]] = {
                 "release_region": False,
                 "effort_gate": 12.0,
             },
-            "latched_keeps": False,
             "settle_rising": False,
             "sigma_hides": 0.0,
         },

@@ -702,22 +702,6 @@ def test_the_lane_survives_a_fork():
     assert not alive and q.get(timeout=1) == ("lane", "here")
 
 
-def test_a_latched_change_the_arm_keeps_covering_is_not_learned(cell, encoder):
-    """``latched_keeps``: y is up on a change; the arm then covers it at S = 0.45 (not
-    occluded) for a while. With α = max(1 − ψ, S) the belief learns 45 % of the change per
-    frame, the change becomes "normal" and y releases with it still there; with the latched
-    region not written under S, y stays up to the end."""
-    ticks, P = _covered_block(4, (slice(6, 8), slice(6, 8)), 0.45, counts=(4, 6, 14, 6))
-
-    def ys(**cfg):
-        return _drive(_persistence_monitor(cell, encoder, **cfg), ticks, P)
-
-    kept = ys(latched_keeps=True)
-    assert not any(kept[:7]) and all(kept[10:])
-    learned = ys(latched_keeps=False)
-    assert any(learned[:10]) and not learned[-1]
-
-
 def test_a_corridor_that_moves_off_a_latched_change_does_not_release_it(cell, encoder):
     """``release_region``: y is up on a change in the corridor; the arm's corridor then moves
     elsewhere (it pushes past) while the change stays in view. ρ over the new corridor is
@@ -760,11 +744,11 @@ def test_a_partial_latch_change_keeps_the_rest_of_the_checkpoints_latch():
     ckpt = Path(__file__).resolve().parents[2] / "monitor/checkpoints/patch_sim_default.pt"
     full = PatchMonitor.from_checkpoint(ckpt)
     assert full.config.latch.rise_hold and full.config.latch.release_region
-    assert full.config.latched_keeps and full.config.settle_rising
+    assert full.config.settle_rising
     assert full.config.sigma_hides == 1.5
     before = PatchMonitor.from_checkpoint(ckpt, **PATCH_ROWS["patch-no-region"][1])
     assert not before.config.latch.rise_hold and not before.config.latch.release_region
-    assert not before.config.latched_keeps and not before.config.settle_rising
+    assert not before.config.settle_rising
     assert before.config.sigma_hides == 0.0
     gate = full.config.latch.effort_gate  # the shipped checkpoint's own (12 N·m, not refitted)
     assert before.config.latch.effort_gate == 12.0
@@ -832,7 +816,7 @@ def test_the_shipped_checkpoint_loads_with_the_settings_it_was_saved_with():
         use_dynamics=True, use_self_motion=True, use_corridor=True, use_belief=True,
         belief_fill="prediction", settle_kappa=0.375, settle_rising=True, sigma_hides=1.5,
         settle_rest=0.02, settle_rest_ticks=8, stall_gate=True, occlusion_keeps=True,
-        latched_keeps=True, effort_gate_margin=1.25, use_latch=True,
+        effort_gate_margin=1.25, use_latch=True,
         stride=2, rate_hz=15.0,
     )  # fmt: skip
     mon = PatchMonitor.from_checkpoint(DEFAULT_CHECKPOINT)
