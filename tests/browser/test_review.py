@@ -162,9 +162,13 @@ def test_review_at_a_glance(page, server, login, shot, failed_session, size):
     page.keyboard.press("ArrowRight")
     expect(scrub).not_to_have_attribute("data-t", f"{now:.3f}")
     after = float(scrub.get_attribute("data-t"))
-    assert abs(after - (round(now * RATE_HZ) + 1) / RATE_HZ) < 1e-3, (now, after)
+    # one recorded frame on from the frame shown at the pause, the one nearest `now` (paused
+    # halfway between two frames, `now` rounded to 1 ms may lie on either side of the half)
+    shown = round(after * RATE_HZ) - 1
+    assert abs(after * RATE_HZ - (shown + 1)) < 0.03, (now, after)
+    assert abs(shown - now * RATE_HZ) <= 0.5 + 0.03, (now, after)
     page.keyboard.press("ArrowLeft")
-    expect(scrub).to_have_attribute("data-t", f"{(round(now * RATE_HZ)) / RATE_HZ:.3f}")
+    expect(scrub).to_have_attribute("data-t", f"{shown / RATE_HZ:.3f}")
 
     # the label form starts empty and refuses to save without a class and an arm
     cls, arm = page.get_by_test_id("label-cls"), page.get_by_test_id("label-arm")
