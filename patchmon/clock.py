@@ -38,7 +38,9 @@ class Clock(Protocol):
 
     def wait(self, obj: Waitable, timeout: float | None) -> bool:
         """``obj.wait(timeout)`` measured on this clock: True when the Event is set or the
-        Condition was notified, False once ``timeout`` seconds passed (None: no limit)."""
+        Condition was notified, False once ``timeout`` seconds passed (None: no limit). A
+        Condition's wait may also end (True) with no notify, as threading's may: its caller
+        re-checks what it waits for."""
         ...
 
 
@@ -70,9 +72,11 @@ class SimulatedClock:
 
     ``wait(obj, timeout)`` blocks until ``obj`` fires or the clock is moved past the deadline
     (another thread's ``advance``/``sleep``); a waiter looks at the simulated time every
-    ``poll_s`` of real time. ``sleep(s)`` moves the clock itself and returns once the other
-    threads waiting on it have caught up (:meth:`settle`), so a loop that paces itself runs a
-    simulated second in no real time and sees the same ticks on an idle or a busy machine.
+    ``poll_s`` of real time (a Condition's waiter then returns True to re-check its predicate,
+    as a notify that came while the poll re-took the lock is lost). ``sleep(s)`` moves the
+    clock itself and returns once the other threads waiting on it have caught up
+    (:meth:`settle`), so a loop that paces itself runs a simulated second in no real time and
+    sees the same ticks on an idle or a busy machine.
     Thread-safe. ``start``: the first :meth:`monotonic`; ``wall``: the :meth:`time` there.
     """
 
@@ -116,6 +120,10 @@ class SimulatedClock:
                     return True
                 if self.monotonic() >= deadline:
                     return False
+                if isinstance(obj, threading.Condition):
+                    # a notify that came while this poll's timeout re-took the lock is lost to
+                    # it: hand back to the caller, who re-checks its predicate under the lock
+                    return True
         finally:
             with self._lock:
                 del self._waiting[me]

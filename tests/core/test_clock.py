@@ -81,6 +81,42 @@ def test_a_set_event_or_a_notified_condition_ends_the_wait_without_time_passing(
     assert SimulatedClock().wait(threading.Event(), 0.0) is False  # no time left: False
 
 
+class _NotifiedWhileRetaking(threading.Condition):
+    """A Condition whose first timed-out wait lets the notifier in before it returns: the
+    predicate comes true and the notify reaches a waiter that has already timed out (the window
+    in which threading's own wait re-takes the lock)."""
+
+    def __init__(self, ready: list[int]):
+        super().__init__()
+        self.ready = ready
+
+    def wait(self, timeout=None):
+        if not self.ready:
+            self.ready.append(1)
+            self.notify_all()
+            return False
+        return super().wait(timeout)
+
+
+def test_a_notify_lost_to_a_timed_out_poll_still_ends_a_condition_wait():
+    """The camera's per-read hand-off hung a CI worker: the frame came in the window where the
+    reader's poll had timed out, its notify was lost, and the simulated deadline never passed
+    (the reader was the thread that advances the clock)."""
+    clock, ready, got = SimulatedClock(), [], []
+    cond = _NotifiedWhileRetaking(ready)
+
+    def reader():
+        with cond:
+            while not ready:
+                clock.wait(cond, 1.0)
+            got.append("seen")
+
+    t = threading.Thread(target=reader, daemon=True)  # the old clock left it blocked for good
+    t.start()
+    t.join(timeout=10)
+    assert got == ["seen"] and clock.monotonic() == 0.0
+
+
 def test_sleep_lets_a_periodic_thread_tick_exactly_once_per_period():
     clock, stop, ticks = SimulatedClock(), threading.Event(), []
 
